@@ -1,0 +1,1 @@
+"""Plant emulator: robot arm models, disturbances and a fixed-step RK4 integrator."""

@@ -1,0 +1,43 @@
+"""The plant: a model, its disturbance, actuator limits and RK4 stepping, allocation-free."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+
+from plant_emulator.disturbance import Disturbance
+from plant_emulator.integrator import N_WORK, rk4_period
+from plant_emulator.models import Model
+
+
+class Plant:
+    """State (q, q̇) advanced one control period at a time under a held torque."""
+
+    def __init__(self, model: Model, disturbance: Disturbance, q0: Sequence[float], dq0: Sequence[float],
+                 substeps: int = 10, torque_limit: Sequence[float] | None = None) -> None:
+        n = model.n
+        self.model = model
+        self.n = n
+        self.dist = disturbance
+        self.substeps = int(substeps)
+        self.q0 = np.array(q0, dtype=np.float64)
+        self.dq0 = np.array(dq0, dtype=np.float64)
+        self.q = self.q0.copy()
+        self.dq = self.dq0.copy()
+        self.limit = np.full(n, np.inf) if not torque_limit else np.array(torque_limit, dtype=np.float64)
+        self.tau_applied = np.zeros(n)
+        self._W = np.zeros((N_WORK, n))
+        self._M = np.zeros((n, n))
+
+    def reset(self) -> None:
+        self.q[:] = self.q0
+        self.dq[:] = self.dq0
+
+    def step(self, t: float, dt: float, tau: np.ndarray) -> None:
+        """Integrate [t, t + dt) with τ (clipped to the actuator limit) held."""
+        np.minimum(tau, self.limit, out=self.tau_applied)
+        np.maximum(self.tau_applied, -self.limit, out=self.tau_applied)
+        d = self.dist
+        rk4_period(self.model.model_id, self.model.params, t, dt, self.substeps, self.q, self.dq,
+                   self.tau_applied, d.base, d.bursts, d.amplitude, self._W, self._M)

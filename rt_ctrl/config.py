@@ -1,0 +1,362 @@
+"""Configuration: TOML files and presets, `--set` overrides, validation, resolution.
+
+Every bad input raises ConfigError with one line naming what is wrong.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import sys
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+from rt_ctrl.law import KIND_HELP, canonical_kind
+
+PRESET_HELP = {
+    "paper-case1": "Section 4 case 1: circle, paper d(t), q(0) = (0.4, 0.4), omega0 = auto",
+    "paper-case2": "case 1 plus a sudden half-sine burst at t = 12 s (the paper gives none; ours)",
+    "paper-case1-literal": "case 1 exactly as printed (omega0 = 1): refused, s(0) is outside the envelope",
+}
+DEFAULT_PRESET = "paper-case1"
+
+
+class ConfigError(ValueError):
+    """A configuration problem, described in one line."""
+
+
+# Schema: section -> key -> kind. Kinds: "float+", "float>=0", "int+", "str:<a|b>", "bool",
+# "joints" (number or list per joint), "joints?" (possibly empty list), "strlist", "omega0", "bursts".
+SCHEMA: dict[str, dict[str, str]] = {
+    "run": {"duration": "float+", "rate_hz": "float+"},
+    "plant": {"model": "str:paper-2dof", "q0": "joints", "dq0": "joints", "substeps": "int+",
+              "torque_limit": "joints?", "m": "joints", "l": "joints", "J": "joints", "g": "float>=0",
+              "friction": "joints"},
+    "disturbance": {"base": "str:paper|none", "burst": "bursts"},
+    "reference": {"kind": "str:paper-circle|setpoint|sine", "radius": "float>=0", "target": "joints",
+                  "offset": "joints", "amplitude": "joints", "freq_hz": "joints", "phase": "joints"},
+    "bus": {"kind": "str:zenoh|can|inproc", "robot": "str"},
+    "bus.zenoh": {"mode": "str:peer|client|router", "listen": "strlist", "connect": "strlist",
+                  "tls_root_ca": "str", "tls_cert": "str", "tls_key": "str"},
+    "bus.can": {"interface": "str", "channel": "str", "fd": "bool", "bitrate": "int+"},
+    "safety": {"state_timeout_ms": "float+", "command_timeout_ms": "float+", "torque_limit": "joints?",
+               "safe_torque": "joints", "on_singular": "str:zero|hold", "latch": "bool"},
+    "controller": {"kind": "kind", "k": "joints+", "lambda": "joints+", "omega0": "omega0",
+                   "omega_tf": "joints+", "t_f": "joints+", "tau": "joints+", "t_s": "joints+",
+                   "gain_max": "joints+"},
+}
+BURST_KEYS = {"t0": "float>=0", "width": "float+", "shape": "str:step|half-sine", "amplitude": "joints"}
+
+DEFAULTS: dict[str, Any] = {
+    "run": {"duration": 20.0, "rate_hz": 1000.0},
+    "plant": {"model": "paper-2dof", "q0": [0.4, 0.4], "dq0": [0.0, 0.0], "substeps": 10, "torque_limit": [],
+              "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5]},
+    "disturbance": {"base": "paper", "burst": []},
+    "reference": {"kind": "paper-circle", "radius": 0.8, "target": [0.0], "offset": [0.0],
+                  "amplitude": [0.0], "freq_hz": [0.0], "phase": [0.0]},
+    "bus": {"kind": "zenoh", "robot": "arm",
+            "zenoh": {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [], "tls_root_ca": "",
+                      "tls_cert": "", "tls_key": ""},
+            "can": {"interface": "virtual", "channel": "rtctrl", "fd": False, "bitrate": 1000000}},
+    "safety": {"state_timeout_ms": 5.0, "command_timeout_ms": 5.0, "torque_limit": [], "safe_torque": [0.0],
+               "on_singular": "zero", "latch": True},
+    "controller": {"kind": "recommended", "k": 2.0, "lambda": 20.0, "omega0": 1.0, "omega_tf": 0.03,
+                   "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": 5000.0},
+}
+
+MODEL_JOINTS = {"paper-2dof": 2}
+
+
+@dataclass
+class ControllerCfg:
+    kind: str
+    k: list[float]
+    lam: list[float]
+    omega0: list[float] | str
+    omega_tf: list[float]
+    t_f: list[float]
+    tau: list[float]
+    t_s: list[float]
+    gain_max: list[float]
+
+
+@dataclass
+class SafetyCfg:
+    state_timeout_ms: float
+    command_timeout_ms: float
+    torque_limit: list[float]
+    safe_torque: list[float]
+    on_singular: str
+    latch: bool
+
+
+@dataclass
+class Config:
+    """A validated configuration; `raw` is the merged TOML tree (scalars not yet broadcast)."""
+
+    raw: dict[str, Any]
+    n: int
+    controller: ControllerCfg
+    safety: SafetyCfg
+    source: str = "defaults"
+    omega0_auto: bool = False
+    notes: list[str] = field(default_factory=list)
+
+    def section(self, name: str) -> dict[str, Any]:
+        node: Any = self.raw
+        for part in name.split("."):
+            node = node[part]
+        return node
+
+    @property
+    def duration(self) -> float:
+        return float(self.raw["run"]["duration"])
+
+    @property
+    def rate_hz(self) -> float:
+        return float(self.raw["run"]["rate_hz"])
+
+    def joints(self, section: str, key: str) -> list[float]:
+        return broadcast(self.section(section)[key], self.n, f"{section}.{key}")
+
+    def to_toml(self) -> str:
+        """The resolved configuration as TOML (what MCAP logs store)."""
+        raw = copy.deepcopy(self.raw)
+        if isinstance(self.controller.omega0, list):
+            raw["controller"]["omega0"] = self.controller.omega0
+        return dumps_toml(raw)
+
+
+def broadcast(value: Any, n: int, name: str) -> list[float]:
+    """A scalar or list -> a list of n floats (scalars broadcast to all joints)."""
+    vals = value if isinstance(value, list) else [value]
+    if len(vals) == 1:
+        vals = vals * n
+    if len(vals) != n:
+        raise ConfigError(f"config: {name} needs 1 or {n} values (one per joint), got {len(value)}")
+    return [float(v) for v in vals]
+
+
+def _is_num(v: Any) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _check(name: str, kind: str, v: Any, n: int) -> None:
+    def bad(want: str) -> ConfigError:
+        return ConfigError(f"config: {name} must be {want}, got {v!r}")
+
+    if kind == "strlist":
+        if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
+            raise bad("a list of strings")
+    elif kind.startswith("str"):
+        if not isinstance(v, str):
+            raise bad("a string")
+        if ":" in kind:
+            allowed = kind.split(":", 1)[1].split("|")
+            if v not in allowed:
+                raise ConfigError(f"config: {name} = {v!r} is not one of {', '.join(allowed)}")
+    elif kind == "kind":
+        if not isinstance(v, str):
+            raise bad("a string")
+        try:
+            canonical_kind(v)
+        except ValueError as exc:
+            raise ConfigError(f"config: {name}: {exc}") from None
+    elif kind == "bool":
+        if not isinstance(v, bool):
+            raise bad("true or false")
+    elif kind == "int+":
+        if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
+            raise bad("a positive integer")
+    elif kind in ("float+", "float>=0"):
+        if not _is_num(v) or not math.isfinite(v) or (v <= 0 if kind == "float+" else v < 0):
+            raise bad("a positive number" if kind == "float+" else "a number >= 0")
+    elif kind in ("joints", "joints+", "joints?"):
+        vals = v if isinstance(v, list) else [v]
+        if kind == "joints?" and isinstance(v, list) and not v:
+            return
+        if not vals or not all(_is_num(x) and math.isfinite(x) for x in vals):
+            raise bad("a number or a list of numbers (one per joint)")
+        if kind == "joints+" and not all(x > 0 for x in vals):
+            raise bad("positive")
+        broadcast(v, n, name)
+    elif kind == "omega0":
+        if v != "auto":
+            _check(name, "joints+", v, n)
+    elif kind == "bursts":
+        if not isinstance(v, list) or not all(isinstance(b, dict) for b in v):
+            raise bad("a list of tables ([[disturbance.burst]])")
+        for j, b in enumerate(v):
+            for key in b:
+                if key not in BURST_KEYS:
+                    raise ConfigError(f"config: unknown key '{name}[{j}].{key}' (known: {', '.join(BURST_KEYS)})")
+            for key, sub in BURST_KEYS.items():
+                if key not in b:
+                    raise ConfigError(f"config: {name}[{j}] is missing '{key}'")
+                _check(f"{name}[{j}].{key}", sub, b[key], n)
+
+
+def _merge(base: dict[str, Any], over: dict[str, Any], prefix: str = "") -> None:
+    for key, val in over.items():
+        path = f"{prefix}{key}"
+        if key not in base:
+            section = prefix.rstrip(".") or "top level"
+            known = ", ".join(k for k in base)
+            raise ConfigError(f"config: unknown key '{path}' (known in {section}: {known})")
+        if isinstance(base[key], dict):
+            if not isinstance(val, dict):
+                raise ConfigError(f"config: '{path}' must be a table")
+            _merge(base[key], val, path + ".")
+        else:
+            base[key] = val
+
+
+def _validate(raw: dict[str, Any]) -> int:
+    model = raw["plant"]["model"]
+    _check("plant.model", SCHEMA["plant"]["model"], model, 0)
+    n = MODEL_JOINTS[model]
+    for section, keys in SCHEMA.items():
+        node: Any = raw
+        for part in section.split("."):
+            node = node[part]
+        for key, kind in keys.items():
+            _check(f"{section}.{key}", kind, node[key], n)
+    return n
+
+
+def parse_toml(text: str, origin: str) -> dict[str, Any]:
+    try:
+        return tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config: {origin}: TOML syntax error: {exc}") from None
+
+
+def preset_text(name: str) -> str:
+    if name not in PRESET_HELP:
+        raise ConfigError(f"unknown preset {name!r} (choose from {', '.join(PRESET_HELP)})")
+    return resources.files("rt_ctrl").joinpath(f"presets/{name}.toml").read_text()
+
+
+def parse_override(item: str) -> tuple[list[str], Any]:
+    """'a.b=value' -> (['a', 'b'], value); the value is read as TOML, else as a bare string."""
+    if "=" not in item:
+        raise ConfigError(f"--set {item!r}: expected key=value")
+    key, _, text = item.partition("=")
+    key = key.strip()
+    if not key or any(not p for p in key.split(".")):
+        raise ConfigError(f"--set {item!r}: bad key")
+    try:
+        value = tomllib.loads(f"v = {text.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        value = text.strip()
+    return key.split("."), value
+
+
+def load_config(source: str | None = None, overrides: list[str] | None = None,
+                controller: str | None = None, duration: float | None = None) -> Config:
+    """Load a preset name or TOML path (default: the paper-case1 preset), apply overrides, validate."""
+    raw = copy.deepcopy(DEFAULTS)
+    origin = source or DEFAULT_PRESET
+    if source is None or source in PRESET_HELP:
+        _merge(raw, parse_toml(preset_text(origin), f"preset {origin}"))
+    else:
+        path = Path(source)
+        try:
+            text = path.read_text()
+        except FileNotFoundError:
+            raise ConfigError(f"config: file not found: {source}") from None
+        except OSError as exc:
+            raise ConfigError(f"config: cannot read {source}: {exc.strerror}") from None
+        except UnicodeDecodeError:
+            raise ConfigError(f"config: {source} is not a text file") from None
+        _merge(raw, parse_toml(text, source))
+    tree: dict[str, Any] = {}
+    for item in overrides or []:
+        keys, value = parse_override(item)
+        node = tree
+        for part in keys[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"--set {item!r}: '{part}' is not a table")
+        node[keys[-1]] = value
+    _merge(raw, tree)
+    if controller is not None:
+        raw["controller"]["kind"] = controller
+    if duration is not None:
+        raw["run"]["duration"] = duration
+    n = _validate(raw)
+    c = raw["controller"]
+    ctrl = ControllerCfg(kind=canonical_kind(c["kind"]), k=broadcast(c["k"], n, "controller.k"),
+                         lam=broadcast(c["lambda"], n, "controller.lambda"),
+                         omega0=c["omega0"] if c["omega0"] == "auto" else broadcast(c["omega0"], n, "omega0"),
+                         omega_tf=broadcast(c["omega_tf"], n, "controller.omega_tf"),
+                         t_f=broadcast(c["t_f"], n, "controller.t_f"), tau=broadcast(c["tau"], n, "tau"),
+                         t_s=broadcast(c["t_s"], n, "controller.t_s"),
+                         gain_max=broadcast(c["gain_max"], n, "controller.gain_max"))
+    for i in range(n):
+        if not 0.0 < ctrl.tau[i] < 0.5:
+            raise ConfigError(f"config: controller.tau must satisfy 0 < tau < 0.5 (paper, Theorem 1), "
+                              f"got {ctrl.tau[i]}")
+        if isinstance(ctrl.omega0, list) and ctrl.omega0[i] <= ctrl.omega_tf[i]:
+            raise ConfigError(f"config: controller.omega0 must exceed omega_tf on joint {i + 1} "
+                              f"({ctrl.omega0[i]} <= {ctrl.omega_tf[i]})")
+    s = raw["safety"]
+    lim = broadcast(s["torque_limit"], n, "safety.torque_limit") if s["torque_limit"] != [] else []
+    saf = SafetyCfg(state_timeout_ms=float(s["state_timeout_ms"]),
+                    command_timeout_ms=float(s["command_timeout_ms"]), torque_limit=lim,
+                    safe_torque=broadcast(s["safe_torque"], n, "safety.safe_torque"),
+                    on_singular=s["on_singular"], latch=bool(s["latch"]))
+    rate = float(raw["run"]["rate_hz"])
+    if raw["run"]["duration"] * rate < 1:
+        raise ConfigError("config: run.duration is shorter than one control period")
+    return Config(raw=raw, n=n, controller=ctrl, safety=saf, source=origin, omega0_auto=c["omega0"] == "auto")
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, float):
+        return repr(v) if math.isfinite(v) else ("nan" if math.isnan(v) else ("inf" if v > 0 else "-inf"))
+    if isinstance(v, list):
+        return "[" + ", ".join(_fmt(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{ " + ", ".join(f"{k} = {_fmt(x)}" for k, x in v.items()) + " }"
+    return str(v)
+
+
+def dumps_toml(tree: dict[str, Any], prefix: str = "") -> str:
+    """A minimal TOML writer for config trees (tables, scalars, lists, arrays of tables)."""
+    lines: list[str] = []
+    tables: list[tuple[str, dict[str, Any]]] = []
+    arrays: list[tuple[str, list[dict[str, Any]]]] = []
+    for key, val in tree.items():
+        if isinstance(val, dict):
+            tables.append((key, val))
+        elif isinstance(val, list) and val and all(isinstance(x, dict) for x in val):
+            arrays.append((key, val))
+        else:
+            lines.append(f"{key} = {_fmt(val)}")
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for key, val in tables:
+        name = f"{prefix}{key}"
+        out += f"\n[{name}]\n" + dumps_toml(val, name + ".")
+    for key, items in arrays:
+        for item in items:
+            out += f"\n[[{prefix}{key}]]\n" + dumps_toml(item, f"{prefix}{key}.")
+    return out
+
+
+def list_presets() -> str:
+    """Human-readable list of presets and controller kinds."""
+    rows = ["presets:"] + [f"  {k:22s} {v}" for k, v in PRESET_HELP.items()]
+    rows += ["controller kinds:"] + [f"  {k:22s} {v}" for k, v in KIND_HELP.items()]
+    return "\n".join(rows)

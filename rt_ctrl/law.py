@@ -1,0 +1,288 @@
+"""The control laws: TPPC, the paper's NF-PPC as printed, and the project's NF-PPC-ED.
+
+All three share one kernel; the per-tick step allocates nothing. Equation numbers are
+the paper's (see DESIGN.md section 4 for where the paper needs care).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+from rt_ctrl.envelope import omega
+from rt_ctrl.safety import (
+    EV_LIMITED,
+    EV_SHIFT_END,
+    EV_SHIFT_START,
+    EV_SINGULAR,
+    EV_SINGULAR_END,
+    ON_SINGULAR,
+    apply_safety,
+)
+from rt_ctrl.shift import psi
+
+# Controller kinds. "recommended" is an alias resolved by canonical_kind().
+KINDS = {"tppc": 0, "nfppc": 1, "nfppc-ed": 2}
+RECOMMENDED = "nfppc-ed"
+KIND_HELP = {
+    "tppc": "traditional PPC [32]: the same transform with psi = 1",
+    "nfppc": "the paper's NF-PPC exactly as printed: clock-driven shift (7), P = psi (26)",
+    "nfppc-ed": "project variant: error-driven shift with a bounded loop gain (docs/controllers.md)",
+    "recommended": f"alias of {RECOMMENDED}",
+}
+
+# Rows of the parameter block P[row, joint].
+P_K, P_LAM, P_W0, P_WTF, P_TF, P_TAU, P_TS, P_GMAX, P_LIMIT, P_SAFE = range(10)
+N_PARAMS = 10
+# Rows of the internals block S[row, joint] (telemetry reads these).
+(S_E, S_DE, S_S, S_W, S_DW, S_PSI, S_DPSI, S_XI, S_EPS, S_TAURAW, S_SING, S_SHIFT, S_T1, S_RHO,
+ S_WCACHE, S_WINDOWS) = range(16)
+N_STATE = 16
+# Scalar block F[...].
+F_FAULT, F_SING_TICKS, F_LIMIT_TICKS, F_STEPS = range(4)
+N_SCALARS = 4
+
+
+def canonical_kind(kind: str) -> str:
+    """Resolve "recommended" and validate a controller kind name."""
+    k = RECOMMENDED if kind == "recommended" else kind
+    if k not in KINDS:
+        raise ValueError(f"unknown controller kind {kind!r} (choose from {', '.join(KIND_HELP)})")
+    return k
+
+
+@njit(cache=True, nogil=True)
+def sliding_error(q: float, dq: float, q_d: float, dq_d: float, lam: float) -> tuple[float, float, float]:
+    """Return (e, ė, s) with e = q - q_d and s = ė + Λe: eq. (16)."""
+    e = q - q_d
+    de = dq - dq_d
+    return e, de, de + lam * e  # (16)
+
+
+@njit(cache=True, nogil=True)
+def eps_of_xi(xi: float) -> float:
+    """ε(ξ) = ½ ln((1+ξ)/(1-ξ)), the inverse of R(ε) = tanh ε: eqs. (13), (21), (22)."""
+    return math.atanh(xi)  # (22), same value, accurate near 0
+
+
+@njit(cache=True, nogil=True)
+def barrier_g(x: float) -> float:
+    """g(ξ) = ε(ξ)/(1-ξ²): the law (25), (28) reads u = -(k ψ/ω) g(ξ) with P = ψ."""
+    return math.atanh(x) / (1.0 - x * x)
+
+
+@njit(cache=True, nogil=True)
+def barrier_dg(x: float) -> float:
+    """dg/dξ = (1 + 2ξε)/(1-ξ²)²: the law's local gain in units of k/ω²."""
+    a = 1.0 - x * x
+    return (1.0 + 2.0 * x * math.atanh(x)) / (a * a)
+
+
+@njit(cache=True, nogil=True)
+def knee(gamma: float, guess: float) -> float:
+    """The ρ in [0, 1) where dg/dξ(ρ) = γ (0 when γ <= 1); Newton on ln(dg/dξ), bracketed."""
+    if gamma <= 1.0:
+        return 0.0
+    lo, hi = 0.0, 1.0
+    r = min(max(guess, 0.0), 0.999999)
+    lg = math.log(gamma)
+    for _ in range(60):
+        a = 1.0 - r * r
+        ep = math.atanh(r)
+        num = 1.0 + 2.0 * r * ep
+        d1 = num / (a * a)
+        h = math.log(d1) - lg
+        if h > 0.0:
+            hi = r
+        else:
+            lo = r
+        if abs(h) < 1e-13:
+            break
+        d2 = (2.0 * ep + 2.0 * r / a) / (a * a) + 4.0 * r * num / (a * a * a)
+        rn = r - h * d1 / d2
+        r = rn if lo < rn < hi else 0.5 * (lo + hi)
+    return r
+
+
+@njit(cache=True, nogil=True)
+def step_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq: np.ndarray,
+                q_d: np.ndarray, dq_d: np.ndarray, out: np.ndarray, P: np.ndarray, S: np.ndarray,
+                F: np.ndarray) -> int:
+    """One control step for every joint; writes the command into `out`, returns event bits."""
+    n = q.shape[0]
+    ev = 0
+    for i in range(n):
+        k = P[P_K, i]
+        e, de, s = sliding_error(q[i], dq[i], q_d[i], dq_d[i], P[P_LAM, i])
+        w, dw = omega(t, P[P_W0, i], P[P_WTF, i], P[P_TF, i])  # (18)
+        S[S_E, i] = e
+        S[S_DE, i] = de
+        S[S_S, i] = s
+        S[S_W, i] = w
+        S[S_DW, i] = dw
+        p = 1.0
+        dp = 0.0
+        shifting = 0.0
+        if kind == 1:
+            # Paper's trigger on s: a window opens at t1 when ω - |s| <= τω; lasts T_s.
+            t_s = P[P_TS, i]
+            in_window = S[S_SHIFT, i] != 0.0 and t < S[S_T1, i] + t_s
+            if S[S_SHIFT, i] != 0.0 and not in_window:
+                S[S_SHIFT, i] = 0.0
+                ev |= EV_SHIFT_END
+            if not in_window and w - abs(s) <= P[P_TAU, i] * w:
+                S[S_T1, i] = t
+                S[S_SHIFT, i] = 1.0
+                S[S_WINDOWS, i] += 1.0
+                ev |= EV_SHIFT_START
+            if S[S_SHIFT, i] != 0.0:
+                p, dp = psi(t, S[S_T1, i], t_s)  # (7), (10)
+                shifting = 1.0
+        theta = p * s  # (19)
+        xi = theta / w  # (12)
+        if kind == 2:
+            # NF-PPC-ED: beyond the knee ρ where the barrier's local gain k g'(ξ)/ω² reaches
+            # gain_max, shift s by ψ = ρω/|s| (so |ξ| = ρ) and continue the law on its tangent.
+            gamma = P[P_GMAX, i] * w * w / k
+            if w != S[S_WCACHE, i]:
+                S[S_RHO, i] = knee(gamma, S[S_RHO, i])
+                S[S_WCACHE, i] = w
+            rho = S[S_RHO, i]
+            x = abs(xi)
+            if x > rho and (x >= 1.0 or barrier_dg(x) > gamma):
+                g = barrier_g(rho) + gamma * (x - rho)
+                p = rho / x
+                xi = rho if s > 0.0 else -rho
+                shifting = 1.0
+            else:
+                g = barrier_g(x)
+            eps = eps_of_xi(xi)
+            u = -k / w * g if s > 0.0 else k / w * g
+            was = S[S_SHIFT, i]
+            if shifting != was:
+                ev |= EV_SHIFT_START if shifting != 0.0 else EV_SHIFT_END
+                if shifting != 0.0:
+                    S[S_WINDOWS, i] += 1.0
+            S[S_SHIFT, i] = shifting
+            sing = not math.isfinite(u)
+        else:
+            sing = not (abs(xi) < 1.0)  # |ξ| >= 1, or NaN
+            if sing:
+                eps = math.nan
+                u = math.nan
+            else:
+                eps = eps_of_xi(xi)  # (22)
+                l_i = 1.0 / ((1.0 - xi * xi) * w)  # (25)
+                u = -k * p * l_i * eps  # (26), (28) with P = ψ
+        if sing and S[S_SING, i] == 0.0:
+            ev |= EV_SINGULAR
+        elif not sing and S[S_SING, i] != 0.0:
+            ev |= EV_SINGULAR_END
+        S[S_SING, i] = 1.0 if sing else 0.0
+        S[S_PSI, i] = p
+        S[S_DPSI, i] = dp
+        S[S_XI, i] = xi
+        S[S_EPS, i] = eps
+        S[S_TAURAW, i] = u
+    ev |= apply_safety(S[S_TAURAW], S[S_SING], P[P_LIMIT], P[P_SAFE], policy, latch, F, out)
+    for i in range(n):
+        if S[S_SING, i] != 0.0:
+            F[F_SING_TICKS] += 1.0
+            break
+    if ev & EV_LIMITED:
+        F[F_LIMIT_TICKS] += 1.0
+    F[F_STEPS] += 1.0
+    return ev
+
+
+def _per_joint(value: Any, n: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    if arr.size == 1:
+        arr = np.full(n, float(arr[0]))
+    if arr.size != n:
+        raise ValueError(f"{name}: expected 1 or {n} values, got {arr.size}")
+    return arr
+
+
+class Controller:
+    """A controller for n joints; `step` allocates nothing and fills the internals arrays."""
+
+    def __init__(self, kind: str, n_joints: int, k: Any, lam: Any, omega0: Any, omega_tf: Any, t_f: Any,
+                 tau: Any, t_s: Any, gain_max: Any = 5000.0, torque_limit: Sequence[float] | None = None,
+                 safe_torque: Any = 0.0, on_singular: str = "zero", latch: bool = True) -> None:
+        self.kind = canonical_kind(kind)
+        self.n = int(n_joints)
+        n = self.n
+        P = np.zeros((N_PARAMS, n))
+        for row, name, val in ((P_K, "k", k), (P_LAM, "lambda", lam), (P_W0, "omega0", omega0),
+                               (P_WTF, "omega_tf", omega_tf), (P_TF, "t_f", t_f), (P_TAU, "tau", tau),
+                               (P_TS, "t_s", t_s), (P_GMAX, "gain_max", gain_max),
+                               (P_SAFE, "safe_torque", safe_torque)):
+            P[row] = _per_joint(val, n, name)
+        P[P_LIMIT] = np.inf if not torque_limit else _per_joint(torque_limit, n, "torque_limit")
+        if on_singular not in ON_SINGULAR:
+            raise ValueError(f"on_singular must be one of {sorted(ON_SINGULAR)}")
+        self.P = P
+        self.S = np.zeros((N_STATE, n))
+        self.F = np.zeros(N_SCALARS)
+        self._kind_id = KINDS[self.kind]
+        self._policy = ON_SINGULAR[on_singular]
+        self._latch = bool(latch)
+        self.flags = 0
+        # Named views for telemetry and tests (they alias S; never reassign them).
+        self.e, self.de, self.s = self.S[S_E], self.S[S_DE], self.S[S_S]
+        self.omega, self.domega = self.S[S_W], self.S[S_DW]
+        self.psi, self.dpsi, self.xi, self.eps = self.S[S_PSI], self.S[S_DPSI], self.S[S_XI], self.S[S_EPS]
+        self.tau_raw, self.singular, self.shifting = self.S[S_TAURAW], self.S[S_SING], self.S[S_SHIFT]
+        self.windows = self.S[S_WINDOWS]
+        self.reset()
+
+    def reset(self) -> None:
+        """Clear all state (shift windows, fault latch, counters)."""
+        self.S[:] = 0.0
+        self.S[S_PSI] = 1.0
+        self.S[S_T1] = -np.inf
+        self.S[S_RHO] = 0.5
+        self.S[S_WCACHE] = np.nan
+        self.F[:] = 0.0
+        self.flags = 0
+
+    @property
+    def fault(self) -> bool:
+        """True once a singularity latched the safe torque."""
+        return self.F[F_FAULT] != 0.0
+
+    @property
+    def singular_ticks(self) -> int:
+        return int(self.F[F_SING_TICKS])
+
+    @property
+    def limited_ticks(self) -> int:
+        return int(self.F[F_LIMIT_TICKS])
+
+    def step(self, t: float, q: np.ndarray, dq: np.ndarray, q_ref: np.ndarray, dq_ref: np.ndarray,
+             out: np.ndarray) -> np.ndarray:
+        """Compute the torque at time t into `out` (float64, length n) and return `out`.
+
+        The event bits of this tick (safety.EV_*) are left in `self.flags`.
+        """
+        self.flags = step_kernel(self._kind_id, self._policy, self._latch, t, q, dq, q_ref, dq_ref, out,
+                                 self.P, self.S, self.F)
+        return out
+
+
+def make_controller(cfg: Any, n_joints: int, safety: Any = None) -> Controller:
+    """Build a Controller from a controller config (and optional safety config)."""
+    omega0 = cfg.omega0
+    if isinstance(omega0, str):
+        raise ValueError("omega0 = 'auto' must be resolved from s(0) first (rt_ctrl.config.resolve)")
+    kw: dict[str, Any] = {}
+    if safety is not None:
+        kw = dict(torque_limit=safety.torque_limit, safe_torque=safety.safe_torque,
+                  on_singular=safety.on_singular, latch=safety.latch)
+    return Controller(cfg.kind, n_joints, k=cfg.k, lam=cfg.lam, omega0=omega0, omega_tf=cfg.omega_tf,
+                      t_f=cfg.t_f, tau=cfg.tau, t_s=cfg.t_s, gain_max=cfg.gain_max, **kw)

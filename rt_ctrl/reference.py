@@ -1,0 +1,56 @@
+"""Reference trajectories q_d(t), q̇_d(t): the paper's circle, a set-point, per-joint sinusoids.
+
+Every kind is q_d,i = offset_i + A_i sin(w_i t + φ_i), so one kernel serves them all.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numba import njit
+
+R_OFFSET, R_AMP, R_W, R_PHASE = range(4)
+
+
+@njit(cache=True, nogil=True)
+def reference_kernel(t: float, R: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray) -> None:
+    """Write q_d(t) and q̇_d(t) for every joint."""
+    for i in range(q_d.shape[0]):
+        a = R[R_W, i] * t + R[R_PHASE, i]
+        q_d[i] = R[R_OFFSET, i] + R[R_AMP, i] * math.sin(a)
+        dq_d[i] = R[R_AMP, i] * R[R_W, i] * math.cos(a)
+
+
+class Reference:
+    """A reference: `at(t)` fills the preallocated `q_d`, `dq_d` (and returns them)."""
+
+    def __init__(self, offset: Sequence[float], amplitude: Sequence[float], w: Sequence[float],
+                 phase: Sequence[float]) -> None:
+        self.R = np.array([offset, amplitude, w, phase], dtype=np.float64)
+        n = self.R.shape[1]
+        self.q_d = np.zeros(n)
+        self.dq_d = np.zeros(n)
+
+    def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
+        reference_kernel(t, self.R, self.q_d, self.dq_d)
+        return self.q_d, self.dq_d
+
+
+def paper_circle(n: int, radius: float = 0.8) -> Reference:
+    """q_d = (0.8 cos t, 0.8 sin t) (Section 4); joint i > 1 continues the phase pattern."""
+    phase = [math.pi / 2 - i * math.pi / 2 for i in range(n)]
+    return Reference([0.0] * n, [radius] * n, [1.0] * n, phase)
+
+
+def setpoint(target: Sequence[float]) -> Reference:
+    """A constant q_d = target."""
+    n = len(target)
+    return Reference(list(target), [0.0] * n, [0.0] * n, [0.0] * n)
+
+
+def sine(offset: Sequence[float], amplitude: Sequence[float], freq_hz: Sequence[float],
+         phase: Sequence[float]) -> Reference:
+    """Per-joint q_d,i = offset_i + amplitude_i sin(2π f_i t + phase_i)."""
+    return Reference(offset, amplitude, [2 * math.pi * f for f in freq_hz], phase)

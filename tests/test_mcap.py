@@ -1,0 +1,452 @@
+"""Telemetry wire format, MCAP sink and reader."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from telemetry import schema
+from telemetry.mcap_read import LogError, read_log
+from telemetry.mcap_sink import EVENTS_TOPIC, TELEMETRY_TOPIC, McapSink
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = '[run]\nduration = 1.0\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\n'
+
+
+def make_rows(count: int, n: int, seed: int = 0) -> np.ndarray:
+    """Rows with varied values, specials and flags."""
+    rng = np.random.default_rng(seed)
+    rows = schema.empty_rows(count, n)
+    flat = rows.view(np.float64).reshape(count, -1)
+    flat[:] = rng.normal(scale=3.0, size=flat.shape)
+    rows["tick"] = np.arange(count)
+    rows["t"] = rows["tick"] * 1e-3
+    for name in ("lateness_ns", "compute_ns", "state_age_ns"):
+        rows[name] = rng.integers(-(2**62), 2**62, size=count)
+    rows["singular"] = rng.random((count, n)) < 0.3
+    rows["shifting"] = rng.random((count, n)) < 0.5
+    if count > 3:
+        rows["q"][1, 0] = np.nan
+        rows["dq"][2, -1] = np.inf
+        rows["s"][3, 0] = -np.inf
+        rows["eps"][0, 0] = -0.0
+        rows["tau"][0, -1] = 5e-324
+    return rows
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> None:
+    """Rows equal bit for bit (NaN-safe)."""
+    assert a.dtype == b.dtype
+    np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+
+
+def check_message(msg, row: np.void, n: int) -> None:
+    """A decoded protobuf Telemetry message equals one row."""
+    assert msg.n_joints == n
+    assert msg.tick == int(row["tick"])
+    for f in schema.FIELDS:
+        got = getattr(msg, f.name)
+        if f.proto == "bool":
+            assert list(got) == [bool(x) for x in row[f.name]], f.name
+        elif f.per_joint:
+            np.testing.assert_array_equal(
+                np.array(list(got), dtype=np.float64).view(np.int64),
+                np.asarray(row[f.name]).view(np.int64),
+                err_msg=f.name,
+            )
+        elif f.kind == "f8":
+            assert np.float64(got).view(np.int64) == np.float64(row[f.name]).view(np.int64), f.name
+        else:
+            assert got == int(row[f.name]), f.name
+
+
+# -- schema and codec ----------------------------------------------------------
+
+
+def test_row_dtype_is_all_8_byte_columns() -> None:
+    for n in (1, 2, 7):
+        dt = schema.row_dtype(n)
+        assert dt is schema.row_dtype(n)
+        assert dt.names == schema.FIELD_NAMES
+        assert dt.itemsize == 8 * (5 + 12 * n) == 8 * schema.row_width(n)
+        rows = schema.empty_rows(3, n)
+        assert rows.view(np.float64).reshape(3, -1).shape == (3, schema.row_width(n))
+    with pytest.raises(ValueError):
+        schema.row_dtype(0)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7])
+def test_encoder_matches_protobuf(n: int) -> None:
+    rows = make_rows(40, n, seed=n)
+    buf, size = schema.encode_telemetry(rows)
+    assert size == schema.telemetry_message_size(n)
+    assert len(buf) == size * len(rows)
+    cls = schema.telemetry_class()
+    for k, row in enumerate(rows):
+        msg = cls.FromString(buf[k * size : (k + 1) * size])
+        check_message(msg, row, n)
+        # protobuf re-serialises to the same message
+        assert cls.FromString(msg.SerializeToString()) == msg
+    # fast decode is exact
+    same_bits(schema.decode_telemetry(buf, n), rows)
+
+
+@pytest.mark.parametrize("n", [1, 2, 7])
+def test_decoder_falls_back_to_protobuf(n: int) -> None:
+    rows = make_rows(12, n, seed=10 + n)
+    rows["t"][0] = 0.0  # proto3 omits zero scalars: a different layout
+    buf, size = schema.encode_telemetry(rows)
+    cls = schema.telemetry_class()
+    msgs = [cls.FromString(buf[k * size : (k + 1) * size]).SerializeToString() for k in range(len(rows))]
+    assert len(msgs[0]) != size
+    # mix canonical protobuf encodings with our fixed layout
+    mixed = [m if k % 2 else buf[k * size : (k + 1) * size] for k, m in enumerate(msgs)]
+    same_bits(schema.decode_telemetry(mixed, n), rows)
+    same_bits(schema.decode_telemetry(msgs, n), rows)
+
+
+def test_decoder_rejects_wrong_joint_count() -> None:
+    buf, _ = schema.encode_telemetry(make_rows(2, 3))
+    with pytest.raises(ValueError):
+        schema.decode_telemetry(buf, 2)
+    with pytest.raises(ValueError):
+        schema.decode_telemetry([b"\xff\xff\xff"], 2)
+
+
+def test_encoder_rejects_foreign_arrays() -> None:
+    with pytest.raises(TypeError):
+        schema.encode_telemetry(np.zeros(3))
+
+
+def test_event_round_trip() -> None:
+    data = schema.encode_event(1.25, "singularity", 1, "xi=1.02", 1250)
+    msg = schema.event_class().FromString(data)
+    assert (msg.t, msg.kind, msg.joint, msg.detail, msg.tick) == (1.25, "singularity", 1, "xi=1.02", 1250)
+    assert schema.decode_event(schema.encode_event(0.5, "overrun")) == {
+        "t": 0.5,
+        "kind": "overrun",
+        "joint": -1,
+        "detail": "",
+        "tick": 0,
+    }
+
+
+def test_docs_carry_the_proto_text() -> None:
+    doc = (REPO / "docs" / "telemetry-format.md").read_text()
+    assert schema.proto_source().strip() in doc
+    for f in schema.FIELDS:
+        assert f"`{f.name}`" in doc
+
+
+# -- writing files -------------------------------------------------------------
+
+
+def write_log(path: Path, rows: np.ndarray, batches: int = 4, events: bool = True) -> None:
+    """A log with rows in several flushed chunks and a few events."""
+    n = rows.dtype["q"].shape[0]
+    with McapSink(path, n, CONFIG, {"controller": "nfppc", "preset": "test"}) as sink:
+        for part in np.array_split(rows, batches):
+            sink.write_rows(part)
+            if events and len(part):
+                t = float(part["t"][-1])
+                sink.write_event(t, "shift_start", 0, "window", int(part["tick"][-1]))
+            sink.flush()
+
+
+def classes_from_file_schema(data: bytes, name: str):
+    """Message class built only from the schema bytes stored in the file."""
+    fds = descriptor_pb2.FileDescriptorSet.FromString(data)
+    pool = descriptor_pool.DescriptorPool()
+    for fdp in fds.file:
+        pool.Add(fdp)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+def test_plain_mcap_reader_decodes_with_embedded_schema(tmp_path: Path) -> None:
+    n = 2
+    rows = make_rows(500, n)
+    path = tmp_path / "run.mcap"
+    write_log(path, rows)
+    got_rows = []
+    events = []
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {c.topic: c for c in summary.channels.values()}
+        assert set(topics) == {TELEMETRY_TOPIC, EVENTS_TOPIC}
+        for ch in topics.values():
+            assert ch.message_encoding == "protobuf"
+            sch = summary.schemas[ch.schema_id]
+            assert sch.encoding == "protobuf"
+        assert summary.schemas[topics[TELEMETRY_TOPIC].schema_id].name == "rtctrl.Telemetry"
+        assert summary.schemas[topics[EVENTS_TOPIC].schema_id].name == "rtctrl.Event"
+        for sch, ch, msg in reader.iter_messages():
+            cls = classes_from_file_schema(sch.data, sch.name)
+            decoded = cls.FromString(msg.data)
+            if ch.topic == TELEMETRY_TOPIC:
+                got_rows.append(decoded)
+                assert msg.log_time == msg.publish_time == round(decoded.t * 1e9)
+                assert msg.sequence == decoded.tick
+            else:
+                events.append(decoded)
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert len(got_rows) == len(rows)
+    for msg, row in zip(got_rows, rows, strict=True):
+        check_message(msg, row, n)
+    kinds = [e.kind for e in events]
+    assert kinds[0] == "log_start"
+    assert kinds[1:] == ["shift_start"] * 4
+    assert meta["config"] == {"toml": CONFIG}
+    assert meta["rtctrl"]["n_joints"] == "2"
+    assert meta["rtctrl"]["controller"] == "nfppc"
+    assert meta["rtctrl"]["format_version"] == schema.FORMAT_VERSION
+
+
+@pytest.mark.parametrize("n", [1, 7])
+def test_read_log_round_trip(tmp_path: Path, n: int) -> None:
+    rows = make_rows(300, n, seed=3)
+    path = tmp_path / "run.mcap"
+    write_log(path, rows)
+    log = read_log(path)
+    assert not log.truncated
+    assert log.n_joints == n
+    same_bits(log.rows, rows)
+    assert log.config_toml == CONFIG
+    assert log.metadata["rtctrl"]["preset"] == "test"
+    assert [e["kind"] for e in log.events] == ["shift_start"] * 4
+    assert log.events[-1]["tick"] == 299 and log.events[-1]["joint"] == 0
+    assert log.message_count == 300 + 4 + 1
+
+
+def test_sink_validates_input(tmp_path: Path) -> None:
+    with McapSink(tmp_path / "v.mcap", 2, CONFIG) as sink:
+        with pytest.raises(TypeError):
+            sink.write_rows(schema.empty_rows(3, 3))
+        bad = schema.empty_rows(2, 2)
+        bad["t"][1] = np.nan
+        with pytest.raises(ValueError):
+            sink.write_rows(bad)
+        bad["t"][1] = -1.0
+        with pytest.raises(ValueError):
+            sink.write_rows(bad)
+        sink.write_rows(schema.empty_rows(0, 2))
+    assert sink.closed
+    sink.close()  # idempotent
+    with pytest.raises(ValueError):
+        sink.write_event(0.0, "late")
+    assert read_log(tmp_path / "v.mcap").rows.shape == (0,)
+
+
+def test_sink_flushes_on_wall_time_without_close(tmp_path: Path) -> None:
+    path = tmp_path / "live.mcap"
+    rows = make_rows(50, 2)
+    sink = McapSink(path, 2, CONFIG, flush_period_s=0.05)
+    try:
+        sink.write_rows(rows)  # then no more writes: the background flusher must act
+        deadline = time.monotonic() + 5.0
+        while True:
+            snap = tmp_path / "snap.mcap"
+            shutil.copyfile(path, snap)
+            log = read_log(snap)
+            if len(log.rows) == len(rows) or time.monotonic() > deadline:
+                break
+            time.sleep(0.02)
+        assert log.truncated
+        same_bits(log.rows, rows)
+    finally:
+        sink.close()
+
+
+_CHILD = """
+import sys, time
+import numpy as np
+from telemetry import McapSink, empty_rows
+sink = McapSink(sys.argv[1], 2, "x = 1\\n", flush_period_s=0.05)
+tick = 0
+while True:
+    rows = empty_rows(10, 2)
+    rows["tick"] = np.arange(tick, tick + 10)
+    rows["t"] = rows["tick"] * 1e-3
+    rows["q"] = rows["t"][:, None]
+    sink.write_rows(rows)
+    tick += 10
+    if tick == 500:
+        print("ready", flush=True)
+    time.sleep(0.001)
+"""
+
+
+def test_log_survives_sigkill(tmp_path: Path) -> None:
+    path = tmp_path / "killed.mcap"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    proc = subprocess.Popen(
+        [sys.executable, "-c", _CHILD, str(path)], stdout=subprocess.PIPE, text=True, env=env
+    )
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+        time.sleep(0.3)
+    finally:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    log = read_log(path)
+    assert log.truncated
+    assert len(log.rows) >= 500
+    np.testing.assert_array_equal(log.rows["tick"], np.arange(len(log.rows)))
+    np.testing.assert_array_equal(log.rows["q"][:, 1], log.rows["t"])
+
+
+# -- truncated, damaged and foreign files ----------------------------------------
+
+
+def test_truncated_file_recovers_a_prefix(tmp_path: Path) -> None:
+    rows = make_rows(400, 2, seed=5)
+    path = tmp_path / "full.mcap"
+    write_log(path, rows, batches=8)
+    data = path.read_bytes()
+    full = read_log(path)
+    assert not full.truncated
+    counts = []
+    cuts = sorted({int(len(data) * f) for f in np.linspace(0.15, 0.98, 23)} | {len(data) - 1})
+    for cut in cuts:
+        part = tmp_path / f"cut{cut}.mcap"
+        part.write_bytes(data[:cut])
+        log = read_log(part)
+        assert log.truncated, cut
+        assert log.truncation_detail
+        assert log.config_toml == CONFIG
+        same_bits(log.rows, rows[: len(log.rows)])
+        counts.append(len(log.rows))
+    assert counts == sorted(counts)
+    assert 0 < counts[len(counts) // 2] < len(rows)
+    assert counts[-1] == len(rows)  # only the final magic byte missing
+
+
+def test_cut_before_first_chunk_is_an_empty_truncated_log(tmp_path: Path) -> None:
+    path = tmp_path / "early.mcap"
+    write_log(path, make_rows(10, 2), batches=1)
+    data = path.read_bytes()
+    with open(path, "rb") as fh:
+        first_chunk = min(c.chunk_start_offset for c in make_reader(fh).get_summary().chunk_indexes)
+    cut = tmp_path / "c.mcap"
+    for k in (first_chunk, first_chunk + 50):
+        cut.write_bytes(data[:k])
+        log = read_log(cut)
+        assert log.truncated and len(log.rows) == 0
+
+
+def test_corrupt_chunk_is_reported_as_truncated(tmp_path: Path) -> None:
+    rows = make_rows(200, 2)
+    path = tmp_path / "c.mcap"
+    write_log(path, rows, batches=4)
+    with open(path, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    target = chunks[2]  # chunk 0 holds the log_start event; chunk 2 the second batch of rows
+    data = bytearray(path.read_bytes())
+    data[target.chunk_start_offset + target.chunk_length // 2] ^= 0xFF
+    path.write_bytes(bytes(data))
+    log = read_log(path)
+    assert log.truncated
+    same_bits(log.rows, rows[: len(log.rows)])
+    assert len(log.rows) == 50  # the first batch only
+
+
+@pytest.mark.parametrize(
+    "content, words",
+    [
+        (b"", "empty"),
+        (b"hello, this is not an mcap file at all" * 10, "not an MCAP"),
+        (bytes(range(256)) * 4, "not an MCAP"),
+        (b"\x89MCAP0\r\n", "damaged MCAP file"),
+    ],
+)
+def test_unreadable_files_raise_log_error(tmp_path: Path, content: bytes, words: str) -> None:
+    path = tmp_path / "bad.mcap"
+    path.write_bytes(content)
+    with pytest.raises(LogError) as err:
+        read_log(path)
+    msg = str(err.value)
+    assert words in msg and "\n" not in msg
+
+
+def test_missing_file_raises_log_error(tmp_path: Path) -> None:
+    with pytest.raises(LogError, match="cannot open"):
+        read_log(tmp_path / "nope.mcap")
+
+
+def test_foreign_mcap_raises_log_error(tmp_path: Path) -> None:
+    path = tmp_path / "foreign.mcap"
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("pose", "jsonschema", b'{"type": "object"}')
+        cid = w.register_channel("/telemetry", "json", sid)
+        for i in range(10):
+            w.add_message(cid, i, json.dumps({"x": i}).encode(), i, i)
+        w.finish()
+    with pytest.raises(LogError, match="not an rt-ctrl log") as err:
+        read_log(path)
+    assert "/telemetry" in str(err.value)
+
+
+# -- independent validators ------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sample_logs(tmp_path_factory: pytest.TempPathFactory) -> list[Path]:
+    """A normal log, a 7-joint log and a log with no rows."""
+    d = tmp_path_factory.mktemp("logs")
+    paths = [d / "two.mcap", d / "seven.mcap", d / "empty.mcap"]
+    write_log(paths[0], make_rows(600, 2), batches=5)
+    write_log(paths[1], make_rows(100, 7), batches=2)
+    with McapSink(paths[2], 2, CONFIG):
+        pass
+    return paths
+
+
+def test_pymcap_cli_doctor_is_clean(sample_logs: list[Path]) -> None:
+    exe = shutil.which("pymcap-cli")
+    if exe is None:
+        pytest.skip("pymcap-cli console script not installed (pip install pymcap-cli)")
+    for path in sample_logs:
+        res = subprocess.run(
+            [exe, "doctor", "--format", "jsonl", str(path)], capture_output=True, text=True, timeout=120
+        )
+        lines = [json.loads(x) for x in res.stdout.splitlines() if x.startswith("{")]
+        bad = [x for x in lines if x.get("type") == "finding" and x["severity"] in ("error", "warning")]
+        summary = [x for x in lines if x.get("type") == "summary"]
+        assert res.returncode == 0, res.stdout + res.stderr
+        assert not bad, bad
+        assert summary and summary[0]["errors"] == 0 and summary[0]["warnings"] == 0
+
+
+def test_rerun_mcap_check_is_clean(sample_logs: list[Path], tmp_path: Path) -> None:
+    exe = shutil.which("rerun")
+    if exe is None:
+        pytest.skip("rerun console script (rerun-sdk) not installed")
+    # isolated config with analytics off before any other rerun command
+    env = dict(os.environ, XDG_CONFIG_HOME=str(tmp_path / "cfg"), XDG_DATA_HOME=str(tmp_path / "data"))
+    subprocess.run([exe, "analytics", "disable"], env=env, capture_output=True, timeout=60, check=True)
+    for path in sample_logs:
+        res = subprocess.run(
+            [exe, "mcap", "check", str(path)], env=env, capture_output=True, text=True, timeout=120
+        )
+        assert res.returncode == 0, res.stdout + res.stderr
+        rows = [
+            ln.split() for ln in res.stdout.splitlines() if ln.strip().startswith(("ok", "warn", "error"))
+        ]
+        topics = {r[3]: r[0] for r in rows if len(r) >= 4}
+        if path.name != "empty.mcap":
+            assert topics.get(TELEMETRY_TOPIC) == "ok", res.stdout
+        assert all(status == "ok" for status in topics.values()), res.stdout
