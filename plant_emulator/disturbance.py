@@ -34,7 +34,7 @@ class Disturbance:
         return cls(BASES[base], arr, amp)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def disturbance(t: float, base: int, bursts: np.ndarray, amplitude: np.ndarray, d: np.ndarray) -> None:
     """Write d(t) for every joint into d."""
     n = d.shape[0]

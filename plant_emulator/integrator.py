@@ -1,4 +1,8 @@
-"""Fixed-step RK4 over one control period, with the command held (zero-order hold)."""
+"""Fixed-step RK4 over one control period, with the command held (zero-order hold).
+
+The disturbance d(t) is evaluated at each RK4 stage time (stages 2 and 3 share t + h/2),
+and friction at each stage's velocity.
+"""
 
 from __future__ import annotations
 
@@ -8,49 +12,54 @@ from numba import njit
 from plant_emulator.disturbance import disturbance
 from plant_emulator.models import accel
 
-# Rows of the work block W[row, joint].
-_K1Q, _K1V, _K2Q, _K2V, _K3Q, _K3V, _K4Q, _K4V, _QS, _VS, _D, _TN, _H = range(13)
 N_WORK = 13
 
 
-@njit(cache=True, nogil=True)
-def _deriv(model_id: int, p: np.ndarray, t: float, q: np.ndarray, dq: np.ndarray, tau: np.ndarray,
-           base: int, bursts: np.ndarray, amp: np.ndarray, W: np.ndarray, M: np.ndarray,
-           kq: np.ndarray, kv: np.ndarray) -> None:
-    """kq = q̇, kv = q̈ at (t, q, q̇) with d(t) evaluated at this stage time."""
-    n = q.shape[0]
-    d = W[_D]
-    tn = W[_TN]
-    disturbance(t, base, bursts, amp, d)
-    for i in range(n):
-        tn[i] = tau[i] - d[i]
-        kq[i] = dq[i]
-    accel(model_id, p, q, dq, tn, M, W[_H], kv)
-
-
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int, q: np.ndarray,
-               dq: np.ndarray, tau: np.ndarray, base: int, bursts: np.ndarray, amp: np.ndarray,
-               W: np.ndarray, M: np.ndarray) -> None:
-    """Advance (q, q̇) in place from t to t + dt by `substeps` classic RK4 steps, τ held."""
+               dq: np.ndarray, tau_cmd: np.ndarray, limit: np.ndarray, base: int, bursts: np.ndarray,
+               amp: np.ndarray, W: np.ndarray, M: np.ndarray) -> None:
+    """Advance (q, q̇) in place from t to t + dt by `substeps` classic RK4 steps.
+
+    The command is clipped to the actuator limit and held; the applied torque is left in W[11].
+    """
     n = q.shape[0]
     h = dt / substeps
-    qs, vs = W[_QS], W[_VS]
+    qs, vs, d, tn, hh = W[0], W[1], W[2], W[3], W[4]
+    k1v, k2q, k2v, k3q, k3v, k4v = W[5], W[6], W[7], W[8], W[9], W[10]
+    tau = W[11]
+    for i in range(n):
+        tau[i] = min(max(tau_cmd[i], -limit[i]), limit[i])
     for k in range(substeps):
         ts = t + k * h
-        _deriv(model_id, p, ts, q, dq, tau, base, bursts, amp, W, M, W[_K1Q], W[_K1V])
+        # stage 1 at ts: k1 = (q̇, q̈(q, q̇))
+        disturbance(ts, base, bursts, amp, d)
         for i in range(n):
-            qs[i] = q[i] + 0.5 * h * W[_K1Q, i]
-            vs[i] = dq[i] + 0.5 * h * W[_K1V, i]
-        _deriv(model_id, p, ts + 0.5 * h, qs, vs, tau, base, bursts, amp, W, M, W[_K2Q], W[_K2V])
+            tn[i] = tau[i] - d[i]
+        accel(model_id, p, q, dq, tn, M, hh, k1v)
         for i in range(n):
-            qs[i] = q[i] + 0.5 * h * W[_K2Q, i]
-            vs[i] = dq[i] + 0.5 * h * W[_K2V, i]
-        _deriv(model_id, p, ts + 0.5 * h, qs, vs, tau, base, bursts, amp, W, M, W[_K3Q], W[_K3V])
+            qs[i] = q[i] + 0.5 * h * dq[i]
+            vs[i] = dq[i] + 0.5 * h * k1v[i]
+        # stage 2 at ts + h/2
+        disturbance(ts + 0.5 * h, base, bursts, amp, d)
         for i in range(n):
-            qs[i] = q[i] + h * W[_K3Q, i]
-            vs[i] = dq[i] + h * W[_K3V, i]
-        _deriv(model_id, p, ts + h, qs, vs, tau, base, bursts, amp, W, M, W[_K4Q], W[_K4V])
+            tn[i] = tau[i] - d[i]
+        accel(model_id, p, qs, vs, tn, M, hh, k2v)
         for i in range(n):
-            q[i] += h / 6.0 * (W[_K1Q, i] + 2.0 * W[_K2Q, i] + 2.0 * W[_K3Q, i] + W[_K4Q, i])
-            dq[i] += h / 6.0 * (W[_K1V, i] + 2.0 * W[_K2V, i] + 2.0 * W[_K3V, i] + W[_K4V, i])
+            k2q[i] = vs[i]
+            qs[i] = q[i] + 0.5 * h * k2q[i]
+            vs[i] = dq[i] + 0.5 * h * k2v[i]
+        # stage 3 at ts + h/2 (same d)
+        accel(model_id, p, qs, vs, tn, M, hh, k3v)
+        for i in range(n):
+            k3q[i] = vs[i]
+            qs[i] = q[i] + h * k3q[i]
+            vs[i] = dq[i] + h * k3v[i]
+        # stage 4 at ts + h
+        disturbance(ts + h, base, bursts, amp, d)
+        for i in range(n):
+            tn[i] = tau[i] - d[i]
+        accel(model_id, p, qs, vs, tn, M, hh, k4v)
+        for i in range(n):
+            q[i] += h / 6.0 * (dq[i] + 2.0 * k2q[i] + 2.0 * k3q[i] + vs[i])
+            dq[i] += h / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i])

@@ -35,7 +35,7 @@ def paper_2dof(m: list[float], l: list[float], J: list[float], g: float, frictio
     return Model("paper-2dof", MODEL_PAPER_2DOF, 2, p)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def paper_2dof_terms(p: np.ndarray, q: np.ndarray, dq: np.ndarray, M: np.ndarray, h: np.ndarray) -> None:
     """Fill M(q) and h = C(q, q̇)q̇ + G(q) + F(q̇) of eq. (44).
 
@@ -62,7 +62,7 @@ def paper_2dof_terms(p: np.ndarray, q: np.ndarray, dq: np.ndarray, M: np.ndarray
     h[1] = c21 * dq[0] + g2 + f2
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, error_model="numpy")
 def accel(model_id: int, p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_net: np.ndarray,
           M: np.ndarray, h: np.ndarray, ddq: np.ndarray) -> None:
     """q̈ = M⁻¹(τ_net - C q̇ - G - F): eq. (1) with friction, τ_net = τ - d."""

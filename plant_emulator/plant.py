@@ -26,8 +26,8 @@ class Plant:
         self.q = self.q0.copy()
         self.dq = self.dq0.copy()
         self.limit = np.full(n, np.inf) if not torque_limit else np.array(torque_limit, dtype=np.float64)
-        self.tau_applied = np.zeros(n)
         self._W = np.zeros((N_WORK, n))
+        self.tau_applied = self._W[11]
         self._M = np.zeros((n, n))
 
     def reset(self) -> None:
@@ -36,8 +36,6 @@ class Plant:
 
     def step(self, t: float, dt: float, tau: np.ndarray) -> None:
         """Integrate [t, t + dt) with τ (clipped to the actuator limit) held."""
-        np.minimum(tau, self.limit, out=self.tau_applied)
-        np.maximum(self.tau_applied, -self.limit, out=self.tau_applied)
         d = self.dist
-        rk4_period(self.model.model_id, self.model.params, t, dt, self.substeps, self.q, self.dq,
-                   self.tau_applied, d.base, d.bursts, d.amplitude, self._W, self._M)
+        rk4_period(self.model.model_id, self.model.params, t, dt, self.substeps, self.q, self.dq, tau,
+                   self.limit, d.base, d.bursts, d.amplitude, self._W, self._M)

@@ -1,0 +1,196 @@
+"""Shared helpers of the benchmarks in tools/: per-call timing, allocation, tables, verdicts.
+
+Timing: `time_calls` puts `time.perf_counter_ns()` around each call (so the figures
+include about one timer read, see `timer_overhead_ns`), with the garbage collector
+off, after a warm-up. Allocation: `alloc_calls` reads `tracemalloc` around each call;
+`net` is what stays allocated after the calls (per call), `peak` the most that was
+allocated at once during one call and freed again by its end (transient), both less
+the same loop around a no-op. tracemalloc sees the Python allocators (objects, numpy
+data, numba's NRT, which allocates through PyMem_RawMalloc), not a bare C malloc.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import gc
+import json
+import os
+import platform
+import sys
+import time
+import tracemalloc
+from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# prepare(i) puts the inputs of call i in place (outside the timed window) and returns
+# the argument tuple of the call.
+Prepare = Callable[[int], tuple]
+
+
+def add_common_args(ap: argparse.ArgumentParser) -> None:
+    ap.add_argument("--json", action="store_true", help="print one JSON document instead of the tables")
+    ap.add_argument("--quick", action="store_true", help="fewer iterations (a smoke run; figures are rougher)")
+    ap.add_argument("--cpu", type=int, metavar="N", help="pin this process to CPU N first")
+
+
+def setup(a: argparse.Namespace) -> None:
+    """Apply the common options (CPU pinning)."""
+    if a.cpu is not None:
+        os.sched_setaffinity(0, {a.cpu})
+
+
+@contextlib.contextmanager
+def gc_off() -> Iterator[None]:
+    """Collect once, then keep the garbage collector off (as the real-time loop does)."""
+    was = gc.isenabled()
+    gc.collect()
+    gc.disable()
+    try:
+        yield
+    finally:
+        if was:
+            gc.enable()
+
+
+def time_calls(fn: Callable[..., Any], prepare: Prepare, n: int, warmup: int = 1000) -> np.ndarray:
+    """Latency in ns of each of `n` calls fn(*prepare(i)), after `warmup` untimed calls."""
+    pc = time.perf_counter_ns
+    lat = np.zeros(n, dtype=np.int64)
+    with gc_off():
+        for i in range(warmup):
+            fn(*prepare(i % n))
+        for i in range(n):
+            a = prepare(i)
+            t0 = pc()
+            fn(*a)
+            t1 = pc()
+            lat[i] = t1 - t0
+    return lat
+
+
+def timer_overhead_ns(n: int = 100_000) -> float:
+    """p50 in ns of two back-to-back perf_counter_ns() reads (the floor of any figure here)."""
+    pc = time.perf_counter_ns
+    lat = np.zeros(n, dtype=np.int64)
+    with gc_off():
+        for i in range(n):
+            t0 = pc()
+            t1 = pc()
+            lat[i] = t1 - t0
+    return float(np.median(lat))
+
+
+def _noop(*_args: Any) -> None:
+    return None
+
+
+def _alloc_raw(fn: Callable[..., Any], prepare: Prepare, n: int) -> tuple[int, np.ndarray]:
+    fn(*prepare(0))
+    get = tracemalloc.get_traced_memory
+    reset_peak = tracemalloc.reset_peak
+    peaks = np.zeros(n, dtype=np.int64)
+    with gc_off():
+        tracemalloc.start()
+        try:
+            start = get()[0]
+            for i in range(n):
+                a = prepare(i)
+                before = get()[0]
+                reset_peak()
+                fn(*a)
+                peaks[i] = get()[1] - before
+            end = get()[0]
+        finally:
+            tracemalloc.stop()
+    return end - start, peaks
+
+
+def alloc_calls(fn: Callable[..., Any], prepare: Prepare, n: int = 10_000) -> dict[str, float]:
+    """Bytes allocated per call of fn(*prepare(i)) over n calls, less the same loop around a no-op.
+
+    net_bytes: still allocated at the end, per call; peak_p50/peak_max: the transient
+    peak of one call (allocated during it, freed by its end), median and worst.
+    """
+    base_net, base_peaks = _alloc_raw(_noop, prepare, n)
+    net, peaks = _alloc_raw(fn, prepare, n)
+    return {
+        "calls": n,
+        "net_bytes": max(0.0, (net - base_net) / n),
+        "peak_p50_bytes": max(0.0, float(np.median(peaks)) - float(np.median(base_peaks))),
+        "peak_max_bytes": max(0.0, float(peaks.max()) - float(base_peaks.max())),
+    }
+
+
+def lat_stats(lat_ns: np.ndarray) -> dict[str, float]:
+    """p50/p90/p99/max (and mean) of latencies in ns, as µs."""
+    p50, p90, p99 = np.percentile(lat_ns, [50, 90, 99])
+    return {"n": int(lat_ns.size), "p50_us": p50 / 1e3, "p90_us": p90 / 1e3, "p99_us": p99 / 1e3,
+            "max_us": float(lat_ns.max()) / 1e3, "mean_us": float(lat_ns.mean()) / 1e3}
+
+
+def verdict(value: float, limit: float) -> str:
+    return "PASS" if value <= limit else "FAIL"
+
+
+def ratio(a: float, b: float) -> float:
+    return a / b if b > 0 else float("inf")
+
+
+def fmt(x: Any, nd: int = 2) -> str:
+    if isinstance(x, float):
+        if x != x or x in (float("inf"), float("-inf")):
+            return str(x)
+        return f"{x:.{nd}f}"
+    return str(x)
+
+
+def table(headers: Sequence[str], rows: Sequence[Sequence[Any]], nd: int = 2) -> str:
+    """A plain aligned text table (numbers right-aligned)."""
+    cells = [[fmt(c, nd) for c in r] for r in rows]
+    widths = [max(len(h), *(len(r[j]) for r in cells)) if cells else len(h) for j, h in enumerate(headers)]
+    num = [all(isinstance(r[j], (int, float)) for r in rows) for j in range(len(headers))]
+
+    def line(vals: Sequence[str]) -> str:
+        return "  ".join(v.rjust(w) if nm else v.ljust(w) for v, w, nm in zip(vals, widths, num)).rstrip()
+
+    out = [line(headers), line(["-" * w for w in widths])]
+    out += [line(r) for r in cells]
+    return "\n".join(out)
+
+
+def machine() -> dict[str, Any]:
+    """What the figures were measured on."""
+    import numba
+
+    model = ""
+    with contextlib.suppress(OSError):
+        for ln in Path("/proc/cpuinfo").read_text().splitlines():
+            if ln.startswith("model name"):
+                model = ln.split(":", 1)[1].strip()
+                break
+    return {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "numba": numba.__version__,
+        "cpu": model,
+        "cpus": os.cpu_count(),
+        "affinity": sorted(os.sched_getaffinity(0)),
+        "kernel": platform.release(),
+        "OPENBLAS_CORETYPE": os.environ.get("OPENBLAS_CORETYPE"),
+        "time": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+
+
+def emit(doc: dict[str, Any], as_json: bool, text: str) -> None:
+    """Print the JSON document or the text report."""
+    if as_json:
+        json.dump(doc, sys.stdout, indent=2, default=float)
+        sys.stdout.write("\n")
+    else:
+        print(text)

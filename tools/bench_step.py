@@ -1,0 +1,312 @@
+"""Benchmark of `Controller.step`: per-call latency and allocation, beside a naive numpy law.
+
+For n = 2 and n = 7 joints and each kind (tppc, nfppc, nfppc-ed): p50/p90/p99/max of
+`perf_counter_ns` around each call over --steps calls (after a warm-up, gc off), and the
+bytes allocated per call by tracemalloc over --alloc-steps calls (net: kept; peak: the
+transient high-water mark inside one call). Inputs are states near the reference:
+t = (i mod 20000)·1 ms (a 20 s run, controller reset at each start) and per joint
+ξ = s/ω drawn so that the interior, the barrier (|ξ| up to 0.99) and, for nfppc-ed, the
+region beyond the knee (|ξ| up to 1.5) all occur; the coverage is printed.
+
+Beside it: a NAIVE allocating numpy formulation of the same law with ψ = 1 (TPPC),
+written plainly below, checked against the project's tppc to 1e-12 on every input
+first, with its own p50 and allocation and the ratio naive/project.
+
+Targets: p50 <= 2 µs at n = 2, <= 4 µs at n = 7; 0 bytes per step.
+
+    python tools/bench_step.py [--quick] [--json] [--steps N] [--cpu N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numba import njit
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import _bench as bench  # noqa: E402
+
+from rt_ctrl.envelope import omega  # noqa: E402
+from rt_ctrl.law import S_SHIFT, S_SING, Controller, step_kernel  # noqa: E402
+from rt_ctrl.reference import paper_circle  # noqa: E402
+
+KINDS = ("tppc", "nfppc", "nfppc-ed")
+JOINTS = (2, 7)
+TARGET_P50_US = {2: 2.0, 7: 4.0}
+TARGET_BYTES = 0.0
+PARAMS = dict(k=2.0, lam=20.0, omega0=1.0, omega_tf=0.03, t_f=2.0, tau=0.2, t_s=2.0)
+DT = 1e-3
+RUN_TICKS = 20_000  # one 20 s run at 1 kHz; the controller is reset at each run start
+AGREE_TOL = 1e-12
+
+
+def make_controller(kind: str, n: int) -> Controller:
+    return Controller(kind, n, **PARAMS)
+
+
+# -- inputs -------------------------------------------------------------------------------------------
+
+def make_inputs(n: int, steps: int, beyond: bool, seed: int) -> dict[str, np.ndarray]:
+    """States near the reference with ξ = s/ω spread over interior, barrier (and beyond the knee)."""
+    rng = np.random.default_rng(seed)
+    T = (np.arange(steps) % RUN_TICKS) * DT
+    ref = paper_circle(n)
+    QD = np.empty((steps, n))
+    DQD = np.empty((steps, n))
+    W = np.empty(steps)
+    for i, t in enumerate(T):
+        qd, dqd = ref.at(float(t))
+        QD[i] = qd
+        DQD[i] = dqd
+        W[i] = omega(float(t), PARAMS["omega0"], PARAMS["omega_tf"], PARAMS["t_f"])[0]
+    # |ξ| mixture: interior, near the barrier, and (nfppc-ed only) past |ξ| = 1.
+    bands = [(0.0, 0.5, 0.45), (0.5, 0.9, 0.30), (0.9, 0.99, 0.15)]
+    bands += [(0.99, 1.5, 0.10)] if beyond else [(0.9, 0.99, 0.10)]
+    lo, hi, w = (np.array(x) for x in zip(*bands))
+    pick = rng.choice(len(bands), size=(steps, n), p=w / w.sum())
+    xi = (lo[pick] + (hi[pick] - lo[pick]) * rng.random((steps, n))) * rng.choice([-1.0, 1.0], (steps, n))
+    s = xi * W[:, None]
+    e = rng.normal(0.0, 0.5, (steps, n)) * W[:, None] / PARAMS["lam"]
+    de = s - PARAMS["lam"] * e  # (16): s = ė + Λe
+    return {"T": T, "Q": QD + e, "DQ": DQD + de, "QD": QD, "DQD": DQD, "xi": xi}
+
+
+@njit(cache=True, nogil=True)
+def _load(i: int, Q: np.ndarray, DQ: np.ndarray, QD: np.ndarray, DQD: np.ndarray, q: np.ndarray,
+          dq: np.ndarray, qd: np.ndarray, dqd: np.ndarray) -> None:
+    for j in range(q.shape[0]):
+        q[j] = Q[i, j]
+        dq[j] = DQ[i, j]
+        qd[j] = QD[i, j]
+        dqd[j] = DQD[i, j]
+
+
+class Feed:
+    """prepare(i): row i of the inputs into fixed buffers; reset the controller at a run start."""
+
+    def __init__(self, inp: dict[str, np.ndarray], n: int, ctrl: Controller | None) -> None:
+        self.inp = inp
+        self.T = inp["T"].tolist()
+        self.q, self.dq, self.qd, self.dqd, self.out = (np.zeros(n) for _ in range(5))
+        self.ctrl = ctrl
+        self.extra: tuple = ()
+
+    def __call__(self, i: int) -> tuple:
+        d = self.inp
+        _load(i, d["Q"], d["DQ"], d["QD"], d["DQD"], self.q, self.dq, self.qd, self.dqd)
+        if self.ctrl is not None and i % RUN_TICKS == 0:
+            self.ctrl.reset()
+        return (self.T[i], self.q, self.dq, self.qd, self.dqd, self.out) + self.extra
+
+
+# -- the naive formulation ------------------------------------------------------------------------------
+
+def naive_tppc(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray, out: np.ndarray,
+               k: np.ndarray, lam: np.ndarray, w0: np.ndarray, w_tf: np.ndarray, t_f: np.ndarray) -> np.ndarray:
+    """TPPC written plainly in allocating numpy: u = -k ψ L ε with ψ = 1 (`out` is ignored)."""
+    e = q - q_d  # (16)
+    s = (dq - dq_d) + lam * e  # (16)
+    if t <= 0.0:
+        w = w0.copy()
+    elif np.all(t >= t_f):
+        w = w_tf.copy()
+    else:
+        w = (w0 - w_tf) * np.exp(-t_f * t / (t_f - t)) + w_tf  # (18)
+    xi = s / w  # (12), θ = ψ s with ψ = 1
+    eps = 0.5 * np.log((1.0 + xi) / (1.0 - xi))  # (22)
+    L = 1.0 / ((1.0 - xi**2) * w)  # (25)
+    return -k * 1.0 * L * eps  # (28), ψ = 1
+
+
+def naive_params(n: int) -> tuple:
+    p = PARAMS
+    return tuple(np.full(n, float(p[x])) for x in ("k", "lam", "omega0", "omega_tf", "t_f"))
+
+
+def check_naive(n: int, inp: dict[str, np.ndarray], steps: int) -> dict[str, Any]:
+    """Project tppc and naive_tppc on every input: worst |Δτ| / max(1, |τ|)."""
+    ctrl = make_controller("tppc", n)
+    feed = Feed(inp, n, ctrl)
+    par = naive_params(n)
+    worst = 0.0
+    worst_abs = 0.0
+    for i in range(steps):
+        a = feed(i)
+        ctrl.step(*a)
+        u = naive_tppc(*a, *par)
+        d = np.abs(u - a[5])
+        worst = max(worst, float(np.max(d / np.maximum(1.0, np.abs(a[5])))))
+        worst_abs = max(worst_abs, float(d.max()))
+        if ctrl.fault:
+            raise RuntimeError("tppc latched a fault on the benchmark inputs (|xi| >= 1?)")
+    return {"steps": steps, "max_rel_err": worst, "max_abs_err": worst_abs, "tol": AGREE_TOL,
+            "ok": bool(worst <= AGREE_TOL)}
+
+
+# -- coverage and the kernel alone --------------------------------------------------------------------
+
+def coverage(kind: str, n: int, inp: dict[str, np.ndarray], steps: int) -> dict[str, float]:
+    """Which branches the inputs exercise (an untimed pass)."""
+    ctrl = make_controller(kind, n)
+    feed = Feed(inp, n, ctrl)
+    shifting = 0
+    sing = 0
+    windows = 0.0
+    faults = 0
+    for i in range(steps):
+        a = feed(i)
+        ctrl.step(*a)
+        shifting += int(np.count_nonzero(ctrl.S[S_SHIFT]))
+        sing += int(np.count_nonzero(ctrl.S[S_SING]))
+        if i % RUN_TICKS == RUN_TICKS - 1 or i == steps - 1:
+            windows += float(ctrl.windows.sum())
+            faults += int(ctrl.fault)
+    ts = inp["T"][:steps]
+    t_f = PARAMS["t_f"]
+    xi = np.abs(inp["xi"][:steps])
+    return {
+        "joint_ticks": steps * n,
+        "frac_abs_xi_ge_0.9": float(np.mean(xi >= 0.9)),
+        "frac_abs_xi_ge_1": float(np.mean(xi >= 1.0)),
+        "frac_shifting": shifting / (steps * n),  # nfppc: in a window; nfppc-ed: beyond the knee
+        "frac_singular": sing / (steps * n),
+        "shift_windows": windows,
+        "faults": faults,
+        "frac_omega_moving": float(np.mean((ts > 0) & (ts < t_f))),  # nfppc-ed recomputes its knee
+    }
+
+
+@njit(cache=True, nogil=True)
+def _kernel_loop(kind: int, policy: int, latch: bool, T: np.ndarray, Q: np.ndarray, DQ: np.ndarray,
+                 QD: np.ndarray, DQD: np.ndarray, out: np.ndarray, P: np.ndarray, S: np.ndarray,
+                 F: np.ndarray) -> None:
+    for i in range(T.shape[0]):
+        step_kernel(kind, policy, latch, T[i], Q[i], DQ[i], QD[i], DQD[i], out, P, S, F)
+
+
+def kernel_body_us(kind: str, n: int, inp: dict[str, np.ndarray], reps: int = 5) -> float:
+    """Mean µs of step_kernel alone, called from a numba loop over one run (no dispatch from Python)."""
+    ctrl = make_controller(kind, n)
+    m = min(RUN_TICKS, inp["T"].size)
+    args = [np.ascontiguousarray(inp[x][:m]) for x in ("T", "Q", "DQ", "QD", "DQD")]
+    out = np.zeros(n)
+    best = math.inf
+    for r in range(reps + 1):
+        ctrl.reset()
+        t0 = time.perf_counter_ns()
+        _kernel_loop(ctrl._kind_id, ctrl._policy, ctrl._latch, *args, out, ctrl.P, ctrl.S, ctrl.F)
+        dt = time.perf_counter_ns() - t0
+        if r > 0:
+            best = min(best, dt / m / 1e3)
+    return best
+
+
+# -- main -------------------------------------------------------------------------------------------------
+
+def run(steps: int, alloc_steps: int, naive_steps: int, warmup: int) -> dict[str, Any]:
+    doc: dict[str, Any] = {"machine": bench.machine(), "params": PARAMS, "steps": steps, "alloc_steps": alloc_steps,
+                           "naive_steps": naive_steps, "timer_overhead_ns": bench.timer_overhead_ns(),
+                           "targets": {"p50_us": TARGET_P50_US, "bytes_per_step": TARGET_BYTES}, "results": []}
+    for n in JOINTS:
+        inputs = {False: make_inputs(n, steps, beyond=False, seed=n),
+                  True: make_inputs(n, steps, beyond=True, seed=100 + n)}
+        tppc_p50 = math.nan
+        for kind in KINDS:
+            inp = inputs[kind == "nfppc-ed"]
+            ctrl = make_controller(kind, n)
+            feed = Feed(inp, n, ctrl)
+            lat = bench.time_calls(ctrl.step, feed, steps, warmup)
+            st = bench.lat_stats(lat)
+            al = bench.alloc_calls(ctrl.step, feed, min(alloc_steps, steps))
+            res = {"n": n, "kind": kind, "impl": "project", **st, "alloc": al,
+                   "kernel_body_us": kernel_body_us(kind, n, inp),
+                   "coverage": coverage(kind, n, inp, min(steps, 2 * RUN_TICKS)),
+                   "target_p50_us": TARGET_P50_US[n],
+                   "p50_verdict": bench.verdict(st["p50_us"], TARGET_P50_US[n]),
+                   "net_bytes_verdict": bench.verdict(al["net_bytes"], TARGET_BYTES),
+                   "peak_bytes_verdict": bench.verdict(al["peak_max_bytes"], TARGET_BYTES)}
+            if kind == "tppc":
+                tppc_p50 = st["p50_us"]
+            doc["results"].append(res)
+        # The naive law against the project's tppc.
+        inp = inputs[False]
+        chk = check_naive(n, inp, min(steps, naive_steps))
+        if not chk["ok"]:
+            raise SystemExit(f"bench_step: naive TPPC disagrees with the project's tppc at n={n}: "
+                             f"max rel err {chk['max_rel_err']:.3g} > {AGREE_TOL:g}")
+        feed = Feed(inp, n, None)
+        feed.extra = naive_params(n)
+        m = min(steps, naive_steps)
+        st = bench.lat_stats(bench.time_calls(naive_tppc, feed, m, min(warmup, m)))
+        al = bench.alloc_calls(naive_tppc, feed, min(alloc_steps, m))
+        doc["results"].append({"n": n, "kind": "tppc", "impl": "naive-numpy", **st, "alloc": al, "check": chk,
+                               "ratio_p50_naive_over_project": bench.ratio(st["p50_us"], tppc_p50)})
+    return doc
+
+
+def report(doc: dict[str, Any]) -> str:
+    rows = []
+    proj = {(r["n"], r["kind"]): r for r in doc["results"] if r["impl"] == "project"}
+    for r in doc["results"]:
+        a = r["alloc"]
+        if r["impl"] == "project":
+            verdict = f"{r['p50_verdict']} (<= {r['target_p50_us']:g})"
+            ratio = ""
+            bytes_v = f"net {r['net_bytes_verdict']}, peak {r['peak_bytes_verdict']}"
+        else:
+            verdict = ""
+            ratio = f"{r['ratio_p50_naive_over_project']:.1f}x"
+            bytes_v = ""
+        rows.append([r["n"], r["kind"], r["impl"], r["p50_us"], r["p90_us"], r["p99_us"], r["max_us"],
+                     r.get("kernel_body_us", math.nan), a["net_bytes"], a["peak_p50_bytes"], a["peak_max_bytes"],
+                     verdict, bytes_v, ratio])
+    hdr = ["n", "kind", "impl", "p50 µs", "p90 µs", "p99 µs", "max µs", "body µs", "net B", "peak B p50",
+           "peak B max", "p50 target", "0 B/step", "naive/proj"]
+    lines = [f"Controller.step latency ({doc['steps']} calls each, gc off, timer overhead "
+             f"{doc['timer_overhead_ns']:.0f} ns included) and allocation ({doc['alloc_steps']} calls, tracemalloc)",
+             "", bench.table(hdr, rows), ""]
+    lines.append("body µs: mean of step_kernel alone called from a numba loop (what the call costs without "
+                 "Python -> numba dispatch).")
+    lines.append("net B: bytes kept per step; peak B: transient high-water mark inside one step (freed by its end).")
+    for r in doc["results"]:
+        if r["impl"] == "naive-numpy":
+            c = r["check"]
+            lines.append(f"naive TPPC n={r['n']}: agrees with project tppc on {c['steps']} inputs, max |dtau|/max(1,"
+                         f"|tau|) = {c['max_rel_err']:.2g} (tol {c['tol']:g}); max |dtau| = {c['max_abs_err']:.2g}")
+    lines.append("")
+    lines.append("coverage (untimed pass over the same inputs):")
+    for (n, kind), r in proj.items():
+        c = r["coverage"]
+        lines.append(f"  n={n} {kind:8s} |xi|>=0.9 {c['frac_abs_xi_ge_0.9']:.2f}  |xi|>=1 {c['frac_abs_xi_ge_1']:.2f}"
+                     f"  shifting {c['frac_shifting']:.2f}  singular {c['frac_singular']:.2f}  windows "
+                     f"{c['shift_windows']:.0f}  faults {c['faults']}  omega moving {c['frac_omega_moving']:.2f}")
+    lines.append("  (shifting: nfppc = inside a shift window; nfppc-ed = beyond the knee, xi clamped to rho)")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    bench.add_common_args(ap)
+    ap.add_argument("--steps", type=int, help="timed calls per case (default 100000; --quick 10000)")
+    ap.add_argument("--alloc-steps", type=int, default=10_000, help="calls under tracemalloc (default 10000)")
+    ap.add_argument("--naive-steps", type=int, default=20_000, help="calls of the naive law (default 20000)")
+    a = ap.parse_args(argv)
+    bench.setup(a)
+    steps = a.steps or (10_000 if a.quick else 100_000)
+    alloc = min(a.alloc_steps, 2_000) if a.quick else a.alloc_steps
+    naive = min(a.naive_steps, 5_000) if a.quick else a.naive_steps
+    doc = run(steps, alloc, naive, warmup=1000 if a.quick else 5000)
+    bench.emit(doc, a.json, report(doc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

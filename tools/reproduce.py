@@ -1,0 +1,229 @@
+"""Reproduce the paper's Section 4 (Figures 1-7) for TPPC, the literal NF-PPC and NF-PPC-ED.
+
+Runs every case and controller through the lock-step simulation, logs each run to MCAP,
+reads the logs back (telemetry.mcap_read) and plots from them (telemetry.plots), then
+writes docs/reproduction.md with the results table.
+
+    python tools/reproduce.py [--out docs] [--logs DIR] [--json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from rt_ctrl.config import ConfigError, load_config  # noqa: E402
+from rt_ctrl.sim import build, simulate  # noqa: E402
+from telemetry import metrics, plots  # noqa: E402
+from telemetry.mcap_read import read_log  # noqa: E402
+from telemetry.mcap_sink import McapSink  # noqa: E402
+
+KINDS = ("tppc", "nfppc", "nfppc-ed")
+CASES = ("paper-case1", "paper-case2")
+
+
+def run_case(case: str, kind: str, logdir: Path) -> tuple[plots.Series, dict[str, Any]]:
+    cfg = load_config(case, controller=kind)
+    run = build(cfg)
+    path = logdir / f"{case}-{kind}.mcap"
+    t0 = time.perf_counter()
+    with McapSink(path, cfg.n, cfg.to_toml(), metadata={"controller": kind, "source": case}) as sink:
+        simulate(run, sink=sink, keep_rows=False)
+    wall = time.perf_counter() - t0
+    log = read_log(path)
+    s = plots.Series(kind, log.rows, log.events)
+    env = metrics.envelope(log.rows)
+    trk = metrics.tracking(log.rows, cfg.controller.t_f)
+    sing = metrics.singularities(log.rows)
+    res: dict[str, Any] = {
+        "case": case, "controller": kind, "log": path.name, "ticks": len(log.rows), "wall_s": round(wall, 3),
+        "omega0": cfg.controller.omega0, "envelope_held": env["held"], "max_s_over_omega": env["max_ratio_s"],
+        "max_abs_xi": env["max_ratio"], "first_singularity_t": sing[0]["t"] if sing else None,
+        "fault": any(e["kind"] == "fault" for e in log.events),
+        "shift_windows": len(metrics.shift_windows(log.rows)),
+        "max_abs_e_after_tf": trk["max_abs_e_after_tf"], "rms_e_after_tf": trk["rms_e_after_tf"],
+        "max_abs_tau": [float(np.nanmax(np.abs(log.rows["tau"][:, i]))) for i in range(cfg.n)],
+        "nan_torques": int((~np.isfinite(log.rows["tau"])).sum()),
+    }
+    bursts = cfg.section("disturbance")["burst"]
+    if bursts:
+        t_end = max(b["t0"] + b["width"] for b in bursts)
+        t_start = min(b["t0"] for b in bursts)
+        ok, rec, _ = metrics.survives(log.rows, t_start, t_end)
+        res["burst_survived"] = ok
+        res["recovery_s"] = rec
+    return s, res
+
+
+def figures(case: str, series: list[plots.Series], out: Path) -> list[Path]:
+    n = series[0].rows["q"].shape[1]
+    tag = "case 1" if case.endswith("1") else "case 2"
+    figs = []
+    if tag == "case 1":
+        figs.append(plots.grid(series, n, f"Fig. 1 — tracking, {tag}", "q [rad]", plots.draw_tracking,
+                               out / "fig1_tracking_case1.png"))
+        figs.append(plots.grid(series, n, f"Fig. 2 — s inside ±ω (symlog) and ψ, {tag}", "s [rad/s]",
+                               plots.draw_envelope, out / "fig2_envelope_case1.png"))
+        figs.append(plots.grid(series, n, f"Fig. 2b — position error e = q − q_d, {tag}", "e [rad]",
+                               plots.draw_error, out / "fig2b_error_case1.png"))
+        figs.append(plots.grid(series, n, f"Fig. 3 — control input, {tag}", "τ [N·m]", plots.draw_torque,
+                               out / "fig3_torque_case1.png"))
+        figs.append(plots.grid(series, n, f"Fig. 4 — transformed error ε, {tag}", "ε", plots.draw_eps,
+                               out / "fig4_eps_case1.png"))
+        lit = [s for s in series if s.label == "nfppc"]
+        figs.append(plots.mechanism(lit[0], 0, (0.0, 2.0), "Literal NF-PPC, case 1, joint 1: the window "
+                                    "opens and ψ → 0 takes the torque with it;\n|s| leaves ω and keeps growing "
+                                    "while ω shrinks, so ξ = ψs/ω crosses −1", out / "fig_literal_mechanism.png"))
+    else:
+        figs.append(plots.grid(series, n, f"Fig. 5 — tracking, {tag}", "q [rad]", plots.draw_tracking,
+                               out / "fig5_tracking_case2.png"))
+        figs.append(plots.grid(series, n, f"Fig. 6 — position error, {tag}", "e [rad]", plots.draw_error,
+                               out / "fig6_error_case2.png"))
+        figs.append(plots.grid(series, n, f"Fig. 6b — s inside ±ω around the burst, {tag}", "s [rad/s]",
+                               plots.draw_envelope, out / "fig6b_envelope_case2_zoom.png", window=(11.8, 13.0)))
+        figs.append(plots.grid(series, n, f"Fig. 7 — control input, {tag}", "τ [N·m]", plots.draw_torque,
+                               out / "fig7_torque_case2.png"))
+    return figs
+
+
+def _fmt(v: Any) -> str:
+    if v is None:
+        return "—"
+    if isinstance(v, bool):
+        return "yes" if v else "**no**"
+    if isinstance(v, list):
+        return ", ".join(_fmt(x) for x in v)
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def write_md(results: list[dict[str, Any]], literal_msg: str, out: Path, cmd: str) -> Path:
+    cols = [("case", "case"), ("controller", "controller"), ("envelope_held", "|s| < ω held"),
+            ("max_s_over_omega", "max |s|/ω"), ("max_abs_xi", "max |ξ|"),
+            ("first_singularity_t", "first singularity [s]"), ("shift_windows", "shift windows"),
+            ("max_abs_e_after_tf", "max |e| after t_f [rad]"), ("max_abs_tau", "max |τ| [N·m]"),
+            ("burst_survived", "burst survived"), ("recovery_s", "recovery after burst [s]")]
+    lines = [
+        "# Reproduction of the paper's Section 4",
+        "",
+        f"Generated by `{cmd}` (every figure is plotted from the MCAP log of its run, read back).",
+        "",
+        "Plant: the paper's 2-DOF arm (eq. 44) with g1 using cos(q1), Coulomb friction 0.5 sign(q̇), "
+        "the paper's d(t); RK4 with 10 substeps per 1 ms control period; controller parameters as printed "
+        "(k = 2, Λ = 20, ω_Tf = 0.03, T_f = 2 s, τ = 0.2, T_s = 2 s). See `docs/controllers.md` for the "
+        "three laws and `docs/config.md` for the presets.",
+        "",
+        "Choices where the paper is silent or inconsistent:",
+        "",
+        "- The printed start q(0) = (0.4, 0.4) gives s(0) = (−8, 7.2), outside ω(0) = 1. Exactly as "
+        "printed (`paper-case1-literal`) the run is refused:",
+        "",
+        f"  > {literal_msg}",
+        "",
+        "  The reproduction uses `omega0 = \"auto\"` (ω0 = 2|s(0)| + ω_Tf, here "
+        f"{_fmt(results[0]['omega0'])}).",
+        "- Case 2's sudden disturbance is not given; `paper-case2` adds a half-sine burst of 160 N·m on both "
+        "joints, 50 ms wide, at t = 12 s. The fragility map (`docs/fragility.md`) sweeps the whole family.",
+        "",
+        "## Results",
+        "",
+        "| " + " | ".join(c[1] for c in cols) + " |",
+        "|" + "---|" * len(cols),
+    ]
+    for r in results:
+        lines.append("| " + " | ".join(_fmt(r.get(k)) for k, _ in cols) + " |")
+    lines += ["", "No run produced a NaN or infinite torque: "
+              + ("true" if all(r["nan_torques"] == 0 for r in results) else "FALSE") + ".", ""]
+    lines += [
+        "## What reproduces and what does not",
+        "",
+        "- **TPPC, case 1 — reproduces.** The envelope holds and the tracking error after t_f is within "
+        "ω_Tf/Λ, as the paper shows. Note how close it comes: during the transient |ξ| reaches the "
+        "value in the table, a hair from the singularity, because the large initial ω makes the law's "
+        "gain k/ω tiny until the barrier catches the falling arm.",
+        "- **TPPC, case 2 — reproduces.** A sudden burst drives it into a singularity (|ξ| ≥ 1) shortly "
+        "after t = 12 s, as the paper reports (it says about 12.8 s for its unstated burst). The "
+        "mechanism here is sampling: the barrier's local gain k g'(ξ)/ω² grows like 1/(1−ξ²)², and above "
+        "about |ξ| ≈ 0.6 it exceeds what a 1 kHz loop can apply without overshoot, so ξ jumps past 1 "
+        "between samples. In continuous time the barrier would hold; a sampled controller cannot.",
+        "- **The literal NF-PPC (as printed) — does NOT reproduce; it fails already in case 1.** The shift "
+        "window opens when |s| nears ω; the printed ψ (7) then falls to 0 at mid-window, and because the "
+        "law carries P = ψ (26), the torque u = −kψLε falls with it. The arm is left nearly uncontrolled "
+        "under gravity, s leaves the envelope while θ = ψs stays inside for a while, but ω keeps shrinking "
+        "(18) and ψ climbs back, so ξ = ψs/ω crosses 1: a singularity, the fault latches and the safe "
+        "torque (zero) takes over (`fig_literal_mechanism.png`). The stability proof misses this because it needs "
+        "‖LPε‖² ≥ z‖ε‖² with z > 0, which fails when P = ψ reaches 0 (property (i) claims 0 < ψ < 1, but "
+        "(7) reaches 0). The failure is logged as events and never yields a NaN torque.",
+        "- **NF-PPC-ED (the project's variant, `recommended`).** Case 1: the envelope holds throughout and "
+        "|e| ≤ ω_Tf/Λ after t_f. Case 2: no singularity; s leaves ±ω during the burst (no bounded-gain "
+        "sampled controller can hold a 160 N·m burst inside a 0.03 rad/s envelope) and is back inside "
+        "within the recovery time in the table. The fragility map shows it surviving every burst up to "
+        "the map's limit, where TPPC breaks at well under 100 N·m.",
+        "",
+        "## Figures",
+        "",
+    ]
+    for name in ("fig1_tracking_case1", "fig2_envelope_case1", "fig2b_error_case1", "fig3_torque_case1",
+                 "fig4_eps_case1", "fig_literal_mechanism", "fig5_tracking_case2", "fig6_error_case2",
+                 "fig6b_envelope_case2_zoom", "fig7_torque_case2"):
+        lines += [f"![{name}]({name}.png)", ""]
+    p = out / "reproduction.md"
+    p.write_text("\n".join(lines))
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="docs", help="folder for the PNGs and reproduction.md")
+    ap.add_argument("--logs", help="folder to keep the MCAP logs (default: a temporary folder)")
+    ap.add_argument("--json", action="store_true", help="print the results table as JSON")
+    a = ap.parse_args(argv)
+    out = Path(a.out)
+    out.mkdir(parents=True, exist_ok=True)
+    tmp = None
+    if a.logs:
+        logdir = Path(a.logs)
+        logdir.mkdir(parents=True, exist_ok=True)
+    else:
+        tmp = tempfile.TemporaryDirectory()
+        logdir = Path(tmp.name)
+    try:
+        build(load_config("paper-case1-literal"))
+        literal_msg = "(unexpectedly accepted)"
+    except ConfigError as exc:
+        literal_msg = str(exc)
+    results = []
+    for case in CASES:
+        series = []
+        for kind in KINDS:
+            print(f"  running {case} / {kind} ...", file=sys.stderr, flush=True)
+            s, res = run_case(case, kind, logdir)
+            series.append(s)
+            results.append(res)
+        for f in figures(case, series, out):
+            print(f"  wrote {f}", file=sys.stderr)
+    md = write_md(results, literal_msg, out, "python tools/reproduce.py")
+    print(f"  wrote {md}", file=sys.stderr)
+    if a.json:
+        print(json.dumps(results, indent=1))
+    else:
+        for r in results:
+            print(f"{r['case']:12s} {r['controller']:9s} held={r['envelope_held']!s:5s} "
+                  f"sing={_fmt(r['first_singularity_t']):6s} max|e|tf={_fmt(r['max_abs_e_after_tf'])}")
+    if tmp is not None:
+        tmp.cleanup()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
