@@ -108,11 +108,14 @@ def draw_envelope(ax: Any, s: Series, j: int) -> None:
     ax.plot(r["t"], r["s"][:, j], color=s.color, lw=1, label="s")
     ax.set_yscale("symlog", linthresh=0.03)
     ax.set_ylim(-20, 20)
+    ax.set_yticks([-10, -1, -0.1, 0, 0.1, 1, 10])
     psi = r["psi"][:, j]
     if (psi < 1).any():
         ax2 = ax.twinx()
         ax2.plot(r["t"], psi, color="#9467bd", lw=0.8, alpha=0.8)
         ax2.set_ylim(-0.05, 1.3)
+        ax2.set_yticks([0.0, 0.5, 1.0])
+        ax2.tick_params(axis="y", labelsize=7, colors="#9467bd")
         ax2.set_ylabel("ψ", color="#9467bd", fontsize=8)
     ax.legend(fontsize=7, loc="lower right")
 

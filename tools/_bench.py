@@ -58,19 +58,46 @@ def gc_off() -> Iterator[None]:
             gc.enable()
 
 
+# The timed and traced loops are generated per argument count so that the call inside the window
+# is a plain positional call `fn(a0, a1, ...)`, as in the real loop: `fn(*args)` costs a little
+# more, and on a bound method with more than four arguments CPython mallocs an argument array.
+_LOOP_SRC = """
+def loop(fn, prepare, lo, hi, pc, lat):
+    for i in range(lo, hi):
+        {names} = prepare(i)
+        t0 = pc()
+        fn({names})
+        t1 = pc()
+        lat[i] = t1 - t0
+
+def traced(fn, prepare, lo, hi, get, reset_peak, peaks):
+    for i in range(lo, hi):
+        {names} = prepare(i)
+        before = get()[0]
+        reset_peak()
+        fn({names})
+        peaks[i] = get()[1] - before
+"""
+_LOOPS: dict[int, dict[str, Any]] = {}
+
+
+def _loops(nargs: int) -> dict[str, Any]:
+    if nargs not in _LOOPS:
+        names = ", ".join(f"a{k}" for k in range(nargs)) + ("," if nargs == 1 else "")
+        ns: dict[str, Any] = {}
+        exec(_LOOP_SRC.format(names=names), ns)  # noqa: S102 (a fixed template)
+        _LOOPS[nargs] = ns
+    return _LOOPS[nargs]
+
+
 def time_calls(fn: Callable[..., Any], prepare: Prepare, n: int, warmup: int = 1000) -> np.ndarray:
-    """Latency in ns of each of `n` calls fn(*prepare(i)), after `warmup` untimed calls."""
+    """Latency in ns of each of `n` calls fn(*prepare(i)), after up to `warmup` untimed calls."""
+    loop = _loops(len(prepare(0)))["loop"]
     pc = time.perf_counter_ns
     lat = np.zeros(n, dtype=np.int64)
     with gc_off():
-        for i in range(warmup):
-            fn(*prepare(i % n))
-        for i in range(n):
-            a = prepare(i)
-            t0 = pc()
-            fn(*a)
-            t1 = pc()
-            lat[i] = t1 - t0
+        loop(fn, prepare, 0, min(warmup, n), pc, lat)  # warm-up on the first inputs, discarded
+        loop(fn, prepare, 0, n, pc, lat)
     return lat
 
 
@@ -91,20 +118,16 @@ def _noop(*_args: Any) -> None:
 
 
 def _alloc_raw(fn: Callable[..., Any], prepare: Prepare, n: int) -> tuple[int, np.ndarray]:
-    fn(*prepare(0))
+    traced = _loops(len(prepare(0)))["traced"]
     get = tracemalloc.get_traced_memory
-    reset_peak = tracemalloc.reset_peak
     peaks = np.zeros(n, dtype=np.int64)
     with gc_off():
         tracemalloc.start()
         try:
+            # A first pass under tracing takes the one-time allocations (caches, first-call state).
+            traced(fn, prepare, 0, min(n, 1000), get, tracemalloc.reset_peak, peaks)
             start = get()[0]
-            for i in range(n):
-                a = prepare(i)
-                before = get()[0]
-                reset_peak()
-                fn(*a)
-                peaks[i] = get()[1] - before
+            traced(fn, prepare, 0, n, get, tracemalloc.reset_peak, peaks)
             end = get()[0]
         finally:
             tracemalloc.stop()
@@ -123,14 +146,15 @@ def alloc_calls(fn: Callable[..., Any], prepare: Prepare, n: int = 10_000) -> di
         "calls": n,
         "net_bytes": max(0.0, (net - base_net) / n),
         "peak_p50_bytes": max(0.0, float(np.median(peaks)) - float(np.median(base_peaks))),
-        "peak_max_bytes": max(0.0, float(peaks.max()) - float(base_peaks.max())),
+        "peak_max_bytes": max(0.0, float(np.median(peaks)) - float(np.median(base_peaks)),
+                              float(peaks.max()) - float(base_peaks.max())),
     }
 
 
 def lat_stats(lat_ns: np.ndarray) -> dict[str, float]:
     """p50/p90/p99/max (and mean) of latencies in ns, as µs."""
     p50, p90, p99 = np.percentile(lat_ns, [50, 90, 99])
-    return {"n": int(lat_ns.size), "p50_us": p50 / 1e3, "p90_us": p90 / 1e3, "p99_us": p99 / 1e3,
+    return {"calls": int(lat_ns.size), "p50_us": p50 / 1e3, "p90_us": p90 / 1e3, "p99_us": p99 / 1e3,
             "max_us": float(lat_ns.max()) / 1e3, "mean_us": float(lat_ns.mean()) / 1e3}
 
 

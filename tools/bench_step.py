@@ -5,8 +5,10 @@ For n = 2 and n = 7 joints and each kind (tppc, nfppc, nfppc-ed): p50/p90/p99/ma
 bytes allocated per call by tracemalloc over --alloc-steps calls (net: kept; peak: the
 transient high-water mark inside one call). Inputs are states near the reference:
 t = (i mod 20000)·1 ms (a 20 s run, controller reset at each start) and per joint
-ξ = s/ω drawn so that the interior, the barrier (|ξ| up to 0.99) and, for nfppc-ed, the
-region beyond the knee (|ξ| up to 1.5) all occur; the coverage is printed.
+ξ = s/ω wandering inside |ξ| < 0.45 with bursts (0.3 s, about 15% of the time per joint)
+up to the barrier (|ξ| < 0.99) or, for nfppc-ed, past it (|ξ| < 1.5), so that the interior,
+the barrier, nfppc's shift windows and nfppc-ed's beyond-the-knee branch all occur; the
+coverage is printed.
 
 Beside it: a NAIVE allocating numpy formulation of the same law with ψ = 1 (TPPC),
 written plainly below, checked against the project's tppc to 1e-12 on every input
@@ -54,8 +56,23 @@ def make_controller(kind: str, n: int) -> Controller:
 
 # -- inputs -------------------------------------------------------------------------------------------
 
+BURST_S = 0.3  # a burst: 0.3 s during which |ξ| reaches the barrier (and beyond, for nfppc-ed)
+BURST_FRAC = 0.15  # about this fraction of the time, per joint
+CALM_XI = 0.45  # outside bursts |ξ| < 0.45 (below nfppc's trigger 1 - τ = 0.8)
+CORR_S = 0.02  # correlation time of the wander of ξ
+
+
+@njit(cache=True, nogil=True)
+def _ar1(a: float, eta: np.ndarray, z: np.ndarray) -> None:
+    b = math.sqrt(1.0 - a * a)
+    z[0] = eta[0]
+    for i in range(1, z.shape[0]):
+        z[i] = a * z[i - 1] + b * eta[i]
+
+
 def make_inputs(n: int, steps: int, beyond: bool, seed: int) -> dict[str, np.ndarray]:
-    """States near the reference with ξ = s/ω spread over interior, barrier (and beyond the knee)."""
+    """States near the reference; ξ = s/ω wanders (AR(1), 20 ms) inside |ξ| < 0.45 and in bursts reaches
+    the barrier (|ξ| < 0.99) or, with `beyond` (nfppc-ed), past it (|ξ| < 1.5)."""
     rng = np.random.default_rng(seed)
     T = (np.arange(steps) % RUN_TICKS) * DT
     ref = paper_circle(n)
@@ -67,16 +84,19 @@ def make_inputs(n: int, steps: int, beyond: bool, seed: int) -> dict[str, np.nda
         QD[i] = qd
         DQD[i] = dqd
         W[i] = omega(float(t), PARAMS["omega0"], PARAMS["omega_tf"], PARAMS["t_f"])[0]
-    # |ξ| mixture: interior, near the barrier, and (nfppc-ed only) past |ξ| = 1.
-    bands = [(0.0, 0.5, 0.45), (0.5, 0.9, 0.30), (0.9, 0.99, 0.15)]
-    bands += [(0.99, 1.5, 0.10)] if beyond else [(0.9, 0.99, 0.10)]
-    lo, hi, w = (np.array(x) for x in zip(*bands))
-    pick = rng.choice(len(bands), size=(steps, n), p=w / w.sum())
-    xi = (lo[pick] + (hi[pick] - lo[pick]) * rng.random((steps, n))) * rng.choice([-1.0, 1.0], (steps, n))
+    z = np.empty((steps, n))
+    for j in range(n):
+        _ar1(math.exp(-DT / CORR_S), rng.normal(0.0, 1.5, steps), z[:, j])
+    length = int(round(BURST_S / DT))
+    starts = rng.random((steps, n)) < BURST_FRAC / BURST_S * DT
+    c = np.cumsum(starts, axis=0)
+    burst = (c - np.vstack([np.zeros((length, n)), c[:-length]])) > 0
+    amp = np.where(burst, 1.5 if beyond else 0.99, CALM_XI)
+    xi = amp * np.tanh(z)
     s = xi * W[:, None]
     e = rng.normal(0.0, 0.5, (steps, n)) * W[:, None] / PARAMS["lam"]
     de = s - PARAMS["lam"] * e  # (16): s = ė + Λe
-    return {"T": T, "Q": QD + e, "DQ": DQD + de, "QD": QD, "DQD": DQD, "xi": xi}
+    return {"T": T, "Q": QD + e, "DQ": DQD + de, "QD": QD, "DQD": DQD, "xi": xi, "burst": burst}
 
 
 @njit(cache=True, nogil=True)
@@ -176,6 +196,7 @@ def coverage(kind: str, n: int, inp: dict[str, np.ndarray], steps: int) -> dict[
         "joint_ticks": steps * n,
         "frac_abs_xi_ge_0.9": float(np.mean(xi >= 0.9)),
         "frac_abs_xi_ge_1": float(np.mean(xi >= 1.0)),
+        "frac_burst": float(np.mean(inp["burst"][:steps])),
         "frac_shifting": shifting / (steps * n),  # nfppc: in a window; nfppc-ed: beyond the knee
         "frac_singular": sing / (steps * n),
         "shift_windows": windows,
@@ -190,6 +211,27 @@ def _kernel_loop(kind: int, policy: int, latch: bool, T: np.ndarray, Q: np.ndarr
                  F: np.ndarray) -> None:
     for i in range(T.shape[0]):
         step_kernel(kind, policy, latch, T[i], Q[i], DQ[i], QD[i], DQD[i], out, P, S, F)
+
+
+@njit(cache=True, nogil=True)
+def _empty_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray,
+                  dq_d: np.ndarray, out: np.ndarray, P: np.ndarray, S: np.ndarray, F: np.ndarray) -> int:
+    """step_kernel's signature with an empty body: what calling into numba alone costs."""
+    return 0
+
+
+def dispatch_probe(n: int, inp: dict[str, np.ndarray], steps: int, alloc_steps: int, warmup: int) -> dict[str, Any]:
+    """Time and trace a call of _empty_kernel with the arguments Controller.step passes on."""
+    ctrl = make_controller("tppc", n)
+    feed = Feed(inp, n, None)
+    head = (ctrl._kind_id, ctrl._policy, ctrl._latch)
+    tail = (ctrl.P, ctrl.S, ctrl.F)
+
+    def prep(i: int) -> tuple:
+        return head + feed(i) + tail
+
+    return {"n": n, **bench.lat_stats(bench.time_calls(_empty_kernel, prep, steps, warmup)),
+            "alloc": bench.alloc_calls(_empty_kernel, prep, alloc_steps), "array_args": 8}
 
 
 def kernel_body_us(kind: str, n: int, inp: dict[str, np.ndarray], reps: int = 5) -> float:
@@ -236,6 +278,8 @@ def run(steps: int, alloc_steps: int, naive_steps: int, warmup: int) -> dict[str
             if kind == "tppc":
                 tppc_p50 = st["p50_us"]
             doc["results"].append(res)
+        doc.setdefault("dispatch_probe", []).append(
+            dispatch_probe(n, inputs[False], steps, min(alloc_steps, steps), warmup))
         # The naive law against the project's tppc.
         inp = inputs[False]
         chk = check_naive(n, inp, min(steps, naive_steps))
@@ -253,43 +297,49 @@ def run(steps: int, alloc_steps: int, naive_steps: int, warmup: int) -> dict[str
 
 
 def report(doc: dict[str, Any]) -> str:
-    rows = []
-    proj = {(r["n"], r["kind"]): r for r in doc["results"] if r["impl"] == "project"}
+    lat_rows, mem_rows, cov_rows = [], [], []
     for r in doc["results"]:
         a = r["alloc"]
-        if r["impl"] == "project":
-            verdict = f"{r['p50_verdict']} (<= {r['target_p50_us']:g})"
-            ratio = ""
-            bytes_v = f"net {r['net_bytes_verdict']}, peak {r['peak_bytes_verdict']}"
-        else:
-            verdict = ""
-            ratio = f"{r['ratio_p50_naive_over_project']:.1f}x"
-            bytes_v = ""
-        rows.append([r["n"], r["kind"], r["impl"], r["p50_us"], r["p90_us"], r["p99_us"], r["max_us"],
-                     r.get("kernel_body_us", math.nan), a["net_bytes"], a["peak_p50_bytes"], a["peak_max_bytes"],
-                     verdict, bytes_v, ratio])
-    hdr = ["n", "kind", "impl", "p50 µs", "p90 µs", "p99 µs", "max µs", "body µs", "net B", "peak B p50",
-           "peak B max", "p50 target", "0 B/step", "naive/proj"]
-    lines = [f"Controller.step latency ({doc['steps']} calls each, gc off, timer overhead "
-             f"{doc['timer_overhead_ns']:.0f} ns included) and allocation ({doc['alloc_steps']} calls, tracemalloc)",
-             "", bench.table(hdr, rows), ""]
-    lines.append("body µs: mean of step_kernel alone called from a numba loop (what the call costs without "
-                 "Python -> numba dispatch).")
-    lines.append("net B: bytes kept per step; peak B: transient high-water mark inside one step (freed by its end).")
+        naive = r["impl"] != "project"
+        lat_rows.append([r["n"], r["kind"], r["impl"], r["p50_us"], r["p90_us"], r["p99_us"], r["max_us"],
+                         r.get("kernel_body_us", math.nan),
+                         "" if naive else f"<= {r['target_p50_us']:g} {r['p50_verdict']}",
+                         f"{r['ratio_p50_naive_over_project']:.1f}x" if naive else ""])
+        mem_rows.append([r["n"], r["kind"], r["impl"], a["net_bytes"], a["peak_p50_bytes"], a["peak_max_bytes"],
+                         "" if naive else r["net_bytes_verdict"], "" if naive else r["peak_bytes_verdict"]])
+        if not naive:
+            c = r["coverage"]
+            cov_rows.append([r["n"], r["kind"], c["frac_burst"], c["frac_abs_xi_ge_0.9"], c["frac_abs_xi_ge_1"],
+                             c["frac_shifting"], c["frac_singular"], int(c["shift_windows"]), c["faults"],
+                             c["frac_omega_moving"]])
+    out = [f"Controller.step latency: {doc['steps']} calls per case after a warm-up, gc off; the perf_counter_ns "
+           f"pair itself ({doc['timer_overhead_ns']:.0f} ns) is included",
+           "", bench.table(["n", "kind", "impl", "p50 µs", "p90 µs", "p99 µs", "max µs", "body µs",
+                            "target p50", "naive/project p50"], lat_rows), "",
+           "body µs: mean of step_kernel alone, called from a numba loop (the step without the Python -> numba "
+           "call).", "",
+           f"Allocation per step: tracemalloc over {doc['alloc_steps']} calls, less the same loop around a no-op",
+           "", bench.table(["n", "kind", "impl", "net B", "peak B p50", "peak B max", "net = 0", "peak = 0"],
+                           mem_rows, nd=1), "",
+           "net: bytes still held after the calls, per call; peak: the most allocated at once inside one call "
+           "(freed by its end).", ""]
     for r in doc["results"]:
-        if r["impl"] == "naive-numpy":
+        if r["impl"] != "project":
             c = r["check"]
-            lines.append(f"naive TPPC n={r['n']}: agrees with project tppc on {c['steps']} inputs, max |dtau|/max(1,"
-                         f"|tau|) = {c['max_rel_err']:.2g} (tol {c['tol']:g}); max |dtau| = {c['max_abs_err']:.2g}")
-    lines.append("")
-    lines.append("coverage (untimed pass over the same inputs):")
-    for (n, kind), r in proj.items():
-        c = r["coverage"]
-        lines.append(f"  n={n} {kind:8s} |xi|>=0.9 {c['frac_abs_xi_ge_0.9']:.2f}  |xi|>=1 {c['frac_abs_xi_ge_1']:.2f}"
-                     f"  shifting {c['frac_shifting']:.2f}  singular {c['frac_singular']:.2f}  windows "
-                     f"{c['shift_windows']:.0f}  faults {c['faults']}  omega moving {c['frac_omega_moving']:.2f}")
-    lines.append("  (shifting: nfppc = inside a shift window; nfppc-ed = beyond the knee, xi clamped to rho)")
-    return "\n".join(lines)
+            out.append(f"naive TPPC, n={r['n']}: agrees with the project's tppc on {c['steps']} inputs: "
+                       f"max |dtau|/max(1, |tau|) = {c['max_rel_err']:.2g} (tol {c['tol']:g}), "
+                       f"max |dtau| = {c['max_abs_err']:.2g} N·m")
+    out += ["", "Calling into numba alone (an empty njit function with step_kernel's 12 arguments, 8 of them arrays):"]
+    for d in doc.get("dispatch_probe", []):
+        out.append(f"  n={d['n']}: p50 {d['p50_us']:.2f} µs, p99 {d['p99_us']:.2f} µs; transient peak "
+                   f"{d['alloc']['peak_p50_bytes']:.0f} B per call (numba's NRT allocates one MemInfo per array "
+                   f"argument through PyMem_RawMalloc and frees it on return)")
+    out += ["", "Coverage of the inputs (an untimed pass; fractions of joint-ticks):", "",
+            bench.table(["n", "kind", "burst", "|xi|>=0.9", "|xi|>=1", "shifting", "singular", "windows",
+                         "faults", "omega moving"], cov_rows),
+            "", "shifting: nfppc = inside a shift window (psi < 1); nfppc-ed = beyond the knee (xi clamped to rho). "
+            "omega moving: t < t_f (nfppc-ed recomputes its knee)."]
+    return "\n".join(out)
 
 
 def main(argv: list[str] | None = None) -> int:

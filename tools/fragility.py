@@ -142,7 +142,10 @@ def write_md(res: dict, outdir: Path, cmd: str) -> Path:
              f"Case 1 (`paper-case1`), one burst at t0 = {res['t0']:g} s on both joints with the same amplitude. "
              "A controller survives when no singularity occurs (|ξ| >= 1 or a non-finite torque) and "
              f"|s_i| < ω_i holds again within {res['horizon_s']:g} s after the burst ends "
-             "(`telemetry.metrics.survives`). Breaking amplitude: bisection to 1 N·m, searched up to 4000 N·m.",
+             "(`telemetry.metrics.survives`). Breaking amplitude: bisection to 1 N·m, searched up to 4000 N·m. "
+             "A breaking amplitude of 0 means the controller had already failed before the burst (the literal "
+             "NF-PPC's singularity at 1.34 s in case 1, `docs/reproduction.md`). No torque limit is applied "
+             "(`plant.torque_limit` empty): with one, every controller breaks near the limit.",
              ""]
     for shape in SHAPES:
         lines += [f"## {shape}", "", "| width [s] | " + " | ".join(KINDS) + " | nfppc-ed / tppc |",
