@@ -152,10 +152,11 @@ def alloc_calls(fn: Callable[..., Any], prepare: Prepare, n: int = 10_000) -> di
 
 
 def lat_stats(lat_ns: np.ndarray) -> dict[str, float]:
-    """p50/p90/p99/max (and mean) of latencies in ns, as µs."""
+    """p50/p90/p99/max (and mean, and how many calls took over 100 µs) of latencies in ns, as µs."""
     p50, p90, p99 = np.percentile(lat_ns, [50, 90, 99])
     return {"calls": int(lat_ns.size), "p50_us": p50 / 1e3, "p90_us": p90 / 1e3, "p99_us": p99 / 1e3,
-            "max_us": float(lat_ns.max()) / 1e3, "mean_us": float(lat_ns.mean()) / 1e3}
+            "max_us": float(lat_ns.max()) / 1e3, "mean_us": float(lat_ns.mean()) / 1e3,
+            "over_100us": int(np.count_nonzero(lat_ns > 100_000))}
 
 
 def verdict(value: float, limit: float) -> str:
@@ -211,10 +212,87 @@ def machine() -> dict[str, Any]:
     }
 
 
+def _plain(x: Any) -> Any:
+    """JSON-ready: numpy scalars to Python, NaN and infinities to null."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.generic):
+        x = x.item()
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
 def emit(doc: dict[str, Any], as_json: bool, text: str) -> None:
     """Print the JSON document or the text report."""
     if as_json:
-        json.dump(doc, sys.stdout, indent=2, default=float)
+        json.dump(_plain(doc), sys.stdout, indent=2, allow_nan=False)
         sys.stdout.write("\n")
     else:
         print(text)
+
+
+# -- looking inside one call: the numba kernel it makes, and what calling into numba costs ---------------
+
+def capture_call(module: Any, name: str, call: Callable[[], Any]) -> tuple[Any, tuple]:
+    """Run call() once with module.<name> wrapped; return (the original, the arguments it was called with).
+
+    Used to find the kernel a wrapper (Plant.step, Controller.step) hands its arguments to,
+    without depending on that kernel's signature.
+    """
+    orig = getattr(module, name)
+    seen: list[tuple] = []
+
+    def spy(*args: Any) -> Any:
+        seen.append(args)
+        return orig(*args)
+
+    setattr(module, name, spy)
+    try:
+        call()
+    finally:
+        setattr(module, name, orig)
+    if not seen:
+        raise RuntimeError(f"{module.__name__}.{name} was not called")
+    return orig, seen[-1]
+
+
+def _numba_src(kind: str, nargs: int) -> str:
+    names = ", ".join(f"a{k}" for k in range(nargs))
+    if kind == "loop":
+        return f"def loop(reps, {names}):\n    for _ in range(reps):\n        kern({names})\n"
+    return f"def empty({names}):\n    return 0\n"
+
+
+def kernel_alone_us(kern: Any, args: tuple, reps: int = 2000, rounds: int = 5) -> float:
+    """Mean µs of kern(*args) called `reps` times from a numba loop (no Python -> numba call), best of rounds.
+
+    Array arguments are copied first, so the caller's state is left alone.
+    """
+    from numba import njit
+
+    ns: dict[str, Any] = {"kern": kern}
+    exec(_numba_src("loop", len(args)), ns)  # noqa: S102 (a fixed template)
+    loop = njit(ns["loop"])
+    best = float("inf")
+    for r in range(rounds + 1):
+        a = tuple(x.copy() if isinstance(x, np.ndarray) else x for x in args)
+        t0 = time.perf_counter_ns()
+        loop(reps, *a)
+        el = time.perf_counter_ns() - t0
+        if r > 0:  # round 0 compiles
+            best = min(best, el / reps / 1e3)
+    return best
+
+
+def empty_numba(args: tuple) -> Callable[..., Any]:
+    """An njit function with an empty body taking arguments like `args` (compiled for them)."""
+    from numba import njit
+
+    ns: dict[str, Any] = {}
+    exec(_numba_src("empty", len(args)), ns)  # noqa: S102 (a fixed template)
+    fn = njit(ns["empty"])
+    fn(*args)
+    return fn

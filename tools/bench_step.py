@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import _bench as bench  # noqa: E402
 
+from rt_ctrl import law  # noqa: E402
 from rt_ctrl.envelope import omega  # noqa: E402
 from rt_ctrl.law import S_SHIFT, S_SING, Controller, step_kernel  # noqa: E402
 from rt_ctrl.reference import paper_circle  # noqa: E402
@@ -213,25 +214,28 @@ def _kernel_loop(kind: int, policy: int, latch: bool, T: np.ndarray, Q: np.ndarr
         step_kernel(kind, policy, latch, T[i], Q[i], DQ[i], QD[i], DQD[i], out, P, S, F)
 
 
-@njit(cache=True, nogil=True)
-def _empty_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray,
-                  dq_d: np.ndarray, out: np.ndarray, P: np.ndarray, S: np.ndarray, F: np.ndarray) -> int:
-    """step_kernel's signature with an empty body: what calling into numba alone costs."""
-    return 0
-
-
 def dispatch_probe(n: int, inp: dict[str, np.ndarray], steps: int, alloc_steps: int, warmup: int) -> dict[str, Any]:
-    """Time and trace a call of _empty_kernel with the arguments Controller.step passes on."""
+    """Time and trace an empty njit function called with the arguments Controller.step hands to its kernel."""
     ctrl = make_controller("tppc", n)
-    feed = Feed(inp, n, None)
-    head = (ctrl._kind_id, ctrl._policy, ctrl._latch)
-    tail = (ctrl.P, ctrl.S, ctrl.F)
+    feed = Feed(inp, n, ctrl)
+    _, args = bench.capture_call(law, "step_kernel", lambda: ctrl.step(*feed(0)))
+    empty = bench.empty_numba(args)
 
     def prep(i: int) -> tuple:
-        return head + feed(i) + tail
+        return args  # the body is empty: the values do not matter, their types and number do
 
-    return {"n": n, **bench.lat_stats(bench.time_calls(_empty_kernel, prep, steps, warmup)),
-            "alloc": bench.alloc_calls(_empty_kernel, prep, alloc_steps), "array_args": 8}
+    n_arrays = sum(isinstance(x, np.ndarray) for x in args)
+    return {"n": n, **bench.lat_stats(bench.time_calls(empty, prep, steps, warmup)),
+            "alloc": bench.alloc_calls(empty, prep, alloc_steps), "args": len(args), "array_args": n_arrays}
+
+
+def _guard(fn: Any, *args: Any) -> Any:
+    """The figure, or NaN when the project's internals it looks at have changed."""
+    try:
+        return fn(*args)
+    except Exception as exc:  # noqa: BLE001 (a diagnostic; the main figures do not depend on it)
+        print(f"bench_step: {fn.__name__} unavailable: {exc}", file=sys.stderr)
+        return math.nan
 
 
 def kernel_body_us(kind: str, n: int, inp: dict[str, np.ndarray], reps: int = 5) -> float:
@@ -269,7 +273,7 @@ def run(steps: int, alloc_steps: int, naive_steps: int, warmup: int) -> dict[str
             st = bench.lat_stats(lat)
             al = bench.alloc_calls(ctrl.step, feed, min(alloc_steps, steps))
             res = {"n": n, "kind": kind, "impl": "project", **st, "alloc": al,
-                   "kernel_body_us": kernel_body_us(kind, n, inp),
+                   "kernel_body_us": _guard(kernel_body_us, kind, n, inp),
                    "coverage": coverage(kind, n, inp, min(steps, 2 * RUN_TICKS)),
                    "target_p50_us": TARGET_P50_US[n],
                    "p50_verdict": bench.verdict(st["p50_us"], TARGET_P50_US[n]),
@@ -278,8 +282,9 @@ def run(steps: int, alloc_steps: int, naive_steps: int, warmup: int) -> dict[str
             if kind == "tppc":
                 tppc_p50 = st["p50_us"]
             doc["results"].append(res)
-        doc.setdefault("dispatch_probe", []).append(
-            dispatch_probe(n, inputs[False], steps, min(alloc_steps, steps), warmup))
+        probe = _guard(dispatch_probe, n, inputs[False], steps, min(alloc_steps, steps), warmup)
+        if isinstance(probe, dict):
+            doc.setdefault("dispatch_probe", []).append(probe)
         # The naive law against the project's tppc.
         inp = inputs[False]
         chk = check_naive(n, inp, min(steps, naive_steps))
@@ -302,7 +307,7 @@ def report(doc: dict[str, Any]) -> str:
         a = r["alloc"]
         naive = r["impl"] != "project"
         lat_rows.append([r["n"], r["kind"], r["impl"], r["p50_us"], r["p90_us"], r["p99_us"], r["max_us"],
-                         r.get("kernel_body_us", math.nan),
+                         r["over_100us"], r.get("kernel_body_us", math.nan),
                          "" if naive else f"<= {r['target_p50_us']:g} {r['p50_verdict']}",
                          f"{r['ratio_p50_naive_over_project']:.1f}x" if naive else ""])
         mem_rows.append([r["n"], r["kind"], r["impl"], a["net_bytes"], a["peak_p50_bytes"], a["peak_max_bytes"],
@@ -314,7 +319,7 @@ def report(doc: dict[str, Any]) -> str:
                              c["frac_omega_moving"]])
     out = [f"Controller.step latency: {doc['steps']} calls per case after a warm-up, gc off; the perf_counter_ns "
            f"pair itself ({doc['timer_overhead_ns']:.0f} ns) is included",
-           "", bench.table(["n", "kind", "impl", "p50 µs", "p90 µs", "p99 µs", "max µs", "body µs",
+           "", bench.table(["n", "kind", "impl", "p50 µs", "p90 µs", "p99 µs", "max µs", ">100µs", "body µs",
                             "target p50", "naive/project p50"], lat_rows), "",
            "body µs: mean of step_kernel alone, called from a numba loop (the step without the Python -> numba "
            "call).", "",
@@ -329,11 +334,13 @@ def report(doc: dict[str, Any]) -> str:
             out.append(f"naive TPPC, n={r['n']}: agrees with the project's tppc on {c['steps']} inputs: "
                        f"max |dtau|/max(1, |tau|) = {c['max_rel_err']:.2g} (tol {c['tol']:g}), "
                        f"max |dtau| = {c['max_abs_err']:.2g} N·m")
-    out += ["", "Calling into numba alone (an empty njit function with step_kernel's 12 arguments, 8 of them arrays):"]
+    out += ["", "Calling into numba alone: an empty njit function given the arguments Controller.step hands to "
+            "step_kernel:"]
     for d in doc.get("dispatch_probe", []):
-        out.append(f"  n={d['n']}: p50 {d['p50_us']:.2f} µs, p99 {d['p99_us']:.2f} µs; transient peak "
-                   f"{d['alloc']['peak_p50_bytes']:.0f} B per call (numba's NRT allocates one MemInfo per array "
-                   f"argument through PyMem_RawMalloc and frees it on return)")
+        out.append(f"  n={d['n']}: {d['args']} arguments, {d['array_args']} arrays: p50 {d['p50_us']:.2f} µs, "
+                   f"p99 {d['p99_us']:.2f} µs, transient peak {d['alloc']['peak_p50_bytes']:.0f} B per call")
+    out.append("  (numba's NRT allocates one 48 B MemInfo per array argument through PyMem_RawMalloc and frees it "
+               "on return)")
     out += ["", "Coverage of the inputs (an untimed pass; fractions of joint-ticks):", "",
             bench.table(["n", "kind", "burst", "|xi|>=0.9", "|xi|>=1", "shifting", "singular", "windows",
                          "faults", "omega moving"], cov_rows),

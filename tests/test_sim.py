@@ -1,0 +1,279 @@
+"""Lock-step simulation of the paper's cases (rt_ctrl.sim, telemetry.metrics), and the MCAP log
+written by `rt-ctrl sim`, read back with the plain mcap reader."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
+from mcap.reader import make_reader
+
+from plant_emulator.plant import Plant
+from rt_ctrl.config import load_config
+from rt_ctrl.envelope import omega
+from rt_ctrl.sim import SimResult, build, simulate
+from telemetry import metrics
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+T_BURST, W_BURST = 12.0, 0.05  # the paper-case2 preset's burst
+BOUND = 0.03 / 20.0  # ω_Tf / Λ
+
+
+def _run(preset: str, kind: str):
+    cfg = load_config(preset, controller=kind)
+    run = build(cfg)
+    return run, simulate(run)
+
+
+@pytest.fixture(scope="module")
+def sims() -> dict:
+    cache: dict = {}
+
+    def get(preset: str, kind: str):
+        if (preset, kind) not in cache:
+            cache[preset, kind] = _run(preset, kind)
+        return cache[preset, kind]
+
+    return get
+
+
+def no_nan_torque(res: SimResult) -> None:
+    assert res.rows is not None
+    assert np.isfinite(res.rows["tau"]).all()
+
+
+# -- case 1 ----------------------------------------------------------------------------------
+
+
+def test_tppc_holds_envelope_case1(sims) -> None:
+    run, res = sims("paper-case1", "tppc")
+    rows = res.rows
+    assert len(rows) == 20_000 and res.ticks == 20_000
+    env = metrics.envelope(rows)
+    assert env["held"], env["violations"][:3]
+    assert np.all(np.abs(rows["s"]) < rows["omega"])
+    assert not metrics.singularities(rows) and not rows["singular"].any()
+    assert not res.fault and res.singular_ticks == 0
+    assert not [e for e in res.events if e["kind"] in ("singularity", "fault")]
+    assert not rows["shifting"].any() and np.all(rows["psi"] == 1.0)
+    no_nan_torque(res)
+
+
+def test_literal_nfppc_fails_case1_visibly(sims) -> None:
+    run, res = sims("paper-case1", "nfppc")
+    rows = res.rows
+    sing = metrics.singularities(rows)
+    assert sing, "the literal law is expected to lose the envelope in case 1"
+    ev_sing = [e for e in res.events if e["kind"] == "singularity"]
+    assert ev_sing and all(e["joint"] in (0, 1) and math.isfinite(e["t"]) for e in ev_sing)
+    assert [(e["t"], e["joint"]) for e in ev_sing] == [(d["t"], d["joint"]) for d in sing]
+    assert rows["singular"].any()
+    # fault latched: one fault event, at the first singularity, safe torque (0) from there on
+    faults = [e for e in res.events if e["kind"] == "fault"]
+    assert len(faults) == 1 and faults[0]["t"] == sing[0]["t"]
+    assert res.fault and run.ctrl.fault
+    i0 = int(round(sing[0]["t"] * 1000))
+    assert np.all(rows["tau"][i0:] == 0.0)
+    assert np.any(rows["tau"][:i0] != 0.0)
+    no_nan_torque(res)
+    # the mechanism: a shift window opened first and ψ went (nearly) to zero before the failure
+    first_shift = min(e["t"] for e in res.events if e["kind"] == "shift_start")
+    assert first_shift < sing[0]["t"] < 2.0  # early, before t_f
+    assert rows["psi"][:i0].min() < 0.05
+    assert not metrics.envelope(rows)["held"]
+
+
+def test_nfppc_ed_holds_envelope_and_tracks_case1(sims) -> None:
+    run, res = sims("paper-case1", "recommended")
+    assert run.ctrl.kind == "nfppc-ed"
+    rows = res.rows
+    assert np.all(np.abs(rows["s"]) < rows["omega"])
+    assert metrics.envelope(rows)["held"]
+    assert not metrics.singularities(rows) and not res.fault
+    trk = metrics.tracking(rows, 2.0)
+    for i in range(2):
+        assert trk["max_abs_e_after_tf"][i] <= BOUND
+    after = rows["t"] >= 2.0
+    assert np.all(np.abs(rows["q"][after] - rows["q_ref"][after]) <= BOUND)
+    no_nan_torque(res)
+
+
+def test_nfppc_windows_logged_as_events(sims) -> None:
+    """Every shift window the controller opened appears as a shift_start event (re-opened
+    windows included)."""
+    run, res = sims("paper-case1", "nfppc")
+    for i in range(2):
+        starts = [e for e in res.events if e["kind"] == "shift_start" and e["joint"] == i]
+        assert len(starts) == int(run.ctrl.windows[i]), (i, len(starts), run.ctrl.windows[i])
+
+
+# -- case 2 ----------------------------------------------------------------------------------
+
+
+def test_tppc_breaks_on_case2_burst(sims) -> None:
+    run, res = sims("paper-case2", "tppc")
+    rows = res.rows
+    sing = metrics.singularities(rows)
+    assert sing
+    assert sing[0]["t"] >= T_BURST
+    assert sing[0]["t"] < T_BURST + W_BURST + 0.5
+    assert not rows["singular"][rows["t"] < T_BURST].any()
+    assert res.fault
+    assert [e["kind"] for e in res.events].count("fault") == 1
+    no_nan_torque(res)
+    ok, _, singular = metrics.survives(rows, T_BURST, T_BURST + W_BURST, 0.5)
+    assert singular and not ok
+
+
+def test_nfppc_ed_survives_case2_burst(sims) -> None:
+    run, res = sims("paper-case2", "nfppc-ed")
+    rows = res.rows
+    assert not metrics.singularities(rows) and not rows["singular"].any() and not res.fault
+    ok, rec, singular = metrics.survives(rows, T_BURST, T_BURST + W_BURST, 0.5)
+    assert ok and not singular
+    assert rec <= 0.5
+    m = rows["t"] >= T_BURST + W_BURST + 0.5
+    assert np.all(np.abs(rows["s"][m]) < rows["omega"][m])
+    # before the burst it held the envelope, as in case 1
+    pre = rows["t"] < T_BURST
+    assert np.all(np.abs(rows["s"][pre]) < rows["omega"][pre])
+    # the burst really pushed it: the error left the (unshifted) envelope or had to be shifted
+    burst = (rows["t"] >= T_BURST) & (rows["t"] < T_BURST + W_BURST + 0.1)
+    assert rows["shifting"][burst].any()
+    no_nan_torque(res)
+
+
+def test_case2_matches_case1_before_the_burst(sims) -> None:
+    _, a = sims("paper-case1", "nfppc-ed")
+    _, b = sims("paper-case2", "nfppc-ed")
+    n = int(T_BURST * 1000)
+    for f in ("q", "dq", "s", "tau", "psi"):
+        np.testing.assert_array_equal(a.rows[f][:n], b.rows[f][:n], err_msg=f)
+    assert not np.array_equal(a.rows["q"][n + 10], b.rows["q"][n + 10])
+
+
+# -- sampling semantics (DESIGN section 3) ------------------------------------------------------
+
+
+def test_rows_hold_state_at_t_and_zoh_torque(sims) -> None:
+    run, res = sims("paper-case2", "nfppc-ed")
+    rows = res.rows
+    dt = 1e-3
+    assert np.array_equal(rows["tick"], np.arange(len(rows)))
+    np.testing.assert_array_equal(rows["t"], np.arange(len(rows)) * dt)
+    np.testing.assert_array_equal(rows["q"][0], run.plant.q0)
+    p = run.plant
+    for i in (0, 1, 777, 11_999, 12_010, 12_030, 19_998):
+        probe = Plant(p.model, p.dist, rows["q"][i], rows["dq"][i], p.substeps)
+        probe.step(float(rows["t"][i]), dt, rows["tau"][i].copy())
+        np.testing.assert_array_equal(probe.q, rows["q"][i + 1], err_msg=str(i))
+        np.testing.assert_array_equal(probe.dq, rows["dq"][i + 1], err_msg=str(i))
+    for i in (0, 500, 1999, 2000, 15_000):
+        w = [omega(float(rows["t"][i]), run.cfg.controller.omega0[j], 0.03, 2.0)[0] for j in range(2)]
+        assert list(rows["omega"][i]) == w
+    s = (rows["dq"] - rows["dq_ref"]) + 20.0 * (rows["q"] - rows["q_ref"])
+    np.testing.assert_allclose(rows["s"], s, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(rows["q_ref"][:, 0], 0.8 * np.cos(rows["t"]), atol=1e-15)
+    np.testing.assert_allclose(rows["q_ref"][:, 1], 0.8 * np.sin(rows["t"]), atol=1e-15)
+
+
+def test_simulate_is_deterministic() -> None:
+    run = build(load_config("paper-case2", controller="nfppc-ed"))
+    a = simulate(run, stop=2000)
+    b = simulate(run, stop=2000)
+    assert a.rows.tobytes() == b.rows.tobytes()
+    assert a.events == b.events
+
+
+# -- the MCAP log written by the CLI ----------------------------------------------------------
+
+
+def _rt_ctrl() -> str:
+    b = Path(sys.executable).parent / "rt-ctrl"
+    path = str(b) if b.exists() else shutil.which("rt-ctrl")
+    assert path
+    return path
+
+
+def _classes(schema_data: bytes, name: str):
+    fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
+    pool = descriptor_pool.DescriptorPool()
+    for fd in fds.file:
+        pool.Add(fd)
+    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
+
+
+def test_cli_sim_writes_mcap_readable_by_plain_reader(tmp_path) -> None:
+    out = tmp_path / "X.mcap"
+    proc = subprocess.run(
+        [_rt_ctrl(), "sim", "--preset", "paper-case1", "--out", str(out), "--duration", "2", "--quiet"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=dict(os.environ),
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert out.stat().st_size > 0
+
+    with out.open("rb") as fh:
+        reader = make_reader(fh)
+        summary = reader.get_summary()
+        topics = {ch.topic: ch for ch in summary.channels.values()}
+        assert {"/telemetry", "/events"} <= set(topics)
+        counts = summary.statistics.channel_message_counts
+        assert counts[topics["/telemetry"].id] == 2000
+        assert counts.get(topics["/events"].id, 0) >= 1
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        tel, events = [], []
+        classes: dict = {}
+        for schema, channel, message in reader.iter_messages():
+            assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
+            if schema.name not in classes:
+                classes[schema.name] = _classes(schema.data, schema.name)
+            msg = classes[schema.name].FromString(message.data)
+            (tel if channel.topic == "/telemetry" else events).append((message, msg))
+
+    # the resolved config, as TOML
+    assert "config" in meta and "toml" in meta["config"]
+    logged = tomllib.loads(meta["config"]["toml"])
+    cfg = load_config("paper-case1", duration=2.0)
+    run = build(cfg)
+    assert logged == tomllib.loads(cfg.to_toml())
+    assert logged["controller"]["omega0"] == pytest.approx([16.03, 14.43])
+    assert logged["run"]["duration"] == 2.0
+
+    # /telemetry: 2000 ticks, t = tick / 1000, and the same numbers as an in-process run
+    assert len(tel) == 2000
+    ticks = [m.tick for _, m in tel]
+    assert ticks == list(range(2000))
+    assert all(abs(m.t - m.tick * 1e-3) < 1e-12 for _, m in tel)
+    assert all(msg.log_time == round(m.t * 1e9) for msg, m in tel)
+    res = simulate(run)
+    for k in (0, 1, 999, 1999):
+        m = tel[k][1]
+        assert m.n_joints == 2
+        assert list(m.q) == list(res.rows["q"][k])
+        assert list(m.tau) == list(res.rows["tau"][k])
+        assert list(m.omega) == list(res.rows["omega"][k])
+        assert list(m.singular) == [False, False]
+    assert list(tel[0][1].omega) == pytest.approx([16.03, 14.43])
+
+    # /events: decodable, with the run's shift windows
+    kinds = [m.kind for _, m in events]
+    assert kinds
+    starts = [(m.t, m.joint) for _, m in events if m.kind == "shift_start"]
+    assert starts == [(e["t"], e["joint"]) for e in res.events if e["kind"] == "shift_start"]
+    assert all(m.joint in (-1, 0, 1) for _, m in events)
