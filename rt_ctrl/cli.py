@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -53,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
 def _load(a: argparse.Namespace) -> Config:
     if a.duration is not None and not (math.isfinite(a.duration) and a.duration > 0):
         raise ConfigError(f"--duration must be a positive number of seconds, got {a.duration}")
-    return load_config(a.config or a.preset, a.overrides, a.controller, a.duration)
+    return load_config(a.config or a.preset, a.overrides, a.controller, a.duration, preset=a.preset is not None)
 
 
 def _default_out(cfg: Config) -> Path:
@@ -96,7 +97,7 @@ def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: 
     n = cfg.n
     sim_t = len(rows) / cfg.rate_hz
 
-    def js(vals: list[float], fmt: str = "{:.4g}") -> str:
+    def js(vals: list[float], fmt: str = "{:.5g}") -> str:
         return " ".join(fmt.format(v) for v in vals)
 
     lines = [
@@ -106,8 +107,8 @@ def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: 
     ]
     lines += [f"  note: {x}" for x in cfg.notes]
     held = "held" if env["held"] else "VIOLATED"
-    lines.append(f"  envelope |s| < omega: {held}; max |s|/omega per joint: {js(env['max_ratio_s'])}; "
-                 f"max |xi|: {js(env['max_ratio'])}")
+    lines.append(f"  envelope |s| < omega: {held}; max |s|/omega per joint: {js(env['max_ratio_s'], '{:.5f}')}; "
+                 f"max |xi|: {js(env['max_ratio'], '{:.5f}')}")
     if sing:
         lines.append(f"  singularities: {len(sing)} (first at t = {sing[0]['t']:.3f} s on joint "
                      f"{sing[0]['joint'] + 1}); control FAILED" if any(e["kind"] == "fault" for e in events)
@@ -190,5 +191,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.error(f"unknown command {a.cmd}")
 
 
+def entry() -> None:
+    """Console entry point: flush and leave without module teardown (about 0.1 s with numba loaded)."""
+    rc = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -18,7 +18,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from rt_ctrl.law import KIND_HELP, canonical_kind
+from rt_ctrl.kinds import KIND_HELP, canonical_kind
 
 PRESET_HELP = {
     "paper-case1": "Section 4 case 1: circle, paper d(t), q(0) = (0.4, 0.4), omega0 = auto",
@@ -33,12 +33,13 @@ class ConfigError(ValueError):
 
 
 # Schema: section -> key -> kind. Kinds: "float+", "float>=0", "int+", "str:<a|b>", "bool",
-# "joints" (number or list per joint), "joints?" (possibly empty list), "strlist", "omega0", "bursts".
+# "joints" (number or list per joint), "joints+" (positive), "joints>=0", "joints+?" (positive or an
+# empty list), "auto|joints+", "strlist", "bursts".
 SCHEMA: dict[str, dict[str, str]] = {
     "run": {"duration": "float+", "rate_hz": "float+"},
     "plant": {"model": "str:paper-2dof", "q0": "joints", "dq0": "joints", "substeps": "int+",
-              "torque_limit": "joints?", "m": "joints", "l": "joints", "J": "joints", "g": "float>=0",
-              "friction": "joints"},
+              "torque_limit": "joints+?", "m": "joints+", "l": "joints+", "J": "joints+", "g": "float>=0",
+              "friction": "joints>=0"},
     "disturbance": {"base": "str:paper|none", "burst": "bursts"},
     "reference": {"kind": "str:paper-circle|setpoint|sine", "radius": "float>=0", "target": "joints",
                   "offset": "joints", "amplitude": "joints", "freq_hz": "joints", "phase": "joints"},
@@ -46,11 +47,11 @@ SCHEMA: dict[str, dict[str, str]] = {
     "bus.zenoh": {"mode": "str:peer|client|router", "listen": "strlist", "connect": "strlist",
                   "tls_root_ca": "str", "tls_cert": "str", "tls_key": "str"},
     "bus.can": {"interface": "str", "channel": "str", "fd": "bool", "bitrate": "int+"},
-    "safety": {"state_timeout_ms": "float+", "command_timeout_ms": "float+", "torque_limit": "joints?",
+    "safety": {"state_timeout_ms": "float+", "command_timeout_ms": "float+", "torque_limit": "joints+?",
                "safe_torque": "joints", "on_singular": "str:zero|hold", "latch": "bool"},
-    "controller": {"kind": "kind", "k": "joints+", "lambda": "joints+", "omega0": "omega0",
+    "controller": {"kind": "kind", "k": "joints+", "lambda": "joints+", "omega0": "auto|joints+",
                    "omega_tf": "joints+", "t_f": "joints+", "tau": "joints+", "t_s": "joints+",
-                   "gain_max": "joints+"},
+                   "gain_max": "auto|joints+", "alpha": "float+", "gain_margin": "float+"},
 }
 BURST_KEYS = {"t0": "float>=0", "width": "float+", "shape": "str:step|half-sine", "amplitude": "joints"}
 
@@ -68,7 +69,7 @@ DEFAULTS: dict[str, Any] = {
     "safety": {"state_timeout_ms": 5.0, "command_timeout_ms": 5.0, "torque_limit": [], "safe_torque": [0.0],
                "on_singular": "zero", "latch": True},
     "controller": {"kind": "recommended", "k": 2.0, "lambda": 20.0, "omega0": 1.0, "omega_tf": 0.03,
-                   "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": 5000.0},
+                   "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": "auto", "alpha": 0.197, "gain_margin": 1.0},
 }
 
 MODEL_JOINTS = {"paper-2dof": 2}
@@ -131,7 +132,17 @@ class Config:
         raw = copy.deepcopy(self.raw)
         if isinstance(self.controller.omega0, list):
             raw["controller"]["omega0"] = self.controller.omega0
+        raw["controller"]["kind"] = self.controller.kind
+        raw["controller"]["gain_max"] = self.controller.gain_max
         return dumps_toml(raw)
+
+
+def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float) -> list[float]:
+    """`gain_max = "auto"`: gain_margin / (α · dt), the largest gain for which the sampled s-loop
+    cannot overshoot (α bounds ‖M⁻¹‖, the paper's Property 1; docs/controllers.md)."""
+    if c["gain_max"] == "auto":
+        return [float(c["gain_margin"]) * rate_hz / float(c["alpha"])] * n
+    return broadcast(c["gain_max"], n, "controller.gain_max")
 
 
 def broadcast(value: Any, n: int, name: str) -> list[float]:
@@ -178,16 +189,18 @@ def _check(name: str, kind: str, v: Any, n: int) -> None:
     elif kind in ("float+", "float>=0"):
         if not _is_num(v) or not math.isfinite(v) or (v <= 0 if kind == "float+" else v < 0):
             raise bad("a positive number" if kind == "float+" else "a number >= 0")
-    elif kind in ("joints", "joints+", "joints?"):
+    elif kind in ("joints", "joints+", "joints+?", "joints>=0"):
         vals = v if isinstance(v, list) else [v]
-        if kind == "joints?" and isinstance(v, list) and not v:
+        if kind == "joints+?" and isinstance(v, list) and not v:
             return
         if not vals or not all(_is_num(x) and math.isfinite(x) for x in vals):
             raise bad("a number or a list of numbers (one per joint)")
-        if kind == "joints+" and not all(x > 0 for x in vals):
+        if kind in ("joints+", "joints+?") and not all(x > 0 for x in vals):
             raise bad("positive")
+        if kind == "joints>=0" and not all(x >= 0 for x in vals):
+            raise bad(">= 0")
         broadcast(v, n, name)
-    elif kind == "omega0":
+    elif kind == "auto|joints+":
         if v != "auto":
             _check(name, "joints+", v, n)
     elif kind == "bursts":
@@ -260,8 +273,13 @@ def parse_override(item: str) -> tuple[list[str], Any]:
 
 
 def load_config(source: str | None = None, overrides: list[str] | None = None,
-                controller: str | None = None, duration: float | None = None) -> Config:
-    """Load a preset name or TOML path (default: the paper-case1 preset), apply overrides, validate."""
+                controller: str | None = None, duration: float | None = None, preset: bool = False) -> Config:
+    """Load a preset name or TOML path (default: the paper-case1 preset), apply overrides, validate.
+
+    With preset=True the source must name a preset.
+    """
+    if preset and source is not None and source not in PRESET_HELP:
+        raise ConfigError(f"unknown preset {source!r} (choose from {', '.join(PRESET_HELP)})")
     raw = copy.deepcopy(DEFAULTS)
     origin = source or DEFAULT_PRESET
     if source is None or source in PRESET_HELP:
@@ -271,7 +289,10 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
         try:
             text = path.read_text()
         except FileNotFoundError:
-            raise ConfigError(f"config: file not found: {source}") from None
+            hint = f" (and not a preset: {', '.join(PRESET_HELP)})" if not path.suffix else ""
+            raise ConfigError(f"config: file not found: {source}{hint}") from None
+        except IsADirectoryError:
+            raise ConfigError(f"config: {source} is a directory, not a TOML file") from None
         except OSError as exc:
             raise ConfigError(f"config: cannot read {source}: {exc.strerror}") from None
         except UnicodeDecodeError:
@@ -299,7 +320,7 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                          omega_tf=broadcast(c["omega_tf"], n, "controller.omega_tf"),
                          t_f=broadcast(c["t_f"], n, "controller.t_f"), tau=broadcast(c["tau"], n, "tau"),
                          t_s=broadcast(c["t_s"], n, "controller.t_s"),
-                         gain_max=broadcast(c["gain_max"], n, "controller.gain_max"))
+                         gain_max=gain_max_rule(c, n, float(raw["run"]["rate_hz"])))
     for i in range(n):
         if not 0.0 < ctrl.tau[i] < 0.5:
             raise ConfigError(f"config: controller.tau must satisfy 0 < tau < 0.5 (paper, Theorem 1), "

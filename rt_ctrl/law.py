@@ -14,6 +14,7 @@ import numpy as np
 from numba import njit
 
 from rt_ctrl.envelope import omega
+from rt_ctrl.kinds import KINDS, canonical_kind
 from rt_ctrl.safety import (
     EV_LIMITED,
     EV_SHIFT_END,
@@ -25,16 +26,6 @@ from rt_ctrl.safety import (
 )
 from rt_ctrl.shift import psi
 
-# Controller kinds. "recommended" is an alias resolved by canonical_kind().
-KINDS = {"tppc": 0, "nfppc": 1, "nfppc-ed": 2}
-RECOMMENDED = "nfppc-ed"
-KIND_HELP = {
-    "tppc": "traditional PPC [32]: the same transform with psi = 1",
-    "nfppc": "the paper's NF-PPC exactly as printed: clock-driven shift (7), P = psi (26)",
-    "nfppc-ed": "project variant: error-driven shift with a bounded loop gain (docs/controllers.md)",
-    "recommended": f"alias of {RECOMMENDED}",
-}
-
 # Rows of the parameter block P[row, joint].
 P_K, P_LAM, P_W0, P_WTF, P_TF, P_TAU, P_TS, P_GMAX, P_LIMIT, P_SAFE = range(10)
 N_PARAMS = 10
@@ -45,14 +36,6 @@ N_STATE = 16
 # Scalar block F[...].
 F_FAULT, F_SING_TICKS, F_LIMIT_TICKS, F_STEPS = range(4)
 N_SCALARS = 4
-
-
-def canonical_kind(kind: str) -> str:
-    """Resolve "recommended" and validate a controller kind name."""
-    k = RECOMMENDED if kind == "recommended" else kind
-    if k not in KINDS:
-        raise ValueError(f"unknown controller kind {kind!r} (choose from {', '.join(KIND_HELP)})")
-    return k
 
 
 @njit(cache=True, nogil=True)
@@ -88,7 +71,7 @@ def knee(gamma: float, guess: float) -> float:
     if gamma <= 1.0:
         return 0.0
     lo, hi = 0.0, 1.0
-    r = min(max(guess, 0.0), 0.999999)
+    r = min(max(guess, 1e-6), 0.999999)
     lg = math.log(gamma)
     for _ in range(60):
         a = 1.0 - r * r
@@ -103,7 +86,7 @@ def knee(gamma: float, guess: float) -> float:
         if abs(h) < 1e-13:
             break
         d2 = (2.0 * ep + 2.0 * r / a) / (a * a) + 4.0 * r * num / (a * a * a)
-        rn = r - h * d1 / d2
+        rn = r - h * d1 / d2 if d2 > 0.0 else -1.0
         r = rn if lo < rn < hi else 0.5 * (lo + hi)
     return r
 

@@ -41,10 +41,11 @@ def apply_safety(
         if singular[i] != 0.0 or not math.isfinite(tau_raw[i]):
             bad = True
     ev = 0
-    if bad and latch and fault[0] == 0.0:
+    latched = fault[0] != 0.0  # the latch applies from the tick after the fault
+    if bad and latch and not latched:
         fault[0] = 1.0
         ev |= EV_FAULT
-    if fault[0] != 0.0 or (bad and policy == 0):
+    if latched or (bad and policy == 0):
         for i in range(n):
             out[i] = safe[i]
     elif not bad:

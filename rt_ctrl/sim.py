@@ -74,7 +74,7 @@ def resolve(cfg: Config, plant: Plant, ref: refmod.Reference) -> None:
                 f"start outside the envelope on joint {i + 1}: s(0) = {s0[i]:.4g} but omega(0) = "
                 f"{c.omega0[i]:.4g} (Remark 5 needs |s(0)| < omega(0)); set controller.omega0 = \"auto\" "
                 f"or start nearer the reference")
-        if c.omega0[i] <= c.omega_tf[i]:
+        if c.omega0[i] < c.omega_tf[i] or (c.omega0[i] == c.omega_tf[i] and not cfg.omega0_auto):
             raise ConfigError(f"config: controller.omega0 must exceed omega_tf on joint {i + 1}")
 
 
@@ -117,6 +117,7 @@ class EventTracker:
         self.ctrl = ctrl
         self.prev_sing = np.zeros(ctrl.n)
         self.prev_shift = np.zeros(ctrl.n)
+        self.prev_windows = np.zeros(ctrl.n)
 
     def events(self, t: float, tick: int, flags: int) -> list[dict[str, Any]]:
         c = self.ctrl
@@ -130,11 +131,15 @@ class EventTracker:
             self.prev_sing[:] = c.singular
         if flags & (EV_SHIFT_START | EV_SHIFT_END):
             for i in range(c.n):
-                if c.shifting[i] != self.prev_shift[i]:
-                    kind = "shift_start" if c.shifting[i] else "shift_end"
-                    out.append(dict(t=t, tick=tick, kind=kind, joint=i,
+                reopened = c.windows[i] != self.prev_windows[i]
+                if self.prev_shift[i] and (not c.shifting[i] or reopened):
+                    out.append(dict(t=t, tick=tick, kind="shift_end", joint=i,
                                     detail=f"s={c.s[i]:.6g} omega={c.omega[i]:.6g}"))
+                if reopened:
+                    out.append(dict(t=t, tick=tick, kind="shift_start", joint=i,
+                                    detail=f"s={c.s[i]:.6g} omega={c.omega[i]:.6g} window={int(c.windows[i])}"))
             self.prev_shift[:] = c.shifting
+            self.prev_windows[:] = c.windows
         if flags & EV_FAULT:
             out.append(dict(t=t, tick=tick, kind="fault", joint=-1,
                             detail="singularity: safe torque latched for the rest of the run"))

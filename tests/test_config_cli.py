@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 
 from rt_ctrl.config import PRESET_HELP, Config, ConfigError, load_config
-from rt_ctrl.law import KIND_HELP
+from rt_ctrl.kinds import KIND_HELP
 from rt_ctrl.sim import build, build_plant, simulate
 
 if sys.version_info >= (3, 11):
@@ -70,7 +70,7 @@ BAD: dict[str, tuple[list[str], list[str]]] = {
     "unknown-preset": (["--preset", "nope"], ["preset", "nope"]),
     "toml-syntax": (["--config", "{dir}/syntax.toml"], ["TOML syntax error", "syntax.toml"]),
     "missing-file": (["--config", "{dir}/missing.toml"], ["not found", "missing.toml"]),
-    "directory-config": (["--config", "{dir}"], ["cannot read"]),
+    "directory-config": (["--config", "{dir}"], ["is a directory"]),
     "binary-config": (["--config", "{dir}/binary.toml"], ["binary.toml", "not a text file"]),
     "start-outside": (["--preset", "paper-case1-literal"], ["joint 1", "s(0) = -8", "omega(0) = 1"]),
     "start-outside-joint2": (["--set", "controller.omega0=[9.0, 1.0]"], ["joint 2", "s(0) = 7.2", "omega(0) = 1"]),

@@ -1,0 +1,149 @@
+"""Real-time process setup (SCHED_FIFO, CPU affinity, mlockall, GC) and the fixed-rate loop clock.
+
+Each setup step is optional and reported: what took effect and what was refused and why.
+The clock uses absolute deadlines on CLOCK_MONOTONIC: libc clock_nanosleep(TIMER_ABSTIME) to a
+little before the deadline, then a busy-spin to the deadline (DESIGN.md section 7).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import ctypes.util
+import gc
+import os
+import time
+from dataclasses import dataclass, field
+
+CLOCK_MONOTONIC = 1
+TIMER_ABSTIME = 1
+MCL_CURRENT, MCL_FUTURE = 1, 2
+
+
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+_libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+_libc.clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p]
+_libc.clock_nanosleep.restype = ctypes.c_int
+
+
+@dataclass
+class RtSetup:
+    """What the real-time setup asked for and what took effect."""
+
+    applied: list[str] = field(default_factory=list)
+    refused: list[str] = field(default_factory=list)
+
+    def report(self) -> str:
+        parts = [f"rt setup: {', '.join(self.applied) or 'nothing applied'}"]
+        parts += [f"  refused: {r}" for r in self.refused]
+        return "\n".join(parts)
+
+
+def setup_realtime(priority: int | None = None, cpu: int | None = None, lock_memory: bool = False,
+                   freeze_gc: bool = False) -> RtSetup:
+    """Apply the requested real-time settings to this process; never raises for a refusal."""
+    r = RtSetup()
+    if cpu is not None:
+        try:
+            os.sched_setaffinity(0, {cpu})
+            r.applied.append(f"pinned to CPU {cpu}")
+        except (OSError, ValueError) as exc:
+            r.refused.append(f"CPU affinity {cpu}: {exc}")
+    if priority is not None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            r.applied.append(f"SCHED_FIFO priority {priority}")
+        except (OSError, ValueError) as exc:
+            r.refused.append(f"SCHED_FIFO {priority}: {exc}")
+    if lock_memory:
+        if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            r.applied.append("mlockall")
+        else:
+            r.refused.append(f"mlockall: {os.strerror(ctypes.get_errno())}")
+    if freeze_gc:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        r.applied.append("gc frozen and disabled")
+    return r
+
+
+def restore_gc() -> None:
+    gc.enable()
+    gc.unfreeze()
+
+
+class RateClock:
+    """Absolute-deadline ticking at a fixed rate.
+
+    Overrun policy: when a tick's work ends after the next deadline, the missed deadlines are
+    skipped (counted in `skipped`) and the clock moves to the first deadline still ahead — no
+    catch-up burst. A wake-up later than `stall_periods` periods counts as a host stall, apart
+    from ordinary overruns.
+    """
+
+    def __init__(self, rate_hz: float, spin_ns: int = 30_000, stall_periods: int = 5) -> None:
+        if not rate_hz > 0:
+            raise ValueError("rate_hz must be > 0")
+        self.period_ns = int(round(1e9 / rate_hz))
+        self.spin_ns = int(spin_ns)
+        self.stall_ns = int(stall_periods) * self.period_ns
+        self.t0_ns = 0
+        self.deadline_ns = 0
+        self.tick = 0
+        self.overruns = 0
+        self.skipped = 0
+        self.stalls = 0
+        self._ts = _Timespec()
+
+    def start(self, t0_ns: int | None = None) -> int:
+        """Set tick 0's deadline (default: one period from now) and return it."""
+        self.t0_ns = time.monotonic_ns() + self.period_ns if t0_ns is None else int(t0_ns)
+        self.deadline_ns = self.t0_ns
+        self.tick = 0
+        return self.t0_ns
+
+    def sleep_until(self, deadline_ns: int) -> int:
+        """Sleep (then spin) until deadline_ns on CLOCK_MONOTONIC; return the lateness in ns."""
+        wake = deadline_ns - self.spin_ns
+        now = time.monotonic_ns()
+        if wake > now:
+            ts = self._ts
+            ts.tv_sec, ts.tv_nsec = divmod(wake, 1_000_000_000)
+            while _libc.clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts, None) == 4:  # EINTR
+                pass
+        now = time.monotonic_ns()
+        while now < deadline_ns:
+            now = time.monotonic_ns()
+        return now - deadline_ns
+
+    def wait(self) -> int:
+        """Wait for the current tick's deadline; return the wake-up lateness in ns."""
+        late = self.sleep_until(self.deadline_ns)
+        if late > self.stall_ns:
+            self.stalls += 1
+        return late
+
+    def advance(self) -> int:
+        """End the current tick: move to the next deadline, skipping any that already passed.
+
+        Returns the number of deadlines skipped (0 on time).
+        """
+        nxt = self.deadline_ns + self.period_ns
+        now = time.monotonic_ns()
+        missed = 0
+        if now > nxt:
+            missed = (now - nxt) // self.period_ns + 1
+            self.overruns += 1
+            self.skipped += missed
+            nxt += missed * self.period_ns
+        self.deadline_ns = nxt
+        self.tick += 1 + missed
+        return missed
+
+    @property
+    def t_s(self) -> float:
+        """Controller time of the current tick, s (tick · period)."""
+        return self.tick * self.period_ns * 1e-9
