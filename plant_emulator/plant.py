@@ -39,3 +39,24 @@ class Plant:
         d = self.dist
         rk4_period(self.model.model_id, self.model.params, t, dt, self.substeps, self.q, self.dq, tau,
                    self.limit, d.base, d.bursts, d.amplitude, self._W, self._M)
+
+    def step_latched(self, t: float, dt: float, tau_before: np.ndarray, tau_after: np.ndarray,
+                     phase: float) -> None:
+        """Integrate [t, t + dt) holding `tau_before` until t + phase·dt, then `tau_after`.
+
+        This is the paced plant's zero-order hold with a command latched inside the period;
+        the RK4 substeps are split between the two parts (at least one each).
+        """
+        k1 = int(round(self.substeps * phase))
+        if k1 <= 0 or phase <= 0.0:
+            self.step(t, dt, tau_after)
+            return
+        k1 = min(k1, self.substeps - 1) if self.substeps > 1 else 1
+        k2 = max(self.substeps - k1, 1)
+        d = self.dist
+        t1 = phase * dt
+        mid = self.model.model_id, self.model.params
+        rk4_period(mid[0], mid[1], t, t1, k1, self.q, self.dq, tau_before, self.limit, d.base, d.bursts,
+                   d.amplitude, self._W, self._M)
+        rk4_period(mid[0], mid[1], t + t1, dt - t1, k2, self.q, self.dq, tau_after, self.limit, d.base,
+                   d.bursts, d.amplitude, self._W, self._M)

@@ -36,14 +36,16 @@ class ConfigError(ValueError):
 # "joints" (number or list per joint), "joints+" (positive), "joints>=0", "joints+?" (positive or an
 # empty list), "auto|joints+", "strlist", "bursts".
 SCHEMA: dict[str, dict[str, str]] = {
-    "run": {"duration": "float+", "rate_hz": "float+"},
+    "run": {"duration": "float+", "rate_hz": "float+", "startup_timeout_s": "float+"},
+    "rt": {"enabled": "bool", "priority": "int+", "cpu": "int>=0", "plant_priority": "int+", "plant_cpu": "int>=0",
+           "lock_memory": "bool", "freeze_gc": "bool", "spin_us": "float>=0", "stall_periods": "int+"},
     "plant": {"model": "str:paper-2dof", "q0": "joints", "dq0": "joints", "substeps": "int+",
               "torque_limit": "joints+?", "m": "joints+", "l": "joints+", "J": "joints+", "g": "float>=0",
-              "friction": "joints>=0"},
+              "friction": "joints>=0", "apply_phase": "float>=0"},
     "disturbance": {"base": "str:paper|none", "burst": "bursts"},
     "reference": {"kind": "str:paper-circle|setpoint|sine", "radius": "float>=0", "target": "joints",
                   "offset": "joints", "amplitude": "joints", "freq_hz": "joints", "phase": "joints"},
-    "bus": {"kind": "str:zenoh|can|inproc", "robot": "str"},
+    "bus": {"kind": "str:zenoh|can|inproc", "robot": "str", "resend_ms": "float+"},
     "bus.zenoh": {"mode": "str:peer|client|router", "listen": "strlist", "connect": "strlist",
                   "tls_root_ca": "str", "tls_cert": "str", "tls_key": "str"},
     "bus.can": {"interface": "str", "channel": "str", "fd": "bool", "bitrate": "int+"},
@@ -56,13 +58,16 @@ SCHEMA: dict[str, dict[str, str]] = {
 BURST_KEYS = {"t0": "float>=0", "width": "float+", "shape": "str:step|half-sine", "amplitude": "joints"}
 
 DEFAULTS: dict[str, Any] = {
-    "run": {"duration": 20.0, "rate_hz": 1000.0},
+    "run": {"duration": 20.0, "rate_hz": 1000.0, "startup_timeout_s": 15.0},
+    "rt": {"enabled": True, "priority": 80, "cpu": 1, "plant_priority": 70, "plant_cpu": 0, "lock_memory": True,
+           "freeze_gc": True, "spin_us": 30.0, "stall_periods": 5},
     "plant": {"model": "paper-2dof", "q0": [0.4, 0.4], "dq0": [0.0, 0.0], "substeps": 10, "torque_limit": [],
-              "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5]},
+              "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5],
+              "apply_phase": 0.5},
     "disturbance": {"base": "paper", "burst": []},
     "reference": {"kind": "paper-circle", "radius": 0.8, "target": [0.0], "offset": [0.0],
                   "amplitude": [0.0], "freq_hz": [0.0], "phase": [0.0]},
-    "bus": {"kind": "zenoh", "robot": "arm",
+    "bus": {"kind": "zenoh", "robot": "arm", "resend_ms": 20.0,
             "zenoh": {"mode": "peer", "listen": ["tcp/127.0.0.1:7447"], "connect": [], "tls_root_ca": "",
                       "tls_cert": "", "tls_key": ""},
             "can": {"interface": "virtual", "channel": "rtctrl", "fd": False, "bitrate": 1000000}},
@@ -183,9 +188,9 @@ def _check(name: str, kind: str, v: Any, n: int) -> None:
     elif kind == "bool":
         if not isinstance(v, bool):
             raise bad("true or false")
-    elif kind == "int+":
-        if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-            raise bad("a positive integer")
+    elif kind in ("int+", "int>=0"):
+        if not isinstance(v, int) or isinstance(v, bool) or (v <= 0 if kind == "int+" else v < 0):
+            raise bad("a positive integer" if kind == "int+" else "an integer >= 0")
     elif kind in ("float+", "float>=0"):
         if not _is_num(v) or not math.isfinite(v) or (v <= 0 if kind == "float+" else v < 0):
             raise bad("a positive number" if kind == "float+" else "a number >= 0")
@@ -335,6 +340,8 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                     safe_torque=broadcast(s["safe_torque"], n, "safety.safe_torque"),
                     on_singular=s["on_singular"], latch=bool(s["latch"]))
     rate = float(raw["run"]["rate_hz"])
+    if not raw["plant"]["apply_phase"] < 1.0:
+        raise ConfigError("config: plant.apply_phase must be in [0, 1) (fraction of the period)")
     if raw["run"]["duration"] * rate < 1:
         raise ConfigError("config: run.duration is shorter than one control period")
     return Config(raw=raw, n=n, controller=ctrl, safety=saf, source=origin, omega0_auto=c["omega0"] == "auto")

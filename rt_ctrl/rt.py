@@ -7,10 +7,12 @@ little before the deadline, then a busy-spin to the deadline (DESIGN.md section 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import ctypes.util
 import gc
 import os
+import signal
 import time
 from dataclasses import dataclass, field
 
@@ -147,3 +149,21 @@ class RateClock:
     def t_s(self) -> float:
         """Controller time of the current tick, s (tick · period)."""
         return self.tick * self.period_ns * 1e-9
+
+
+class StopFlag:
+    """Set by SIGTERM/SIGINT (once installed); loops poll `flag`."""
+
+    def __init__(self) -> None:
+        self.flag = False
+
+    def __call__(self, *_: object) -> None:
+        self.flag = True
+
+    @classmethod
+    def install(cls) -> StopFlag:
+        stop = cls()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(ValueError):  # not the main thread
+                signal.signal(sig, stop)
+        return stop

@@ -1,0 +1,178 @@
+"""The plant emulator node: the arm in its own process, on a bus.
+
+Paced mode (hardware-in-the-loop style): a fixed-rate loop on the wall clock. Each period it
+publishes the state sampled at the period start, latches the newest valid command at
+`plant.apply_phase` of the period (zero-order hold; the previous command holds until then),
+and integrates the period. A command older than `safety.command_timeout_ms` trips the
+watchdog: the safe torque is held until commands come back.
+
+Lock-step mode: publishes state k, waits for the command answering it, integrates one period,
+publishes state k + 1. Each side re-sends its last message when the other is silent for
+`bus.resend_ms`, so a lost frame does not stall the run.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from plant_emulator.plant import Plant
+from rt_ctrl.rt import StopFlag
+from rt_ctrl.transport.base import (
+    CTRL_STOPPING,
+    PLANT_LIMITED,
+    PLANT_STOPPING,
+    PLANT_WATCHDOG,
+    CmdMsg,
+    PlantPort,
+    StateMsg,
+)
+
+
+@dataclass
+class PlantReport:
+    """What the plant node did."""
+
+    periods: int = 0
+    commands: int = 0
+    late_commands: int = 0  # arrived after the latch point (used one period later)
+    watchdog_trips: int = 0
+    watchdog_periods: int = 0
+    resends: int = 0
+    exit_reason: str = ""
+    messages: list[str] = field(default_factory=list)
+    lateness_ns: list[int] = field(default_factory=list)
+
+
+def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float, command_timeout_ms: float,
+              safe_torque: np.ndarray, clock_factory: Callable, max_periods: int | None = None,
+              log: Callable[[str], None] = print, stop: StopFlag | None = None) -> PlantReport:
+    """The paced plant loop; returns when the controller says stop, on SIGTERM/SIGINT, or after max_periods."""
+    n = plant.n
+    rep = PlantReport()
+    stop = stop or StopFlag.install()
+    clock = clock_factory(rate_hz)
+    dt = clock.period_ns * 1e-9
+    latch_ns = int(apply_phase * clock.period_ns)
+    timeout_ns = int(command_timeout_ms * 1e6)
+    st = StateMsg(n)
+    cmd = CmdMsg(n)
+    tau_hold = safe_torque.copy()
+    tau_prev = safe_torque.copy()
+    last_cmd_ns = 0
+    applied_seq = -1
+    tripped = False
+    k = 0
+    clock.start()
+    while not stop.flag and (max_periods is None or k < max_periods):
+        late = clock.wait()
+        now = time.monotonic_ns()
+        t = k * dt
+        st.q[:] = plant.q
+        st.dq[:] = plant.dq
+        st.seq = k
+        st.stamp_ns = now
+        st.cmd_seq = applied_seq
+        st.t = t
+        st.flags = (PLANT_WATCHDOG if tripped else 0) | (PLANT_LIMITED if (np.abs(tau_hold) > plant.limit).any()
+                                                         else 0)
+        port.send_state(st)
+        if len(rep.lateness_ns) < 10_000_000:
+            rep.lateness_ns.append(late)
+        # latch the newest command at the latch point of this period
+        clock.sleep_until(clock.deadline_ns + latch_ns)
+        tau_prev[:] = tau_hold
+        if port.poll_cmd(cmd):
+            if cmd.flags & CTRL_STOPPING:
+                rep.exit_reason = "controller stopped"
+                break
+            tau_hold[:] = cmd.tau
+            applied_seq = cmd.seq
+            last_cmd_ns = cmd.stamp_ns
+            rep.commands += 1
+            if cmd.state_seq < k:
+                rep.late_commands += 1
+            if tripped:
+                tripped = False
+                log(f"plant: commands are back at t = {t:.3f} s (seq {cmd.seq}); watchdog cleared")
+        now = time.monotonic_ns()
+        if last_cmd_ns and now - last_cmd_ns > timeout_ns:
+            if not tripped:
+                tripped = True
+                rep.watchdog_trips += 1
+                log(f"plant: no command for {(now - last_cmd_ns) / 1e6:.1f} ms (limit {command_timeout_ms:g} ms) "
+                    f"at t = {t:.3f} s: holding the safe torque")
+            tau_hold[:] = safe_torque
+        if tripped:
+            rep.watchdog_periods += 1
+        plant.step_latched(t, dt, tau_prev, tau_hold, apply_phase)
+        k += 1
+        clock.advance()
+    rep.periods = k
+    if not rep.exit_reason:
+        rep.exit_reason = "stopped by signal" if stop.flag else "period limit"
+    st.flags = PLANT_STOPPING
+    st.seq = k
+    st.stamp_ns = time.monotonic_ns()
+    port.send_state(st)
+    return rep
+
+
+def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float, idle_timeout_s: float,
+                 log: Callable[[str], None] = print, stop: StopFlag | None = None) -> PlantReport:
+    """The lock-step plant loop: state k out, command k in, integrate, repeat."""
+    n = plant.n
+    rep = PlantReport()
+    stop = stop or StopFlag.install()
+    dt = 1.0 / rate_hz
+    st = StateMsg(n)
+    cmd = CmdMsg(n)
+    k = 0
+    last_heard = time.monotonic()
+    applied_seq = -1
+
+    def publish() -> None:
+        st.q[:] = plant.q
+        st.dq[:] = plant.dq
+        st.seq = k
+        st.stamp_ns = time.monotonic_ns()
+        st.cmd_seq = applied_seq
+        st.t = k * dt
+        port.send_state(st)
+
+    publish()
+    while not stop.flag:
+        if not port.wait_cmd(cmd, resend_ms * 1e-3):
+            if time.monotonic() - last_heard > idle_timeout_s:
+                rep.exit_reason = f"no command for {idle_timeout_s:g} s"
+                log(f"plant: {rep.exit_reason}; stopping")
+                break
+            rep.resends += 1
+            publish()
+            continue
+        last_heard = time.monotonic()
+        if cmd.flags & CTRL_STOPPING:
+            rep.exit_reason = "controller stopped"
+            break
+        if cmd.state_seq != k:
+            continue  # an answer to an older state (a re-send crossed ours): ignore
+        rep.commands += 1
+        applied_seq = cmd.seq
+        plant.step(k * dt, dt, cmd.tau)
+        k += 1
+        publish()
+    rep.periods = k
+    if not rep.exit_reason:
+        rep.exit_reason = "stopped by signal"
+    return rep
+
+
+def main_exit(rep: PlantReport) -> int:
+    print(f"plant: {rep.exit_reason}; {rep.periods} periods, {rep.commands} commands, "
+          f"{rep.late_commands} late, {rep.watchdog_trips} watchdog trips, {rep.resends} re-sends",
+          file=sys.stderr)
+    return 0

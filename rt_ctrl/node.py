@@ -1,0 +1,236 @@
+"""The controller node: the law on a fixed-rate loop (real time) or in lock-step, over a port.
+
+Real time: absolute deadlines (rt_ctrl.rt.RateClock), aligned once to the arrival of the
+plant's first state; each tick takes the newest state, runs the law, sends the command and
+taps one telemetry row into a ring that another process drains (the loop never waits on it).
+A state older than `safety.state_timeout_ms` is a fault: the safe torque is commanded, a
+`fault` event logged, and the node stops with a non-zero exit.
+
+Lock-step: waits for state k, answers it, and repeats; deterministic (bit-identical to the
+in-process simulation over a lossless float64 transport).
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from rt_ctrl.reference import reference_kernel
+from rt_ctrl.rt import RateClock, StopFlag
+from rt_ctrl.sim import EventTracker, Run
+from rt_ctrl.tap import columns, tap_row
+from rt_ctrl.transport.base import CTRL_FAULT, CTRL_STOPPING, PLANT_STOPPING, CmdMsg, ControllerPort, StateMsg
+
+
+class RowOut(Protocol):
+    """Where the loop puts telemetry: a row slot to fill with tap_row, then commit."""
+
+    F: np.ndarray
+    I: np.ndarray
+
+    def reserve(self) -> int: ...  # row index, or -1 when full (the row is dropped and counted)
+    def commit(self) -> None: ...
+    def event(self, ev: dict[str, Any]) -> None: ...
+
+
+class NodeError(Exception):
+    """The controller node stopped on a fault (message is one line)."""
+
+
+@dataclass
+class CtrlReport:
+    """What the controller node did (the loop's own counters)."""
+
+    ticks: int = 0
+    no_new_state: int = 0
+    overruns: int = 0
+    skipped: int = 0
+    stalls: int = 0
+    resends: int = 0
+    fault: str = ""
+    exit_reason: str = ""
+    lateness_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    compute_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    state_age_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    events: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _emit(rep: CtrlReport, out: RowOut | None, evs: list[dict[str, Any]]) -> None:
+    for ev in evs:
+        rep.events.append(ev)
+        if out is not None:
+            out.event(ev)
+
+
+def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop: StopFlag) -> int:
+    """Block until the plant's first state; return its arrival time (CLOCK_MONOTONIC ns)."""
+    end = time.monotonic() + timeout_s
+    while not stop.flag:
+        if port.wait_state(st, 0.05):
+            return time.monotonic_ns()
+        if time.monotonic() > end:
+            raise NodeError(f"no state from the plant within {timeout_s:g} s (is the plant running on this bus?)")
+    raise NodeError("stopped before the plant answered")
+
+
+def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: int = 30_000,
+                 stall_periods: int = 5, phase: float = 0.1, startup_timeout_s: float = 15.0,
+                 stop: StopFlag | None = None, on_start: Callable[[], None] | None = None) -> CtrlReport:
+    """The real-time loop until run.cfg.duration of plant time, a stop signal, or a fault."""
+    cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
+    n = cfg.n
+    stop = stop or StopFlag.install()
+    rep = CtrlReport()
+    st = StateMsg(n)
+    cmd = CmdMsg(n)
+    tracker = EventTracker(ctrl)
+    timeout_ns = int(cfg.safety.state_timeout_ms * 1e6)
+    safe = np.array(cfg.safety.safe_torque)
+    ctrl.reset()
+    first = wait_first_state(port, st, startup_timeout_s, stop)
+    clock = RateClock(cfg.rate_hz, spin_ns, stall_periods)
+    clock.start(first + int(phase * clock.period_ns))
+    cap = run.ticks + 16
+    lat = np.zeros(cap, np.int64)
+    comp = np.zeros(cap, np.int64)
+    age = np.zeros(cap, np.int64)
+    cols = columns(n) if out is not None else None
+    q_d, dq_d, R, S = ref.q_d, ref.dq_d, ref.R, ctrl.S
+    tau = cmd.tau
+    last_seq = st.seq
+    k = 0
+    if on_start is not None:
+        on_start()
+    while not stop.flag:
+        late = clock.wait()
+        wake = time.monotonic_ns()
+        port.poll_state(st)
+        if st.seq == last_seq:
+            rep.no_new_state += 1
+        last_seq = st.seq
+        a = wake - st.stamp_ns
+        if st.flags & PLANT_STOPPING:
+            rep.exit_reason = "plant stopped"
+            break
+        if a > timeout_ns:
+            rep.fault = (f"plant state timeout: no state for {a / 1e6:.1f} ms (limit "
+                         f"{cfg.safety.state_timeout_ms:g} ms) at t = {st.t:.3f} s, last state seq {st.seq}")
+            tau[:] = safe
+            cmd.flags = CTRL_FAULT | CTRL_STOPPING
+            cmd.seq = clock.tick
+            cmd.stamp_ns = time.monotonic_ns()
+            port.send_cmd(cmd)
+            _emit(rep, out, [dict(t=st.t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            break
+        t = st.t
+        if t >= cfg.duration:
+            rep.exit_reason = "duration reached"
+            break
+        reference_kernel(t, R, q_d, dq_d)
+        ctrl.step(t, st.q, st.dq, q_d, dq_d, tau)
+        cmd.seq = clock.tick
+        cmd.state_seq = st.seq
+        cmd.t = t
+        cmd.flags = CTRL_FAULT if ctrl.fault else 0
+        cmd.stamp_ns = time.monotonic_ns()
+        port.send_cmd(cmd)
+        c = time.monotonic_ns() - wake
+        if out is not None:
+            r = out.reserve()
+            if r >= 0:
+                tap_row(out.F, out.I, r, cols, t, clock.tick, st.q, st.dq, q_d, dq_d, S, tau, late, c, a)
+                out.commit()
+        if ctrl.flags:
+            _emit(rep, out, tracker.events(t, clock.tick, ctrl.flags))
+        if k < cap:
+            lat[k] = late
+            comp[k] = c
+            age[k] = a
+        k += 1
+        if clock.advance():
+            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="overrun", joint=-1,
+                                  detail=f"skipped to tick {clock.tick}; {clock.skipped} skipped so far")])
+    if not rep.exit_reason and not rep.fault:
+        rep.exit_reason = "stopped by signal"
+    if not rep.fault:
+        cmd.flags = CTRL_STOPPING
+        tau[:] = safe
+        cmd.stamp_ns = time.monotonic_ns()
+        port.send_cmd(cmd)
+    rep.ticks = k
+    rep.overruns, rep.skipped, rep.stalls = clock.overruns, clock.skipped, clock.stalls
+    m = min(k, cap)
+    rep.lateness_ns, rep.compute_ns, rep.state_age_ns = lat[:m], comp[:m], age[:m]
+    return rep
+
+
+def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: float = 20.0,
+                 startup_timeout_s: float = 15.0, idle_timeout_s: float = 5.0, stop: StopFlag | None = None,
+                 progress: Callable[[int, int], None] | None = None) -> tuple[CtrlReport, np.ndarray]:
+    """Lock-step over a port: state k in, command k out, for run.ticks ticks. Returns (report, rows)."""
+    from rt_ctrl.tap import RowBlock
+
+    cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
+    n = cfg.n
+    stop = stop or StopFlag.install()
+    rep = CtrlReport()
+    st = StateMsg(n)
+    cmd = CmdMsg(n)
+    tracker = EventTracker(ctrl)
+    ctrl.reset()
+    wait_first_state(port, st, startup_timeout_s, stop)
+    rb = RowBlock(n, max(run.ticks, 1))
+    q_d, dq_d, R, S = ref.q_d, ref.dq_d, ref.R, ctrl.S
+    tau = cmd.tau
+    k = 0
+    have = True  # st holds state 0 already
+    last_heard = time.monotonic()
+    while k < run.ticks and not stop.flag:
+        if not have:
+            if not port.wait_state(st, resend_ms * 1e-3):
+                if time.monotonic() - last_heard > idle_timeout_s:
+                    rep.fault = f"plant silent for {idle_timeout_s:g} s at tick {k} (lock-step)"
+                    break
+                if k > 0:
+                    rep.resends += 1
+                    port.send_cmd(cmd)
+                continue
+            last_heard = time.monotonic()
+        have = False
+        if st.flags & PLANT_STOPPING:
+            rep.fault = f"plant stopped at tick {k}"
+            break
+        if st.seq != k:
+            continue
+        t = st.t
+        reference_kernel(t, R, q_d, dq_d)
+        ctrl.step(t, st.q, st.dq, q_d, dq_d, tau)
+        cmd.seq = k
+        cmd.state_seq = st.seq
+        cmd.t = t
+        cmd.flags = 0
+        cmd.stamp_ns = time.monotonic_ns()
+        port.send_cmd(cmd)
+        tap_row(rb.F, rb.I, k, rb.cols, t, k, st.q, st.dq, q_d, dq_d, S, tau, 0, 0, 0)
+        if ctrl.flags:
+            evs = tracker.events(t, k, ctrl.flags)
+            rep.events.extend(evs)
+            if sink is not None:
+                for ev in evs:
+                    sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+        k += 1
+        if progress is not None and (k % 1000 == 0 or k == run.ticks):
+            progress(k, run.ticks)
+    cmd.flags = CTRL_STOPPING
+    cmd.stamp_ns = time.monotonic_ns()
+    port.send_cmd(cmd)
+    rep.ticks = k
+    rep.exit_reason = "done" if k == run.ticks else (rep.fault or "stopped by signal")
+    rows = rb.rows[:k]
+    if sink is not None and k:
+        sink.write_rows(rows)
+    return rep, rows

@@ -1,0 +1,111 @@
+"""The transport interface: one port per side of the controller-plant link.
+
+A port moves two messages: the joint state (plant -> controller) and the torque command
+(controller -> plant). Receiving never blocks the real-time loop (`poll_*` returns the newest
+valid message since the last call, or False); `wait_*` blocks, for lock-step runs. Every
+received frame is checked; a bad one is dropped and counted by kind in `counters`.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# Rejection kinds, in the order they are checked.
+REJECT_KINDS = ("short", "corrupt", "version", "joints", "nonfinite", "stale", "repeated", "out_of_order")
+
+
+@dataclass
+class Counters:
+    """Frame counters of one receiving direction."""
+
+    accepted: int = 0
+    seq_gaps: int = 0  # frames missing between accepted ones (seq jumped by more than 1)
+    rejected: dict[str, int] = field(default_factory=lambda: {k: 0 for k in REJECT_KINDS})
+    foreign: int = 0  # traffic on our keys/IDs that is not an rt-ctrl frame at all
+
+    def total_rejected(self) -> int:
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, int]:
+        return {"accepted": self.accepted, "seq_gaps": self.seq_gaps, "foreign": self.foreign, **self.rejected}
+
+
+class StateMsg:
+    """A joint state: preallocated arrays, filled in place by a port."""
+
+    __slots__ = ("q", "dq", "seq", "stamp_ns", "cmd_seq", "t", "flags")
+
+    def __init__(self, n: int) -> None:
+        self.q = np.zeros(n)
+        self.dq = np.zeros(n)
+        self.seq = -1  # -1: nothing received yet
+        self.stamp_ns = 0  # CLOCK_MONOTONIC of the sender at send time
+        self.cmd_seq = -1  # the last command the plant applied
+        self.t = 0.0  # the plant's simulated time of this state, s
+        self.flags = 0  # plant flags (PLANT_* below)
+
+
+class CmdMsg:
+    """A torque command: preallocated, filled in place by a port."""
+
+    __slots__ = ("tau", "seq", "stamp_ns", "state_seq", "t", "flags")
+
+    def __init__(self, n: int) -> None:
+        self.tau = np.zeros(n)
+        self.seq = -1
+        self.stamp_ns = 0
+        self.state_seq = -1  # the state this command answers
+        self.t = 0.0  # the controller time of the tick, s
+        self.flags = 0  # controller flags (CTRL_* below)
+
+
+PLANT_WATCHDOG = 1  # the plant is holding the safe torque: commands stopped
+PLANT_LIMITED = 2  # the actuator limit clipped the last command
+PLANT_STOPPING = 4  # the plant is shutting down
+CTRL_FAULT = 1  # the controller latched a fault; the command is the safe torque
+CTRL_STOPPING = 4  # the controller is shutting down (last command)
+
+
+class ControllerPort(ABC):
+    """The controller's side: receives states, sends commands."""
+
+    counters: Counters
+
+    @abstractmethod
+    def poll_state(self, out: StateMsg) -> bool:
+        """Newest valid state since the last call into `out`; False if none (never blocks)."""
+
+    @abstractmethod
+    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+        """Block until a new valid state arrives (True) or the timeout passes (False)."""
+
+    @abstractmethod
+    def send_cmd(self, cmd: CmdMsg) -> None:
+        """Send a command."""
+
+    def close(self) -> None:  # noqa: B027 - optional
+        """Release the port."""
+
+
+class PlantPort(ABC):
+    """The plant's side: receives commands, sends states."""
+
+    counters: Counters
+
+    @abstractmethod
+    def poll_cmd(self, out: CmdMsg) -> bool:
+        """Newest valid command since the last call into `out`; False if none (never blocks)."""
+
+    @abstractmethod
+    def wait_cmd(self, out: CmdMsg, timeout_s: float) -> bool:
+        """Block until a new valid command arrives (True) or the timeout passes (False)."""
+
+    @abstractmethod
+    def send_state(self, state: StateMsg) -> None:
+        """Send a state."""
+
+    def close(self) -> None:  # noqa: B027 - optional
+        """Release the port."""
