@@ -48,6 +48,15 @@ class PlantReport:
     lateness_ns: list[int] = field(default_factory=list)
 
 
+def warm_up(plant: Plant, tau: np.ndarray, apply_phase: float) -> None:
+    """Run the integrator once (numba cache load or compile) and restore the state."""
+    q, dq = plant.q.copy(), plant.dq.copy()
+    plant.step_latched(0.0, 1e-3, tau, tau, apply_phase)
+    plant.step(0.0, 1e-3, tau)
+    plant.q[:] = q
+    plant.dq[:] = dq
+
+
 def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float, command_timeout_ms: float,
               safe_torque: np.ndarray, clock_factory: Callable, max_periods: int | None = None,
               log: Callable[[str], None] = print, stop: StopFlag | None = None) -> PlantReport:
@@ -67,6 +76,11 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
     applied_seq = -1
     tripped = False
     k = 0
+    # The watchdog trips when the newest command is older than the timeout AND this loop has run
+    # that many periods without a new one (a pause of the whole host is not a dead controller).
+    quiet_periods = max(1, timeout_ns // clock.period_ns)
+    quiet = 0
+    warm_up(plant, tau_hold, apply_phase)
     clock.start()
     while not stop.flag and (max_periods is None or k < max_periods):
         late = clock.wait()
@@ -86,13 +100,15 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
         # latch the newest command at the latch point of this period
         clock.sleep_until(clock.deadline_ns + latch_ns)
         tau_prev[:] = tau_hold
+        quiet += 1
         if port.poll_cmd(cmd):
+            quiet = 0
             if cmd.flags & CTRL_STOPPING:
                 rep.exit_reason = "controller stopped"
                 break
             tau_hold[:] = cmd.tau
             applied_seq = cmd.seq
-            last_cmd_ns = cmd.stamp_ns
+            last_cmd_ns = time.monotonic_ns()  # local receive time (the sender's clock may differ)
             rep.commands += 1
             if cmd.state_seq < k:
                 rep.late_commands += 1
@@ -100,7 +116,7 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
                 tripped = False
                 log(f"plant: commands are back at t = {t:.3f} s (seq {cmd.seq}); watchdog cleared")
         now = time.monotonic_ns()
-        if last_cmd_ns and now - last_cmd_ns > timeout_ns:
+        if last_cmd_ns and now - last_cmd_ns > timeout_ns and quiet >= quiet_periods:
             if not tripped:
                 tripped = True
                 rep.watchdog_trips += 1

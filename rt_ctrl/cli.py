@@ -43,10 +43,20 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="rt-ctrl", description="Non-fragile prescribed performance control of a robot arm.")
     ap.add_argument("--version", action="version", version=f"rt-ctrl {__version__}")
     sub = ap.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=_Parser)
-    p = sub.add_parser("run", help="the main job (for now: the lock-step simulation, see README)")
+    p = sub.add_parser("run", help="the main job: real-time run, plant emulator in its own process over the bus")
     _common(p)
     p = sub.add_parser("sim", help="lock-step simulation, as fast as possible, logged to MCAP")
     _common(p)
+    p = sub.add_parser("plant", help="the plant emulator node alone (for two processes or two hosts)")
+    _common(p)
+    p.add_argument("--mode", choices=["paced", "lockstep"], default="paced", help="paced (real time) or lock-step")
+    p = sub.add_parser("ctrl", help="the controller node alone (real time; the plant runs elsewhere)")
+    _common(p)
+    p.add_argument("--mode", choices=["paced", "lockstep"], default="paced",
+                   help="paced: the real-time loop; lockstep: answer the plant's states one by one")
+    p = sub.add_parser("router", help="a Zenoh router session, for deployments without zenohd")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447")
     sub.add_parser("presets", help="list presets and controller kinds")
     return ap
 
@@ -125,29 +135,39 @@ def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: 
     return "\n".join(lines)
 
 
+def _out_path(a: argparse.Namespace, cfg: Config) -> Path | None:
+    out = None if a.no_log else Path(a.out) if a.out else _default_out(cfg)
+    if out is not None:
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            with open(out, "ab"):
+                pass
+        except OSError as exc:
+            raise ConfigError(f"cannot write the log {out}: {exc.strerror or exc}") from None
+    return out
+
+
+def _check_rerun(a: argparse.Namespace) -> None:
+    if a.rerun != "off":
+        raise ConfigError(f"--rerun {a.rerun}: the Rerun sink is not built yet; only 'off' runs")
+
+
 def cmd_sim(a: argparse.Namespace, mode: str) -> int:
     from rt_ctrl.sim import build, simulate
 
-    if a.bus not in (None, "inproc"):
-        raise ConfigError(f"--bus {a.bus}: the bus transports are not built yet; only 'inproc' runs")
-    if a.rerun != "off":
-        raise ConfigError(f"--rerun {a.rerun}: the Rerun sink is not built yet; only 'off' runs")
+    _check_rerun(a)
     cfg = _load(a)
+    bus = a.bus or "inproc"
+    if bus != "inproc":
+        return cmd_sim_bus(a, cfg, bus)
     run = build(cfg)
-    if mode == "run":
-        print("rt-ctrl run: the real-time run over a bus is not built yet; running the lock-step "
-              "simulation in this process", file=sys.stderr)
-    out = None if a.no_log else Path(a.out) if a.out else _default_out(cfg)
+    out = _out_path(a, cfg)
     sink = None
     if out is not None:
         from telemetry.mcap_sink import McapSink
 
-        try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            sink = McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind,
-                                                                  "source": cfg.source, "mode": mode})
-        except OSError as exc:
-            raise ConfigError(f"cannot write the log {out}: {exc.strerror or exc}") from None
+        sink = McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind,
+                                                              "source": cfg.source, "mode": mode})
     prog = _Progress(not a.quiet, run.dt)
     t0 = time.perf_counter()
     try:
@@ -168,6 +188,103 @@ def _skip_numba_blas_probe() -> None:
     sys.modules.setdefault("scipy.linalg.cython_blas", None)  # type: ignore[assignment]
 
 
+def _pct(x: np.ndarray, scale: float = 1e-3) -> str:
+    if x.size == 0:
+        return "n/a"
+    p = np.percentile(x, [50, 99, 99.9]) * scale
+    return f"p50 {p[0]:.1f}, p99 {p[1]:.1f}, p99.9 {p[2]:.1f}, max {x.max() * scale:.1f} µs"
+
+
+def _bus_lines(br) -> list[str]:
+    c = br.counters
+    rej = {k: v for k, v in c.items() if k not in ("accepted", "seq_gaps", "foreign") and v}
+    return [f"  bus: {c.get('accepted', 0)} frames accepted, seq gaps {c.get('seq_gaps', 0)}, "
+            f"rejected {sum(rej.values())} {rej if rej else ''}, foreign {c.get('foreign', 0)}"]
+
+
+def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True) -> int:
+    from rt_ctrl.launch import lockstep_over_bus
+
+    out = _out_path(a, cfg)
+    br = lockstep_over_bus(cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn)
+    rep = br.report
+    if br.rows is not None and len(br.rows):
+        print(_summary(cfg, br.rows, rep.events, br.wall_s, out, f"sim --bus {bus}"))
+    print("\n".join(_bus_lines(br) + [f"  lock-step re-sends: {rep.resends}; plant exit: {br.plant_exit}"]))
+    if rep.fault:
+        print(f"rt-ctrl: fault: {rep.fault}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
+    from rt_ctrl.launch import realtime_run
+
+    _check_rerun(a)
+    cfg = _load(a)
+    bus = a.bus or cfg.section("bus")["kind"]
+    out = _out_path(a, cfg)
+    br = realtime_run(cfg, bus, out, spawn=spawn)
+    rep = br.report
+    rows, events = None, rep.events
+    if out is not None and out.exists():
+        from telemetry.mcap_read import LogError, read_log
+
+        try:
+            log = read_log(out)
+            rows, events = log.rows, log.events
+        except LogError as exc:
+            print(f"rt-ctrl: warning: could not read the log back: {exc}", file=sys.stderr)
+    mode = "run" if spawn else "ctrl"
+    if rows is not None and len(rows):
+        print(_summary(cfg, rows, events, br.wall_s, out, mode))
+        drops = [e for e in events if e["kind"] == "telemetry_drop"]
+        if drops:
+            print(f"  telemetry: {drops[-1]['detail']}")
+    else:
+        print(f"rt-ctrl {mode}: {rep.ticks} ticks in {br.wall_s:.2f} s (no log)")
+    print(f"  loop: wake-up lateness {_pct(rep.lateness_ns)}")
+    print(f"  loop: compute {_pct(rep.compute_ns)}; state age {_pct(rep.state_age_ns)}")
+    print(f"  loop: {rep.overruns} overruns ({rep.skipped} ticks skipped), {rep.stalls} host stalls, "
+          f"{rep.no_new_state} ticks without a new state; exit: {rep.fault or rep.exit_reason}")
+    print("\n".join(_bus_lines(br) + [f"  plant exit: {br.plant_exit}"]))
+    if rep.fault:
+        print(f"rt-ctrl: fault: {rep.fault}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_plant(a: argparse.Namespace) -> int:
+    from plant_emulator.node import main_exit
+    from rt_ctrl.launch import plant_node, plant_port
+
+    cfg = _load(a)
+    bus = a.bus or cfg.section("bus")["kind"]
+    port = plant_port(cfg, bus)
+    try:
+        rep = plant_node(cfg, port, a.mode)
+    finally:
+        port.close()
+    return main_exit(rep)
+
+
+def cmd_router(a: argparse.Namespace) -> int:
+    from rt_ctrl.transport import zenoh_bus
+
+    listen = a.listen or ["tcp/127.0.0.1:7447"]
+    router = zenoh_bus.open_router(listen)
+    print(f"rt-ctrl router: Zenoh router listening on {', '.join(listen)} (Ctrl-C to stop)", file=sys.stderr)
+    from rt_ctrl.rt import StopFlag
+
+    stop = StopFlag.install()
+    try:
+        while not stop.flag:
+            time.sleep(0.2)
+    finally:
+        router.close()
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     _skip_numba_blas_probe()
     ap = build_parser()
@@ -176,9 +293,18 @@ def main(argv: list[str] | None = None) -> int:
         if a.cmd in (None, "run"):
             if a.cmd is None:
                 a = ap.parse_args(["run", *(argv if argv is not None else sys.argv[1:])])
-            return cmd_sim(a, "run")
+            return cmd_realtime(a, spawn=True)
         if a.cmd == "sim":
             return cmd_sim(a, "sim")
+        if a.cmd == "ctrl":
+            if a.mode == "lockstep":
+                cfg = _load(a)
+                return cmd_sim_bus(a, cfg, a.bus or cfg.section("bus")["kind"], spawn=False)
+            return cmd_realtime(a, spawn=False)
+        if a.cmd == "plant":
+            return cmd_plant(a)
+        if a.cmd == "router":
+            return cmd_router(a)
         if a.cmd == "presets":
             print(list_presets())
             return 0

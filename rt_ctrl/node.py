@@ -27,14 +27,14 @@ from rt_ctrl.transport.base import CTRL_FAULT, CTRL_STOPPING, PLANT_STOPPING, Cm
 
 
 class RowOut(Protocol):
-    """Where the loop puts telemetry: a row slot to fill with tap_row, then commit."""
+    """Where the loop puts telemetry (telemetry.ring.ShmRing): a row slot to fill, then commit."""
 
     F: np.ndarray
     I: np.ndarray
 
-    def reserve(self) -> int: ...  # row index, or -1 when full (the row is dropped and counted)
+    def try_reserve(self) -> int: ...  # row index, or -1 when full (the row is dropped and counted)
     def commit(self) -> None: ...
-    def event(self, ev: dict[str, Any]) -> None: ...
+    def put_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> bool: ...
 
 
 class NodeError(Exception):
@@ -63,7 +63,20 @@ def _emit(rep: CtrlReport, out: RowOut | None, evs: list[dict[str, Any]]) -> Non
     for ev in evs:
         rep.events.append(ev)
         if out is not None:
-            out.event(ev)
+            out.put_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+
+
+def warm_up(run: Run, n: int) -> None:
+    """Call every numba function of the tick once (cache load or compile), then reset the controller."""
+    from rt_ctrl.tap import RowBlock
+
+    q = np.zeros(n)
+    tau = np.zeros(n)
+    reference_kernel(0.0, run.ref.R, run.ref.q_d, run.ref.dq_d)
+    run.ctrl.step(0.0, run.ref.q_d, run.ref.dq_d, run.ref.q_d, run.ref.dq_d, tau)
+    rb = RowBlock(n, 1)
+    tap_row(rb.F, rb.I, 0, rb.cols, 0.0, 0, q, q, q, q, run.ctrl.S, tau, 0, 0, 0)
+    run.ctrl.reset()
 
 
 def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop: StopFlag) -> int:
@@ -90,8 +103,10 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     tracker = EventTracker(ctrl)
     timeout_ns = int(cfg.safety.state_timeout_ms * 1e6)
     safe = np.array(cfg.safety.safe_torque)
-    ctrl.reset()
-    first = wait_first_state(port, st, startup_timeout_s, stop)
+    warm_up(run, n)
+    wait_first_state(port, st, startup_timeout_s, stop)
+    # Align on the arrival of a fresh state (the first may have waited in the receive buffer).
+    first = wait_first_state(port, st, 1.0, stop)
     clock = RateClock(cfg.rate_hz, spin_ns, stall_periods)
     clock.start(first + int(phase * clock.period_ns))
     cap = run.ticks + 16
@@ -102,6 +117,11 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     q_d, dq_d, R, S = ref.q_d, ref.dq_d, ref.R, ctrl.S
     tau = cmd.tau
     last_seq = st.seq
+    # A fault needs both: the state is older than the timeout, and this loop has run that many
+    # ticks without a new one (so a pause of the whole host is a stall, not a dead plant).
+    quiet_ticks = max(1, timeout_ns // clock.period_ns)
+    quiet = 0
+    last_rx = first
     k = 0
     if on_start is not None:
         on_start()
@@ -111,13 +131,17 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         port.poll_state(st)
         if st.seq == last_seq:
             rep.no_new_state += 1
+            quiet += 1
+        else:
+            quiet = 0
+            last_rx = wake
         last_seq = st.seq
-        a = wake - st.stamp_ns
+        a = wake - st.stamp_ns  # state age (sender's stamp: meaningful on one host)
         if st.flags & PLANT_STOPPING:
             rep.exit_reason = "plant stopped"
             break
-        if a > timeout_ns:
-            rep.fault = (f"plant state timeout: no state for {a / 1e6:.1f} ms (limit "
+        if wake - last_rx > timeout_ns and quiet >= quiet_ticks:
+            rep.fault = (f"plant state timeout: no new state for {(wake - last_rx) / 1e6:.1f} ms (limit "
                          f"{cfg.safety.state_timeout_ms:g} ms) at t = {st.t:.3f} s, last state seq {st.seq}")
             tau[:] = safe
             cmd.flags = CTRL_FAULT | CTRL_STOPPING
@@ -140,7 +164,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         port.send_cmd(cmd)
         c = time.monotonic_ns() - wake
         if out is not None:
-            r = out.reserve()
+            r = out.try_reserve()
             if r >= 0:
                 tap_row(out.F, out.I, r, cols, t, clock.tick, st.q, st.dq, q_d, dq_d, S, tau, late, c, a)
                 out.commit()
@@ -158,6 +182,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         rep.exit_reason = "stopped by signal"
     if not rep.fault:
         cmd.flags = CTRL_STOPPING
+        cmd.seq = clock.tick + 1
         tau[:] = safe
         cmd.stamp_ns = time.monotonic_ns()
         port.send_cmd(cmd)
@@ -181,7 +206,7 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
     st = StateMsg(n)
     cmd = CmdMsg(n)
     tracker = EventTracker(ctrl)
-    ctrl.reset()
+    warm_up(run, n)
     wait_first_state(port, st, startup_timeout_s, stop)
     rb = RowBlock(n, max(run.ticks, 1))
     q_d, dq_d, R, S = ref.q_d, ref.dq_d, ref.R, ctrl.S
@@ -226,6 +251,7 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
         if progress is not None and (k % 1000 == 0 or k == run.ticks):
             progress(k, run.ticks)
     cmd.flags = CTRL_STOPPING
+    cmd.seq = k  # a new seq, or the plant would drop it as a repeat
     cmd.stamp_ns = time.monotonic_ns()
     port.send_cmd(cmd)
     rep.ticks = k

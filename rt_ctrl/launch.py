@@ -1,0 +1,240 @@
+"""Starting the nodes: ports from the config, the plant process, the recorder, and the runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rt_ctrl.config import Config, ConfigError
+from rt_ctrl.rt import RateClock, RtSetup, StopFlag, restore_gc, setup_realtime
+from rt_ctrl.sim import Run, build, build_plant
+from rt_ctrl.transport.base import ControllerPort, PlantPort
+
+
+def _stale_ns(ms: float) -> int:
+    return int(ms * 1e6)
+
+
+def controller_port(cfg: Config, bus: str) -> ControllerPort:
+    """The controller's port on the configured bus (zenoh or can)."""
+    if bus == "zenoh":
+        from rt_ctrl.transport import zenoh_bus
+
+        return zenoh_bus.open_controller(zenoh_bus.ZenohConfig.from_config(cfg), cfg.n,
+                                         _stale_ns(cfg.safety.state_timeout_ms))
+    if bus == "can":
+        from rt_ctrl.transport import can_bus
+
+        return can_bus.open_controller(can_bus.CanConfig.from_config(cfg), cfg.n,
+                                       _stale_ns(cfg.safety.state_timeout_ms))
+    raise ConfigError(f"bus {bus!r} has no controller port across processes (use zenoh or can)")
+
+
+def plant_port(cfg: Config, bus: str) -> PlantPort:
+    """The plant's port on the configured bus (zenoh or can)."""
+    if bus == "zenoh":
+        from rt_ctrl.transport import zenoh_bus
+
+        return zenoh_bus.open_plant(zenoh_bus.ZenohConfig.from_config(cfg), cfg.n,
+                                    _stale_ns(cfg.safety.command_timeout_ms))
+    if bus == "can":
+        from rt_ctrl.transport import can_bus
+
+        return can_bus.open_plant(can_bus.CanConfig.from_config(cfg), cfg.n,
+                                  _stale_ns(cfg.safety.command_timeout_ms))
+    raise ConfigError(f"bus {bus!r} has no plant port across processes (use zenoh or can)")
+
+
+def same_process_ports(cfg: Config, bus: str) -> tuple[ControllerPort, PlantPort]:
+    """Both ports in this process (in-process link, or CAN on the `virtual` interface)."""
+    if bus == "inproc":
+        from rt_ctrl.transport.inproc import inproc_pair
+
+        return inproc_pair(cfg.n)
+    if bus == "can":
+        from rt_ctrl.transport import can_bus
+
+        cc = can_bus.CanConfig.from_config(cfg)
+        return (can_bus.open_controller(cc, cfg.n, None), can_bus.open_plant(cc, cfg.n, None))
+    raise ConfigError(f"bus {bus!r} cannot run both nodes in one process")
+
+
+def plant_in_process(cfg: Config, bus: str) -> bool:
+    """True when the plant must run in a thread of this process (inproc, or CAN `virtual`)."""
+    return bus == "inproc" or (bus == "can" and cfg.section("bus.can")["interface"] == "virtual")
+
+
+def rt_setup_for(cfg: Config, role: str) -> RtSetup:
+    r = cfg.section("rt")
+    if not r["enabled"]:
+        return RtSetup(refused=["real-time setup disabled (rt.enabled = false)"])
+    prio = r["priority"] if role == "ctrl" else r["plant_priority"]
+    cpu = r["cpu"] if role == "ctrl" else r["plant_cpu"]
+    if cpu >= (os.cpu_count() or 1):
+        cpu = None
+    return setup_realtime(priority=prio, cpu=cpu, lock_memory=r["lock_memory"], freeze_gc=r["freeze_gc"])
+
+
+def clock_factory(cfg: Config):
+    r = cfg.section("rt")
+    return lambda rate: RateClock(rate, int(r["spin_us"] * 1e3), int(r["stall_periods"]))
+
+
+# --- the plant node -----------------------------------------------------------------------------
+
+def plant_node(cfg: Config, port: PlantPort, mode: str, log=None, stop: StopFlag | None = None,
+               rt: bool = True) -> Any:
+    """Run the plant node on `port` until the controller stops it; returns the PlantReport."""
+    from plant_emulator import node
+
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    plant = build_plant(cfg)
+    if mode == "lockstep":
+        return node.run_lockstep(plant, port, cfg.rate_hz, float(cfg.section("bus")["resend_ms"]),
+                                 idle_timeout_s=float(cfg.section("run")["startup_timeout_s"]), log=log, stop=stop)
+    setup = rt_setup_for(cfg, "plant") if rt else RtSetup()
+    if rt:
+        log("plant " + setup.report())
+    try:
+        return node.run_paced(plant, port, cfg.rate_hz, float(cfg.section("plant")["apply_phase"]),
+                              cfg.safety.command_timeout_ms, np.array(cfg.safety.safe_torque),
+                              clock_factory(cfg), log=log, stop=stop)
+    finally:
+        if rt:
+            restore_gc()
+
+
+def spawn_plant(cfg: Config, bus: str, mode: str) -> tuple[subprocess.Popen, Path]:
+    """Start `rt-ctrl plant` in its own process with this run's resolved config."""
+    fd, name = tempfile.mkstemp(prefix="rtctrl-", suffix=".toml")
+    with os.fdopen(fd, "w") as fh:
+        fh.write(cfg.to_toml())
+    cmd = [sys.executable, "-m", "rt_ctrl.cli", "plant", "--config", name, "--bus", bus, "--mode", mode]
+    return subprocess.Popen(cmd, stdin=subprocess.DEVNULL), Path(name)
+
+
+def stop_process(p: subprocess.Popen, timeout: float = 3.0) -> int:
+    try:
+        return p.wait(timeout)
+    except subprocess.TimeoutExpired:
+        p.terminate()
+        try:
+            return p.wait(2.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            return p.wait()
+
+
+@dataclass
+class BusRun:
+    """What a run over a bus produced."""
+
+    run: Run
+    report: Any
+    rows: np.ndarray | None
+    counters: dict[str, int]
+    plant_exit: int | None
+    setup: RtSetup | None
+    wall_s: float
+    out: Path | None
+
+
+def _plant_thread(cfg: Config, port: PlantPort, mode: str, stop: StopFlag) -> threading.Thread:
+    th = threading.Thread(target=plant_node, args=(cfg, port, mode), kwargs=dict(stop=stop, rt=False),
+                          daemon=True, name="plant")
+    th.start()
+    return th
+
+
+def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, spawn: bool = True) -> BusRun:
+    """`rt-ctrl sim --bus`: the plant in its own process (or a thread for inproc / CAN virtual), lock-step."""
+    from rt_ctrl.node import run_lockstep
+    from telemetry.mcap_sink import McapSink
+
+    run = build(cfg)
+    t0 = time.perf_counter()
+    proc = tmp = None
+    stop_plant = StopFlag()
+    if plant_in_process(cfg, bus):
+        cport, pport = same_process_ports(cfg, bus)
+        th = _plant_thread(cfg, pport, "lockstep", stop_plant)
+    else:
+        cport = controller_port(cfg, bus)
+        th = None
+        if spawn:
+            proc, tmp = spawn_plant(cfg, bus, "lockstep")
+    sink = McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind, "source": cfg.source,
+                                                          "mode": f"sim --bus {bus}"}) if out else None
+    try:
+        rep, rows = run_lockstep(run, cport, sink, float(cfg.section("bus")["resend_ms"]),
+                                 float(cfg.section("run")["startup_timeout_s"]), progress=progress)
+    finally:
+        if sink is not None:
+            sink.close()
+        plant_exit = None
+        if proc is not None:
+            plant_exit = stop_process(proc)
+        if th is not None:
+            stop_plant.flag = True
+            th.join(2.0)
+        counters = cport.counters.as_dict()
+        cport.close()
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+    return BusRun(run, rep, rows, counters, plant_exit, None, time.perf_counter() - t0, out)
+
+
+def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, log=None) -> BusRun:
+    """`rt-ctrl run` / `rt-ctrl ctrl`: the real-time loop; with spawn, the plant in its own process (paced)."""
+    from rt_ctrl.node import run_realtime
+    from telemetry.recorder import start_recorder
+    from telemetry.ring import ShmRing
+
+    log = log or (lambda m: print(m, file=sys.stderr, flush=True))
+    run = build(cfg)
+    t0 = time.perf_counter()
+    proc = tmp = th = None
+    stop_plant = StopFlag()
+    if plant_in_process(cfg, bus):
+        if not spawn:
+            raise ConfigError(f"rt-ctrl ctrl needs a bus that reaches another process, not {bus}")
+        cport, pport = same_process_ports(cfg, bus)
+        th = _plant_thread(cfg, pport, "paced", stop_plant)
+    else:
+        cport = controller_port(cfg, bus)
+        if spawn:
+            proc, tmp = spawn_plant(cfg, bus, "paced")
+    ring = ShmRing.create(cfg.n, capacity=max(4096, int(cfg.rate_hz * 4)))
+    rec = None
+    if out is not None:
+        rec = start_recorder(ring.name, str(out), cfg.n, cfg.to_toml(),
+                             {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus})
+    setup = rt_setup_for(cfg, "ctrl")
+    log("controller " + setup.report())
+    r = cfg.section("rt")
+    try:
+        rep = run_realtime(run, cport, ring, spin_ns=int(r["spin_us"] * 1e3), stall_periods=int(r["stall_periods"]),
+                           startup_timeout_s=float(cfg.section("run")["startup_timeout_s"]))
+    finally:
+        restore_gc()
+        ring.close()
+        if rec is not None:
+            rec.stop(10.0)
+        plant_exit = stop_process(proc) if proc is not None else None
+        if th is not None:
+            stop_plant.flag = True
+            th.join(2.0)
+        counters = cport.counters.as_dict()
+        cport.close()
+        if tmp is not None:
+            tmp.unlink(missing_ok=True)
+    return BusRun(run, rep, None, counters, plant_exit, setup, time.perf_counter() - t0, out)

@@ -1,0 +1,471 @@
+"""Zenoh transport: the controller and plant ports over Eclipse Zenoh (DESIGN.md 5.4 and 7).
+
+Keys: rt/{robot}/state (plant -> controller), rt/{robot}/cmd (controller -> plant),
+rt/{robot}/telemetry and rt/{robot}/event. Frames are the codec's (docs/wire-format.md).
+
+Receiving uses a subscriber with a RingChannel polled by try_recv(): no Python callback runs on
+the hot path. Each poll drains the ring, counts every bad frame and keeps the newest valid one.
+wait_* blocks in Handler.recv() (the GIL is released); since recv() has no timeout in the
+Python API, a small waker thread ends the wait at its deadline by a session-local delete on the
+same key (an empty sample, ignored by the receiver).
+
+Endpoints by role (ZenohConfig.endpoints): the controller listens on `listen` and dials
+`connect`; the plant and observers listen nowhere and dial `connect`, or the controller's
+`listen` endpoints when `connect` is empty. Multicast and gossip scouting are off by default.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from rt_ctrl.transport.base import CmdMsg, ControllerPort, Counters, PlantPort, StateMsg
+from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec
+
+ROLES = ("controller", "plant", "observer", "router")
+DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+
+
+@dataclass
+class Keys:
+    """The key expressions of one robot."""
+
+    robot: str
+
+    @property
+    def state(self) -> str:
+        return f"rt/{self.robot}/state"
+
+    @property
+    def cmd(self) -> str:
+        return f"rt/{self.robot}/cmd"
+
+    @property
+    def telemetry(self) -> str:
+        return f"rt/{self.robot}/telemetry"
+
+    @property
+    def event(self) -> str:
+        return f"rt/{self.robot}/event"
+
+
+@dataclass
+class ZenohConfig:
+    """The `[bus.zenoh]` section (plus `bus.robot`) and a few settings for code and tests."""
+
+    mode: str = "peer"  # peer | client | router
+    listen: list[str] = field(default_factory=lambda: [DEFAULT_LISTEN])
+    connect: list[str] = field(default_factory=list)
+    tls_root_ca: str = ""  # paths; passed to transport/link/tls/...
+    tls_cert: str = ""
+    tls_key: str = ""
+    robot: str = "arm"
+    ring: int = 16  # RingChannel capacity of the state/cmd subscribers
+    multicast_scouting: bool = False
+    gossip: bool = False
+    overrides: dict[str, str] = field(default_factory=dict)  # raw JSON5 values by config path, applied last
+
+    @classmethod
+    def from_section(cls, section: dict[str, Any], robot: str = "arm") -> ZenohConfig:
+        """From a `[bus.zenoh]` table (missing keys take the defaults)."""
+        known = {"mode", "listen", "connect", "tls_root_ca", "tls_cert", "tls_key"}
+        extra = set(section) - known
+        if extra:
+            raise ValueError(f"bus.zenoh: unknown key(s) {', '.join(sorted(extra))}")
+        cfg = cls(robot=robot, **{k: (list(v) if isinstance(v, list) else v) for k, v in section.items()})
+        cfg.validate()
+        return cfg
+
+    @classmethod
+    def from_config(cls, config: Any) -> ZenohConfig:
+        """From an rt_ctrl.config.Config."""
+        bus = config.section("bus")
+        return cls.from_section(dict(bus.get("zenoh", {})), robot=str(bus.get("robot", "arm")))
+
+    @property
+    def keys(self) -> Keys:
+        return Keys(self.robot)
+
+    def validate(self) -> None:
+        """Raise ValueError naming the first bad setting."""
+        if self.mode not in ("peer", "client", "router"):
+            raise ValueError(f"bus.zenoh.mode = {self.mode!r} is not one of peer, client, router")
+        if not self.robot or any(c in self.robot for c in "/*$?#"):
+            raise ValueError(f"bus.robot = {self.robot!r} must be a non-empty key chunk (no / * $ ? #)")
+        for name in ("listen", "connect"):
+            eps = getattr(self, name)
+            if not isinstance(eps, list) or not all(isinstance(e, str) and "/" in e for e in eps):
+                raise ValueError(f"bus.zenoh.{name} must be a list of endpoints like {DEFAULT_LISTEN!r}")
+        if self.ring < 1:
+            raise ValueError("ring capacity must be >= 1")
+        if bool(self.tls_cert) != bool(self.tls_key):
+            raise ValueError("bus.zenoh: tls_cert and tls_key go together")
+
+    def endpoints(self, role: str) -> tuple[list[str], list[str]]:
+        """(listen, connect) endpoints of a node with this role."""
+        if role not in ROLES:
+            raise ValueError(f"unknown role {role!r}")
+        if role in ("controller", "router"):
+            listen = [] if self.mode == "client" else list(self.listen)
+            connect = list(self.connect)
+        else:
+            listen = []
+            connect = list(self.connect or self.listen)
+        if self.mode == "client" and not connect:
+            raise ValueError("bus.zenoh: mode 'client' needs a router in bus.zenoh.connect")
+        return listen, connect
+
+    def zenoh_config(self, role: str) -> zenoh.Config:
+        """The zenoh.Config of a node with this role."""
+        self.validate()
+        listen, connect = self.endpoints(role)
+        mode = "router" if role == "router" else self.mode
+        values: dict[str, str] = {
+            "mode": json.dumps(mode),
+            "listen/endpoints": json.dumps(listen),
+            "connect/endpoints": json.dumps(connect),
+            "scouting/multicast/enabled": json.dumps(self.multicast_scouting),
+            "scouting/gossip/enabled": json.dumps(self.gossip),
+            # dial again soon when the other side is not up yet (the default starts at 1 s)
+            "connect/retry": json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
+        }
+        tls = "transport/link/tls/"
+        if self.tls_root_ca:
+            values[tls + "root_ca_certificate"] = json.dumps(self.tls_root_ca)
+        if self.tls_cert:
+            for side in ("listen", "connect"):
+                values[f"{tls}{side}_certificate"] = json.dumps(self.tls_cert)
+                values[f"{tls}{side}_private_key"] = json.dumps(self.tls_key)
+            if self.tls_root_ca:
+                values[tls + "enable_mtls"] = "true"
+        values.update(self.overrides)
+        conf = zenoh.Config()
+        for key, value in values.items():
+            try:
+                conf.insert_json5(key, value)
+            except Exception as exc:  # zenoh raises ZError, whose text names the key
+                raise ValueError(f"zenoh config {key} = {value}: {_short(exc)}") from None
+        return conf
+
+
+def open_session(cfg: ZenohConfig, role: str = "observer") -> zenoh.Session:
+    """A Zenoh session for a node with this role (see ZenohConfig.endpoints)."""
+    try:
+        return zenoh.open(cfg.zenoh_config(role))
+    except zenoh.ZError as exc:
+        raise ConnectionError(f"zenoh: cannot open a {role} session: {_short(exc)}") from None
+
+
+def _short(exc: BaseException) -> str:
+    """Zenoh's error text without the Rust source locations."""
+    return re.sub(r" at /\S+?\.rs:\d+\.?", "", str(exc)).strip()
+
+
+def open_router(listen: list[str], connect: list[str] | None = None) -> zenoh.Session:
+    """A Zenoh session in router mode listening on `listen` (for `rt-ctrl router`); close() it when done."""
+    cfg = ZenohConfig(mode="router", listen=list(listen), connect=list(connect or []))
+    return open_session(cfg, "router")
+
+
+class BytesPublisher:
+    """A publisher of opaque payloads (telemetry, events): put() never blocks (drops when congested)."""
+
+    def __init__(self, session: zenoh.Session, key: str, priority: zenoh.Priority = zenoh.Priority.DATA) -> None:
+        self.key = key
+        self._pub = session.declare_publisher(key, congestion_control=zenoh.CongestionControl.DROP,
+                                              priority=priority)
+
+    def put(self, payload: bytes | bytearray | memoryview) -> None:
+        """Publish one payload."""
+        self._pub.put(payload if isinstance(payload, (bytes, bytearray)) else bytes(payload))
+
+    def matching(self) -> bool:
+        """True if a subscriber matches the key now."""
+        return _matching(self._pub)
+
+    def close(self) -> None:
+        _undeclare(self._pub)
+
+
+def _matching(pub: zenoh.Publisher) -> bool:
+    # matching_status is a MatchingStatus object, truthy even when nothing matches (DESIGN.md 7)
+    return bool(pub.matching_status.matching)
+
+
+def _undeclare(entity: Any) -> None:
+    with contextlib.suppress(zenoh.ZError, RuntimeError):  # already gone, or in use by a blocked recv()
+        entity.undeclare()
+
+
+def _nothing() -> None:
+    return None
+
+
+class _Waker:
+    """Ends a blocked Handler.recv() at a deadline by a session-local delete on the watched key."""
+
+    def __init__(self, session: zenoh.Session, key: str) -> None:
+        self._pub = session.declare_publisher(key, allowed_destination=zenoh.Locality.SESSION_LOCAL)
+        self._cond = threading.Condition(threading.Lock())
+        self.deadline: float | None = None  # time.monotonic() seconds
+        self._until: float | None = None  # what the thread sleeps towards
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=f"zenoh-waker {key}", daemon=True)
+        self._thread.start()
+
+    def arm(self, deadline: float) -> None:
+        with self._cond:
+            self.deadline = deadline
+            if self._until is None or deadline < self._until:
+                self._cond.notify()
+
+    def disarm(self) -> None:
+        self.deadline = None  # a wake already on its way is harmless: the receiver ignores it
+
+    def _run(self) -> None:
+        cond = self._cond
+        with cond:
+            while not self._closed:
+                d = self.deadline
+                if d is None:
+                    self._until = None
+                    cond.wait()
+                    continue
+                left = d - time.monotonic()
+                if left > 0:
+                    self._until = d
+                    cond.wait(left)
+                    continue
+                self.deadline = None
+                try:
+                    self._pub.delete()
+                except zenoh.ZError:
+                    return
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed = True
+            self._cond.notify()
+        self._thread.join(timeout=1.0)
+        _undeclare(self._pub)
+
+
+class _ZenohEnd:
+    """One side's session: a frame publisher and a ring subscriber with its receiver."""
+
+    def __init__(self, cfg: ZenohConfig, role: str, tx_key: str, rx_key: str, tx_codec: StateCodec | CmdCodec,
+                 rx: Receiver) -> None:
+        self.cfg = cfg
+        self.keys = cfg.keys
+        self.session = open_session(cfg, role)
+        try:
+            self._declare(cfg, tx_key, rx_key)
+        except BaseException:
+            self.session.close()
+            raise
+        self.codec = tx_codec
+        self.rx = rx
+        self.counters: Counters = rx.counters
+        self.stamp_on_send = True  # write CLOCK_MONOTONIC into the message's stamp_ns at send
+        self._rx_key = rx_key
+        self._try_recv = self._sub.try_recv
+        self._waker: _Waker | None = None
+        self._waiting = False
+        self._closed = False
+        self._extra: list[BytesPublisher] = []
+
+    def _declare(self, cfg: ZenohConfig, tx_key: str, rx_key: str) -> None:
+        self._pub = self.session.declare_publisher(
+            tx_key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME,
+            express=True)
+        self._sub = self.session.declare_subscriber(rx_key, zenoh.handlers.RingChannel(cfg.ring))
+
+    # -- receive ------------------------------------------------------------------------------
+
+    def poll(self, out: StateMsg | CmdMsg) -> bool:
+        """Drain the ring: count every bad frame, load each accepted one (so the newest wins)."""
+        got = False
+        try_recv = self._try_recv
+        feed = self.rx.feed
+        while True:
+            sample = try_recv()
+            if sample is None:
+                return got
+            buf = sample.payload.to_bytes()
+            if buf and feed(buf, out):  # empty: a delete or our own wake-up, not a frame
+                got = True
+
+    def wait(self, out: StateMsg | CmdMsg, timeout_s: float) -> bool:
+        """Block in recv() until a valid frame arrives or the deadline passes."""
+        if self._closed:
+            return False
+        if self.poll(out):
+            return True
+        if timeout_s <= 0:
+            return False
+        deadline = time.monotonic() + timeout_s
+        if self._waker is None:
+            self._waker = _Waker(self.session, self._rx_key)
+        self._waker.arm(deadline)
+        self._waiting = True
+        recv = self._sub.recv
+        feed = self.rx.feed
+        try:
+            while True:
+                try:
+                    sample = recv()
+                except zenoh.ZError:  # the session was closed under us
+                    return False
+                buf = sample.payload.to_bytes()
+                if buf and feed(buf, out):
+                    self.poll(out)  # anything newer already queued
+                    return True
+                if time.monotonic() >= deadline:
+                    return False
+        finally:
+            self._waiting = False
+            self._waker.disarm()
+
+    # -- send ---------------------------------------------------------------------------------
+
+    def send(self, msg: StateMsg | CmdMsg) -> None:
+        if self.stamp_on_send:
+            msg.stamp_ns = time.monotonic_ns()
+        self._pub.put(self.codec.encode(msg))  # type: ignore[arg-type]
+
+    def wait_matching(self, timeout_s: float) -> bool:
+        """Wait until a subscriber on the other side matches our publisher; False on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while not _matching(self._pub):
+            if time.monotonic() >= deadline:
+                return False
+            time.sleep(0.001)
+        return True
+
+    def publisher(self, what: str) -> BytesPublisher:
+        """A publisher on rt/{robot}/{what} (e.g. "telemetry", "event") from this session."""
+        if not what or any(c in what for c in "*$?#"):
+            raise ValueError(f"bad key suffix {what!r}")
+        prio = zenoh.Priority.DATA_LOW if what == "telemetry" else zenoh.Priority.DATA
+        pub = BytesPublisher(self.session, f"rt/{self.keys.robot}/{what}", prio)
+        self._extra.append(pub)
+        return pub
+
+    def publish_raw(self, key: str, payload: bytes | bytearray) -> None:
+        """One put on any key from this session (not for the hot path)."""
+        self.session.put(key, payload)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._waiting:  # a recv() in another thread: closing the session ends it
+            self.session.close()
+        if self._waker is not None:
+            self._waker.close()
+        for pub in self._extra:
+            pub.close()
+        _undeclare(self._sub)
+        _undeclare(self._pub)
+        self._try_recv = _nothing  # poll after close: False
+        if not self.session.is_closed():
+            self.session.close()
+
+
+class ZenohControllerPort(ControllerPort):
+    """The controller's port: subscribes rt/{robot}/state, publishes rt/{robot}/cmd."""
+
+    def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> None:
+        self.n = n
+        k = cfg.keys
+        self.end = _ZenohEnd(cfg, "controller", k.cmd, k.state, CmdCodec(n),
+                             Receiver(StateCodec(n), FrameChecker(n, stale_ns)))
+        self.counters = self.end.counters
+        self.session = self.end.session
+
+    def poll_state(self, out: StateMsg) -> bool:
+        return self.end.poll(out)
+
+    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+        return self.end.wait(out, timeout_s)
+
+    def send_cmd(self, cmd: CmdMsg) -> None:
+        self.end.send(cmd)
+
+    def wait_matching(self, timeout_s: float) -> bool:
+        """Wait until the plant's command subscriber is matched."""
+        return self.end.wait_matching(timeout_s)
+
+    def publisher(self, what: str) -> BytesPublisher:
+        """A publisher on rt/{robot}/{what}, e.g. publisher("telemetry").put(payload)."""
+        return self.end.publisher(what)
+
+    def publish_raw(self, key: str, payload: bytes | bytearray) -> None:
+        self.end.publish_raw(key, payload)
+
+    def close(self) -> None:
+        self.end.close()
+
+    def __enter__(self) -> ZenohControllerPort:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ZenohPlantPort(PlantPort):
+    """The plant's port: subscribes rt/{robot}/cmd, publishes rt/{robot}/state."""
+
+    def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> None:
+        self.n = n
+        k = cfg.keys
+        self.end = _ZenohEnd(cfg, "plant", k.state, k.cmd, StateCodec(n),
+                             Receiver(CmdCodec(n), FrameChecker(n, stale_ns)))
+        self.counters = self.end.counters
+        self.session = self.end.session
+
+    def poll_cmd(self, out: CmdMsg) -> bool:
+        return self.end.poll(out)
+
+    def wait_cmd(self, out: CmdMsg, timeout_s: float) -> bool:
+        return self.end.wait(out, timeout_s)
+
+    def send_state(self, state: StateMsg) -> None:
+        self.end.send(state)
+
+    def wait_matching(self, timeout_s: float) -> bool:
+        """Wait until the controller's state subscriber is matched."""
+        return self.end.wait_matching(timeout_s)
+
+    def publisher(self, what: str) -> BytesPublisher:
+        """A publisher on rt/{robot}/{what}, e.g. publisher("event").put(payload)."""
+        return self.end.publisher(what)
+
+    def publish_raw(self, key: str, payload: bytes | bytearray) -> None:
+        self.end.publish_raw(key, payload)
+
+    def close(self) -> None:
+        self.end.close()
+
+    def __enter__(self) -> ZenohPlantPort:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_controller(cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> ZenohControllerPort:
+    """The controller's port (listens on cfg.listen by default)."""
+    return ZenohControllerPort(cfg, n, stale_ns)
+
+
+def open_plant(cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> ZenohPlantPort:
+    """The plant's port (dials cfg.connect, or the controller's cfg.listen)."""
+    return ZenohPlantPort(cfg, n, stale_ns)

@@ -1,0 +1,536 @@
+"""Recorder: a separate process that drains a ShmRing into MCAP (and other sinks).
+
+The controller loop only writes rows into shared memory; all encoding and file I/O
+happen here, in another interpreter, so they never take the loop's GIL.
+
+Run by `start_recorder(...)` (the controller node's API) or by hand:
+
+    python -m telemetry.recorder --ring NAME --out FILE.mcap [--config FILE.toml] [--meta k=v ...]
+
+The recorder drains the ring every `poll` seconds and ends when the producer marks
+the ring closed, on SIGTERM/SIGINT/SIGHUP, or when the producer is gone (its pid is
+dead or a zombie, or it stopped making progress for `stale` seconds after it had
+started). At the end it drains what is left, writes a `telemetry_drop` event and a
+`telemetry` metadata record with the dropped counts, closes every sink and exits 0
+(1 if a sink failed, 2 if it could not start). On stdout it prints one JSON line
+`{"ready": ...}` once it is recording and one JSON summary line at the end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import importlib
+import json
+import os
+import select
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from telemetry.mcap_sink import McapSink
+from telemetry.ring import ShmRing
+
+DROP_EVENT = "telemetry_drop"
+LOST_EVENT = "producer_lost"
+STALE_EVENT = "producer_stale"
+STATS_METADATA = "telemetry"
+
+EXIT_OK = 0
+EXIT_SINK_FAILED = 1
+EXIT_START_FAILED = 2
+
+# Runs first in the child: leave SCHED_FIFO before any import does real work, so a
+# recorder started from a real-time process never competes with the loop's class.
+_BOOT = (
+    "import os\n"
+    "try:\n"
+    "    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))\n"
+    "except (AttributeError, OSError):\n"
+    "    pass\n"
+    "import runpy\n"
+    "runpy.run_module('telemetry.recorder', run_name='__main__', alter_sys=True)\n"
+)
+
+
+class Sink(Protocol):
+    """What the recorder writes to (McapSink is one; a Rerun sink can be another)."""
+
+    def write_rows(self, rows: np.ndarray) -> None: ...
+
+    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def pid_alive(pid: int) -> bool:
+    """False when pid is gone or a zombie; True when alive or unknown (pid <= 0)."""
+    if pid <= 0:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            stat = fh.read()
+    except FileNotFoundError:
+        return not os.path.isdir("/proc/self")
+    except OSError:
+        return True
+    state = stat[stat.rfind(b")") + 2 :][:1]
+    return state not in (b"Z", b"X")
+
+
+class Recorder:
+    """Drains one ring into sinks until the ring closes, a stop is asked, or the producer is gone."""
+
+    def __init__(
+        self,
+        ring: ShmRing,
+        sinks: Sequence[Sink],
+        poll_s: float = 0.02,
+        stale_s: float | None = 1.0,
+        batch: int = 8192,
+        producer_pid: int | None = None,
+        log: Any = None,
+    ) -> None:
+        if not poll_s > 0:
+            raise ValueError("poll_s must be > 0")
+        self.ring = ring
+        self.sinks = list(sinks)
+        self.poll_s = float(poll_s)
+        self.stale_s = float(stale_s) if stale_s else None
+        self.batch = max(int(batch), 1)
+        self.producer_pid = ring.producer_pid if producer_pid is None else int(producer_pid)
+        self.log = log if log is not None else sys.stderr
+        self.rows = 0
+        self.events = 0
+        self.last_t = 0.0
+        self.last_tick = 0
+        self.end = ""
+        self.dropped_rows = 0
+        self.dropped_events = 0
+        self.sink_errors = 0
+        self._failed: set[int] = set()
+        self._stop = ""
+
+    # -- control -------------------------------------------------------------------
+
+    def request_stop(self, reason: str = "signal") -> None:
+        """Ask run() to drain what is there and finish (safe from a signal handler)."""
+        self._stop = self._stop or reason
+
+    # -- draining ------------------------------------------------------------------
+
+    def drain(self, limit: int | None = None) -> int:
+        """Move available rows (up to about limit) and events to the sinks; returns rows moved."""
+        total = 0
+        while True:
+            rows = self.ring.read_available(self.batch)
+            if rows.size:
+                self._fan("write_rows", rows)
+                total += rows.size
+                self.rows += rows.size
+                last = rows[-1]
+                self.last_t, self.last_tick = float(last["t"]), int(last["tick"])
+            if rows.size < self.batch or (limit is not None and total >= limit):
+                break
+        for ev in self.ring.read_events():
+            self._event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+        return total
+
+    def _event(self, t: float, kind: str, joint: int, detail: str, tick: int) -> None:
+        self._fan("write_event", t, kind, joint, detail, tick)
+        self.events += 1
+
+    def _fan(self, method: str, *args: Any) -> None:
+        for i, sink in enumerate(self.sinks):
+            try:
+                getattr(sink, method)(*args)
+            except Exception as exc:  # a failing sink never stops the others
+                self.sink_errors += 1
+                if i not in self._failed:
+                    self._failed.add(i)
+                    print(f"recorder: {type(sink).__name__}.{method} failed: {exc}", file=self.log, flush=True)
+
+    # -- main loop -----------------------------------------------------------------
+
+    def run(self) -> str:
+        """Drain until the end; finish the sinks; return why it ended."""
+        ring = self.ring
+        last_prog = ring.progress
+        last_change = time.monotonic()
+        moving = last_prog > 0
+        reason = ""
+        try:
+            while not reason:
+                closed = ring.closed  # read before draining: everything below it is committed
+                got = self.drain(limit=ring.capacity)
+                if closed:
+                    reason = "closed"
+                elif self._stop:
+                    reason = self._stop
+                else:
+                    now = time.monotonic()
+                    prog = ring.progress
+                    if prog != last_prog:
+                        last_prog, last_change, moving = prog, now, True
+                    if not pid_alive(self.producer_pid):
+                        reason = LOST_EVENT
+                    elif self.stale_s is not None and moving and now - last_change > self.stale_s:
+                        reason = STALE_EVENT
+                    elif got < self.batch:
+                        time.sleep(self.poll_s)
+        except Exception as exc:  # e.g. a corrupt ring: still finish the files
+            reason = f"error: {exc}"
+            self.sink_errors += 1
+            print(f"recorder: {reason}", file=self.log, flush=True)
+        self.finish(reason)
+        return reason
+
+    def finish(self, reason: str) -> None:
+        """Drain what is left, write the drop count, close the sinks."""
+        if not reason.startswith("error"):
+            try:
+                self.drain(limit=self.ring.capacity)
+            except Exception as exc:
+                reason = f"error: {exc}"
+                self.sink_errors += 1
+                print(f"recorder: {reason}", file=self.log, flush=True)
+        self.end = reason
+        self.dropped_rows = dropped = self.ring.dropped
+        self.dropped_events = ev_dropped = self.ring.events_dropped
+        if reason in (LOST_EVENT, STALE_EVENT):
+            how = "is gone" if reason == LOST_EVENT else f"made no progress for {self.stale_s:g} s"
+            self._event(self.last_t, reason, -1, f"producer pid {self.producer_pid} {how}; log ends here",
+                        self.last_tick)
+        self._event(self.last_t, DROP_EVENT, -1, f"dropped_rows={dropped} dropped_events={ev_dropped}",
+                    self.last_tick)
+        stats = self.stats()
+        for i, sink in enumerate(self.sinks):
+            add = getattr(sink, "add_metadata", None)
+            if add is not None:
+                try:
+                    add(STATS_METADATA, {k: str(v) for k, v in stats.items()})
+                except Exception as exc:
+                    self.sink_errors += 1
+                    print(f"recorder: {type(sink).__name__}.add_metadata failed: {exc}", file=self.log, flush=True)
+            try:
+                sink.close()
+            except Exception as exc:
+                self.sink_errors += 1
+                self._failed.add(i)
+                print(f"recorder: {type(sink).__name__}.close failed: {exc}", file=self.log, flush=True)
+
+    def stats(self) -> dict[str, Any]:
+        """Counts (rows, events, drops as of finish, end reason)."""
+        return {
+            "rows": self.rows,
+            "events": self.events,
+            "dropped_rows": self.dropped_rows,
+            "dropped_events": self.dropped_events,
+            "end": self.end,
+            "ring_capacity": self.ring.capacity,
+            "sink_errors": self.sink_errors,
+        }
+
+
+# ---------------------------------------------------------------------------
+# Launching from the controller process
+
+
+class RecorderHandle:
+    """A running recorder subprocess."""
+
+    def __init__(self, proc: subprocess.Popen, out_path: str) -> None:
+        self.proc = proc
+        self.out_path = out_path
+        self.summary: dict[str, Any] | None = None
+        self._buf = b""
+        self._eof = False
+        self._fd = proc.stdout.fileno() if proc.stdout is not None else -1
+
+    @property
+    def pid(self) -> int:
+        """The recorder's pid."""
+        return self.proc.pid
+
+    @property
+    def alive(self) -> bool:
+        """True while the recorder process runs."""
+        return self.proc.poll() is None
+
+    def _read_line(self, timeout: float) -> dict[str, Any] | None:
+        """Next JSON line from the recorder's stdout within timeout (None on EOF or timeout)."""
+        deadline = time.monotonic() + timeout
+        while b"\n" not in self._buf:
+            left = deadline - time.monotonic()
+            if left <= 0 or self._fd < 0 or self._eof:
+                return None
+            ready, _, _ = select.select([self._fd], [], [], left)
+            if not ready:
+                return None
+            chunk = os.read(self._fd, 65536)
+            if not chunk:
+                self._eof = True
+                return None
+            self._buf += chunk
+        line, self._buf = self._buf.split(b"\n", 1)
+        try:
+            return json.loads(line)
+        except ValueError:
+            return {}
+
+    def wait_ready(self, timeout: float) -> None:
+        """Wait for the recorder's ready line; raise RuntimeError if it exits or times out."""
+        msg = self._read_line(timeout)
+        while msg is not None and "ready" not in msg:
+            msg = self._read_line(timeout)
+        if msg is None:
+            code = self.proc.poll()
+            if code is None and self._eof:  # stdout closed: it is exiting
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    code = self.proc.wait(5.0)
+            if code is None:
+                self.stop(1.0)
+                raise RuntimeError(f"recorder for {self.out_path} not ready after {timeout:g} s")
+            raise RuntimeError(f"recorder for {self.out_path} exited with code {code} before it was ready")
+
+    def wait(self, timeout: float | None = None) -> int | None:
+        """Wait for the recorder to end by itself (e.g. after the ring is closed); its exit code or None."""
+        try:
+            code = self.proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            return None
+        self._collect()
+        return code
+
+    def stop(self, timeout: float = 10.0) -> int:
+        """SIGTERM (drain, finish the file, exit), wait up to timeout, then SIGKILL; the exit code."""
+        if self.proc.poll() is None:
+            with contextlib.suppress(ProcessLookupError):
+                self.proc.send_signal(signal.SIGTERM)
+            try:
+                self.proc.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+        self._collect()
+        return self.proc.returncode
+
+    def _collect(self) -> None:
+        """Read the summary line once the process has exited."""
+        if self._fd < 0:
+            return
+        while True:
+            msg = self._read_line(0.5)
+            if msg is None:
+                break
+            if "end" in msg:
+                self.summary = msg
+        with contextlib.suppress(Exception):
+            self.proc.stdout.close()  # type: ignore[union-attr]
+        self._fd = -1
+
+
+SinkSpec = str | tuple[str, dict[str, Any]]
+
+
+def start_recorder(
+    ring_name: str | ShmRing,
+    out_path: str | os.PathLike,
+    n: int,
+    config_toml: str,
+    metadata: dict[str, str] | None = None,
+    *,
+    sinks: Sequence[SinkSpec] = (),
+    poll_s: float = 0.02,
+    stale_s: float | None = 1.0,
+    compression: str = "zstd",
+    flush_period_s: float = 0.25,
+    fsync: bool = True,
+    cpus: Sequence[int] | None = None,
+    ready_timeout: float = 30.0,
+    wait_ready: bool = True,
+) -> RecorderHandle:
+    """Start a recorder process on the ring; returns once it records (unless wait_ready=False).
+
+    sinks: extra sinks built in the recorder, each "module:factory" or ("module:factory",
+    options); the factory is called as factory(n_joints=, config_toml=, metadata=, **options).
+    Call it before the real-time setup if possible; the recorder leaves SCHED_FIFO and the
+    loop's CPUs anyway.
+    """
+    name = ring_name.name if isinstance(ring_name, ShmRing) else str(ring_name)
+    out = os.fspath(out_path)
+    spec = {
+        "n_joints": int(n),
+        "config_toml": config_toml,
+        "metadata": {str(k): str(v) for k, v in (metadata or {}).items()},
+        "sinks": [[s, {}] if isinstance(s, str) else [s[0], dict(s[1])] for s in sinks],
+        "compression": compression,
+        "flush_period_s": float(flush_period_s),
+        "fsync": bool(fsync),
+    }
+    args = [sys.executable, "-c", _BOOT, "--ring", name, "--out", out, "--spec", "-",
+            "--poll-ms", repr(poll_s * 1e3), "--stale-s", repr(float(stale_s or 0.0))]
+    if cpus is not None:
+        args += ["--cpus", ",".join(str(int(c)) for c in cpus)]
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parents[1])
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    proc = subprocess.Popen(
+        args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+        start_new_session=True,  # a terminal's Ctrl-C goes to the controller, which closes the ring
+    )
+    try:
+        assert proc.stdin is not None
+        proc.stdin.write(json.dumps(spec).encode())
+        proc.stdin.close()
+    except BrokenPipeError:
+        pass
+    handle = RecorderHandle(proc, out)
+    if wait_ready:
+        handle.wait_ready(ready_timeout)
+    return handle
+
+
+# ---------------------------------------------------------------------------
+# The recorder process
+
+
+def leave_cpus(cpus: Sequence[int] | None = None) -> set[int]:
+    """Move off the loop's CPUs: to cpus, or, if pinned by the parent, to the other CPUs."""
+    try:
+        if cpus:
+            os.sched_setaffinity(0, set(cpus))
+        else:
+            mine = os.sched_getaffinity(0)
+            every = set(range(os.cpu_count() or 1))
+            others = every - mine
+            if others and mine < every:
+                with contextlib.suppress(OSError):
+                    os.sched_setaffinity(0, others)
+        return set(os.sched_getaffinity(0))
+    except (AttributeError, OSError, ValueError):
+        return set()
+
+
+def _make_sink(spec: str, options: dict[str, Any], n: int, config_toml: str, metadata: dict[str, str]) -> Sink:
+    mod_name, _, attr = spec.partition(":")
+    if not mod_name or not attr:
+        raise ValueError(f"sink {spec!r} is not 'module:factory'")
+    factory = getattr(importlib.import_module(mod_name), attr)
+    return factory(n_joints=n, config_toml=config_toml, metadata=metadata, **options)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m telemetry.recorder", description=__doc__.splitlines()[0])
+    p.add_argument("--ring", required=True, help="shared memory name of the ring")
+    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.add_argument("--config", help="resolved config TOML file to embed")
+    p.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="extra rtctrl metadata")
+    p.add_argument("--sink", action="append", default=[], metavar="MODULE:FACTORY", help="extra sink")
+    p.add_argument("--spec", help="'-': read a JSON spec (config_toml, metadata, sinks, ...) from stdin")
+    p.add_argument("--poll-ms", type=float, default=20.0)
+    p.add_argument("--stale-s", type=float, default=1.0, help="0 = never end on a stalled producer")
+    p.add_argument("--compression", default=None, choices=["zstd", "lz4", "none"])
+    p.add_argument("--cpus", help="comma-separated CPUs to run on")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the recorder process; returns the exit code."""
+    args = _parser().parse_args(argv)
+    rec: Recorder | None = None
+    pending: list[str] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        reason = f"signal {signal.Signals(signum).name}"
+        if rec is None:
+            pending.append(reason)
+        else:
+            rec.request_stop(reason)
+
+    for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
+        signal.signal(sig, on_signal)
+    with contextlib.suppress(AttributeError, OSError):
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    try:
+        cpus = [int(c) for c in args.cpus.split(",") if c.strip()] if args.cpus else None
+    except ValueError:
+        print(f"recorder: bad --cpus {args.cpus!r}", file=sys.stderr)
+        return EXIT_START_FAILED
+    leave_cpus(cpus)
+
+    spec: dict[str, Any] = {}
+    try:
+        if args.spec == "-":
+            spec = json.loads(sys.stdin.read() or "{}")
+        config_toml = spec.get("config_toml", "")
+        if args.config:
+            config_toml = Path(args.config).read_text()
+        metadata = dict(spec.get("metadata", {}))
+        for kv in args.meta:
+            key, sep, value = kv.partition("=")
+            if not sep:
+                raise ValueError(f"--meta {kv!r} is not KEY=VALUE")
+            metadata[key] = value
+        sink_specs = [(s, o) for s, o in spec.get("sinks", [])] + [(s, {}) for s in args.sink]
+    except (OSError, ValueError, TypeError) as exc:
+        print(f"recorder: bad input: {exc}", file=sys.stderr)
+        return EXIT_START_FAILED
+
+    try:
+        ring = ShmRing.attach(args.ring)
+    except (OSError, ValueError) as exc:
+        print(f"recorder: cannot attach ring {args.ring!r}: {exc}", file=sys.stderr)
+        return EXIT_START_FAILED
+    n = ring.n_joints
+    if int(spec.get("n_joints", n)) != n:
+        print(f"recorder: ring {args.ring!r} has {n} joints, expected {spec['n_joints']}", file=sys.stderr)
+        ring.close()
+        return EXIT_START_FAILED
+    sinks: list[Sink] = []
+    try:
+        sinks.append(McapSink(
+            args.out, n, config_toml, metadata,
+            flush_period_s=float(spec.get("flush_period_s", 0.25)),
+            compression=args.compression or spec.get("compression", "zstd"),
+            fsync=bool(spec.get("fsync", True)),
+        ))
+        for s, opts in sink_specs:
+            sinks.append(_make_sink(s, opts, n, config_toml, metadata))
+    except Exception as exc:
+        print(f"recorder: cannot open sinks: {exc}", file=sys.stderr)
+        for s in sinks:
+            with contextlib.suppress(Exception):
+                s.close()
+        ring.close()
+        return EXIT_START_FAILED
+
+    rec = Recorder(ring, sinks, poll_s=args.poll_ms * 1e-3, stale_s=args.stale_s or None)
+    for reason in pending:
+        rec.request_stop(reason)
+    ring.set_consumer(os.getpid())
+    print(json.dumps({"ready": True, "pid": os.getpid(), "ring": ring.name, "out": args.out}), flush=True)
+    try:
+        rec.run()
+    finally:
+        ring.close()
+    stats = rec.stats()
+    print(json.dumps(stats), flush=True)
+    return EXIT_SINK_FAILED if rec.sink_errors else EXIT_OK
+
+
+if __name__ == "__main__":
+    sys.exit(main())

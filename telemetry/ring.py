@@ -1,0 +1,438 @@
+"""Shared-memory single-producer single-consumer rings: telemetry rows and events.
+
+The controller loop (producer) writes rows into a block of shared memory and the
+recorder process (consumer) copies them out. The producer never waits, allocates,
+locks or makes a system call: a full ring drops the row and counts it.
+
+Layout of the segment (all words int64, little-endian):
+
+- header, 512 bytes: constants (magic, version, capacity, n_joints, ...), then the
+  producer-written words (head, dropped, heartbeat, event head, events dropped) on
+  their own cache lines, then the consumer-written words (tail, event tail), so the
+  two sides never write the same cache line;
+- `capacity` rows of `telemetry.schema.row_dtype(n)`, seen as 2-D float64 F and
+  int64 I arrays for `rt_ctrl.tap.tap_row`;
+- `ev_capacity` event records of EVENT_DTYPE (160 bytes each).
+
+head and tail count rows ever written and consumed; slot = index % capacity.
+
+Memory ordering. The producer writes a row, then stores head + 1; the consumer
+loads head, then copies the rows below it, then stores the new tail. Each index is
+one aligned 8-byte store, which is atomic on x86-64, and x86-64 (TSO) keeps stores
+in program order and loads in program order, so a reader on another core that sees
+the new head also sees the row. The Python methods rely on that (the interpreter
+cannot reorder across the numba call that writes the row). On a weakly ordered CPU
+(ARM, POWER) the Python path would need a release fence before the head store and
+an acquire fence after the head load; the numba kernels `ring_reserve` and
+`ring_commit` use acquire loads and release stores and are correct everywhere.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import sys
+from multiprocessing import resource_tracker
+from multiprocessing.shared_memory import SharedMemory
+
+import numpy as np
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from telemetry.schema import _check_n, row_dtype
+
+MAGIC = int.from_bytes(b"RTCRING\x00", "little")
+VERSION = 1
+
+# Header words (index into the int64 header view H).
+W_MAGIC = 0
+W_VERSION = 1
+W_CAPACITY = 2
+W_N_JOINTS = 3
+W_ROW_WORDS = 4
+W_EV_CAPACITY = 5
+W_EV_SIZE = 6
+W_PRODUCER_PID = 7
+W_CLOSED = 8
+W_CONSUMER_PID = 9
+W_ROWS_OFFSET = 10
+W_EV_OFFSET = 11
+# Written by the producer only (byte 128: own cache line pair).
+HEAD = 16
+DROPPED = 17
+HEARTBEAT = 18
+EV_HEAD = 19
+EV_DROPPED = 20
+# Written by the consumer only (byte 256).
+TAIL = 32
+EV_TAIL = 33
+HEADER_WORDS = 64
+HEADER_BYTES = HEADER_WORDS * 8
+
+KIND_BYTES = 32
+DETAIL_BYTES = 104
+EVENT_DTYPE = np.dtype(
+    [("t", "<f8"), ("tick", "<i8"), ("joint", "<i8"), ("kind", f"S{KIND_BYTES}"), ("detail", f"S{DETAIL_BYTES}")]
+)
+assert EVENT_DTYPE.itemsize == 160
+
+# Names of the rings created by this process (their resource-tracker entry is the producer's).
+_CREATED: set[str] = set()
+
+DEFAULT_CAPACITY = 1 << 15  # 32.8 s of rows at 1 kHz
+DEFAULT_EV_CAPACITY = 1024
+
+
+# ---------------------------------------------------------------------------
+# numba kernels (for a numba-compiled producer; H is the int64 header view)
+
+
+def _item_ptr(context, builder, signature, args):
+    aryty = signature.args[0]
+    ary = context.make_array(aryty)(context, builder, args[0])
+    idx = context.cast(builder, args[1], signature.args[1], types.intp)
+    return cgutils.get_item_pointer(context, builder, aryty, ary, [idx])
+
+
+@intrinsic
+def load_acquire(typingctx, arr, idx):
+    """Atomic acquire load of the int64 arr[idx]."""
+    if not (isinstance(arr, types.Array) and arr.dtype == types.int64 and isinstance(idx, types.Integer)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.load_atomic(_item_ptr(context, builder, signature, args), "acquire", 8)
+
+    return types.int64(arr, idx), codegen
+
+
+@intrinsic
+def store_release(typingctx, arr, idx, value):
+    """Atomic release store of value into the int64 arr[idx]."""
+    if not (isinstance(arr, types.Array) and arr.dtype == types.int64 and isinstance(idx, types.Integer)):
+        return None
+
+    def codegen(context, builder, signature, args):
+        v = context.cast(builder, args[2], signature.args[2], types.int64)
+        builder.store_atomic(v, _item_ptr(context, builder, signature, args), "release", 8)
+        return context.get_dummy_value()
+
+    return types.void(arr, idx, value), codegen
+
+
+@njit(cache=True, nogil=True)
+def ring_reserve(H: np.ndarray) -> int:
+    """Slot for the next row, or -1 when the ring is full (the row is counted as dropped)."""
+    head = H[HEAD]
+    cap = H[W_CAPACITY]
+    if head - load_acquire(H, TAIL) >= cap:
+        H[DROPPED] += 1
+        return -1
+    return head % cap
+
+
+@njit(cache=True, nogil=True)
+def ring_commit(H: np.ndarray) -> None:
+    """Publish the row written into the reserved slot."""
+    store_release(H, HEAD, H[HEAD] + 1)
+
+
+# ---------------------------------------------------------------------------
+
+
+def _clip(text: str, size: int) -> bytes:
+    """UTF-8 bytes of text cut to at most size bytes on a character boundary."""
+    raw = str(text).encode("utf-8", "replace")
+    if len(raw) <= size:
+        return raw
+    return raw[:size].decode("utf-8", "ignore").encode("utf-8")
+
+
+def _align(n: int, a: int = 64) -> int:
+    return (n + a - 1) // a * a
+
+
+class ShmRing:
+    """SPSC ring of telemetry rows (and a small ring of events) in shared memory.
+
+    Producer: `ShmRing.create(n, capacity)`; per tick `r = try_reserve()`, and if
+    r >= 0 write row r (e.g. `tap_row(ring.F, ring.I, r, ...)`) then `commit()`.
+    `put_event(...)` for rare events, `beat()` while idle, `close()` at the end
+    (marks the ring closed, unmaps and unlinks). Consumer: `ShmRing.attach(name)`,
+    `read_available()`, `read_events()`, `close()` (unmaps only).
+    One producer thread and one consumer thread; neither ever waits on the other.
+    """
+
+    def __init__(self, shm: SharedMemory, owner: bool) -> None:
+        self._shm = shm
+        self.owner = owner
+        self.name = shm.name
+        buf = shm.buf
+        if len(buf) < HEADER_BYTES:
+            raise ValueError(f"shared memory {shm.name!r} is too small for a ring header")
+        self._hv = buf[:HEADER_BYTES].cast("q")
+        self.H = np.ndarray((HEADER_WORDS,), dtype=np.int64, buffer=buf)
+        H = self.H
+        if H[W_MAGIC] != MAGIC:
+            raise ValueError(f"shared memory {shm.name!r} is not an rt-ctrl telemetry ring (bad magic)")
+        if H[W_VERSION] != VERSION:
+            raise ValueError(f"ring {shm.name!r} has version {int(H[W_VERSION])}, expected {VERSION}")
+        self.capacity = int(H[W_CAPACITY])
+        self.n_joints = int(H[W_N_JOINTS])
+        self.ev_capacity = int(H[W_EV_CAPACITY])
+        dt = row_dtype(self.n_joints)
+        rows_off, ev_off = int(H[W_ROWS_OFFSET]), int(H[W_EV_OFFSET])
+        if (
+            self.capacity < 1
+            or self.ev_capacity < 1
+            or H[W_ROW_WORDS] * 8 != dt.itemsize
+            or H[W_EV_SIZE] != EVENT_DTYPE.itemsize
+            or rows_off < HEADER_BYTES
+            or ev_off < rows_off + self.capacity * dt.itemsize
+            or len(buf) < ev_off + self.ev_capacity * EVENT_DTYPE.itemsize
+        ):
+            raise ValueError(f"ring {shm.name!r} has an inconsistent header")
+        self.rows = np.ndarray((self.capacity,), dtype=dt, buffer=buf, offset=rows_off)
+        width = dt.itemsize // 8
+        self.F = self.rows.view(np.float64).reshape(self.capacity, width)
+        self.I = self.rows.view(np.int64).reshape(self.capacity, width)
+        self.events = np.ndarray((self.ev_capacity,), dtype=EVENT_DTYPE, buffer=buf, offset=ev_off)
+        self._released = False
+
+    # -- construction ------------------------------------------------------------
+
+    @classmethod
+    def create(
+        cls, n_joints: int, capacity: int = DEFAULT_CAPACITY, name: str | None = None,
+        ev_capacity: int = DEFAULT_EV_CAPACITY,
+    ) -> ShmRing:
+        """Create a ring (producer side; this object unlinks it on close)."""
+        n = _check_n(n_joints)
+        capacity, ev_capacity = int(capacity), int(ev_capacity)
+        if capacity < 1 or ev_capacity < 1:
+            raise ValueError("capacity and ev_capacity must be >= 1")
+        dt = row_dtype(n)
+        rows_off = HEADER_BYTES
+        ev_off = _align(rows_off + capacity * dt.itemsize)
+        size = ev_off + ev_capacity * EVENT_DTYPE.itemsize
+        shm = SharedMemory(name=name, create=True, size=size)
+        try:
+            H = np.ndarray((HEADER_WORDS,), dtype=np.int64, buffer=shm.buf)
+            # Touch every page now, so the loop never takes a first-touch page fault.
+            np.ndarray((size,), dtype=np.uint8, buffer=shm.buf)[:] = 0
+            H[W_VERSION] = VERSION
+            H[W_CAPACITY] = capacity
+            H[W_N_JOINTS] = n
+            H[W_ROW_WORDS] = dt.itemsize // 8
+            H[W_EV_CAPACITY] = ev_capacity
+            H[W_EV_SIZE] = EVENT_DTYPE.itemsize
+            H[W_PRODUCER_PID] = os.getpid()
+            H[W_ROWS_OFFSET] = rows_off
+            H[W_EV_OFFSET] = ev_off
+            H[W_MAGIC] = MAGIC  # last: a reader seeing the magic sees a complete header
+            del H
+            ring = cls(shm, owner=True)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                shm.close()
+            shm.unlink()
+            raise
+        _CREATED.add(ring.name)
+        return ring
+
+    @classmethod
+    def attach(cls, name: str) -> ShmRing:
+        """Attach to an existing ring by name (consumer side; never unlinks it)."""
+        if sys.version_info >= (3, 13):
+            shm = SharedMemory(name=name, create=False, track=False)
+        else:
+            shm = SharedMemory(name=name, create=False)
+            # Before 3.13 attaching registers the segment with this process's resource
+            # tracker, which would unlink it (the producer's) when this process exits.
+            # A ring created by this same process shares that one entry: leave it.
+            if shm.name not in _CREATED:
+                with contextlib.suppress(Exception):
+                    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+        try:
+            return cls(shm, owner=False)
+        except BaseException:
+            with contextlib.suppress(Exception):
+                shm.close()
+            raise
+
+    # -- producer ----------------------------------------------------------------
+
+    def try_reserve(self) -> int:
+        """Slot for the next row, or -1 when the ring is full (the row is counted as dropped)."""
+        h = self._hv
+        head = h[HEAD]
+        if head - h[TAIL] >= self.capacity:
+            h[DROPPED] += 1
+            return -1
+        return head % self.capacity
+
+    def commit(self) -> None:
+        """Publish the row written into the slot try_reserve returned."""
+        h = self._hv
+        h[HEAD] += 1  # one aligned 8-byte store, after the row's stores (see the module doc)
+
+    def push(self, row: np.void | np.ndarray) -> bool:
+        """Copy one row_dtype row in (convenience, not for the hot path); False if dropped."""
+        r = self.try_reserve()
+        if r < 0:
+            return False
+        self.rows[r] = row
+        self.commit()
+        return True
+
+    def beat(self) -> None:
+        """Heartbeat while no rows flow (rows and drops count as beats too)."""
+        self._hv[HEARTBEAT] += 1
+
+    def put_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> bool:
+        """Queue one event (kind and detail cut to 32 and 104 UTF-8 bytes); False if dropped."""
+        h = self._hv
+        head = h[EV_HEAD]
+        if head - h[EV_TAIL] >= self.ev_capacity:
+            h[EV_DROPPED] += 1
+            return False
+        self.events[head % self.ev_capacity] = (
+            float(t), int(tick), int(joint), _clip(kind, KIND_BYTES), _clip(detail, DETAIL_BYTES)
+        )
+        h[EV_HEAD] = head + 1
+        return True
+
+    def mark_closed(self) -> None:
+        """Tell the consumer that no more rows will come."""
+        self._hv[W_CLOSED] = 1
+
+    # -- consumer ----------------------------------------------------------------
+
+    def read_available(self, max_rows: int | None = None) -> np.ndarray:
+        """Copy out up to max_rows committed rows, oldest first, and free their slots."""
+        h = self._hv
+        head = h[HEAD]  # load head before the rows (see the module doc)
+        tail = h[TAIL]
+        k = head - tail
+        if not 0 <= k <= self.capacity:
+            raise RuntimeError(f"ring {self.name!r} is corrupt: head {head}, tail {tail}")
+        if max_rows is not None:
+            k = min(k, max(int(max_rows), 0))
+        out = np.empty(k, dtype=self.rows.dtype)
+        if k:
+            start = tail % self.capacity
+            first = min(k, self.capacity - start)
+            out[:first] = self.rows[start : start + first]
+            out[first:] = self.rows[: k - first]
+            h[TAIL] = tail + k  # after the copy: the producer may now reuse the slots
+        return out
+
+    def read_events(self, max_events: int | None = None) -> list[dict]:
+        """Take up to max_events queued events as dicts (t, tick, kind, joint, detail)."""
+        h = self._hv
+        head = h[EV_HEAD]
+        tail = h[EV_TAIL]
+        k = head - tail
+        if not 0 <= k <= self.ev_capacity:
+            raise RuntimeError(f"ring {self.name!r} event queue is corrupt: head {head}, tail {tail}")
+        if max_events is not None:
+            k = min(k, max(int(max_events), 0))
+        idx = (tail + np.arange(k)) % self.ev_capacity
+        recs = self.events[idx]  # fancy indexing copies
+        h[EV_TAIL] = tail + k
+        return [
+            {
+                "t": float(r["t"]),
+                "tick": int(r["tick"]),
+                "kind": r["kind"].decode("utf-8", "replace"),
+                "joint": int(r["joint"]),
+                "detail": r["detail"].decode("utf-8", "replace"),
+            }
+            for r in recs
+        ]
+
+    def set_consumer(self, pid: int) -> None:
+        """Record the consumer's pid in the header (informational)."""
+        self._hv[W_CONSUMER_PID] = int(pid)
+
+    # -- state -------------------------------------------------------------------
+
+    @property
+    def head(self) -> int:
+        """Rows committed so far."""
+        return self._hv[HEAD]
+
+    @property
+    def tail(self) -> int:
+        """Rows consumed so far."""
+        return self._hv[TAIL]
+
+    @property
+    def available(self) -> int:
+        """Rows committed and not yet consumed."""
+        return self._hv[HEAD] - self._hv[TAIL]
+
+    @property
+    def dropped(self) -> int:
+        """Rows dropped because the ring was full."""
+        return self._hv[DROPPED]
+
+    @property
+    def events_dropped(self) -> int:
+        """Events dropped because the event ring was full."""
+        return self._hv[EV_DROPPED]
+
+    @property
+    def progress(self) -> int:
+        """A counter that grows whenever the producer does anything (rows, drops, events, beats)."""
+        h = self._hv
+        return h[HEAD] + h[DROPPED] + h[HEARTBEAT] + h[EV_HEAD] + h[EV_DROPPED]
+
+    @property
+    def closed(self) -> bool:
+        """True once the producer has marked the ring closed."""
+        return bool(self._hv[W_CLOSED])
+
+    @property
+    def producer_pid(self) -> int:
+        """Pid of the process that created the ring."""
+        return self._hv[W_PRODUCER_PID]
+
+    @property
+    def consumer_pid(self) -> int:
+        """Pid the consumer recorded with set_consumer (0 if none)."""
+        return self._hv[W_CONSUMER_PID]
+
+    # -- teardown ------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Producer: mark closed, unmap, unlink. Consumer: unmap. Idempotent.
+
+        Unmapping is skipped (left to process exit) while outside code still holds
+        views such as F or I.
+        """
+        if self._released:
+            return
+        self._released = True
+        if self.owner:
+            self.mark_closed()
+        self._hv.release()
+        for attr in ("H", "rows", "F", "I", "events"):
+            setattr(self, attr, None)
+        with contextlib.suppress(BufferError):
+            self._shm.close()
+        if self.owner:
+            _CREATED.discard(self.name)
+            with contextlib.suppress(FileNotFoundError):
+                self._shm.unlink()
+
+    def __enter__(self) -> ShmRing:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        side = "producer" if self.owner else "consumer"
+        return f"ShmRing({self.name!r}, n_joints={self.n_joints}, capacity={self.capacity}, {side})"

@@ -1,0 +1,535 @@
+"""Shared-memory telemetry ring and the recorder process (real shared memory, real processes)."""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+import tracemalloc
+from multiprocessing.shared_memory import SharedMemory
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numba import njit
+
+from rt_ctrl.law import N_STATE, S_SHIFT, S_SING
+from rt_ctrl.tap import RowBlock, columns, tap_row
+from telemetry.mcap_read import read_log
+from telemetry.recorder import DROP_EVENT, LOST_EVENT, STALE_EVENT, Recorder, pid_alive, start_recorder
+from telemetry.ring import DETAIL_BYTES, HEAD, TAIL, ShmRing, ring_commit, ring_reserve
+from telemetry.schema import row_dtype
+
+REPO = Path(__file__).resolve().parents[1]
+CONFIG = '[run]\nduration = 20.0\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\n'
+N = 2
+
+# A consumer process: attaches, reads (max_rows at a time, sleeping between reads)
+# until the ring is closed and empty, saves what it got.
+CONSUMER = """
+import sys, time
+import numpy as np
+from telemetry.ring import ShmRing
+name, out, max_rows, sleep_s = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+ring = ShmRing.attach(name)
+print("ready", flush=True)
+parts = []
+while True:
+    closed = ring.closed
+    rows = ring.read_available(max_rows)
+    if rows.size:
+        parts.append(rows)
+    elif closed:
+        break
+    if sleep_s:
+        time.sleep(sleep_s)
+np.save(out, np.concatenate(parts) if parts else ring.rows[:0].copy())
+ring.close()
+"""
+
+# A producer process: creates a ring, prints its name, waits for "go", writes rows and
+# an event, prints "written" and then hangs (to be killed) or closes (given "close").
+PRODUCER = """
+import sys
+import numpy as np
+from rt_ctrl.law import N_STATE
+from rt_ctrl.tap import columns, tap_row
+from telemetry.ring import ShmRing
+count = int(sys.argv[1])
+ring = ShmRing.create(2, 1 << 14)
+print(ring.name, flush=True)
+sys.stdin.readline()
+cols = columns(2)
+q = np.zeros(2)
+S = np.zeros((N_STATE, 2))
+for i in range(count):
+    r = ring.try_reserve()
+    if r >= 0:
+        q[0] = i
+        tap_row(ring.F, ring.I, r, cols, i * 1e-3, i, q, q, q, q, S, q, i, 0, 0)
+        ring.commit()
+ring.put_event(0.5, "singularity", 1, "xi=1.0", 500)
+print("written", flush=True)
+if sys.stdin.readline().strip() == "close":
+    ring.close()
+"""
+
+
+class Inputs:
+    """Per-tick tap inputs with distinct values, and the rows they make."""
+
+    def __init__(self, count: int, n: int = N, seed: int = 0) -> None:
+        rng = np.random.default_rng(seed)
+        self.count, self.n = count, n
+        self.t = np.arange(count) * 1e-3
+        self.q, self.dq, self.qd, self.dqd, self.tau = rng.normal(size=(5, count, n))
+        self.S = rng.normal(size=(count, N_STATE, n))
+        for k in (S_SING, S_SHIFT):  # flags are 0.0 / 1.0 (bool on the wire)
+            self.S[:, k, :] = rng.random((count, n)) < 0.3
+        self.lat = rng.integers(-(10**6), 10**9, size=count)
+        self.cols = columns(n)
+        block = RowBlock(n, count)
+        for i in range(count):
+            self.tap(block.F, block.I, i, i)
+        self.rows = block.rows
+
+    def tap(self, F: np.ndarray, I: np.ndarray, r: int, i: int) -> None:
+        """Write tick i's row into slot r."""
+        tap_row(F, I, r, self.cols, self.t[i], i, self.q[i], self.dq[i], self.qd[i], self.dqd[i],
+                self.S[i], self.tau[i], int(self.lat[i]), 2 * i, 3 * i)
+
+
+def same_bits(a: np.ndarray, b: np.ndarray) -> None:
+    """Rows equal bit for bit."""
+    assert a.dtype == b.dtype
+    assert a.shape == b.shape
+    np.testing.assert_array_equal(a.view(np.int64), b.view(np.int64))
+
+
+def spawn(code: str, *args: object) -> subprocess.Popen:
+    """A Python child running code, with pipes."""
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.Popen([sys.executable, "-c", code, *map(str, args)], stdin=subprocess.PIPE,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+
+
+@pytest.fixture
+def ring():
+    r = ShmRing.create(N, 64)
+    yield r
+    r.close()
+
+
+# -- the ring in one process ------------------------------------------------------------
+
+
+def test_layout_views_and_attach(ring: ShmRing) -> None:
+    c = ShmRing.attach(ring.name)
+    try:
+        assert (c.n_joints, c.capacity, c.owner) == (N, 64, False)
+        assert ring.rows.dtype == row_dtype(N)
+        assert ring.F.shape == ring.I.shape == (64, row_dtype(N).itemsize // 8)
+        assert np.shares_memory(ring.F, ring.rows) and np.shares_memory(ring.I, ring.rows)
+        assert ring.rows.ctypes.data % 64 == 0
+        assert ring.producer_pid == os.getpid()
+        ring.rows[0]["tick"] = 7  # same memory on the other side
+        assert c.rows[0]["tick"] == 7
+        assert not c.closed
+        ring.mark_closed()
+        assert c.closed
+    finally:
+        c.close()
+    assert os.path.exists(f"/dev/shm/{ring.name}")  # a consumer never unlinks
+
+
+def test_attach_refuses_missing_and_foreign_segments() -> None:
+    with pytest.raises(FileNotFoundError):
+        ShmRing.attach("rtctrl_no_such_ring")
+    shm = SharedMemory(create=True, size=4096)
+    try:
+        with pytest.raises(ValueError, match="not an rt-ctrl telemetry ring"):
+            ShmRing.attach(shm.name)
+    finally:
+        shm.close()
+        shm.unlink()
+
+
+def test_close_unlinks_and_is_idempotent() -> None:
+    r = ShmRing.create(1, 4)
+    F = r.F  # a view still held: unmapping waits for process exit, unlinking does not
+    r.close()
+    r.close()
+    assert not os.path.exists(f"/dev/shm/{r.name}")
+    del F
+
+
+def test_wrap_around_keeps_order(ring: ShmRing) -> None:
+    src = Inputs(1000)
+    c = ShmRing.attach(ring.name)
+    try:
+        got = []
+        i = k = 0
+        sizes = [1, 7, 63, 64, 5, 30]
+        while i < src.count:
+            for _ in range(min(sizes[k % len(sizes)], ring.capacity - ring.available, src.count - i)):
+                r = ring.try_reserve()
+                assert r == i % ring.capacity
+                src.tap(ring.F, ring.I, r, i)
+                ring.commit()
+                i += 1
+            got.append(c.read_available(max_rows=(k % 5) * 13 + 1))
+            k += 1
+        got.append(c.read_available())
+        same_bits(np.concatenate(got), src.rows)
+        assert ring.dropped == 0 and c.available == 0 and ring.tail == src.count
+    finally:
+        c.close()
+
+
+def test_full_ring_drops_and_counts(ring: ShmRing) -> None:
+    for _ in range(64):
+        assert ring.try_reserve() >= 0
+        ring.commit()
+    assert [ring.try_reserve() for _ in range(10)] == [-1] * 10
+    assert ring.dropped == 10 and ring.head == 64
+    assert ring.read_available(3).shape == (3,)
+    assert ring.try_reserve() == 64 % 64
+
+
+def test_events_queue_drops_and_clips() -> None:
+    r = ShmRing.create(N, 8, ev_capacity=4)
+    try:
+        long = "é" * 200
+        for k in range(10):
+            r.put_event(0.1 * k, "singularity", k % 2, long if k == 0 else f"k={k}", 100 + k)
+        assert r.events_dropped == 6
+        evs = r.read_events()
+        assert [e["tick"] for e in evs] == [100, 101, 102, 103]
+        assert evs[1] == {"t": 0.1, "tick": 101, "kind": "singularity", "joint": 1, "detail": "k=1"}
+        assert evs[0]["detail"] == "é" * (DETAIL_BYTES // 2)  # cut on a character boundary
+        assert r.put_event(2.0, "shift_start", 0, "", 2000)
+        assert r.read_events(max_events=5)[0]["kind"] == "shift_start"
+    finally:
+        r.close()
+
+
+def test_producer_allocates_nothing() -> None:
+    r = ShmRing.create(N, 16384)
+    try:
+        cols = columns(N)
+        q, S = np.ones(N), np.ones((N_STATE, N))
+        F, I = r.F, r.I
+        reserve, commit = r.try_reserve, r.commit
+
+        def loop(count: int, t0: int) -> None:
+            for i in range(t0, t0 + count):
+                slot = reserve()
+                if slot >= 0:
+                    tap_row(F, I, slot, cols, 1e-3 * i, i, q, q, q, q, S, q, i, i, i)
+                    commit()
+
+        loop(200, 0)  # warm up (numba load, first-call caches)
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+            loop(10_000, 200)  # all committed
+            mid = tracemalloc.get_traced_memory()[0]
+            loop(10_000, 10_200)  # ring full: every row dropped
+            after = tracemalloc.get_traced_memory()[0]
+        finally:
+            tracemalloc.stop()
+        assert r.head == 16384 and r.dropped == 20_200 - 16384
+        assert mid - before < 1024, f"{mid - before} bytes over 10,000 committed rows"
+        assert after - mid < 1024, f"{after - mid} bytes over 10,000 dropped rows"
+    finally:
+        r.close()
+
+
+@njit(cache=True, nogil=True)
+def _tap_ring(H, F, I, cols, t, tick, q, dq, q_d, dq_d, S, tau, lat, comp, age):  # noqa: ANN001, ANN202
+    """A fused reserve + tap + commit kernel, as a numba loop would write it."""
+    r = ring_reserve(H)
+    if r < 0:
+        return False
+    tap_row(F, I, r, cols, t, tick, q, dq, q_d, dq_d, S, tau, lat, comp, age)
+    ring_commit(H)
+    return True
+
+
+def test_numba_kernels_match_python_path() -> None:
+    src = Inputs(40)
+    a, b = ShmRing.create(N, 32), ShmRing.create(N, 32)
+    try:
+        for i in range(src.count):
+            ok = _tap_ring(b.H, b.F, b.I, src.cols, src.t[i], i, src.q[i], src.dq[i], src.qd[i], src.dqd[i],
+                           src.S[i], src.tau[i], int(src.lat[i]), 2 * i, 3 * i)
+            assert ok == (i < 32)
+            r = a.try_reserve()
+            if r >= 0:
+                src.tap(a.F, a.I, r, i)
+                a.commit()
+        assert (a.head, a.dropped) == (b.head, b.dropped) == (32, 8)
+        same_bits(b.read_available(), src.rows[:32])
+        same_bits(a.read_available(), src.rows[:32])
+    finally:
+        a.close()
+        b.close()
+
+
+def test_producer_cost_per_row() -> None:
+    """reserve + commit costs well under 1 us (min over repeats; about 0.2 us here)."""
+    r = ShmRing.create(N, 1 << 14)
+    try:
+        reserve, commit = r.try_reserve, r.commit
+        best = float("inf")
+        for _ in range(5):
+            r.H[TAIL] = r.H[HEAD]  # consume everything
+            t0 = time.perf_counter_ns()
+            for _ in range(10_000):
+                if reserve() >= 0:
+                    commit()
+            best = min(best, (time.perf_counter_ns() - t0) / 10_000)
+        assert r.dropped == 0
+        assert best < 1000, f"reserve+commit {best:.0f} ns per row"
+    finally:
+        r.close()
+
+
+# -- the ring across processes ----------------------------------------------------------
+
+
+def _consume(ring: ShmRing, out: Path, max_rows: int, sleep_s: float) -> subprocess.Popen:
+    p = spawn(CONSUMER, ring.name, out, max_rows, sleep_s)
+    assert p.stdout.readline().strip() == "ready", p.stderr.read()
+    return p
+
+
+def test_wrap_across_processes_none_lost(tmp_path: Path) -> None:
+    src = Inputs(20_000)
+    ring = ShmRing.create(N, 8)
+    try:
+        p = _consume(ring, tmp_path / "got.npy", 3, 0.0)
+        deadline = time.monotonic() + 20
+        for i in range(src.count):
+            while ring.available >= ring.capacity:  # test-only backpressure: wait for room
+                assert time.monotonic() < deadline and p.poll() is None, "consumer stalled"
+            r = ring.try_reserve()
+            src.tap(ring.F, ring.I, r, i)
+            ring.commit()
+        ring.mark_closed()
+        assert p.wait(20) == 0, p.stderr.read()
+        assert ring.dropped == 0
+        same_bits(np.load(tmp_path / "got.npy"), src.rows)
+    finally:
+        ring.close()
+
+
+def test_slow_consumer_gets_exactly_the_rows_not_dropped(tmp_path: Path) -> None:
+    src = Inputs(3000)
+    ring = ShmRing.create(N, 16)
+    try:
+        p = _consume(ring, tmp_path / "got.npy", 4, 0.0005)
+        committed = []
+        for i in range(src.count):
+            r = ring.try_reserve()
+            if r >= 0:
+                src.tap(ring.F, ring.I, r, i)
+                ring.commit()
+                committed.append(i)
+            if i % 16 == 0:
+                time.sleep(0)  # let the consumer in now and then
+        ring.mark_closed()
+        assert p.wait(20) == 0, p.stderr.read()
+        got = np.load(tmp_path / "got.npy")
+        assert ring.dropped > 0
+        assert ring.dropped + len(got) == src.count
+        assert got["tick"].tolist() == committed
+        same_bits(got, src.rows[committed])
+    finally:
+        ring.close()
+
+
+# -- the recorder -------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("capacity", [1 << 15, 512])
+def test_recorder_writes_every_row_or_counts_the_drops(tmp_path: Path, capacity: int) -> None:
+    src = Inputs(20_000, seed=3)
+    out = tmp_path / "run.mcap"
+    ring = ShmRing.create(N, capacity)
+    try:
+        h = start_recorder(ring.name, out, N, CONFIG, {"controller": "nfppc"})
+        assert h.alive and ring.consumer_pid == h.pid
+        committed = []
+        for i in range(src.count):  # full speed, never waits
+            r = ring.try_reserve()
+            if r >= 0:
+                src.tap(ring.F, ring.I, r, i)
+                ring.commit()
+                committed.append(i)
+        ring.put_event(12.0, "singularity", 1, "xi=1.0003", 12000)
+        ring.mark_closed()
+        assert h.wait(10) == 0  # ends by itself on `closed`
+        assert not h.alive
+    finally:
+        ring.close()
+    assert h.summary is not None and h.summary["end"] == "closed"
+    log = read_log(out)
+    assert not log.truncated
+    assert log.config_toml == CONFIG and log.info["controller"] == "nfppc"
+    assert log.rows["tick"].tolist() == committed
+    same_bits(log.rows, src.rows[committed])
+    dropped = src.count - len(committed)
+    if capacity > src.count:
+        assert dropped == 0
+    else:
+        assert dropped > 0
+    assert h.summary["rows"] == len(committed) and h.summary["dropped_rows"] == dropped
+    kinds = [e["kind"] for e in log.events]
+    assert kinds == ["singularity", DROP_EVENT]
+    drop = log.events[-1]
+    assert drop["detail"] == f"dropped_rows={dropped} dropped_events=0"
+    assert drop["tick"] == committed[-1]
+    stats = log.metadata["telemetry"]
+    assert stats["dropped_rows"] == str(dropped) and stats["end"] == "closed" and stats["rows"] == str(len(committed))
+
+
+@pytest.mark.parametrize("reap", [True, False], ids=["reaped", "zombie"])
+def test_recorder_finishes_the_file_when_the_producer_is_killed(tmp_path: Path, reap: bool) -> None:
+    out = tmp_path / "killed.mcap"
+    prod = spawn(PRODUCER, 5000)
+    try:
+        name = prod.stdout.readline().strip()
+        assert name, prod.stderr.read()
+        h = start_recorder(name, out, N, CONFIG, {}, poll_s=0.01)
+        prod.stdin.write("go\n")
+        prod.stdin.flush()
+        assert prod.stdout.readline().strip() == "written"
+        prod.send_signal(signal.SIGKILL)
+        if reap:
+            prod.wait(5)
+        else:
+            time.sleep(0.05)
+            assert pid_alive(prod.pid) is False  # a zombie counts as gone
+        t0 = time.monotonic()
+        assert h.wait(5) == 0
+        assert time.monotonic() - t0 < 2.0
+    finally:
+        prod.kill()
+        prod.wait(5)
+    assert h.summary["end"] == LOST_EVENT
+    log = read_log(out)
+    assert not log.truncated
+    assert log.rows["tick"].tolist() == list(range(5000))
+    np.testing.assert_array_equal(log.rows["q"][:, 0], np.arange(5000.0))
+    assert [e["kind"] for e in log.events] == ["singularity", LOST_EVENT, DROP_EVENT]
+    assert log.events[-1]["detail"] == "dropped_rows=0 dropped_events=0"
+    assert log.metadata["telemetry"]["end"] == LOST_EVENT
+
+
+def test_recorder_stop_drains_and_finishes(tmp_path: Path) -> None:
+    src = Inputs(3000, seed=5)
+    out = tmp_path / "stopped.mcap"
+    with ShmRing.create(N, 4096) as ring:
+        h = start_recorder(ring, out, N, CONFIG)
+        for i in range(src.count):
+            r = ring.try_reserve()
+            src.tap(ring.F, ring.I, r, i)
+            ring.commit()
+        code = h.stop(10)  # the ring is still open: SIGTERM, drain what is there, finish
+        assert code == 0 and not h.alive
+    assert h.summary["end"] == "signal SIGTERM"
+    log = read_log(out)
+    assert not log.truncated
+    same_bits(log.rows, src.rows)
+
+
+def test_recorder_ends_on_a_stale_heartbeat_only_after_the_producer_started(tmp_path: Path) -> None:
+    out = tmp_path / "stale.mcap"
+    with ShmRing.create(N, 64) as ring:
+        h = start_recorder(ring, out, N, CONFIG, stale_s=0.3, poll_s=0.01)
+        time.sleep(0.5)  # no progress yet (e.g. waiting for the plant): keep waiting
+        assert h.alive
+        ring.beat()
+        for _ in range(10):
+            ring.push(np.zeros((), dtype=row_dtype(N)))
+        t0 = time.monotonic()
+        assert h.wait(5) == 0
+        assert 0.25 < time.monotonic() - t0 < 2.0
+    assert h.summary["end"] == STALE_EVENT
+    log = read_log(out)
+    assert len(log.rows) == 10 and not log.truncated
+    assert [e["kind"] for e in log.events] == [STALE_EVENT, DROP_EVENT]
+
+
+def test_recorder_start_failure_is_reported(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match="exited with code 2"):
+        start_recorder("rtctrl_no_such_ring", tmp_path / "x.mcap", N, CONFIG)
+    with ShmRing.create(N, 8) as ring, pytest.raises(RuntimeError, match="exited with code 2"):
+        start_recorder(ring, tmp_path / "missing_dir" / "x.mcap", N, CONFIG)
+
+
+def test_extra_sink_hook_in_the_recorder_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / "count_sink.py").write_text(
+        "import json\n"
+        "class CountSink:\n"
+        "    def __init__(self, path, n_joints, config_toml, metadata):\n"
+        "        self.path, self.rows, self.kinds = path, 0, []\n"
+        "    def write_rows(self, rows):\n"
+        "        self.rows += len(rows)\n"
+        "    def write_event(self, t, kind, joint=-1, detail='', tick=0):\n"
+        "        self.kinds.append(kind)\n"
+        "    def close(self):\n"
+        "        json.dump({'rows': self.rows, 'kinds': self.kinds}, open(self.path, 'w'))\n"
+        "def make(path, **kw):\n"
+        "    return CountSink(path, **kw)\n"
+    )
+    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
+    report = tmp_path / "count.json"
+    with ShmRing.create(N, 256) as ring:
+        h = start_recorder(ring, tmp_path / "x.mcap", N, CONFIG, sinks=[("count_sink:make", {"path": str(report)})])
+        for _ in range(100):
+            ring.push(np.zeros((), dtype=row_dtype(N)))
+        ring.mark_closed()
+        assert h.wait(10) == 0
+    assert json.loads(report.read_text()) == {"rows": 100, "kinds": [DROP_EVENT]}
+    assert len(read_log(tmp_path / "x.mcap").rows) == 100
+
+
+class _ListSink:
+    def __init__(self, fail: bool = False) -> None:
+        self.rows: list[np.ndarray] = []
+        self.events: list[tuple] = []
+        self.fail = fail
+        self.closed = False
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        if self.fail:
+            raise OSError("disk full")
+        self.rows.append(rows)
+
+    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
+        self.events.append((t, kind, joint, detail, tick))
+
+    def close(self) -> None:
+        self.closed = True
+
+
+def test_a_failing_sink_does_not_stop_the_others() -> None:
+    with ShmRing.create(N, 64) as ring:
+        good, bad = _ListSink(), _ListSink(fail=True)
+        rec = Recorder(ShmRing.attach(ring.name), [bad, good], poll_s=0.001, log=io.StringIO())
+        for k in range(50):
+            row = np.zeros((), dtype=row_dtype(N))
+            row["tick"] = k
+            ring.push(row)
+        ring.mark_closed()
+        assert rec.run() == "closed"
+        rec.ring.close()
+    assert np.concatenate(good.rows)["tick"].tolist() == list(range(50))
+    assert good.closed and bad.closed and rec.sink_errors >= 1
+    assert good.events[-1][1] == DROP_EVENT
