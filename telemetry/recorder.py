@@ -175,21 +175,22 @@ class Recorder:
             while not reason:
                 closed = ring.closed  # read before draining: everything below it is committed
                 got = self.drain(limit=ring.capacity)
+                now = time.monotonic()
+                prog = ring.progress
+                if prog != last_prog or got:
+                    last_prog, last_change, moving = prog, now, True
                 if closed:
                     reason = "closed"
                 elif self._stop:
                     reason = self._stop
-                else:
-                    now = time.monotonic()
-                    prog = ring.progress
-                    if prog != last_prog:
-                        last_prog, last_change, moving = prog, now, True
-                    if not pid_alive(self.producer_pid):
-                        reason = LOST_EVENT
-                    elif self.stale_s is not None and moving and now - last_change > self.stale_s:
-                        reason = STALE_EVENT
-                    elif got < self.batch:
-                        time.sleep(self.poll_s)
+                elif ring.closed:
+                    continue  # closed while draining: drain again and end as "closed"
+                elif not pid_alive(self.producer_pid):
+                    reason = LOST_EVENT
+                elif self.stale_s is not None and moving and now - last_change > self.stale_s:
+                    reason = STALE_EVENT
+                elif got < self.batch:
+                    time.sleep(self.poll_s)
         except Exception as exc:  # e.g. a corrupt ring: still finish the files
             reason = f"error: {exc}"
             self.sink_errors += 1
@@ -314,8 +315,16 @@ class RecorderHandle:
         self._collect()
         return code
 
-    def stop(self, timeout: float = 10.0) -> int:
-        """SIGTERM (drain, finish the file, exit), wait up to timeout, then SIGKILL; the exit code."""
+    def stop(self, timeout: float = 10.0, grace: float = 0.5) -> int:
+        """End the recorder; its exit code.
+
+        Waits up to grace for it to end by itself (it does once the ring is closed), then
+        sends SIGTERM (drain what is there, finish the file, exit 0), waits up to timeout,
+        then SIGKILLs.
+        """
+        if grace > 0 and self.proc.poll() is None:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(grace)
         if self.proc.poll() is None:
             with contextlib.suppress(ProcessLookupError):
                 self.proc.send_signal(signal.SIGTERM)
@@ -447,6 +456,12 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _say(msg: dict[str, Any]) -> None:
+    """One JSON line on stdout (nobody may be reading any more: the parent can be gone)."""
+    with contextlib.suppress(OSError, ValueError):
+        print(json.dumps(msg), flush=True)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the recorder process; returns the exit code."""
     args = _parser().parse_args(argv)
@@ -522,13 +537,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     for reason in pending:
         rec.request_stop(reason)
     ring.set_consumer(os.getpid())
-    print(json.dumps({"ready": True, "pid": os.getpid(), "ring": ring.name, "out": args.out}), flush=True)
+    _say({"ready": True, "pid": os.getpid(), "ring": ring.name, "out": args.out})
     try:
         rec.run()
     finally:
         ring.close()
-    stats = rec.stats()
-    print(json.dumps(stats), flush=True)
+    _say(rec.stats())
     return EXIT_SINK_FAILED if rec.sink_errors else EXIT_OK
 
 

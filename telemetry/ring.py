@@ -30,9 +30,9 @@ an acquire fence after the head load; the numba kernels `ring_reserve` and
 from __future__ import annotations
 
 import contextlib
+import mmap
 import os
 import sys
-from multiprocessing import resource_tracker
 from multiprocessing.shared_memory import SharedMemory
 
 import numpy as np
@@ -76,9 +76,6 @@ EVENT_DTYPE = np.dtype(
     [("t", "<f8"), ("tick", "<i8"), ("joint", "<i8"), ("kind", f"S{KIND_BYTES}"), ("detail", f"S{DETAIL_BYTES}")]
 )
 assert EVENT_DTYPE.itemsize == 160
-
-# Names of the rings created by this process (their resource-tracker entry is the producer's).
-_CREATED: set[str] = set()
 
 DEFAULT_CAPACITY = 1 << 15  # 32.8 s of rows at 1 kHz
 DEFAULT_EV_CAPACITY = 1024
@@ -153,6 +150,46 @@ def _align(n: int, a: int = 64) -> int:
     return (n + a - 1) // a * a
 
 
+class _Mapping:
+    """An existing POSIX shared memory segment mapped without the resource tracker."""
+
+    def __init__(self, name: str) -> None:
+        import _posixshmem
+
+        self.name = name.lstrip("/")
+        fd = _posixshmem.shm_open("/" + self.name, os.O_RDWR, mode=0o600)
+        try:
+            size = os.fstat(fd).st_size
+            if size == 0:
+                raise ValueError(f"shared memory {self.name!r} is empty, not an rt-ctrl telemetry ring")
+            self._mmap = mmap.mmap(fd, size)
+        finally:
+            os.close(fd)
+        self.buf = memoryview(self._mmap)
+
+    def close(self) -> None:
+        self.buf.release()
+        self._mmap.close()
+
+    def unlink(self) -> None:
+        raise RuntimeError("a consumer never unlinks the ring")
+
+
+def _attach_untracked(name: str) -> SharedMemory | _Mapping:
+    """Map an existing segment so that this process's exit never unlinks it.
+
+    Before Python 3.13, SharedMemory registers even an attached segment with the
+    resource tracker, which unlinks it (the producer's) when this process exits.
+    """
+    if sys.version_info >= (3, 13):
+        return SharedMemory(name=name, create=False, track=False)
+    try:
+        import _posixshmem  # noqa: F401
+    except ImportError:  # not POSIX: no resource tracker involved
+        return SharedMemory(name=name, create=False)
+    return _Mapping(name)
+
+
 class ShmRing:
     """SPSC ring of telemetry rows (and a small ring of events) in shared memory.
 
@@ -164,7 +201,7 @@ class ShmRing:
     One producer thread and one consumer thread; neither ever waits on the other.
     """
 
-    def __init__(self, shm: SharedMemory, owner: bool) -> None:
+    def __init__(self, shm: SharedMemory | _Mapping, owner: bool) -> None:
         self._shm = shm
         self.owner = owner
         self.name = shm.name
@@ -238,22 +275,12 @@ class ShmRing:
                 shm.close()
             shm.unlink()
             raise
-        _CREATED.add(ring.name)
         return ring
 
     @classmethod
     def attach(cls, name: str) -> ShmRing:
         """Attach to an existing ring by name (consumer side; never unlinks it)."""
-        if sys.version_info >= (3, 13):
-            shm = SharedMemory(name=name, create=False, track=False)
-        else:
-            shm = SharedMemory(name=name, create=False)
-            # Before 3.13 attaching registers the segment with this process's resource
-            # tracker, which would unlink it (the producer's) when this process exits.
-            # A ring created by this same process shares that one entry: leave it.
-            if shm.name not in _CREATED:
-                with contextlib.suppress(Exception):
-                    resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
+        shm = _attach_untracked(name)
         try:
             return cls(shm, owner=False)
         except BaseException:
@@ -423,7 +450,6 @@ class ShmRing:
         with contextlib.suppress(BufferError):
             self._shm.close()
         if self.owner:
-            _CREATED.discard(self.name)
             with contextlib.suppress(FileNotFoundError):
                 self._shm.unlink()
 

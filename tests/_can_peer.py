@@ -168,9 +168,32 @@ def run_garbage(a: argparse.Namespace) -> dict:
     return {"role": "garbage", "sent": sent}
 
 
+def run_leakcheck(a: argparse.Namespace) -> dict:
+    """Send frames with loopback_only on, in a namespace whose routes lead out through `a.dev`."""
+    stats = f"/sys/class/net/{a.dev}/statistics/tx_packets"
+    with open(stats) as f:
+        before = int(f.read())
+    tx = cb.open_bus(config(a))
+    rx = cb.open_bus(config(a))
+    try:
+        for i in range(a.rounds):
+            tx.send(can.Message(arbitration_id=cb.ID_STATE_HEAD, data=bytes(8), is_extended_id=False))
+            if i % 50 == 0:
+                time.sleep(0.001)
+        got = 0
+        while rx.recv(0.2) is not None:
+            got += 1
+    finally:
+        tx.shutdown()
+        rx.shutdown()
+    with open(stats) as f:
+        after = int(f.read())
+    return {"role": "leakcheck", "sent": a.rounds, "received": got, "dev_tx_packets": after - before}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("role", choices=["ctrl", "plant", "garbage"])
+    ap.add_argument("role", choices=["ctrl", "plant", "garbage", "leakcheck"])
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default=cb.UDP_DEFAULT_GROUP)
     ap.add_argument("--port", type=int, default=43113)
@@ -180,8 +203,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=0.3)
     ap.add_argument("--stale-ms", type=float, default=500.0)
     ap.add_argument("--timeout", type=float, default=20.0)
+    ap.add_argument("--dev", default="veth0")
     a = ap.parse_args()
-    res = {"ctrl": run_ctrl, "plant": run_plant, "garbage": run_garbage}[a.role](a)
+    res = {"ctrl": run_ctrl, "plant": run_plant, "garbage": run_garbage, "leakcheck": run_leakcheck}[a.role](a)
     emit(res)
     return 0
 

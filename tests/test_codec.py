@@ -92,10 +92,16 @@ def test_layout_matches_the_documented_offsets() -> None:
     assert c[0:4] == MAGIC_CMD and c[5] == KIND_CMD and len(c) == 60
 
 
-def test_bad_joint_counts_are_refused() -> None:
+def test_bad_joint_counts_and_fields_are_refused() -> None:
     for n in (0, 256):
         with pytest.raises(ValueError):
             StateCodec(n)
+    with pytest.raises(ValueError, match="seq -1"):
+        StateCodec(2).encode(StateMsg(2))  # seq -1: nothing to send yet
+    m = cmd_msg(2)
+    m.flags = 256
+    with pytest.raises(ValueError, match="flags"):
+        CmdCodec(2).encode(m)
 
 
 # -- rejection kinds --------------------------------------------------------------------------

@@ -20,7 +20,7 @@ from telemetry.mcap_read import read_log
 
 FIELDS = ("t", "q", "dq", "q_ref", "dq_ref", "s", "omega", "psi", "xi", "eps", "tau", "singular", "shifting")
 # Generous watchdogs for tests on a shared 2-core VM: they assert outcomes, not timing.
-LOOSE = ["--set", "safety.state_timeout_ms=200", "--set", "safety.command_timeout_ms=200"]
+LOOSE = ["--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"]
 
 
 def free_port() -> int:

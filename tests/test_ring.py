@@ -51,17 +51,23 @@ np.save(out, np.concatenate(parts) if parts else ring.rows[:0].copy())
 ring.close()
 """
 
-# A producer process: creates a ring, prints its name, waits for "go", writes rows and
-# an event, prints "written" and then hangs (to be killed) or closes (given "close").
+# A producer process: creates a ring (and, given an output path, starts its own
+# recorder, as the controller node does), prints the ring name, waits for "go", writes
+# rows and an event, prints "written" and then hangs (to be killed).
 PRODUCER = """
-import sys
+import os, sys
 import numpy as np
 from rt_ctrl.law import N_STATE
 from rt_ctrl.tap import columns, tap_row
+from telemetry.recorder import start_recorder
 from telemetry.ring import ShmRing
-count = int(sys.argv[1])
+count, out = int(sys.argv[1]), sys.argv[2]
 ring = ShmRing.create(2, 1 << 14)
-print(ring.name, flush=True)
+if out:
+    h = start_recorder(ring, out, 2, "", {}, poll_s=0.01)
+    print(ring.name, h.pid, flush=True)
+else:
+    print(ring.name, 0, flush=True)
 sys.stdin.readline()
 cols = columns(2)
 q = np.zeros(2)
@@ -74,8 +80,9 @@ for i in range(count):
         ring.commit()
 ring.put_event(0.5, "singularity", 1, "xi=1.0", 500)
 print("written", flush=True)
-if sys.stdin.readline().strip() == "close":
-    ring.close()
+if sys.stdin.readline().strip() == "close-and-exit":
+    ring.mark_closed()
+    os._exit(0)  # at once, without unlinking (the resource tracker does that)
 """
 
 
@@ -398,30 +405,38 @@ def test_recorder_writes_every_row_or_counts_the_drops(tmp_path: Path, capacity:
     assert stats["dropped_rows"] == str(dropped) and stats["end"] == "closed" and stats["rows"] == str(len(committed))
 
 
-@pytest.mark.parametrize("reap", [True, False], ids=["reaped", "zombie"])
-def test_recorder_finishes_the_file_when_the_producer_is_killed(tmp_path: Path, reap: bool) -> None:
+@pytest.mark.parametrize("how", ["sibling-reaped", "sibling-zombie", "parent"])
+def test_recorder_finishes_the_file_when_the_producer_is_killed(tmp_path: Path, how: str) -> None:
+    """SIGKILL of the producer: the recorder notices (pid gone or zombie) and finishes the MCAP."""
     out = tmp_path / "killed.mcap"
-    prod = spawn(PRODUCER, 5000)
+    own = how == "parent"  # the producer started the recorder itself (the controller node's way)
+    prod = spawn(PRODUCER, 5000, out if own else "")
+    h = None
     try:
-        name = prod.stdout.readline().strip()
-        assert name, prod.stderr.read()
-        h = start_recorder(name, out, N, CONFIG, {}, poll_s=0.01)
+        name, rec_pid = prod.stdout.readline().split()
+        if not own:
+            h = start_recorder(name, out, N, CONFIG, {}, poll_s=0.01)
         prod.stdin.write("go\n")
         prod.stdin.flush()
         assert prod.stdout.readline().strip() == "written"
         prod.send_signal(signal.SIGKILL)
-        if reap:
-            prod.wait(5)
-        else:
-            time.sleep(0.05)
-            assert pid_alive(prod.pid) is False  # a zombie counts as gone
         t0 = time.monotonic()
-        assert h.wait(5) == 0
+        if how == "sibling-zombie":
+            time.sleep(0.05)
+            assert pid_alive(prod.pid) is False  # not reaped yet: a zombie counts as gone
+        else:
+            prod.wait(5)
+        if h is not None:
+            assert h.wait(5) == 0
+            assert h.summary["end"] == LOST_EVENT
+        else:  # not our child: wait for it to go away
+            while pid_alive(int(rec_pid)):
+                assert time.monotonic() - t0 < 5, "recorder did not finish"
+                time.sleep(0.01)
         assert time.monotonic() - t0 < 2.0
     finally:
         prod.kill()
         prod.wait(5)
-    assert h.summary["end"] == LOST_EVENT
     log = read_log(out)
     assert not log.truncated
     assert log.rows["tick"].tolist() == list(range(5000))
@@ -429,6 +444,40 @@ def test_recorder_finishes_the_file_when_the_producer_is_killed(tmp_path: Path, 
     assert [e["kind"] for e in log.events] == ["singularity", LOST_EVENT, DROP_EVENT]
     assert log.events[-1]["detail"] == "dropped_rows=0 dropped_events=0"
     assert log.metadata["telemetry"]["end"] == LOST_EVENT
+
+
+def test_producer_that_closes_and_exits_at_once_ends_as_closed(tmp_path: Path) -> None:
+    out = tmp_path / "exit.mcap"
+    prod = spawn(PRODUCER, 10_000, "")
+    try:
+        name, _ = prod.stdout.readline().split()
+        h = start_recorder(name, out, N, CONFIG, {}, poll_s=0.01)
+        prod.stdin.write("go\n")
+        prod.stdin.flush()
+        assert prod.stdout.readline().strip() == "written"
+        prod.stdin.write("close-and-exit\n")
+        prod.stdin.flush()
+        assert prod.wait(5) == 0
+        assert h.wait(5) == 0
+    finally:
+        prod.kill()
+        prod.wait(5)
+    assert h.summary["end"] == "closed"
+    assert len(read_log(out).rows) == 10_000
+
+
+def test_a_long_drain_is_not_a_stale_producer(tmp_path: Path) -> None:
+    """Rows that arrive during a long drain count as progress; closing then ends as closed."""
+    out = tmp_path / "long.mcap"
+    with ShmRing.create(N, 1 << 15) as ring:
+        for k in range(30_000):
+            row = np.zeros((), dtype=row_dtype(N))
+            row["tick"] = k
+            ring.push(row)
+        h = start_recorder(ring, out, N, CONFIG, stale_s=0.05, poll_s=0.005)
+        ring.mark_closed()
+        assert h.wait(10) == 0
+    assert h.summary["end"] == "closed" and h.summary["rows"] == 30_000
 
 
 def test_recorder_stop_drains_and_finishes(tmp_path: Path) -> None:
@@ -440,12 +489,41 @@ def test_recorder_stop_drains_and_finishes(tmp_path: Path) -> None:
             r = ring.try_reserve()
             src.tap(ring.F, ring.I, r, i)
             ring.commit()
-        code = h.stop(10)  # the ring is still open: SIGTERM, drain what is there, finish
+        code = h.stop(10, grace=0)  # the ring is still open: SIGTERM, drain what is there, finish
         assert code == 0 and not h.alive
     assert h.summary["end"] == "signal SIGTERM"
     log = read_log(out)
     assert not log.truncated
     same_bits(log.rows, src.rows)
+
+
+def test_close_then_stop_ends_as_closed(tmp_path: Path) -> None:
+    """The controller node's order: close the ring, then stop the recorder."""
+    out = tmp_path / "closed.mcap"
+    ring = ShmRing.create(N, 256)
+    h = start_recorder(ring, out, N, CONFIG)
+    for _ in range(100):
+        ring.push(np.zeros((), dtype=row_dtype(N)))
+    ring.close()  # marks closed and unlinks; the attached recorder still drains it
+    assert h.stop(10) == 0
+    assert h.summary["end"] == "closed" and h.summary["rows"] == 100
+    assert len(read_log(out).rows) == 100
+
+
+def test_recorder_command_line(tmp_path: Path) -> None:
+    out, cfg = tmp_path / "cli.mcap", tmp_path / "run.toml"
+    cfg.write_text(CONFIG)
+    with ShmRing.create(N, 256) as ring:
+        p = subprocess.Popen([sys.executable, "-m", "telemetry.recorder", "--ring", ring.name, "--out", str(out),
+                              "--config", str(cfg), "--meta", "preset=paper-case1", "--compression", "lz4"],
+                             stdout=subprocess.PIPE, text=True, cwd=REPO)
+        assert json.loads(p.stdout.readline())["ready"] is True
+        for _ in range(10):
+            ring.push(np.zeros((), dtype=row_dtype(N)))
+    assert p.wait(10) == 0
+    assert json.loads(p.stdout.read())["end"] == "closed"
+    log = read_log(out)
+    assert len(log.rows) == 10 and log.config_toml == CONFIG and log.info["preset"] == "paper-case1"
 
 
 def test_recorder_ends_on_a_stale_heartbeat_only_after_the_producer_started(tmp_path: Path) -> None:
@@ -464,6 +542,36 @@ def test_recorder_ends_on_a_stale_heartbeat_only_after_the_producer_started(tmp_
     log = read_log(out)
     assert len(log.rows) == 10 and not log.truncated
     assert [e["kind"] for e in log.events] == [STALE_EVENT, DROP_EVENT]
+
+
+FIFO_PARENT = """
+import json, os, sys
+from telemetry.recorder import start_recorder
+from telemetry.ring import ShmRing
+os.sched_setaffinity(0, {1})
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+ring = ShmRing.create(2, 64)
+h = start_recorder(ring, sys.argv[1], 2, "")
+print(json.dumps([os.sched_getscheduler(h.pid), sorted(os.sched_getaffinity(h.pid))]), flush=True)
+ring.close()
+sys.exit(h.stop(10))
+"""
+
+
+@pytest.mark.skipif((os.cpu_count() or 1) < 2, reason="needs two CPUs")
+def test_recorder_leaves_the_loops_class_and_cpu(tmp_path: Path) -> None:
+    """Started from a SCHED_FIFO process pinned to CPU 1, the recorder runs SCHED_OTHER elsewhere."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except PermissionError:
+        pytest.skip("SCHED_FIFO not permitted here")
+    p = spawn(FIFO_PARENT, tmp_path / "x.mcap")
+    out, err = p.communicate(timeout=30)
+    assert p.returncode == 0, err
+    policy, cpus = json.loads(out)
+    assert policy == os.SCHED_OTHER
+    assert 1 not in cpus and cpus
 
 
 def test_recorder_start_failure_is_reported(tmp_path: Path) -> None:

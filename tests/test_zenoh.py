@@ -189,6 +189,11 @@ def test_poll_cost_and_wait_timeout(endpoint: str) -> None:
         state.seq = 300
         plant.send_state(state)
         assert ctrl.wait_state(out, 2.0) and out.seq == 300
+        assert abs(out.stamp_ns - time.monotonic_ns()) < 10**9  # stamped at send
+        plant.stamp_on_send = False
+        state.seq, state.stamp_ns = 301, 12345
+        plant.send_state(state)
+        assert ctrl.wait_state(out, 2.0) and out.seq == 301 and out.stamp_ns == 12345
 
 
 def test_matching_waits_for_the_other_side(endpoint: str) -> None:

@@ -14,6 +14,7 @@ test suite checks it bit for bit against cantools reading rtctrl.dbc.
 
 from __future__ import annotations
 
+import errno
 import ipaddress
 import math
 import socket
@@ -321,16 +322,28 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
 
 
 def _udp_loopback_only(bus: can.BusABC, channel: str) -> None:
-    """Keep udp_multicast traffic on the loopback interface (python-can has no option for it)."""
+    """Keep udp_multicast traffic on the loopback interface (python-can has no option for it).
+
+    python-can joins the group on the interface of the route to it; we send through lo and join
+    the group on lo as well, so two processes on one host (or one network namespace) talk whatever
+    the routes say, and no data frame leaves through a real interface.
+    """
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is None or ipaddress.ip_address(channel).version != 4:
         return
+    lo = socket.inet_aton("127.0.0.1")
     try:
-        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, socket.inet_aton("127.0.0.1"))
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, lo)
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
     except OSError as e:
         bus.shutdown()
         raise CanBusError(f"CAN: udp_multicast cannot be kept on loopback: {e}") from e
+    try:
+        sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, socket.inet_aton(channel) + lo)
+    except OSError as e:
+        if e.errno != errno.EADDRINUSE:  # EADDRINUSE: the route to the group is lo, already joined there
+            bus.shutdown()
+            raise CanBusError(f"CAN: udp_multicast cannot join {channel} on loopback: {e}") from e
 
 
 # =============================================================================================

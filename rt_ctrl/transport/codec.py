@@ -36,6 +36,7 @@ CRC_SIZE = CRC.size  # 4
 CRC_RESIDUE = 0x2144DF1C
 FOREIGN = "foreign"  # not one of REJECT_KINDS: counted in Counters.foreign
 
+
 def frame_size(kind: int, n: int) -> int:
     """Bytes of a frame of `kind` (KIND_STATE or KIND_CMD) with n joints."""
     per_joint = 2 if kind == KIND_STATE else 1
@@ -77,7 +78,11 @@ class FrameCodec:
     # -- encode -------------------------------------------------------------------------------
 
     def _pack(self, flags: int, seq: int, stamp_ns: int, ref_seq: int, t: float) -> bytearray:
-        HEADER.pack_into(self.tx, 0, self.magic, VERSION, self.kind, self.n, flags, seq, stamp_ns, ref_seq, t)
+        try:
+            HEADER.pack_into(self.tx, 0, self.magic, VERSION, self.kind, self.n, flags, seq, stamp_ns, ref_seq, t)
+        except struct.error:
+            raise ValueError(f"cannot encode: seq {seq} and stamp_ns {stamp_ns} must be 0..2**64-1, ref_seq "
+                             f"{ref_seq} >= -1, flags {flags} 0..255") from None
         CRC.pack_into(self.tx, self._body, zlib.crc32(self._tx_body))
         return self.tx
 

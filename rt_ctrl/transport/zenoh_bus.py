@@ -22,7 +22,7 @@ import re
 import threading
 import time
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import zenoh
 
@@ -274,9 +274,8 @@ class _ZenohEnd:
         self.rx = rx
         self.counters: Counters = rx.counters
         self.stamp_on_send = True  # write CLOCK_MONOTONIC into the message's stamp_ns at send
-        self._rx_key = rx_key
+        self._drain = range(2 * cfg.ring)
         self._try_recv = self._sub.try_recv
-        self._waker: _Waker | None = None
         self._waiting = False
         self._closed = False
         self._extra: list[BytesPublisher] = []
@@ -286,21 +285,27 @@ class _ZenohEnd:
             tx_key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME,
             express=True)
         self._sub = self.session.declare_subscriber(rx_key, zenoh.handlers.RingChannel(cfg.ring))
+        # made now, so that its thread does not inherit a real-time policy or pinning set up later
+        self._waker = _Waker(self.session, rx_key)
 
     # -- receive ------------------------------------------------------------------------------
 
     def poll(self, out: StateMsg | CmdMsg) -> bool:
-        """Drain the ring: count every bad frame, load each accepted one (so the newest wins)."""
+        """Drain the ring: count every bad frame, load each accepted one (so the newest wins).
+
+        At most 2 * ring samples per call, so a flood cannot hold the loop.
+        """
         got = False
         try_recv = self._try_recv
         feed = self.rx.feed
-        while True:
+        for _ in self._drain:
             sample = try_recv()
             if sample is None:
-                return got
+                break
             buf = sample.payload.to_bytes()
             if buf and feed(buf, out):  # empty: a delete or our own wake-up, not a frame
                 got = True
+        return got
 
     def wait(self, out: StateMsg | CmdMsg, timeout_s: float) -> bool:
         """Block in recv() until a valid frame arrives or the deadline passes."""
@@ -311,8 +316,6 @@ class _ZenohEnd:
         if timeout_s <= 0:
             return False
         deadline = time.monotonic() + timeout_s
-        if self._waker is None:
-            self._waker = _Waker(self.session, self._rx_key)
         self._waker.arm(deadline)
         self._waiting = True
         recv = self._sub.recv
@@ -368,8 +371,7 @@ class _ZenohEnd:
         self._closed = True
         if self._waiting:  # a recv() in another thread: closing the session ends it
             self.session.close()
-        if self._waker is not None:
-            self._waker.close()
+        self._waker.close()
         for pub in self._extra:
             pub.close()
         _undeclare(self._sub)
@@ -379,7 +381,50 @@ class _ZenohEnd:
             self.session.close()
 
 
-class ZenohControllerPort(ControllerPort):
+_P = TypeVar("_P", bound="_ZenohPort")
+
+
+class _ZenohPort:
+    """What both Zenoh ports share: start-up matching, extra publishers, stamping, closing."""
+
+    end: _ZenohEnd
+
+    @property
+    def session(self) -> zenoh.Session:
+        return self.end.session
+
+    @property
+    def stamp_on_send(self) -> bool:
+        """True (default): send() writes CLOCK_MONOTONIC into the message's stamp_ns."""
+        return self.end.stamp_on_send
+
+    @stamp_on_send.setter
+    def stamp_on_send(self, value: bool) -> None:
+        self.end.stamp_on_send = value
+
+    def wait_matching(self, timeout_s: float) -> bool:
+        """Wait until the other side's subscriber matches this port's publisher; False on timeout."""
+        return self.end.wait_matching(timeout_s)
+
+    def publisher(self, what: str) -> BytesPublisher:
+        """A publisher on rt/{robot}/{what}, e.g. publisher("telemetry").put(payload); closed with the port."""
+        return self.end.publisher(what)
+
+    def publish_raw(self, key: str, payload: bytes | bytearray) -> None:
+        """One put on any key from this port's session (not for the hot path)."""
+        self.end.publish_raw(key, payload)
+
+    def close(self) -> None:
+        self.end.close()
+
+    def __enter__(self: _P) -> _P:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ZenohControllerPort(_ZenohPort, ControllerPort):
     """The controller's port: subscribes rt/{robot}/state, publishes rt/{robot}/cmd."""
 
     def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> None:
@@ -388,7 +433,6 @@ class ZenohControllerPort(ControllerPort):
         self.end = _ZenohEnd(cfg, "controller", k.cmd, k.state, CmdCodec(n),
                              Receiver(StateCodec(n), FrameChecker(n, stale_ns)))
         self.counters = self.end.counters
-        self.session = self.end.session
 
     def poll_state(self, out: StateMsg) -> bool:
         return self.end.poll(out)
@@ -399,28 +443,8 @@ class ZenohControllerPort(ControllerPort):
     def send_cmd(self, cmd: CmdMsg) -> None:
         self.end.send(cmd)
 
-    def wait_matching(self, timeout_s: float) -> bool:
-        """Wait until the plant's command subscriber is matched."""
-        return self.end.wait_matching(timeout_s)
 
-    def publisher(self, what: str) -> BytesPublisher:
-        """A publisher on rt/{robot}/{what}, e.g. publisher("telemetry").put(payload)."""
-        return self.end.publisher(what)
-
-    def publish_raw(self, key: str, payload: bytes | bytearray) -> None:
-        self.end.publish_raw(key, payload)
-
-    def close(self) -> None:
-        self.end.close()
-
-    def __enter__(self) -> ZenohControllerPort:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-class ZenohPlantPort(PlantPort):
+class ZenohPlantPort(_ZenohPort, PlantPort):
     """The plant's port: subscribes rt/{robot}/cmd, publishes rt/{robot}/state."""
 
     def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> None:
@@ -429,7 +453,6 @@ class ZenohPlantPort(PlantPort):
         self.end = _ZenohEnd(cfg, "plant", k.state, k.cmd, StateCodec(n),
                              Receiver(CmdCodec(n), FrameChecker(n, stale_ns)))
         self.counters = self.end.counters
-        self.session = self.end.session
 
     def poll_cmd(self, out: CmdMsg) -> bool:
         return self.end.poll(out)
@@ -439,26 +462,6 @@ class ZenohPlantPort(PlantPort):
 
     def send_state(self, state: StateMsg) -> None:
         self.end.send(state)
-
-    def wait_matching(self, timeout_s: float) -> bool:
-        """Wait until the controller's state subscriber is matched."""
-        return self.end.wait_matching(timeout_s)
-
-    def publisher(self, what: str) -> BytesPublisher:
-        """A publisher on rt/{robot}/{what}, e.g. publisher("event").put(payload)."""
-        return self.end.publisher(what)
-
-    def publish_raw(self, key: str, payload: bytes | bytearray) -> None:
-        self.end.publish_raw(key, payload)
-
-    def close(self) -> None:
-        self.end.close()
-
-    def __enter__(self) -> ZenohPlantPort:
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
 
 
 def open_controller(cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> ZenohControllerPort:

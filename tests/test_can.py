@@ -1,0 +1,645 @@
+"""CAN transport: codec against cantools and the DBC, E2E rules, real python-can buses."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+
+from rt_ctrl.transport import can_bus as cb
+from rt_ctrl.transport.base import PLANT_LIMITED, REJECT_KINDS, CmdMsg, ControllerPort, PlantPort, StateMsg
+
+PEER = Path(__file__).with_name("_can_peer.py")
+rng = np.random.default_rng(20240607)
+
+
+@pytest.fixture(scope="module")
+def db():
+    return cb.load_dbc()
+
+
+def vcfg(**kw) -> cb.CanConfig:
+    """A virtual-bus config on a channel of its own."""
+    return cb.CanConfig(channel=f"t-{uuid.uuid4().hex[:8]}", **kw)
+
+
+# ---------------------------------------------------------------------------------------------
+# codec, DBC, resolution
+# ---------------------------------------------------------------------------------------------
+
+
+def test_crc8_is_sae_j1850():
+    assert cb.crc8_sae_j1850(b"123456789") == 0x4B  # the catalogued check value
+    assert cb.crc8_sae_j1850(b"") == 0x00
+
+
+def test_dbc_describes_every_frame_the_codec_uses(db):
+    ids = {m.frame_id: m for m in db.messages}
+    for head in (cb.ID_CMD_HEAD, cb.ID_STATE_HEAD):
+        m = ids[head]
+        assert (m.length, m.is_fd) == (8, False)
+        lay = {s.name: (s.start, s.length, s.is_signed) for s in m.signals}
+        assert lay == {"CRC": (0, 8, False), "Seq": (8, 12, False), "Flags": (20, 4, False),
+                       "TimeUs": (24, 32, False), "Ack": (56, 8, False)}
+    for j in range(cb.MAX_JOINTS):
+        s = {x.name: x for x in ids[cb.ID_STATE_J0 + j].signals}
+        assert (s["Q"].start, s["Q"].length, s["Q"].is_signed, s["Q"].scale) == (16, 24, True, cb.Q_SCALE)
+        assert (s["DQ"].start, s["DQ"].length, s["DQ"].is_signed, s["DQ"].scale) == (40, 24, True, cb.DQ_SCALE)
+        assert s["Q"].choices[cb.Q_NAN] == "NotANumber"
+        c = {x.name: x for x in ids[cb.ID_CMD_J0 + j].signals}
+        assert (c["Tau"].start, c["Tau"].length, c["Tau"].is_signed, c["Tau"].scale) == (16, 32, True, cb.TAU_SCALE)
+        for sig in (s, c):
+            assert (sig["CRC"].start, sig["Counter"].start, sig["Joint"].start) == (0, 8, 12)
+    for fid in (cb.ID_CMD_FD64, cb.ID_CMD_FD32, cb.ID_STATE_FD64, cb.ID_STATE_FD32):
+        assert (ids[fid].length, ids[fid].is_fd) == (64, True)
+    assert len(ids) == 2 * (1 + cb.MAX_JOINTS + 2)
+
+
+def test_classic_codec_matches_cantools_bit_for_bit(db):
+    mh = db.get_message_by_frame_id(cb.ID_STATE_HEAD)
+    ms = db.get_message_by_frame_id(cb.ID_STATE_J0 + 1)
+    mc = db.get_message_by_frame_id(cb.ID_CMD_J0 + 3)
+    for _ in range(2000):
+        seq, t_us, ack, flags = (int(rng.integers(0, 1 << 40)), int(rng.integers(0, 1 << 33)),
+                                 int(rng.integers(0, 1 << 20)), int(rng.integers(0, 16)))
+        ours = cb.pack_head(cb.ID_STATE_HEAD, seq, t_us, ack, flags)
+        theirs = mh.encode({"CRC": ours[0], "Seq": seq & 0xFFF, "Flags": flags, "TimeUs": t_us % 2**32,
+                            "Ack": ack & 0xFF})
+        assert ours == theirs
+        assert mh.decode(ours) == {"CRC": ours[0], "Seq": seq & 0xFFF, "Flags": flags, "TimeUs": t_us % 2**32,
+                                   "Ack": ack & 0xFF}
+        q, dq, tau = rng.uniform(-cb.Q_MAX, cb.Q_MAX), rng.uniform(-cb.DQ_MAX, cb.DQ_MAX), rng.uniform(-1e4, 1e4)
+        ctr = seq & 0xF
+        qr, _ = cb._quantise(q, 1 / cb.Q_SCALE, cb.Q_RAW_MAX, cb.Q_NAN)
+        dr, _ = cb._quantise(dq, 1 / cb.DQ_SCALE, cb.DQ_RAW_MAX, cb.DQ_NAN)
+        tr, _ = cb._quantise(tau, 1 / cb.TAU_SCALE, cb.TAU_RAW_MAX, cb.TAU_NAN)
+        ours = cb.pack_state_joint(ms.frame_id, ctr, 1, qr, dr)
+        theirs = ms.encode({"CRC": ours[0], "Counter": ctr, "Joint": 1, "Q": q, "DQ": dq})  # physical, strict
+        assert ours == theirs
+        dec = ms.decode(ours, decode_choices=False)
+        _, c2, j2, qr2, dr2 = cb.unpack_state_joint(ours)
+        assert (c2, j2) == (dec["Counter"], dec["Joint"]) == (ctr, 1)
+        assert qr2 * cb.Q_SCALE == dec["Q"] and dr2 * cb.DQ_SCALE == dec["DQ"]
+        ours = cb.pack_cmd_joint(mc.frame_id, ctr, 3, tr)
+        assert ours == mc.encode({"CRC": ours[0], "Counter": ctr, "Joint": 3, "Tau": tau, "Reserved": 0})
+        assert cb.unpack_cmd_joint(ours)[3] * cb.TAU_SCALE == mc.decode(ours)["Tau"]
+    # and our decoder on arbitrary bytes agrees with cantools' raw decoding
+    for _ in range(2000):
+        data = rng.bytes(8)
+        raw = ms.decode(data, scaling=False, decode_choices=False)
+        assert cb.unpack_state_joint(data) == (raw["CRC"], raw["Counter"], raw["Joint"], raw["Q"], raw["DQ"])
+        raw = mc.decode(data, scaling=False, decode_choices=False)
+        assert cb.unpack_cmd_joint(data) == (raw["CRC"], raw["Counter"], raw["Joint"], raw["Tau"])
+        raw = mh.decode(data, scaling=False)
+        assert cb.unpack_head(data) == (raw["CRC"], raw["Seq"], raw["Flags"], raw["TimeUs"], raw["Ack"])
+
+
+@pytest.mark.parametrize(("kind", "n", "fid"), [("state", 2, cb.ID_STATE_FD64), ("state", 4, cb.ID_STATE_FD32),
+                                                ("cmd", 4, cb.ID_CMD_FD64), ("cmd", 8, cb.ID_CMD_FD32)])
+def test_fd_codec_matches_cantools(db, kind, n, fid):
+    m = db.get_message_by_frame_id(fid)
+    tx = cb._Tx(kind, n, fd=True)
+    assert tx.msgs[0].arbitration_id == fid
+    f32 = fid in (cb.ID_STATE_FD32, cb.ID_CMD_FD32)
+    for _ in range(300):
+        a, b = rng.normal(0, 10, n), rng.normal(0, 10, n)
+        seq, ack = int(rng.integers(0, 2**32)), int(rng.integers(0, 2**32 - 1))
+        stamp, t = int(rng.integers(1, 2**63)), float(rng.uniform(0, 1e5))
+        data = bytes(tx.encode(seq, t, ack, 5, a, b if kind == "state" else None, stamp)[0].data)
+        dec = m.decode(data)
+        assert (dec["Version"], dec["Joints"], dec["Flags"], dec["Seq"], dec["Ack"], dec["StampNs"], dec["Time"]) == (
+            cb.WIRE_VERSION, n, 5, seq, ack, stamp, t)
+        slots = len([s for s in m.signals if s.name.startswith(("Q", "Tau"))])
+        names = ([f"Q{k}" for k in range(n)] + [f"DQ{k}" for k in range(n)]) if kind == "state" else [
+            f"Tau{k}" for k in range(n)]
+        vals = np.concatenate([a, b]) if kind == "state" else a
+        want = vals.astype(np.float32).astype(float) if f32 else vals
+        assert [dec[x] for x in names] == list(want)
+        assert slots >= n
+        assert m.encode(dec) == data  # cantools re-encodes the very same bytes (CRC included)
+
+
+def test_resolution_and_saturation():
+    """Quantisation error is at most half an LSB in range; out of range saturates and is counted."""
+    for scale, raw_max, nan in ((cb.Q_SCALE, cb.Q_RAW_MAX, cb.Q_NAN), (cb.DQ_SCALE, cb.DQ_RAW_MAX, cb.DQ_NAN),
+                                (cb.TAU_SCALE, cb.TAU_RAW_MAX, cb.TAU_NAN)):
+        x = rng.uniform(-raw_max * scale, raw_max * scale, 20000)
+        err = [abs(cb._quantise(float(v), 1 / scale, raw_max, nan)[0] * scale - v) for v in x]
+        assert max(err) <= scale / 2
+        assert cb._quantise(1e9, 1 / scale, raw_max, nan) == (raw_max, True)
+        assert cb._quantise(-1e9, 1 / scale, raw_max, nan) == (-raw_max, True)
+        assert cb._quantise(math.nan, 1 / scale, raw_max, nan) == (nan, False)
+        assert cb._quantise(-math.inf, 1 / scale, raw_max, nan) == (nan, False)
+    # the claims in docs/can.md
+    assert 10 * math.pi < cb.Q_MAX and cb.Q_SCALE / 2 < 2e-6
+    assert cb.DQ_MAX > 50 and cb.DQ_SCALE / 2 < 4e-6
+    assert cb.TAU_MAX > 5000 and cb.TAU_SCALE / 2 < 1e-5
+    tx = cb._Tx("state", 2, fd=False)
+    tx.encode(0, 0.0, -1, 0, [100.0, 0.0], [0.0, -80.0], 0)
+    assert tx.saturated == 2
+
+
+def test_fd_rejects_too_many_joints():
+    with pytest.raises(ValueError, match="do not fit"):
+        cb._Tx("state", 5, fd=True)
+    with pytest.raises(ValueError, match="joint count"):
+        cb.open_controller(vcfg(), cb.MAX_JOINTS + 1)
+
+
+# ---------------------------------------------------------------------------------------------
+# E2E rules: every rejection kind, on a real virtual bus
+# ---------------------------------------------------------------------------------------------
+
+
+class Injector:
+    """Sends hand-made frames onto a virtual channel, with the timestamps we choose."""
+
+    def __init__(self, channel: str, n: int = 2) -> None:
+        self.bus = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
+        self.n = n
+
+    def state_frames(self, seq: int, q=None, dq=None, t: float | None = None, ack: int = -1,
+                     flags: int = 0, age_s: float = 0.0) -> list[can.Message]:
+        q = np.full(self.n, 0.25) if q is None else np.asarray(q, float)
+        dq = np.full(self.n, -1.5) if dq is None else np.asarray(dq, float)
+        tx = cb._Tx("state", self.n, fd=False)
+        msgs = tx.encode(seq, seq * 1e-3 if t is None else t, ack, flags, q, dq, 0)
+        ts = time.time() - age_s
+        return [can.Message(arbitration_id=m.arbitration_id, data=bytes(m.data), is_extended_id=False,
+                            timestamp=ts) for m in msgs]
+
+    def send(self, *frames: can.Message) -> None:
+        for f in frames:
+            if not f.timestamp:
+                f.timestamp = time.time()
+            self.bus.send(f)
+
+    def close(self) -> None:
+        self.bus.shutdown()
+
+
+def _raw(aid: int, data: bytes, **kw) -> can.Message:
+    return can.Message(arbitration_id=aid, data=data, timestamp=time.time(), **{"is_extended_id": False, **kw})
+
+
+def test_every_rejection_kind_is_counted_apart():
+    cfg = vcfg()
+    port = cb.open_controller(cfg, 2, stale_ns=50_000_000)
+    inj = Injector(cfg.channel)
+    out = StateMsg(2)
+    c = port.counters
+    try:
+        assert not port.poll_state(out)
+        inj.send(*inj.state_frames(10, q=[0.5, -0.25], dq=[3.0, -4.0], flags=PLANT_LIMITED))
+        assert port.poll_state(out)
+        assert (out.seq, out.flags, out.cmd_seq) == (10, PLANT_LIMITED, -1)
+        assert list(out.q) == [0.5, -0.25] and list(out.dq) == [3.0, -4.0] and out.t == 0.01
+        before = dict(c.as_dict())
+
+        def delta() -> dict[str, int]:
+            now = c.as_dict()
+            return {k: now[k] - before[k] for k in now if now[k] != before[k]}
+
+        head, j0, j1 = inj.state_frames(11)
+        # short: a joint frame cut to 6 bytes -> the cycle stays incomplete
+        inj.send(head, j0, _raw(j1.arbitration_id, bytes(j1.data[:6])))
+        # corrupt: one bit flipped in a payload byte
+        flipped = bytearray(j1.data)
+        flipped[4] ^= 0x10
+        inj.send(head, j0, _raw(j1.arbitration_id, bytes(flipped)))
+        # joints: a sound frame for joint 5 of a 2-joint arm, and joint 0's frame saying it is joint 1
+        inj.send(_raw(cb.ID_STATE_J0 + 5, cb.pack_state_joint(cb.ID_STATE_J0 + 5, 11, 5, 0, 0)),
+                 _raw(cb.ID_STATE_J0, cb.pack_state_joint(cb.ID_STATE_J0, 11, 1, 0, 0)))
+        # nonfinite: a NaN position travels as the reserved raw code
+        inj.send(*inj.state_frames(11, q=[math.nan, 0.0]))
+        assert not port.poll_state(out)
+        assert delta() == {"short": 1, "corrupt": 1, "joints": 2, "nonfinite": 1, "incomplete": 2}
+        before = dict(c.as_dict())
+        # the same cycle again, complete and sound: accepted once, then repeated
+        inj.send(*inj.state_frames(11), *inj.state_frames(11))
+        assert port.poll_state(out) and out.seq == 11
+        # an older cycle: out of order
+        inj.send(*inj.state_frames(7))
+        # a cycle that sat in the queue too long: stale
+        inj.send(*inj.state_frames(12, age_s=0.2))
+        # a duplicated joint frame inside a cycle: repeated (the cycle still completes)
+        h, a0, a1 = inj.state_frames(13)
+        inj.send(h, a0, a0, a1)
+        assert port.poll_state(out) and out.seq == 13
+        # three lost cycles: seq_gaps
+        inj.send(*inj.state_frames(17))
+        assert port.poll_state(out) and out.seq == 17
+        assert delta() == {"accepted": 3, "repeated": 2, "out_of_order": 1, "stale": 1, "seq_gaps": 4,
+                           "incomplete": 1}  # the NaN cycle above, cut by the next HEAD
+        before = dict(c.as_dict())
+        # a lost HEAD: its joint frames are orphans; then the next cycle is fine
+        _, o0, o1 = inj.state_frames(18)
+        inj.send(o0, o1, *inj.state_frames(19))
+        assert port.poll_state(out) and out.seq == 19
+        # foreign: unknown IDs, an extended ID that looks like ours, a remote frame
+        inj.send(_raw(0x7FF, bytes(8)), _raw(cb.ID_STATE_HEAD, bytes(8), is_extended_id=True),
+                 _raw(cb.ID_STATE_HEAD, b"", is_remote_frame=True, dlc=8))
+        # version: an FD frame reaching a classic port; ignored: a command frame (other direction)
+        fd = cb._Tx("state", 2, fd=True).encode(20, 0.0, -1, 0, [0, 0], [0, 0], 1)[0]
+        inj.send(_raw(fd.arbitration_id, bytes(fd.data), is_fd=True),
+                 _raw(cb.ID_CMD_HEAD, cb.pack_head(cb.ID_CMD_HEAD, 1, 0, 0, 0)))
+        # an error frame
+        inj.send(can.Message(is_error_frame=True, timestamp=time.time()))
+        assert not port.poll_state(out)
+        assert delta() == {"accepted": 1, "seq_gaps": 1, "orphan": 2, "foreign": 3, "version": 1,
+                           "ignored": 1, "bus_errors": 1}
+        assert set(REJECT_KINDS) <= set(c.as_dict())
+        assert c.total_rejected() == sum(c.rejected.values())
+    finally:
+        inj.close()
+        port.close()
+
+
+def test_counter_wraparound_and_time_extension():
+    """12-bit sequence, 4-bit alive counter, 8-bit ack and 32-bit microsecond time all wrap cleanly."""
+    cfg = vcfg()
+    port = cb.open_plant(cfg, 1, stale_ns=None)
+    ctl = cb.open_controller(cfg, 1, stale_ns=None)
+    out = CmdMsg(1)
+    st = StateMsg(1)
+    cmd = CmdMsg(1)
+    t0 = 2**32 * 1e-6 - 2.0  # 2 s before the microsecond field wraps
+    try:
+        for i in range(5000):  # > 4096: the sequence field wraps once, the counter 312 times
+            st.seq = i
+            st.t = t0 + i * 1e-3
+            port.send_state(st)  # the plant's own sequence space, for the acks below
+            cmd.seq = 100_000 + i
+            cmd.state_seq = i
+            cmd.t = st.t
+            cmd.tau[0] = (i % 997) * 0.5 - 200.0
+            ctl.send_cmd(cmd)
+            assert port.poll_cmd(out), i
+            assert out.seq == 100_000 % 4096 + i  # first contact anchors the low 12 bits
+            assert out.state_seq == i  # the 8-bit ack rebuilt in the plant's own sequence
+            assert abs(out.t - st.t) < 1e-6 and out.tau[0] == cmd.tau[0]
+        assert port.counters.accepted == 5000 and port.counters.seq_gaps == 0
+        assert port.counters.total_rejected() == 0
+        assert out.t > 2**32 * 1e-6  # past the wrap of the time field
+    finally:
+        ctl.close()
+        port.close()
+
+
+def test_seq_window_rules():
+    w = cb.SeqWindow(4, resync_ns=1000)
+    assert w.check(14, 0) is None and w.last_full == 14
+    assert w.check(15, 1) is None and w.check(0, 2) is None and w.last_full == 16  # wrapped
+    assert w.check(0, 3) == "repeated"
+    assert w.check(3, 4) is None and w.gap == 2 and w.last_full == 19
+    assert w.check(1, 5) == "out_of_order"  # behind by 2
+    assert w.check(12, 6) == "out_of_order"  # ahead by 9 = behind by 7 in a 16-window: taken as old
+    assert w.check(12, 6 + 1001) is None  # but after a silence longer than resync_ns it is taken
+    assert w.last_full == 28 and w.gap == 8
+    fd = cb.SeqWindow(32, resync_ns=10**9)
+    assert fd.check(2**32 - 2, 0) is None and fd.check(1, 1) is None
+    assert fd.last_full == 2**32 + 1 and fd.gap == 2
+    assert cb.extend_own(0x02, 8, 0x1_0003) == 0x1_0002
+    assert cb.extend_own(0xFF, 8, 0x1_0003) == 0x1_0003 - 4
+    assert cb.extend_own(5, 8, 3) == -1  # acks something we never sent
+    assert cb.extend_own(0, 8, -1) == -1
+
+
+def test_peer_restart_resyncs_after_silence():
+    cfg = vcfg(resync_ms=50.0)
+    port = cb.open_controller(cfg, 2)
+    inj = Injector(cfg.channel)
+    out = StateMsg(2)
+    try:
+        inj.send(*inj.state_frames(1000))
+        assert port.poll_state(out) and out.seq == 1000
+        inj.send(*inj.state_frames(0))  # the plant restarted: looks old
+        assert not port.poll_state(out) and port.counters.rejected["out_of_order"] == 1
+        time.sleep(0.06)
+        inj.send(*inj.state_frames(1))  # after the silence it is taken; the reported seq stays monotonic
+        assert port.poll_state(out) and port.counters.accepted == 2 and out.seq == 1000 + (1 - 1000) % 4096
+        port.reset()
+        inj.send(*inj.state_frames(0))
+        assert port.poll_state(out) and out.seq == 0
+    finally:
+        inj.close()
+        port.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# lock-step over the virtual bus
+# ---------------------------------------------------------------------------------------------
+
+
+def _lockstep_threaded(cfg: cb.CanConfig, n: int, rounds: int,
+                       tol: float | None = None) -> tuple[list[float], dict, dict]:
+    ctl = cb.open_controller(cfg, n, stale_ns=200_000_000)
+    plant = cb.open_plant(cfg, n, stale_ns=200_000_000)
+    assert isinstance(ctl, ControllerPort) and isinstance(plant, PlantPort)
+    errors: list[str] = []
+    if tol is None:
+        tol = 1e-12 if cfg.fd else 10 * cb.Q_SCALE / 2 + cb.DQ_SCALE / 2 + cb.TAU_SCALE / 2
+
+    def controller() -> None:
+        st, cmd = StateMsg(n), CmdMsg(n)
+        for k in range(rounds):
+            if not ctl.wait_state(st, 2.0):
+                errors.append(f"controller: no state {k}")
+                return
+            cmd.seq, cmd.state_seq, cmd.t = k, st.seq, st.t
+            cmd.tau[:] = 10.0 * st.q - st.dq
+            ctl.send_cmd(cmd)
+
+    th = threading.Thread(target=controller)
+    th.start()
+    st, cmd = StateMsg(n), CmdMsg(n)
+    rtt = []
+    try:
+        for i in range(rounds):
+            st.seq, st.t, st.cmd_seq = i, i * 1e-3, cmd.seq
+            st.q[:] = np.sin(0.02 * i + np.arange(n))
+            st.dq[:] = 30.0 * np.cos(0.02 * i + np.arange(n))
+            t0 = time.perf_counter()
+            plant.send_state(st)
+            assert plant.wait_cmd(cmd, 2.0), (i, errors)
+            rtt.append(time.perf_counter() - t0)
+            assert cmd.state_seq == i and cmd.seq == i
+            assert np.abs(cmd.tau - (10.0 * st.q - st.dq)).max() <= tol
+    finally:
+        th.join(5)
+        ctl.close()
+        plant.close()
+    assert not errors
+    return rtt, ctl.counters.as_dict(), plant.counters.as_dict()
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_virtual_lockstep_200_round_trips_plant_in_thread(fd):
+    rtt, cc, pc = _lockstep_threaded(vcfg(fd=fd), 2, 200)
+    for c in (cc, pc):
+        assert c["accepted"] == 200 and c["seq_gaps"] == 0
+        assert sum(c[k] for k in REJECT_KINDS) == 0 and c["foreign"] == 0 and c["incomplete"] == 0
+    us = np.array(rtt) * 1e6
+    print(f"\nvirtual {'fd' if fd else 'classic'} round trip: p50 {np.percentile(us, 50):.0f} us, "
+          f"p99 {np.percentile(us, 99):.0f} us")
+
+
+def test_virtual_fd_float32_layout_for_four_joints():
+    rtt, cc, pc = _lockstep_threaded(vcfg(fd=True), 4, 50, tol=1e-4)  # float32: 6e-8 relative, twice
+    assert cc["accepted"] == pc["accepted"] == 50
+
+
+def _closed_loop(port_pair, seconds: float):
+    """The paper's case 1 in lock-step, the plant and controller talking through `port_pair`."""
+    from rt_ctrl.config import load_config
+    from rt_ctrl.reference import reference_kernel
+    from rt_ctrl.sim import build
+
+    cfg = load_config("paper-case1")
+    cfg.raw["run"]["duration"] = seconds
+    r = build(cfg)
+    plant, ref, ctrl, dt, n = r.plant, r.ref, r.ctrl, r.dt, cfg.n
+    plant.reset()
+    ctrl.reset()
+    qs = np.zeros((r.ticks, n))
+    tau = np.zeros(n)
+    st, rs, cmd, rc = StateMsg(n), StateMsg(n), CmdMsg(n), CmdMsg(n)
+    for i in range(r.ticks):
+        t = i * dt
+        qs[i] = plant.q
+        if port_pair is None:
+            reference_kernel(t, ref.R, ref.q_d, ref.dq_d)
+            ctrl.step(t, plant.q, plant.dq, ref.q_d, ref.dq_d, tau)
+            plant.step(t, dt, tau)
+            continue
+        ctl_port, plant_port = port_pair
+        st.seq, st.t = i, t
+        st.q[:] = plant.q
+        st.dq[:] = plant.dq
+        plant_port.send_state(st)
+        assert ctl_port.wait_state(rs, 1.0)
+        reference_kernel(rs.t, ref.R, ref.q_d, ref.dq_d)
+        ctrl.step(rs.t, rs.q, rs.dq, ref.q_d, ref.dq_d, cmd.tau)
+        cmd.seq, cmd.state_seq, cmd.t = i, rs.seq, rs.t
+        ctl_port.send_cmd(cmd)
+        assert plant_port.wait_cmd(rc, 1.0) and rc.state_seq == i
+        plant.step(t, dt, rc.tau)
+    return qs
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_closed_loop_over_can_tracks_float64_run(fd):
+    seconds = 3.0
+    ref = _closed_loop(None, seconds)
+    cfg = vcfg(fd=fd)
+    ctl, plant = cb.open_controller(cfg, 2, 100_000_000), cb.open_plant(cfg, 2, 100_000_000)
+    try:
+        qs = _closed_loop((ctl, plant), seconds)
+    finally:
+        ctl.close()
+        plant.close()
+    err = float(np.abs(qs - ref).max())
+    print(f"\nclosed loop over CAN ({'fd' if fd else 'classic'}): max |q - q_float64| = {err:.2e} rad")
+    assert err < 1e-4
+    if fd:
+        assert err == 0.0  # float64 values and the float64 time travel exactly
+
+
+# ---------------------------------------------------------------------------------------------
+# configuration and the bus itself
+# ---------------------------------------------------------------------------------------------
+
+
+def test_config_from_project_config_and_mappings():
+    from rt_ctrl.config import load_config
+
+    c = cb.CanConfig.coerce(load_config("paper-case1"))
+    assert (c.interface, c.channel, c.fd, c.bitrate) == ("virtual", "rtctrl", False, 1_000_000)
+    c = cb.CanConfig.coerce({"interface": "udp_multicast", "channel": "239.1.2.3", "fd": True, "hop_limit": 1})
+    assert c.fd and c.options == {"hop_limit": 1}
+    assert cb.CanConfig.coerce(c) is c
+
+
+def test_open_failures_are_one_clear_error():
+    with pytest.raises(cb.CanBusError, match="cannot open no_such_interface"):
+        cb.open_bus(cb.CanConfig(interface="no_such_interface"))
+
+
+def test_socketcan_path_present_or_skipped():
+    """The socketcan code path needs a CAN netdev; this kernel has none (no vcan module)."""
+    net = Path("/sys/class/net")
+    can_links = [d.name for d in net.iterdir() if (d / "type").exists()
+                 and (d / "type").read_text().strip() == "280"] if net.exists() else []  # 280 = ARPHRD_CAN
+    if not can_links:
+        pytest.skip("no SocketCAN interface here (no can*/vcan* netdev; see docs/can.md for ip link setup); "
+                    "the netns test below also tries to create a vcan")
+    name = can_links[0]
+    bus = cb.open_bus(cb.CanConfig(interface="socketcan", channel=name))
+    bus.shutdown()
+
+
+# ---------------------------------------------------------------------------------------------
+# across processes: udp_multicast (and socketcan if the kernel had vcan) inside a network namespace
+# ---------------------------------------------------------------------------------------------
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
+
+
+@pytest.fixture
+def netns():
+    """A private network namespace with multicast on its loopback only; deleted afterwards."""
+    if os.geteuid() != 0:
+        pytest.skip("network namespaces need root")
+    if shutil.which("ip") is None:
+        pytest.skip("no `ip` (iproute2) to create a network namespace")
+    name = f"rtctrl-test-{os.getpid()}"
+    _ip("netns", "del", name)
+    r = _ip("netns", "add", name)
+    if r.returncode != 0:
+        pytest.skip(f"cannot create a network namespace: {r.stderr.strip()}")
+    try:
+        for cmd in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
+                    ("route", "add", "224.0.0.0/4", "dev", "lo")):
+            r = _ip("netns", "exec", name, "ip", *cmd)
+            if r.returncode != 0:
+                pytest.skip(f"cannot set up the namespace ({' '.join(cmd)}): {r.stderr.strip()}")
+        yield name
+    finally:
+        _ip("netns", "del", name)
+
+
+class Peers:
+    def __init__(self, ns: str) -> None:
+        self.ns = ns
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str) -> subprocess.Popen:
+        p = subprocess.Popen(["ip", "netns", "exec", self.ns, sys.executable, str(PEER), *args],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.procs.append(p)
+        line = p.stdout.readline()
+        if not line:
+            raise AssertionError(f"peer {args[0]} died: {p.stderr.read()}")
+        assert json.loads(line) == {"ready": True}
+        return p
+
+    @staticmethod
+    def go(*ps: subprocess.Popen) -> None:
+        for p in ps:
+            p.stdin.write("go\n")
+            p.stdin.flush()
+
+    @staticmethod
+    def result(p: subprocess.Popen) -> dict:
+        out, err = p.communicate(timeout=30)
+        assert p.returncode == 0, err
+        return json.loads(out.strip().splitlines()[-1])
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+
+
+def _need_msgpack() -> None:
+    try:
+        import msgpack  # noqa: F401
+    except ImportError:
+        pytest.skip("python-can's udp_multicast needs msgpack: install python-can[multicast]")
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_udp_multicast_lockstep_across_processes_with_garbage(netns, fd):
+    _need_msgpack()
+    peers = Peers(netns)
+    common = ["--interface", "udp_multicast", "--channel", cb.UDP_DEFAULT_GROUP, "--port", "43213"]
+    if fd:
+        common.append("--fd")
+    rounds = 2000
+    try:
+        ctl = peers.start("ctrl", *common)
+        plant = peers.start("plant", *common, "--rounds", str(rounds))
+        garbage = peers.start("garbage", *common, "--seconds", "0.3") if not fd else None
+        peers.go(*(p for p in (garbage, plant) if p is not None))
+        g = peers.result(garbage) if garbage is not None else None
+        pr, cr = peers.result(plant), peers.result(ctl)
+    finally:
+        peers.close()
+    assert pr["replies"] == rounds and pr["timeouts"] == 0 and pr["wrong_ack"] == 0
+    assert cr["answered"] == rounds and cr["bad_cmd_seq"] == 0
+    if fd:
+        assert cr["max_q_err"] == 0.0 and cr["max_dq_err"] == 0.0 and pr["max_tau_err"] < 1e-9
+    else:
+        assert cr["max_q_err"] <= cb.Q_SCALE / 2 and cr["max_dq_err"] <= cb.DQ_SCALE / 2
+        assert pr["max_tau_err"] <= 100 * cb.Q_SCALE / 2 + 7 * cb.DQ_SCALE / 2 + cb.TAU_SCALE / 2
+    pc, cc = pr["counters"], cr["counters"]
+    assert pc["accepted"] == rounds and cc["accepted"] >= rounds  # + the plant's stop message
+    assert pc["seq_gaps"] == cc["seq_gaps"] == 0
+    assert pc["ignored"] >= 3 * rounds if not fd else pc["ignored"] >= rounds  # our own frames, looped back
+    if g is not None:
+        sent = g["sent"]
+        # every garbage frame is counted, none is applied; each side sees its own direction's share
+        # (UDP may drop a datagram when a receive buffer overflows, hence the 5% slack)
+        def near(got: int, want: int) -> bool:
+            return 0.95 * want <= got <= want
+
+        assert near(pc["corrupt"] + cc["corrupt"], sent["corrupt"])
+        assert near(pc["short"] + cc["short"], sent["short"])
+        assert near(pc["foreign"], sent["foreign"]) and near(cc["foreign"], sent["foreign"])
+        assert near(pc["joints"] + cc["joints"], sent["joints"])
+        assert near(pc["bus_errors"], sent["undecodable"]) and near(cc["bus_errors"], sent["undecodable"])
+        assert pc["incomplete"] == cc["incomplete"] == 0
+    print(f"\nudp_multicast {'fd' if fd else 'classic'} across processes: round trip p50 "
+          f"{pr['rtt_p50_us']:.0f} us, p99 {pr['rtt_p99_us']:.0f} us")
+
+
+def test_socketcan_vcan_in_namespace_or_skip(netns):
+    r = _ip("netns", "exec", netns, "ip", "link", "add", "dev", "vcan0", "type", "vcan")
+    if r.returncode != 0:
+        pytest.skip(f"this kernel has no SocketCAN vcan ({r.stderr.strip()}); the socketcan path is "
+                    "documented in docs/can.md")
+    _ip("netns", "exec", netns, "ip", "link", "set", "vcan0", "up")
+    peers = Peers(netns)
+    common = ["--interface", "socketcan", "--channel", "vcan0"]
+    try:
+        ctl = peers.start("ctrl", *common)
+        plant = peers.start("plant", *common, "--rounds", "500")
+        peers.go(plant)
+        pr, cr = peers.result(plant), peers.result(ctl)
+    finally:
+        peers.close()
+    assert pr["replies"] == 500 and cr["answered"] == 500
+
+
+def test_udp_multicast_stays_on_loopback_even_with_a_route_out(netns):
+    """Like a host with a default route: without the guard the frames would leave through veth0."""
+    _need_msgpack()
+    for cmd in (("link", "add", "veth0", "type", "veth", "peer", "name", "veth1"),
+                ("addr", "add", "10.231.0.1/24", "dev", "veth0"), ("link", "set", "veth0", "up"),
+                ("link", "set", "veth1", "up"), ("route", "del", "224.0.0.0/4"),
+                ("route", "add", "default", "via", "10.231.0.2", "dev", "veth0")):
+        r = _ip("netns", "exec", netns, "ip", *cmd)
+        if r.returncode != 0:
+            pytest.skip(f"cannot build the veth setup ({' '.join(cmd)}): {r.stderr.strip()}")
+    r = subprocess.run(["ip", "netns", "exec", netns, sys.executable, str(PEER), "leakcheck", "--rounds", "200",
+                        "--port", "43214", "--dev", "veth0"], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 0, r.stderr
+    res = json.loads(r.stdout.strip().splitlines()[-1])
+    assert res["received"] == 200
+    # python-can's own group join may send an IGMP report or two through the routed interface;
+    # none of the 200 data frames may
+    assert res["dev_tx_packets"] <= 3, res
