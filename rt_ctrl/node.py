@@ -22,13 +22,14 @@ import numpy as np
 from rt_ctrl.reference import reference_kernel
 from rt_ctrl.rt import RateClock, StopFlag
 from rt_ctrl.sim import EventTracker, Run
-from rt_ctrl.tap import columns, tap_row
+from rt_ctrl.tap import columns, tap_ring, tap_row
 from rt_ctrl.transport.base import CTRL_FAULT, CTRL_STOPPING, PLANT_STOPPING, CmdMsg, ControllerPort, StateMsg
 
 
 class RowOut(Protocol):
-    """Where the loop puts telemetry (telemetry.ring.ShmRing): a row slot to fill, then commit."""
+    """Where the loop puts telemetry (telemetry.ring.ShmRing): header H and the row block F/I."""
 
+    H: np.ndarray
     F: np.ndarray
     I: np.ndarray
 
@@ -66,7 +67,7 @@ def _emit(rep: CtrlReport, out: RowOut | None, evs: list[dict[str, Any]]) -> Non
             out.put_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
 
 
-def warm_up(run: Run, n: int) -> None:
+def warm_up(run: Run, n: int, out: RowOut | None = None) -> None:
     """Call every numba function of the tick once (cache load or compile), then reset the controller."""
     from rt_ctrl.tap import RowBlock
 
@@ -76,6 +77,9 @@ def warm_up(run: Run, n: int) -> None:
     run.ctrl.step(0.0, run.ref.q_d, run.ref.dq_d, run.ref.q_d, run.ref.dq_d, tau)
     rb = RowBlock(n, 1)
     tap_row(rb.F, rb.I, 0, rb.cols, 0.0, 0, q, q, q, q, run.ctrl.S, tau, 0, 0, 0)
+    if out is not None:  # the fused ring tap on a scratch copy of the header: the row is never published
+        H = out.H.copy()
+        tap_ring(H, out.F, out.I, rb.cols, 0.0, 0, q, q, q, q, run.ctrl.S, tau, 0, 0, 0)
     run.ctrl.reset()
 
 
@@ -103,7 +107,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     tracker = EventTracker(ctrl)
     timeout_ns = int(cfg.safety.state_timeout_ms * 1e6)
     safe = np.array(cfg.safety.safe_torque)
-    warm_up(run, n)
+    warm_up(run, n, out)
     wait_first_state(port, st, startup_timeout_s, stop)
     # Align on the arrival of a fresh state (the first may have waited in the receive buffer).
     first = wait_first_state(port, st, 1.0, stop)
@@ -164,10 +168,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         port.send_cmd(cmd)
         c = time.monotonic_ns() - wake
         if out is not None:
-            r = out.try_reserve()
-            if r >= 0:
-                tap_row(out.F, out.I, r, cols, t, clock.tick, st.q, st.dq, q_d, dq_d, S, tau, late, c, a)
-                out.commit()
+            tap_ring(out.H, out.F, out.I, cols, t, clock.tick, st.q, st.dq, q_d, dq_d, S, tau, late, c, a)
         if ctrl.flags:
             _emit(rep, out, tracker.events(t, clock.tick, ctrl.flags))
         if k < cap:

@@ -10,6 +10,7 @@ import numpy as np
 from numba import njit
 
 from rt_ctrl.law import S_EPS, S_PSI, S_S, S_SHIFT, S_SING, S_W, S_XI
+from telemetry.ring import ring_commit, ring_reserve
 from telemetry.schema import row_dtype
 
 # Order of the per-joint column starts passed to tap_row.
@@ -62,3 +63,16 @@ class RowBlock:
         self.cols = columns(n)
         self.capacity = capacity
         self.count = 0
+
+
+@njit(cache=True, nogil=True)
+def tap_ring(H: np.ndarray, F: np.ndarray, I: np.ndarray, cols: np.ndarray, t: float, tick: int,
+             q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray, S: np.ndarray, tau: np.ndarray,
+             lateness_ns: int, compute_ns: int, state_age_ns: int) -> bool:
+    """Reserve a slot in a telemetry.ring.ShmRing (header H), write the row, commit; False if dropped."""
+    r = ring_reserve(H)
+    if r < 0:
+        return False
+    tap_row(F, I, r, cols, t, tick, q, dq, q_d, dq_d, S, tau, lateness_ns, compute_ns, state_age_ns)
+    ring_commit(H)
+    return True

@@ -19,8 +19,9 @@ head and tail count rows ever written and consumed; slot = index % capacity.
 Memory ordering. The producer writes a row, then stores head + 1; the consumer
 loads head, then copies the rows below it, then stores the new tail. Each index is
 one aligned 8-byte store, which is atomic on x86-64, and x86-64 (TSO) keeps stores
-in program order and loads in program order, so a reader on another core that sees
-the new head also sees the row. The Python methods rely on that (the interpreter
+in program order, loads in program order and a store after earlier loads, so a
+reader on another core that sees the new head also sees the row, and the producer
+that sees the new tail never overwrites a row still being copied. The Python methods rely on that (the interpreter
 cannot reorder across the numba call that writes the row). On a weakly ordered CPU
 (ARM, POWER) the Python path would need a release fence before the head store and
 an acquire fence after the head load; the numba kernels `ring_reserve` and
@@ -107,7 +108,8 @@ def load_acquire(typingctx, arr, idx):
 @intrinsic
 def store_release(typingctx, arr, idx, value):
     """Atomic release store of value into the int64 arr[idx]."""
-    if not (isinstance(arr, types.Array) and arr.dtype == types.int64 and isinstance(idx, types.Integer)):
+    if not (isinstance(arr, types.Array) and arr.dtype == types.int64 and isinstance(idx, types.Integer)
+            and isinstance(value, types.Integer)):
         return None
 
     def codegen(context, builder, signature, args):

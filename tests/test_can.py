@@ -110,7 +110,7 @@ def test_classic_codec_matches_cantools_bit_for_bit(db):
 def test_fd_codec_matches_cantools(db, kind, n, fid):
     m = db.get_message_by_frame_id(fid)
     tx = cb._Tx(kind, n, fd=True)
-    assert tx.msgs[0].arbitration_id == fid
+    assert tx.fd_id == fid
     f32 = fid in (cb.ID_STATE_FD32, cb.ID_CMD_FD32)
     for _ in range(300):
         a, b = rng.normal(0, 10, n), rng.normal(0, 10, n)
@@ -469,6 +469,14 @@ def test_config_from_project_config_and_mappings():
     c = cb.CanConfig.coerce({"interface": "udp_multicast", "channel": "239.1.2.3", "fd": True, "hop_limit": 1})
     assert c.fd and c.options == {"hop_limit": 1}
     assert cb.CanConfig.coerce(c) is c
+    assert cb.CanConfig.from_config(load_config("paper-case1")).interface == "virtual"
+    cfg = vcfg()
+    with cb.open_controller(cfg, 2) as ctl, cb.open_plant(cfg, 2) as plant:
+        st = StateMsg(2)
+        st.seq = 0
+        plant.send_state(st)
+        assert ctl.wait_state(StateMsg(2), 1.0)
+    assert ctl._closed and plant._closed
 
 
 def test_open_failures_are_one_clear_error():

@@ -23,7 +23,7 @@ import time
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import can
 
@@ -283,6 +283,11 @@ class CanConfig:
         c.bitrate = int(c.bitrate)
         return c
 
+    @classmethod
+    def from_config(cls, config: Any) -> CanConfig:
+        """The [bus.can] section of a rt_ctrl Config (same as `coerce`)."""
+        return cls.coerce(config)
+
 
 def _is_ip(s: str) -> bool:
     try:
@@ -380,28 +385,29 @@ def _t_us(t: float) -> int:
 
 
 class _Tx:
-    """Encoder of one direction into preallocated can.Message objects."""
+    """Encoder of one direction into can.Message objects.
+
+    Every send gets new Message objects: some python-can interfaces queue the object itself and
+    transmit it later, so reusing one would corrupt frames still waiting (0.5 us per Message).
+    """
 
     def __init__(self, kind: str, n: int, fd: bool) -> None:
         self.kind, self.n, self.fd = kind, n, fd
         self.last_seq = -1  # the last sequence number sent (acks we receive are in this space)
         self.saturated = 0  # values clipped to the signal range
+        self.msgs: list[can.Message] = []  # the frames of the last message encoded
         if fd:
-            can_id, code = fd_layout(kind, n)
+            self.fd_id, code = fd_layout(kind, n)
             per = 2 if kind == KIND_STATE else 1
             self._fd_values = struct.Struct(f"<{FD_VALUES_BYTES // struct.calcsize(code)}{code}")
             self._fd_pad = [0.0] * (self._fd_values.size // struct.calcsize(code) - per * n)
-            self._crc32 = _crc32_start(can_id)
+            self._crc32 = _crc32_start(self.fd_id)
             self._buf = bytearray(FD_LEN)
-            self.msgs = [can.Message(arbitration_id=can_id, is_extended_id=False, is_fd=True,
-                                     bitrate_switch=True, data=self._buf, check=False)]
             self._f32 = code == "f"
         else:
             head = ID_STATE_HEAD if kind == KIND_STATE else ID_CMD_HEAD
             j0 = ID_STATE_J0 if kind == KIND_STATE else ID_CMD_J0
             self.ids = [head] + [j0 + j for j in range(n)]
-            self.msgs = [can.Message(arbitration_id=i, is_extended_id=False, data=bytearray(8), check=False)
-                         for i in self.ids]
 
     def _check_seq(self, seq: int) -> None:
         if seq < 0:
@@ -411,19 +417,21 @@ class _Tx:
         """Fill the frames of one message (a = q or tau, b = dq or None) and return them."""
         self._check_seq(seq)
         if self.fd:
-            self._encode_fd(seq, t, ack, flags, a, b, stamp_ns if stamp_ns > 0 else time.monotonic_ns())
+            data = self._encode_fd(seq, t, ack, flags, a, b, stamp_ns if stamp_ns > 0 else time.monotonic_ns())
+            self.msgs = [can.Message(arbitration_id=self.fd_id, is_extended_id=False, is_fd=True,
+                                     bitrate_switch=True, data=data, check=False)]
         else:
-            self._encode_classic(seq, t, ack, flags, a, b)
+            self.msgs = [can.Message(arbitration_id=i, is_extended_id=False, data=d, check=False)
+                         for i, d in zip(self.ids, self._encode_classic(seq, t, ack, flags, a, b))]
         self.last_seq = seq
         return self.msgs
 
-    def _encode_classic(self, seq: int, t: float, ack: int, flags: int, a: Any, b: Any) -> None:
-        msgs = self.msgs
+    def _encode_classic(self, seq: int, t: float, ack: int, flags: int, a: Any, b: Any) -> list[bytes]:
         wflags = flags & FLAG_BITS_CARRIED
         if ack < 0:
             wflags |= ACK_NONE
             ack = 0
-        msgs[0].data[:] = pack_head(self.ids[0], seq, _t_us(t), ack, wflags)
+        out = [pack_head(self.ids[0], seq, _t_us(t), ack, wflags)]
         ctr = seq & 0xF
         sat = 0
         if self.kind == KIND_STATE:
@@ -431,15 +439,16 @@ class _Tx:
                 qr, s1 = _quantise(float(a[j]), 1.0 / Q_SCALE, Q_RAW_MAX, Q_NAN)
                 dr, s2 = _quantise(float(b[j]), 1.0 / DQ_SCALE, DQ_RAW_MAX, DQ_NAN)
                 sat += s1 + s2
-                msgs[j + 1].data[:] = pack_state_joint(self.ids[j + 1], ctr, j, qr, dr)
+                out.append(pack_state_joint(self.ids[j + 1], ctr, j, qr, dr))
         else:
             for j in range(self.n):
                 tr, s1 = _quantise(float(a[j]), 1.0 / TAU_SCALE, TAU_RAW_MAX, TAU_NAN)
                 sat += s1
-                msgs[j + 1].data[:] = pack_cmd_joint(self.ids[j + 1], ctr, j, tr)
+                out.append(pack_cmd_joint(self.ids[j + 1], ctr, j, tr))
         self.saturated += sat
+        return out
 
-    def _encode_fd(self, seq: int, t: float, ack: int, flags: int, a: Any, b: Any, stamp_ns: int) -> None:
+    def _encode_fd(self, seq: int, t: float, ack: int, flags: int, a: Any, b: Any, stamp_ns: int) -> bytes:
         buf = self._buf
         vals = [float(x) for x in a]
         if b is not None:
@@ -454,6 +463,7 @@ class _Tx:
         FD_HEADER.pack_into(buf, 0, 0, WIRE_VERSION, self.n, flags & 0xFF, seq & 0xFF, seq & 0xFFFFFFFF,
                             FD_ACK_NONE if ack < 0 else ack & 0xFFFFFFFF, stamp_ns & 0xFFFFFFFFFFFFFFFF, t)
         struct.pack_into("<I", buf, 0, zlib.crc32(memoryview(buf)[4:], self._crc32))
+        return bytes(buf)
 
 
 # =============================================================================================
@@ -687,6 +697,9 @@ class _Rx:
 # =============================================================================================
 
 
+_P = TypeVar("_P", bound="_CanPort")
+
+
 class _CanPort:
     """What both sides share: the bus, one encoder, one receiver."""
 
@@ -764,6 +777,12 @@ class _CanPort:
             self._closed = True
             if self._own_bus:
                 self.bus.shutdown()
+
+    def __enter__(self: _P) -> _P:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 class CanControllerPort(_CanPort, ControllerPort):
