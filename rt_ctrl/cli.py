@@ -196,8 +196,10 @@ def _pct(x: np.ndarray, scale: float = 1e-3) -> str:
 
 
 def _bus_lines(br) -> list[str]:
+    from rt_ctrl.transport.base import REJECT_KINDS
+
     c = br.counters
-    rej = {k: v for k, v in c.items() if k not in ("accepted", "seq_gaps", "foreign") and v}
+    rej = {k: v for k, v in c.items() if k in REJECT_KINDS and v}
     return [f"  bus: {c.get('accepted', 0)} frames accepted, seq gaps {c.get('seq_gaps', 0)}, "
             f"rejected {sum(rej.values())} {rej if rej else ''}, foreign {c.get('foreign', 0)}"]
 

@@ -162,7 +162,7 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
 
     run = build(cfg)
     t0 = time.perf_counter()
-    proc = tmp = None
+    proc = tmp = pport = None
     stop_plant = StopFlag()
     if plant_in_process(cfg, bus):
         cport, pport = same_process_ports(cfg, bus)
@@ -188,6 +188,8 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
             th.join(2.0)
         counters = cport.counters.as_dict()
         cport.close()
+        if pport is not None:
+            pport.close()
         if tmp is not None:
             tmp.unlink(missing_ok=True)
     return BusRun(run, rep, rows, counters, plant_exit, None, time.perf_counter() - t0, out)
@@ -202,7 +204,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     log = log or (lambda m: print(m, file=sys.stderr, flush=True))
     run = build(cfg)
     t0 = time.perf_counter()
-    proc = tmp = th = None
+    proc = tmp = th = pport = None
     stop_plant = StopFlag()
     if plant_in_process(cfg, bus):
         if not spawn:
@@ -235,6 +237,8 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
             th.join(2.0)
         counters = cport.counters.as_dict()
         cport.close()
+        if pport is not None:
+            pport.close()
         if tmp is not None:
             tmp.unlink(missing_ok=True)
     return BusRun(run, rep, None, counters, plant_exit, setup, time.perf_counter() - t0, out)

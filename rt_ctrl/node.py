@@ -67,6 +67,23 @@ def _emit(rep: CtrlReport, out: RowOut | None, evs: list[dict[str, Any]]) -> Non
             out.put_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
 
 
+_SHORT = {"accepted": "acc", "seq_gaps": "gaps"}
+
+
+def counters_detail(counters: dict[str, int]) -> str:
+    """Bus counters as one short event detail: 'acc=20000 gaps=0 corrupt=0 ...' (other zeros left out)."""
+    keep = ("accepted", "seq_gaps", "corrupt")
+    return " ".join(f"{_SHORT.get(k, k)}={v}" for k, v in counters.items() if v or k in keep)
+
+
+def summary_events(rep: CtrlReport, port: ControllerPort, t: float, tick: int) -> list[dict[str, Any]]:
+    """The closing `bus_counters` and `loop_summary` events of a run (the audit reads them)."""
+    return [dict(t=t, tick=tick, kind="bus_counters", joint=-1, detail=counters_detail(port.counters.as_dict())),
+            dict(t=t, tick=tick, kind="loop_summary", joint=-1,
+                 detail=f"overruns={rep.overruns} skipped={rep.skipped} stalls={rep.stalls} "
+                        f"no_new_state={rep.no_new_state} ticks={rep.ticks}")]
+
+
 def warm_up(run: Run, n: int, out: RowOut | None = None) -> None:
     """Call every numba function of the tick once (cache load or compile), then reset the controller."""
     from rt_ctrl.tap import RowBlock
@@ -189,6 +206,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         port.send_cmd(cmd)
     rep.ticks = k
     rep.overruns, rep.skipped, rep.stalls = clock.overruns, clock.skipped, clock.stalls
+    _emit(rep, out, summary_events(rep, port, st.t, clock.tick))
     m = min(k, cap)
     rep.lateness_ns, rep.compute_ns, rep.state_age_ns = lat[:m], comp[:m], age[:m]
     return rep
@@ -257,6 +275,10 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
     port.send_cmd(cmd)
     rep.ticks = k
     rep.exit_reason = "done" if k == run.ticks else (rep.fault or "stopped by signal")
+    for ev in summary_events(rep, port, st.t, k):
+        rep.events.append(ev)
+        if sink is not None:
+            sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
     rows = rb.rows[:k]
     if sink is not None and k:
         sink.write_rows(rows)

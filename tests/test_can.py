@@ -337,6 +337,44 @@ def test_peer_restart_resyncs_after_silence():
         port.close()
 
 
+def test_poll_is_bounded_on_a_flooded_or_failing_bus():
+    cfg = vcfg()
+    port = cb.open_controller(cfg, 2)
+    inj = Injector(cfg.channel)
+    try:
+        inj.send(*[_raw(0x7F0, bytes(8)) for _ in range(cb.MAX_DRAIN + 10)])
+        assert not port.poll_state(StateMsg(2))
+        assert port.counters.foreign == cb.MAX_DRAIN  # the rest waits for the next poll
+        port.poll_state(StateMsg(2))
+        assert port.counters.foreign == cb.MAX_DRAIN + 10
+    finally:
+        inj.close()
+        port.close()
+
+    class Broken(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="broken")
+
+        def _recv_internal(self, timeout):
+            raise can.CanOperationError("interface went away")
+
+        def send(self, msg, timeout=None):
+            raise can.CanOperationError("bus-off")
+
+    bus = Broken()
+    port = cb.open_plant(cb.CanConfig(), 2, bus=bus)
+    t0 = time.monotonic()
+    assert not port.poll_cmd(CmdMsg(2))
+    assert not port.wait_cmd(CmdMsg(2), 0.05)
+    assert time.monotonic() - t0 < 1.0 and port.counters.bus_errors >= cb.MAX_DRAIN
+    st = StateMsg(2)
+    st.seq = 0
+    port.send_state(st)  # counted, not raised: the peer's watchdog sees the silence
+    assert port.tx_errors == 1 and "bus-off" in port.last_tx_error
+    port.close()
+    bus.shutdown()
+
+
 # ---------------------------------------------------------------------------------------------
 # lock-step over the virtual bus
 # ---------------------------------------------------------------------------------------------

@@ -71,6 +71,7 @@ FD_HEADER = struct.Struct("<IBBBBIIQd")  # crc32, version, n, flags, counter, se
 FD_ACK_NONE = 0xFFFFFFFF
 FD_VALUES_BYTES = FD_LEN - FD_HEADER.size  # 32
 
+MAX_DRAIN = 1024  # frames read by one poll at most (the rest wait for the next poll)
 UDP_DEFAULT_GROUP = "239.74.163.2"  # python-can's IPv4 group; its IPv6 default needs an IPv6 mcast route
 
 
@@ -538,7 +539,6 @@ class _Rx:
         if role == _R_WRONG_FORMAT:
             self._rej["version"] += 1
             return False
-        rx_ns = self._rx_ns(msg, now_ns, wall_off_ns)
         if role == _R_FD:
             return self._feed_fd(msg.data, out, now_ns)
         data = msg.data
@@ -556,7 +556,7 @@ class _Rx:
             self._open_ctr = seq12 & 0xF
             self._mask = 0
             self._head = (seq12, flags, t_us, ack8)
-            self._head_ns = rx_ns
+            self._head_ns = self._rx_ns(msg, now_ns, wall_off_ns)
             return False
         j = r[1]
         if self.kind == KIND_STATE:
@@ -744,12 +744,13 @@ class _CanPort:
         got = False
         recv, feed, mono = self._recv, self._rx.feed, time.monotonic_ns
         off = time.time_ns() - mono()
-        while True:
+        for _ in range(MAX_DRAIN):  # bounded: a flooded bus or a failing interface cannot hold the loop
             msg = recv(0.0)
             if msg is None:
-                return got
+                break
             if msg is not _BAD and feed(msg, out, mono(), off):
                 got = True
+        return got
 
     def _wait(self, out: Any, timeout_s: float) -> bool:
         deadline = time.monotonic() + timeout_s
