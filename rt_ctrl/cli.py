@@ -57,6 +57,16 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("router", help="a Zenoh router session, for deployments without zenohd")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447")
+    p = sub.add_parser("record", help="record (or view) a run's telemetry over Zenoh from another process or host")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="the run's telemetry endpoint (telemetry.publish_listen), default tcp/127.0.0.1:7448")
+    p.add_argument("--robot", default="arm", help="robot name in the keys rt/{robot}/... (default arm)")
+    p.add_argument("--out", metavar="FILE.mcap", help="MCAP path (default runs/<time>-record.mcap)")
+    p.add_argument("--no-log", action="store_true", help="write no MCAP (view only)")
+    p.add_argument("--duration", type=float, metavar="S", help="stop after this long (default: until the run ends)")
+    p.add_argument("--wait", type=float, default=30.0, metavar="S", help="give up after S s without telemetry")
+    p.add_argument("--rerun", choices=["off", "save", "spawn", "connect", "web"], default="off",
+                   help="also view in Rerun (not yet available: off)")
     sub.add_parser("presets", help="list presets and controller kinds")
     return ap
 
@@ -270,6 +280,26 @@ def cmd_plant(a: argparse.Namespace) -> int:
     return main_exit(rep)
 
 
+def cmd_record(a: argparse.Namespace) -> int:
+    from telemetry.zenoh_sink import record
+
+    _check_rerun(a)
+    if a.duration is not None and not (math.isfinite(a.duration) and a.duration > 0):
+        raise ConfigError(f"--duration must be a positive number of seconds, got {a.duration}")
+    out = None
+    if not a.no_log:
+        out = Path(a.out) if a.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap"
+        out.parent.mkdir(parents=True, exist_ok=True)
+    try:
+        res = record(a.connect or ["tcp/127.0.0.1:7448"], a.robot, str(out) if out else None, a.duration,
+                     wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
+    except (TimeoutError, ConnectionError) as exc:
+        raise ConfigError(str(exc)) from None
+    print(f"rt-ctrl record: {res['rows']} rows, {res['n_joints']} joints"
+          + (f", log {out}" if out else "") + ("" if res["ended"] else " (the run had not ended)"))
+    return 0
+
+
 def cmd_router(a: argparse.Namespace) -> int:
     from rt_ctrl.transport import zenoh_bus
 
@@ -307,6 +337,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_plant(a)
         if a.cmd == "router":
             return cmd_router(a)
+        if a.cmd == "record":
+            return cmd_record(a)
         if a.cmd == "presets":
             print(list_presets())
             return 0

@@ -195,7 +195,18 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
     return BusRun(run, rep, rows, counters, plant_exit, None, time.perf_counter() - t0, out)
 
 
-def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, log=None) -> BusRun:
+def recorder_sinks(cfg: Config, extra: list[Any] | None = None) -> list[Any]:
+    """The recorder's extra sinks from the config: Zenoh publishing (telemetry.publish), then `extra`."""
+    sinks: list[Any] = []
+    t = cfg.section("telemetry")
+    if t["publish"]:
+        sinks.append(("telemetry.zenoh_sink:make_sink",
+                      {"robot": cfg.section("bus")["robot"], "listen": list(t["publish_listen"])}))
+    return sinks + list(extra or [])
+
+
+def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, log=None,
+                 sinks: list[Any] | None = None) -> BusRun:
     """`rt-ctrl run` / `rt-ctrl ctrl`: the real-time loop; with spawn, the plant in its own process (paced)."""
     from rt_ctrl.node import run_realtime
     from telemetry.recorder import start_recorder
@@ -215,11 +226,17 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
         cport = controller_port(cfg, bus)
         if spawn:
             proc, tmp = spawn_plant(cfg, bus, "paced")
-    ring = ShmRing.create(cfg.n, capacity=max(4096, int(cfg.rate_hz * 4)))
+    ring = ShmRing.create(cfg.n, capacity=int(cfg.section("telemetry")["ring_capacity"]))
     rec = None
-    if out is not None:
-        rec = start_recorder(ring.name, str(out), cfg.n, cfg.to_toml(),
-                             {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus})
+    extra = recorder_sinks(cfg, sinks)
+    scratch = None
+    if out is None and extra:  # the recorder always writes MCAP; keep it only when asked
+        fd, scratch = tempfile.mkstemp(prefix="rtctrl-", suffix=".mcap")
+        os.close(fd)
+    if out is not None or extra:
+        rec = start_recorder(ring.name, str(out or scratch), cfg.n, cfg.to_toml(),
+                             {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus},
+                             sinks=extra)
     setup = rt_setup_for(cfg, "ctrl")
     log("controller " + setup.report())
     r = cfg.section("rt")
@@ -241,4 +258,6 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
             pport.close()
         if tmp is not None:
             tmp.unlink(missing_ok=True)
+        if scratch is not None:
+            Path(scratch).unlink(missing_ok=True)
     return BusRun(run, rep, None, counters, plant_exit, setup, time.perf_counter() - t0, out)

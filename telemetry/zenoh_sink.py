@@ -25,8 +25,14 @@ class ZenohTelemetrySink:
     """Publishes telemetry rows and events (a recorder sink)."""
 
     def __init__(self, n_joints: int, config_toml: str = "", metadata: dict[str, str] | None = None,
-                 robot: str = "arm", listen: list[str] | None = None) -> None:
+                 robot: str = "arm", listen: list[str] | None = None, wait_s: float = 5.0) -> None:
         self.n = n_joints
+        # Until a subscriber matches (or wait_s passes) rows are held back, so that a recorder
+        # that dials in after the start still gets the run from its first row.
+        self.wait_s = wait_s
+        self.opened = time.monotonic()
+        self.live = False
+        self._held: list[np.ndarray] = []
         self.keys = zenoh_bus.Keys(robot)
         cfg = zenoh_bus.ZenohConfig(listen=list(listen or ["tcp/127.0.0.1:7448"]), robot=robot)
         self.session = zenoh_bus.open_session(cfg, "controller")
@@ -41,6 +47,13 @@ class ZenohTelemetrySink:
     def write_rows(self, rows: np.ndarray) -> None:
         if len(rows) == 0:
             return
+        if not self.live:
+            self._held.append(rows.copy())
+            if not (self.tel.matching() or time.monotonic() - self.opened > self.wait_s):
+                return
+            self.live = True
+            rows = np.concatenate(self._held)
+            self._held = []
         buf, size = schema.encode_telemetry(rows)
         for k in range(len(rows)):
             self.tel.put(buf[k * size:(k + 1) * size])
@@ -51,6 +64,11 @@ class ZenohTelemetrySink:
         self.events += 1
 
     def close(self) -> None:
+        if self._held and self.tel.matching():
+            rows = np.concatenate(self._held)
+            self._held = []
+            self.live = True
+            self.write_rows(rows)
         self.write_event(0.0, END_EVENT, -1, f"rows={self.rows}")
         time.sleep(0.05)
         for p in (self.tel, self.ev):
@@ -60,9 +78,9 @@ class ZenohTelemetrySink:
 
 
 def make_sink(n_joints: int, config_toml: str, metadata: dict[str, str], robot: str = "arm",
-              listen: list[str] | None = None) -> ZenohTelemetrySink:
+              listen: list[str] | None = None, wait_s: float = 5.0) -> ZenohTelemetrySink:
     """Factory for the recorder's `sinks` hook."""
-    return ZenohTelemetrySink(n_joints, config_toml, metadata, robot, listen)
+    return ZenohTelemetrySink(n_joints, config_toml, metadata, robot, listen, wait_s)
 
 
 class TelemetrySubscriber:
@@ -112,3 +130,52 @@ class TelemetrySubscriber:
         for s in self._subs:
             s.undeclare()
         self.session.close()
+
+
+def record(connect: list[str], robot: str, out: str | None, duration: float | None = None,
+           extra_sinks: list[Any] | None = None, wait_s: float = 30.0, log=print) -> dict[str, Any]:
+    """Subscribe to a run's telemetry and write it to MCAP (and extra sinks) until it ends."""
+    from rt_ctrl.rt import StopFlag
+    from telemetry.mcap_sink import McapSink
+
+    stop = StopFlag.install()
+    sub = TelemetrySubscriber(robot, connect)
+    sinks: list[Any] = []
+    n = 0
+    rows_total = 0
+    started = time.monotonic()
+    first_row = None
+    try:
+        toml = sub.config(timeout_s=min(wait_s, 5.0)) or ""
+        while not stop.flag:
+            time.sleep(0.05)
+            msgs, evs = sub.take()
+            if msgs and not sinks:
+                n = int(schema.telemetry_class().FromString(msgs[0]).n_joints)
+                if out:
+                    sinks.append(McapSink(out, n, toml, metadata={"mode": "record", "robot": robot}))
+                sinks += list(extra_sinks or [])
+                first_row = time.monotonic()
+                log(f"rt-ctrl record: receiving {n}-joint telemetry from rt/{robot}/telemetry")
+            if sinks:
+                if msgs:
+                    rows = schema.decode_telemetry(msgs, n)
+                    for s in sinks:
+                        s.write_rows(rows)
+                    rows_total += len(rows)
+                for ev in evs:
+                    for s in sinks:
+                        s.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+            if sub.ended.is_set() and not msgs:
+                break
+            now = time.monotonic()
+            if first_row is None and now - started > wait_s:
+                raise TimeoutError(f"no telemetry on rt/{robot}/telemetry within {wait_s:g} s "
+                                   f"(is a run publishing? telemetry.publish = true)")
+            if duration is not None and first_row is not None and now - first_row > duration:
+                break
+    finally:
+        for s in sinks:
+            s.close()
+        sub.close()
+    return {"rows": rows_total, "n_joints": n, "ended": sub.ended.is_set()}

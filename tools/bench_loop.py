@@ -55,6 +55,7 @@ import _bench as bench  # noqa: E402
 PRESET = "paper-case1"
 KIND = "nfppc-ed"
 DEFAULT_RATES = (1000, 2000, 3000, 5000, 8000, 10000, 15000, 20000)
+QUICK_RATES = (1000, 2000, 3000, 5000, 8000, 10000)
 TARGET_LATE_P99_US = 10.0
 TARGET_LATE_P999_US = 100.0
 TARGET_OVERRUNS_PER_10K = 1.0
@@ -98,6 +99,61 @@ def steal_pct(before: dict[str, Any], after: dict[str, Any], cpu: int) -> float:
         return float("nan")
     dt = after[k]["total"] - before[k]["total"]
     return 100.0 * (after[k]["steal"] - before[k]["steal"]) / dt if dt > 0 else float("nan")
+
+
+def other_rt_threads(me: int) -> set[str]:
+    """User-space SCHED_FIFO/RR threads on the host that are not this process's descendants."""
+    stats: dict[int, list[str]] = {}
+    for d in os.listdir("/proc"):
+        if not d.isdigit():
+            continue
+        with contextlib.suppress(OSError, IndexError):
+            raw = Path(f"/proc/{d}/stat").read_text()
+            stats[int(d)] = raw[raw.rfind(")") + 2:].split()
+    found: set[str] = set()
+    for pid, f in stats.items():
+        ppid, chain = int(f[1]), pid
+        if pid == 2 or ppid == 2:  # kernel threads
+            continue
+        while chain > 1 and chain != me:
+            chain = int(stats[chain][1]) if chain in stats else 0
+        if chain == me:
+            continue
+        with contextlib.suppress(OSError):
+            for tid in os.listdir(f"/proc/{pid}/task"):
+                with contextlib.suppress(OSError, IndexError):
+                    raw = Path(f"/proc/{pid}/task/{tid}/stat").read_text()
+                    comm = raw[raw.find("(") + 1 : raw.rfind(")")]
+                    t = raw[raw.rfind(")") + 2:].split()
+                    if int(t[38]) in (1, 2):  # SCHED_FIFO, SCHED_RR
+                        found.add(f"{comm} (pid {pid}, prio {t[37]}, cpu {t[36]})")
+    return found
+
+
+class RtWatch:
+    """Samples, in a thread, the other real-time threads on the host while a phase runs."""
+
+    def __init__(self, every_s: float = 1.0) -> None:
+        import threading
+
+        self.seen: set[str] = set()
+        self._stop = threading.Event()
+        self._every = every_s
+        self._th = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        me = os.getpid()
+        while not self._stop.is_set():
+            self.seen |= other_rt_threads(me)
+            self._stop.wait(self._every)
+
+    def __enter__(self) -> RtWatch:
+        self._th.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._th.join(5.0)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -322,6 +378,14 @@ def child_loop(spec: dict[str, Any]) -> int:
     shim = _LibcShim(rtmod._libc, max(p["ticks"] for p in runs) + 16)
     rtmod._libc = shim  # type: ignore[assignment]
     setup = setup_realtime(priority=spec["priority"], cpu=spec["cpu"], lock_memory=True, freeze_gc=True)
+    dma_fd = None
+    if spec.get("dma_latency"):  # as cyclictest does: keep the CPUs out of deep idle states while it runs
+        try:
+            dma_fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(dma_fd, (0).to_bytes(4, sys.byteorder))
+            setup.applied.append("/dev/cpu_dma_latency = 0")
+        except OSError as exc:
+            setup.refused.append(f"/dev/cpu_dma_latency: {exc}")
     results = []
     try:
         for p in runs:
@@ -332,6 +396,8 @@ def child_loop(spec: dict[str, Any]) -> int:
         restore_gc()
         rtmod._libc = shim._real
         ring.close()
+        if dma_fd is not None:
+            os.close(dma_fd)
     read = {}
     if reader is not None:
         try:
@@ -418,6 +484,11 @@ def report(doc: dict[str, Any]) -> str:
              f"{doc['cpu']}: {bench.fmt(main['steal_pct'], 1)} % (loop), "
              f"{bench.fmt(ct.get('steal_pct', float('nan')), 1)} % (cyclictest). Other work on the host moves "
              f"these figures.")
+    for phase, seen in (("the loop runs", doc["other_rt_threads_during_loop"]),
+                        ("cyclictest", ct.get("other_rt_threads"))):
+        if seen is not None:
+            L.append(f"other real-time threads on the host during {phase} (sampled once a second): "
+                     + (", ".join(seen) if seen else "none seen"))
     L.append("")
     L.append(f"Wake-up at {main['rate_hz']:g} Hz, {main['duration_s']:g} s ({main['ticks']} ticks), "
              f"SCHED_FIFO {doc['priority']}, CPU {doc['cpu']}; µs; spin {main['spin_us']:g} µs")
@@ -460,7 +531,7 @@ def report(doc: dict[str, Any]) -> str:
     sw = doc["sweep"]
     L.append(f"Highest sustainable rate ({sw['seconds']:g} s a rate; at most {100 * SUSTAIN_MAX_FRACTION:g} % "
              f"overruns, stalls apart)")
-    srows = [[r["rate_hz"], r["ticks"], r["overruns_apart"], 100 * r["overrun_fraction_apart"], r["stalls"],
+    srows = [[int(r["rate_hz"]), r["ticks"], r["overruns_apart"], 100 * r["overrun_fraction_apart"], r["stalls"],
               r["lateness_us"]["p99"], r["kernel_wake_us"]["p99"], r["whole_tick_us"]["p99"],
               bench.fmt(r["steal_pct"], 1), "ok" if r["ok"] else "no"] for r in sw["runs"]]
     L.append(bench.table(["rate Hz", "ticks", "overruns", "%", "stalls", "late p99 µs", "kernel p99 µs",
@@ -478,11 +549,14 @@ def main() -> int:
     ap.set_defaults(cpu=1)
     ap.add_argument("--duration", type=float, help="seconds of the 1 kHz run (default 60; --quick 10)")
     ap.add_argument("--priority", type=int, default=80, help="SCHED_FIFO priority of the loop and cyclictest")
-    ap.add_argument("--rates", default=",".join(map(str, DEFAULT_RATES)), help="rates of the sweep, Hz")
+    ap.add_argument("--rates", help="rates of the sweep, Hz, comma-separated (default 1000,...,20000; --quick up "
+                                    "to 10000)")
     ap.add_argument("--rate-seconds", type=float, help="seconds per sweep rate (default 5; --quick 0.5)")
     ap.add_argument("--drain", choices=["reader", "none"], default="reader",
                     help="who drains the telemetry ring: a reader process (default) or nobody")
     ap.add_argument("--no-cyclictest", action="store_true", help="skip the cyclictest column")
+    ap.add_argument("--dma-latency", action="store_true",
+                    help="hold /dev/cpu_dma_latency at 0 during the loop, as cyclictest does during its run")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
@@ -492,16 +566,20 @@ def main() -> int:
     cpu = a.cpu if a.cpu < (os.cpu_count() or 1) else 0
     dur = a.duration or (10.0 if a.quick else 60.0)
     rsec = a.rate_seconds or (0.5 if a.quick else 5.0)
-    rates = [float(r) for r in a.rates.split(",") if r.strip()]
+    rates = [float(r) for r in (a.rates or ",".join(map(str, QUICK_RATES if a.quick else DEFAULT_RATES))).split(",")
+             if r.strip()]
     spec = {"runs": [(1000.0, dur)] + [(r, rsec) for r in rates], "priority": a.priority, "cpu": cpu,
-            "drain": a.drain}
+            "drain": a.drain, "dma_latency": a.dma_latency}
     t0 = time.perf_counter()
-    child = run_loop_child(spec, timeout=dur + rsec * len(rates) + 300)
+    with RtWatch() as w_loop:
+        child = run_loop_child(spec, timeout=dur + rsec * len(rates) + 300)
     main_run, sweep = child["runs"][0], child["runs"][1:]
     if a.no_cyclictest:
         ct: dict[str, Any] = {"skipped": "--no-cyclictest"}
     else:
-        ct = run_cyclictest(a.priority, cpu, 1000.0, main_run["ticks"], main_run["stall_periods"])
+        with RtWatch() as w_ct:
+            ct = run_cyclictest(a.priority, cpu, 1000.0, main_run["ticks"], main_run["stall_periods"])
+        ct["other_rt_threads"] = sorted(w_ct.seen)
     highest, failed_below = 0, []
     for r in sweep:
         r["ok"] = r["overrun_fraction_apart"] <= SUSTAIN_MAX_FRACTION and r["exit"] == "duration reached"
@@ -520,7 +598,7 @@ def main() -> int:
         t["verdict"] = bench.verdict(t["value"], t["limit"])
     doc = {"bench": "loop", "machine": bench.machine(), "quick": a.quick, "cpu": cpu, "priority": a.priority,
            "preset": PRESET, "controller": KIND, "setup": child["setup"], "ring": child["ring"], "loop": main_run,
-           "cyclictest": ct, "targets": targets,
+           "cyclictest": ct, "targets": targets, "other_rt_threads_during_loop": sorted(w_loop.seen),
            "ratios": ({k: bench.ratio(main_run["lateness_us"][k], ct["latency_us"][k])
                        for k in ("p50", "p99", "p99.9", "max")} if "latency_us" in ct else None),
            "sweep": {"seconds": rsec, "runs": sweep, "highest_hz": highest, "failed_below": failed_below,
