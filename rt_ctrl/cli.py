@@ -67,6 +67,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", type=float, default=30.0, metavar="S", help="give up after S s without telemetry")
     p.add_argument("--rerun", choices=["off", "save", "spawn", "connect", "web"], default="off",
                    help="also view in Rerun (not yet available: off)")
+    p = sub.add_parser("audit", help="check a log: exit 0 held, 1 violations or faults, 2 unreadable")
+    # the same arguments as telemetry.audit.add_arguments (not imported here: keeps start-up fast)
+    p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log")
+    p.add_argument("--json", dest="json_out", action="store_true", help="print the report as JSON")
+    p.add_argument("--report", dest="report_dir", metavar="DIR", help="write DIR/audit.md and PNG figures")
     sub.add_parser("presets", help="list presets and controller kinds")
     return ap
 
@@ -339,6 +344,10 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_router(a)
         if a.cmd == "record":
             return cmd_record(a)
+        if a.cmd == "audit":
+            from telemetry import audit
+
+            return audit.run(a.file, json_out=a.json_out, report_dir=a.report_dir)
         if a.cmd == "presets":
             print(list_presets())
             return 0

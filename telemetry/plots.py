@@ -27,12 +27,20 @@ class Series:
         return COLORS.get(self.label, "k")
 
     @property
-    def fault_t(self) -> float | None:
+    def fault(self) -> tuple[float, str] | None:
+        """(time, label) of the first failure: a singularity, else a fault event."""
+        sing = metrics.singularities(self.rows)
+        if sing:
+            return sing[0]["t"], "singularity"
         for e in self.events:
             if e["kind"] == "fault":
-                return float(e["t"])
-        sing = metrics.singularities(self.rows)
-        return sing[0]["t"] if sing else None
+                return float(e["t"]), "fault"
+        return None
+
+    @property
+    def fault_t(self) -> float | None:
+        f = self.fault
+        return None if f is None else f[0]
 
 
 def _plt():
@@ -45,10 +53,11 @@ def _plt():
 
 
 def _mark_fault(ax: Any, s: Series) -> None:
-    tf = s.fault_t
-    if tf is not None:
+    f = s.fault
+    if f is not None:
+        tf, label = f
         ax.axvline(tf, color="r", lw=0.8, ls=":")
-        ax.annotate(f"singularity\nt = {tf:.3f} s", (tf, 0.98), xycoords=("data", "axes fraction"),
+        ax.annotate(f"{label}\nt = {tf:.3f} s", (tf, 0.98), xycoords=("data", "axes fraction"),
                     fontsize=7, color="r", va="top", ha="left")
 
 

@@ -1,0 +1,389 @@
+"""`rt-ctrl audit`: verdicts and exit codes on real logs, truncated and unreadable files, the report directory."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.writer import Writer
+
+from telemetry import audit
+from telemetry.mcap_read import RunLog, read_log
+from telemetry.mcap_sink import McapSink
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _audit_cmd() -> list[str]:
+    """`rt-ctrl audit` once the CLI has the command, else `python -m telemetry.audit`."""
+    from rt_ctrl.cli import build_parser
+
+    subs = [a for a in build_parser()._actions if isinstance(a, argparse._SubParsersAction)]
+    exe = shutil.which("rt-ctrl")
+    if exe and subs and "audit" in subs[0].choices:
+        return [exe, "audit"]
+    return [sys.executable, "-m", "telemetry.audit"]
+
+
+AUDIT = _audit_cmd()
+
+
+def run_audit(*args: str | Path) -> subprocess.CompletedProcess:
+    return subprocess.run([*AUDIT, *map(str, args)], capture_output=True, text=True, timeout=60, cwd=REPO)
+
+
+def sim(out: Path, *args: str) -> Path:
+    exe = shutil.which("rt-ctrl")
+    cmd = [exe] if exe else [sys.executable, "-m", "rt_ctrl.cli"]
+    r = subprocess.run([*cmd, "sim", *args, "--out", str(out), "--quiet"], capture_output=True, text=True,
+                       timeout=120)
+    assert out.exists(), r.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    d = tmp_path_factory.mktemp("audit")
+    return {
+        "held": sim(d / "held.mcap", "--preset", "paper-case1", "--duration", "4"),
+        "fail": sim(d / "fail.mcap", "--preset", "paper-case2", "--controller", "tppc", "--duration", "13"),
+        "literal": sim(d / "literal.mcap", "--preset", "paper-case1", "--controller", "nfppc", "--duration", "4"),
+    }
+
+
+def rewrite(log: RunLog, path: Path, rows: np.ndarray | None = None, extra_events: list[dict] | None = None,
+            chunk_size: int = 4 * 1024 * 1024, batch: int = 500) -> Path:
+    """Write a log's rows and events again with McapSink (small chunks: many recovery points)."""
+    rows = log.rows if rows is None else rows
+    info = {k: v for k, v in log.info.items() if k not in ("version", "format_version", "n_joints", "time")}
+    evs = sorted([*log.events, *(extra_events or [])], key=lambda e: e["tick"])
+    with McapSink(path, log.n_joints, log.config_toml, info, chunk_size=chunk_size, fsync=False) as sink:
+        k = 0
+        for a in range(0, len(rows), batch):
+            while k < len(evs) and evs[k]["tick"] < a + batch:
+                e = evs[k]
+                sink.write_event(e["t"], e["kind"], e["joint"], e["detail"], e["tick"])
+                k += 1
+            sink.write_rows(rows[a:a + batch])
+        for e in evs[k:]:
+            sink.write_event(e["t"], e["kind"], e["joint"], e["detail"], e["tick"])
+    return path
+
+
+def ev(kind: str, detail: str, t: float = 3.999, tick: int = 3999) -> dict:
+    return {"t": t, "kind": kind, "joint": -1, "detail": detail, "tick": tick}
+
+
+def get(rep: dict, dotted: str):
+    node = rep
+    for part in dotted.split("."):
+        node = node[part]
+    return node
+
+
+DESIGN_KEYS = ("ticks", "duration_s", "truncated", "envelope.held", "envelope.max_ratio", "envelope.violations",
+               "singularities", "shift_windows", "loop.overruns", "loop.lateness_us.p50", "loop.lateness_us.p99",
+               "loop.lateness_us.p999", "loop.lateness_us.max", "bus.seq_gaps", "bus.crc_errors",
+               "tracking.max_abs_e_after_tf", "verdict", "problems")
+
+
+# -- verdicts on real runs ---------------------------------------------------------
+
+
+def test_held_run_exits_0_with_the_design_keys(logs: dict[str, Path]) -> None:
+    r = run_audit(logs["held"], "--json")
+    assert r.returncode == 0, r.stdout + r.stderr
+    rep = json.loads(r.stdout)
+    for key in DESIGN_KEYS:
+        get(rep, key)  # present (KeyError otherwise)
+    assert rep["verdict"] == "held" and rep["problems"] == [] and rep["exit_code"] == 0
+    assert rep["ticks"] == 4000 and math.isclose(rep["duration_s"], 4.0)
+    assert rep["truncated"] is False
+    env = rep["envelope"]
+    assert env["held"] is True and env["xi_held"] is True and env["violations"] == []
+    assert len(env["max_ratio"]) == 2 and all(0 < x < 1 for x in env["max_ratio"])
+    assert all(x < 1 for x in env["max_ratio_s"])
+    assert all(m <= x for m, x in zip(env["max_ratio"], env["max_ratio_s"]))  # |xi| = psi|s|/omega <= |s|/omega
+    assert rep["singularities"] == [] and rep["faults"] == []
+    assert rep["shift_windows_source"] == "events"
+    for w in rep["shift_windows"]:
+        assert w["joint"] in (0, 1) and w["t_start"] < w["t_end"]
+    trk = rep["tracking"]
+    assert trk["checked"] and trk["bound"] == [pytest.approx(0.03 / 20.0)] * 2
+    assert all(0 < e <= b for e, b in zip(trk["max_abs_e_after_tf"], trk["bound"]))
+    assert rep["loop"]["overruns"] == 0 and rep["loop"]["measured"] is False
+    assert rep["bus"]["present"] is False and rep["bus"]["seq_gaps"] is None
+    # the human report
+    r = run_audit(logs["held"])
+    assert r.returncode == 0 and "HELD (exit 0)" in r.stdout and "not timed" in r.stdout
+    assert "Traceback" not in r.stderr
+
+
+def test_tppc_burst_run_exits_1_with_singularities_at_12_s(logs: dict[str, Path]) -> None:
+    r = run_audit(logs["fail"], "--json")
+    assert r.returncode == 1, r.stdout + r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["verdict"] == "violated" and rep["exit_code"] == 1
+    assert rep["envelope"]["held"] is False and rep["envelope"]["xi_held"] is False
+    sing = rep["singularities"]
+    assert sing and all(12.0 <= s["t"] < 12.1 for s in sing)
+    assert {s["joint"] for s in sing} == {0, 1}
+    assert rep["envelope"]["violations"][0]["t_start"] == pytest.approx(sing[0]["t"])
+    assert any(f["kind"] == "fault" for f in rep["faults"])
+    assert any(p.startswith("singularity") for p in rep["problems"])
+    assert any(p.startswith("envelope") for p in rep["problems"])
+    r = run_audit(logs["fail"])
+    assert r.returncode == 1 and "VIOLATED" in r.stdout and "12.01" in r.stdout
+
+
+def test_literal_nfppc_on_case1_exits_1(logs: dict[str, Path]) -> None:
+    r = run_audit(logs["literal"])
+    assert r.returncode == 1, r.stdout + r.stderr
+    rep = audit.audit(logs["literal"])
+    assert rep["run"]["controller"] == "nfppc"
+    assert not rep["envelope"]["held"] and rep["singularity_count"] > 0
+    assert rep["tracking"]["within_bound"] == [False, False]
+
+
+def test_main_is_usable_in_process(logs: dict[str, Path], capsys: pytest.CaptureFixture) -> None:
+    assert audit.main([str(logs["held"]), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["verdict"] == "held"
+    assert audit.run(logs["fail"]) == 1
+    assert "VERDICT     VIOLATED" in capsys.readouterr().out
+
+
+# -- the rules, on real rows with events added ---------------------------------------
+
+
+def test_bus_and_loop_counters_are_parsed(logs: dict[str, Path], tmp_path: Path) -> None:
+    log = read_log(logs["held"])
+    bus = "acc=4000 gaps=3 corrupt=2 short=0 version=0 joints=0 nonfinite=0 stale=1 repeated=0 out_of_order=0 foreign=5"
+    ok = rewrite(log, tmp_path / "ok.mcap", extra_events=[
+        ev("bus_counters", bus), ev("loop_summary", "overruns=0 skipped=0 stalls=0 no_new_state=4 ticks=4000"),
+        ev("telemetry_drop", "dropped_rows=0 dropped_events=0")])
+    rep = audit.audit(ok)
+    assert rep["verdict"] == "held", rep["problems"]
+    b = rep["bus"]
+    assert b["present"] and b["seq_gaps"] == 3 and b["crc_errors"] == 2 and b["accepted"] == 4000
+    assert b["rejected"] == 3 and b["counters"]["foreign"] == 5
+    assert rep["loop"]["source"] == "loop_summary" and rep["loop"]["no_new_state"] == 4
+    assert rep["telemetry"]["recorder"] and rep["telemetry"]["dropped_rows"] == 0
+    assert any(w.startswith("bus:") for w in rep["warnings"])  # informational only
+
+    late = rewrite(log, tmp_path / "late.mcap", extra_events=[
+        ev("overrun", "skipped to tick 1002; 2 skipped so far", 1.0, 1000),
+        ev("loop_summary", "overruns=1 skipped=2 stalls=1 no_new_state=0 ticks=3998")])
+    rep = audit.audit(late)
+    assert rep["verdict"] == "violated" and rep["loop"]["overruns"] == 1 and rep["loop"]["skipped"] == 2
+    assert rep["problems"] == ["loop: 1 overrun(s), 2 tick(s) skipped, first at t = 1.0000 s"]
+    # without the summary (a cut run) the overrun events count
+    cut = rewrite(log, tmp_path / "cut.mcap", extra_events=[ev("overrun", "skipped to tick 1002; 2 skipped so far",
+                                                               1.0, 1000)])
+    rep = audit.audit(cut)
+    assert rep["loop"]["overruns"] == 1 and rep["loop"]["source"] == "overrun events" and rep["exit_code"] == 1
+
+
+def test_drops_warn_and_faults_fail(logs: dict[str, Path], tmp_path: Path) -> None:
+    log = read_log(logs["held"])
+    rows = np.delete(log.rows, np.s_[1000:1100])
+    p = rewrite(log, tmp_path / "drop.mcap", rows=rows,
+                extra_events=[ev("telemetry_drop", "dropped_rows=100 dropped_events=0")])
+    rep = audit.audit(p)
+    assert rep["verdict"] == "held" and rep["tick_gaps"] == 100 and rep["telemetry"]["dropped_rows"] == 100
+    assert any("dropped" in w for w in rep["warnings"])
+    p = rewrite(log, tmp_path / "lost.mcap", extra_events=[
+        ev("producer_lost", "producer pid 1 is gone; log ends here")])
+    rep = audit.audit(p)
+    assert rep["verdict"] == "violated" and rep["faults"][0]["kind"] == "producer_lost"
+
+
+def test_singularity_events_cover_dropped_rows(logs: dict[str, Path], tmp_path: Path) -> None:
+    log = read_log(logs["fail"])
+    rows = log.rows[(log.rows["t"] < 12.0) | (log.rows["t"] > 12.1)]  # the ring dropped the burst's rows
+    rep = audit.audit(rewrite(log, tmp_path / "gap.mcap", rows=rows,
+                              extra_events=[ev("telemetry_drop", "dropped_rows=100 dropped_events=0", 13.0, 13000)]))
+    first = rep["singularities"][0]
+    assert first["source"] == "event" and first["t"] == pytest.approx(12.015)
+    assert rep["verdict"] == "violated" and rep["tick_gaps"] == len(log.rows) - len(rows)
+
+
+def test_nonfinite_values_are_violations_and_json_stays_strict(logs: dict[str, Path], tmp_path: Path) -> None:
+    log = read_log(logs["held"])
+    rows = log.rows.copy()
+    rows["s"][2500, 1] = np.nan
+    rows["xi"][2500, 1] = np.nan
+    rows["tau"][2500, 1] = np.inf
+    r = run_audit(rewrite(log, tmp_path / "nan.mcap", rows=rows), "--json")
+    assert r.returncode == 1
+    rep = json.loads(r.stdout, parse_constant=lambda c: pytest.fail(f"non-JSON constant {c}"))
+    assert rep["envelope"]["held"] is False and rep["envelope"]["violation_ticks"] == [0, 1]
+    assert rep["torque"]["nonfinite_ticks"] == [0, 1]
+    assert any(p.startswith("torque") for p in rep["problems"])
+
+
+def test_tracking_bound_is_checked_against_the_config(logs: dict[str, Path], tmp_path: Path) -> None:
+    log = read_log(logs["held"])
+    tight = log.config_toml.replace("omega_tf = 0.03", "omega_tf = 0.001")
+    assert tight != log.config_toml
+    log.config_toml = tight
+    rep = audit.audit(rewrite(log, tmp_path / "tight.mcap"))
+    assert rep["tracking"]["bound"] == [pytest.approx(0.001 / 20)] * 2
+    assert rep["tracking"]["within_bound"] == [False, False] and rep["verdict"] == "violated"
+    log.config_toml = ""
+    rep = audit.audit(rewrite(log, tmp_path / "noconf.mcap"))
+    assert rep["tracking"]["checked"] is False and rep["verdict"] == "held" and rep["notes"]
+
+
+def test_back_to_back_shift_windows_come_from_events(logs: dict[str, Path]) -> None:
+    rep = audit.audit(logs["literal"])  # the literal law reopens a window on the tick the last one ends
+    assert rep["shift_windows_source"] == "events"
+    j0 = [w for w in rep["shift_windows"] if w["joint"] == 0]
+    assert len(j0) >= 2 and j0[0]["t_end"] == pytest.approx(j0[1]["t_start"])
+    assert j0[-1]["open"] is True and j0[-1]["t_end"] is None
+    from telemetry import metrics
+
+    assert len(metrics.shift_windows(read_log(logs["literal"]).rows)) < len(rep["shift_windows"])
+
+
+# -- truncated files ---------------------------------------------------------------
+
+
+def test_truncated_logs_are_recovered_and_audited(logs: dict[str, Path], tmp_path: Path) -> None:
+    multi = rewrite(read_log(logs["fail"]), tmp_path / "multi.mcap", chunk_size=32 * 1024)
+    data = multi.read_bytes()
+    seen = []
+    for frac in (0.02, 0.1, 0.5, 0.9, 0.97, 0.999):
+        cut = tmp_path / "cut.mcap"
+        cut.write_bytes(data[: int(len(data) * frac)])
+        r = run_audit(cut, "--json")
+        assert r.returncode in (0, 1), r.stderr
+        rep = json.loads(r.stdout)
+        assert rep["truncated"] is True and rep["recovery"]["detail"]
+        rec = rep["recovery"]
+        assert 0 < rec["rows_recovered"] == rep["ticks"] and 0 < rec["bytes_recovered"] <= rec["file_size"]
+        assert rep["exit_code"] == (1 if rep["singularity_count"] or rep["tracking"]["within_bound"][0] is False
+                                    else 0) == r.returncode
+        assert any(w.startswith("log truncated") for w in rep["warnings"])
+        seen.append((rep["ticks"], r.returncode))
+    assert [t for t, _ in seen] == sorted(t for t, _ in seen)
+    assert seen[0][0] < 1000 and seen[-1] == (13000, 1)
+    assert seen[0][1] == 0  # the first 0.1 s of the run held
+    r = run_audit(tmp_path / "cut.mcap")
+    assert "TRUNCATED" in r.stdout
+
+
+def test_a_cut_with_nothing_recoverable_exits_2(logs: dict[str, Path], tmp_path: Path) -> None:
+    data = logs["held"].read_bytes()  # one big chunk: a cut inside it leaves no rows
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: len(data) // 2])
+    r = run_audit(cut)
+    assert r.returncode == 2 and r.stdout == ""
+    assert "no telemetry rows" in r.stderr and "nothing recoverable" in r.stderr
+    assert r.stderr.count("\n") == 1
+
+
+# -- unreadable ----------------------------------------------------------------------
+
+
+def _foreign(path: Path) -> Path:
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start()
+        sid = w.register_schema("geometry.Pose", "jsonschema", b'{"type": "object"}')
+        cid = w.register_channel("/pose", "json", sid)
+        for i in range(20):
+            w.add_message(cid, i, json.dumps({"x": i}).encode(), i, i)
+        w.finish()
+    return path
+
+
+@pytest.mark.parametrize("kind, words", [
+    ("empty", "empty file"), ("garbage", "not an MCAP"), ("foreign", "not an rt-ctrl log"),
+    ("directory", "directory"), ("missing", "cannot open"), ("no_rows", "no telemetry rows"),
+])
+def test_unreadable_inputs_exit_2_with_one_line(tmp_path: Path, kind: str, words: str) -> None:
+    path = tmp_path / f"{kind}.mcap"
+    if kind == "empty":
+        path.write_bytes(b"")
+    elif kind == "garbage":
+        path.write_bytes(bytes(range(256)) * 8)
+    elif kind == "foreign":
+        _foreign(path)
+    elif kind == "directory":
+        path.mkdir()
+    elif kind == "no_rows":
+        with McapSink(path, 2, "[run]\nrate_hz = 1000.0\n", fsync=False):
+            pass
+    r = run_audit(path)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stdout == ""
+    assert r.stderr.count("\n") == 1 and r.stderr.startswith("rt-ctrl audit: ") and words in r.stderr
+    assert "Traceback" not in r.stderr
+    r = run_audit(path, "--json")
+    assert r.returncode == 2 and json.loads(r.stdout)["verdict"] == "unreadable"
+
+
+def test_bad_arguments_exit_2(tmp_path: Path) -> None:
+    r = run_audit()
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+
+
+# -- report directory -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["held", "fail"])
+def test_report_dir_has_markdown_and_figures(logs: dict[str, Path], tmp_path: Path, which: str) -> None:
+    out = tmp_path / "report" / which
+    r = run_audit(logs[which], "--report", out, "--json")
+    assert r.returncode == (0 if which == "held" else 1), r.stderr
+    rep = json.loads(r.stdout)
+    names = {"audit.md", "envelope.png", "torque.png", "lateness.png"}
+    assert {Path(p).name for p in rep["report_files"]} == names
+    for name in names:
+        f = out / name
+        assert f.stat().st_size > 1000 or (name == "audit.md" and f.stat().st_size > 200), name
+        if name.endswith(".png"):
+            assert f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    md = (out / "audit.md").read_text()
+    assert rep["verdict"].upper() in md and "![" in md and "envelope.png" in md
+
+
+def test_unwritable_report_dir_exits_2(logs: dict[str, Path], tmp_path: Path) -> None:
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    r = run_audit(logs["held"], "--report", blocker / "sub")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "Traceback" not in r.stderr
+
+
+def test_docs_list_every_violation_rule() -> None:
+    text = (REPO / "docs" / "audit.md").read_text()
+    for rule in audit.VIOLATION_RULES:
+        assert f"| `{rule}` |" in text, rule
+    for kind in audit.FAULT_KINDS:
+        assert f"`{kind}`" in text
+
+
+@pytest.mark.slow
+def test_real_time_run_has_loop_timing_and_bus_counters(tmp_path: Path) -> None:
+    exe = shutil.which("rt-ctrl")
+    if exe is None:
+        pytest.skip("rt-ctrl is not on PATH")
+    out = tmp_path / "rt.mcap"
+    subprocess.run([exe, "run", "--preset", "paper-case1", "--duration", "0.5", "--out", str(out), "--quiet"],
+                   capture_output=True, text=True, timeout=120)
+    if not out.exists():
+        pytest.skip("the real-time run wrote no log on this host")
+    r = run_audit(out, "--json")
+    assert r.returncode in (0, 1), r.stderr  # by content: host stalls can make it 1
+    rep = json.loads(r.stdout)
+    assert rep["run"]["mode"] == "run" and rep["loop"]["measured"] is True
+    assert rep["loop"]["source"] == "loop_summary" and rep["loop"]["lateness_us"]["max"] > 0
+    assert rep["bus"]["present"] is True and rep["bus"]["accepted"] > 0 and rep["bus"]["seq_gaps"] is not None
+    assert rep["telemetry"]["recorder"] is True
