@@ -81,7 +81,8 @@ def rt_setup_for(cfg: Config, role: str) -> RtSetup:
     cpu = r["cpu"] if role == "ctrl" else r["plant_cpu"]
     if cpu >= (os.cpu_count() or 1):
         cpu = None
-    return setup_realtime(priority=prio, cpu=cpu, lock_memory=r["lock_memory"], freeze_gc=r["freeze_gc"])
+    return setup_realtime(priority=prio, cpu=cpu, lock_memory=r["lock_memory"], freeze_gc=r["freeze_gc"],
+                          dma_latency=r["dma_latency"])
 
 
 def clock_factory(cfg: Config):
@@ -242,6 +243,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     r = cfg.section("rt")
     try:
         rep = run_realtime(run, cport, ring, spin_ns=int(r["spin_us"] * 1e3), stall_periods=int(r["stall_periods"]),
+                           phase_ns=int(r["phase_us"] * 1e3), align=r["align"],
                            startup_timeout_s=float(cfg.section("run")["startup_timeout_s"]))
     finally:
         restore_gc()

@@ -112,7 +112,8 @@ def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop:
 
 
 def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: int = 30_000,
-                 stall_periods: int = 5, phase: float = 0.1, startup_timeout_s: float = 15.0,
+                 stall_periods: int = 5, phase_ns: int = 250_000, align: str = "stamp",
+                 startup_timeout_s: float = 15.0,
                  stop: StopFlag | None = None, on_start: Callable[[], None] | None = None) -> CtrlReport:
     """The real-time loop until run.cfg.duration of plant time, a stop signal, or a fault."""
     cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
@@ -126,10 +127,15 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     safe = np.array(cfg.safety.safe_torque)
     warm_up(run, n, out)
     wait_first_state(port, st, startup_timeout_s, stop)
-    # Align on the arrival of a fresh state (the first may have waited in the receive buffer).
+    # Align on a fresh state (the first may have waited in the receive buffer): tick k runs phase_ns
+    # after the plant publishes state k ("stamp": the plant's send stamp, one host) or after its
+    # arrival ("arrival": any hosts, but the arrival carries the bus latency of that one frame).
     first = wait_first_state(port, st, 1.0, stop)
     clock = RateClock(cfg.rate_hz, spin_ns, stall_periods)
-    clock.start(first + int(phase * clock.period_ns))
+    t0 = (st.stamp_ns if align == "stamp" else first) + phase_ns
+    while t0 < time.monotonic_ns() + clock.period_ns // 4:
+        t0 += clock.period_ns
+    clock.start(t0)
     cap = run.ticks + 16
     lat = np.zeros(cap, np.int64)
     comp = np.zeros(cap, np.int64)

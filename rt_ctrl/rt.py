@@ -43,10 +43,25 @@ class RtSetup:
         return "\n".join(parts)
 
 
+_DMA_FD: list[int] = []
+
+
 def setup_realtime(priority: int | None = None, cpu: int | None = None, lock_memory: bool = False,
-                   freeze_gc: bool = False) -> RtSetup:
-    """Apply the requested real-time settings to this process; never raises for a refusal."""
+                   freeze_gc: bool = False, dma_latency: bool = False) -> RtSetup:
+    """Apply the requested real-time settings to this process; never raises for a refusal.
+
+    dma_latency holds /dev/cpu_dma_latency at 0 µs while the process lives (as cyclictest does),
+    which keeps the CPUs out of deep idle states and shortens wake-ups.
+    """
     r = RtSetup()
+    if dma_latency and not _DMA_FD:
+        try:
+            fd = os.open("/dev/cpu_dma_latency", os.O_WRONLY)
+            os.write(fd, (0).to_bytes(4, "little"))
+            _DMA_FD.append(fd)
+            r.applied.append("cpu_dma_latency 0 µs")
+        except OSError as exc:
+            r.refused.append(f"cpu_dma_latency: {exc.strerror or exc}")
     if cpu is not None:
         try:
             os.sched_setaffinity(0, {cpu})

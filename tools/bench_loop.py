@@ -537,9 +537,11 @@ def report(doc: dict[str, Any]) -> str:
     L.append(bench.table(["rate Hz", "ticks", "overruns", "%", "stalls", "late p99 µs", "kernel p99 µs",
                           "tick p99 µs", "steal %", "sustained"], srows))
     hi = sw["highest_hz"]
-    L.append(f"highest sustained: {hi if hi else 'none'} Hz (aim {SUSTAIN_AIM_HZ} Hz: "
+    L.append(f"highest sustained: {f'{hi} Hz' if hi else 'none'} (aim {SUSTAIN_AIM_HZ} Hz: "
              f"{'PASS' if hi and hi >= SUSTAIN_AIM_HZ else 'FAIL'})"
-             + (f"; not monotone: {sw['failed_below']} Hz failed below it (noise?)" if sw["failed_below"] else ""))
+             + (f"; not monotone: {', '.join(map(str, sw['failed_below']))} Hz failed below it (noise?); highest "
+                f"with every lower rate sustained: {sw['highest_all_below_sustained_hz'] or 'none'}"
+                if sw["failed_below"] else ""))
     return "\n".join(L)
 
 
@@ -586,6 +588,11 @@ def main() -> int:
         if r["ok"]:
             highest = max(highest, int(r["rate_hz"]))
     failed_below = [int(r["rate_hz"]) for r in sweep if not r["ok"] and r["rate_hz"] < highest]
+    contiguous = 0  # the highest rate with every lower rate of the sweep sustained too
+    for r in sorted(sweep, key=lambda r: r["rate_hz"]):
+        if not r["ok"]:
+            break
+        contiguous = int(r["rate_hz"])
     targets = [
         {"what": "lateness p99 µs", "value": main_run["lateness_us"]["p99"], "limit": TARGET_LATE_P99_US},
         {"what": "lateness p99.9 µs", "value": main_run["lateness_us"]["p99.9"], "limit": TARGET_LATE_P999_US},
@@ -602,6 +609,7 @@ def main() -> int:
            "ratios": ({k: bench.ratio(main_run["lateness_us"][k], ct["latency_us"][k])
                        for k in ("p50", "p99", "p99.9", "max")} if "latency_us" in ct else None),
            "sweep": {"seconds": rsec, "runs": sweep, "highest_hz": highest, "failed_below": failed_below,
+                     "highest_all_below_sustained_hz": contiguous,
                      "aim_hz": SUSTAIN_AIM_HZ},
            "wall_s": time.perf_counter() - t0}
     bench.emit(doc, a.json, report(doc))

@@ -1,0 +1,658 @@
+"""Rerun sink: telemetry rows and events into a Rerun recording, with a ready blueprint.
+
+Entity paths (DESIGN 5.5), joints numbered from 0 as in the row arrays:
+
+    /joint/{i}/s  /joint/{i}/omega (+ω, −ω)  /joint/{i}/psi  /joint/{i}/eps
+    /joint/{i}/tau  /joint/{i}/q  /joint/{i}/q_ref  /joint/{i}/events/{kind}
+    /loop/lateness_us  /loop/compute_us  /loop/state_age_us  /events  /config
+
+Timelines: `sim_time` (duration, s) and `tick` (sequence). Rows go out with
+`send_columns`, one call per entity per batch; styles are static. The sink uses
+its own RecordingStream, never the global one, and never turns analytics on.
+Every server it starts listens on `bind` (loopback by default).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import re
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import uuid
+from collections import deque
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+from urllib.parse import quote
+
+import numpy as np
+import pyarrow as pa
+import rerun as rr
+import rerun.blueprint as rrb
+import rerun_bindings as _bindings
+
+from telemetry import schema
+
+MODES = ("save", "spawn", "connect", "web")
+APPLICATION_ID = "rt-ctrl"
+DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+DEFAULT_VIEWER_PORT = 9876
+SIM_TIME = "sim_time"
+TICK = "tick"
+EVENTS_PATH = "/events"
+CONFIG_PATH = "/config"
+LOOP_PATHS = ("/loop/lateness_us", "/loop/compute_us", "/loop/state_age_us")
+
+# Colours (tab10) -----------------------------------------------------------------
+_BLUE = (31, 119, 180)
+_ORANGE = (255, 127, 14)
+_GREEN = (44, 160, 44)
+_RED = (214, 39, 40)
+_PURPLE = (148, 103, 189)
+_BROWN = (140, 86, 75)
+_PINK = (227, 119, 194)
+_GREY = (127, 127, 127)
+_OLIVE = (188, 189, 34)
+_CYAN = (23, 190, 207)
+_ENVELOPE = (90, 90, 90)
+_JOINT_COLORS = (_BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _BROWN, _PINK, _OLIVE, _CYAN, _GREY)
+
+# Event kinds: text-log level, and the marker drawn on the joint's s plot.
+_ERROR_KINDS = {"singularity", "fault", "plant_nonfinite", "producer_lost"}
+_WARN_KINDS = {"overrun", "producer_stale", "watchdog", "watchdog_trip", "bus_error", "stale_state"}
+_DEBUG_KINDS = {"log_start", "stream_end", "bus_counters", "loop_summary"}
+# kind -> (series name, colour, marker shape, size)
+_MARKS: dict[str, tuple[str, tuple[int, int, int], str, float]] = {
+    "singularity": ("singularity", _RED, "Cross", 6.0),
+    "fault": ("fault", (120, 0, 0), "Asterisk", 7.0),
+    "shift_start": ("shift start", _ORANGE, "Down", 5.0),
+    "shift_end": ("shift end", _ORANGE, "Up", 5.0),
+}
+_OTHER_MARK = ("event", _GREY, "Circle", 4.0)
+_S_IN_DETAIL = re.compile(r"\bs=([-+0-9.eEinfa]+)")
+
+
+def joint_path(i: int, name: str) -> str:
+    """Entity path of a per-joint series, e.g. joint_path(0, "s") == "/joint/0/s"."""
+    return f"/joint/{i}/{name}"
+
+
+def event_level(kind: str, detail: str = "") -> str:
+    """Text-log level of an event kind (singularity and fault are errors)."""
+    k = kind.lower()
+    if k in _ERROR_KINDS or "fault" in k or "error" in k:
+        return "ERROR"
+    if k == "telemetry_drop":
+        return "WARN" if re.search(r"=[1-9]", detail) else "INFO"
+    if k in _WARN_KINDS or "watchdog" in k or "stale" in k or "overrun" in k:
+        return "WARN"
+    if k in _DEBUG_KINDS:
+        return "DEBUG"
+    return "INFO"
+
+
+def event_text(kind: str, joint: int = -1, detail: str = "") -> str:
+    """One line for the events text log."""
+    where = f" (joint {joint})" if joint >= 0 else ""
+    return f"{kind}{where}: {detail}" if detail else f"{kind}{where}"
+
+
+def mark_slug(kind: str) -> str:
+    """Last path element of an event's marker entity: the kind, or "other"."""
+    return kind if kind in _MARKS else "other"
+
+
+# ---------------------------------------------------------------------------------
+# Blueprint
+
+
+def blueprint(n_joints: int, window_s: float | None = None, collapse_panels: bool = True) -> rrb.Blueprint:
+    """The default layout: per joint s inside ±ω, ψ, ε and q vs q_ref; torques, loop timing, events.
+
+    window_s: show only the last window_s seconds of sim_time in the time series (a live
+    view); None shows the whole run.
+    """
+    n = schema._check_n(n_joints)
+    ranges = None
+    if window_s is not None:
+        ranges = rrb.VisibleTimeRange(
+            SIM_TIME,
+            start=rrb.TimeRangeBoundary.cursor_relative(seconds=-float(window_s)),
+            end=rrb.TimeRangeBoundary.cursor_relative(),
+        )
+
+    def series(name: str, contents: list[str], legend: bool = True) -> rrb.TimeSeriesView:
+        return rrb.TimeSeriesView(
+            name=name,
+            origin="/",
+            contents=contents,
+            time_ranges=ranges,
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=legend),
+        )
+
+    def joint_column(i: int) -> rrb.Vertical:
+        return rrb.Vertical(
+            series(f"joint {i}: s inside ±ω", [joint_path(i, "s"), joint_path(i, "omega"),
+                                                joint_path(i, "events") + "/**"]),
+            series(f"joint {i}: ψ (shift)", [joint_path(i, "psi")], legend=False),
+            series(f"joint {i}: ε (transformed error)", [joint_path(i, "eps")], legend=False),
+            series(f"joint {i}: q vs q_ref (rad)", [joint_path(i, "q"), joint_path(i, "q_ref")]),
+            row_shares=[3.0, 1.3, 1.3, 1.8],
+            name=f"joint {i}",
+        )
+
+    joints: rrb.Container
+    if n <= 3:
+        joints = rrb.Horizontal(*(joint_column(i) for i in range(n)), name="joints")
+    else:
+        joints = rrb.Tabs(*(joint_column(i) for i in range(n)), name="joints")
+    torques = series("torques τ (N m)", [joint_path(i, "tau") for i in range(n)])
+    timing = rrb.Tabs(
+        series("loop timing (µs)", [LOOP_PATHS[0], LOOP_PATHS[1]]),
+        series("state age (µs)", [LOOP_PATHS[2]], legend=False),
+        rrb.TextDocumentView(name="config", origin=CONFIG_PATH),
+        name="loop",
+    )
+    events = rrb.TextLogView(name="events", origin=EVENTS_PATH)
+    bottom = rrb.Horizontal(torques, timing, events, column_shares=[1.2, 1.0, 1.3])
+    root = rrb.Vertical(joints, bottom, row_shares=[3.0, 1.0])
+    return rrb.Blueprint(
+        root,
+        rrb.TimePanel(timeline=SIM_TIME, state="collapsed"),
+        rrb.BlueprintPanel(state="collapsed" if collapse_panels else "expanded"),
+        rrb.SelectionPanel(state="collapsed" if collapse_panels else "expanded"),
+        auto_layout=False,
+        auto_views=False,
+    )
+
+
+# ---------------------------------------------------------------------------------
+# Helpers
+
+
+def rerun_executable() -> str:
+    """Path of the rerun viewer binary itself (not the Python wrapper script on PATH)."""
+    try:
+        import rerun_cli
+
+        exe = Path(rerun_cli.__file__).with_name("rerun")
+        if exe.is_file() and os.access(exe, os.X_OK):
+            return str(exe)
+    except ImportError:
+        pass
+    found = shutil.which("rerun")
+    if not found:
+        raise RuntimeError("the rerun viewer is not installed (pip install rerun-sdk)")
+    return found
+
+
+def free_port(bind: str = "127.0.0.1") -> int:
+    """A TCP port that is free on bind right now."""
+    with socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((bind, 0))
+        return int(s.getsockname()[1])
+
+
+def _host(bind: str) -> str:
+    """Address a local client uses to reach a server bound to bind."""
+    if bind in ("0.0.0.0", ""):
+        return "127.0.0.1"
+    if bind == "::":
+        return "[::1]"
+    return f"[{bind}]" if ":" in bind else bind
+
+
+def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen | None = None) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if proc is not None and proc.poll() is not None:
+            return False
+        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), port), timeout=0.2):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def _time_columns(t: np.ndarray, tick: np.ndarray) -> list[rr.TimeColumn]:
+    """sim_time (ns, rounded like the MCAP log times) and tick columns.
+
+    rr.TimeColumn(duration=float seconds) truncates t * 1e9, so 0.003 s would land on
+    2999999 ns; rounding here keeps sim_time equal to the MCAP log_time.
+    """
+    ns = np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+    return [rr.TimeColumn(SIM_TIME, duration=ns), rr.TimeColumn(TICK, sequence=np.asarray(tick, dtype=np.int64))]
+
+
+# ---------------------------------------------------------------------------------
+# The sink
+
+
+class RerunSink:
+    """Writes telemetry rows and events to Rerun: a .rrd file, a spawned viewer, a gRPC URL or a web viewer.
+
+    mode "save" writes path (.rrd); "spawn" starts a native viewer listening on bind:port
+    (default 9876) and streams to it; "connect" streams to url (default DEFAULT_URL);
+    "web" hosts a gRPC server on bind:grpc_port and a web viewer on bind:web_port, both
+    loopback by default, and `url` is the page to open. Not thread-safe.
+    """
+
+    def __init__(
+        self,
+        n_joints: int,
+        config_toml: str = "",
+        metadata: dict[str, str] | None = None,
+        mode: str = "save",
+        path: str | os.PathLike | None = None,
+        url: str | None = None,
+        bind: str = "127.0.0.1",
+        recording_id: str | None = None,
+        application_id: str = APPLICATION_ID,
+        *,
+        port: int | None = None,
+        grpc_port: int | None = None,
+        web_port: int | None = None,
+        window_s: float | None = None,
+        memory_limit: str = "75%",
+        server_memory_limit: str = "1GiB",
+        open_browser: bool = False,
+        send_blueprint: bool = True,
+        flush_timeout_s: float = 10.0,
+        min_batch: int = 500,
+        max_delay_s: float = 0.2,
+        max_chunk: int = 8192,
+        history_rows: int = 1 << 16,
+        quiet: bool = True,
+    ) -> None:
+        if mode not in MODES:
+            raise ValueError(f"unknown Rerun mode {mode!r} (one of {', '.join(MODES)})")
+        if mode == "save" and path is None:
+            raise ValueError("Rerun mode 'save' needs a path (.rrd)")
+        self.n_joints = schema._check_n(n_joints)
+        self.mode = mode
+        self.bind = bind
+        self.path = os.fspath(path) if path is not None else None
+        self.url = ""  # where to look: the .rrd path, the gRPC URL, or the web viewer page
+        self.grpc_url = ""
+        self.rows_written = 0
+        self.events_written = 0
+        self.flush_timeout_s = float(flush_timeout_s)
+        self.min_batch = max(int(min_batch), 1)
+        self.max_delay_s = float(max_delay_s)
+        self.max_chunk = max(int(max_chunk), 1)
+        self._dtype = schema.row_dtype(self.n_joints)
+        self._buf = np.zeros(self.min_batch, dtype=self._dtype)
+        self._buffered = 0
+        self._buf_since = 0.0
+        self._offset_cache: dict[tuple[int, int], pa.Array] = {}
+        self._closed = False
+        self._web_proc: subprocess.Popen | None = None
+        self._viewer_pid: int | None = None
+        self._styled: set[str] = set()
+        self._pending: list[tuple[int, float, str, int, str]] = []  # tick, t, kind, joint, detail
+        self._history: deque[tuple[np.ndarray, np.ndarray]] = deque()  # (ticks, s) of recent batches
+        self._history_rows = 0
+        self._history_cap = max(int(history_rows), 1)
+        self._last_s = np.zeros(self.n_joints)
+        self._quiet = quiet
+
+        rid = str(recording_id) if recording_id is not None else uuid.uuid4().hex
+        self.recording_id = rid
+        self.rec = rr.RecordingStream(application_id, recording_id=rid)
+        self.rec.set_log_tick_enabled(False)
+        self.rec.set_log_time_enabled(False)
+        self._native = self.rec.to_native()
+        self._scalar_desc = next(iter(rr.Scalars.columns(scalars=np.zeros(1)))).component_descriptor()
+        fast = hasattr(_bindings, "send_arrow_chunk")
+        self._send = self._send_scalars if fast else self._send_scalars_api
+        try:
+            self._open_sinks(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser)
+            if send_blueprint:
+                self.rec.send_blueprint(blueprint(self.n_joints, window_s), make_active=True, make_default=True)
+            self._log_static(config_toml, metadata or {})
+        except BaseException:
+            self._teardown()
+            raise
+
+    # -- setup ---------------------------------------------------------------------
+
+    def _open_sinks(self, url: str | None, port: int | None, grpc_port: int | None, web_port: int | None,
+                    memory_limit: str, server_memory_limit: str, open_browser: bool) -> None:
+        rec = self.rec
+        if self.mode == "save":
+            assert self.path is not None
+            Path(self.path).parent.mkdir(parents=True, exist_ok=True)
+            rec.set_sinks(rr.FileSink(self.path))
+            self.url = self.path
+        elif self.mode == "connect":
+            self.grpc_url = self.url = url or DEFAULT_URL
+            rec.set_sinks(rr.GrpcSink(self.grpc_url))
+        elif self.mode == "spawn":
+            import rerun_bindings
+
+            p = int(port or DEFAULT_VIEWER_PORT)
+            self._viewer_pid = rerun_bindings.spawn(
+                port=p, memory_limit=memory_limit, server_memory_limit=server_memory_limit,
+                hide_welcome_screen=True, detach_process=True, executable_name="rerun",
+                executable_path=rerun_executable(), extra_args=["--bind", self.bind],
+                extra_env=[("RERUN_APP_ONLY", "true")],
+            )
+            self.grpc_url = self.url = f"rerun+http://{_host(self.bind)}:{p}/proxy"
+            rec.set_sinks(rr.GrpcSink(self.grpc_url))
+        else:  # web
+            gp = int(grpc_port or free_port(self.bind))
+            wp = int(web_port or free_port(self.bind))
+            server = rr.GrpcServerSink(bind_ip=self.bind, port=gp, server_memory_limit=server_memory_limit)
+            rec.set_sinks(server)
+            # server.uri echoes the requested port; build the URL ourselves.
+            self.grpc_url = f"rerun+http://{_host(self.bind)}:{gp}/proxy"
+            # rr.serve_web_viewer listens on every interface; the CLI honours --bind.
+            self._web_proc = subprocess.Popen(
+                [rerun_executable(), "--serve-web", "--bind", self.bind, "--web-viewer-port", str(wp),
+                 self.grpc_url],
+                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                stderr=subprocess.DEVNULL if self._quiet else None, start_new_session=True,
+            )
+            if not _wait_port(_host(self.bind), wp, 15.0, self._web_proc):
+                raise RuntimeError(f"the Rerun web viewer did not start on {self.bind}:{wp}")
+            self.url = f"http://{_host(self.bind)}:{wp}/?url={quote(self.grpc_url, safe='')}"
+            if open_browser:
+                import webbrowser
+
+                webbrowser.open(self.url)
+
+    def _log_static(self, config_toml: str, metadata: dict[str, str]) -> None:
+        rec = self.rec
+        for i in range(self.n_joints):
+            c = _JOINT_COLORS[i % len(_JOINT_COLORS)]
+            styles = {
+                "s": rr.SeriesLines(names="s", colors=[_BLUE], widths=1.5),
+                "omega": rr.SeriesLines(names=["+ω", "−ω"], colors=[_ENVELOPE, _ENVELOPE], widths=[1.0, 1.0]),
+                "psi": rr.SeriesLines(names="ψ", colors=[_PURPLE], widths=1.5),
+                "eps": rr.SeriesLines(names="ε", colors=[_GREEN], widths=1.5),
+                "tau": rr.SeriesLines(names=f"τ{i}", colors=[c], widths=1.2),
+                "q": rr.SeriesLines(names="q", colors=[c], widths=1.5),
+                "q_ref": rr.SeriesLines(names="q_ref", colors=[_GREY], widths=1.0),
+            }
+            for name, style in styles.items():
+                rec.log(joint_path(i, name), style, static=True)
+        rec.log(LOOP_PATHS[0], rr.SeriesLines(names="wake-up lateness", colors=[_RED], widths=1.0), static=True)
+        rec.log(LOOP_PATHS[1], rr.SeriesLines(names="compute", colors=[_BLUE], widths=1.0), static=True)
+        rec.log(LOOP_PATHS[2], rr.SeriesLines(names="state age", colors=[_BROWN], widths=1.0), static=True)
+        text = "```toml\n" + config_toml.rstrip() + "\n```\n" if config_toml.strip() else "(no config recorded)"
+        rec.log(CONFIG_PATH, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
+        info = {str(k): str(v) for k, v in metadata.items()}
+        info["n_joints"] = str(self.n_joints)
+        self.add_metadata("rtctrl", info)
+        name = " ".join(v for v in (info.get("controller", ""), info.get("source", ""), info.get("mode", "")) if v)
+        if name:
+            rec.send_recording_name(f"rt-ctrl {name}")
+
+    # -- writing -------------------------------------------------------------------
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        """Append a batch of row_dtype rows; sent once min_batch rows or max_delay_s have piled up."""
+        self._check_open()
+        rows = np.asarray(rows).reshape(-1)
+        if rows.dtype != self._dtype:
+            raise TypeError(f"rows have dtype {rows.dtype}, expected row_dtype({self.n_joints})")
+        if rows.size == 0:
+            return
+        if not self._buffered:
+            self._buf_since = time.monotonic()
+        if self._buffered == 0 and rows.size >= self.min_batch:
+            self._send_rows(rows)
+            return
+        need = self._buffered + rows.size
+        if need > len(self._buf):
+            grown = np.zeros(max(need, 2 * len(self._buf)), dtype=self._dtype)
+            grown[: self._buffered] = self._buf[: self._buffered]
+            self._buf = grown
+        self._buf[self._buffered : need] = rows
+        self._buffered = need
+        if need >= self.min_batch or time.monotonic() - self._buf_since >= self.max_delay_s:
+            self._flush_rows()
+
+    def _flush_rows(self) -> None:
+        """Send the buffered rows."""
+        if self._buffered:
+            rows, self._buffered = self._buf[: self._buffered].copy(), 0
+            self._send_rows(rows)
+
+    def _send_rows(self, rows: np.ndarray) -> None:
+        """Send rows now: one arrow chunk per entity, at most max_chunk rows each."""
+        for k in range(0, rows.size, self.max_chunk):
+            part = rows[k : k + self.max_chunk]
+            tl = self._timelines(part["t"], part["tick"])
+            one = self._offsets(part.size, 1)
+            send = self._send
+            for i in range(self.n_joints):
+                s = np.ascontiguousarray(part["s"][:, i])
+                om = part["omega"][:, i]
+                pm = np.empty(2 * part.size)
+                pm[0::2] = om
+                pm[1::2] = -om
+                send(joint_path(i, "s"), tl, one, s)
+                send(joint_path(i, "omega"), tl, self._offsets(part.size, 2), pm)
+                for name in ("psi", "eps", "tau", "q", "q_ref"):
+                    send(joint_path(i, name), tl, one, np.ascontiguousarray(part[name][:, i]))
+            for path, field in zip(LOOP_PATHS, ("lateness_ns", "compute_ns", "state_age_ns"), strict=True):
+                send(path, tl, one, part[field] * 1e-3)
+            self.rows_written += int(part.size)
+            self._remember(part["tick"], part["s"])
+        if self._pending:
+            self._resolve_marks(final=False)
+
+    def _timelines(self, t: np.ndarray, tick: np.ndarray) -> dict[str, pa.Array]:
+        ns = np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
+        return {SIM_TIME: pa.array(ns.astype("timedelta64[ns]"), pa.duration("ns")),
+                TICK: pa.array(np.ascontiguousarray(tick, dtype=np.int64), pa.int64())}
+
+    def _offsets(self, count: int, width: int) -> pa.Array:
+        key = (count, width)
+        off = self._offset_cache.get(key)
+        if off is None:
+            if len(self._offset_cache) > 64:
+                self._offset_cache.clear()
+            off = self._offset_cache[key] = pa.array(np.arange(0, count * width + 1, width, dtype=np.int32))
+        return off
+
+    def _send_scalars(self, path: str, tl: dict[str, pa.Array], offsets: pa.Array, values: np.ndarray) -> None:
+        """One Scalars chunk straight through the bindings (what rr.send_columns does, minus its overhead)."""
+        arr = pa.ListArray.from_arrays(offsets, pa.array(values, pa.float64()))
+        _bindings.send_arrow_chunk(path, timelines=tl, components={self._scalar_desc: arr}, recording=self._native)
+
+    def _send_scalars_api(self, path: str, tl: dict[str, pa.Array], offsets: pa.Array, values: np.ndarray) -> None:
+        """The same through the public send_columns (fallback)."""
+        width = (len(values) // (len(offsets) - 1)) if len(offsets) > 1 else 1
+        idx = [rr.TimeColumn(SIM_TIME, duration=tl[SIM_TIME].to_numpy()),
+               rr.TimeColumn(TICK, sequence=tl[TICK].to_numpy())]
+        vals = values.reshape(-1, width) if width > 1 else values
+        self.rec.send_columns(path, idx, rr.Scalars.columns(scalars=vals), strict=True)
+
+    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
+        """Append one event: a text-log line on /events and a marker on the joint's s plot."""
+        self.write_events([{"t": t, "kind": kind, "joint": joint, "detail": detail, "tick": tick}])
+
+    def write_events(self, events: Iterable[dict[str, Any]]) -> None:
+        """Append many events (dicts with t, kind, joint, detail, tick) in one text-log batch."""
+        self._check_open()
+        evs = list(events)
+        if not evs:
+            return
+        t = np.array([float(e["t"]) for e in evs])
+        tick = np.array([int(e.get("tick", 0)) for e in evs], dtype=np.int64)
+        kinds = [str(e["kind"]) for e in evs]
+        joints = [int(e.get("joint", -1)) for e in evs]
+        details = [str(e.get("detail", "")) for e in evs]
+        self.rec.send_columns(
+            EVENTS_PATH, _time_columns(t, tick),
+            rr.TextLog.columns(text=[event_text(k, j, d) for k, j, d in zip(kinds, joints, details, strict=True)],
+                               level=[event_level(k, d) for k, d in zip(kinds, details, strict=True)]),
+            strict=True,
+        )
+        self.events_written += len(evs)
+        for tk, tt, k, j, d in zip(tick.tolist(), t.tolist(), kinds, joints, details, strict=True):
+            if 0 <= j < self.n_joints:
+                self._pending.append((tk, tt, k, j, d))
+            elif j < 0 and event_level(k, d) == "ERROR":
+                self._pending.extend((tk, tt, k, jj, "") for jj in range(self.n_joints))
+        self._resolve_marks(final=False)
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        """Record a named string map as a recording property (shown in the viewer)."""
+        clean = {re.sub(r"\W", "_", str(k)) or "_": str(v) for k, v in data.items()}
+        if clean:
+            self.rec.send_property(name, rr.AnyValues(**clean))
+
+    # -- event markers -------------------------------------------------------------
+
+    def _remember(self, ticks: np.ndarray, s: np.ndarray) -> None:
+        self._history.append((np.array(ticks, dtype=np.int64), np.array(s, dtype=np.float64)))
+        self._history_rows += len(ticks)
+        while len(self._history) > 1 and self._history_rows - len(self._history[0][0]) >= self._history_cap:
+            self._history_rows -= len(self._history.popleft()[0])
+        self._last_s = self._history[-1][1][-1].copy()
+
+    def _s_at(self, tick: int, joint: int, detail: str) -> float | None:
+        """s of joint at tick from the recent rows; None if that tick has not been written yet."""
+        if not self._history or tick > int(self._history[-1][0][-1]):
+            return None
+        for ticks, s in reversed(self._history):
+            if tick >= int(ticks[0]):
+                k = int(np.searchsorted(ticks, tick))
+                k = min(k, len(ticks) - 1)
+                return float(s[k, joint])
+        m = _S_IN_DETAIL.search(detail)
+        if m:
+            with contextlib.suppress(ValueError):
+                return float(m.group(1))
+        return 0.0
+
+    def _resolve_marks(self, final: bool) -> None:
+        """Send the markers whose tick has been written (all of them when final)."""
+        ready: dict[str, list[tuple[int, float, float]]] = {}
+        keep: list[tuple[int, float, str, int, str]] = []
+        for tk, tt, kind, j, detail in self._pending:
+            v = self._s_at(tk, j, detail)
+            if v is None and final:
+                m = _S_IN_DETAIL.search(detail)
+                v = float(m.group(1)) if m else float(self._last_s[j])
+            if v is None:
+                keep.append((tk, tt, kind, j, detail))
+                continue
+            ready.setdefault(joint_path(j, "events/" + mark_slug(kind)), []).append((tk, tt, v))
+        self._pending = keep
+        for path, marks in ready.items():
+            if path not in self._styled:
+                label, color, shape, size = _MARKS.get(path.rsplit("/", 1)[1], _OTHER_MARK)
+                self.rec.log(path, rr.SeriesPoints(names=label, colors=[color], markers=[shape],
+                                                   marker_sizes=[size]), static=True)
+                self._styled.add(path)
+            tk = np.array([m[0] for m in marks], dtype=np.int64)
+            tt = np.array([m[1] for m in marks])
+            vals = np.array([m[2] for m in marks])
+            self.rec.send_columns(path, _time_columns(tt, tk), rr.Scalars.columns(scalars=vals), strict=True)
+
+    # -- ending --------------------------------------------------------------------
+
+    def flush(self) -> None:
+        """Send the buffered rows and block until everything has reached the sink (up to flush_timeout_s)."""
+        self._check_open()
+        self._flush_rows()
+        self.rec.flush(timeout_sec=self.flush_timeout_s)
+
+    def serve(self, timeout: float | None = None) -> None:
+        """Web mode: keep the servers up until Ctrl-C, SIGTERM or timeout seconds (None: forever)."""
+        if self.mode != "web":
+            return
+        stop: list[int] = []
+        old = signal.getsignal(signal.SIGTERM)
+        with contextlib.suppress(ValueError):  # not the main thread: no handler
+            signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
+        try:
+            self.flush()
+            deadline = None if timeout is None else time.monotonic() + timeout
+            while not stop and (deadline is None or time.monotonic() < deadline):
+                if self._web_proc is not None and self._web_proc.poll() is not None:
+                    break
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            with contextlib.suppress(ValueError, TypeError):
+                signal.signal(signal.SIGTERM, old)
+
+    def close(self) -> None:
+        """Send the pending markers, flush and disconnect (web mode: also stop the servers)."""
+        if self._closed:
+            return
+        try:
+            self._flush_rows()
+            if self._pending:
+                self._resolve_marks(final=True)
+            self.rec.flush(timeout_sec=self.flush_timeout_s)
+        finally:
+            self._teardown()
+
+    def _teardown(self) -> None:
+        self._closed = True
+        with contextlib.suppress(Exception):
+            self.rec.disconnect()  # finishes the .rrd footer / drops the gRPC client or server
+        proc, self._web_proc = self._web_proc, None
+        if proc is not None and proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise ValueError("RerunSink is closed")
+
+    def __enter__(self) -> RerunSink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def describe(self) -> str:
+        """One line saying where the recording goes."""
+        return {
+            "save": f"Rerun recording: {self.url}",
+            "connect": f"Rerun: streaming to {self.url}",
+            "spawn": f"Rerun viewer: {self.url}",
+            "web": f"Rerun web viewer: {self.url}",
+        }[self.mode]
+
+
+def make_sink(n_joints: int, config_toml: str = "", metadata: dict[str, str] | None = None,
+              **options: Any) -> RerunSink:
+    """Factory for the recorder's `sinks` hook ("telemetry.rerun_sink:make_sink", options)."""
+    sink = RerunSink(n_joints, config_toml, metadata, **options)
+    if sink.mode == "web":
+        print(f"recorder: {sink.describe()}", file=sys.stderr, flush=True)
+    return sink
+
+
+def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | None = None,
+                 **extra: Any) -> dict[str, Any]:
+    """JSON-ready options for make_sink from the CLI's --rerun MODE, --rrd FILE, --connect URL."""
+    opts: dict[str, Any] = {"mode": mode, **extra}
+    if rrd is not None:
+        opts["path"] = os.fspath(rrd)
+    if url is not None:
+        opts["url"] = url
+    return opts
+
+
+__all__: Sequence[str] = (
+    "APPLICATION_ID", "DEFAULT_URL", "MODES", "RerunSink", "SIM_TIME", "TICK", "blueprint", "event_level",
+    "event_text", "joint_path", "make_sink", "sink_options",
+)
