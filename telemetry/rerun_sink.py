@@ -35,6 +35,7 @@ import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
 import rerun_bindings as _bindings
+from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
 
 from telemetry import schema
 
@@ -111,43 +112,64 @@ def mark_slug(kind: str) -> str:
 # Blueprint
 
 
-def blueprint(n_joints: int, window_s: float | None = None, collapse_panels: bool = True) -> rrb.Blueprint:
+def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_s: float | None = None,
+              collapse_panels: bool = True, play_state: str = "following") -> rrb.Blueprint:
     """The default layout: per joint s inside ±ω, ψ, ε and q vs q_ref; torques, loop timing, events.
 
-    window_s: show only the last window_s seconds of sim_time in the time series (a live
-    view); None shows the whole run.
+    t_f: the envelope's settling time (controller.t_f; scalar or per joint); when given,
+    each joint also gets a view of s inside ±ω from t_f on, whose y axis fits ω_tf.
+    window_s: show only the last window_s seconds of sim_time (a live view); None shows
+    the whole run.
     """
     n = schema._check_n(n_joints)
-    ranges = None
+    t_fs: list[float | None]
+    if t_f is None:
+        t_fs = [None] * n
+    elif isinstance(t_f, (int, float)):
+        t_fs = [float(t_f)] * n
+    else:
+        vals = [float(x) for x in t_f]
+        t_fs = [vals[i] if i < len(vals) else vals[-1] for i in range(n)] if vals else [None] * n
+    window = None
     if window_s is not None:
-        ranges = rrb.VisibleTimeRange(
+        window = rrb.VisibleTimeRange(
             SIM_TIME,
             start=rrb.TimeRangeBoundary.cursor_relative(seconds=-float(window_s)),
             end=rrb.TimeRangeBoundary.cursor_relative(),
         )
 
-    def series(name: str, contents: list[str], legend: bool = True) -> rrb.TimeSeriesView:
+    def series(name: str, contents: list[str], legend: bool = True, ranges: Any = None) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(
             name=name,
             origin="/",
             contents=contents,
-            time_ranges=ranges,
-            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightTop, visible=legend),
+            time_ranges=ranges if ranges is not None else window,
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=legend),
         )
+
+    def envelope(i: int) -> rrb.Container | rrb.TimeSeriesView:
+        contents = [joint_path(i, "s"), joint_path(i, "omega"), joint_path(i, "events") + "/**"]
+        full = series(f"joint {i}: s inside ±ω", contents)
+        tf = t_fs[i]
+        if tf is None:
+            return full
+        after = rrb.VisibleTimeRange(SIM_TIME, start=rrb.TimeRangeBoundary.absolute(seconds=tf),
+                                     end=rrb.TimeRangeBoundary.infinite())
+        zoom = series(f"joint {i}: s inside ±ω after t_f = {tf:g} s", contents, legend=False, ranges=after)
+        return rrb.Horizontal(full, zoom)
 
     def joint_column(i: int) -> rrb.Vertical:
         return rrb.Vertical(
-            series(f"joint {i}: s inside ±ω", [joint_path(i, "s"), joint_path(i, "omega"),
-                                                joint_path(i, "events") + "/**"]),
+            envelope(i),
             series(f"joint {i}: ψ (shift)", [joint_path(i, "psi")], legend=False),
             series(f"joint {i}: ε (transformed error)", [joint_path(i, "eps")], legend=False),
             series(f"joint {i}: q vs q_ref (rad)", [joint_path(i, "q"), joint_path(i, "q_ref")]),
-            row_shares=[3.0, 1.3, 1.3, 1.8],
+            row_shares=[2.6, 1.0, 1.0, 1.4],
             name=f"joint {i}",
         )
 
     joints: rrb.Container
-    if n <= 3:
+    if n <= 2:
         joints = rrb.Horizontal(*(joint_column(i) for i in range(n)), name="joints")
     else:
         joints = rrb.Tabs(*(joint_column(i) for i in range(n)), name="joints")
@@ -158,17 +180,43 @@ def blueprint(n_joints: int, window_s: float | None = None, collapse_panels: boo
         rrb.TextDocumentView(name="config", origin=CONFIG_PATH),
         name="loop",
     )
-    events = rrb.TextLogView(name="events", origin=EVENTS_PATH)
-    bottom = rrb.Horizontal(torques, timing, events, column_shares=[1.2, 1.0, 1.3])
-    root = rrb.Vertical(joints, bottom, row_shares=[3.0, 1.0])
+    events = rrb.TextLogView(
+        name="events",
+        origin=EVENTS_PATH,
+        columns=rrb.TextLogColumns(
+            timeline_columns=[TimelineColumn(SIM_TIME), TimelineColumn(TICK, visible=False)],
+            text_log_columns=[TextLogColumn("LogLevel"), TextLogColumn("Body"),
+                              TextLogColumn("EntityPath", visible=False)],
+        ),
+    )
+    bottom = rrb.Horizontal(torques, timing, events, column_shares=[1.0, 1.0, 1.4])
+    root = rrb.Vertical(joints, bottom, row_shares=[3.2, 1.0])
+    panel = "collapsed" if collapse_panels else "expanded"
     return rrb.Blueprint(
         root,
-        rrb.TimePanel(timeline=SIM_TIME, state="collapsed"),
-        rrb.BlueprintPanel(state="collapsed" if collapse_panels else "expanded"),
-        rrb.SelectionPanel(state="collapsed" if collapse_panels else "expanded"),
+        rrb.TimePanel(timeline=SIM_TIME, state="collapsed", play_state=play_state),
+        rrb.BlueprintPanel(state=panel),
+        rrb.SelectionPanel(state=panel),
         auto_layout=False,
         auto_views=False,
     )
+
+
+def config_t_f(config_toml: str) -> list[float] | None:
+    """controller.t_f from a resolved config (per joint), or None."""
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        return None
+    try:
+        tf = tomllib.loads(config_toml).get("controller", {}).get("t_f")
+    except (tomllib.TOMLDecodeError, AttributeError):
+        return None
+    if isinstance(tf, (int, float)) and not isinstance(tf, bool):
+        return [float(tf)]
+    if isinstance(tf, list) and tf and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in tf):
+        return [float(x) for x in tf]
+    return None
 
 
 # ---------------------------------------------------------------------------------
@@ -312,7 +360,8 @@ class RerunSink:
         try:
             self._open_sinks(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser)
             if send_blueprint:
-                self.rec.send_blueprint(blueprint(self.n_joints, window_s), make_active=True, make_default=True)
+                bp = blueprint(self.n_joints, config_t_f(config_toml), window_s)
+                self.rec.send_blueprint(bp, make_active=True, make_default=True)
             self._log_static(config_toml, metadata or {})
         except BaseException:
             self._teardown()

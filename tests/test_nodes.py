@@ -50,9 +50,12 @@ def test_lockstep_over_zenoh_is_bit_identical_to_in_process(tmp_path: Path):
     assert len(la.rows) == len(lb.rows) == 12200
     for f in FIELDS:
         assert np.array_equal(la.rows[f], lb.rows[f], equal_nan=True), f
-    # the burst at 12 s is in the compared span, and the events agree too
+    # the burst at 12 s is in the compared span, and the control events agree too (the bus run
+    # adds its closing bus_counters / loop_summary records)
+    bus_only = {"bus_counters", "loop_summary"}
     assert [(e["tick"], e["kind"], e["joint"]) for e in la.events] == \
-           [(e["tick"], e["kind"], e["joint"]) for e in lb.events]
+           [(e["tick"], e["kind"], e["joint"]) for e in lb.events if e["kind"] not in bus_only]
+    assert {"bus_counters", "loop_summary"} <= {e["kind"] for e in lb.events}
 
 
 def test_lockstep_over_the_inproc_port_matches_simulate():
