@@ -34,9 +34,17 @@ def _common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", metavar="FILE.mcap", help="MCAP log path (default runs/<time>-<preset>-<kind>.mcap)")
     p.add_argument("--no-log", action="store_true", help="write no MCAP log")
     p.add_argument("--bus", choices=["inproc", "zenoh", "can"], help="bus between controller and plant")
-    p.add_argument("--rerun", choices=["off", "save", "spawn", "connect", "web"], default="off",
-                   help="live view in Rerun (not yet available: off)")
+    _rerun_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
+
+
+def _rerun_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rerun", choices=["off", "save", "spawn", "connect", "web"], default="off",
+                   help="also send the run to Rerun: save a .rrd, spawn the viewer, connect to a gRPC URL, "
+                        "or serve the web viewer (loopback)")
+    p.add_argument("--rrd", metavar="FILE.rrd", help="with --rerun save: the .rrd path (default beside the log)")
+    p.add_argument("--connect", dest="rerun_url", metavar="URL",
+                   help="with --rerun connect: the viewer's gRPC URL (default rerun+http://127.0.0.1:9876/proxy)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -58,15 +66,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447")
     p = sub.add_parser("record", help="record (or view) a run's telemetry over Zenoh from another process or host")
-    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+    p.add_argument("--from", dest="endpoints", action="append", default=[], metavar="ENDPOINT",
                    help="the run's telemetry endpoint (telemetry.publish_listen), default tcp/127.0.0.1:7448")
     p.add_argument("--robot", default="arm", help="robot name in the keys rt/{robot}/... (default arm)")
     p.add_argument("--out", metavar="FILE.mcap", help="MCAP path (default runs/<time>-record.mcap)")
     p.add_argument("--no-log", action="store_true", help="write no MCAP (view only)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this long (default: until the run ends)")
     p.add_argument("--wait", type=float, default=30.0, metavar="S", help="give up after S s without telemetry")
-    p.add_argument("--rerun", choices=["off", "save", "spawn", "connect", "web"], default="off",
-                   help="also view in Rerun (not yet available: off)")
+    _rerun_args(p)
+    p = sub.add_parser("replay", help="an MCAP log to Rerun, with the live run's paths and blueprint")
+    p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log (a cut file is recovered)")
+    p.add_argument("--rrd", metavar="OUT.rrd", help="save a .rrd (the default: FILE.rrd beside the log)")
+    p.add_argument("--spawn", action="store_true", help="open the Rerun viewer")
+    p.add_argument("--web", action="store_true", help="serve the web viewer on loopback (until Ctrl-C)")
+    p.add_argument("--connect", dest="rerun_url", metavar="URL", help="stream to a viewer's gRPC URL")
     p = sub.add_parser("audit", help="check a log: exit 0 held, 1 violations or faults, 2 unreadable")
     # the same arguments as telemetry.audit.add_arguments (not imported here: keeps start-up fast)
     p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log")
@@ -163,8 +176,42 @@ def _out_path(a: argparse.Namespace, cfg: Config) -> Path | None:
 
 
 def _check_rerun(a: argparse.Namespace) -> None:
-    if a.rerun != "off":
-        raise ConfigError(f"--rerun {a.rerun}: the Rerun sink is not built yet; only 'off' runs")
+    if a.rrd and a.rerun != "save":
+        raise ConfigError("--rrd goes with --rerun save")
+    if a.rerun_url and a.rerun != "connect":
+        raise ConfigError("--connect URL goes with --rerun connect")
+
+
+def _rerun_options(a: argparse.Namespace, out: Path | None) -> dict[str, Any] | None:
+    """Options for telemetry.rerun_sink.make_sink from --rerun/--rrd/--connect, or None for off."""
+    if a.rerun == "off":
+        return None
+    from telemetry.rerun_sink import sink_options
+
+    rrd = a.rrd
+    if a.rerun == "save" and rrd is None:
+        rrd = str(out.with_suffix(".rrd")) if out else str(Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}.rrd")
+        Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+    return sink_options(a.rerun, rrd=rrd, url=a.rerun_url)
+
+
+def _open_sinks(a: argparse.Namespace, cfg: Config, out: Path | None, mode: str) -> Any:
+    from rt_ctrl.launch import FanSink
+
+    sinks: list[Any] = []
+    if out is not None:
+        from telemetry.mcap_sink import McapSink
+
+        sinks.append(McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind,
+                                                                    "source": cfg.source, "mode": mode}))
+    ro = _rerun_options(a, out)
+    if ro is not None:
+        from telemetry.rerun_sink import make_sink
+
+        rs = make_sink(cfg.n, cfg.to_toml(), {"controller": cfg.controller.kind, "mode": mode}, **ro)
+        print(f"rt-ctrl: {rs.describe()}", file=sys.stderr)
+        sinks.append(rs)
+    return FanSink(sinks) if sinks else None
 
 
 def cmd_sim(a: argparse.Namespace, mode: str) -> int:
@@ -177,22 +224,22 @@ def cmd_sim(a: argparse.Namespace, mode: str) -> int:
         return cmd_sim_bus(a, cfg, bus)
     run = build(cfg)
     out = _out_path(a, cfg)
-    sink = None
-    if out is not None:
-        from telemetry.mcap_sink import McapSink
-
-        sink = McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind,
-                                                              "source": cfg.source, "mode": mode})
+    sink = _open_sinks(a, cfg, out, mode)
     prog = _Progress(not a.quiet, run.dt)
     t0 = time.perf_counter()
     try:
         res = simulate(run, sink=sink, progress=prog)
+        wall = time.perf_counter() - t0
+        assert res.rows is not None
+        print(_summary(cfg, res.rows, res.events, wall, out, mode), flush=True)
+        if a.rerun == "web" and sink is not None:  # keep the web viewer up after the run
+            print("rt-ctrl: serving the web viewer until Ctrl-C", file=sys.stderr, flush=True)
+            for s_ in sink.sinks:
+                if hasattr(s_, "serve"):
+                    s_.serve()
     finally:
         if sink is not None:
             sink.close()
-    wall = time.perf_counter() - t0
-    assert res.rows is not None
-    print(_summary(cfg, res.rows, res.events, wall, out, mode))
     return 0
 
 
@@ -223,7 +270,8 @@ def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True
     from rt_ctrl.launch import lockstep_over_bus
 
     out = _out_path(a, cfg)
-    br = lockstep_over_bus(cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn)
+    br = lockstep_over_bus(cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn,
+                           rerun=_rerun_options(a, out))
     rep = br.report
     if br.rows is not None and len(br.rows):
         print(_summary(cfg, br.rows, rep.events, br.wall_s, out, f"sim --bus {bus}"))
@@ -241,7 +289,9 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
     cfg = _load(a)
     bus = a.bus or cfg.section("bus")["kind"]
     out = _out_path(a, cfg)
-    br = realtime_run(cfg, bus, out, spawn=spawn)
+    ro = _rerun_options(a, out)
+    br = realtime_run(cfg, bus, out, spawn=spawn,
+                      sinks=[("telemetry.rerun_sink:make_sink", ro)] if ro is not None else None)
     rep = br.report
     rows, events = None, rep.events
     if out is not None and out.exists():
@@ -295,13 +345,44 @@ def cmd_record(a: argparse.Namespace) -> int:
     if not a.no_log:
         out = Path(a.out) if a.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap"
         out.parent.mkdir(parents=True, exist_ok=True)
+    ro = _rerun_options(a, out)
+    extra = []
+    if ro is not None:
+        from telemetry.rerun_sink import RerunSink
+
+        extra.append(lambda n, toml: RerunSink(n, toml, {"mode": "record"}, **ro))
     try:
-        res = record(a.connect or ["tcp/127.0.0.1:7448"], a.robot, str(out) if out else None, a.duration,
-                     wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
+        res = record(a.endpoints or ["tcp/127.0.0.1:7448"], a.robot, str(out) if out else None, a.duration,
+                     extra_sinks=extra, wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
     except (TimeoutError, ConnectionError) as exc:
         raise ConfigError(str(exc)) from None
     print(f"rt-ctrl record: {res['rows']} rows, {res['n_joints']} joints"
           + (f", log {out}" if out else "") + ("" if res["ended"] else " (the run had not ended)"))
+    return 0
+
+
+def cmd_replay(a: argparse.Namespace) -> int:
+    from telemetry.mcap_read import LogError
+    from telemetry.replay import replay
+
+    modes = [m for m, on in (("spawn", a.spawn), ("web", a.web), ("connect", a.rerun_url is not None)) if on]
+    if len(modes) > 1:
+        raise ConfigError("choose one of --spawn, --web, --connect")
+    mode = modes[0] if modes else "save"
+    if a.rrd and mode != "save":
+        raise ConfigError("--rrd saves a file; it does not go with --spawn, --web or --connect")
+
+    def ready(summary: dict[str, Any]) -> None:
+        if mode == "web":
+            print(f"rt-ctrl replay: {summary.get('output', '')} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+
+    try:
+        res = replay(a.file, mode, rrd=a.rrd, url=a.rerun_url, on_ready=ready)
+    except LogError as exc:
+        raise ConfigError(str(exc)) from None
+    except ConnectionError as exc:
+        raise ConfigError(f"replay: {exc}") from None
+    print(f"rt-ctrl replay: {res.get('message') or res.get('output', '')}")
     return 0
 
 
@@ -344,6 +425,8 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_router(a)
         if a.cmd == "record":
             return cmd_record(a)
+        if a.cmd == "replay":
+            return cmd_replay(a)
         if a.cmd == "audit":
             from telemetry import audit
 

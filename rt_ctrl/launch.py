@@ -20,6 +20,25 @@ from rt_ctrl.sim import Run, build, build_plant
 from rt_ctrl.transport.base import ControllerPort, PlantPort
 
 
+class FanSink:
+    """Several telemetry sinks as one (MCAP and Rerun in the same run)."""
+
+    def __init__(self, sinks: list[Any]) -> None:
+        self.sinks = sinks
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        for s in self.sinks:
+            s.write_rows(rows)
+
+    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
+        for s in self.sinks:
+            s.write_event(t, kind, joint, detail, tick)
+
+    def close(self) -> None:
+        for s in self.sinks:
+            s.close()
+
+
 def _stale_ns(ms: float) -> int:
     return int(ms * 1e6)
 
@@ -156,7 +175,8 @@ def _plant_thread(cfg: Config, port: PlantPort, mode: str, stop: StopFlag) -> th
     return th
 
 
-def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, spawn: bool = True) -> BusRun:
+def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, spawn: bool = True,
+                      rerun: dict[str, Any] | None = None) -> BusRun:
     """`rt-ctrl sim --bus`: the plant in its own process (or a thread for inproc / CAN virtual), lock-step."""
     from rt_ctrl.node import run_lockstep
     from telemetry.mcap_sink import McapSink
@@ -173,8 +193,13 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
         th = None
         if spawn:
             proc, tmp = spawn_plant(cfg, bus, "lockstep")
-    sink = McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind, "source": cfg.source,
-                                                          "mode": f"sim --bus {bus}"}) if out else None
+    meta = {"controller": cfg.controller.kind, "source": cfg.source, "mode": f"sim --bus {bus}"}
+    parts: list[Any] = [McapSink(out, cfg.n, cfg.to_toml(), metadata=meta)] if out else []
+    if rerun is not None:
+        from telemetry.rerun_sink import make_sink
+
+        parts.append(make_sink(cfg.n, cfg.to_toml(), meta, **rerun))
+    sink = FanSink(parts) if parts else None
     try:
         rep, rows = run_lockstep(run, cport, sink, float(cfg.section("bus")["resend_ms"]),
                                  float(cfg.section("run")["startup_timeout_s"]), progress=progress)

@@ -62,7 +62,7 @@ class McapSink:
         flush_period_s: float = 0.25,
         compression: str | None = "zstd",
         fsync: bool = True,
-        chunk_size: int = 4 * 1024 * 1024,
+        chunk_size: int = 256 * 1024,
     ) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"unknown compression {compression!r} (zstd, lz4 or none)")

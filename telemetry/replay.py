@@ -3,13 +3,21 @@
 from __future__ import annotations
 
 import os
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from telemetry.mcap_read import LogError, RunLog, read_log
-from telemetry.rerun_sink import MODES, RerunSink
+from telemetry.rerun_sink import MODES, RerunSink, _host, _wait_port, free_port, rerun_executable
 
-__all__ = ["LogError", "default_rrd_path", "replay", "replay_log"]
+__all__ = ["LogError", "ViewerUnavailableError", "default_rrd_path", "render_png", "replay", "replay_log"]
+
+
+class ViewerUnavailableError(RuntimeError):
+    """The headless viewer could not start here (no graphics adapter, no binary)."""
 
 
 def default_rrd_path(mcap_path: str | os.PathLike) -> Path:
@@ -25,20 +33,24 @@ def replay(
     *,
     bind: str = "127.0.0.1",
     batch: int = 8192,
-    wait: bool = False,
+    wait: bool | float | None = None,
+    on_ready: Callable[[dict[str, Any]], None] | None = None,
     **sink_options: Any,
 ) -> dict[str, Any]:
     """Read mcap_path (recovering a truncated file) and send it to Rerun; returns a summary dict.
 
     mode "save" writes rrd (default FILE.rrd), "spawn" opens a viewer, "connect" streams
-    to url, "web" serves a web viewer on bind (with wait=True it blocks until Ctrl-C,
-    since the servers live in this process). Raises LogError for an unreadable,
-    empty or foreign file.
+    to url, "web" serves a web viewer on bind; the servers live in this process, so
+    wait (default: True for web) blocks until Ctrl-C or SIGTERM, or for wait seconds
+    when it is a number. Raises LogError for an
+    unreadable, empty or foreign file; ConnectionError when nothing listens at url.
+    on_ready(summary) is called before blocking (to print the web viewer's URL).
     """
     if mode not in MODES:
         raise ValueError(f"unknown Rerun mode {mode!r} (one of {', '.join(MODES)})")
     log = read_log(mcap_path)
-    return replay_log(log, mode, rrd=rrd, url=url, bind=bind, batch=batch, wait=wait, **sink_options)
+    return replay_log(log, mode, rrd=rrd, url=url, bind=bind, batch=batch, wait=wait, on_ready=on_ready,
+                      **sink_options)
 
 
 def replay_log(
@@ -47,15 +59,14 @@ def replay_log(
     rrd: str | os.PathLike | None = None,
     url: str | None = None,
     *,
+    on_ready: Callable[[dict[str, Any]], None] | None = None,
     bind: str = "127.0.0.1",
     batch: int = 8192,
-    wait: bool = False,
+    wait: bool | float | None = None,
     **sink_options: Any,
 ) -> dict[str, Any]:
     """Send an already read RunLog to Rerun; see replay()."""
     n = log.n_joints or (log.rows.dtype["q"].shape[0] if log.rows.dtype["q"].shape else 1)
-    if n < 1:
-        raise LogError(f"{log.path}: no joint count in the log, nothing to replay")
     if mode == "save":
         rrd = default_rrd_path(log.path) if rrd is None else rrd
         sink_options["path"] = rrd
@@ -74,8 +85,11 @@ def replay_log(
         for k in range(0, len(rows), batch):
             sink.write_rows(rows[k : k + batch])
         sink.flush()
-        if wait:
-            sink.serve()
+        if mode == "web" and wait is not False:
+            if on_ready is not None:
+                on_ready(summary(log, sink))
+            forever = wait is None or wait is True
+            sink.serve(None if forever else float(wait))
     finally:
         sink.close()
     return summary(log, sink)
@@ -107,3 +121,84 @@ def summary(log: RunLog, sink: RerunSink) -> dict[str, Any]:
         out["message"] = f"{log.path}: {len(rows)} rows ({duration:.3f} s), {len(log.events)} events"
     out["message"] += f" -> {sink.describe()}"
     return out
+
+
+def render_png(
+    rrd: str | os.PathLike,
+    png: str | os.PathLike,
+    *,
+    size: tuple[int, int] = (1600, 1000),
+    bind: str = "127.0.0.1",
+    timeout_s: float = 60.0,
+    settle_s: float = 1.0,
+) -> dict[str, Any]:
+    """Render rrd with its blueprint in a headless viewer on bind into png; returns what the viewer reported.
+
+    Unlike `rerun FILE.rrd --headless --screenshot-to`, which shoots before the lazily
+    fetched chunks have arrived, this waits until two screenshots settle_s apart agree.
+    The result has "views" (name -> list of warnings/errors) and "seconds". Raises
+    ViewerUnavailableError when the viewer cannot start (e.g. no Vulkan adapter: install
+    mesa-vulkan-drivers).
+    """
+    from rerun.experimental import ViewerClient
+
+    src = Path(rrd).resolve()
+    if not src.is_file():
+        raise FileNotFoundError(f"{src}: no such .rrd file")
+    port = free_port(bind)
+    w, h = size
+    args = [rerun_executable(), "--headless", "--hide-welcome-screen", "--bind", bind, "--port", str(port),
+            "--window-size", f"{int(w)}x{int(h)}"]
+    env = dict(os.environ, RERUN_APP_ONLY="true")
+    t0 = time.monotonic()
+    log = tempfile.TemporaryFile()  # noqa: SIM115 (closed below; a pipe could fill and stall the viewer)
+    proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log, env=env)
+    try:
+        if not _wait_port(_host(bind), port, min(timeout_s, 30.0), proc):
+            err = _stderr_tail(proc, log)
+            raise ViewerUnavailableError(f"the headless Rerun viewer did not start: {err or 'no gRPC port'}")
+        client = ViewerClient(f"rerun+http://{_host(bind)}:{port}/proxy")
+        client.open(str(src))
+        deadline = t0 + timeout_s
+        state = client.get_state()
+        while state.loading or not any(r.timelines for r in state.recordings):
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"{src}: still loading after {timeout_s:g} s")
+            time.sleep(0.1)
+            state = client.get_state()
+        prev = b""
+        while True:
+            time.sleep(settle_s)
+            shot = client.take_screenshot()
+            if shot and shot == prev:
+                break
+            if time.monotonic() > deadline:
+                break  # keep the newest picture
+            prev = shot
+        Path(png).parent.mkdir(parents=True, exist_ok=True)
+        Path(png).write_bytes(shot)
+        state = client.get_state()
+        views = {v.name: [f"{r.severity}: {r.summary}" for r in v.reports] for v in state.views}
+        return {"png": os.fspath(png), "views": views, "seconds": time.monotonic() - t0}
+    finally:
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(5.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        log.close()
+
+
+def _stderr_tail(proc: subprocess.Popen, log: Any) -> str:
+    """The telling stderr line of an exited viewer (empty if it still runs)."""
+    if proc.poll() is None:
+        return ""
+    log.seek(0)
+    text = log.read().decode(errors="replace")
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and "XDG_RUNTIME_DIR" not in ln]
+    for ln in lines:
+        if "panicked" in ln or "No graphics adapter" in ln or "ERROR" in ln:
+            return ln[-300:]
+    return lines[-1][-300:] if lines else f"exit code {proc.returncode}"

@@ -3,13 +3,15 @@
 Entity paths (DESIGN 5.5), joints numbered from 0 as in the row arrays:
 
     /joint/{i}/s  /joint/{i}/omega (+ω, −ω)  /joint/{i}/psi  /joint/{i}/eps
-    /joint/{i}/tau  /joint/{i}/q  /joint/{i}/q_ref  /joint/{i}/events/{kind}
+    /joint/{i}/tau  /joint/{i}/q  /joint/{i}/q_ref
+    /joint/{i}/theta (θ = ψ s, eq. 19: what the envelope bounds)  /joint/{i}/events/{kind}
     /loop/lateness_us  /loop/compute_us  /loop/state_age_us  /events  /config
 
-Timelines: `sim_time` (duration, s) and `tick` (sequence). Rows go out with
-`send_columns`, one call per entity per batch; styles are static. The sink uses
-its own RecordingStream, never the global one, and never turns analytics on.
-Every server it starts listens on `bind` (loopback by default).
+Timelines: `sim_time` (duration, s) and `tick` (sequence). Rows are buffered and go
+out as one columnar chunk per entity per batch (what `rr.send_columns` builds, sent
+straight through the bindings); styles are static. The sink uses its own
+RecordingStream, never the global one, and never turns analytics on. Every server it
+starts listens on `bind` (loopback by default).
 """
 
 from __future__ import annotations
@@ -22,13 +24,14 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 import uuid
 from collections import deque
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote
+from urllib.parse import quote, urlsplit
 
 import numpy as np
 import pyarrow as pa
@@ -130,39 +133,42 @@ def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_
     else:
         vals = [float(x) for x in t_f]
         t_fs = [vals[i] if i < len(vals) else vals[-1] for i in range(n)] if vals else [None] * n
-    window = None
+    window = axis = None
     if window_s is not None:
-        window = rrb.VisibleTimeRange(
-            SIM_TIME,
-            start=rrb.TimeRangeBoundary.cursor_relative(seconds=-float(window_s)),
-            end=rrb.TimeRangeBoundary.cursor_relative(),
-        )
+        last = rrb.TimeRange(start=rrb.TimeRangeBoundary.cursor_relative(seconds=-float(window_s)),
+                             end=rrb.TimeRangeBoundary.cursor_relative())
+        window = rrb.VisibleTimeRange(SIM_TIME, range=last)  # the data queried
+        axis = rrb.TimeAxis(view_range=last)  # the x axis shown (since 0.27 a separate setting)
 
-    def series(name: str, contents: list[str], legend: bool = True, ranges: Any = None) -> rrb.TimeSeriesView:
+    def series(name: str, contents: list[str], legend: bool = True, ranges: Any = None,
+               y: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
         return rrb.TimeSeriesView(
             name=name,
             origin="/",
             contents=contents,
             time_ranges=ranges if ranges is not None else window,
-            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop, visible=legend),
+            axis_x=axis if ranges is None else None,
+            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightBottom, visible=legend),
+            axis_y=rrb.ScalarAxis(range=y) if y is not None else None,
         )
 
     def envelope(i: int) -> rrb.Container | rrb.TimeSeriesView:
-        contents = [joint_path(i, "s"), joint_path(i, "omega"), joint_path(i, "events") + "/**"]
-        full = series(f"joint {i}: s inside ±ω", contents)
+        contents = [joint_path(i, "s"), joint_path(i, "theta"), joint_path(i, "omega"),
+                    joint_path(i, "events") + "/**"]
+        full = series(f"joint {i}: s and θ = ψs inside ±ω", contents)
         tf = t_fs[i]
         if tf is None:
             return full
         after = rrb.VisibleTimeRange(SIM_TIME, start=rrb.TimeRangeBoundary.absolute(seconds=tf),
                                      end=rrb.TimeRangeBoundary.infinite())
-        zoom = series(f"joint {i}: s inside ±ω after t_f = {tf:g} s", contents, legend=False, ranges=after)
+        zoom = series(f"joint {i}: after t_f = {tf:g} s", contents, legend=False, ranges=after)
         return rrb.Horizontal(full, zoom)
 
     def joint_column(i: int) -> rrb.Vertical:
         return rrb.Vertical(
             envelope(i),
-            series(f"joint {i}: ψ (shift)", [joint_path(i, "psi")], legend=False),
-            series(f"joint {i}: ε (transformed error)", [joint_path(i, "eps")], legend=False),
+            series(f"joint {i}: ψ (shift, eq. 7)", [joint_path(i, "psi")], legend=False, y=(-0.05, 1.1)),
+            series(f"joint {i}: ε (transformed error, eq. 22)", [joint_path(i, "eps")], legend=False),
             series(f"joint {i}: q vs q_ref (rad)", [joint_path(i, "q"), joint_path(i, "q_ref")]),
             row_shares=[2.6, 1.0, 1.0, 1.4],
             name=f"joint {i}",
@@ -255,6 +261,20 @@ def _host(bind: str) -> str:
     return f"[{bind}]" if ":" in bind else bind
 
 
+def check_server(url: str, timeout: float = 1.0) -> None:
+    """Raise ConnectionError unless something listens at a rerun+http(s):// URL's host and port."""
+    parts = urlsplit(url)
+    if not parts.scheme.startswith("rerun") or not parts.hostname:
+        raise ValueError(f"not a Rerun gRPC URL: {url!r} (rerun+http://HOST:PORT/proxy)")
+    port = parts.port or (443 if parts.scheme.endswith("https") else 9876 if parts.scheme == "rerun" else 80)
+    try:
+        with socket.create_connection((parts.hostname, port), timeout=timeout):
+            pass
+    except OSError as exc:
+        raise ConnectionError(f"no Rerun viewer or server at {url} ({exc.strerror or exc}); "
+                              "start a viewer with `rerun`, or use the spawn mode") from None
+
+
 def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen | None = None) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -269,8 +289,8 @@ def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen | No
 def _time_columns(t: np.ndarray, tick: np.ndarray) -> list[rr.TimeColumn]:
     """sim_time (ns, rounded like the MCAP log times) and tick columns.
 
-    rr.TimeColumn(duration=float seconds) truncates t * 1e9, so 0.003 s would land on
-    2999999 ns; rounding here keeps sim_time equal to the MCAP log_time.
+    rr.TimeColumn(duration=float seconds) truncates t * 1e9 (tick 1025 at 1 kHz lands on
+    1024999999 ns); rounding here keeps sim_time equal to the MCAP log_time.
     """
     ns = np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
     return [rr.TimeColumn(SIM_TIME, duration=ns), rr.TimeColumn(TICK, sequence=np.asarray(tick, dtype=np.int64))]
@@ -308,10 +328,12 @@ class RerunSink:
         memory_limit: str = "75%",
         server_memory_limit: str = "1GiB",
         open_browser: bool = False,
+        headless: bool = False,
+        require_server: bool = True,
         send_blueprint: bool = True,
         flush_timeout_s: float = 10.0,
-        min_batch: int = 500,
-        max_delay_s: float = 0.2,
+        min_batch: int | None = None,
+        max_delay_s: float | None = None,
         max_chunk: int = 8192,
         history_rows: int = 1 << 16,
         quiet: bool = True,
@@ -329,8 +351,11 @@ class RerunSink:
         self.rows_written = 0
         self.events_written = 0
         self.flush_timeout_s = float(flush_timeout_s)
-        self.min_batch = max(int(min_batch), 1)
-        self.max_delay_s = float(max_delay_s)
+        # Each send costs ~25 µs per entity whatever its length, so rows are sent in batches:
+        # big ones to a file, about 10 per second to a live viewer.
+        live = mode != "save"
+        self.min_batch = max(int(min_batch if min_batch is not None else (500 if live else 4096)), 1)
+        self.max_delay_s = float(max_delay_s if max_delay_s is not None else (0.1 if live else 1.0))
         self.max_chunk = max(int(max_chunk), 1)
         self._dtype = schema.row_dtype(self.n_joints)
         self._buf = np.zeros(self.min_batch, dtype=self._dtype)
@@ -347,6 +372,8 @@ class RerunSink:
         self._history_cap = max(int(history_rows), 1)
         self._last_s = np.zeros(self.n_joints)
         self._quiet = quiet
+        self._require_server = require_server
+        self._stop_serving = threading.Event()
 
         rid = str(recording_id) if recording_id is not None else uuid.uuid4().hex
         self.recording_id = rid
@@ -358,7 +385,7 @@ class RerunSink:
         fast = hasattr(_bindings, "send_arrow_chunk")
         self._send = self._send_scalars if fast else self._send_scalars_api
         try:
-            self._open_sinks(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser)
+            self._open_sinks(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser, headless)
             if send_blueprint:
                 bp = blueprint(self.n_joints, config_t_f(config_toml), window_s)
                 self.rec.send_blueprint(bp, make_active=True, make_default=True)
@@ -370,7 +397,7 @@ class RerunSink:
     # -- setup ---------------------------------------------------------------------
 
     def _open_sinks(self, url: str | None, port: int | None, grpc_port: int | None, web_port: int | None,
-                    memory_limit: str, server_memory_limit: str, open_browser: bool) -> None:
+                    memory_limit: str, server_memory_limit: str, open_browser: bool, headless: bool) -> None:
         rec = self.rec
         if self.mode == "save":
             assert self.path is not None
@@ -379,16 +406,16 @@ class RerunSink:
             self.url = self.path
         elif self.mode == "connect":
             self.grpc_url = self.url = url or DEFAULT_URL
+            if self._require_server:
+                check_server(self.grpc_url)  # else set_sinks blocks ~5 s and close() fails later
             rec.set_sinks(rr.GrpcSink(self.grpc_url))
         elif self.mode == "spawn":
-            import rerun_bindings
-
             p = int(port or DEFAULT_VIEWER_PORT)
-            self._viewer_pid = rerun_bindings.spawn(
+            self._viewer_pid = _bindings.spawn(
                 port=p, memory_limit=memory_limit, server_memory_limit=server_memory_limit,
                 hide_welcome_screen=True, detach_process=True, executable_name="rerun",
                 executable_path=rerun_executable(), extra_args=["--bind", self.bind],
-                extra_env=[("RERUN_APP_ONLY", "true")],
+                extra_env=[("RERUN_APP_ONLY", "true")], headless=headless,
             )
             self.grpc_url = self.url = f"rerun+http://{_host(self.bind)}:{p}/proxy"
             rec.set_sinks(rr.GrpcSink(self.grpc_url))
@@ -418,20 +445,23 @@ class RerunSink:
         rec = self.rec
         for i in range(self.n_joints):
             c = _JOINT_COLORS[i % len(_JOINT_COLORS)]
+            spiky = "MinMax"  # keep spikes when many ticks share a pixel (the default averages them away)
             styles = {
-                "s": rr.SeriesLines(names="s", colors=[_BLUE], widths=1.5),
+                "s": rr.SeriesLines(names="s", colors=[_BLUE], widths=2.2, aggregation_policy=spiky),
+                "theta": rr.SeriesLines(names="θ = ψs", colors=[_CYAN], widths=1.0, aggregation_policy=spiky),
                 "omega": rr.SeriesLines(names=["+ω", "−ω"], colors=[_ENVELOPE, _ENVELOPE], widths=[1.0, 1.0]),
-                "psi": rr.SeriesLines(names="ψ", colors=[_PURPLE], widths=1.5),
-                "eps": rr.SeriesLines(names="ε", colors=[_GREEN], widths=1.5),
-                "tau": rr.SeriesLines(names=f"τ{i}", colors=[c], widths=1.2),
+                "psi": rr.SeriesLines(names="ψ", colors=[_PURPLE], widths=1.5, aggregation_policy=spiky),
+                "eps": rr.SeriesLines(names="ε", colors=[_GREEN], widths=1.5, aggregation_policy=spiky),
+                "tau": rr.SeriesLines(names=f"τ{i}", colors=[c], widths=1.2, aggregation_policy=spiky),
                 "q": rr.SeriesLines(names="q", colors=[c], widths=1.5),
                 "q_ref": rr.SeriesLines(names="q_ref", colors=[_GREY], widths=1.0),
             }
             for name, style in styles.items():
                 rec.log(joint_path(i, name), style, static=True)
-        rec.log(LOOP_PATHS[0], rr.SeriesLines(names="wake-up lateness", colors=[_RED], widths=1.0), static=True)
-        rec.log(LOOP_PATHS[1], rr.SeriesLines(names="compute", colors=[_BLUE], widths=1.0), static=True)
-        rec.log(LOOP_PATHS[2], rr.SeriesLines(names="state age", colors=[_BROWN], widths=1.0), static=True)
+        for path, label, color in zip(LOOP_PATHS, ("wake-up lateness", "compute", "state age"),
+                                      (_RED, _BLUE, _BROWN), strict=True):
+            rec.log(path, rr.SeriesLines(names=label, colors=[color], widths=1.0, aggregation_policy="MinMax"),
+                    static=True)
         text = "```toml\n" + config_toml.rstrip() + "\n```\n" if config_toml.strip() else "(no config recorded)"
         rec.log(CONFIG_PATH, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
         info = {str(k): str(v) for k, v in metadata.items()}
@@ -451,6 +481,9 @@ class RerunSink:
             raise TypeError(f"rows have dtype {rows.dtype}, expected row_dtype({self.n_joints})")
         if rows.size == 0:
             return
+        t = rows["t"]
+        if not (np.isfinite(t).all() and (t >= 0.0).all()):
+            raise ValueError("telemetry t must be finite and >= 0")
         if not self._buffered:
             self._buf_since = time.monotonic()
         if self._buffered == 0 and rows.size >= self.min_batch:
@@ -486,6 +519,7 @@ class RerunSink:
                 pm[0::2] = om
                 pm[1::2] = -om
                 send(joint_path(i, "s"), tl, one, s)
+                send(joint_path(i, "theta"), tl, one, s * part["psi"][:, i])
                 send(joint_path(i, "omega"), tl, self._offsets(part.size, 2), pm)
                 for name in ("psi", "eps", "tau", "q", "q_ref"):
                     send(joint_path(i, name), tl, one, np.ascontiguousarray(part[name][:, i]))
@@ -616,25 +650,33 @@ class RerunSink:
         self.rec.flush(timeout_sec=self.flush_timeout_s)
 
     def serve(self, timeout: float | None = None) -> None:
-        """Web mode: keep the servers up until Ctrl-C, SIGTERM or timeout seconds (None: forever)."""
+        """Web mode: keep the servers up until Ctrl-C, SIGTERM, stop() or timeout seconds (None: forever)."""
         if self.mode != "web":
             return
-        stop: list[int] = []
-        old = signal.getsignal(signal.SIGTERM)
-        with contextlib.suppress(ValueError):  # not the main thread: no handler
-            signal.signal(signal.SIGTERM, lambda signum, _frame: stop.append(signum))
+        self.flush()
+        self._stop_serving.clear()
+        saved: dict[int, Any] = {}
+        for sig in (signal.SIGINT, signal.SIGTERM):  # whatever handlers the caller has, these end serving
+            with contextlib.suppress(ValueError):  # not the main thread: no handlers, stop() still works
+                saved[sig] = signal.signal(sig, lambda _signum, _frame: self._stop_serving.set())
+        deadline = None if timeout is None else time.monotonic() + float(timeout)
         try:
-            self.flush()
-            deadline = None if timeout is None else time.monotonic() + timeout
-            while not stop and (deadline is None or time.monotonic() < deadline):
+            while not self._stop_serving.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
                 if self._web_proc is not None and self._web_proc.poll() is not None:
                     break
-                time.sleep(0.2)
+                self._stop_serving.wait(0.2)
         except KeyboardInterrupt:
             pass
         finally:
-            with contextlib.suppress(ValueError, TypeError):
-                signal.signal(signal.SIGTERM, old)
+            for sig, handler in saved.items():
+                with contextlib.suppress(ValueError, TypeError):
+                    signal.signal(sig, handler)
+
+    def stop(self) -> None:
+        """End serve() (from another thread or a signal handler)."""
+        self._stop_serving.set()
 
     def close(self) -> None:
         """Send the pending markers, flush and disconnect (web mode: also stop the servers)."""

@@ -134,7 +134,10 @@ class TelemetrySubscriber:
 
 def record(connect: list[str], robot: str, out: str | None, duration: float | None = None,
            extra_sinks: list[Any] | None = None, wait_s: float = 30.0, log=print) -> dict[str, Any]:
-    """Subscribe to a run's telemetry and write it to MCAP (and extra sinks) until it ends."""
+    """Subscribe to a run's telemetry and write it to MCAP (and extra sinks) until it ends.
+
+    extra_sinks: factories called as f(n_joints, config_toml) once the first row shows n.
+    """
     from rt_ctrl.rt import StopFlag
     from telemetry.mcap_sink import McapSink
 
@@ -154,7 +157,7 @@ def record(connect: list[str], robot: str, out: str | None, duration: float | No
                 n = int(schema.telemetry_class().FromString(msgs[0]).n_joints)
                 if out:
                     sinks.append(McapSink(out, n, toml, metadata={"mode": "record", "robot": robot}))
-                sinks += list(extra_sinks or [])
+                sinks += [f(n, toml) for f in (extra_sinks or [])]  # factories (n_joints, config_toml)
                 first_row = time.monotonic()
                 log(f"rt-ctrl record: receiving {n}-joint telemetry from rt/{robot}/telemetry")
             if sinks:

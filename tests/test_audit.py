@@ -280,9 +280,9 @@ def test_truncated_logs_are_recovered_and_audited(logs: dict[str, Path], tmp_pat
 
 
 def test_a_cut_with_nothing_recoverable_exits_2(logs: dict[str, Path], tmp_path: Path) -> None:
-    data = logs["held"].read_bytes()  # one big chunk: a cut inside it leaves no rows
+    data = logs["held"].read_bytes()  # a cut inside the first chunk of rows leaves no rows
     cut = tmp_path / "cut.mcap"
-    cut.write_bytes(data[: len(data) // 2])
+    cut.write_bytes(data[:20_000])
     r = run_audit(cut)
     assert r.returncode == 2 and r.stdout == ""
     assert "no telemetry rows" in r.stderr and "nothing recoverable" in r.stderr

@@ -22,7 +22,7 @@ def free_port() -> int:
 def test_record_over_zenoh_matches_the_runs_own_log(tmp_path: Path):
     ctrl_port, tel_port = free_port(), free_port()
     rec_out, run_out = tmp_path / "rec.mcap", tmp_path / "run.mcap"
-    rec = subprocess.Popen([sys.executable, "-m", "rt_ctrl.cli", "record", "--connect", f"tcp/127.0.0.1:{tel_port}",
+    rec = subprocess.Popen([sys.executable, "-m", "rt_ctrl.cli", "record", "--from", f"tcp/127.0.0.1:{tel_port}",
                             "--out", str(rec_out), "--wait", "60"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                            text=True)
     time.sleep(1.0)
@@ -45,7 +45,7 @@ def test_record_over_zenoh_matches_the_runs_own_log(tmp_path: Path):
 
 
 def test_record_without_a_run_gives_one_line_and_exit_2():
-    p = subprocess.run([sys.executable, "-m", "rt_ctrl.cli", "record", "--connect", f"tcp/127.0.0.1:{free_port()}",
+    p = subprocess.run([sys.executable, "-m", "rt_ctrl.cli", "record", "--from", f"tcp/127.0.0.1:{free_port()}",
                         "--no-log", "--wait", "2"], capture_output=True, text=True, timeout=60)
     assert p.returncode == 2, p.stderr
     lines = p.stderr.strip().splitlines()

@@ -1,0 +1,608 @@
+"""Rerun sink, replay and blueprint, against the real Rerun SDK and viewer (analytics off, loopback only)."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+import urllib.request
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rr = pytest.importorskip("rerun")
+from mcap.reader import make_reader  # noqa: E402
+from mcap.writer import Writer  # noqa: E402
+from rerun.chunk import RrdReader  # noqa: E402
+
+from telemetry import schema  # noqa: E402
+from telemetry.mcap_read import LogError, read_log  # noqa: E402
+from telemetry.mcap_sink import McapSink  # noqa: E402
+from telemetry.recorder import start_recorder  # noqa: E402
+from telemetry.replay import ViewerUnavailableError, render_png, replay  # noqa: E402
+from telemetry.rerun_sink import (  # noqa: E402
+    LOOP_PATHS,
+    RerunSink,
+    blueprint,
+    config_t_f,
+    event_level,
+    free_port,
+    joint_path,
+    make_sink,
+    rerun_executable,
+)
+from telemetry.ring import ShmRing  # noqa: E402
+
+N = 2
+CONFIG = '[run]\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\nt_f = 2.0\n'
+PER_JOINT = ("s", "psi", "eps", "tau", "q", "q_ref")
+LOOP_FIELDS = ("lateness_ns", "compute_ns", "state_age_ns")
+SIZE = "1600x1000"
+
+
+# -- environment: the viewer's analytics off in an isolated config dir -------------------------------
+
+
+pytestmark = pytest.mark.filterwarnings("ignore:RRD file has no footer")  # what `rerun --save` writes
+
+
+@pytest.fixture(scope="module", autouse=True)
+def rerun_home(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Path]:
+    """XDG dirs with analytics disabled, so no viewer started here ever turns analytics on.
+
+    Rerun reads $XDG_CONFIG_HOME/rerun/analytics.json; a file missing a field is replaced
+    by a fresh one with analytics enabled, so every field is written.
+    """
+    home = tmp_path_factory.mktemp("rerun-home")
+    cfg, data = home / "config", home / "data"
+    (cfg / "rerun").mkdir(parents=True)
+    (cfg / "rerun" / "analytics.json").write_text(json.dumps({
+        "analytics_enabled": False,
+        "analytics_id": "00000000000000000000000000000000",
+        "metadata": {},
+        "config_file_path": str(cfg / "rerun" / "analytics.json"),
+        "data_dir_path": str(data / "rerun" / "analytics"),
+    }))
+    saved = {k: os.environ.get(k) for k in ("XDG_CONFIG_HOME", "XDG_DATA_HOME")}
+    os.environ["XDG_CONFIG_HOME"], os.environ["XDG_DATA_HOME"] = str(cfg), str(data)
+    yield home
+    for k, v in saved.items():
+        if v is None:
+            os.environ.pop(k, None)
+        else:
+            os.environ[k] = v
+    info = json.loads((cfg / "rerun" / "analytics.json").read_text())
+    assert info["analytics_enabled"] is False
+
+
+# -- helpers -------------------------------------------------------------------------------------------
+
+
+def make_rows(count: int, n: int = N, seed: int = 0, start: int = 0) -> np.ndarray:
+    """Rows with varied values on every field."""
+    rng = np.random.default_rng(seed)
+    rows = schema.empty_rows(count, n)
+    flat = rows.view(np.float64).reshape(count, -1)
+    flat[:] = rng.normal(scale=3.0, size=flat.shape) * 10.0 ** rng.integers(-6, 4, size=flat.shape)
+    rows["tick"] = np.arange(start, start + count)
+    rows["t"] = rows["tick"] * 1e-3
+    for name in LOOP_FIELDS:
+        rows[name] = rng.integers(-(10**9), 10**12, size=count)
+    rows["psi"] = rng.random((count, n))
+    return rows
+
+
+def read_rrd(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Temporal data per entity, sorted by tick: tick, ns (sim_time), scalars (rows x series), text, level."""
+    import pyarrow as pa
+
+    parts: dict[str, list[pa.RecordBatch]] = {}
+    for chunk in RrdReader(path).stream():
+        if not chunk.is_static and not chunk.is_empty:
+            parts.setdefault(chunk.entity_path, []).append(chunk.to_record_batch())
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for ent, batches in parts.items():
+        tick = np.concatenate([b.column("tick").to_numpy() for b in batches])
+        ns = np.concatenate([b.column("sim_time").cast(pa.int64()).to_numpy() for b in batches])
+        order = np.argsort(tick, kind="stable")
+        rec: dict[str, np.ndarray] = {"tick": tick[order], "ns": ns[order]}
+        names = batches[0].schema.names
+        if "Scalars:scalars" in names:
+            vals = np.concatenate([np.array(b.column("Scalars:scalars").to_pylist(), dtype=np.float64)
+                                   for b in batches])
+            rec["scalars"] = vals[order]
+        if "TextLog:text" in names:
+            for key, col in (("text", "TextLog:text"), ("level", "TextLog:level")):
+                vals = [v[0] if isinstance(v, list) else v for b in batches for v in b.column(col).to_pylist()]
+                rec[key] = np.array(vals, dtype=object)[order]
+        out[ent] = rec
+    return out
+
+
+def static_names(path: Path) -> dict[str, list[str]]:
+    """Series names logged statically per entity (SeriesLines / SeriesPoints)."""
+    names: dict[str, list[str]] = {}
+    for chunk in RrdReader(path).stream():
+        if chunk.is_static:
+            d = chunk.to_record_batch().to_pydict()
+            for key in ("SeriesLines:names", "SeriesPoints:names"):
+                if key in d:
+                    names[chunk.entity_path] = d[key][-1]
+    return names
+
+
+def assert_rrd_holds(data: dict[str, dict[str, np.ndarray]], rows: np.ndarray, n: int = N) -> None:
+    """Every row's values on the right entity paths and timelines, bit for bit."""
+    ticks = rows["tick"].astype(np.int64)
+    want_ns = np.rint(rows["t"] * 1e9).astype(np.int64)
+    for i in range(n):
+        for name in PER_JOINT:
+            rec = data[joint_path(i, name)]
+            assert rec["tick"].tolist() == ticks.tolist(), name
+            np.testing.assert_array_equal(rec["ns"], want_ns)
+            np.testing.assert_array_equal(rec["scalars"][:, 0], rows[name][:, i])
+        om = data[joint_path(i, "omega")]["scalars"]
+        np.testing.assert_array_equal(om[:, 0], rows["omega"][:, i])
+        np.testing.assert_array_equal(om[:, 1], -rows["omega"][:, i])
+        theta = data[joint_path(i, "theta")]["scalars"][:, 0]
+        np.testing.assert_array_equal(theta, rows["s"][:, i] * rows["psi"][:, i])
+    for path, field in zip(LOOP_PATHS, LOOP_FIELDS, strict=True):
+        assert data[path]["tick"].tolist() == ticks.tolist()
+        np.testing.assert_array_equal(data[path]["ns"], want_ns)
+        np.testing.assert_array_equal(data[path]["scalars"][:, 0], rows[field] * 1e-3)
+
+
+def viewer_or_skip(exc: BaseException) -> None:
+    """Skip (with the reason) only when the viewer cannot start on this host."""
+    msg = str(exc)
+    if isinstance(exc, ViewerUnavailableError) or "No graphics adapter" in msg or "Vulkan" in msg:
+        pytest.skip(f"the headless Rerun viewer cannot start here ({msg}); install mesa-vulkan-drivers")
+    raise exc
+
+
+def png_stats(path: Path) -> tuple[float, int]:
+    """(pixel standard deviation, number of distinct colours)."""
+    from PIL import Image
+
+    a = np.asarray(Image.open(path).convert("RGB"))
+    packed = (a[..., 0].astype(np.uint32) << 16) | (a[..., 1].astype(np.uint32) << 8) | a[..., 2]
+    return float(a.std()), len(np.unique(packed))
+
+
+@pytest.fixture(scope="module")
+def case2_mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A real log: `rt-ctrl sim --preset paper-case2 --duration 13`."""
+    out = tmp_path_factory.mktemp("case2") / "case2.mcap"
+    exe = shutil.which("rt-ctrl")
+    cmd = [exe] if exe else [sys.executable, "-m", "rt_ctrl.cli"]
+    res = subprocess.run([*cmd, "sim", "--preset", "paper-case2", "--duration", "13", "--out", str(out)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    return out
+
+
+# -- the sink -----------------------------------------------------------------------------------------
+
+
+def test_save_then_read_back_every_value(tmp_path: Path) -> None:
+    rows = make_rows(3001, seed=1)
+    rrd = tmp_path / "run.rrd"
+    sink = RerunSink(N, CONFIG, {"controller": "nfppc", "source": "test"}, mode="save", path=rrd)
+    k = 0
+    for size in (1, 37, 499, 500, 1200, 764):  # buffered and direct batches, uneven sizes
+        sink.write_rows(rows[k : k + size])
+        k += size
+    assert k == len(rows)
+    sink.write_event(0.5, "singularity", 1, "s=1.5 omega=1.2 psi=1", 500)
+    sink.write_event(1.0, "shift_start", 0, "s=0.2 omega=0.3 window=1", 1000)
+    sink.write_event(2.0, "fault", -1, "latched", 2000)
+    sink.write_event(3.5, "overrun", -1, "late by 2 ms", 3500)  # tick never written: placed at close
+    sink.close()
+    sink.close()  # idempotent
+    with pytest.raises(ValueError, match="closed"):
+        sink.write_rows(rows[:1])
+
+    data = read_rrd(rrd)
+    assert_rrd_holds(data, rows)
+    ev = data["/events"]
+    assert ev["tick"].tolist() == [500, 1000, 2000, 3500]
+    np.testing.assert_array_equal(ev["ns"], [500_000_000, 1_000_000_000, 2_000_000_000, 3_500_000_000])
+    assert ev["level"].tolist() == ["ERROR", "INFO", "ERROR", "WARN"]
+    assert ev["text"][0] == "singularity (joint 1): s=1.5 omega=1.2 psi=1"
+    # Markers sit on the s curve at the event's tick; a joint-less fault marks every joint.
+    mark = data[joint_path(1, "events/singularity")]
+    assert mark["tick"].tolist() == [500] and mark["scalars"][0, 0] == rows["s"][500, 1]
+    assert data[joint_path(0, "events/shift_start")]["scalars"][0, 0] == rows["s"][1000, 0]
+    for i in range(N):
+        assert data[joint_path(i, "events/fault")]["scalars"][0, 0] == rows["s"][2000, i]
+    assert not any("overrun" in e for e in data)  # not a joint event, not an error: text only
+
+    names = static_names(rrd)
+    assert names[joint_path(0, "omega")] == ["+ω", "−ω"]
+    assert names[joint_path(1, "tau")] == ["τ1"]
+    assert names[joint_path(1, "events/singularity")] == ["singularity"]
+    reader = RrdReader(rrd)
+    (rec,) = reader.recordings()
+    assert rec.application_id == "rt-ctrl" and rec.recording_id == sink.recording_id
+    assert len(reader.blueprints()) == 1
+    timelines = {t for c in reader.stream() if not c.is_static for t in c.timeline_names}
+    assert timelines == {"sim_time", "tick"}  # no log_time / log_tick
+    props = {c.entity_path: c.to_record_batch().to_pydict() for c in reader.stream() if c.is_static}
+    assert "/__properties/rtctrl" in props and "/config" in props
+    assert "t_f = 2.0" in props["/config"]["TextDocument:text"][0][0]
+
+
+def test_bad_input_and_options(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="unknown Rerun mode"):
+        RerunSink(N, mode="bogus")
+    with pytest.raises(ValueError, match="needs a path"):
+        RerunSink(N, mode="save")
+    with RerunSink(N, mode="save", path=tmp_path / "x.rrd") as sink:
+        with pytest.raises(TypeError, match="row_dtype"):
+            sink.write_rows(schema.empty_rows(3, N + 1))
+        sink.write_rows(schema.empty_rows(0, N))
+    assert (tmp_path / "x.rrd").stat().st_size > 0
+
+
+def test_connect_without_a_server_fails_fast() -> None:
+    t0 = time.monotonic()
+    with pytest.raises(ConnectionError, match="no Rerun viewer or server"):
+        RerunSink(N, mode="connect", url=f"rerun+http://127.0.0.1:{free_port()}/proxy")
+    assert time.monotonic() - t0 < 3
+    with pytest.raises(ValueError, match="not a Rerun gRPC URL"):
+        RerunSink(N, mode="connect", url="http://127.0.0.1:1/x")
+
+
+def test_event_levels_and_config() -> None:
+    assert event_level("singularity") == "ERROR" and event_level("fault") == "ERROR"
+    assert event_level("plant_nonfinite") == "ERROR" and event_level("overrun") == "WARN"
+    assert event_level("shift_start") == "INFO" and event_level("singularity_end") == "INFO"
+    assert event_level("telemetry_drop", "dropped_rows=0 dropped_events=0") == "INFO"
+    assert event_level("telemetry_drop", "dropped_rows=12 dropped_events=0") == "WARN"
+    assert event_level("bus_counters") == "DEBUG"
+    assert config_t_f(CONFIG) == [2.0]
+    assert config_t_f("[controller]\nt_f = [1.0, 3]\n") == [1.0, 3.0]
+    assert config_t_f("") is None and config_t_f("not toml [") is None
+    for n in (1, 2, 3, 6):
+        blueprint(n, t_f=[1.0] * n, window_s=5.0)  # builds for tabs and side-by-side layouts
+    with pytest.raises(ValueError):
+        blueprint(0)
+
+
+# -- replay -------------------------------------------------------------------------------------------
+
+
+def test_replay_real_log_holds_its_values(case2_mcap: Path, tmp_path: Path) -> None:
+    rrd = tmp_path / "case2.rrd"
+    summary = replay(case2_mcap, rrd=rrd)
+    log = read_log(case2_mcap)
+    assert summary["rows"] == len(log.rows) == 13000 and summary["output"] == str(rrd)
+    assert not summary["truncated"] and summary["events"] == len(log.events) > 0
+    data = read_rrd(rrd)
+    assert_rrd_holds(data, log.rows)
+    assert data["/events"]["tick"].tolist() == [e["tick"] for e in log.events]
+    shifts = [e for e in log.events if e["kind"] == "shift_start"]
+    for e in shifts:
+        mark = data[joint_path(e["joint"], "events/shift_start")]
+        k = mark["tick"].tolist().index(e["tick"])
+        assert mark["scalars"][k, 0] == log.rows["s"][e["tick"], e["joint"]]
+    assert replay(case2_mcap)["output"] == str(case2_mcap.with_suffix(".rrd"))  # default: beside the log
+
+
+def test_replay_recovers_a_truncated_log(case2_mcap: Path, tmp_path: Path) -> None:
+    full = read_log(case2_mcap)
+    chunked = tmp_path / "chunked.mcap"  # the same run in many small chunks, as a long live run writes it
+    sink = McapSink(chunked, N, full.config_toml, full.info, chunk_size=64 * 1024, fsync=False)
+    for k in range(0, len(full.rows), 500):
+        sink.write_rows(full.rows[k : k + 500])
+    sink.close()
+    raw = chunked.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(raw[: int(len(raw) * 0.6)])
+    rrd = tmp_path / "cut.rrd"
+    summary = replay(cut, rrd=rrd)
+    log = read_log(cut)
+    assert summary["truncated"] and 0 < summary["rows"] == len(log.rows) < 13000
+    assert "truncated" in summary["message"] and "recovered" in summary["message"]
+    np.testing.assert_array_equal(log.rows["s"], full.rows["s"][: len(log.rows)])  # the prefix, unchanged
+    assert_rrd_holds(read_rrd(rrd), log.rows)
+    # Cut inside the first chunk of rows: nothing recovered, still replayed (an empty recording) and said so.
+    with open(chunked, "rb") as fh:
+        starts = sorted(c.chunk_start_offset for c in make_reader(fh).get_summary().chunk_indexes)
+    cut.write_bytes(raw[: starts[1] + 50])  # chunk 0 holds only the log_start event
+    summary = replay(cut, rrd=rrd)
+    assert summary["truncated"] and summary["rows"] == 0 and "recovered 0 rows" in summary["message"]
+
+
+def test_replay_refuses_bad_files(tmp_path: Path) -> None:
+    empty = tmp_path / "empty.mcap"
+    empty.write_bytes(b"")
+    garbage = tmp_path / "garbage.mcap"
+    garbage.write_bytes(os.urandom(4096))
+    foreign = tmp_path / "foreign.mcap"
+    with open(foreign, "wb") as fh:
+        w = Writer(fh)
+        w.start(profile="", library="someone-else")
+        sid = w.register_schema("pose", "jsonschema", b"{}")
+        ch = w.register_channel("/pose", "json", sid)
+        w.add_message(ch, log_time=1, publish_time=1, data=b'{"x": 1}')
+        w.finish()
+    cases = {
+        empty: "empty file",
+        garbage: "not an MCAP file",
+        foreign: "not an rt-ctrl log",
+        tmp_path / "missing.mcap": "cannot open",
+    }
+    for path, words in cases.items():
+        with pytest.raises(LogError, match=words) as info:
+            replay(path, rrd=tmp_path / "out.rrd")
+        assert "\n" not in str(info.value) and str(path) in str(info.value)
+    assert not (tmp_path / "out.rrd").exists()
+    with pytest.raises(ValueError, match="unknown Rerun mode"):
+        replay(garbage, mode="nope")
+
+
+# -- the recorder hook --------------------------------------------------------------------------------
+
+
+def test_recorder_builds_the_sink_from_its_hook(tmp_path: Path) -> None:
+    rows = make_rows(2500, seed=4)
+    out, rrd = tmp_path / "run.mcap", tmp_path / "run.rrd"
+    ring = ShmRing.create(N, 1 << 13)
+    try:
+        h = start_recorder(ring.name, out, N, CONFIG, {"controller": "nfppc"}, poll_s=0.01,
+                           sinks=[("telemetry.rerun_sink:make_sink", {"mode": "save", "path": str(rrd)})])
+        for k in range(len(rows)):
+            while not ring.push(rows[k]):
+                time.sleep(0.001)
+        ring.put_event(1.0, "singularity", 0, "s=2", 1000)
+        ring.mark_closed()
+        assert h.wait(30) == 0
+    finally:
+        ring.close()
+    assert h.summary is not None and h.summary["rows"] == len(rows) and h.summary["sink_errors"] == 0
+    data = read_rrd(rrd)
+    assert_rrd_holds(data, rows)
+    kinds = [t.split(" ")[0].rstrip(":") for t in data["/events"]["text"]]
+    assert kinds == ["singularity", "telemetry_drop"]
+    sink = make_sink(N, CONFIG, {}, mode="save", path=str(tmp_path / "direct.rrd"))
+    assert isinstance(sink, RerunSink)
+    sink.close()
+
+
+# -- live: gRPC, web, spawn ----------------------------------------------------------------------------
+
+
+def _listening(port: int) -> list[str]:
+    """Local addresses (hex, /proc/net/tcp*) listening on port."""
+    found = []
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        try:
+            lines = Path(table).read_text().splitlines()[1:]
+        except OSError:
+            continue
+        for ln in lines:
+            f = ln.split()
+            addr, state = f[1], f[3]
+            if state == "0A" and int(addr.rsplit(":", 1)[1], 16) == port:
+                found.append(addr.rsplit(":", 1)[0])
+    return found
+
+
+LOOPBACK4 = "0100007F"
+
+
+def _receiver(out: Path, extra: list[str] | None = None) -> tuple[subprocess.Popen, int]:
+    """A headless `rerun --save` process on loopback that writes what it receives."""
+    port = free_port()
+    proc = subprocess.Popen([rerun_executable(), "--save", str(out), "--bind", "127.0.0.1", "--port", str(port),
+                             *(extra or [])], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+    return proc, port
+
+
+def _wait_rows(out: Path, count: int, timeout: float = 20.0) -> None:
+    """Wait until the receiver has written count rows on every row entity (its file grows as data arrives)."""
+    paths = [joint_path(i, x) for i in range(N) for x in (*PER_JOINT, "omega", "theta")] + list(LOOP_PATHS)
+    deadline = time.monotonic() + timeout
+    have = 0
+    while time.monotonic() < deadline:
+        try:
+            got = dict.fromkeys(paths, 0)
+            for c in RrdReader(out).stream():
+                if c.entity_path in got and not c.is_static:
+                    got[c.entity_path] += c.num_rows
+            have = min(got.values())
+        except (RuntimeError, ValueError, OSError):  # not there yet, or a frame still being written
+            have = 0
+        if have >= count:
+            return
+        time.sleep(0.1)
+    raise AssertionError(f"{out}: {have} of {count} rows after {timeout:g} s")
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)  # `rerun --save` finishes the file on Ctrl-C
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+def _wait_listen(port: int, proc: subprocess.Popen, timeout: float = 10.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not _listening(port):
+        assert proc.poll() is None, "the rerun receiver exited"
+        assert time.monotonic() < deadline, "the rerun receiver is not listening"
+        time.sleep(0.05)
+
+
+def test_live_grpc_connection_receives_every_row(tmp_path: Path) -> None:
+    out = tmp_path / "received.rrd"
+    proc, port = _receiver(out)
+    try:
+        _wait_listen(port, proc)
+        assert set(_listening(port)) == {LOOPBACK4}
+        rows = make_rows(4000, seed=2)
+        sink = RerunSink(N, CONFIG, {}, mode="connect", url=f"rerun+http://127.0.0.1:{port}/proxy")
+        for k in range(0, len(rows), 20):  # the recorder's small batches
+            sink.write_rows(rows[k : k + 20])
+        sink.write_event(2.0, "singularity", 0, "s=1", 2000)
+        sink.close()  # flushes: everything has left this process
+        _wait_rows(out, len(rows))  # stopping `rerun --save` early can cut its last frame
+    finally:
+        _stop(proc)
+    data = read_rrd(out)
+    assert_rrd_holds(data, rows)
+    assert data["/events"]["level"].tolist() == ["ERROR"]
+
+
+def test_web_mode_serves_viewer_and_data_on_loopback(tmp_path: Path) -> None:
+    rows = make_rows(1500, seed=5)
+    sink = RerunSink(N, CONFIG, {}, mode="web")
+    try:
+        gport = int(sink.grpc_url.rsplit(":", 1)[1].split("/")[0])
+        wport = int(sink.url.split("://", 1)[1].split("/")[0].rsplit(":", 1)[1])
+        assert sink.url.startswith(f"http://127.0.0.1:{wport}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{gport}")
+        assert set(_listening(gport)) == {LOOPBACK4} and set(_listening(wport)) == {LOOPBACK4}
+        page = urllib.request.urlopen(sink.url, timeout=10).read().decode()
+        assert "Rerun" in page
+        sink.write_rows(rows)
+        sink.flush()
+        # A late client gets the buffered data from the sink's gRPC server.
+        out = tmp_path / "from-server.rrd"
+        proc, port = _receiver(out, [sink.grpc_url])
+        try:
+            _wait_listen(port, proc)
+            _wait_rows(out, len(rows))
+        finally:
+            _stop(proc)
+    finally:
+        sink.close()
+    assert not _listening(gport) and not _listening(wport)  # close() stops both servers
+    data = read_rrd(out)
+    assert_rrd_holds(data, rows)
+
+
+def test_replay_to_the_web_serves_while_asked(case2_mcap: Path) -> None:
+    seen: dict[str, str] = {}
+
+    def ready(summary: dict) -> None:
+        seen["page"] = urllib.request.urlopen(summary["output"], timeout=10).read().decode()
+        seen["url"] = summary["output"]
+
+    t0 = time.monotonic()
+    summary = replay(case2_mcap, mode="web", wait=1.0, on_ready=ready)  # wait=None: until Ctrl-C / SIGTERM
+    assert time.monotonic() - t0 >= 1.0
+    assert "Rerun" in seen["page"] and summary["output"] == seen["url"] and summary["rows"] == 13000
+    port = int(seen["url"].split("://", 1)[1].split("/")[0].rsplit(":", 1)[1])
+    assert not _listening(port)
+    sink = RerunSink(N, mode="web")
+    try:
+        threading.Timer(0.3, sink.stop).start()
+        t0 = time.monotonic()
+        sink.serve()  # ended by stop() from another thread
+        assert 0.25 < time.monotonic() - t0 < 5
+    finally:
+        sink.close()
+
+
+def test_spawn_mode_streams_to_a_viewer_on_loopback(tmp_path: Path) -> None:
+    from rerun.experimental import ViewerClient
+
+    port = free_port()
+    rows = make_rows(2000, seed=6)
+    try:
+        sink = RerunSink(N, CONFIG, {}, mode="spawn", port=port, headless=True)
+    except Exception as exc:  # pragma: no cover - depends on the host's graphics
+        viewer_or_skip(exc)
+    pid = sink._viewer_pid
+    try:
+        assert sink.url == f"rerun+http://127.0.0.1:{port}/proxy"
+        assert set(_listening(port)) == {LOOPBACK4}
+        sink.write_rows(rows)
+        sink.close()
+        client = ViewerClient(sink.url)
+        deadline = time.monotonic() + 10
+        while True:
+            recs = [r for r in client.get_state().recordings if r.timelines]
+            ends = {t.name: t.end for r in recs for t in r.timelines}
+            if ends.get("tick") == 1999 or time.monotonic() > deadline:
+                break
+            time.sleep(0.1)
+        assert ends.get("tick") == 1999 and ends.get("sim_time") == 1_999_000_000
+    finally:
+        if pid:
+            _end_viewer(pid)
+
+
+def _end_viewer(pid: int) -> None:
+    """End the viewer this test spawned (by its pid) and reap it if it is our child."""
+    try:
+        os.kill(pid, signal.SIGTERM)
+    except ProcessLookupError:
+        return
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline:
+        try:
+            done, _ = os.waitpid(pid, os.WNOHANG)
+        except ChildProcessError:
+            done = pid if not Path(f"/proc/{pid}").exists() else 0
+        if done:
+            return
+        time.sleep(0.05)
+    try:
+        os.kill(pid, signal.SIGKILL)
+        os.waitpid(pid, 0)
+    except (ProcessLookupError, ChildProcessError):
+        pass
+
+
+# -- the blueprint, rendered headless --------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def case2_rrd(case2_mcap: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    rrd = tmp_path_factory.mktemp("render") / "case2.rrd"
+    replay(case2_mcap, rrd=rrd)
+    return rrd
+
+
+def test_headless_cli_screenshot_is_not_blank(case2_rrd: Path, tmp_path: Path) -> None:
+    png = tmp_path / "cli.png"
+    # --window-size is required (without it 0.41 panics allocating the screenshot buffer);
+    # --bind/--port keep its own server on loopback instead of 0.0.0.0:9876.
+    res = subprocess.run([rerun_executable(), str(case2_rrd), "--headless", "--bind", "127.0.0.1", "--port", "0",
+                          "--window-size", SIZE, "--screenshot-to", str(png)],
+                         capture_output=True, text=True, timeout=120)
+    if res.returncode != 0 and ("No graphics adapter" in res.stderr or "Vulkan" in res.stderr and not png.exists()):
+        pytest.skip(f"the headless Rerun viewer cannot start here: {res.stderr.strip().splitlines()[-1]}")
+    assert res.returncode == 0, res.stderr[-2000:]
+    std, colours = png_stats(png)
+    assert std > 10 and colours > 200, (std, colours)
+
+
+def test_rendered_blueprint_has_every_view_and_no_view_errors(case2_rrd: Path, tmp_path: Path) -> None:
+    png = tmp_path / "settled.png"
+    try:
+        got = render_png(case2_rrd, png, size=(1600, 1000))
+    except Exception as exc:
+        viewer_or_skip(exc)
+    views = got["views"]
+    want = {f"joint {i}: {what}" for i in range(N) for what in (
+        "s and θ = ψs inside ±ω", "after t_f = 2 s", "ψ (shift, eq. 7)", "ε (transformed error, eq. 22)",
+        "q vs q_ref (rad)")}
+    want |= {"torques τ (N m)", "loop timing (µs)", "state age (µs)", "config", "events"}
+    assert want <= set(views), want - set(views)
+    assert not any(views.values()), {k: v for k, v in views.items() if v}
+    std, colours = png_stats(png)
+    assert std > 10 and colours > 1000, (std, colours)
