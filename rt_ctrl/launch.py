@@ -43,34 +43,31 @@ def _stale_ns(ms: float) -> int:
     return int(ms * 1e6)
 
 
+def _port(cfg: Config, bus: str, role: str) -> Any:
+    """Open one side's port on a bus that reaches other processes (zenoh or can)."""
+    timeout_ms = cfg.safety.state_timeout_ms if role == "controller" else cfg.safety.command_timeout_ms
+    if bus == "zenoh":
+        from rt_ctrl.transport import zenoh_bus as mod
+
+        bus_cfg: Any = mod.ZenohConfig.from_config(cfg)
+    elif bus == "can":
+        from rt_ctrl.transport import can_bus as mod
+
+        bus_cfg = mod.CanConfig.from_config(cfg)
+    else:
+        raise ConfigError(f"bus {bus!r} has no {role} port across processes (use zenoh or can)")
+    opener = mod.open_controller if role == "controller" else mod.open_plant
+    return opener(bus_cfg, cfg.n, _stale_ns(timeout_ms))
+
+
 def controller_port(cfg: Config, bus: str) -> ControllerPort:
     """The controller's port on the configured bus (zenoh or can)."""
-    if bus == "zenoh":
-        from rt_ctrl.transport import zenoh_bus
-
-        return zenoh_bus.open_controller(zenoh_bus.ZenohConfig.from_config(cfg), cfg.n,
-                                         _stale_ns(cfg.safety.state_timeout_ms))
-    if bus == "can":
-        from rt_ctrl.transport import can_bus
-
-        return can_bus.open_controller(can_bus.CanConfig.from_config(cfg), cfg.n,
-                                       _stale_ns(cfg.safety.state_timeout_ms))
-    raise ConfigError(f"bus {bus!r} has no controller port across processes (use zenoh or can)")
+    return _port(cfg, bus, "controller")
 
 
 def plant_port(cfg: Config, bus: str) -> PlantPort:
     """The plant's port on the configured bus (zenoh or can)."""
-    if bus == "zenoh":
-        from rt_ctrl.transport import zenoh_bus
-
-        return zenoh_bus.open_plant(zenoh_bus.ZenohConfig.from_config(cfg), cfg.n,
-                                    _stale_ns(cfg.safety.command_timeout_ms))
-    if bus == "can":
-        from rt_ctrl.transport import can_bus
-
-        return can_bus.open_plant(can_bus.CanConfig.from_config(cfg), cfg.n,
-                                  _stale_ns(cfg.safety.command_timeout_ms))
-    raise ConfigError(f"bus {bus!r} has no plant port across processes (use zenoh or can)")
+    return _port(cfg, bus, "plant")
 
 
 def same_process_ports(cfg: Config, bus: str) -> tuple[ControllerPort, PlantPort]:

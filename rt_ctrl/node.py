@@ -113,8 +113,7 @@ def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop:
 
 def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: int = 30_000,
                  stall_periods: int = 5, phase_ns: int = 250_000, align: str = "stamp",
-                 startup_timeout_s: float = 15.0,
-                 stop: StopFlag | None = None, on_start: Callable[[], None] | None = None) -> CtrlReport:
+                 startup_timeout_s: float = 15.0, stop: StopFlag | None = None) -> CtrlReport:
     """The real-time loop until run.cfg.duration of plant time, a stop signal, or a fault."""
     cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
     n = cfg.n
@@ -150,8 +149,6 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     quiet = 0
     last_rx = first
     k = 0
-    if on_start is not None:
-        on_start()
     while not stop.flag:
         late = clock.wait()
         wake = time.monotonic_ns()
