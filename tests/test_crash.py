@@ -1,0 +1,88 @@
+"""A real-time run killed with SIGKILL: the log is recovered, audited and replayed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from telemetry.mcap_read import read_log
+
+LOOSE = ["--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"]
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_run(out: Path) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "rt_ctrl.cli", "run", "--duration", "60", "--out", str(out),
+                             "--set", f'bus.zenoh.listen=["tcp/127.0.0.1:{free_port()}"]', *LOOSE],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, start_new_session=True)
+
+
+def wait_rows(out: Path, timeout: float = 40.0) -> None:
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if out.exists() and out.stat().st_size > 200_000:
+            return
+        time.sleep(0.2)
+    raise AssertionError("the run wrote no rows")
+
+
+def cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "rt_ctrl.cli", *args], capture_output=True, text=True, timeout=120)
+
+
+def test_sigkill_of_every_process_loses_only_the_tail(tmp_path: Path):
+    out = tmp_path / "killed.mcap"
+    p = start_run(out)
+    try:
+        wait_rows(out)
+        time.sleep(1.0)
+        # controller, plant and recorder (its own session) at once: a power cut
+        kids = [int(x) for x in subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True,
+                                               text=True).stdout.split()]
+        for pid in [p.pid, *kids]:
+            os.kill(pid, signal.SIGKILL)
+        p.wait(10)
+    finally:
+        subprocess.run(["pkill", "-KILL", "-s", str(p.pid)], capture_output=True)
+    log = read_log(out)
+    assert log.truncated
+    assert len(log.rows) > 500 and log.rows["t"][-1] > 0.5
+    a = cli("audit", str(out), "--json")
+    assert a.returncode in (0, 1), a.stderr
+    assert '"truncated": true' in a.stdout
+    r = cli("replay", str(out), "--rrd", str(tmp_path / "killed.rrd"))
+    assert r.returncode == 0, r.stderr
+    assert "truncated" in r.stdout and (tmp_path / "killed.rrd").stat().st_size > 0
+
+
+def test_sigkill_of_the_controller_the_recorder_closes_the_log(tmp_path: Path):
+    out = tmp_path / "ctrl_killed.mcap"
+    p = start_run(out)
+    try:
+        wait_rows(out)
+        os.kill(p.pid, signal.SIGKILL)  # the controller only: the recorder notices and finishes the file
+        p.wait(10)
+        end = time.monotonic() + 20
+        while time.monotonic() < end:
+            alive = subprocess.run(["pgrep", "-s", str(p.pid)], capture_output=True, text=True).stdout.split()
+            if not alive:
+                break
+            time.sleep(0.2)
+    finally:
+        subprocess.run(["pkill", "-KILL", "-s", str(p.pid)], capture_output=True)
+    log = read_log(out)
+    assert not log.truncated
+    kinds = {e["kind"] for e in log.events}
+    assert kinds & {"producer_lost", "producer_stale"}, kinds
+    a = cli("audit", str(out))
+    assert a.returncode == 1, a.stdout + a.stderr  # a lost producer is a fault
