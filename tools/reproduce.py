@@ -49,7 +49,7 @@ def run_case(case: str, kind: str, logdir: Path) -> tuple[plots.Series, dict[str
         "omega0": cfg.controller.omega0, "envelope_held": env["held"], "max_s_over_omega": env["max_ratio_s"],
         "max_abs_xi": env["max_ratio"], "first_singularity_t": sing[0]["t"] if sing else None,
         "fault": any(e["kind"] == "fault" for e in log.events),
-        "shift_windows": len(metrics.shift_windows(log.rows)),
+        "shift_windows": sum(e["kind"] == "shift_start" for e in log.events),  # events: rows merge re-opened ones
         "max_abs_e_after_tf": trk["max_abs_e_after_tf"], "rms_e_after_tf": trk["rms_e_after_tf"],
         "max_abs_tau": [float(np.nanmax(np.abs(log.rows["tau"][:, i]))) for i in range(cfg.n)],
         "nan_torques": int((~np.isfinite(log.rows["tau"])).sum()),
