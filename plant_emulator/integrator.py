@@ -18,18 +18,22 @@ N_WORK = 13
 @njit(cache=True, nogil=True, error_model="numpy")
 def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int, q: np.ndarray,
                dq: np.ndarray, tau_cmd: np.ndarray, limit: np.ndarray, base: int, bursts: np.ndarray,
-               amp: np.ndarray, W: np.ndarray, M: np.ndarray) -> None:
+               amp: np.ndarray, W: np.ndarray, M: np.ndarray) -> bool:
     """Advance (q, q̇) in place from t to t + dt by `substeps` classic RK4 steps.
 
     The command is clipped to the actuator limit and held; the applied torque is left in W[11].
+    Returns True when the limit clipped the command.
     """
     n = q.shape[0]
     h = dt / substeps
     qs, vs, d, tn, hh = W[0], W[1], W[2], W[3], W[4]
     k1v, k2q, k2v, k3q, k3v, k4v = W[5], W[6], W[7], W[8], W[9], W[10]
     tau = W[11]
+    clipped = False
     for i in range(n):
         tau[i] = min(max(tau_cmd[i], -limit[i]), limit[i])
+        if tau[i] != tau_cmd[i]:
+            clipped = True
     for k in range(substeps):
         ts = t + k * h
         # stage 1 at ts: k1 = (q̇, q̈(q, q̇))
@@ -63,3 +67,4 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
         for i in range(n):
             q[i] += h / 6.0 * (dq[i] + 2.0 * k2q[i] + 2.0 * k3q[i] + vs[i])
             dq[i] += h / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i])
+    return clipped

@@ -80,6 +80,7 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
     # that many periods without a new one (a pause of the whole host is not a dead controller).
     quiet_periods = max(1, timeout_ns // clock.period_ns)
     quiet = 0
+    limited = False
     warm_up(plant, tau_hold, apply_phase)
     clock.start()
     while not stop.flag and (max_periods is None or k < max_periods):
@@ -92,8 +93,7 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
         st.stamp_ns = now
         st.cmd_seq = applied_seq
         st.t = t
-        st.flags = (PLANT_WATCHDOG if tripped else 0) | (PLANT_LIMITED if (np.abs(tau_hold) > plant.limit).any()
-                                                         else 0)
+        st.flags = (PLANT_WATCHDOG if tripped else 0) | (PLANT_LIMITED if limited else 0)
         port.send_state(st)
         if len(rep.lateness_ns) < 10_000_000:
             rep.lateness_ns.append(late)
@@ -125,7 +125,7 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
             tau_hold[:] = safe_torque
         if tripped:
             rep.watchdog_periods += 1
-        plant.step_latched(t, dt, tau_prev, tau_hold, apply_phase)
+        limited = plant.step_latched(t, dt, tau_prev, tau_hold, apply_phase)
         k += 1
         clock.advance()
     rep.periods = k

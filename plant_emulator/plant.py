@@ -34,14 +34,14 @@ class Plant:
         self.q[:] = self.q0
         self.dq[:] = self.dq0
 
-    def step(self, t: float, dt: float, tau: np.ndarray) -> None:
-        """Integrate [t, t + dt) with τ (clipped to the actuator limit) held."""
+    def step(self, t: float, dt: float, tau: np.ndarray) -> bool:
+        """Integrate [t, t + dt) with τ (clipped to the actuator limit) held; True if it was clipped."""
         d = self.dist
-        rk4_period(self.model.model_id, self.model.params, t, dt, self.substeps, self.q, self.dq, tau,
+        return rk4_period(self.model.model_id, self.model.params, t, dt, self.substeps, self.q, self.dq, tau,
                    self.limit, d.base, d.bursts, d.amplitude, self._W, self._M)
 
     def step_latched(self, t: float, dt: float, tau_before: np.ndarray, tau_after: np.ndarray,
-                     phase: float) -> None:
+                     phase: float) -> bool:
         """Integrate [t, t + dt) holding `tau_before` until t + phase·dt, then `tau_after`.
 
         This is the paced plant's zero-order hold with a command latched inside the period;
@@ -49,14 +49,14 @@ class Plant:
         """
         k1 = int(round(self.substeps * phase))
         if k1 <= 0 or phase <= 0.0:
-            self.step(t, dt, tau_after)
-            return
+            return self.step(t, dt, tau_after)
         k1 = min(k1, self.substeps - 1) if self.substeps > 1 else 1
         k2 = max(self.substeps - k1, 1)
         d = self.dist
         t1 = phase * dt
         mid = self.model.model_id, self.model.params
-        rk4_period(mid[0], mid[1], t, t1, k1, self.q, self.dq, tau_before, self.limit, d.base, d.bursts,
-                   d.amplitude, self._W, self._M)
-        rk4_period(mid[0], mid[1], t + t1, dt - t1, k2, self.q, self.dq, tau_after, self.limit, d.base,
-                   d.bursts, d.amplitude, self._W, self._M)
+        c1 = rk4_period(mid[0], mid[1], t, t1, k1, self.q, self.dq, tau_before, self.limit, d.base, d.bursts,
+                        d.amplitude, self._W, self._M)
+        c2 = rk4_period(mid[0], mid[1], t + t1, dt - t1, k2, self.q, self.dq, tau_after, self.limit, d.base,
+                        d.bursts, d.amplitude, self._W, self._M)
+        return c1 or c2
