@@ -1,6 +1,7 @@
 """The plant emulator node: the arm in its own process, on a bus.
 
-Paced mode (hardware-in-the-loop style): a fixed-rate loop on the wall clock. Each period it
+Paced mode (hardware-in-the-loop style): a fixed-rate loop on the wall clock. Until the first
+command arrives the arm holds its initial state (brakes on) and its time stays 0. Each period it
 publishes the state sampled at the period start, latches the newest valid command at
 `plant.apply_phase` of the period (zero-order hold; the previous command holds until then),
 and integrates the period. A command older than `safety.command_timeout_ms` trips the
@@ -82,11 +83,13 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
     quiet = 0
     limited = False
     warm_up(plant, tau_hold, apply_phase)
+    # The arm holds its initial state (brakes on) until the first command; its time starts then.
+    k0: int | None = None
     clock.start()
     while not stop.flag and (max_periods is None or k < max_periods):
         late = clock.wait()
         now = time.monotonic_ns()
-        t = k * dt
+        t = 0.0 if k0 is None else (k - k0) * dt
         st.q[:] = plant.q
         st.dq[:] = plant.dq
         st.seq = k
@@ -108,6 +111,8 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
                 break
             tau_hold[:] = cmd.tau
             applied_seq = cmd.seq
+            if k0 is None:
+                k0 = k
             last_cmd_ns = time.monotonic_ns()  # local receive time (the sender's clock may differ)
             rep.commands += 1
             if cmd.state_seq < k:
@@ -125,7 +130,8 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
             tau_hold[:] = safe_torque
         if tripped:
             rep.watchdog_periods += 1
-        limited = plant.step_latched(t, dt, tau_prev, tau_hold, apply_phase)
+        if k0 is not None:
+            limited = plant.step_latched(t, dt, tau_prev, tau_hold, apply_phase)
         k += 1
         clock.advance()
     rep.periods = k

@@ -240,15 +240,6 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     t0 = time.perf_counter()
     proc = tmp = th = pport = None
     stop_plant = StopFlag()
-    if plant_in_process(cfg, bus):
-        if not spawn:
-            raise ConfigError(f"rt-ctrl ctrl needs a bus that reaches another process, not {bus}")
-        cport, pport = same_process_ports(cfg, bus)
-        th = _plant_thread(cfg, pport, "paced", stop_plant)
-    else:
-        cport = controller_port(cfg, bus)
-        if spawn:
-            proc, tmp = spawn_plant(cfg, bus, "paced")
     ring = ShmRing.create(cfg.n, capacity=int(cfg.section("telemetry")["ring_capacity"]))
     rec = None
     extra = recorder_sinks(cfg, sinks)
@@ -256,10 +247,25 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     if out is None and extra:  # the recorder always writes MCAP; keep it only when asked
         fd, scratch = tempfile.mkstemp(prefix="rtctrl-", suffix=".mcap")
         os.close(fd)
-    if out is not None or extra:
-        rec = start_recorder(ring.name, str(out or scratch), cfg.n, cfg.to_toml(),
-                             {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus},
-                             sinks=extra)
+    try:
+        if out is not None or extra:
+            rec = start_recorder(ring.name, str(out or scratch), cfg.n, cfg.to_toml(),
+                                 {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus},
+                                 sinks=extra)
+        if plant_in_process(cfg, bus):
+            if not spawn:
+                raise ConfigError(f"rt-ctrl ctrl needs a bus that reaches another process, not {bus}")
+            cport, pport = same_process_ports(cfg, bus)
+            th = _plant_thread(cfg, pport, "paced", stop_plant)
+        else:
+            cport = controller_port(cfg, bus)
+            if spawn:
+                proc, tmp = spawn_plant(cfg, bus, "paced")
+    except BaseException:
+        ring.close()
+        if rec is not None:
+            rec.stop(5.0)
+        raise
     setup = rt_setup_for(cfg, "ctrl")
     log("controller " + setup.report())
     r = cfg.section("rt")
