@@ -481,7 +481,7 @@ def test_closed_loop_over_can_tracks_float64_run(fd):
     seconds = 3.0
     ref = _closed_loop(None, seconds)
     cfg = vcfg(fd=fd)
-    ctl, plant = cb.open_controller(cfg, 2, 100_000_000), cb.open_plant(cfg, 2, 100_000_000)
+    ctl, plant = cb.open_controller(cfg, 2, None), cb.open_plant(cfg, 2, None)  # no age check: host pauses
     try:
         qs = _closed_loop((ctl, plant), seconds)
     finally:
