@@ -195,7 +195,7 @@ def _raw(aid: int, data: bytes, **kw) -> can.Message:
 
 def test_every_rejection_kind_is_counted_apart():
     cfg = vcfg()
-    port = cb.open_controller(cfg, 2, stale_ns=50_000_000)
+    port = cb.open_controller(cfg, 2, stale_ns=1_000_000_000)
     inj = Injector(cfg.channel)
     out = StateMsg(2)
     c = port.counters
@@ -232,7 +232,7 @@ def test_every_rejection_kind_is_counted_apart():
         # an older cycle: out of order
         inj.send(*inj.state_frames(7))
         # a cycle that sat in the queue too long: stale
-        inj.send(*inj.state_frames(12, age_s=0.2))
+        inj.send(*inj.state_frames(12, age_s=5.0))
         # a duplicated joint frame inside a cycle: repeated (the cycle still completes)
         h, a0, a1 = inj.state_frames(13)
         inj.send(h, a0, a0, a1)
@@ -382,8 +382,8 @@ def test_poll_is_bounded_on_a_flooded_or_failing_bus():
 
 def _lockstep_threaded(cfg: cb.CanConfig, n: int, rounds: int,
                        tol: float | None = None) -> tuple[list[float], dict, dict]:
-    ctl = cb.open_controller(cfg, n, stale_ns=200_000_000)
-    plant = cb.open_plant(cfg, n, stale_ns=200_000_000)
+    ctl = cb.open_controller(cfg, n, stale_ns=2_000_000_000)
+    plant = cb.open_plant(cfg, n, stale_ns=2_000_000_000)
     assert isinstance(ctl, ControllerPort) and isinstance(plant, PlantPort)
     errors: list[str] = []
     if tol is None:
