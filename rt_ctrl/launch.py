@@ -165,6 +165,22 @@ class BusRun:
     out: Path | None
 
 
+def _stop_nodes(proc: subprocess.Popen | None, th: threading.Thread | None, stop_plant: StopFlag,
+                cport: ControllerPort, pport: PlantPort | None, tmp: Path | None) -> tuple[int | None, dict[str, int]]:
+    """Stop the plant (process or thread), close both ports; returns (plant exit code, bus counters)."""
+    plant_exit = stop_process(proc) if proc is not None else None
+    if th is not None:
+        stop_plant.flag = True
+        th.join(2.0)
+    counters = cport.counters.as_dict()
+    cport.close()
+    if pport is not None:
+        pport.close()
+    if tmp is not None:
+        tmp.unlink(missing_ok=True)
+    return plant_exit, counters
+
+
 def _plant_thread(cfg: Config, port: PlantPort, mode: str, stop: StopFlag) -> threading.Thread:
     th = threading.Thread(target=plant_node, args=(cfg, port, mode), kwargs=dict(stop=stop, rt=False),
                           daemon=True, name="plant")
@@ -203,18 +219,7 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
     finally:
         if sink is not None:
             sink.close()
-        plant_exit = None
-        if proc is not None:
-            plant_exit = stop_process(proc)
-        if th is not None:
-            stop_plant.flag = True
-            th.join(2.0)
-        counters = cport.counters.as_dict()
-        cport.close()
-        if pport is not None:
-            pport.close()
-        if tmp is not None:
-            tmp.unlink(missing_ok=True)
+        plant_exit, counters = _stop_nodes(proc, th, stop_plant, cport, pport, tmp)
     return BusRun(run, rep, rows, counters, plant_exit, None, time.perf_counter() - t0, out)
 
 
@@ -278,16 +283,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
         ring.close()
         if rec is not None:
             rec.stop(10.0)
-        plant_exit = stop_process(proc) if proc is not None else None
-        if th is not None:
-            stop_plant.flag = True
-            th.join(2.0)
-        counters = cport.counters.as_dict()
-        cport.close()
-        if pport is not None:
-            pport.close()
-        if tmp is not None:
-            tmp.unlink(missing_ok=True)
+        plant_exit, counters = _stop_nodes(proc, th, stop_plant, cport, pport, tmp)
         if scratch is not None:
             Path(scratch).unlink(missing_ok=True)
     return BusRun(run, rep, None, counters, plant_exit, setup, time.perf_counter() - t0, out)
