@@ -120,18 +120,13 @@ class McapSink:
 
     def write_rows(self, rows: np.ndarray) -> None:
         """Append a batch of row_dtype rows, one /telemetry message each."""
-        rows = np.asarray(rows).reshape(-1)
-        if rows.dtype != schema.row_dtype(self.n_joints):
-            raise TypeError(f"rows have dtype {rows.dtype}, expected row_dtype({self.n_joints})")
+        rows = schema.check_rows(rows, self.n_joints)
         if rows.size == 0:
             return
-        t = rows["t"]
-        if not (np.isfinite(t).all() and (t >= 0.0).all()):
-            raise ValueError("telemetry t must be finite and >= 0")
         if (rows["tick"] < 0).any():
             raise ValueError("telemetry tick must be >= 0")
         buf, size = schema.encode_telemetry(rows)
-        stamps = np.rint(t * 1e9).astype(np.int64).tolist()
+        stamps = np.rint(rows["t"] * 1e9).astype(np.int64).tolist()
         seqs = (rows["tick"] & 0xFFFFFFFF).tolist()
         with self._lock:
             self._check_open()

@@ -11,7 +11,7 @@ from pathlib import Path
 from typing import Any
 
 from telemetry.mcap_read import LogError, RunLog, read_log
-from telemetry.rerun_sink import MODES, RerunSink, _host, _wait_port, free_port, rerun_executable
+from telemetry.rerun_sink import MODES, RerunSink, _host, _wait_port, free_port, rerun_executable, terminate
 
 __all__ = ["LogError", "ViewerUnavailableError", "default_rrd_path", "render_png", "replay", "replay_log"]
 
@@ -181,13 +181,7 @@ def render_png(
         views = {v.name: [f"{r.severity}: {r.summary}" for r in v.reports] for v in state.views}
         return {"png": os.fspath(png), "views": views, "seconds": time.monotonic() - t0}
     finally:
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        terminate(proc)
         log.close()
 
 

@@ -245,6 +245,17 @@ def rerun_executable() -> str:
     return found
 
 
+def terminate(proc: subprocess.Popen, timeout: float = 5.0) -> None:
+    """SIGTERM a child, SIGKILL it after `timeout`, and reap it."""
+    if proc.poll() is None:
+        proc.terminate()
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
 def free_port(bind: str = "127.0.0.1") -> int:
     """A TCP port that is free on bind right now."""
     with socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_STREAM) as s:
@@ -476,14 +487,9 @@ class RerunSink:
     def write_rows(self, rows: np.ndarray) -> None:
         """Append a batch of row_dtype rows; sent once min_batch rows or max_delay_s have piled up."""
         self._check_open()
-        rows = np.asarray(rows).reshape(-1)
-        if rows.dtype != self._dtype:
-            raise TypeError(f"rows have dtype {rows.dtype}, expected row_dtype({self.n_joints})")
+        rows = schema.check_rows(rows, self.n_joints)
         if rows.size == 0:
             return
-        t = rows["t"]
-        if not (np.isfinite(t).all() and (t >= 0.0).all()):
-            raise ValueError("telemetry t must be finite and >= 0")
         if not self._buffered:
             self._buf_since = time.monotonic()
         if self._buffered == 0 and rows.size >= self.min_batch:
@@ -695,13 +701,8 @@ class RerunSink:
         with contextlib.suppress(Exception):
             self.rec.disconnect()  # finishes the .rrd footer / drops the gRPC client or server
         proc, self._web_proc = self._web_proc, None
-        if proc is not None and proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(5.0)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        if proc is not None:
+            terminate(proc)
 
     def _check_open(self) -> None:
         if self._closed:

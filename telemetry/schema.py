@@ -95,6 +95,17 @@ def empty_rows(count: int, n_joints: int) -> np.ndarray:
     return np.zeros(count, dtype=row_dtype(n_joints))
 
 
+def check_rows(rows: np.ndarray, n_joints: int) -> np.ndarray:
+    """A flat batch of row_dtype(n_joints) rows with finite t >= 0 (what every sink accepts)."""
+    rows = np.asarray(rows).reshape(-1)
+    if rows.dtype != row_dtype(n_joints):
+        raise TypeError(f"rows have dtype {rows.dtype}, expected row_dtype({n_joints})")
+    t = rows["t"]
+    if rows.size and not (np.isfinite(t).all() and (t >= 0.0).all()):
+        raise ValueError("telemetry t must be finite and >= 0")
+    return rows
+
+
 def _check_n(n_joints: int) -> int:
     n = int(n_joints)
     if n < 1 or n != n_joints:
