@@ -39,7 +39,7 @@ def paper_2dof(m: list[float], l: list[float], J: list[float], g: float, frictio
 def paper_2dof_terms(p: np.ndarray, q: np.ndarray, dq: np.ndarray, M: np.ndarray, h: np.ndarray) -> None:
     """Fill M(q) and h = C(q, q̇)q̇ + G(q) + F(q̇) of eq. (44).
 
-    g1 uses cos(q1) (the paper prints cos(q2); see DESIGN.md section 4).
+    g1 uses cos(q1) (the paper prints cos(q2); every 2-link model has cos(q1): docs/controllers.md).
     """
     m1, m2, l1, l2 = p[I_M1], p[I_M2], p[I_L1], p[I_L2]
     c2 = math.cos(q[1])

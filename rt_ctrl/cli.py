@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
@@ -14,6 +16,7 @@ import numpy as np
 
 from rt_ctrl import __version__
 from rt_ctrl.config import Config, ConfigError, list_presets, load_config
+from rt_ctrl.transport.base import BusError
 
 
 class _Parser(argparse.ArgumentParser):
@@ -23,17 +26,21 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"rt-ctrl: error: {message} (see '{self.prog} --help')\n")
 
 
-def _common(p: argparse.ArgumentParser) -> None:
+def _common(p: argparse.ArgumentParser, controller: bool = True) -> None:
+    """The options of the commands that run a config; controller=False for the plant node alone."""
     src = p.add_mutually_exclusive_group()
     src.add_argument("--config", metavar="FILE.toml", help="configuration file")
     src.add_argument("--preset", metavar="NAME", help="a preset (see 'rt-ctrl presets'); default paper-case1")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key (dotted, repeatable), e.g. --set controller.k=3")
-    p.add_argument("--controller", metavar="KIND", help="controller kind: tppc, nfppc, nfppc-ed, recommended")
     p.add_argument("--duration", type=float, metavar="S", help="run length in seconds")
+    p.add_argument("--bus", choices=["inproc", "zenoh", "can"], help="bus between controller and plant")
+    if not controller:  # the plant logs nothing and shows nothing: the controller side does
+        p.set_defaults(controller=None)
+        return
+    p.add_argument("--controller", metavar="KIND", help="controller kind: tppc, nfppc, nfppc-ed, recommended")
     p.add_argument("--out", metavar="FILE.mcap", help="MCAP log path (default runs/<time>-<preset>-<kind>.mcap)")
     p.add_argument("--no-log", action="store_true", help="write no MCAP log")
-    p.add_argument("--bus", choices=["inproc", "zenoh", "can"], help="bus between controller and plant")
     _rerun_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
 
@@ -51,21 +58,28 @@ def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="rt-ctrl", description="Non-fragile prescribed performance control of a robot arm.")
     ap.add_argument("--version", action="version", version=f"rt-ctrl {__version__}")
     sub = ap.add_subparsers(dest="cmd", metavar="COMMAND", parser_class=_Parser)
-    p = sub.add_parser("run", help="the main job: real-time run, plant emulator in its own process over the bus")
+
+    def command(name: str, summary: str, more: str = "") -> argparse.ArgumentParser:
+        """A subcommand whose --help starts with its one-line summary (and more, when given)."""
+        text = summary[0].upper() + summary[1:] + "." + (f" {more}" if more else "")
+        return sub.add_parser(name, help=summary, description=text)
+
+    p = command("run", "the main job: real-time run, plant emulator in its own process over the bus")
     _common(p)
-    p = sub.add_parser("sim", help="lock-step simulation, as fast as possible, logged to MCAP")
+    p = command("sim", "lock-step simulation, as fast as possible, logged to MCAP")
     _common(p)
-    p = sub.add_parser("plant", help="the plant emulator node alone (for two processes or two hosts)")
-    _common(p)
+    p = command("plant", "the plant emulator node alone (for two processes or two hosts)",
+                "It logs nothing: the controller node (rt-ctrl ctrl) records the run.")
+    _common(p, controller=False)
     p.add_argument("--mode", choices=["paced", "lockstep"], default="paced", help="paced (real time) or lock-step")
-    p = sub.add_parser("ctrl", help="the controller node alone (real time; the plant runs elsewhere)")
+    p = command("ctrl", "the controller node alone (real time; the plant runs elsewhere)")
     _common(p)
     p.add_argument("--mode", choices=["paced", "lockstep"], default="paced",
                    help="paced: the real-time loop; lockstep: answer the plant's states one by one")
-    p = sub.add_parser("router", help="a Zenoh router session, for deployments without zenohd")
+    p = command("router", "a Zenoh router session, for deployments without zenohd")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
                    help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447")
-    p = sub.add_parser("record", help="record (or view) a run's telemetry over Zenoh from another process or host")
+    p = command("record", "record (or view) a run's telemetry over Zenoh from another process or host")
     p.add_argument("--from", dest="endpoints", action="append", default=[], metavar="ENDPOINT",
                    help="the run's telemetry endpoint (telemetry.publish_listen), default tcp/127.0.0.1:7448")
     p.add_argument("--robot", default="arm", help="robot name in the keys rt/{robot}/... (default arm)")
@@ -74,18 +88,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="stop after this long (default: until the run ends)")
     p.add_argument("--wait", type=float, default=30.0, metavar="S", help="give up after S s without telemetry")
     _rerun_args(p)
-    p = sub.add_parser("replay", help="an MCAP log to Rerun, with the live run's paths and blueprint")
+    p = command("replay", "an MCAP log to Rerun, with the live run's paths and blueprint")
     p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log (a cut file is recovered)")
     p.add_argument("--rrd", metavar="OUT.rrd", help="save a .rrd (the default: FILE.rrd beside the log)")
     p.add_argument("--spawn", action="store_true", help="open the Rerun viewer")
     p.add_argument("--web", action="store_true", help="serve the web viewer on loopback (until Ctrl-C)")
     p.add_argument("--connect", dest="rerun_url", metavar="URL", help="stream to a viewer's gRPC URL")
-    p = sub.add_parser("audit", help="check a log: exit 0 held, 1 violations or faults, 2 unreadable")
+    p = command("audit", "check a log: exit 0 held, 1 violations or faults, 2 unreadable")
     # the same arguments as telemetry.audit.add_arguments (not imported here: keeps start-up fast)
     p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log")
     p.add_argument("--json", dest="json_out", action="store_true", help="print the report as JSON")
     p.add_argument("--report", dest="report_dir", metavar="DIR", help="write DIR/audit.md and PNG figures")
-    sub.add_parser("presets", help="list presets and controller kinds")
+    command("presets", "list presets and controller kinds")
     return ap
 
 
@@ -149,7 +163,7 @@ def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: 
                  f"max |xi|: {js(env['max_ratio'], '{:.5f}')}")
     if sing:
         lines.append(f"  singularities: {len(sing)} (first at t = {sing[0]['t']:.3f} s on joint "
-                     f"{sing[0]['joint'] + 1}); control FAILED" if any(e["kind"] == "fault" for e in events)
+                     f"{sing[0]['joint']}); control FAILED" if any(e["kind"] == "fault" for e in events)
                      else f"  singularities: {len(sing)}")
     else:
         lines.append("  singularities: none")
@@ -434,7 +448,7 @@ def main(argv: list[str] | None = None) -> int:
         if a.cmd == "presets":
             print(list_presets())
             return 0
-    except ConfigError as exc:
+    except (ConfigError, BusError) as exc:
         print(f"rt-ctrl: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
@@ -444,10 +458,19 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def entry() -> None:
-    """Console entry point: flush and leave without module teardown (about 0.1 s with numba loaded)."""
-    rc = main()
-    sys.stdout.flush()
-    sys.stderr.flush()
+    """Console entry point: flush and leave without module teardown (about 0.1 s with numba loaded).
+
+    A reader that goes away (`rt-ctrl ... | head`) ends the output quietly, with the exit status
+    of a process killed by SIGPIPE (141), as other command-line tools do; the run and its log are
+    not affected, since output is printed after them.
+    """
+    try:
+        rc = main()
+        sys.stdout.flush()
+    except BrokenPipeError:
+        rc = 128 + signal.SIGPIPE
+    with contextlib.suppress(BrokenPipeError):
+        sys.stderr.flush()
     os._exit(rc)
 
 

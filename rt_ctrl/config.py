@@ -335,7 +335,7 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
             raise ConfigError(f"config: controller.tau must satisfy 0 < tau < 0.5 (paper, Theorem 1), "
                               f"got {ctrl.tau[i]}")
         if isinstance(ctrl.omega0, list) and ctrl.omega0[i] <= ctrl.omega_tf[i]:
-            raise ConfigError(f"config: controller.omega0 must exceed omega_tf on joint {i + 1} "
+            raise ConfigError(f"config: controller.omega0 must exceed omega_tf on joint {i} "
                               f"({ctrl.omega0[i]} <= {ctrl.omega_tf[i]})")
     s = raw["safety"]
     lim = broadcast(s["torque_limit"], n, "safety.torque_limit") if s["torque_limit"] != [] else []

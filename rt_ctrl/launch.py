@@ -49,15 +49,19 @@ def _port(cfg: Config, bus: str, role: str) -> Any:
     if bus == "zenoh":
         from rt_ctrl.transport import zenoh_bus as mod
 
-        bus_cfg: Any = mod.ZenohConfig.from_config(cfg)
+        config_cls: Any = mod.ZenohConfig
     elif bus == "can":
         from rt_ctrl.transport import can_bus as mod
 
-        bus_cfg = mod.CanConfig.from_config(cfg)
+        config_cls = mod.CanConfig
     else:
         raise ConfigError(f"bus {bus!r} has no {role} port across processes (use zenoh or can)")
     opener = mod.open_controller if role == "controller" else mod.open_plant
-    return opener(bus_cfg, cfg.n, _stale_ns(timeout_ms))
+    try:
+        bus_cfg = config_cls.from_config(cfg)
+        return opener(bus_cfg, cfg.n, _stale_ns(timeout_ms))
+    except ValueError as exc:  # a bus setting the transport refuses (endpoint, key, interface option)
+        raise ConfigError(f"bus.{bus}: {exc}") from None
 
 
 def controller_port(cfg: Config, bus: str) -> ControllerPort:

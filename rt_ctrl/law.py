@@ -1,7 +1,7 @@
 """The control laws: TPPC, the paper's NF-PPC as printed, and the project's NF-PPC-ED.
 
 All three share one kernel; the per-tick step allocates nothing. Equation numbers are
-the paper's (see DESIGN.md section 4 for where the paper needs care).
+the paper's (docs/controllers.md says where the paper needs care).
 """
 
 from __future__ import annotations
@@ -262,7 +262,8 @@ def make_controller(cfg: Any, n_joints: int, safety: Any = None) -> Controller:
     """Build a Controller from a controller config (and optional safety config)."""
     omega0 = cfg.omega0
     if isinstance(omega0, str):
-        raise ValueError("omega0 = 'auto' must be resolved from s(0) first (rt_ctrl.config.resolve)")
+        raise ValueError("omega0 = 'auto' is resolved from the start state s(0): build the controller from the "
+                         "whole config with rt_ctrl.sim.build_controller(cfg), or give controller.omega0 as numbers")
     kw: dict[str, Any] = {}
     if safety is not None:
         kw = dict(torque_limit=safety.torque_limit, safe_torque=safety.safe_torque,

@@ -2,7 +2,7 @@
 
 Each setup step is optional and reported: what took effect and what was refused and why.
 The clock uses absolute deadlines on CLOCK_MONOTONIC: libc clock_nanosleep(TIMER_ABSTIME) to a
-little before the deadline, then a busy-spin to the deadline (DESIGN.md section 7).
+little before the deadline, then a busy-spin to the deadline (docs/realtime.md).
 """
 
 from __future__ import annotations

@@ -72,8 +72,8 @@ BAD: dict[str, tuple[list[str], list[str]]] = {
     "missing-file": (["--config", "{dir}/missing.toml"], ["not found", "missing.toml"]),
     "directory-config": (["--config", "{dir}"], ["is a directory"]),
     "binary-config": (["--config", "{dir}/binary.toml"], ["binary.toml", "not a text file"]),
-    "start-outside": (["--preset", "paper-case1-literal"], ["joint 1", "s(0) = -8", "omega(0) = 1"]),
-    "start-outside-joint2": (["--set", "controller.omega0=[9.0, 1.0]"], ["joint 2", "s(0) = 7.2", "omega(0) = 1"]),
+    "start-outside": (["--preset", "paper-case1-literal"], ["joint 0", "s(0) = -8", "omega(0) = 1"]),
+    "start-outside-joint2": (["--set", "controller.omega0=[9.0, 1.0]"], ["joint 1", "s(0) = 7.2", "omega(0) = 1"]),
     "set-no-equals": (["--set", "controller.k"], ["--set", "key=value"]),
     "set-empty-key": (["--set", "=3"], ["--set", "key"]),
     "set-empty-part": (["--set", "controller..k=3"], ["--set", "key"]),
@@ -95,6 +95,8 @@ BAD: dict[str, tuple[list[str], list[str]]] = {
     "inertia-negative": (["--set", "plant.J=[-5.0, 5.0]", "--duration", "0.05"], ["plant.J"]),
     "mass-negative": (["--set", "plant.m=[0.5, -1.5]", "--duration", "0.05"], ["plant.m"]),
     "friction-negative": (["--set", "plant.friction=-1.0", "--duration", "0.05"], ["plant.friction"]),
+    "bus-can-unknown-interface": (["--bus", "can", "--set", "bus.can.interface=no_such_interface"],
+                                  ["CAN", "no_such_interface"]),
     "out-under-a-file": (["--out", "{dir}/afile/x.mcap", "--duration", "0.01"], ["cannot write", "afile"]),
     "out-is-a-directory": (["--out", "{dir}", "--duration", "0.01"], ["cannot write"]),
 }
@@ -237,7 +239,7 @@ def test_omega0_auto_accepts_start_on_reference() -> None:
 
 def test_start_outside_refused_in_process() -> None:
     cfg = load_config("paper-case1-literal")
-    with pytest.raises(ConfigError, match=r"joint 1: s\(0\) = -8 but omega\(0\) = 1"):
+    with pytest.raises(ConfigError, match=r"joint 0: s\(0\) = -8 but omega\(0\) = 1"):
         build(cfg)
     # on the reference exactly: s(0) = 0, omega0 = 1 is fine
     cfg = load_config("paper-case1-literal", ["plant.q0=[0.8, 0.0]", "plant.dq0=[0.0, 0.8]"])

@@ -1,5 +1,5 @@
 """The performance function ω(t) (18), the shift function ψ(t) (7)/(10), and the literal
-NF-PPC shift windows in the controller (trigger on s, DESIGN section 4)."""
+NF-PPC shift windows in the controller (trigger on s, docs/controllers.md)."""
 
 from __future__ import annotations
 

@@ -163,7 +163,7 @@ def test_case2_matches_case1_before_the_burst(sims) -> None:
     assert not np.array_equal(a.rows["q"][n + 10], b.rows["q"][n + 10])
 
 
-# -- sampling semantics (DESIGN section 3) ------------------------------------------------------
+# -- sampling semantics (docs/architecture.md) ------------------------------------------------------
 
 
 def test_rows_hold_state_at_t_and_zoh_torque(sims) -> None:

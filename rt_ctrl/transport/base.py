@@ -13,6 +13,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+
+class BusError(ConnectionError):
+    """A bus could not be opened or used; the message says why and what to do (one line)."""
+
+
 # Rejection kinds, in the order they are checked.
 REJECT_KINDS = ("short", "corrupt", "version", "joints", "nonfinite", "stale", "repeated", "out_of_order")
 

@@ -27,7 +27,7 @@ from typing import Any, TypeVar
 
 import can
 
-from rt_ctrl.transport.base import CmdMsg, ControllerPort, Counters, PlantPort, StateMsg
+from rt_ctrl.transport.base import BusError, CmdMsg, ControllerPort, Counters, PlantPort, StateMsg
 
 DBC_PATH = Path(__file__).with_name("rtctrl.dbc")
 
@@ -75,7 +75,7 @@ MAX_DRAIN = 1024  # frames read by one poll at most (the rest wait for the next 
 UDP_DEFAULT_GROUP = "239.74.163.2"  # python-can's IPv4 group; its IPv6 default needs an IPv6 mcast route
 
 
-class CanBusError(RuntimeError):
+class CanBusError(BusError):
     """The CAN bus could not be opened or used; the message says why and what to do."""
 
 

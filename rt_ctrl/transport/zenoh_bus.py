@@ -1,4 +1,4 @@
-"""Zenoh transport: the controller and plant ports over Eclipse Zenoh (DESIGN.md 5.4 and 7).
+"""Zenoh transport: the controller and plant ports over Eclipse Zenoh (docs/wire-format.md).
 
 Keys: rt/{robot}/state (plant -> controller), rt/{robot}/cmd (controller -> plant),
 rt/{robot}/telemetry and rt/{robot}/event. Frames are the codec's (docs/wire-format.md).
@@ -26,7 +26,7 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from rt_ctrl.transport.base import CmdMsg, ControllerPort, Counters, PlantPort, StateMsg
+from rt_ctrl.transport.base import BusError, CmdMsg, ControllerPort, Counters, PlantPort, StateMsg
 from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec
 
 ROLES = ("controller", "plant", "observer", "router")
@@ -160,7 +160,7 @@ def open_session(cfg: ZenohConfig, role: str = "observer") -> zenoh.Session:
     try:
         return zenoh.open(cfg.zenoh_config(role))
     except zenoh.ZError as exc:
-        raise ConnectionError(f"zenoh: cannot open a {role} session: {_short(exc)}") from None
+        raise BusError(f"zenoh: cannot open a {role} session: {_short(exc)}") from None
 
 
 def _short(exc: BaseException) -> str:
@@ -195,7 +195,7 @@ class BytesPublisher:
 
 
 def _matching(pub: zenoh.Publisher) -> bool:
-    # matching_status is a MatchingStatus object, truthy even when nothing matches (DESIGN.md 7)
+    # matching_status is a MatchingStatus object, truthy even when nothing matches (eclipse-zenoh 1.10)
     return bool(pub.matching_status.matching)
 
 

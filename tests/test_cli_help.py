@@ -1,0 +1,61 @@
+"""The command line as a newcomer meets it: help texts, options per command, pipes, bus errors."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+from rt_ctrl.cli import build_parser
+
+RT_CTRL = shutil.which("rt-ctrl") or os.path.join(os.path.dirname(sys.executable), "rt-ctrl")
+COMMANDS = ("run", "sim", "plant", "ctrl", "router", "record", "replay", "audit", "presets")
+
+
+def _help_text(cmd: str) -> str:
+    ap = build_parser()
+    sub = next(a for a in ap._actions if a.dest == "cmd")
+    return sub.choices[cmd].format_help()
+
+
+@pytest.mark.parametrize("cmd", COMMANDS)
+def test_every_subcommand_says_what_it_does(cmd: str) -> None:
+    text = _help_text(cmd)
+    usage, _, rest = text.partition("\n\n")
+    description = rest.split("\n\n", 1)[0].strip()
+    assert description and not description.startswith(("options:", "positional")), text
+    assert description[0].isupper() and description.rstrip().endswith("."), description
+
+
+def test_plant_help_lists_only_what_applies_to_the_plant() -> None:
+    text = _help_text("plant")
+    for opt in ("--config", "--preset", "--set", "--bus", "--mode"):
+        assert opt in text
+    for opt in ("--rerun", "--out", "--no-log", "--controller", "--rrd", "--quiet"):
+        assert opt not in text, opt
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["plant", "--rerun", "save"])
+
+
+def test_a_closed_pipe_ends_quietly(tmp_path) -> None:
+    # `rt-ctrl sim | head -1`: the reader goes away after one line
+    p = subprocess.Popen([RT_CTRL, "sim", "--duration", "0.2", "--no-log", "--quiet"], cwd=tmp_path,
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert p.stdout is not None and p.stderr is not None
+    p.stdout.close()  # nobody reads: the first write fails with EPIPE
+    err = p.stderr.read().decode()
+    rc = p.wait(timeout=120)
+    assert "Traceback" not in err and "BrokenPipe" not in err, err
+    assert rc == 141, (rc, err)
+
+
+def test_a_bus_that_cannot_open_is_one_line_and_exit_2(tmp_path) -> None:
+    r = subprocess.run([RT_CTRL, "run", "--no-log", "--duration", "1", "--bus", "can",
+                        "--set", "bus.can.interface=no_such_interface"], cwd=tmp_path, capture_output=True,
+                       text=True, timeout=120)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert len(lines) == 1 and lines[0].startswith("rt-ctrl: error: CAN: cannot open no_such_interface"), r.stderr
