@@ -7,6 +7,11 @@
 Exit codes: 0 held, 1 violations or faults found, 2 not auditable (missing, empty, garbage,
 foreign or damaged beyond recovery; one line on stderr). The rules that decide between 0 and
 1 are VIOLATION_RULES below; everything else in the report is informational.
+
+matplotlib is optional (the `plots` extra) and imported only to draw the --report figures.
+Without it, --report still audits, prints the report and writes audit.md without figures,
+then says so in one line on stderr and exits 2 (docs/audit.md, "Without matplotlib").
+Joints are numbered from 0 in the text report, audit.md and the figures, as in the JSON.
 """
 
 from __future__ import annotations
@@ -142,10 +147,10 @@ def audit_log(log: RunLog) -> dict[str, Any]:
     if sing_total:
         first = sing[0]
         problems.append(f"singularity: |xi| >= 1, {sing_total} onset(s), first at t = {first['t']:.4f} s on "
-                        f"joint {first['joint'] + 1}")
+                        f"joint {first['joint']}")
     elif env["xi_held"] is False:
         problems.append("xi: |xi| >= 1 on joint(s) "
-                        + ", ".join(str(i + 1) for i, r in enumerate(env["max_ratio"]) if r is None or r >= 1.0))
+                        + ", ".join(str(i) for i, r in enumerate(env["max_ratio"]) if r is None or r >= 1.0))
     nonfinite_tau = [int((~np.isfinite(rows["tau"][:, i])).sum()) for i in range(n)] if len(rows) else [0] * n
     rep["torque"] = {
         "max_abs": [_f(np.nanmax(np.abs(rows["tau"][:, i]))) if len(rows) and np.isfinite(rows["tau"][:, i]).any()
@@ -154,7 +159,7 @@ def audit_log(log: RunLog) -> dict[str, Any]:
     }
     for i, k in enumerate(nonfinite_tau):
         if k:
-            problems.append(f"torque: {k} tick(s) with a non-finite command on joint {i + 1}")
+            problems.append(f"torque: {k} tick(s) with a non-finite command on joint {i}")
 
     rep["shift_windows"], rep["shift_windows_source"] = _shift_windows(rows, events)
     rep["tracking"] = _tracking(rows, params, n, problems, notes)
@@ -294,7 +299,7 @@ def _envelope(rows: np.ndarray, n: int, problems: list[str]) -> dict[str, Any]:
             iv = [v for v in env["violations"] if v["joint"] == i]
             if iv:
                 worst = max((v["max_ratio"] for v in iv), default=float("inf"))
-                problems.append(f"envelope: |s| >= omega on joint {i + 1} for {env['violation_ticks'][i]} tick(s) in "
+                problems.append(f"envelope: |s| >= omega on joint {i} for {env['violation_ticks'][i]} tick(s) in "
                                 f"{len(iv)} interval(s), first at t = {iv[0]['t_start']:.4f} s, max |s|/omega = "
                                 f"{_g(worst)}")
     return out
@@ -368,12 +373,12 @@ def _tracking(rows: np.ndarray, params: dict[str, Any] | None, n: int, problems:
         mx = trk["max_abs_e_after_tf"][i]
         if not math.isfinite(mx) and not (rows["t"] >= tfs[i]).any():
             within.append(None)
-            notes.append(f"joint {i + 1}: the log ends before t_f = {tfs[i]:g} s: tracking not checked")
+            notes.append(f"joint {i}: the log ends before t_f = {tfs[i]:g} s: tracking not checked")
         elif math.isfinite(mx) and mx <= bound[i] * (1 + 1e-9):
             within.append(True)
         else:
             within.append(False)
-            problems.append(f"tracking: max |e| after t_f = {tfs[i]:g} s is {_g(mx)} rad on joint {i + 1}, above "
+            problems.append(f"tracking: max |e| after t_f = {tfs[i]:g} s is {_g(mx)} rad on joint {i}, above "
                             f"the bound omega_tf/lambda = {_g(bound[i])} rad")
     return {"checked": any(w is not None for w in within), "max_abs_e_after_tf": trk["max_abs_e_after_tf"],
             "rms_e_after_tf": trk["rms_e_after_tf"], "bound": bound, "t_f": tfs, "within_bound": within}
@@ -510,7 +515,7 @@ def _span(a: float | None, b: float | None) -> str:
 
 
 def format_report(rep: dict[str, Any], limit: int = 6) -> str:
-    """The human report (short, sections, units; joints numbered from 1)."""
+    """The human report (short, sections, units; joints numbered from 0, as in the JSON and /events)."""
     r, n = rep["run"], rep["run"]["n_joints"]
     rec = rep["recovery"]
     L: list[str] = []
@@ -529,7 +534,7 @@ def format_report(rep: dict[str, Any], limit: int = 6) -> str:
     L.append(f"  VERDICT     {rep['verdict'].upper()} (exit {rep['exit_code']})")
     L.append("")
     env = rep["envelope"]
-    hdr = "  ".join(f"{'joint ' + str(i + 1):>10}" for i in range(n))
+    hdr = "  ".join(f"{'joint ' + str(i):>10}" for i in range(n))
     L.append(f"envelope                          {hdr}")
     L.append(f"  |s| < omega   {'held' if env['held'] else 'VIOLATED':<10}max |s|/omega   "
              f"{_joints(env['max_ratio_s'], '{:.5f}')}")
@@ -539,7 +544,7 @@ def format_report(rep: dict[str, Any], limit: int = 6) -> str:
         L.append(f"  violations: {env['violations_total']} interval(s), "
                  f"{' + '.join(str(k) for k in env['violation_ticks'])} tick(s)")
         for v in env["violations"][:limit]:
-            L.append(f"    joint {v['joint'] + 1}  {_span(v['t_start'], v['t_end'])}  max |s|/omega "
+            L.append(f"    joint {v['joint']}  {_span(v['t_start'], v['t_end'])}  max |s|/omega "
                      f"{_g(v['max_ratio'], '{:.5f}')}")
         if env["violations_total"] > limit:
             L.append(f"    ... {env['violations_total'] - limit} more (--json lists them)")
@@ -547,13 +552,13 @@ def format_report(rep: dict[str, Any], limit: int = 6) -> str:
     L.append(f"singularities   {rep['singularity_count'] or 'none'}")
     for s in sing[:limit]:
         src = "  (from an event; no row there)" if s.get("source") == "event" else ""
-        L.append(f"    t = {s['t']:.4f} s  joint {s['joint'] + 1}{src}")
+        L.append(f"    t = {s['t']:.4f} s  joint {s['joint']}{src}")
     if rep["singularity_count"] > limit:
         L.append(f"    ... {rep['singularity_count'] - limit} more")
     wins = rep["shift_windows"]
     L.append(f"shift windows   {len(wins) or 'none'}" + (f" (from {rep['shift_windows_source']})" if wins else ""))
     for w in wins[:limit]:
-        L.append(f"    joint {w['joint'] + 1}  {_span(w['t_start'], w['t_end'])}")
+        L.append(f"    joint {w['joint']}  {_span(w['t_start'], w['t_end'])}")
     if len(wins) > limit:
         L.append(f"    ... {len(wins) - limit} more")
     trk = rep["tracking"]
@@ -626,27 +631,30 @@ def _plot_rows(rows: np.ndarray, limit: int = PLOT_ROWS) -> tuple[np.ndarray, bo
 
 
 def _series(label: str, rows: np.ndarray, events: list[dict[str, Any]]) -> Any:
-    """A plots.Series whose red "singularity" marker is only put at a singularity: plots marks the
-    first `fault` event as one, and a watchdog fault is not (the audit's draw functions mark other faults)."""
+    """A plots.Series whose red marker is only put at a singularity: plots marks the first `fault`
+    event too, and a watchdog fault is not one (_mark_other_faults marks the other faults, orange)."""
     from telemetry import plots
 
     class _Series(plots.Series):
         @property
-        def fault_t(self) -> float | None:
+        def fault(self) -> tuple[float, str] | None:
             sing = metrics.singularities(self.rows) if len(self.rows) else []
             t_ev = [float(e["t"]) for e in self.events if e["kind"] == "fault" and "singular" in e["detail"]]
             ts = [d["t"] for d in sing[:1]] + t_ev[:1]
-            return min(ts) if ts else None
+            return (min(ts), "singularity") if ts else None
 
     return _Series(label, rows, events)
 
 
 def _mark_other_faults(ax: Any, s: Any) -> None:
+    from telemetry import plots
+
     for e in s.events:
         if e["kind"] in FAULT_KINDS and not (e["kind"] == "fault" and "singular" in e["detail"]):
             ax.axvline(e["t"], color="#ff7f0e", lw=0.9, ls="--")
-            ax.annotate(f"{e['kind']}\nt = {e['t']:.3f} s", (e["t"], 0.02), xycoords=("data", "axes fraction"),
-                        fontsize=7, color="#ff7f0e", va="bottom", ha="right")
+            ax.annotate(f"{e['kind']}\nt = {e['t']:.3f} s", (e["t"], 0.03), xycoords=("data", "axes fraction"),
+                        xytext=(-3, 0), textcoords="offset points", fontsize=8, color="#ff7f0e", va="bottom",
+                        ha="right", annotation_clip=True, bbox=plots.LABEL_BOX)
             break  # the first one: the run stops there
 
 
@@ -671,42 +679,38 @@ def _draw_torque_marked(ax: Any, s: Any, j: int) -> None:
     _mark_other_faults(ax, s)
 
 
-def _timing_placeholder(out: Path, text: str) -> Path:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6, 3))
-    ax.text(0.5, 0.5, text, ha="center", va="center", fontsize=10)
-    ax.set_axis_off()
-    fig.savefig(out, dpi=100)
-    plt.close(fig)
-    return out
+# Who needs matplotlib, for the one-line error when it is missing.
+FIGURES_NEED = "the audit report's figures"
 
 
-def write_report(rep: dict[str, Any], log: RunLog, out_dir: str | os.PathLike) -> list[Path]:
-    """Write out_dir/audit.md with envelope.png, torque.png and lateness.png; returns the paths."""
+def write_report(rep: dict[str, Any], log: RunLog, out_dir: str | os.PathLike, figures: bool = True) -> list[Path]:
+    """Write out_dir/audit.md with envelope.png, torque.png and lateness.png; returns the paths.
+
+    figures=False writes audit.md alone, saying that the figures need the `plots` extra. With
+    figures=True and no matplotlib, plots.PlotsUnavailableError is raised before anything is written."""
     from telemetry import plots
 
     d = Path(out_dir)
+    if figures:
+        plots.require(FIGURES_NEED)
     d.mkdir(parents=True, exist_ok=True)
     n = rep["run"]["n_joints"]
     rows, thinned = _plot_rows(log.rows)
     label = rep["run"]["controller"] or "run"
-    series = [_series(label, rows, log.events)]
     name = Path(rep["file"]).name
     paths = []
-    if len(rows) and n:
-        paths.append(plots.grid(series, n, f"{name}: s inside ±ω, ψ", "s [rad/s]",
-                                _draw_envelope_marked, d / "envelope.png"))
-        paths.append(plots.grid(series, n, f"{name}: torque commands", "τ [N·m]", _draw_torque_marked,
-                                d / "torque.png"))
-    if rep["loop"]["measured"]:
-        paths.append(plots.lateness_histogram(log.rows, d / "lateness.png"))
-    else:
-        paths.append(_timing_placeholder(d / "lateness.png", "wake-up lateness: not timed\n"
-                                         "(lock-step or in-process simulation)"))
+    if figures:
+        series = [_series(label, rows, log.events)]
+        if len(rows) and n:
+            paths.append(plots.grid(series, n, f"{name}: s inside ±ω, ψ", "s [rad/s]",
+                                    _draw_envelope_marked, d / "envelope.png"))
+            paths.append(plots.grid(series, n, f"{name}: torque commands", "τ [N·m]", _draw_torque_marked,
+                                    d / "torque.png"))
+        if rep["loop"]["measured"]:
+            paths.append(plots.lateness_histogram(log.rows, d / "lateness.png"))
+        else:
+            paths.append(plots.note_figure("wake-up lateness: not timed\n(lock-step or in-process simulation)",
+                                           d / "lateness.png"))
     md = [f"# Audit of `{name}`", "",
           f"**Verdict: {rep['verdict'].upper()}** (exit {rep['exit_code']})", ""]
     if rep["problems"]:
@@ -715,10 +719,14 @@ def write_report(rep: dict[str, Any], log: RunLog, out_dir: str | os.PathLike) -
         md += ["## Warnings (informational)", ""] + [f"- {w}" for w in rep["warnings"]] + [""]
     md += ["## Report", "", "```text", format_report(rep).rstrip(), "```", ""]
     md += ["## Figures", ""]
-    if thinned:
+    if not figures:
+        md += [f"Not drawn: {FIGURES_NEED} need matplotlib, which is not installed here "
+               f"(`{plots.INSTALL_HINT}`, then run the audit again).", ""]
+    if thinned and paths:
         md += [f"Plots thinned to about {PLOT_ROWS} rows (every tick outside the envelope kept).", ""]
-    captions = {"envelope.png": "s_i inside ±ω_i per joint, ψ_i on the right axis; red bands: |s| ≥ ω",
-                "torque.png": "torque commands τ_i (after the safety layer)",
+    captions = {"envelope.png": "s_i inside ±ω_i per joint (joint 0 on top), ψ_i on the right axis; "
+                                "red bands: |s| ≥ ω",
+                "torque.png": "torque commands τ_i per joint (joint 0 on top), after the safety layer",
                 "lateness.png": "wake-up lateness histogram"}
     for p in paths:
         md += [f"![{captions[p.name]}]({p.name})", "", f"*{captions[p.name]}*", ""]
@@ -739,7 +747,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def run(path: str | os.PathLike, json_out: bool = False, report_dir: str | os.PathLike | None = None,
         stdout: TextIO | None = None, stderr: TextIO | None = None) -> int:
-    """Audit one log and print the report; returns the exit code (0 held, 1 violated, 2 unreadable)."""
+    """Audit one log and print the report; returns the exit code (0 held, 1 violated, 2 unreadable,
+    or a report directory that cannot be written or whose figures need matplotlib)."""
     out = sys.stdout if stdout is None else stdout
     err = sys.stderr if stderr is None else stderr
     try:
@@ -749,13 +758,22 @@ def run(path: str | os.PathLike, json_out: bool = False, report_dir: str | os.Pa
     except Exception as exc:  # a log we read but could not check: still one line, no traceback
         return _unreadable(f"{os.fspath(path)}: cannot audit: {type(exc).__name__}: {exc}".splitlines()[0],
                            json_out, out, err)
+    figures_error = None
     if report_dir is not None:
+        from telemetry import plots
+
         try:
-            written = write_report(rep, log, report_dir)
+            plots.require(FIGURES_NEED)
+        except plots.PlotsUnavailableError as exc:  # still audit and write audit.md: the verdict is what matters
+            figures_error = f"{exc} ({Path(report_dir) / 'audit.md'} written without them)"
+        try:
+            written = write_report(rep, log, report_dir, figures=figures_error is None)
         except OSError as exc:
             print(f"rt-ctrl audit: cannot write the report to {report_dir}: {exc.strerror or exc}", file=err)
             return EXIT_UNREADABLE
         rep["report_files"] = [str(p) for p in written]
+        if figures_error:
+            rep["report_error"] = figures_error
     if json_out:
         out.write(json.dumps(rep, indent=2, allow_nan=False) + "\n")
     else:
@@ -763,6 +781,9 @@ def run(path: str | os.PathLike, json_out: bool = False, report_dir: str | os.Pa
         if report_dir is not None:
             out.write(f"report: {Path(report_dir) / 'audit.md'}\n")
     out.flush()
+    if figures_error:
+        print(f"rt-ctrl audit: error: {figures_error}", file=err)
+        return EXIT_UNREADABLE
     return int(rep["exit_code"])
 
 

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import shutil
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -88,7 +89,7 @@ def get(rep: dict, dotted: str):
     return node
 
 
-DESIGN_KEYS = ("ticks", "duration_s", "truncated", "envelope.held", "envelope.max_ratio", "envelope.violations",
+CONTRACT_KEYS = ("ticks", "duration_s", "truncated", "envelope.held", "envelope.max_ratio", "envelope.violations",
                "singularities", "shift_windows", "loop.overruns", "loop.lateness_us.p50", "loop.lateness_us.p99",
                "loop.lateness_us.p999", "loop.lateness_us.max", "bus.seq_gaps", "bus.crc_errors",
                "tracking.max_abs_e_after_tf", "verdict", "problems")
@@ -97,11 +98,11 @@ DESIGN_KEYS = ("ticks", "duration_s", "truncated", "envelope.held", "envelope.ma
 # -- verdicts on real runs ---------------------------------------------------------
 
 
-def test_held_run_exits_0_with_the_design_keys(logs: dict[str, Path]) -> None:
+def test_held_run_exits_0_with_the_contract_keys(logs: dict[str, Path]) -> None:
     r = run_audit(logs["held"], "--json")
     assert r.returncode == 0, r.stdout + r.stderr
     rep = json.loads(r.stdout)
-    for key in DESIGN_KEYS:
+    for key in CONTRACT_KEYS:
         get(rep, key)  # present (KeyError otherwise)
     assert rep["verdict"] == "held" and rep["problems"] == [] and rep["exit_code"] == 0
     assert rep["ticks"] == 4000 and math.isclose(rep["duration_s"], 4.0)
@@ -141,6 +142,12 @@ def test_tppc_burst_run_exits_1_with_singularities_at_12_s(logs: dict[str, Path]
     assert any(p.startswith("envelope") for p in rep["problems"])
     r = run_audit(logs["fail"])
     assert r.returncode == 1 and "VIOLATED" in r.stdout and "12.01" in r.stdout
+    # joints numbered from 0 in the text, as in the JSON: the first singularity is on joint 0
+    assert sing[0]["joint"] == 0
+    assert f"t = {sing[0]['t']:.4f} s  joint 0" in r.stdout and "on joint 0" in r.stdout
+    header = next(line for line in r.stdout.splitlines() if line.startswith("envelope "))
+    assert header.split()[1:] == ["joint", "0", "joint", "1"]
+    assert "joint 2" not in r.stdout
 
 
 def test_literal_nfppc_on_case1_exits_1(logs: dict[str, Path]) -> None:
@@ -355,6 +362,80 @@ def test_report_dir_has_markdown_and_figures(logs: dict[str, Path], tmp_path: Pa
     assert rep["verdict"].upper() in md and "![" in md and "envelope.png" in md
 
 
+def png_size(path: Path) -> tuple[int, int]:
+    """(width, height) from the PNG's IHDR chunk."""
+    data = path.read_bytes()[:24]
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR", path
+    return struct.unpack(">II", data[16:24])
+
+
+def test_report_figures_are_large_enough_to_read(logs: dict[str, Path], tmp_path: Path) -> None:
+    out = tmp_path / "big"
+    r = run_audit(logs["fail"], "--report", out)
+    assert r.returncode == 1, r.stderr
+    for name, min_h in (("envelope.png", 600), ("torque.png", 600), ("lateness.png", 200)):
+        w, h = png_size(out / name)
+        assert w >= 1000 and h >= min_h, (name, w, h)
+    # and read back as an image (matplotlib is installed where this runs)
+    image = pytest.importorskip("matplotlib.image")
+    assert image.imread(out / "envelope.png").shape[:2] == png_size(out / "envelope.png")[::-1]
+    md = (out / "audit.md").read_text()
+    assert "joint 0" in md and "joint 2" not in md
+
+
+NO_MATPLOTLIB = """
+import sys
+sys.modules["matplotlib"] = None  # `import matplotlib` now raises ImportError, as when it is not installed
+from rt_ctrl.cli import main
+code = main(sys.argv[1:])
+assert sys.modules["matplotlib"] is None, "something imported matplotlib"
+sys.exit(code)
+"""
+
+
+def run_without_matplotlib(*args: str | Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", NO_MATPLOTLIB, *map(str, args)], capture_output=True, text=True,
+                          timeout=120, cwd=REPO)
+
+
+def test_audit_without_matplotlib(logs: dict[str, Path], tmp_path: Path) -> None:
+    r = subprocess.run([sys.executable, "-c", "import sys; sys.modules['matplotlib'] = None; "
+                        "import telemetry.audit, telemetry.plots; print('ok')"],
+                       capture_output=True, text=True, timeout=60, cwd=REPO)
+    assert r.returncode == 0 and r.stdout == "ok\n", r.stderr
+    # the audit alone does not need it
+    r = run_without_matplotlib("audit", logs["fail"])
+    assert r.returncode == 1 and "VERDICT     VIOLATED" in r.stdout and r.stderr == "", r.stderr
+    r = run_without_matplotlib("audit", logs["held"], "--json")
+    assert r.returncode == 0 and json.loads(r.stdout)["verdict"] == "held", r.stderr
+    # --report: the audit runs and audit.md is written, the figures are not; one line, exit 2
+    out = tmp_path / "nomp"
+    r = run_without_matplotlib("audit", logs["fail"], "--report", out)
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert r.stderr == (f"rt-ctrl audit: error: the audit report's figures need matplotlib: "
+                        f"pip install 'rt-ctrl[plots]' ({out / 'audit.md'} written without them)\n")
+    assert "VERDICT     VIOLATED" in r.stdout and "Traceback" not in r.stderr
+    assert sorted(p.name for p in out.iterdir()) == ["audit.md"]
+    md = (out / "audit.md").read_text()
+    assert "**Verdict: VIOLATED**" in md and "rt-ctrl[plots]" in md and "![" not in md
+    r = run_without_matplotlib("audit", logs["held"], "--report", tmp_path / "nomp-json", "--json")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "rt-ctrl[plots]" in r.stderr
+    rep = json.loads(r.stdout)
+    assert rep["verdict"] == "held" and rep["exit_code"] == 0 and "rt-ctrl[plots]" in rep["report_error"]
+    assert [Path(p).name for p in rep["report_files"]] == ["audit.md"]
+
+
+def test_tools_without_matplotlib_say_so_before_running(tmp_path: Path) -> None:
+    for tool, what in (("reproduce.py", "the reproduction figures"), ("fragility.py", "the fragility maps")):
+        code = ("import runpy, sys; sys.modules['matplotlib'] = None; "
+                f"sys.argv = ['{tool}', '--out', {str(tmp_path)!r}]; "
+                f"runpy.run_path({str(REPO / 'tools' / tool)!r}, run_name='__main__')")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert r.returncode == 2, r.stderr
+        assert r.stderr == f"{tool}: error: {what} need matplotlib: pip install 'rt-ctrl[plots]'\n"
+    assert list(tmp_path.iterdir()) == []  # refused before running anything
+
+
 def test_unwritable_report_dir_exits_2(logs: dict[str, Path], tmp_path: Path) -> None:
     blocker = tmp_path / "file"
     blocker.write_text("x")
@@ -364,6 +445,7 @@ def test_unwritable_report_dir_exits_2(logs: dict[str, Path], tmp_path: Path) ->
 
 def test_docs_list_every_violation_rule() -> None:
     text = (REPO / "docs" / "audit.md").read_text()
+    assert "DESIGN" not in text  # the docs stand alone
     for rule in audit.VIOLATION_RULES:
         assert f"| `{rule}` |" in text, rule
     for kind in audit.FAULT_KINDS:

@@ -24,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from plant_emulator.disturbance import SHAPES  # noqa: E402
 from rt_ctrl.config import load_config  # noqa: E402
 from rt_ctrl.sim import Run, build, simulate  # noqa: E402
+from telemetry import plots as _plots  # noqa: E402  (matplotlib itself only when plotting)
 from telemetry.metrics import survives  # noqa: E402
 
 KINDS = ("tppc", "nfppc", "nfppc-ed")
@@ -108,9 +109,7 @@ def run_map(widths: tuple[float, ...], amps: tuple[float, ...], progress: bool =
 
 
 def plot(res: dict, outdir: Path) -> list[Path]:
-    import matplotlib
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    plt = _plots.require("the fragility maps")
     from matplotlib.colors import ListedColormap
 
     paths = []
@@ -173,6 +172,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print the results as JSON")
     ap.add_argument("--out", default="docs", help="output folder for PNGs and fragility.md")
     a = ap.parse_args(argv)
+    try:  # before the long sweep, not after it
+        _plots.require("the fragility maps")
+    except _plots.PlotsUnavailableError as exc:
+        print(f"fragility.py: error: {exc}", file=sys.stderr)
+        return 2
     widths = (0.05, 0.2, 0.5) if a.quick else WIDTHS
     amps = tuple(float(x) for x in range(100, 1001, 300)) if a.quick else AMPLITUDES
     res = run_map(widths, amps, progress=not a.json)

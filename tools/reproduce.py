@@ -5,6 +5,9 @@ reads the logs back (telemetry.mcap_read) and plots from them (telemetry.plots),
 writes docs/reproduction.md with the results table.
 
     python tools/reproduce.py [--out docs] [--logs DIR] [--json]
+
+The figures need matplotlib (`pip install 'rt-ctrl[plots]'`); without it the tool says so in one
+line and exits 2 before running anything. Joints are numbered from 0, as everywhere in rt-ctrl.
 """
 
 from __future__ import annotations
@@ -80,7 +83,7 @@ def figures(case: str, series: list[plots.Series], out: Path) -> list[Path]:
         figs.append(plots.grid(series, n, f"Fig. 4 — transformed error ε, {tag}", "ε", plots.draw_eps,
                                out / "fig4_eps_case1.png"))
         lit = [s for s in series if s.label == "nfppc"]
-        figs.append(plots.mechanism(lit[0], 0, (0.0, 2.0), "Literal NF-PPC, case 1, joint 1: the window "
+        figs.append(plots.mechanism(lit[0], 0, (0.0, 2.0), "Literal NF-PPC, case 1, joint 0: the window "
                                     "opens and ψ → 0 takes the torque with it;\n|s| leaves ω and keeps growing "
                                     "while ω shrinks, so ξ = ψs/ω crosses −1", out / "fig_literal_mechanism.png"))
     else:
@@ -188,6 +191,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--logs", help="folder to keep the MCAP logs (default: a temporary folder)")
     ap.add_argument("--json", action="store_true", help="print the results table as JSON")
     a = ap.parse_args(argv)
+    try:
+        plots.require("the reproduction figures")
+    except plots.PlotsUnavailableError as exc:
+        print(f"reproduce.py: error: {exc}", file=sys.stderr)
+        return 2
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     tmp = None
