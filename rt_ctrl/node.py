@@ -3,6 +3,10 @@
 Real time: absolute deadlines (rt_ctrl.rt.RateClock), aligned once to the arrival of the
 plant's first state; each tick takes the newest state, runs the law, sends the command and
 taps one telemetry row into a ring that another process drains (the loop never waits on it).
+Tick k runs at the controller's time t = k·dt (dt = 1/rate_hz, from tick 0's deadline): the
+reference, the law, the command's t and the row's t are all that; the state's own time and
+stamp are only its age (`state_age_ns`). The wall-clock time of tick 0's deadline goes to the
+recorder once, as a `clock` event (telemetry.mcap_sink.CLOCK_EVENT), before the first tick.
 A state older than `safety.state_timeout_ms` is a fault: the safe torque is commanded, a
 `fault` event logged, and the node stops with a non-zero exit.
 
@@ -21,9 +25,10 @@ import numpy as np
 
 from rt_ctrl.reference import reference_kernel
 from rt_ctrl.rt import RateClock, StopFlag
-from rt_ctrl.sim import EventTracker, Run
+from rt_ctrl.sim import EventTracker, Run, set_wall_start
 from rt_ctrl.tap import columns, tap_ring, tap_row
 from rt_ctrl.transport.base import CTRL_FAULT, CTRL_STOPPING, PLANT_STOPPING, CmdMsg, ControllerPort, StateMsg
+from telemetry.mcap_sink import CLOCK_EVENT, clock_detail
 
 
 class RowOut(Protocol):
@@ -54,6 +59,7 @@ class CtrlReport:
     resends: int = 0
     fault: str = ""
     exit_reason: str = ""
+    wall_start_ns: int | None = None  # wall-clock time (ns since the Unix epoch) of t = 0
     lateness_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     compute_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     state_age_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -100,6 +106,23 @@ def warm_up(run: Run, n: int, out: RowOut | None = None) -> None:
     run.ctrl.reset()
 
 
+def wall_offset_ns(wall: Callable[[], int] = time.time_ns, mono: Callable[[], int] = time.monotonic_ns,
+                   tries: int = 5) -> tuple[int, int]:
+    """wall − CLOCK_MONOTONIC now, ns, and its uncertainty (half the tightest bracket), ns.
+
+    Each try reads mono, wall, mono; the wall reading is paired with the midpoint of the two
+    monotonic ones, and the try with the narrowest bracket wins (a few µs unless preempted).
+    """
+    best, width = 0, -1
+    for _ in range(max(1, tries)):
+        m1 = mono()
+        w = wall()
+        m2 = mono()
+        if width < 0 or m2 - m1 < width:
+            best, width = w - (m1 + m2) // 2, m2 - m1
+    return best, (width + 1) // 2
+
+
 def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop: StopFlag) -> int:
     """Block until the plant's first state; return its arrival time (CLOCK_MONOTONIC ns)."""
     end = time.monotonic() + timeout_s
@@ -114,8 +137,13 @@ def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop:
 def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: int = 30_000,
                  stall_periods: int = 5, phase_ns: int = 250_000, align: str = "stamp",
                  startup_timeout_s: float = 15.0, stop: StopFlag | None = None) -> CtrlReport:
-    """The real-time loop until run.cfg.duration of plant time, a stop signal, or a fault."""
+    """The real-time loop for run.ticks ticks (run.cfg.duration of tick time), a stop signal, or a fault.
+
+    Tick k evaluates the reference and the law at t = k·dt and logs that t; skipped ticks
+    (overruns) leave gaps in t, never repeats.
+    """
     cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
+    dt = run.dt
     n = cfg.n
     stop = stop or StopFlag.install()
     rep = CtrlReport()
@@ -135,6 +163,10 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     while t0 < time.monotonic_ns() + clock.period_ns // 4:
         t0 += clock.period_ns
     clock.start(t0)
+    off, _ = wall_offset_ns()
+    rep.wall_start_ns = t0 + off  # the wall time of tick 0's deadline, t = 0
+    if out is not None:
+        out.put_event(0.0, CLOCK_EVENT, -1, clock_detail(rep.wall_start_ns), 0)
     cap = run.ticks + 16
     lat = np.zeros(cap, np.int64)
     comp = np.zeros(cap, np.int64)
@@ -164,18 +196,19 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         if st.flags & PLANT_STOPPING:
             rep.exit_reason = "plant stopped"
             break
+        t = clock.tick * dt  # the controller's time of this tick
         if wake - last_rx > timeout_ns and quiet >= quiet_ticks:
             rep.fault = (f"plant state timeout: no new state for {(wake - last_rx) / 1e6:.1f} ms (limit "
-                         f"{cfg.safety.state_timeout_ms:g} ms) at t = {st.t:.3f} s, last state seq {st.seq}")
+                         f"{cfg.safety.state_timeout_ms:g} ms) at t = {t:.3f} s, last state seq {st.seq} "
+                         f"(state t = {st.t:.3f} s)")
             tau[:] = safe
             cmd.flags = CTRL_FAULT | CTRL_STOPPING
             cmd.seq = clock.tick
             cmd.stamp_ns = time.monotonic_ns()
             port.send_cmd(cmd)
-            _emit(rep, out, [dict(t=st.t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
             break
-        t = st.t
-        if t >= cfg.duration:
+        if clock.tick >= run.ticks:
             rep.exit_reason = "duration reached"
             break
         reference_kernel(t, R, q_d, dq_d)
@@ -196,8 +229,9 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
             comp[k] = c
             age[k] = a
         k += 1
-        if clock.advance():
-            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="overrun", joint=-1,
+        missed = clock.advance()
+        if missed:  # the event is the overrunning tick's (t, tick); the detail says where the clock went
+            _emit(rep, out, [dict(t=t, tick=clock.tick - 1 - missed, kind="overrun", joint=-1,
                                   detail=f"skipped to tick {clock.tick}; {clock.skipped} skipped so far")])
     if not rep.exit_reason and not rep.fault:
         rep.exit_reason = "stopped by signal"
@@ -209,7 +243,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         port.send_cmd(cmd)
     rep.ticks = k
     rep.overruns, rep.skipped, rep.stalls = clock.overruns, clock.skipped, clock.stalls
-    _emit(rep, out, summary_events(rep, port, st.t, clock.tick))
+    _emit(rep, out, summary_events(rep, port, clock.tick * dt, clock.tick))
     m = min(k, cap)
     rep.lateness_ns, rep.compute_ns, rep.state_age_ns = lat[:m], comp[:m], age[:m]
     return rep
@@ -230,6 +264,9 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
     tracker = EventTracker(ctrl)
     warm_up(run, n)
     wait_first_state(port, st, startup_timeout_s, stop)
+    rep.wall_start_ns = time.time_ns()  # the simulation starts: state 0 is here
+    if sink is not None:
+        set_wall_start(sink, rep.wall_start_ns)
     rb = RowBlock(n, max(run.ticks, 1))
     q_d, dq_d, R, S = ref.q_d, ref.dq_d, ref.R, ctrl.S
     tau = cmd.tau

@@ -110,6 +110,19 @@ class SimResult:
     singular_ticks: int = 0
 
 
+def set_wall_start(sink: Any, ns: int) -> None:
+    """Give the wall-clock time of t = 0 (ns since the Unix epoch) to every sink that takes it.
+
+    Calls `set_wall_start_ns(ns)` on the sink, or on each of `sink.sinks` (a FanSink) that has it.
+    """
+    fn = getattr(sink, "set_wall_start_ns", None)
+    if fn is not None:
+        fn(ns)
+        return
+    for s in getattr(sink, "sinks", ()):
+        set_wall_start(s, ns)
+
+
 class EventTracker:
     """Turns the controller's event bits into event records (only on ticks with bits set)."""
 
@@ -148,11 +161,12 @@ class EventTracker:
 
 def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: int = 4096,
              progress: Callable[[int, int], None] | None = None, start: int = 0, stop: int | None = None,
-             reset: bool = True) -> SimResult:
+             reset: bool = True, wall_clock: Callable[[], int] = time.time_ns) -> SimResult:
     """Run the lock-step simulation in this process over ticks [start, stop); rows go to `sink`.
 
     With reset=False the plant and controller continue from their current state (used to
-    branch many runs from one snapshot).
+    branch many runs from one snapshot). A run from tick 0 gives the sink its wall-clock
+    start, wall_clock() when the simulation starts (see set_wall_start).
     """
     plant, ref, ctrl, dt = run.plant, run.ref, run.ctrl, run.dt
     stop = run.ticks if stop is None else stop
@@ -172,6 +186,8 @@ def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: 
     tracker = EventTracker(ctrl)
     events: list[dict[str, Any]] = []
     step = ctrl.step
+    if sink is not None and start == 0:
+        set_wall_start(sink, wall_clock())
     t_wall = time.perf_counter()
     r = 0
     pos = 0

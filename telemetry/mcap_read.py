@@ -11,7 +11,7 @@ from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Sche
 from mcap.stream_reader import StreamReader, breakup_chunk
 
 from telemetry import schema
-from telemetry.mcap_sink import EVENTS_TOPIC, TELEMETRY_TOPIC
+from telemetry.mcap_sink import CLOCK_METADATA, EVENTS_TOPIC, TELEMETRY_TOPIC
 
 _MAGIC = b"\x89MCAP0\r\n"
 
@@ -42,6 +42,15 @@ class RunLog:
     def info(self) -> dict[str, str]:
         """The `rtctrl` metadata record."""
         return self.metadata.get("rtctrl", {})
+
+    @property
+    def wall_start_ns(self) -> int | None:
+        """Wall-clock time of t = 0 (ns since the Unix epoch, `clock` metadata); None in older logs."""
+        raw = self.metadata.get(CLOCK_METADATA, {}).get("wall_start_ns")
+        try:
+            return int(raw) if raw is not None else None
+        except ValueError:
+            return None
 
 
 def _records(stream: StreamReader):

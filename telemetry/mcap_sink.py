@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import bisect
 import contextlib
 import math
 import os
 import threading
 import time
+from collections import deque
 from types import TracebackType
 
 import numpy as np
@@ -17,6 +19,29 @@ from telemetry import schema
 TELEMETRY_TOPIC = "/telemetry"
 EVENTS_TOPIC = "/events"
 LOG_START_EVENT = "log_start"
+# The wall-clock start: the metadata record's name, and the producer event that carries it
+# from the real-time loop to the recorder (never written as an /events message).
+CLOCK_METADATA = "clock"
+CLOCK_EVENT = "clock"
+TIME_BASE = ("t and log_time count from t = 0 at tick 0 (t = tick * dt, s; log_time = round(t * 1e9) ns); "
+             "wall_start_ns is time.time_ns() (ns since the Unix epoch) at t = 0")
+
+
+def clock_detail(wall_start_ns: int) -> str:
+    """The detail of a `clock` event: 'wall_start_ns=<int>'."""
+    return f"wall_start_ns={int(wall_start_ns)}"
+
+
+def wall_start_from_detail(detail: str) -> int | None:
+    """wall_start_ns from a `clock` event's detail (None if absent or malformed)."""
+    for part in detail.split():
+        key, _, value = part.partition("=")
+        if key == "wall_start_ns":
+            try:
+                return int(value)
+            except ValueError:
+                return None
+    return None
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
@@ -45,8 +70,15 @@ def _package_version() -> str:
 class McapSink:
     """Writes telemetry rows and events to an MCAP file.
 
-    Timestamps: log_time = publish_time = round(t * 1e9) ns of SIM time (not
-    wall time); sequence = tick mod 2**32. Open chunks are closed and flushed
+    Timestamps: a row's log_time = publish_time = round(t * 1e9) ns of the tick time
+    t = tick * dt (simulated or controller time, not wall time); sequence = tick mod
+    2**32. Rows are expected in tick order. log_time never goes backwards in the file,
+    and events keep the order they were written in: an event whose t is ahead of the
+    rows written so far (or that follows one still waiting) waits in memory and is
+    written right after the row of its time (or at close); an event older than the rows
+    already written (it reached the sink late) gets the latest log_time so far. An
+    event's publish_time and `t` field are always its own time. The wall-clock time of t = 0
+    is a `clock` metadata record (set_wall_start_ns). Open chunks are closed and flushed
     to the OS at least every flush_period_s of wall time (by the writing call or,
     when writes pause, by a background thread), and fsynced when fsync is set;
     a crash loses at most that much. close() writes the summary and index.
@@ -77,6 +109,9 @@ class McapSink:
         self._fsync = fsync
         self._lock = threading.Lock()
         self._pending_since: float | None = None
+        self._last_log = 0  # latest log_time written, ns
+        self._held: deque[tuple[int, bytes, int]] = deque()  # events waiting for their rows: (stamp, data, seq)
+        self.wall_start_ns: int | None = None
         self._need_sync = False
         self._closed = False
         self._file = open(self.path, "wb")  # noqa: SIM115 (closed in close())
@@ -101,7 +136,7 @@ class McapSink:
                 "version": _package_version(),
                 "format_version": schema.FORMAT_VERSION,
                 "n_joints": str(self.n_joints),
-                "time": "sim",
+                "time": "tick",
             }
             info.update({str(k): str(v) for k, v in (metadata or {}).items()})
             self._writer.add_metadata("rtctrl", info)
@@ -132,10 +167,22 @@ class McapSink:
             self._check_open()
             add = self._writer.add_message
             ch = self._tel
-            off = 0
-            for stamp, seq in zip(stamps, seqs, strict=True):
-                add(ch, stamp, buf[off : off + size], stamp, seq)
-                off += size
+            held = self._held
+            last = stamps[-1]
+            i = 0
+            # held events due within this batch go right after the last row at or before their time
+            while held and held[0][0] <= last:
+                stamp = held[0][0]
+                j = bisect.bisect_right(stamps, stamp, lo=i)
+                for k in range(i, j):
+                    add(ch, stamps[k], buf[k * size : (k + 1) * size], stamps[k], seqs[k])
+                if j > i:
+                    self._last_log = max(self._last_log, stamps[j - 1])
+                i = j
+                self._emit_held(stamp)
+            for k in range(i, len(stamps)):
+                add(ch, stamps[k], buf[k * size : (k + 1) * size], stamps[k], seqs[k])
+            self._last_log = max(self._last_log, last)
             self.rows_written += len(stamps)
             self._after_write()
 
@@ -152,6 +199,20 @@ class McapSink:
             self._check_open()
             self._writer.add_metadata(name, {str(k): str(v) for k, v in data.items()})
 
+    def set_wall_start_ns(self, ns: int) -> None:
+        """Record the wall-clock time of t = 0 (time.time_ns(), ns since the Unix epoch).
+
+        Written at once as the `clock` metadata record (MCAP allows metadata anywhere in
+        the data section); the first call wins, later ones are ignored (one record per name).
+        """
+        ns = int(ns)
+        with self._lock:
+            self._check_open()
+            if self.wall_start_ns is not None:
+                return
+            self.wall_start_ns = ns
+            self._writer.add_metadata(CLOCK_METADATA, {"wall_start_ns": str(ns), "time_base": TIME_BASE})
+
     def _write_event(self, t: float, kind: str, joint: int, detail: str, tick: int) -> None:
         t = float(t)
         if not (math.isfinite(t) and t >= 0.0):
@@ -160,8 +221,22 @@ class McapSink:
             raise ValueError("event tick must be >= 0")
         stamp = round(t * 1e9)
         data = schema.encode_event(t, kind, joint, detail, tick)
-        self._writer.add_message(self._ev, stamp, data, stamp, tick & 0xFFFFFFFF)
+        if self._held or stamp > self._last_log:  # ahead of the rows (or behind one that is): wait
+            self._held.append((stamp, data, tick & 0xFFFFFFFF))
+            return
+        # late (older than rows already written): log_time is the latest so far, publish_time its own
+        self._writer.add_message(self._ev, self._last_log, data, stamp, tick & 0xFFFFFFFF)
         self.events_written += 1
+
+    def _emit_held(self, upto: int) -> None:
+        """Write the waiting events from the first, while their stamp <= upto (log_time never decreasing)."""
+        held = self._held
+        while held and held[0][0] <= upto:
+            stamp, data, seq = held.popleft()
+            log = max(stamp, self._last_log)
+            self._writer.add_message(self._ev, log, data, stamp, seq)
+            self._last_log = log
+            self.events_written += 1
 
     def _check_open(self) -> None:
         if self._closed:
@@ -216,6 +291,7 @@ class McapSink:
                 return
             self._closed = True
             try:
+                self._emit_held(math.inf)
                 self._writer.finish()
                 self._file.flush()
                 if self._fsync:

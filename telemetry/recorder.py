@@ -34,7 +34,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from telemetry.mcap_sink import McapSink
+from telemetry.mcap_sink import CLOCK_EVENT, McapSink, wall_start_from_detail
 from telemetry.ring import ShmRing
 
 DROP_EVENT = "telemetry_drop"
@@ -145,8 +145,28 @@ class Recorder:
             if rows.size < self.batch or (limit is not None and total >= limit):
                 break
         for ev in self.ring.read_events():
+            if ev["kind"] == CLOCK_EVENT:
+                self._clock(ev["detail"])
+                continue
             self._event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
         return total
+
+    def _clock(self, detail: str) -> None:
+        """The producer's wall-clock start (a `clock` event): to each sink with set_wall_start_ns, not logged."""
+        ns = wall_start_from_detail(detail)
+        if ns is None:
+            return
+        for i, sink in enumerate(self.sinks):
+            fn = getattr(sink, "set_wall_start_ns", None)
+            if fn is None:
+                continue
+            try:
+                fn(ns)
+            except Exception as exc:
+                self.sink_errors += 1
+                if i not in self._failed:
+                    self._failed.add(i)
+                    print(f"recorder: {type(sink).__name__}.set_wall_start_ns failed: {exc}", file=self.log, flush=True)
 
     def _event(self, t: float, kind: str, joint: int, detail: str, tick: int) -> None:
         self._fan("write_event", t, kind, joint, detail, tick)

@@ -450,3 +450,138 @@ def test_rerun_mcap_check_is_clean(sample_logs: list[Path], tmp_path: Path) -> N
         if path.name != "empty.mcap":
             assert topics.get(TELEMETRY_TOPIC) == "ok", res.stdout
         assert all(status == "ok" for status in topics.values()), res.stdout
+
+
+# -- clocks: monotonic log times, the wall-clock start -----------------------------
+
+
+def log_times_in_file_order(path: Path) -> list[tuple[int, int, int]]:
+    """(channel_id, log_time, publish_time) of every message, in file order (chunks broken up)."""
+    from mcap.records import Chunk, Message
+    from mcap.stream_reader import StreamReader, breakup_chunk
+
+    out = []
+    with open(path, "rb") as fh:
+        for rec in StreamReader(fh, emit_chunks=True).records:
+            inner = breakup_chunk(rec) if isinstance(rec, Chunk) else [rec]
+            out += [(m.channel_id, m.log_time, m.publish_time) for m in inner if isinstance(m, Message)]
+    return out
+
+
+def doctor(path: Path) -> tuple[list[dict], dict]:
+    """`pymcap-cli doctor --strict-message-order` (out-of-order log times are errors): findings, summary."""
+    exe = shutil.which("pymcap-cli")
+    if exe is None:
+        pytest.skip("pymcap-cli console script not installed (pip install pymcap-cli)")
+    res = subprocess.run([exe, "doctor", "--strict-message-order", "--format", "jsonl", str(path)],
+                         capture_output=True, text=True, timeout=120)
+    lines = [json.loads(x) for x in res.stdout.splitlines() if x.startswith("{")]
+    summary = [x for x in lines if x.get("type") == "summary"]
+    assert res.returncode == 0, res.stdout + res.stderr
+    assert summary, res.stdout
+    return [x for x in lines if x.get("type") == "finding"], summary[0]
+
+
+def test_sink_keeps_log_times_monotonic_and_events_at_their_rows(tmp_path: Path) -> None:
+    path = tmp_path / "order.mcap"
+    rows = make_rows(300, 2)
+    with McapSink(path, 2, CONFIG) as sink:
+        sink.write_event(0.050, "ahead", 1, "before its row is written", 50)  # as simulate() does
+        sink.write_rows(rows[:100])  # ticks 0..99: the tick-50 event goes after row 50
+        sink.write_event(0.020, "late", -1, "older than the rows written", 20)  # as the recorder may
+        sink.write_event(0.150, "ahead", 0, "", 150)
+        sink.write_event(0.400, "past_the_end", -1, "", 400)  # no row this late: written at close
+        sink.write_rows(rows[100:])
+    times = log_times_in_file_order(path)
+    logs = [lt for _, lt, _ in times]
+    assert logs == sorted(logs)
+    assert all(pt <= lt for _, lt, pt in times)
+    with open(path, "rb") as fh:
+        reader = make_reader(fh)
+        evs = [(m.log_time, m.publish_time, m.sequence) for _, ch, m in reader.iter_messages(log_time_order=False)
+               if ch.topic == EVENTS_TOPIC]
+        order = [m.sequence for _, ch, m in reader.iter_messages(log_time_order=False)]
+    # log_start, then the events in file order: each held one right after its row, the late one
+    # at the latest log time (row 99), its publish_time its own t
+    assert evs == [(0, 0, 0), (50_000_000, 50_000_000, 50), (99_000_000, 20_000_000, 20),
+                   (150_000_000, 150_000_000, 150), (400_000_000, 400_000_000, 400)]
+    assert order[order.index(50) + 1] == 50  # row 50 then its event
+    log = read_log(path)
+    same_bits(log.rows, rows)
+    assert [(e["kind"], e["tick"], e["t"]) for e in log.events] == [
+        ("ahead", 50, 0.050), ("late", 20, 0.020), ("ahead", 150, 0.150), ("past_the_end", 400, 0.400)]
+    assert log.wall_start_ns is None  # no clock record: None, as for logs from before it existed
+    findings, summary = doctor(path)
+    assert summary["errors"] == 0 and summary["warnings"] == 0, findings
+    assert not [f for f in findings if f["code"] == "NON_MONOTONIC_LOG_TIME"]
+
+
+def test_sim_log_is_clean_under_doctor_and_carries_the_wall_start(tmp_path: Path) -> None:
+    """The real CLI: `rt-ctrl sim --preset paper-case2` (shift windows: events mid-block)."""
+    out = tmp_path / "case2.mcap"
+    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    before = time.time_ns()
+    res = subprocess.run([sys.executable, "-m", "rt_ctrl.cli", "sim", "--preset", "paper-case2", "--quiet",
+                          "--out", str(out)], capture_output=True, text=True, timeout=120, env=env)
+    after = time.time_ns()
+    assert res.returncode == 0, res.stdout + res.stderr
+    findings, summary = doctor(out)
+    assert not [f for f in findings if f["code"] == "NON_MONOTONIC_LOG_TIME"], findings
+    assert summary["errors"] == 0 and summary["warnings"] == 0, findings
+    assert {f["code"] for f in findings} <= {"NO_ATTACHMENTS"}, findings
+    times = log_times_in_file_order(out)
+    logs = [lt for _, lt, _ in times]
+    assert logs == sorted(logs)  # across all topics, in file order
+    assert all(lt == pt for _, lt, pt in times)  # in a simulation every event reaches the sink in time
+    with open(out, "rb") as fh:
+        meta = {m.name: m.metadata for m in make_reader(fh).iter_metadata()}
+    wall = int(meta["clock"]["wall_start_ns"])
+    assert before < wall < after
+    assert "time.time_ns()" in meta["clock"]["time_base"]
+    log = read_log(out)
+    assert log.wall_start_ns == wall
+    assert {e["kind"] for e in log.events} >= {"shift_start", "shift_end"}
+    assert np.array_equal(log.rows["t"], log.rows["tick"] * 1e-3)
+
+
+def test_wall_start_from_an_injected_clock_through_a_fan_sink(tmp_path: Path) -> None:
+    from rt_ctrl.config import load_config
+    from rt_ctrl.launch import FanSink
+    from rt_ctrl.sim import build, simulate
+
+    path = tmp_path / "fan.mcap"
+    run = build(load_config("paper-case1", duration=0.2))
+    with McapSink(path, 2, CONFIG) as sink:
+        simulate(run, FanSink([sink]), wall_clock=lambda: 1_765_000_000_123_456_789)
+        sink.set_wall_start_ns(5)  # the first call wins: one `clock` record
+    log = read_log(path)
+    assert log.wall_start_ns == 1_765_000_000_123_456_789
+    assert len(log.rows) == 200
+    findings, summary = doctor(path)
+    assert summary["errors"] == 0 and summary["warnings"] == 0, findings
+
+
+def test_recorder_turns_the_clock_event_into_metadata(tmp_path: Path) -> None:
+    import io
+
+    from telemetry.mcap_sink import CLOCK_EVENT, clock_detail
+    from telemetry.recorder import Recorder
+    from telemetry.ring import ShmRing
+
+    path = tmp_path / "rec.mcap"
+    rows = make_rows(40, 2)
+    with ShmRing.create(2, 64) as ring:
+        ring.put_event(0.0, CLOCK_EVENT, -1, clock_detail(1_765_000_000_987_654_321), 0)
+        for r in rows:
+            ring.push(r)
+        ring.put_event(0.010, "overrun", -1, "skipped to tick 12", 10)
+        ring.mark_closed()
+        rec = Recorder(ShmRing.attach(ring.name), [McapSink(path, 2, CONFIG)], poll_s=0.001, log=io.StringIO())
+        assert rec.run() == "closed"
+        rec.ring.close()
+    assert rec.sink_errors == 0
+    log = read_log(path)
+    assert log.wall_start_ns == 1_765_000_000_987_654_321
+    assert [e["kind"] for e in log.events] == ["overrun", "telemetry_drop"]  # the clock event is not logged
+    logs = [lt for _, lt, _ in log_times_in_file_order(path)]
+    assert logs == sorted(logs)

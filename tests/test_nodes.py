@@ -15,6 +15,7 @@ import numpy as np
 
 from rt_ctrl.config import load_config
 from rt_ctrl.launch import lockstep_over_bus
+from rt_ctrl.node import wall_offset_ns
 from rt_ctrl.sim import build, simulate
 from telemetry.mcap_read import read_log
 
@@ -56,6 +57,7 @@ def test_lockstep_over_zenoh_is_bit_identical_to_in_process(tmp_path: Path):
     assert [(e["tick"], e["kind"], e["joint"]) for e in la.events] == \
            [(e["tick"], e["kind"], e["joint"]) for e in lb.events if e["kind"] not in bus_only]
     assert {"bus_counters", "loop_summary"} <= {e["kind"] for e in lb.events}
+    assert la.wall_start_ns is not None and lb.wall_start_ns is not None  # both record when they started
 
 
 def test_lockstep_over_the_inproc_port_matches_simulate():
@@ -84,19 +86,37 @@ def _plant_child(pid: int) -> int:
     raise AssertionError("no plant child process")
 
 
+def test_wall_offset_pairs_the_wall_reading_with_the_tightest_monotonic_bracket():
+    # mono, wall, mono per try: brackets 10, 4 (the winner) and 6 ns wide
+    mono = iter([100, 110, 200, 204, 300, 306]).__next__
+    wall = iter([1_000_105, 1_000_203, 1_000_304]).__next__
+    assert wall_offset_ns(wall, mono, tries=3) == (1_000_203 - 202, 2)
+
+
 def test_short_realtime_run_end_to_end(tmp_path: Path):
     out = tmp_path / "rt.mcap"
+    before = time.time_ns()
     p = subprocess.run(rtctrl("run", "--duration", "2", "--out", str(out), *LOOSE, *bus_args(free_port())),
                        capture_output=True, text=True, timeout=90)
+    after = time.time_ns()
     assert p.returncode == 0, p.stdout + p.stderr
     assert "loop: wake-up lateness" in p.stdout and "bus:" in p.stdout
     log = read_log(out)
     assert not log.truncated
-    # the loop ran to the duration in plant time; every executed tick is logged unless dropped
+    # the loop ran to the duration; every executed tick is logged unless dropped
     assert log.rows["t"][-1] > 1.9
     assert len(log.rows) > 1000
     assert np.isfinite(log.rows["tau"]).all()
     assert (log.rows["lateness_ns"] >= 0).all()
+    # t is the controller's tick time, exactly tick·dt (skipped ticks leave gaps, never repeats)
+    tick = log.rows["tick"]
+    assert np.array_equal(log.rows["t"], tick * (1 / 1000.0))
+    assert (np.diff(tick) > 0).all()
+    assert tick[-1] < 2000  # ends at run.ticks (the last ticks may have been skipped)
+    # the wall-clock time of tick 0 (the loop started inside the command's run)
+    assert log.wall_start_ns is not None and before < log.wall_start_ns < after
+    assert "clock" not in {e["kind"] for e in log.events}
+    assert all(e["t"] == e["tick"] * (1 / 1000.0) for e in log.events), log.events
 
 
 def test_plant_killed_controller_faults_with_one_line(tmp_path: Path):
