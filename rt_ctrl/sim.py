@@ -1,6 +1,6 @@
 """Building a run from a Config, and the lock-step simulation (in one process, as fast as possible).
 
-Sampling (DESIGN section 3): tick i has t = i·dt; the state is the plant's at t; the torque
+Sampling (docs/architecture.md, "One tick"): tick i has t = i·dt; the state is the plant's at t; the torque
 computed at t is held over [t, t + dt); row i holds t, the state at t, the controller's
 internals at t and the torque computed at t.
 """
@@ -19,7 +19,7 @@ from plant_emulator.disturbance import Disturbance
 from plant_emulator.models import paper_2dof
 from plant_emulator.plant import Plant
 from rt_ctrl import reference as refmod
-from rt_ctrl.config import Config, ConfigError
+from rt_ctrl.config import Config, ConfigError, load_config
 from rt_ctrl.envelope import omega0_auto
 from rt_ctrl.law import Controller, make_controller, sliding_error
 from rt_ctrl.reference import reference_kernel
@@ -71,11 +71,11 @@ def resolve(cfg: Config, plant: Plant, ref: refmod.Reference) -> None:
     for i in range(cfg.n):
         if not abs(s0[i]) < c.omega0[i]:
             raise ConfigError(
-                f"start outside the envelope on joint {i + 1}: s(0) = {s0[i]:.4g} but omega(0) = "
+                f"start outside the envelope on joint {i}: s(0) = {s0[i]:.4g} but omega(0) = "
                 f"{c.omega0[i]:.4g} (Remark 5 needs |s(0)| < omega(0)); set controller.omega0 = \"auto\" "
                 f"or start nearer the reference")
         if c.omega0[i] < c.omega_tf[i] or (c.omega0[i] == c.omega_tf[i] and not cfg.omega0_auto):
-            raise ConfigError(f"config: controller.omega0 must exceed omega_tf on joint {i + 1}")
+            raise ConfigError(f"config: controller.omega0 must exceed omega_tf on joint {i}")
 
 
 @dataclass
@@ -91,6 +91,7 @@ class Run:
 
 
 def build(cfg: Config) -> Run:
+    """Plant, reference and a ready controller for cfg (omega0 = "auto" resolved from s(0))."""
     plant = build_plant(cfg)
     ref = build_reference(cfg)
     resolve(cfg, plant, ref)
@@ -98,6 +99,17 @@ def build(cfg: Config) -> Run:
     dt = 1.0 / cfg.rate_hz
     ticks = int(round(cfg.duration * cfg.rate_hz))
     return Run(cfg, plant, ref, ctrl, dt, ticks)
+
+
+def build_controller(cfg: Config | str) -> Controller:
+    """A ready Controller from a whole config (or a preset name or TOML path).
+
+    omega0 = "auto" needs the start state: it is resolved from the plant's q(0), q̇(0) and the
+    reference at t = 0, and a start outside the envelope raises ConfigError, as in `build`.
+    """
+    if isinstance(cfg, str):
+        cfg = load_config(cfg)
+    return build(cfg).ctrl
 
 
 @dataclass
