@@ -52,6 +52,9 @@ def _rerun_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rrd", metavar="FILE.rrd", help="with --rerun save: the .rrd path (default beside the log)")
     p.add_argument("--connect", dest="rerun_url", metavar="URL",
                    help="with --rerun connect: the viewer's gRPC URL (default rerun+http://127.0.0.1:9876/proxy)")
+    p.add_argument("--grpc-port", type=int, metavar="N",
+                   help="with --rerun web: the gRPC server's port; with --rerun spawn: the viewer's (default 9876)")
+    p.add_argument("--web-port", type=int, metavar="N", help="with --rerun web: the web viewer's HTTP port")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,6 +97,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--spawn", action="store_true", help="open the Rerun viewer")
     p.add_argument("--web", action="store_true", help="serve the web viewer on loopback (until Ctrl-C)")
     p.add_argument("--connect", dest="rerun_url", metavar="URL", help="stream to a viewer's gRPC URL")
+    p.add_argument("--grpc-port", type=int, metavar="N",
+                   help="with --web: the gRPC server's port; with --spawn: the viewer's (default 9876)")
+    p.add_argument("--web-port", type=int, metavar="N", help="with --web: the web viewer's HTTP port")
     p = command("audit", "check a log: exit 0 held, 1 violations or faults, 2 unreadable")
     # the same arguments as telemetry.audit.add_arguments (not imported here: keeps start-up fast)
     p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log")
@@ -194,6 +200,28 @@ def _check_rerun(a: argparse.Namespace) -> None:
         raise ConfigError("--rrd goes with --rerun save")
     if a.rerun_url and a.rerun != "connect":
         raise ConfigError("--connect URL goes with --rerun connect")
+    _check_ports(a.rerun, a.grpc_port, a.web_port, "--rerun ")
+
+
+def _check_ports(mode: str, grpc_port: int | None, web_port: int | None, flag: str) -> None:
+    """--grpc-port / --web-port go with web (and spawn); a port in use, or spawn without a display, fails here."""
+    if web_port is not None and mode != "web":
+        raise ConfigError(f"--web-port goes with {flag}web")
+    if grpc_port is not None and mode not in ("web", "spawn"):
+        raise ConfigError(f"--grpc-port goes with {flag}web or {flag}spawn")
+    if mode not in ("web", "spawn"):
+        return
+    from telemetry.rerun_sink import DEFAULT_VIEWER_PORT, _listens, check_display, check_port_free
+
+    if mode == "spawn":
+        if not _listens("127.0.0.1", grpc_port or DEFAULT_VIEWER_PORT):  # else that viewer is used
+            check_display()
+        return
+    if grpc_port is not None and grpc_port == web_port:
+        raise ConfigError(f"--grpc-port and --web-port are both {grpc_port}; they need two ports")
+    for port, name in ((grpc_port, "--grpc-port"), (web_port, "--web-port")):
+        if port is not None:
+            check_port_free("127.0.0.1", port, name)
 
 
 def _rerun_options(a: argparse.Namespace, out: Path | None) -> dict[str, Any] | None:
@@ -206,7 +234,14 @@ def _rerun_options(a: argparse.Namespace, out: Path | None) -> dict[str, Any] | 
     if a.rerun == "save" and rrd is None:
         rrd = str(out.with_suffix(".rrd")) if out else str(Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}.rrd")
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
-    return sink_options(a.rerun, rrd=rrd, url=a.rerun_url)
+    extra: dict[str, Any] = {}
+    if a.grpc_port is not None:
+        extra["port" if a.rerun == "spawn" else "grpc_port"] = a.grpc_port
+    if a.web_port is not None:
+        extra["web_port"] = a.web_port
+    if a.rerun == "web" and not (a.cmd == "sim" and (getattr(a, "bus", None) or "inproc") == "inproc"):
+        extra["announce"] = True  # the sink prints its URL where it opens (recorder, bus run); `sim` prints it here
+    return sink_options(a.rerun, rrd=rrd, url=a.rerun_url, **extra)
 
 
 def _open_sinks(a: argparse.Namespace, cfg: Config, out: Path | None, mode: str) -> Any:
@@ -247,7 +282,7 @@ def cmd_sim(a: argparse.Namespace, mode: str) -> int:
         assert res.rows is not None
         print(_summary(cfg, res.rows, res.events, wall, out, mode), flush=True)
         if a.rerun == "web" and sink is not None:  # keep the web viewer up after the run
-            print("rt-ctrl: serving the web viewer until Ctrl-C", file=sys.stderr, flush=True)
+            print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr, flush=True)
             for s_ in sink.sinks:
                 if hasattr(s_, "serve"):
                     s_.serve()
@@ -329,6 +364,10 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
     print(f"  loop: {rep.overruns} overruns ({rep.skipped} ticks skipped), {rep.stalls} host stalls, "
           f"{rep.no_new_state} ticks without a new state; exit: {rep.fault or rep.exit_reason}")
     print("\n".join(_bus_lines(br) + [f"  plant exit: {br.plant_exit}"]))
+    if br.serving:  # --rerun web: the recorder keeps the web viewer up after the run, like `sim`
+        sys.stdout.flush()
+        print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr, flush=True)
+        br.serve_until_stopped()
     if rep.fault:
         print(f"rt-ctrl: fault: {rep.fault}", file=sys.stderr)
         return 1
@@ -385,18 +424,27 @@ def cmd_replay(a: argparse.Namespace) -> int:
     mode = modes[0] if modes else "save"
     if a.rrd and mode != "save":
         raise ConfigError("--rrd saves a file; it does not go with --spawn, --web or --connect")
+    _check_ports(mode, a.grpc_port, a.web_port, "--")
+    opts: dict[str, Any] = {}
+    if a.grpc_port is not None:
+        opts["port" if mode == "spawn" else "grpc_port"] = a.grpc_port
+    if a.web_port is not None:
+        opts["web_port"] = a.web_port
 
-    def ready(summary: dict[str, Any]) -> None:
-        if mode == "web":
-            print(f"rt-ctrl replay: {summary.get('output', '')} (Ctrl-C to stop)", file=sys.stderr, flush=True)
+    def ready(summary: dict[str, Any]) -> None:  # web: the one line with the URL, before serving
+        print(f"rt-ctrl replay: {summary.get('message') or summary.get('output', '')}; serving until Ctrl-C",
+              flush=True)
 
     try:
-        res = replay(a.file, mode, rrd=a.rrd, url=a.rerun_url, on_ready=ready)
+        res = replay(a.file, mode, rrd=a.rrd, url=a.rerun_url, on_ready=ready, **opts)
     except LogError as exc:
         raise ConfigError(str(exc)) from None
     except ConnectionError as exc:
         raise ConfigError(f"replay: {exc}") from None
-    print(f"rt-ctrl replay: {res.get('message') or res.get('output', '')}")
+    if mode == "web":
+        print("rt-ctrl replay: stopped serving", file=sys.stderr)
+    else:
+        print(f"rt-ctrl replay: {res.get('message') or res.get('output', '')}")
     return 0
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
 import subprocess
 import sys
 import tempfile
@@ -167,6 +169,30 @@ class BusRun:
     setup: RtSetup | None
     wall_s: float
     out: Path | None
+    recorder: Any = None  # realtime_run with a Rerun web sink: the recorder, still serving
+    serving: str = ""  # ... and the web viewer's URL ("" when nothing serves)
+
+    def serve_until_stopped(self, poll_s: float = 0.1) -> None:
+        """Keep the recorder's web viewer up until Ctrl-C / SIGTERM (or the recorder ends), then stop it."""
+        rec, self.recorder, self.serving = self.recorder, None, ""
+        if rec is None:
+            return
+        stop = StopFlag()  # the handlers only set a flag; the loop sleeps in short steps
+        saved = {}
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(ValueError):  # not the main thread: ends with the recorder
+                saved[sig] = signal.signal(sig, stop)
+        try:
+            while not stop.flag and rec.alive:
+                time.sleep(poll_s)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            try:
+                rec.stop(10.0, grace=0.0)
+            finally:
+                for sig, handler in saved.items():
+                    signal.signal(sig, handler)
 
 
 def _stop_nodes(proc: subprocess.Popen | None, th: threading.Thread | None, stop_plant: StopFlag,
@@ -239,7 +265,12 @@ def recorder_sinks(cfg: Config, extra: list[Any] | None = None) -> list[Any]:
 
 def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, log=None,
                  sinks: list[Any] | None = None) -> BusRun:
-    """`rt-ctrl run` / `rt-ctrl ctrl`: the real-time loop; with spawn, the plant in its own process (paced)."""
+    """`rt-ctrl run` / `rt-ctrl ctrl`: the real-time loop; with spawn, the plant in its own process (paced).
+
+    With a Rerun web sink among sinks, the recorder closes its files when the run ends and
+    keeps the web viewer up: the BusRun then has `serving` (its URL) and `recorder`; call
+    `serve_until_stopped()` (until Ctrl-C / SIGTERM) or `recorder.stop()`.
+    """
     from rt_ctrl.node import run_realtime
     from telemetry.recorder import start_recorder
     from telemetry.ring import ShmRing
@@ -251,16 +282,20 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     stop_plant = StopFlag()
     ring = ShmRing.create(cfg.n, capacity=int(cfg.section("telemetry")["ring_capacity"]))
     rec = None
-    extra = recorder_sinks(cfg, sinks)
+    extra = _serving_specs(recorder_sinks(cfg, sinks))
+    serves = any(isinstance(x, (tuple, list)) and x[1].get("keep_serving") for x in extra)
     scratch = None
     if out is None and extra:  # the recorder always writes MCAP; keep it only when asked
         fd, scratch = tempfile.mkstemp(prefix="rtctrl-", suffix=".mcap")
         os.close(fd)
     try:
         if out is not None or extra:
-            rec = start_recorder(ring.name, str(out or scratch), cfg.n, cfg.to_toml(),
-                                 {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus},
-                                 sinks=extra)
+            try:
+                rec = start_recorder(ring.name, str(out or scratch), cfg.n, cfg.to_toml(),
+                                     {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run",
+                                      "bus": bus}, sinks=extra)
+            except RuntimeError as exc:  # e.g. the Rerun viewer could not start: the recorder said why above
+                raise ConfigError(f"{exc} (see the recorder's message above)") from None
         if plant_in_process(cfg, bus):
             if not spawn:
                 raise ConfigError(f"rt-ctrl ctrl needs a bus that reaches another process, not {bus}")
@@ -278,16 +313,35 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     setup = rt_setup_for(cfg, "ctrl")
     log("controller " + setup.report())
     r = cfg.section("rt")
+    done = False
+    serving = ""
     try:
         rep = run_realtime(run, cport, ring, spin_ns=int(r["spin_us"] * 1e3), stall_periods=int(r["stall_periods"]),
                            phase_ns=int(r["phase_us"] * 1e3), align=r["align"],
                            startup_timeout_s=float(cfg.section("run")["startup_timeout_s"]))
+        done = "signal" not in rep.exit_reason  # Ctrl-C during the run ends the web viewer too
     finally:
         restore_gc()
         ring.close()
         if rec is not None:
-            rec.stop(10.0)
+            if done and serves:  # the ring is closed: the recorder closes its files, then keeps serving
+                end = rec.wait_summary(30.0) or {}
+                serving = str((end.get("serving") or [""])[0])
+            if not serving:
+                rec.stop(10.0)
         plant_exit, counters = _stop_nodes(proc, th, stop_plant, cport, pport, tmp)
         if scratch is not None:
             Path(scratch).unlink(missing_ok=True)
-    return BusRun(run, rep, None, counters, plant_exit, setup, time.perf_counter() - t0, out)
+    return BusRun(run, rep, None, counters, plant_exit, setup, time.perf_counter() - t0, out,
+                  recorder=rec if serving else None, serving=serving)
+
+
+def _serving_specs(specs: list[Any]) -> list[Any]:
+    """The recorder's Rerun web sinks keep serving after the run (BusRun.serve_until_stopped ends them)."""
+    out: list[Any] = []
+    for spec in specs:
+        if (isinstance(spec, (tuple, list)) and spec[0] == "telemetry.rerun_sink:make_sink"
+                and spec[1].get("mode") == "web"):
+            spec = (spec[0], {**spec[1], "keep_serving": True})
+        out.append(spec)
+    return out

@@ -13,7 +13,9 @@ dead or a zombie, or it stopped making progress for `stale` seconds after it had
 started). At the end it drains what is left, writes a `telemetry_drop` event and a
 `telemetry` metadata record with the dropped counts, closes every sink and exits 0
 (1 if a sink failed, 2 if it could not start). On stdout it prints one JSON line
-`{"ready": ...}` once it is recording and one JSON summary line at the end.
+`{"ready": ...}` once it is recording and one JSON summary line at the end. A Rerun web
+sink made with keep_serving is only flushed then (the summary says `"serving": [URL]`)
+and keeps serving until SIGTERM/SIGINT/SIGHUP or the producer is gone.
 """
 
 from __future__ import annotations
@@ -122,6 +124,7 @@ class Recorder:
         self.sink_errors = 0
         self._failed: set[int] = set()
         self._stop = ""
+        self.serving: list[Any] = []  # sinks finish() left serving (keep_serving web viewers)
 
     # -- control -------------------------------------------------------------------
 
@@ -246,11 +249,30 @@ class Recorder:
                     self.sink_errors += 1
                     print(f"recorder: {type(sink).__name__}.add_metadata failed: {exc}", file=self.log, flush=True)
             try:
-                sink.close()
+                if getattr(sink, "keep_serving", False) and not reason.startswith(("error", "signal")):
+                    sink.finish()  # a web viewer: everything sent, still serving (see serve())
+                    self.serving.append(sink)
+                else:
+                    sink.close()
             except Exception as exc:
                 self.sink_errors += 1
                 self._failed.add(i)
                 print(f"recorder: {type(sink).__name__}.close failed: {exc}", file=self.log, flush=True)
+
+    def serve(self) -> None:
+        """Keep the sinks left serving by finish() (web viewers) up until SIGTERM/SIGINT/SIGHUP or the
+        producer is gone, then close them."""
+        try:
+            for sink in self.serving:
+                sink.serve(alive=lambda: not self._stop and pid_alive(self.producer_pid))
+        finally:
+            for sink in self.serving:
+                try:
+                    sink.close()
+                except Exception as exc:
+                    self.sink_errors += 1
+                    print(f"recorder: {type(sink).__name__}.close failed: {exc}", file=self.log, flush=True)
+            self.serving = []
 
     def stats(self) -> dict[str, Any]:
         """Counts (rows, events, drops as of finish, end reason)."""
@@ -355,6 +377,20 @@ class RecorderHandle:
                 self.proc.wait()
         self._collect()
         return self.proc.returncode
+
+    def wait_summary(self, timeout: float) -> dict[str, Any] | None:
+        """Wait up to timeout for the end summary line (the files are closed by then); None if none came.
+
+        A recorder with a web viewer sends it, with "serving": [URL], and keeps serving until stop().
+        """
+        deadline = time.monotonic() + timeout
+        while self.summary is None and self._fd >= 0:
+            msg = self._read_line(max(deadline - time.monotonic(), 0.0))
+            if msg is None:
+                break
+            if "end" in msg:
+                self.summary = msg
+        return self.summary
 
     def _collect(self) -> None:
         """Read the summary line once the process has exited."""
@@ -562,7 +598,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         rec.run()
     finally:
         ring.close()
-    _say(rec.stats())
+    end = rec.stats()
+    if rec.serving:  # the files are closed; web viewers keep serving until SIGTERM (RecorderHandle.stop)
+        end["serving"] = [getattr(s, "url", "") for s in rec.serving]
+    _say(end)
+    rec.serve()
     return EXIT_SINK_FAILED if rec.sink_errors else EXIT_OK
 
 

@@ -3,20 +3,19 @@
 from __future__ import annotations
 
 import os
-import subprocess
-import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 from telemetry.mcap_read import LogError, RunLog, read_log
-from telemetry.rerun_sink import MODES, RerunSink, _host, _wait_port, free_port, rerun_executable, terminate
+from telemetry.rerun_sink import MODES, RerunSink, ViewerError, _host, free_port, start_viewer, terminate
 
-__all__ = ["LogError", "ViewerUnavailableError", "default_rrd_path", "render_png", "replay", "replay_log"]
+__all__ = ["LogError", "ViewerError", "ViewerUnavailableError", "default_rrd_path", "render_png", "replay",
+           "replay_log"]
 
 
-class ViewerUnavailableError(RuntimeError):
+class ViewerUnavailableError(ViewerError):
     """The headless viewer could not start here (no graphics adapter, no binary)."""
 
 
@@ -42,8 +41,10 @@ def replay(
     mode "save" writes rrd (default FILE.rrd), "spawn" opens a viewer, "connect" streams
     to url, "web" serves a web viewer on bind; the servers live in this process, so
     wait (default: True for web) blocks until Ctrl-C or SIGTERM, or for wait seconds
-    when it is a number. Raises LogError for an
-    unreadable, empty or foreign file; ConnectionError when nothing listens at url.
+    when it is a number. sink_options go to RerunSink (e.g. grpc_port, web_port for
+    "web"; port for "spawn"). Raises LogError for an unreadable, empty or foreign file;
+    ConnectionError when nothing listens at url; ViewerError (one line) when the viewer
+    or a server cannot start, PortInUseError (a ViewerError) for a port in use.
     on_ready(summary) is called before blocking (to print the web viewer's URL).
     """
     if mode not in MODES:
@@ -140,24 +141,23 @@ def render_png(
     ViewerUnavailableError when the viewer cannot start (e.g. no Vulkan adapter: install
     mesa-vulkan-drivers).
     """
-    from rerun.experimental import ViewerClient
+    import rerun as rr
 
     src = Path(rrd).resolve()
     if not src.is_file():
         raise FileNotFoundError(f"{src}: no such .rrd file")
     port = free_port(bind)
     w, h = size
-    args = [rerun_executable(), "--headless", "--hide-welcome-screen", "--bind", bind, "--port", str(port),
+    args = ["--headless", "--hide-welcome-screen", "--bind", bind, "--port", str(port),
             "--window-size", f"{int(w)}x{int(h)}"]
-    env = dict(os.environ, RERUN_APP_ONLY="true")
     t0 = time.monotonic()
-    log = tempfile.TemporaryFile()  # noqa: SIM115 (closed below; a pipe could fill and stall the viewer)
-    proc = subprocess.Popen(args, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log, env=env)
     try:
-        if not _wait_port(_host(bind), port, min(timeout_s, 30.0), proc):
-            err = _stderr_tail(proc, log)
-            raise ViewerUnavailableError(f"the headless Rerun viewer did not start: {err or 'no gRPC port'}")
-        client = ViewerClient(f"rerun+http://{_host(bind)}:{port}/proxy")
+        proc = start_viewer(args, _host(bind), port, timeout=min(timeout_s, 30.0), what="the headless Rerun viewer",
+                            hint="install mesa-vulkan-drivers for a software Vulkan adapter")
+    except ViewerError as exc:
+        raise ViewerUnavailableError(str(exc)) from None
+    try:
+        client = rr.Viewer.connect(f"rerun+http://{_host(bind)}:{port}/proxy")
         client.open(str(src))
         deadline = t0 + timeout_s
         state = client.get_state()
@@ -182,17 +182,3 @@ def render_png(
         return {"png": os.fspath(png), "views": views, "seconds": time.monotonic() - t0}
     finally:
         terminate(proc)
-        log.close()
-
-
-def _stderr_tail(proc: subprocess.Popen, log: Any) -> str:
-    """The telling stderr line of an exited viewer (empty if it still runs)."""
-    if proc.poll() is None:
-        return ""
-    log.seek(0)
-    text = log.read().decode(errors="replace")
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and "XDG_RUNTIME_DIR" not in ln]
-    for ln in lines:
-        if "panicked" in ln or "No graphics adapter" in ln or "ERROR" in ln:
-            return ln[-300:]
-    return lines[-1][-300:] if lines else f"exit code {proc.returncode}"

@@ -1,15 +1,16 @@
 """Rerun sink: telemetry rows and events into a Rerun recording, with a ready blueprint.
 
-Entity paths (DESIGN 5.5), joints numbered from 0 as in the row arrays:
+Entity paths, joints numbered from 0 as in the row arrays:
 
     /joint/{i}/s  /joint/{i}/omega (+ω, −ω)  /joint/{i}/psi  /joint/{i}/eps
     /joint/{i}/tau  /joint/{i}/q  /joint/{i}/q_ref
     /joint/{i}/theta (θ = ψ s, eq. 19: what the envelope bounds)  /joint/{i}/events/{kind}
     /loop/lateness_us  /loop/compute_us  /loop/state_age_us  /events  /config
 
-Timelines: `sim_time` (duration, s) and `tick` (sequence). Rows are buffered and go
-out as one columnar chunk per entity per batch (what `rr.send_columns` builds, sent
-straight through the bindings); styles are static. The sink uses its own
+Timelines: `sim_time` (duration, s) and `tick` (sequence). Rows are buffered and each
+batch goes out as one Arrow record batch holding every row entity
+(`RecordingStream.send_record_batch`, which splits it into one chunk per entity);
+styles are static. Public rerun-sdk 0.46 API only. The sink uses its own
 RecordingStream, never the global one, and never turns analytics on. Every server it
 starts listens on `bind` (loopback by default).
 """
@@ -17,6 +18,7 @@ starts listens on `bind` (loopback by default).
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import re
 import shutil
@@ -24,11 +26,11 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
+import tempfile
 import time
 import uuid
 from collections import deque
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
 from urllib.parse import quote, urlsplit
@@ -37,9 +39,9 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
-import rerun_bindings as _bindings
 from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
 
+from rt_ctrl.config import ConfigError
 from telemetry import schema
 
 MODES = ("save", "spawn", "connect", "web")
@@ -116,13 +118,14 @@ def mark_slug(kind: str) -> str:
 
 
 def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_s: float | None = None,
-              collapse_panels: bool = True, play_state: str = "following") -> rrb.Blueprint:
+              collapse_panels: bool = True) -> rrb.Blueprint:
     """The default layout: per joint s inside ±ω, ψ, ε and q vs q_ref; torques, loop timing, events.
 
     t_f: the envelope's settling time (controller.t_f; scalar or per joint); when given,
     each joint also gets a view of s inside ±ω from t_f on, whose y axis fits ω_tf.
     window_s: show only the last window_s seconds of sim_time (a live view); None shows
-    the whole run.
+    the whole run. The time panel sits on sim_time; rerun-sdk 0.46 has no play state in
+    the blueprint (a viewer fed live data follows the newest data by itself).
     """
     n = schema._check_n(n_joints)
     t_fs: list[float | None]
@@ -200,7 +203,7 @@ def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_
     panel = "collapsed" if collapse_panels else "expanded"
     return rrb.Blueprint(
         root,
-        rrb.TimePanel(timeline=SIM_TIME, state="collapsed", play_state=play_state),
+        rrb.TimePanel(timeline=SIM_TIME, state="collapsed"),
         rrb.BlueprintPanel(state=panel),
         rrb.SelectionPanel(state=panel),
         auto_layout=False,
@@ -229,6 +232,22 @@ def config_t_f(config_toml: str) -> list[float] | None:
 # Helpers
 
 
+class ViewerError(ConfigError, RuntimeError):
+    """A Rerun viewer or server cannot start here (no display, the viewer died, a port in use).
+
+    One line, naming what to use instead. A RuntimeError, and also a ConfigError, so the
+    command line prints it as one line and exits 2.
+    """
+
+
+class PortInUseError(ViewerError):
+    """A port asked for (--grpc-port / --web-port) is already in use."""
+
+
+_NO_VIEWER_HINT = ("use --rerun save (a .rrd to open later) or --rerun web (a browser) instead "
+                   "(rt-ctrl replay: --rrd or --web)")
+
+
 def rerun_executable() -> str:
     """Path of the rerun viewer binary itself (not the Python wrapper script on PATH)."""
     try:
@@ -241,7 +260,7 @@ def rerun_executable() -> str:
         pass
     found = shutil.which("rerun")
     if not found:
-        raise RuntimeError("the rerun viewer is not installed (pip install rerun-sdk)")
+        raise ViewerError("the rerun viewer is not installed (pip install rerun-sdk)")
     return found
 
 
@@ -256,11 +275,49 @@ def terminate(proc: subprocess.Popen, timeout: float = 5.0) -> None:
             proc.wait()
 
 
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """preexec_fn: the child gets SIGTERM when its parent dies, even by SIGKILL (Linux; elsewhere a no-op)."""
+    if not sys.platform.startswith("linux"):
+        return
+    with contextlib.suppress(Exception):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() == 1:  # the parent died before prctl took effect
+            os.kill(os.getpid(), signal.SIGTERM)
+
+
 def free_port(bind: str = "127.0.0.1") -> int:
     """A TCP port that is free on bind right now."""
     with socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((bind, 0))
         return int(s.getsockname()[1])
+
+
+def check_port_free(bind: str, port: int, what: str = "port") -> int:
+    """Raise PortInUseError unless a TCP server could listen on bind:port now; returns port."""
+    port = int(port)
+    if not 0 < port < 65536:
+        raise PortInUseError(f"{what} {port} is not a TCP port (1-65535)")
+    fam = socket.AF_INET6 if ":" in bind else socket.AF_INET
+    with socket.socket(fam, socket.SOCK_STREAM) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # what the servers do: TIME_WAIT is fine
+        try:
+            s.bind((bind, port))
+        except OSError as exc:
+            raise PortInUseError(f"{what} {port} on {bind} is in use ({exc.strerror or exc}); "
+                                 "pick another or leave it out for a free one") from None
+    return port
+
+
+def check_display() -> None:
+    """Raise ViewerError when a native viewer window cannot open here (Linux without DISPLAY/WAYLAND_DISPLAY)."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                                                 or os.environ.get("WAYLAND_SOCKET")):
+        raise ViewerError(f"cannot spawn the Rerun viewer: no display (DISPLAY and WAYLAND_DISPLAY are unset); "
+                          f"{_NO_VIEWER_HINT}")
 
 
 def _host(bind: str) -> str:
@@ -286,15 +343,89 @@ def check_server(url: str, timeout: float = 1.0) -> None:
                               "start a viewer with `rerun`, or use the spawn mode") from None
 
 
+def _listens(host: str, port: int) -> bool:
+    with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), port), timeout=0.2):
+        return True
+    return False
+
+
 def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen | None = None) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         if proc is not None and proc.poll() is not None:
             return False
-        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), port), timeout=0.2):
+        if _listens(host, port):
             return True
         time.sleep(0.05)
     return False
+
+
+def stderr_tail(proc: subprocess.Popen, log: Any) -> str:
+    """The telling stderr line of an exited child whose stderr went to the file `log` (empty if it runs)."""
+    if proc.poll() is None:
+        return ""
+    log.seek(0)
+    text = re.sub(r"\x1b\[[0-9;]*m", "", log.read().decode(errors="replace"))
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and "XDG_RUNTIME_DIR" not in ln]
+    for ln in lines:
+        if "panicked" in ln or "No graphics adapter" in ln or ln.startswith("Error") or "ERROR" in ln:
+            return ln[-300:]
+    return lines[-1][-300:] if lines else f"exit code {proc.returncode}"
+
+
+def start_viewer(args: Sequence[str], host: str, port: int, *, timeout: float = 15.0, settle_s: float = 0.5,
+                 detach: bool = False, what: str = "the Rerun viewer", hint: str = _NO_VIEWER_HINT) -> subprocess.Popen:
+    """Run the rerun binary with args and wait until it listens on host:port and stays up settle_s.
+
+    The viewer opens its gRPC port before its window, and dies a few ms later when no
+    window can open, hence the settle time. detach=False: the child gets SIGTERM when
+    this process dies (even by SIGKILL); detach=True: it outlives this process (a native
+    viewer to look at after the run). Raises ViewerError with the child's own error line.
+    """
+    log = tempfile.TemporaryFile()  # noqa: SIM115 (closed below; a pipe could fill and stall the child)
+    env = dict(os.environ, RERUN_APP_ONLY="true")  # an app: no analytics opt-in prompt
+    proc = subprocess.Popen([rerun_executable(), *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                            stderr=log, env=env, start_new_session=True,
+                            preexec_fn=None if detach else die_with_parent)
+    try:
+        up = _wait_port(host, port, timeout, proc)
+        if up:
+            end = time.monotonic() + settle_s
+            while up and time.monotonic() < end:
+                time.sleep(0.05)
+                up = proc.poll() is None
+        if not up:
+            if proc.poll() is None:
+                terminate(proc)
+                raise ViewerError(f"{what} did not listen on {host}:{port} within {timeout:g} s; {hint}")
+            raise ViewerError(f"{what} exited at start ({stderr_tail(proc, log)}); {hint}")
+    finally:
+        log.close()
+    return proc
+
+
+_PLAIN = ("psi", "eps", "tau", "q", "q_ref")
+_LOOP_FIELDS = ("lateness_ns", "compute_ns", "state_age_ns")
+
+
+def _row_schema(n: int) -> tuple[list[str], pa.Schema]:
+    """Entity paths of the row columns, in send order, and the record batch schema that carries them.
+
+    Each column is a Scalars:scalars component, tagged with its entity path in the
+    `rerun:*` field metadata that Chunk.from_record_batch reads.
+    """
+    desc = next(iter(rr.Scalars.columns(scalars=np.zeros(1)))).component_descriptor()
+    paths: list[str] = []
+    for i in range(n):
+        paths += [joint_path(i, "s"), joint_path(i, "theta"), joint_path(i, "omega")]
+        paths += [joint_path(i, name) for name in _PLAIN]
+    paths += list(LOOP_PATHS)
+    tag = {b"rerun:archetype": str(desc.archetype).encode(), b"rerun:component": str(desc.component).encode(),
+           b"rerun:component_type": str(desc.component_type).encode()}
+    fields = [pa.field(SIM_TIME, pa.duration("ns"), nullable=False), pa.field(TICK, pa.int64(), nullable=False)]
+    fields += [pa.field(f"{p}:{desc.component}", pa.list_(pa.float64()),
+                        metadata={**tag, b"rerun:entity_path": p.encode()}) for p in paths]
+    return paths, pa.schema(fields)
 
 
 def _time_columns(t: np.ndarray, tick: np.ndarray) -> list[rr.TimeColumn]:
@@ -315,9 +446,13 @@ class RerunSink:
     """Writes telemetry rows and events to Rerun: a .rrd file, a spawned viewer, a gRPC URL or a web viewer.
 
     mode "save" writes path (.rrd); "spawn" starts a native viewer listening on bind:port
-    (default 9876) and streams to it; "connect" streams to url (default DEFAULT_URL);
-    "web" hosts a gRPC server on bind:grpc_port and a web viewer on bind:web_port, both
-    loopback by default, and `url` is the page to open. Not thread-safe.
+    (default 9876; a viewer already listening there is used as it is) and streams to it;
+    "connect" streams to url (default DEFAULT_URL); "web" hosts a gRPC server on
+    bind:grpc_port and a web viewer on bind:web_port (free ports when not given), both
+    loopback by default, and `url` is the page to open. Raises ViewerError (one line)
+    when the viewer or a server cannot start, PortInUseError when a port asked for is
+    taken. keep_serving (web mode): the owner (the recorder) keeps the servers up after
+    the end, until SIGTERM/SIGINT. Not thread-safe.
     """
 
     def __init__(
@@ -348,6 +483,8 @@ class RerunSink:
         max_chunk: int = 8192,
         history_rows: int = 1 << 16,
         quiet: bool = True,
+        keep_serving: bool = False,
+        announce: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown Rerun mode {mode!r} (one of {', '.join(MODES)})")
@@ -362,7 +499,8 @@ class RerunSink:
         self.rows_written = 0
         self.events_written = 0
         self.flush_timeout_s = float(flush_timeout_s)
-        # Each send costs ~25 µs per entity whatever its length, so rows are sent in batches:
+        self.keep_serving = bool(keep_serving) and mode == "web"
+        # Each send has a fixed cost whatever its length, so rows are sent in batches:
         # big ones to a file, about 10 per second to a live viewer.
         live = mode != "save"
         self.min_batch = max(int(min_batch if min_batch is not None else (500 if live else 4096)), 1)
@@ -375,6 +513,7 @@ class RerunSink:
         self._offset_cache: dict[tuple[int, int], pa.Array] = {}
         self._closed = False
         self._web_proc: subprocess.Popen | None = None
+        self._viewer_proc: subprocess.Popen | None = None
         self._viewer_pid: int | None = None
         self._styled: set[str] = set()
         self._pending: list[tuple[int, float, str, int, str]] = []  # tick, t, kind, joint, detail
@@ -384,32 +523,35 @@ class RerunSink:
         self._last_s = np.zeros(self.n_joints)
         self._quiet = quiet
         self._require_server = require_server
-        self._stop_serving = threading.Event()
+        self._stop_serving = False  # a plain flag: set from signal handlers and other threads
+        self._row_schema = _row_schema(self.n_joints)
 
         rid = str(recording_id) if recording_id is not None else uuid.uuid4().hex
         self.recording_id = rid
         self.rec = rr.RecordingStream(application_id, recording_id=rid)
         self.rec.set_log_tick_enabled(False)
         self.rec.set_log_time_enabled(False)
-        self._native = self.rec.to_native()
-        self._scalar_desc = next(iter(rr.Scalars.columns(scalars=np.zeros(1)))).component_descriptor()
-        fast = hasattr(_bindings, "send_arrow_chunk")
-        self._send = self._send_scalars if fast else self._send_scalars_api
         try:
             self._open_sinks(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser, headless)
             if send_blueprint:
                 bp = blueprint(self.n_joints, config_t_f(config_toml), window_s)
                 self.rec.send_blueprint(bp, make_active=True, make_default=True)
-            self._log_static(config_toml, metadata or {})
+            meta = metadata or {}
+            self._log_static(config_toml, meta)
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                self.set_wall_start_ns(int(meta["wall_start_ns"]))
         except BaseException:
             self._teardown()
             raise
+        if announce and mode == "web":
+            print(f"rt-ctrl: {self.describe()}", file=sys.stderr, flush=True)
 
     # -- setup ---------------------------------------------------------------------
 
     def _open_sinks(self, url: str | None, port: int | None, grpc_port: int | None, web_port: int | None,
                     memory_limit: str, server_memory_limit: str, open_browser: bool, headless: bool) -> None:
         rec = self.rec
+        host = _host(self.bind)
         if self.mode == "save":
             assert self.path is not None
             Path(self.path).parent.mkdir(parents=True, exist_ok=True)
@@ -422,35 +564,46 @@ class RerunSink:
             rec.set_sinks(rr.GrpcSink(self.grpc_url))
         elif self.mode == "spawn":
             p = int(port or DEFAULT_VIEWER_PORT)
-            self._viewer_pid = _bindings.spawn(
-                port=p, memory_limit=memory_limit, server_memory_limit=server_memory_limit,
-                hide_welcome_screen=True, detach_process=True, executable_name="rerun",
-                executable_path=rerun_executable(), extra_args=["--bind", self.bind],
-                extra_env=[("RERUN_APP_ONLY", "true")], headless=headless,
-            )
-            self.grpc_url = self.url = f"rerun+http://{_host(self.bind)}:{p}/proxy"
+            if not _listens(host, p):  # else a viewer already listens there: use it (as rr.spawn does)
+                if not headless:
+                    check_display()
+                args = ["--port", str(p), "--bind", self.bind, "--memory-limit", memory_limit,
+                        "--server-memory-limit", server_memory_limit, "--hide-welcome-screen", "--expect-data-soon"]
+                if headless:
+                    args.append("--headless")
+                # A window is for looking at after the run: it outlives this process. A headless
+                # viewer (tests, CI) dies with it.
+                self._viewer_proc = start_viewer(args, host, p, detach=not headless)
+                self._viewer_pid = self._viewer_proc.pid
+            self.grpc_url = self.url = f"rerun+http://{host}:{p}/proxy"
             rec.set_sinks(rr.GrpcSink(self.grpc_url))
         else:  # web
-            gp = int(grpc_port or free_port(self.bind))
-            wp = int(web_port or free_port(self.bind))
+            gp = check_port_free(self.bind, grpc_port, "--grpc-port") if grpc_port else free_port(self.bind)
+            wp = check_port_free(self.bind, web_port, "--web-port") if web_port else free_port(self.bind)
+            if gp == wp:
+                raise PortInUseError(f"--grpc-port and --web-port are both {gp}; they need two ports")
             server = rr.GrpcServerSink(bind_ip=self.bind, port=gp, server_memory_limit=server_memory_limit)
             rec.set_sinks(server)
             # server.uri echoes the requested port; build the URL ourselves.
-            self.grpc_url = f"rerun+http://{_host(self.bind)}:{gp}/proxy"
-            # rr.serve_web_viewer listens on every interface; the CLI honours --bind.
-            self._web_proc = subprocess.Popen(
-                [rerun_executable(), "--serve-web", "--bind", self.bind, "--web-viewer-port", str(wp),
-                 self.grpc_url],
-                stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                stderr=subprocess.DEVNULL if self._quiet else None, start_new_session=True,
+            self.grpc_url = f"rerun+http://{host}:{gp}/proxy"
+            if not _wait_port(host, gp, 5.0):
+                raise PortInUseError(f"the Rerun gRPC server did not listen on {self.bind}:{gp} (port taken?)")
+            # rr.serve_web_viewer listens on every interface; the CLI honours --bind. The child
+            # dies with this process, even when it is SIGKILLed.
+            self._web_proc = start_viewer(
+                ["--serve-web", "--bind", self.bind, "--web-viewer-port", str(wp), self.grpc_url], host, wp,
+                settle_s=0.2, what="the Rerun web viewer server", hint="use --rerun save instead",
             )
-            if not _wait_port(_host(self.bind), wp, 15.0, self._web_proc):
-                raise RuntimeError(f"the Rerun web viewer did not start on {self.bind}:{wp}")
-            self.url = f"http://{_host(self.bind)}:{wp}/?url={quote(self.grpc_url, safe='')}"
+            self.url = f"http://{host}:{wp}/?url={quote(self.grpc_url, safe='')}"
             if open_browser:
                 import webbrowser
 
                 webbrowser.open(self.url)
+
+    def set_wall_start_ns(self, ns: int) -> None:
+        """Record the run's wall-clock start (ns since the Unix epoch) as the recording's start time."""
+        self._check_open()
+        self.rec.send_recording_start_time_nanos(int(ns))
 
     def _log_static(self, config_toml: str, metadata: dict[str, str]) -> None:
         rec = self.rec
@@ -500,7 +653,9 @@ class RerunSink:
             grown = np.zeros(max(need, 2 * len(self._buf)), dtype=self._dtype)
             grown[: self._buffered] = self._buf[: self._buffered]
             self._buf = grown
-        self._buf[self._buffered : need] = rows
+        # As bytes: a structured-array assignment costs about 4 times more.
+        self._buf.view(np.uint8)[self._buffered * self._dtype.itemsize : need * self._dtype.itemsize] = (
+            np.ascontiguousarray(rows).view(np.uint8))
         self._buffered = need
         if need >= self.min_batch or time.monotonic() - self._buf_since >= self.max_delay_s:
             self._flush_rows()
@@ -512,34 +667,35 @@ class RerunSink:
             self._send_rows(rows)
 
     def _send_rows(self, rows: np.ndarray) -> None:
-        """Send rows now: one arrow chunk per entity, at most max_chunk rows each."""
+        """Send rows now: one record batch per max_chunk rows, one column (chunk) per entity."""
+        names, schema_ = self._row_schema
         for k in range(0, rows.size, self.max_chunk):
             part = rows[k : k + self.max_chunk]
-            tl = self._timelines(part["t"], part["tick"])
-            one = self._offsets(part.size, 1)
-            send = self._send
+            count = part.size
+            one = self._offsets(count, 1)
+            ns = np.rint(np.asarray(part["t"], dtype=np.float64) * 1e9).astype(np.int64)
+            cols: list[pa.Array] = [pa.array(ns.view("timedelta64[ns]"), pa.duration("ns")),
+                                    pa.array(np.ascontiguousarray(part["tick"], dtype=np.int64), pa.int64())]
+
+            def scalars(values: np.ndarray, offsets: pa.Array = one) -> pa.Array:
+                return pa.ListArray.from_arrays(offsets, pa.array(values, pa.float64()))
+
             for i in range(self.n_joints):
                 s = np.ascontiguousarray(part["s"][:, i])
                 om = part["omega"][:, i]
-                pm = np.empty(2 * part.size)
+                pm = np.empty(2 * count)
                 pm[0::2] = om
                 pm[1::2] = -om
-                send(joint_path(i, "s"), tl, one, s)
-                send(joint_path(i, "theta"), tl, one, s * part["psi"][:, i])
-                send(joint_path(i, "omega"), tl, self._offsets(part.size, 2), pm)
-                for name in ("psi", "eps", "tau", "q", "q_ref"):
-                    send(joint_path(i, name), tl, one, np.ascontiguousarray(part[name][:, i]))
-            for path, field in zip(LOOP_PATHS, ("lateness_ns", "compute_ns", "state_age_ns"), strict=True):
-                send(path, tl, one, part[field] * 1e-3)
-            self.rows_written += int(part.size)
+                cols.append(scalars(s))
+                cols.append(scalars(s * part["psi"][:, i]))
+                cols.append(scalars(pm, self._offsets(count, 2)))
+                cols.extend(scalars(np.ascontiguousarray(part[name][:, i])) for name in _PLAIN)
+            cols.extend(scalars(part[field] * 1e-3) for field in _LOOP_FIELDS)
+            self.rec.send_record_batch(pa.RecordBatch.from_arrays(cols, schema=schema_), index=[SIM_TIME, TICK])
+            self.rows_written += int(count)
             self._remember(part["tick"], part["s"])
         if self._pending:
             self._resolve_marks(final=False)
-
-    def _timelines(self, t: np.ndarray, tick: np.ndarray) -> dict[str, pa.Array]:
-        ns = np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64)
-        return {SIM_TIME: pa.array(ns.astype("timedelta64[ns]"), pa.duration("ns")),
-                TICK: pa.array(np.ascontiguousarray(tick, dtype=np.int64), pa.int64())}
 
     def _offsets(self, count: int, width: int) -> pa.Array:
         key = (count, width)
@@ -549,19 +705,6 @@ class RerunSink:
                 self._offset_cache.clear()
             off = self._offset_cache[key] = pa.array(np.arange(0, count * width + 1, width, dtype=np.int32))
         return off
-
-    def _send_scalars(self, path: str, tl: dict[str, pa.Array], offsets: pa.Array, values: np.ndarray) -> None:
-        """One Scalars chunk straight through the bindings (what rr.send_columns does, minus its overhead)."""
-        arr = pa.ListArray.from_arrays(offsets, pa.array(values, pa.float64()))
-        _bindings.send_arrow_chunk(path, timelines=tl, components={self._scalar_desc: arr}, recording=self._native)
-
-    def _send_scalars_api(self, path: str, tl: dict[str, pa.Array], offsets: pa.Array, values: np.ndarray) -> None:
-        """The same through the public send_columns (fallback)."""
-        width = (len(values) // (len(offsets) - 1)) if len(offsets) > 1 else 1
-        idx = [rr.TimeColumn(SIM_TIME, duration=tl[SIM_TIME].to_numpy()),
-               rr.TimeColumn(TICK, sequence=tl[TICK].to_numpy())]
-        vals = values.reshape(-1, width) if width > 1 else values
-        self.rec.send_columns(path, idx, rr.Scalars.columns(scalars=vals), strict=True)
 
     def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
         """Append one event: a text-log line on /events and a marker on the joint's s plot."""
@@ -655,24 +798,43 @@ class RerunSink:
         self._flush_rows()
         self.rec.flush(timeout_sec=self.flush_timeout_s)
 
-    def serve(self, timeout: float | None = None) -> None:
-        """Web mode: keep the servers up until Ctrl-C, SIGTERM, stop() or timeout seconds (None: forever)."""
+    def finish(self) -> None:
+        """Send everything, the pending markers too, and flush; the sink stays open (a web sink keeps serving)."""
+        self._check_open()
+        self._flush_rows()
+        if self._pending:
+            self._resolve_marks(final=True)
+        self.rec.flush(timeout_sec=self.flush_timeout_s)
+
+    def serve(self, timeout: float | None = None, alive: Callable[[], bool] | None = None) -> None:
+        """Web mode: keep the servers up until Ctrl-C, SIGTERM, stop(), timeout seconds (None: forever),
+        the web viewer server exiting, or alive() turning False (checked a few times a second).
+
+        The signal handlers only set a flag, and the loop sleeps in short steps, so a signal
+        ends it within about 0.1 s; the caller's handlers are put back afterwards.
+        """
         if self.mode != "web":
             return
-        self.flush()
-        self._stop_serving.clear()
+        self._stop_serving = False
+
+        def on_signal(_signum: int, _frame: object) -> None:
+            self._stop_serving = True
+
         saved: dict[int, Any] = {}
         for sig in (signal.SIGINT, signal.SIGTERM):  # whatever handlers the caller has, these end serving
             with contextlib.suppress(ValueError):  # not the main thread: no handlers, stop() still works
-                saved[sig] = signal.signal(sig, lambda _signum, _frame: self._stop_serving.set())
+                saved[sig] = signal.signal(sig, on_signal)
         deadline = None if timeout is None else time.monotonic() + float(timeout)
         try:
-            while not self._stop_serving.is_set():
+            self.finish()
+            while not self._stop_serving:
                 if deadline is not None and time.monotonic() >= deadline:
                     break
                 if self._web_proc is not None and self._web_proc.poll() is not None:
                     break
-                self._stop_serving.wait(0.2)
+                if alive is not None and not alive():
+                    break
+                time.sleep(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic())))
         except KeyboardInterrupt:
             pass
         finally:
@@ -681,18 +843,15 @@ class RerunSink:
                     signal.signal(sig, handler)
 
     def stop(self) -> None:
-        """End serve() (from another thread or a signal handler)."""
-        self._stop_serving.set()
+        """End serve() (from another thread or a signal handler: it only sets a flag)."""
+        self._stop_serving = True
 
     def close(self) -> None:
         """Send the pending markers, flush and disconnect (web mode: also stop the servers)."""
         if self._closed:
             return
         try:
-            self._flush_rows()
-            if self._pending:
-                self._resolve_marks(final=True)
-            self.rec.flush(timeout_sec=self.flush_timeout_s)
+            self.finish()
         finally:
             self._teardown()
 
@@ -726,11 +885,11 @@ class RerunSink:
 
 def make_sink(n_joints: int, config_toml: str = "", metadata: dict[str, str] | None = None,
               **options: Any) -> RerunSink:
-    """Factory for the recorder's `sinks` hook ("telemetry.rerun_sink:make_sink", options)."""
-    sink = RerunSink(n_joints, config_toml, metadata, **options)
-    if sink.mode == "web":
-        print(f"recorder: {sink.describe()}", file=sys.stderr, flush=True)
-    return sink
+    """Factory for the recorder's `sinks` hook ("telemetry.rerun_sink:make_sink", options).
+
+    options are RerunSink's; announce=True prints the web viewer's URL on stderr once it serves.
+    """
+    return RerunSink(n_joints, config_toml, metadata, **options)
 
 
 def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | None = None,
@@ -745,6 +904,7 @@ def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | Non
 
 
 __all__: Sequence[str] = (
-    "APPLICATION_ID", "DEFAULT_URL", "MODES", "RerunSink", "SIM_TIME", "TICK", "blueprint", "event_level",
-    "event_text", "joint_path", "make_sink", "sink_options",
+    "APPLICATION_ID", "DEFAULT_URL", "MODES", "PortInUseError", "RerunSink", "SIM_TIME", "TICK", "ViewerError",
+    "blueprint", "check_display", "check_port_free", "event_level", "event_text", "joint_path", "make_sink",
+    "sink_options",
 )

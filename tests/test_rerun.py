@@ -29,7 +29,9 @@ from telemetry.recorder import start_recorder  # noqa: E402
 from telemetry.replay import ViewerUnavailableError, render_png, replay  # noqa: E402
 from telemetry.rerun_sink import (  # noqa: E402
     LOOP_PATHS,
+    PortInUseError,
     RerunSink,
+    ViewerError,
     blueprint,
     config_t_f,
     event_level,
@@ -517,8 +519,6 @@ def test_replay_to_the_web_serves_while_asked(case2_mcap: Path) -> None:
 
 
 def test_spawn_mode_streams_to_a_viewer_on_loopback(tmp_path: Path) -> None:
-    from rerun.experimental import ViewerClient
-
     port = free_port()
     rows = make_rows(2000, seed=6)
     try:
@@ -531,7 +531,7 @@ def test_spawn_mode_streams_to_a_viewer_on_loopback(tmp_path: Path) -> None:
         assert set(_listening(port)) == {LOOPBACK4}
         sink.write_rows(rows)
         sink.close()
-        client = ViewerClient(sink.url)
+        client = rr.Viewer.connect(sink.url)
         deadline = time.monotonic() + 10
         while True:
             recs = [r for r in client.get_state().recordings if r.timelines]
@@ -540,6 +540,10 @@ def test_spawn_mode_streams_to_a_viewer_on_loopback(tmp_path: Path) -> None:
                 break
             time.sleep(0.1)
         assert ends.get("tick") == 1999 and ends.get("sim_time") == 1_999_000_000
+        # No play state in the 0.46 blueprint: a live viewer follows the newest data by itself,
+        # on the blueprint's timeline.
+        assert _until(lambda: [(r.current_timeline, r.current_time) for r in client.get_state().recordings
+                               if r.timelines] == [("sim_time", 1_999_000_000)], 10.0)
     finally:
         if pid:
             _end_viewer(pid)
@@ -606,3 +610,176 @@ def test_rendered_blueprint_has_every_view_and_no_view_errors(case2_rrd: Path, t
     assert not any(views.values()), {k: v for k, v in views.items() if v}
     std, colours = png_stats(png)
     assert std > 10 and colours > 1000, (std, colours)
+
+
+# -- spawn and web from the command line: errors, ports, signals --------------------------------------
+
+
+CLI = [shutil.which("rt-ctrl")] if shutil.which("rt-ctrl") else [sys.executable, "-m", "rt_ctrl.cli"]
+
+
+def _procs_with(word: str) -> list[int]:
+    """Pids of live (not zombie) processes whose command line contains word."""
+    pids = []
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (d / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if word in cmd and state != "Z":
+            pids.append(int(d.name))
+    return pids
+
+
+def _until(cond, timeout: float, step: float = 0.1) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if cond():
+            return True
+        time.sleep(step)
+    return bool(cond())
+
+
+def _serving_cli(tmp_path: Path, args: list[str], wait_for: str = "serving the web viewer",
+                 timeout: float = 90.0) -> tuple[subprocess.Popen, Path, Path]:
+    """Start `rt-ctrl ARGS` with stdout/stderr in files; return once stderr says wait_for."""
+    out, err = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
+    with open(out, "wb") as fo, open(err, "wb") as fe:
+        proc = subprocess.Popen([*CLI, *args], stdin=subprocess.DEVNULL, stdout=fo, stderr=fe)
+    if not _until(lambda: wait_for in err.read_text(errors="replace") or proc.poll() is not None, timeout):
+        proc.kill()
+        proc.wait()
+        raise AssertionError(f"no {wait_for!r} after {timeout:g} s: {err.read_text()[-2000:]}")
+    assert proc.poll() is None, err.read_text()[-2000:]
+    return proc, out, err
+
+
+def test_spawn_without_a_display_fails_at_once(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"):
+        monkeypatch.delenv(var, raising=False)
+    port = free_port()
+    with pytest.raises(ViewerError, match="no display") as info:
+        RerunSink(N, mode="spawn", port=port)
+    assert "--rerun save" in str(info.value) and "--rerun web" in str(info.value)
+    assert not _listening(port)  # no viewer was started
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET")}
+    res = subprocess.run([*CLI, "sim", "--duration", "0.5", "--no-log", "--quiet", "--rerun", "spawn",
+                          "--grpc-port", str(port)], capture_output=True, text=True, timeout=60, env=env)
+    assert res.returncode == 2 and res.stdout == ""
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no display" in lines[0] and "--rerun save" in lines[0], res.stderr
+
+
+def test_spawn_when_the_viewer_dies_at_start_says_why() -> None:
+    # A display that does not exist: the viewer opens its port, then dies (no X server).
+    # The sink waits a moment after the port opens and reports the viewer's own error.
+    env = {"DISPLAY": ":947", "WAYLAND_DISPLAY": ""}
+    saved = {k: os.environ.get(k) for k in env}
+    os.environ.update(env)
+    try:
+        port = free_port()
+        with pytest.raises(ViewerError, match="exited at start") as info:
+            RerunSink(N, mode="spawn", port=port)
+        assert "--rerun save" in str(info.value)
+        assert not _listening(port)
+    finally:
+        for k, v in saved.items():
+            if v is None:
+                os.environ.pop(k, None)
+            else:
+                os.environ[k] = v
+
+
+def test_web_ports_asked_for_and_ports_in_use(tmp_path: Path) -> None:
+    gport, wport = free_port(), free_port()
+    sink = RerunSink(N, mode="web", grpc_port=gport, web_port=wport)
+    try:
+        assert sink.grpc_url == f"rerun+http://127.0.0.1:{gport}/proxy"
+        assert sink.url.startswith(f"http://127.0.0.1:{wport}/?url=")
+        assert set(_listening(gport)) == {LOOPBACK4} and set(_listening(wport)) == {LOOPBACK4}
+        with pytest.raises(PortInUseError, match=f"--web-port {wport} on 127.0.0.1 is in use"):
+            RerunSink(N, mode="web", web_port=wport)
+        res = subprocess.run([*CLI, "sim", "--duration", "0.5", "--no-log", "--quiet", "--rerun", "web",
+                              "--grpc-port", str(gport)], capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and res.stderr.count("\n") == 1 and f"--grpc-port {gport}" in res.stderr
+        res = subprocess.run([*CLI, "sim", "--no-log", "--rerun", "save", "--web-port", str(wport)],
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and "--web-port goes with --rerun web" in res.stderr
+        res = subprocess.run([*CLI, "replay", str(tmp_path / "none.mcap"), "--web-port", str(wport)],
+                             capture_output=True, text=True, timeout=60)
+        assert res.returncode == 2 and "--web-port goes with --web" in res.stderr
+    finally:
+        sink.close()
+    assert not _listening(gport) and not _listening(wport)
+
+
+def test_sim_web_serves_on_the_ports_asked_until_sigterm(tmp_path: Path) -> None:
+    gport, wport = free_port(), free_port()
+    proc, out, err = _serving_cli(tmp_path, ["sim", "--duration", "1", "--no-log", "--quiet", "--rerun", "web",
+                                             "--grpc-port", str(gport), "--web-port", str(wport)])
+    try:
+        text = err.read_text() + out.read_text()
+        page = f"http://127.0.0.1:{wport}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{gport}%2Fproxy"
+        assert text.count(f"http://127.0.0.1:{wport}") == 1 and page in text  # the URL, printed once
+        assert "rt-ctrl sim:" in out.read_text()  # the summary came first
+        assert set(_listening(gport)) == {LOOPBACK4} and set(_listening(wport)) == {LOOPBACK4}
+        assert "Rerun" in urllib.request.urlopen(page, timeout=10).read().decode()
+        (child,) = _procs_with(f"--web-viewer-port {wport}")
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=10) == 0
+        assert _until(lambda: not _procs_with(f"--web-viewer-port {wport}"), 5.0), "the web viewer server is left"
+        assert not Path(f"/proc/{child}").exists() or child not in _procs_with("serve-web")
+        assert not _listening(gport) and not _listening(wport)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_sigkill_of_a_web_run_leaves_no_web_viewer_server(tmp_path: Path) -> None:
+    wport = free_port()
+    proc, _out, _err = _serving_cli(tmp_path, ["sim", "--duration", "0.5", "--no-log", "--quiet", "--rerun", "web",
+                                               "--web-port", str(wport)])
+    assert len(_procs_with(f"--web-viewer-port {wport}")) == 1
+    proc.kill()  # SIGKILL: no handler runs; the child gets SIGTERM from the kernel (PR_SET_PDEATHSIG)
+    proc.wait()
+    assert _until(lambda: not _procs_with(f"--web-viewer-port {wport}"), 5.0), "orphaned rerun --serve-web"
+    assert _until(lambda: not _listening(wport), 5.0)
+
+
+def test_run_web_keeps_serving_after_the_run_until_sigterm(tmp_path: Path) -> None:
+    wport = free_port()
+    proc, out, err = _serving_cli(tmp_path, ["run", "--duration", "0.5", "--no-log", "--quiet", "--rerun", "web",
+                                             "--web-port", str(wport), "--set", "rt.enabled=false"])
+    try:
+        assert "rt-ctrl run:" in out.read_text()  # the summary printed when the run ended
+        text = err.read_text() + out.read_text()
+        assert text.count(f"http://127.0.0.1:{wport}") == 1
+        page = text.split("Rerun web viewer: ", 1)[1].split()[0]
+        assert "Rerun" in urllib.request.urlopen(page, timeout=10).read().decode()
+        assert len(_procs_with(f"--web-viewer-port {wport}")) == 1  # the recorder's child, still up
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(timeout=20) == 0
+        assert _until(lambda: not _procs_with(f"--web-viewer-port {wport}"), 5.0)
+        assert not _listening(wport)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_wall_start_time_is_the_recording_start(tmp_path: Path) -> None:
+    def start_times(path: Path) -> list[int]:
+        return [v[0] for c in RrdReader(path).stream() if c.entity_path == "/__properties"
+                for v in c.to_record_batch().to_pydict().get("RecordingInfo:start_time", [])]
+
+    a = tmp_path / "a.rrd"
+    with RerunSink(N, mode="save", path=a) as sink:
+        sink.set_wall_start_ns(1_700_000_000_123_456_789)
+    assert start_times(a)[-1] == 1_700_000_000_123_456_789  # the last one wins
+    b = tmp_path / "b.rrd"
+    RerunSink(N, metadata={"wall_start_ns": "1700000000000000001"}, mode="save", path=b).close()
+    assert start_times(b)[-1] == 1_700_000_000_000_000_001
