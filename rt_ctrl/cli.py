@@ -315,6 +315,14 @@ def _bus_lines(br) -> list[str]:
             f"rejected {sum(rej.values())} {rej if rej else ''}, foreign {c.get('foreign', 0)}"]
 
 
+def _serve(br: Any) -> None:
+    """--rerun web over a bus: keep the web viewer up after the run (and its summary), like `sim`."""
+    if br.serving:
+        sys.stdout.flush()
+        print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr, flush=True)
+        br.serve_until_stopped()
+
+
 def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True) -> int:
     from rt_ctrl.launch import lockstep_over_bus
 
@@ -325,6 +333,7 @@ def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True
     if br.rows is not None and len(br.rows):
         print(_summary(cfg, br.rows, rep.events, br.wall_s, out, f"sim --bus {bus}"))
     print("\n".join(_bus_lines(br) + [f"  lock-step re-sends: {rep.resends}; plant exit: {br.plant_exit}"]))
+    _serve(br)
     if rep.fault:
         print(f"rt-ctrl: fault: {rep.fault}", file=sys.stderr)
         return 1
@@ -364,10 +373,7 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
     print(f"  loop: {rep.overruns} overruns ({rep.skipped} ticks skipped), {rep.stalls} host stalls, "
           f"{rep.no_new_state} ticks without a new state; exit: {rep.fault or rep.exit_reason}")
     print("\n".join(_bus_lines(br) + [f"  plant exit: {br.plant_exit}"]))
-    if br.serving:  # --rerun web: the recorder keeps the web viewer up after the run, like `sim`
-        sys.stdout.flush()
-        print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr, flush=True)
-        br.serve_until_stopped()
+    _serve(br)
     if rep.fault:
         print(f"rt-ctrl: fault: {rep.fault}", file=sys.stderr)
         return 1

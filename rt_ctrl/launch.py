@@ -171,10 +171,16 @@ class BusRun:
     out: Path | None
     recorder: Any = None  # realtime_run with a Rerun web sink: the recorder, still serving
     serving: str = ""  # ... and the web viewer's URL ("" when nothing serves)
+    viewer: Any = None  # lockstep_over_bus with a Rerun web sink: the sink itself, still serving
 
     def serve_until_stopped(self, poll_s: float = 0.1) -> None:
-        """Keep the recorder's web viewer up until Ctrl-C / SIGTERM (or the recorder ends), then stop it."""
-        rec, self.recorder, self.serving = self.recorder, None, ""
+        """Keep the web viewer up until Ctrl-C / SIGTERM (or the recorder ends), then stop it."""
+        rec, viewer, self.recorder, self.viewer, self.serving = self.recorder, self.viewer, None, None, ""
+        if viewer is not None:  # in this process: the sink's own serve loop, then close
+            try:
+                viewer.serve()
+            finally:
+                viewer.close()
         if rec is None:
             return
         stop = StopFlag()  # the handlers only set a flag; the loop sleeps in short steps
@@ -238,19 +244,30 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
             proc, tmp = spawn_plant(cfg, bus, "lockstep")
     meta = {"controller": cfg.controller.kind, "source": cfg.source, "mode": f"sim --bus {bus}"}
     parts: list[Any] = [McapSink(out, cfg.n, cfg.to_toml(), metadata=meta)] if out else []
+    viewer = None
     if rerun is not None:
         from telemetry.rerun_sink import make_sink
 
         parts.append(make_sink(cfg.n, cfg.to_toml(), meta, **rerun))
+        if parts[-1].mode == "web":
+            viewer = parts[-1]  # kept serving after the run (BusRun.serve_until_stopped), like `sim`
     sink = FanSink(parts) if parts else None
+    done = False
     try:
         rep, rows = run_lockstep(run, cport, sink, float(cfg.section("bus")["resend_ms"]),
                                  float(cfg.section("run")["startup_timeout_s"]), progress=progress)
+        done = True
     finally:
-        if sink is not None:
-            sink.close()
+        for part in parts:
+            if part is viewer and done:
+                part.finish()  # everything sent; still serving
+            else:
+                part.close()
         plant_exit, counters = _stop_nodes(proc, th, stop_plant, cport, pport, tmp)
-    return BusRun(run, rep, rows, counters, plant_exit, None, time.perf_counter() - t0, out)
+    br = BusRun(run, rep, rows, counters, plant_exit, None, time.perf_counter() - t0, out)
+    if viewer is not None:
+        br.viewer, br.serving = viewer, viewer.url
+    return br
 
 
 def recorder_sinks(cfg: Config, extra: list[Any] | None = None) -> list[Any]:

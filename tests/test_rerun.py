@@ -716,15 +716,16 @@ def test_web_ports_asked_for_and_ports_in_use(tmp_path: Path) -> None:
     assert not _listening(gport) and not _listening(wport)
 
 
-def test_sim_web_serves_on_the_ports_asked_until_sigterm(tmp_path: Path) -> None:
+@pytest.mark.parametrize("bus", [[], ["--bus", "zenoh"]], ids=["in-process", "over-zenoh"])
+def test_sim_web_serves_on_the_ports_asked_until_sigterm(tmp_path: Path, bus: list[str]) -> None:
     gport, wport = free_port(), free_port()
-    proc, out, err = _serving_cli(tmp_path, ["sim", "--duration", "1", "--no-log", "--quiet", "--rerun", "web",
+    proc, out, err = _serving_cli(tmp_path, ["sim", *bus, "--duration", "1", "--no-log", "--quiet", "--rerun", "web",
                                              "--grpc-port", str(gport), "--web-port", str(wport)])
     try:
         text = err.read_text() + out.read_text()
         page = f"http://127.0.0.1:{wport}/?url=rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{gport}%2Fproxy"
         assert text.count(f"http://127.0.0.1:{wport}") == 1 and page in text  # the URL, printed once
-        assert "rt-ctrl sim:" in out.read_text()  # the summary came first
+        assert f"rt-ctrl sim{' --bus zenoh' if bus else ''}:" in out.read_text()  # the summary came first
         assert set(_listening(gport)) == {LOOPBACK4} and set(_listening(wport)) == {LOOPBACK4}
         assert "Rerun" in urllib.request.urlopen(page, timeout=10).read().decode()
         (child,) = _procs_with(f"--web-viewer-port {wport}")
