@@ -17,6 +17,7 @@ Joints are numbered from 0 in the text report, audit.md and the figures, as in t
 from __future__ import annotations
 
 import argparse
+import bisect
 import json
 import math
 import os
@@ -37,8 +38,32 @@ else:  # pragma: no cover
 
 EXIT_HELD, EXIT_VIOLATED, EXIT_UNREADABLE = 0, 1, 2
 
-# Event kinds that are faults of the run (each one is a violation).
-FAULT_KINDS = ("fault", "plant_nonfinite", "producer_lost", "producer_stale")
+# Event kinds that are faults of the run (each one is a violation). `divergence` is the safety
+# watchdog's: the control diverged.
+FAULT_KINDS = ("fault", "plant_nonfinite", "producer_lost", "producer_stale", "divergence")
+
+# -- why an envelope violation happened (docs/audit.md, "Loop or control") ------------------
+# A violation interval is the loop's when a loop problem shows within the K periods before its
+# first tick, or on that tick: a host stall, a missed deadline, skipped ticks, a stale state, or a
+# loop event. K = 5 from the s-loop's response time: per joint, ds/dt = (M^-1)_ii (tau - ...), and
+# the law's local gain g makes s contract by g·dt·(M^-1)_ii per tick: 0.5-0.9 beyond the
+# NF-PPC-ED knee at the auto gain (1/(alpha dt)), 0.23-0.4 inside it at omega_tf (TPPC, k/omega^2),
+# for the paper's arm ((M^-1)_ii = 0.10-0.18). That is a time constant of 1-4 periods, and a
+# command is held one more period by the plant. A loop fault therefore shows in s within those
+# 5 periods, and after them the control has had a whole time constant to correct what the fault left.
+LOOP_WINDOW_PERIODS = 5
+# A state older than this many periods above the run's median state age is stale (one missing
+# state, 1 period, is ordinary jitter on a bus; two in a row are not). The median is the
+# baseline because the plant's stamp is on another clock over a bus between hosts.
+STALE_STATE_PERIODS = 1.5
+# A wake-up later than this many periods is a missed deadline (the clock then skips ticks).
+LATE_PERIODS = 1.0
+# rt.stall_periods when the config does not say (rt_ctrl.rt.RateClock counts a stall above it).
+STALL_PERIODS_DEFAULT = 5
+# Events that are loop problems, and fault/watchdog events whose detail says the state stopped.
+LOOP_EVENT_KINDS = ("overrun", "stall", "host_stall", "stale_state", "producer_stale")
+_STATE_FAULT = re.compile(r"state timeout|no new state|stale state", re.IGNORECASE)
+_STATE_FAULT_KINDS = ("fault", "watchdog", "watchdog_trip")
 
 # The checks that make the verdict "violated" (exit 1). Keep in step with docs/audit.md.
 VIOLATION_RULES = {
@@ -140,7 +165,7 @@ def audit_log(log: RunLog) -> dict[str, Any]:
         rep["tick_gaps"] = 0
 
     # -- envelope and the transform ----------------------------------------------------
-    rep["envelope"] = env = _envelope(rows, n, problems)
+    rep["envelope"] = env = _envelope(rows, n, problems, events, dt, _stall_periods(log.config_toml))
     sing, sing_total = _singularities(rows, events, dt)
     rep["singularities"] = sing
     rep["singularity_count"] = sing_total
@@ -181,7 +206,31 @@ def audit_log(log: RunLog) -> dict[str, Any]:
     rep["notes"] = notes
     rep["verdict"] = "violated" if problems else "held"
     rep["exit_code"] = EXIT_VIOLATED if problems else EXIT_HELD
+    rep["verdict_detail"] = _verdict_detail(env, problems)
     return _clean(rep)
+
+
+def _verdict_detail(env: dict[str, Any], problems: list[str]) -> str:
+    """What the verdict line says after VIOLATED: whose the envelope violations are, then the rest."""
+    if not problems:
+        return ""
+    c, lp = env.get("control_violations", 0), env.get("loop_violations", 0)
+    others = sum(1 for p in problems if not p.startswith("envelope:"))
+    parts = []
+    if c:
+        parts.append(f"control: {_n(c, 'interval')}"
+                     + (f"; loop: {_n(lp, 'interval')} after {env['loop_causes']}" if lp else ""))
+    elif lp:
+        parts.append(f"loop only: {_n(lp, 'interval')} after {env['loop_causes']}")
+    else:
+        parts.append("envelope held")
+    if others:
+        parts.append(f"{_n(others, 'other problem')}")
+    return "; ".join(parts)
+
+
+def _n(k: int, what: str) -> str:
+    return f"{k} {what}{'' if k == 1 else 's'}"
 
 
 def _recovered_bytes(path: str) -> int:
@@ -277,11 +326,97 @@ def _dt(rows: np.ndarray, params: dict[str, Any] | None) -> float:
 # -- checks ------------------------------------------------------------------------------
 
 
-def _envelope(rows: np.ndarray, n: int, problems: list[str]) -> dict[str, Any]:
+def _stall_periods(text: str) -> int:
+    """rt.stall_periods from the log's config (the loop's own stall threshold), else the default."""
+    try:
+        v = tomllib.loads(text).get("rt", {}).get("stall_periods") if text.strip() else None
+    except (tomllib.TOMLDecodeError, AttributeError):
+        v = None
+    return int(v) if isinstance(v, int) and not isinstance(v, bool) and v > 0 else STALL_PERIODS_DEFAULT
+
+
+def _onset_rows(rows: np.ndarray) -> list[int]:
+    """Row index of each violation interval's first tick, in metrics.envelope's order (joint, then time)."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bad = ~(np.abs(rows["s"]) / rows["omega"] < 1.0)
+    out: list[int] = []
+    for i in range(bad.shape[1]):
+        f = bad[:, i]
+        out += np.flatnonzero(f & ~np.concatenate(([False], f[:-1]))).tolist()
+    return out
+
+
+_REASONS = {"stall": "host stalls", "late": "missed deadlines", "skipped": "skipped ticks",
+            "stale": "stale states", "overrun": "overruns", "producer_stale": "a stalled controller",
+            "state_timeout": "a state timeout"}
+
+
+def _attribute(rows: np.ndarray, events: list[dict], violations: list[dict[str, Any]], dt: float,
+               stall_periods: int) -> None:
+    """Set `tick_start`, `cause` ("loop" or "control") and `loop_evidence` on each violation interval.
+
+    The window is the LOOP_WINDOW_PERIODS ticks before the interval's first tick and that tick.
+    Untimed rows (all timing columns zero: lock-step, in-process, or a log without them) give no
+    timing evidence; tick gaps and loop events still count."""
+    ticks = rows["tick"].astype(np.int64)
+    timed = any(bool(np.any(rows[c] != 0)) for c in ("lateness_ns", "compute_ns", "state_age_ns")) and dt > 0
+    period_ns = dt * 1e9
+    gaps = np.zeros(len(rows), np.int64)
+    if len(rows) > 1:
+        gaps[1:] = np.maximum(np.diff(ticks) - 1, 0)
+    age = rows["state_age_ns"].astype(np.float64)
+    late = rows["lateness_ns"].astype(np.float64)
+    stale_above = float(np.median(age)) + STALE_STATE_PERIODS * period_ns if timed else math.inf
+    loop_evs = sorted((int(e["tick"]), e["kind"]) for e in events if e["kind"] in LOOP_EVENT_KINDS
+                      or (e["kind"] in _STATE_FAULT_KINDS and _STATE_FAULT.search(e["detail"] or "")))
+    ev_ticks = [k for k, _ in loop_evs]
+    monotonic = bool(np.all(np.diff(ticks) > 0)) if len(ticks) > 1 else True
+    for v, a in zip(violations, _onset_rows(rows)):
+        hi = int(ticks[a])
+        lo = hi - LOOP_WINDOW_PERIODS
+        if monotonic:
+            w = np.arange(int(np.searchsorted(ticks, lo, "left")), a + 1)
+        else:
+            w = np.flatnonzero((ticks >= lo) & (ticks <= hi))
+        skipped = int(gaps[w].sum())
+        kinds = [kind for k, kind in loop_evs[bisect.bisect_left(ev_ticks, lo):] if k <= hi]
+        reasons = []
+        ev: dict[str, Any] = {"window_ticks": [lo, hi], "skipped_ticks": skipped}
+        if timed:
+            mx_age, mx_late = float(age[w].max()), float(late[w].max())
+            stall = bool(mx_late > stall_periods * period_ns)
+            stale = int((age[w] > stale_above).sum())
+            ev.update(max_state_age_us=mx_age / 1e3, stale_ticks=stale, max_lateness_us=mx_late / 1e3, stall=stall)
+            reasons += ["stall"] * stall + ["late"] * (not stall and mx_late > LATE_PERIODS * period_ns)
+            reasons += ["stale"] * bool(stale)
+        else:
+            ev.update(max_state_age_us=None, stale_ticks=0, max_lateness_us=None, stall=False)
+        reasons += ["skipped"] * bool(skipped)
+        ev["events"] = sorted(set(kinds))
+        reasons += [k for k in ("overrun", "producer_stale") if k in kinds]
+        reasons += ["state_timeout"] * any(k in _STATE_FAULT_KINDS for k in kinds)
+        if ("stall" in kinds or "host_stall" in kinds) and "stall" not in reasons:
+            ev["stall"] = True
+            reasons.insert(0, "stall")
+        if "stale_state" in kinds and "stale" not in reasons:
+            reasons.append("stale")
+        ev["reasons"] = [_REASONS[r] for r in dict.fromkeys(reasons)]
+        v["tick_start"] = hi
+        v["cause"] = "loop" if reasons else "control"
+        v["loop_evidence"] = ev
+
+
+def _envelope(rows: np.ndarray, n: int, problems: list[str], events: list[dict] | None = None, dt: float = 0.0,
+              stall_periods: int = STALL_PERIODS_DEFAULT) -> dict[str, Any]:
     if len(rows) == 0:
         return {"held": None, "xi_held": None, "max_ratio": [None] * n, "max_ratio_s": [None] * n,
-                "violation_ticks": [0] * n, "violations": [], "violations_total": 0}
+                "violation_ticks": [0] * n, "violations": [], "violations_total": 0,
+                "control_violations": 0, "loop_violations": 0, "held_by_control": None, "loop_causes": "",
+                "loop_window_periods": LOOP_WINDOW_PERIODS}
     env = metrics.envelope(rows)
+    _attribute(rows, events or [], env["violations"], dt, stall_periods)
+    n_loop = sum(1 for v in env["violations"] if v["cause"] == "loop")
+    causes = [r for v in env["violations"] if v["cause"] == "loop" for r in v["loop_evidence"]["reasons"]]
     xi = np.abs(rows["xi"])
     xi_bad = ~(xi < 1.0)
     out = {
@@ -293,15 +428,23 @@ def _envelope(rows: np.ndarray, n: int, problems: list[str]) -> dict[str, Any]:
         "xi_violation_ticks": [int(xi_bad[:, i].sum()) for i in range(n)],
         "violations": env["violations"][:LIST_LIMIT],
         "violations_total": len(env["violations"]),
+        "control_violations": len(env["violations"]) - n_loop,  # intervals the control let happen
+        "loop_violations": n_loop,  # intervals that followed a loop problem
+        "held_by_control": n_loop == len(env["violations"]),  # no control-caused interval
+        "loop_causes": ", ".join(sorted(set(causes), key=causes.index)),
+        "loop_window_periods": LOOP_WINDOW_PERIODS,
     }
     if not env["held"]:
         for i in range(n):
             iv = [v for v in env["violations"] if v["joint"] == i]
             if iv:
                 worst = max((v["max_ratio"] for v in iv), default=float("inf"))
+                k_loop = sum(1 for v in iv if v["cause"] == "loop")
+                whose = (f"control: {len(iv) - k_loop}" + (f", after loop faults: {k_loop}" if k_loop else "")
+                         if len(iv) > k_loop else "all after loop faults")
                 problems.append(f"envelope: |s| >= omega on joint {i} for {env['violation_ticks'][i]} tick(s) in "
-                                f"{len(iv)} interval(s), first at t = {iv[0]['t_start']:.4f} s, max |s|/omega = "
-                                f"{_g(worst)}")
+                                f"{len(iv)} interval(s) ({whose}), first at t = {iv[0]['t_start']:.4f} s, "
+                                f"max |s|/omega = {_g(worst)}")
     return out
 
 
@@ -514,6 +657,31 @@ def _span(a: float | None, b: float | None) -> str:
     return f"{_g(a, '{:.3f}') if a is not None else '?'}–{_g(b, '{:.3f}') if b is not None else 'end'} s"
 
 
+def _verdict_line(rep: dict[str, Any]) -> str:
+    """`VIOLATED (control: 2 intervals) (exit 1)`, `VIOLATED (loop only: 3 intervals after host stalls) (exit 1)`."""
+    d = rep.get("verdict_detail") or ""
+    return f"{rep['verdict'].upper()}{f' ({d})' if d else ''} (exit {rep['exit_code']})"
+
+
+def _lost_only_after_loop(rep: dict[str, Any]) -> bool:
+    env = rep["envelope"]
+    return bool(env.get("loop_violations")) and env.get("held_by_control") is True
+
+
+def _cause(v: dict[str, Any]) -> str:
+    if v.get("cause") != "loop":
+        return "control"
+    ev = v["loop_evidence"]
+    bits = [", ".join(ev["reasons"])]
+    if ev.get("skipped_ticks"):
+        bits.append(f"{ev['skipped_ticks']} tick(s) skipped")
+    if ev.get("max_state_age_us") is not None:
+        bits.append(f"state age max {ev['max_state_age_us']:.0f} µs")
+    if ev.get("max_lateness_us") is not None:
+        bits.append(f"lateness max {ev['max_lateness_us']:.0f} µs")
+    return f"loop ({'; '.join(bits)})"
+
+
 def format_report(rep: dict[str, Any], limit: int = 6) -> str:
     """The human report (short, sections, units; joints numbered from 0, as in the JSON and /events)."""
     r, n = rep["run"], rep["run"]["n_joints"]
@@ -531,7 +699,9 @@ def format_report(rep: dict[str, Any], limit: int = 6) -> str:
              + (f"; TRUNCATED ({rec['detail']}): recovered {rec['rows_recovered']} rows, "
                 f"{rec['events_recovered']} events, the first {rec['bytes_recovered']} bytes" if rep["truncated"] else
                 "; complete"))
-    L.append(f"  VERDICT     {rep['verdict'].upper()} (exit {rep['exit_code']})")
+    L.append(f"  VERDICT     {_verdict_line(rep)}")
+    if _lost_only_after_loop(rep):
+        L.append("              the envelope was held by the control; lost only after loop faults")
     L.append("")
     env = rep["envelope"]
     hdr = "  ".join(f"{'joint ' + str(i):>10}" for i in range(n))
@@ -543,9 +713,11 @@ def format_report(rep: dict[str, Any], limit: int = 6) -> str:
     if env["violations_total"]:
         L.append(f"  violations: {env['violations_total']} interval(s), "
                  f"{' + '.join(str(k) for k in env['violation_ticks'])} tick(s)")
+        L.append(f"    cause: control {env['control_violations']}, loop {env['loop_violations']} (loop: a loop "
+                 f"problem within {env['loop_window_periods']} periods before the start)")
         for v in env["violations"][:limit]:
             L.append(f"    joint {v['joint']}  {_span(v['t_start'], v['t_end'])}  max |s|/omega "
-                     f"{_g(v['max_ratio'], '{:.5f}')}")
+                     f"{_g(v['max_ratio'], '{:.5f}')}  {_cause(v)}")
         if env["violations_total"] > limit:
             L.append(f"    ... {env['violations_total'] - limit} more (--json lists them)")
     sing = rep["singularities"]
@@ -712,7 +884,11 @@ def write_report(rep: dict[str, Any], log: RunLog, out_dir: str | os.PathLike, f
             paths.append(plots.note_figure("wake-up lateness: not timed\n(lock-step or in-process simulation)",
                                            d / "lateness.png"))
     md = [f"# Audit of `{name}`", "",
-          f"**Verdict: {rep['verdict'].upper()}** (exit {rep['exit_code']})", ""]
+          f"**Verdict: {rep['verdict'].upper()}**"
+          + (f" ({rep['verdict_detail']})" if rep.get("verdict_detail") else "") + f" (exit {rep['exit_code']})", ""]
+    if _lost_only_after_loop(rep):
+        md += ["The envelope was held by the control; it was lost only after loop faults "
+               "(`envelope.held_by_control: true`).", ""]
     if rep["problems"]:
         md += ["## Problems (each makes the verdict violated)", ""] + [f"- {p}" for p in rep["problems"]] + [""]
     if rep["warnings"]:

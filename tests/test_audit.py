@@ -469,3 +469,153 @@ def test_real_time_run_has_loop_timing_and_bus_counters(tmp_path: Path) -> None:
     assert rep["loop"]["source"] == "loop_summary" and rep["loop"]["lateness_us"]["max"] > 0
     assert rep["bus"]["present"] is True and rep["bus"]["accepted"] > 0 and rep["bus"]["seq_gaps"] is not None
     assert rep["telemetry"]["recorder"] is True
+    env = rep["envelope"]  # whatever this host did: every interval is attributed, and the counts add up
+    assert env["control_violations"] + env["loop_violations"] == env["violations_total"]
+    assert isinstance(env["held_by_control"], bool)
+    for v in env["violations"]:
+        assert v["cause"] in ("loop", "control")
+        assert {"max_state_age_us", "skipped_ticks", "stall", "reasons", "window_ticks"} <= set(v["loop_evidence"])
+
+
+# -- why the envelope was lost: the loop or the control --------------------------------
+
+
+@pytest.fixture(scope="module")
+def burst(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """NF-PPC-ED on case 2: s leaves the envelope during the 160 N·m burst (no singularity), lock-step."""
+    return sim(tmp_path_factory.mktemp("cause") / "burst.mcap", "--preset", "paper-case2", "--duration", "13")
+
+
+def _first_onset(log: RunLog) -> int:
+    """Row index (= tick) of the first violation's first tick."""
+    with np.errstate(invalid="ignore", divide="ignore"):
+        bad = ~(np.abs(log.rows["s"]) / log.rows["omega"] < 1.0).all(axis=1)
+    return int(np.flatnonzero(bad)[0])
+
+
+def test_a_lock_step_violation_is_the_controls(burst: Path) -> None:
+    r = run_audit(burst, "--json")
+    assert r.returncode == 1, r.stdout + r.stderr
+    rep = json.loads(r.stdout)
+    env = rep["envelope"]
+    assert rep["singularity_count"] == 0 and rep["loop"]["measured"] is False
+    assert env["violations_total"] == 2 and all(12.0 < v["t_start"] < 12.05 for v in env["violations"])
+    assert [v["cause"] for v in env["violations"]] == ["control", "control"]
+    assert env["control_violations"] == 2 and env["loop_violations"] == 0 and env["held_by_control"] is False
+    ev = env["violations"][0]["loop_evidence"]
+    assert ev["skipped_ticks"] == 0 and ev["stall"] is False and ev["max_state_age_us"] is None
+    assert ev["window_ticks"] == [env["violations"][0]["tick_start"] - audit.LOOP_WINDOW_PERIODS,
+                                  env["violations"][0]["tick_start"]]
+    assert rep["verdict"] == "violated" and rep["verdict_detail"] == "control: 2 intervals"
+    assert any(p.startswith("envelope:") and "(control: 1)" in p for p in rep["problems"])
+    r = run_audit(burst)
+    assert r.returncode == 1 and "VERDICT     VIOLATED (control: 2 intervals) (exit 1)" in r.stdout
+    assert "held by the control" not in r.stdout
+
+
+def test_tppc_singularity_is_the_controls(logs: dict[str, Path]) -> None:
+    rep = audit.audit(logs["fail"])
+    assert rep["envelope"]["violations"] and {v["cause"] for v in rep["envelope"]["violations"]} == {"control"}
+    assert rep["envelope"]["held_by_control"] is False and rep["verdict_detail"].startswith("control: ")
+
+
+def test_a_violation_after_a_state_age_gap_is_the_loops(burst: Path, tmp_path: Path) -> None:
+    log = read_log(burst)
+    a = _first_onset(log)
+    rows = log.rows.copy()
+    rows["state_age_ns"][a - 2] = 100_000_000  # the controller acted on a 100 ms old state two ticks before
+    rep = audit.audit(rewrite(log, tmp_path / "stale.mcap", rows=rows))
+    env = rep["envelope"]
+    assert [v["cause"] for v in env["violations"]] == ["loop", "loop"]  # both joints start at tick a
+    ev = env["violations"][0]["loop_evidence"]
+    assert ev["max_state_age_us"] == pytest.approx(100_000.0) and ev["stale_ticks"] == 1
+    assert ev["reasons"] == ["stale states"] and ev["stall"] is False and ev["skipped_ticks"] == 0
+    assert env["loop_violations"] == 2 and env["control_violations"] == 0 and env["held_by_control"] is True
+    # still exit 1 (the envelope was not held), but the verdict says whose it was
+    assert rep["exit_code"] == 1 and rep["verdict_detail"] == "loop only: 2 intervals after stale states"
+    assert any("(all after loop faults)" in p for p in rep["problems"])
+
+
+def test_a_violation_after_skipped_ticks_and_a_stall_is_the_loops(burst: Path, tmp_path: Path) -> None:
+    log = read_log(burst)
+    a = _first_onset(log)
+    # ticks a-5 .. a-3 skipped (the overrunning tick a-6 is outside the window, its event too), then a
+    # 6 ms late wake-up on tick a-2: a host stall (above rt.stall_periods = 5 periods at 1 kHz)
+    rows = log.rows.copy()
+    rows["lateness_ns"][a - 2] = 6_000_000
+    rows = np.delete(rows, np.s_[a - 5:a - 2])
+    overrun = ev("overrun", f"skipped to tick {a - 2}; 3 skipped so far", (a - 6) / 1000, a - 6)
+    p = rewrite(log, tmp_path / "skip.mcap", rows=rows, extra_events=[overrun])
+    r = run_audit(p, "--json")
+    assert r.returncode == 1
+    rep = json.loads(r.stdout)
+    assert rep["tick_gaps"] == 3 and rep["loop"]["overruns"] == 1
+    env = rep["envelope"]
+    assert {v["cause"] for v in env["violations"]} == {"loop"}
+    ev0 = env["violations"][0]["loop_evidence"]
+    assert ev0["skipped_ticks"] == 3 and ev0["stall"] is True and ev0["events"] == []
+    assert ev0["reasons"] == ["host stalls", "skipped ticks"] and ev0["max_lateness_us"] == pytest.approx(6000.0)
+    assert env["held_by_control"] is True
+    assert rep["verdict_detail"] == "loop only: 2 intervals after host stalls, skipped ticks; 1 other problem"
+    r = run_audit(p)
+    assert "VERDICT     VIOLATED (loop only: 2 intervals after host stalls, skipped ticks; 1 other problem) " \
+           "(exit 1)" in r.stdout
+    assert "the envelope was held by the control; lost only after loop faults" in r.stdout
+    assert "loop (host stalls, skipped ticks; 3 tick(s) skipped" in r.stdout
+
+
+@pytest.mark.parametrize("kind, detail", [("overrun", "skipped to tick 9; 1 skipped so far"),
+                                          ("stale_state", "state 120 ms old"),
+                                          ("fault", "plant state timeout: no new state for 101.0 ms")])
+def test_loop_events_in_the_window_make_it_the_loops(burst: Path, tmp_path: Path, kind: str, detail: str) -> None:
+    log = read_log(burst)
+    a = _first_onset(log)
+    rep = audit.audit(rewrite(log, tmp_path / "ev.mcap", extra_events=[ev(kind, detail, (a - 1) / 1000, a - 1)]))
+    v = rep["envelope"]["violations"][0]
+    assert v["cause"] == "loop" and v["loop_evidence"]["events"] == [kind]
+
+
+def test_loop_problems_before_the_window_leave_it_the_controls(burst: Path, tmp_path: Path) -> None:
+    log = read_log(burst)
+    a = _first_onset(log)
+    K = audit.LOOP_WINDOW_PERIODS
+    rows = log.rows.copy()
+    rows["state_age_ns"][a - K - 1] = 100_000_000  # one tick before the window
+    rows["lateness_ns"][a - K - 1] = 100_000_000
+    rows = np.delete(rows, np.s_[a - K - 4:a - K - 1])  # the first row after the gap is outside the window too
+    ovr = ev("overrun", "skipped", (a - K - 5) / 1000, a - K - 5)
+    rep = audit.audit(rewrite(log, tmp_path / "early.mcap", rows=rows, extra_events=[ovr]))
+    assert {v["cause"] for v in rep["envelope"]["violations"]} == {"control"}
+    assert rep["envelope"]["held_by_control"] is False
+    # the same gap ending on the window's first tick is in it
+    rows = np.delete(log.rows, np.s_[a - K - 3:a - K])
+    rep = audit.audit(rewrite(log, tmp_path / "edge.mcap", rows=rows))
+    assert {v["cause"] for v in rep["envelope"]["violations"]} == {"loop"}
+    assert rep["envelope"]["violations"][0]["loop_evidence"]["skipped_ticks"] == 3
+
+
+def test_a_state_age_offset_is_not_staleness(burst: Path, tmp_path: Path) -> None:
+    """Over a bus between hosts the plant's stamp is another clock: a constant age is a baseline."""
+    log = read_log(burst)
+    rows = log.rows.copy()
+    rows["state_age_ns"] = 7_000_000_000 + 250_000
+    rep = audit.audit(rewrite(log, tmp_path / "offset.mcap", rows=rows))
+    assert rep["loop"]["measured"] is True
+    assert {v["cause"] for v in rep["envelope"]["violations"]} == {"control"}
+    a = _first_onset(log)
+    rows["state_age_ns"][a] += 2_000_000  # two periods older than usual on the first tick: stale
+    rep = audit.audit(rewrite(log, tmp_path / "offset2.mcap", rows=rows))
+    assert {v["cause"] for v in rep["envelope"]["violations"]} == {"loop"}
+
+
+def test_divergence_events_are_faults(logs: dict[str, Path], tmp_path: Path) -> None:
+    log = read_log(logs["held"])
+    detail = "joint 1: |s|/omega grew for 50 ticks; safe torque"
+    p = rewrite(log, tmp_path / "div.mcap", extra_events=[ev("divergence", detail, 2.0, 2000)])
+    r = run_audit(p, "--json")
+    assert r.returncode == 1
+    rep = json.loads(r.stdout)
+    assert rep["faults"] == [{"t": 2.0, "tick": 2000, "kind": "divergence", "joint": -1, "detail": detail}]
+    assert rep["problems"] == [f"divergence at t = 2.0000 s: {detail}"]
+    assert rep["envelope"]["held_by_control"] is True and rep["verdict_detail"] == "envelope held; 1 other problem"
+    assert f"divergence: {detail}" in run_audit(p).stdout
