@@ -2,14 +2,17 @@
 
 Paced mode (hardware-in-the-loop style): a fixed-rate loop on the wall clock. Until the first
 command arrives the arm holds its initial state (brakes on) and its time stays 0. Each period it
-publishes the state sampled at the period start, latches the newest valid command at
-`plant.apply_phase` of the period (zero-order hold; the previous command holds until then),
-and integrates the period. A command older than `safety.command_timeout_ms` trips the
-watchdog: the safe torque is held until commands come back.
+publishes the state sampled at the period start (as its sensor measures it, `plant.noise_*`,
+`plant.encoder_bits`), latches the newest valid command at `rt.apply_phase` of the period
+(zero-order hold; the previous command holds until then), and integrates the period. A command
+older than `safety.command_timeout_ms` trips the watchdog: the safe torque is held until
+commands come back.
 
-Lock-step mode: publishes state k, waits for the command answering it, integrates one period,
-publishes state k + 1. Each side re-sends its last message when the other is silent for
-`bus.resend_ms`, so a lost frame does not stall the run.
+Lock-step mode: publishes state k (measured), waits for the command answering it, integrates one
+period with the plant's lock-step timing (`Plant.advance`: `plant.delay_periods`,
+`plant.apply_phase`, as `rt-ctrl sim` in one process), publishes state k + 1. Each side re-sends
+its last message when the other is silent for `bus.resend_ms`, so a lost frame does not stall
+the run (a re-sent state is the same measurement, not a new sample).
 """
 
 from __future__ import annotations
@@ -50,18 +53,25 @@ class PlantReport:
 
 
 def warm_up(plant: Plant, tau: np.ndarray, apply_phase: float) -> None:
-    """Run the integrator once (numba cache load or compile) and restore the state."""
+    """Run the integrator and the sensor once (numba cache load or compile) and restore the state."""
     q, dq = plant.q.copy(), plant.dq.copy()
     plant.step_latched(0.0, 1e-3, tau, tau, apply_phase)
     plant.step(0.0, 1e-3, tau)
     plant.q[:] = q
     plant.dq[:] = dq
+    if plant.sensor is not None:
+        plant.measure()
+        plant.sensor.reset()
 
 
 def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float, command_timeout_ms: float,
               safe_torque: np.ndarray, clock_factory: Callable, max_periods: int | None = None,
               log: Callable[[str], None] = print, stop: StopFlag | None = None) -> PlantReport:
-    """The paced plant loop; returns when the controller says stop, on SIGTERM/SIGINT, or after max_periods."""
+    """The paced plant loop; returns when the controller says stop, on SIGTERM/SIGINT, or after max_periods.
+
+    `apply_phase` is the latch point (`rt.apply_phase`); the plant's own lock-step timing
+    (`plant.apply_phase`, `plant.delay_periods`) is not used here: the bus gives the real one.
+    """
     n = plant.n
     rep = PlantReport()
     stop = stop or StopFlag.install()
@@ -90,8 +100,9 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
         late = clock.wait()
         now = time.monotonic_ns()
         t = 0.0 if k0 is None else (k - k0) * dt
-        st.q[:] = plant.q
-        st.dq[:] = plant.dq
+        plant.measure()
+        st.q[:] = plant.q_meas
+        st.dq[:] = plant.dq_meas
         st.seq = k
         st.stamp_ns = now
         st.cmd_seq = applied_seq
@@ -158,14 +169,15 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
     applied_seq = -1
 
     def publish() -> None:
-        st.q[:] = plant.q
-        st.dq[:] = plant.dq
+        st.q[:] = plant.q_meas
+        st.dq[:] = plant.dq_meas
         st.seq = k
         st.stamp_ns = time.monotonic_ns()
         st.cmd_seq = applied_seq
         st.t = k * dt
         port.send_state(st)
 
+    plant.measure()
     publish()
     while not stop.flag:
         if not port.wait_cmd(cmd, resend_ms * 1e-3):
@@ -184,8 +196,9 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
             continue  # an answer to an older state (a re-send crossed ours): ignore
         rep.commands += 1
         applied_seq = cmd.seq
-        plant.step(k * dt, dt, cmd.tau)
+        plant.advance(k * dt, dt, cmd.tau)
         k += 1
+        plant.measure()
         publish()
     rep.periods = k
     if not rep.exit_reason:

@@ -39,10 +39,12 @@ SCHEMA: dict[str, dict[str, str]] = {
     "run": {"duration": "float+", "rate_hz": "float+", "startup_timeout_s": "float+"},
     "rt": {"enabled": "bool", "priority": "int+", "cpu": "int>=0", "plant_priority": "int+", "plant_cpu": "int>=0",
            "lock_memory": "bool", "freeze_gc": "bool", "spin_us": "float>=0", "stall_periods": "int+",
-           "dma_latency": "bool", "phase_us": "float>=0", "align": "str:stamp|arrival"},
+           "dma_latency": "bool", "phase_us": "float>=0", "align": "str:stamp|arrival", "apply_phase": "float>=0"},
     "plant": {"model": "str:paper-2dof", "q0": "joints", "dq0": "joints", "substeps": "int+",
               "torque_limit": "joints+?", "m": "joints+", "l": "joints+", "J": "joints+", "g": "float>=0",
-              "friction": "joints>=0", "apply_phase": "float>=0"},
+              "friction": "joints>=0", "apply_phase": "float>=0", "delay_periods": "int>=0",
+              "noise_q": "joints>=0", "noise_dq": "joints>=0", "encoder_bits": "int>=0",
+              "velocity_filter_hz": "float>=0", "noise_seed": "int>=0"},
     "disturbance": {"base": "str:paper|none", "burst": "bursts"},
     "reference": {"kind": "str:paper-circle|setpoint|sine", "radius": "float>=0", "target": "joints",
                   "offset": "joints", "amplitude": "joints", "freq_hz": "joints", "phase": "joints"},
@@ -63,10 +65,11 @@ DEFAULTS: dict[str, Any] = {
     "run": {"duration": 20.0, "rate_hz": 1000.0, "startup_timeout_s": 15.0},
     "rt": {"enabled": True, "priority": 80, "cpu": 1, "plant_priority": 70, "plant_cpu": 0, "lock_memory": True,
            "freeze_gc": True, "spin_us": 80.0, "stall_periods": 5, "dma_latency": True, "phase_us": 250.0,
-           "align": "stamp"},
+           "align": "stamp", "apply_phase": 0.7},
     "plant": {"model": "paper-2dof", "q0": [0.4, 0.4], "dq0": [0.0, 0.0], "substeps": 10, "torque_limit": [],
               "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5],
-              "apply_phase": 0.7},
+              "apply_phase": 0.7, "delay_periods": 0, "noise_q": 0.0, "noise_dq": 0.0, "encoder_bits": 0,
+              "velocity_filter_hz": 200.0, "noise_seed": 0},
     "disturbance": {"base": "paper", "burst": []},
     "reference": {"kind": "paper-circle", "radius": 0.8, "target": [0.0], "offset": [0.0],
                   "amplitude": [0.0], "freq_hz": [0.0], "phase": [0.0]},
@@ -344,8 +347,15 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                     safe_torque=broadcast(s["safe_torque"], n, "safety.safe_torque"),
                     on_singular=s["on_singular"], latch=bool(s["latch"]))
     rate = float(raw["run"]["rate_hz"])
-    if not raw["plant"]["apply_phase"] < 1.0:
-        raise ConfigError("config: plant.apply_phase must be in [0, 1) (fraction of the period)")
+    for sec in ("plant", "rt"):
+        if not raw[sec]["apply_phase"] < 1.0:
+            raise ConfigError(f"config: {sec}.apply_phase must be in [0, 1) (fraction of the period), "
+                              f"got {raw[sec]['apply_phase']!r}")
+    if not raw["plant"]["delay_periods"] <= 100:
+        raise ConfigError(f"config: plant.delay_periods must be an integer 0-100 (whole periods), "
+                          f"got {raw['plant']['delay_periods']!r}")
+    if not (raw["plant"]["encoder_bits"] == 0 or 8 <= raw["plant"]["encoder_bits"] <= 32):
+        raise ConfigError(f"config: plant.encoder_bits must be 0 (off) or 8-32, got {raw['plant']['encoder_bits']!r}")
     if raw["run"]["duration"] * rate < 1:
         raise ConfigError("config: run.duration is shorter than one control period")
     return Config(raw=raw, n=n, controller=ctrl, safety=saf, source=origin, omega0_auto=c["omega0"] == "auto")

@@ -128,7 +128,7 @@ def plant_node(cfg: Config, port: PlantPort, mode: str, log=None, stop: StopFlag
     if rt:
         log("plant " + setup.report())
     try:
-        return node.run_paced(plant, port, cfg.rate_hz, float(cfg.section("plant")["apply_phase"]),
+        return node.run_paced(plant, port, cfg.rate_hz, float(cfg.section("rt")["apply_phase"]),
                               cfg.safety.command_timeout_ms, np.array(cfg.safety.safe_torque),
                               clock_factory(cfg), log=log, stop=stop)
     finally:

@@ -1,8 +1,11 @@
 """Building a run from a Config, and the lock-step simulation (in one process, as fast as possible).
 
-Sampling (docs/architecture.md, "One tick"): tick i has t = i·dt; the state is the plant's at t; the torque
-computed at t is held over [t, t + dt); row i holds t, the state at t, the controller's
-internals at t and the torque computed at t.
+Sampling (docs/architecture.md, "One tick"): tick i has t = i·dt; the state is the plant's at t,
+as its sensor measures it (`plant.noise_*`, `plant.encoder_bits`; off by default); the torque
+computed at t is applied from t + (D + apply_phase)·dt (`plant.delay_periods` = D,
+`plant.apply_phase`; the previous command holds until then, zero torque before the first) — with
+both 0, over [t, t + dt) (ideal zero-order hold, the paper presets); row i holds t, the measured
+state at t, the controller's internals at t and the torque computed at t.
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ import numpy as np
 from plant_emulator.disturbance import Disturbance
 from plant_emulator.models import paper_2dof
 from plant_emulator.plant import Plant
+from plant_emulator.sensor import Sensor
 from rt_ctrl import reference as refmod
 from rt_ctrl.config import Config, ConfigError, load_config
 from rt_ctrl.envelope import omega0_auto
@@ -32,7 +36,15 @@ class Sink(Protocol):
     def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None: ...
 
 
+def build_sensor(cfg: Config) -> Sensor:
+    """The measurement model of cfg's `plant.noise_*`, `encoder_bits`, `velocity_filter_hz` (sampled every period)."""
+    p = cfg.section("plant")
+    return Sensor(cfg.n, 1.0 / cfg.rate_hz, cfg.joints("plant", "noise_q"), cfg.joints("plant", "noise_dq"),
+                  int(p["encoder_bits"]), float(p["velocity_filter_hz"]), int(p["noise_seed"]))
+
+
 def build_plant(cfg: Config) -> Plant:
+    """The plant of cfg, with its lock-step timing (`apply_phase`, `delay_periods`) and its sensor."""
     p = cfg.section("plant")
     n = cfg.n
     model = paper_2dof(m=cfg.joints("plant", "m"), l=cfg.joints("plant", "l"), J=cfg.joints("plant", "J"),
@@ -41,7 +53,9 @@ def build_plant(cfg: Config) -> Plant:
     bursts = [dict(b, amplitude=_bc(b["amplitude"], n)) for b in d["burst"]]
     dist = Disturbance.make(d["base"], n, bursts)
     lim = cfg.joints("plant", "torque_limit") if p["torque_limit"] != [] else None
-    return Plant(model, dist, cfg.joints("plant", "q0"), cfg.joints("plant", "dq0"), int(p["substeps"]), lim)
+    return Plant(model, dist, cfg.joints("plant", "q0"), cfg.joints("plant", "dq0"), int(p["substeps"]), lim,
+                 apply_phase=float(p["apply_phase"]), delay_periods=int(p["delay_periods"]),
+                 sensor=build_sensor(cfg))
 
 
 def _bc(v: Any, n: int) -> list[float]:
@@ -177,8 +191,10 @@ def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: 
     """Run the lock-step simulation in this process over ticks [start, stop); rows go to `sink`.
 
     With reset=False the plant and controller continue from their current state (used to
-    branch many runs from one snapshot). A run from tick 0 gives the sink its wall-clock
-    start, wall_clock() when the simulation starts (see set_wall_start).
+    branch many runs from one snapshot; the plant's command path and sensor continue too).
+    A run from tick 0 gives the sink its wall-clock start, wall_clock() when the simulation
+    starts (see set_wall_start). The controller and the rows see the plant's measured state
+    (`plant.q_meas`: the true state itself when the sensor is off).
     """
     plant, ref, ctrl, dt = run.plant, run.ref, run.ctrl, run.dt
     stop = run.ticks if stop is None else stop
@@ -190,7 +206,9 @@ def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: 
     rb = RowBlock(n, min(block, max(n_ticks, 1)))
     kept = np.zeros(n_ticks, dtype=rb.rows.dtype) if keep_rows else None
     tau = np.zeros(n)
-    q, dq = plant.q, plant.dq
+    q, dq = plant.q_meas, plant.dq_meas
+    measure = plant.measure if plant.sensor is not None else None
+    advance = plant.advance
     q_d, dq_d = ref.q_d, ref.dq_d
     R = ref.R
     S = ctrl.S
@@ -205,6 +223,8 @@ def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: 
     pos = 0
     for i in range(start, stop):
         t = i * dt
+        if measure is not None:
+            measure()
         reference_kernel(t, R, q_d, dq_d)
         step(t, q, dq, q_d, dq_d, tau)
         if ctrl.flags:
@@ -214,7 +234,7 @@ def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: 
                     sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
         tap_row(Fb, Ib, r, cols, t, i, q, dq, q_d, dq_d, S, tau, 0, 0, 0)
         r += 1
-        plant.step(t, dt, tau)
+        advance(t, dt, tau)
         if r == rb.capacity or i == stop - 1:
             chunk = rb.rows[:r]
             if kept is not None:
@@ -226,7 +246,7 @@ def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: 
             if progress is not None:
                 progress(i + 1 - start, n_ticks)
     wall = time.perf_counter() - t_wall
-    if not all(math.isfinite(x) for x in q):
+    if not all(math.isfinite(x) for x in plant.q):
         events.append(dict(t=stop * dt, tick=stop, kind="plant_nonfinite", joint=-1,
                            detail="plant state is not finite"))
     return SimResult(kept, events, n_ticks, wall, ctrl.fault, ctrl.singular_ticks)
