@@ -54,10 +54,12 @@ SCHEMA: dict[str, dict[str, str]] = {
     "bus.can": {"interface": "str", "channel": "str", "fd": "bool", "bitrate": "int+"},
     "telemetry": {"publish": "bool", "publish_listen": "strlist", "ring_capacity": "int+"},
     "safety": {"state_timeout_ms": "float+", "command_timeout_ms": "float+", "torque_limit": "joints+?",
-               "safe_torque": "joints", "on_singular": "str:zero|hold", "latch": "bool"},
+               "safe_torque": "joints", "on_singular": "str:zero|hold", "latch": "bool",
+               "divergence_ratio": "float>=0", "divergence_ms": "float+", "saturation_ms": "float>=0"},
     "controller": {"kind": "kind", "k": "joints+", "lambda": "joints+", "omega0": "auto|joints+",
                    "omega_tf": "joints+", "t_f": "joints+", "tau": "joints+", "t_s": "joints+",
-                   "gain_max": "auto|joints+", "alpha": "float+", "gain_margin": "float+"},
+                   "gain_max": "auto|joints+", "alpha": "float+", "gain_margin": "float+",
+                   "pd_gain": "auto|joints+", "ctc_bandwidth": "auto|joints+"},
 }
 BURST_KEYS = {"t0": "float>=0", "width": "float+", "shape": "str:step|half-sine", "amplitude": "joints"}
 
@@ -79,9 +81,11 @@ DEFAULTS: dict[str, Any] = {
             "can": {"interface": "virtual", "channel": "rtctrl", "fd": False, "bitrate": 1000000}},
     "telemetry": {"publish": False, "publish_listen": ["tcp/127.0.0.1:7448"], "ring_capacity": 16384},
     "safety": {"state_timeout_ms": 100.0, "command_timeout_ms": 100.0, "torque_limit": [], "safe_torque": [0.0],
-               "on_singular": "zero", "latch": True},
+               "on_singular": "zero", "latch": True, "divergence_ratio": 10.0, "divergence_ms": 50.0,
+               "saturation_ms": 500.0},
     "controller": {"kind": "recommended", "k": 2.0, "lambda": 20.0, "omega0": 1.0, "omega_tf": 0.03,
-                   "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": "auto", "alpha": 0.197, "gain_margin": 1.0},
+                   "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": "auto", "alpha": 0.197, "gain_margin": 1.0,
+                   "pd_gain": "auto", "ctc_bandwidth": "auto"},
 }
 
 MODEL_JOINTS = {"paper-2dof": 2}
@@ -98,6 +102,12 @@ class ControllerCfg:
     tau: list[float]
     t_s: list[float]
     gain_max: list[float]
+    # the baselines: pd's K and ctc's K_c (resolved), ctc's nominal model (plant.m, l, J, g, friction) and
+    # the [reference] section it takes q̈_d from
+    pd_gain: list[float] | None = None
+    ctc_bandwidth: list[float] | None = None
+    model: dict[str, Any] | None = None
+    reference: dict[str, Any] | None = None
 
 
 @dataclass
@@ -108,6 +118,11 @@ class SafetyCfg:
     safe_torque: list[float]
     on_singular: str
     latch: bool
+    # divergence watchdog, in ticks of the control rate (0 ticks or ratio 0: that criterion off)
+    divergence_ratio: float = 10.0
+    divergence_ticks: int = 50
+    saturation_ticks: int = 500
+    period_ms: float = 1.0
 
 
 @dataclass
@@ -146,6 +161,8 @@ class Config:
             raw["controller"]["omega0"] = self.controller.omega0
         raw["controller"]["kind"] = self.controller.kind
         raw["controller"]["gain_max"] = self.controller.gain_max
+        raw["controller"]["pd_gain"] = self.controller.pd_gain
+        raw["controller"]["ctc_bandwidth"] = self.controller.ctc_bandwidth
         return dumps_toml(raw)
 
 
@@ -155,6 +172,16 @@ def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float) -> list[float]:
     if c["gain_max"] == "auto":
         return [float(c["gain_margin"]) * rate_hz / float(c["alpha"])] * n
     return broadcast(c["gain_max"], n, "controller.gain_max")
+
+
+def baseline_gains_rule(c: dict[str, Any], n: int, rate_hz: float, gain_max: list[float]) -> tuple[list[float],
+                                                                                                 list[float]]:
+    """`pd_gain = "auto"`: the resolved gain_max (the recommended law's cap); `ctc_bandwidth = "auto"`:
+    0.1 · rate_hz rad/s, so K_c · dt = 0.1 (no overshoot with up to two periods of delay; docs/controllers.md)."""
+    pd = list(gain_max) if c["pd_gain"] == "auto" else broadcast(c["pd_gain"], n, "controller.pd_gain")
+    kc = [0.1 * rate_hz] * n if c["ctc_bandwidth"] == "auto" else broadcast(c["ctc_bandwidth"], n,
+                                                                           "controller.ctc_bandwidth")
+    return pd, kc
 
 
 def broadcast(value: Any, n: int, name: str) -> list[float]:
@@ -333,6 +360,10 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                          t_f=broadcast(c["t_f"], n, "controller.t_f"), tau=broadcast(c["tau"], n, "tau"),
                          t_s=broadcast(c["t_s"], n, "controller.t_s"),
                          gain_max=gain_max_rule(c, n, float(raw["run"]["rate_hz"])))
+    ctrl.pd_gain, ctrl.ctc_bandwidth = baseline_gains_rule(c, n, float(raw["run"]["rate_hz"]), ctrl.gain_max)
+    ctrl.model = {key: broadcast(raw["plant"][key], n, f"plant.{key}") for key in ("m", "l", "J", "friction")}
+    ctrl.model["g"] = float(raw["plant"]["g"])
+    ctrl.reference = copy.deepcopy(raw["reference"])
     for i in range(n):
         if not 0.0 < ctrl.tau[i] < 0.5:
             raise ConfigError(f"config: controller.tau must satisfy 0 < tau < 0.5 (paper, Theorem 1), "
@@ -346,6 +377,11 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                     command_timeout_ms=float(s["command_timeout_ms"]), torque_limit=lim,
                     safe_torque=broadcast(s["safe_torque"], n, "safety.safe_torque"),
                     on_singular=s["on_singular"], latch=bool(s["latch"]))
+    per_ms = float(raw["run"]["rate_hz"]) / 1000.0  # ticks per ms
+    saf.divergence_ratio = float(s["divergence_ratio"])
+    saf.divergence_ticks = max(1, round(float(s["divergence_ms"]) * per_ms))
+    saf.saturation_ticks = max(1, round(float(s["saturation_ms"]) * per_ms)) if s["saturation_ms"] > 0 else 0
+    saf.period_ms = 1.0 / per_ms
     rate = float(raw["run"]["rate_hz"])
     for sec in ("plant", "rt"):
         if not raw[sec]["apply_phase"] < 1.0:

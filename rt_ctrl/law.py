@@ -1,6 +1,7 @@
-"""The control laws: TPPC, the paper's NF-PPC as printed, and the project's NF-PPC-ED.
+"""The control laws: TPPC, the paper's NF-PPC as printed, the project's NF-PPC-ED, and two baselines,
+PD on s (`pd`) and computed torque with the nominal model (`ctc`).
 
-All three share one kernel; the per-tick step allocates nothing. Equation numbers are
+All share one kernel; the per-tick step allocates nothing. Equation numbers are
 the paper's (docs/controllers.md says where the paper needs care).
 """
 
@@ -13,9 +14,17 @@ from typing import Any
 import numpy as np
 from numba import njit
 
+from plant_emulator.models import PAPER_2DOF_DEFAULTS, paper_2dof, paper_2dof_terms
 from rt_ctrl.envelope import omega
 from rt_ctrl.kinds import KINDS, canonical_kind
+from rt_ctrl.reference import reference_accel, reference_block
 from rt_ctrl.safety import (
+    DIV_JOINT,
+    DIV_NAMES,
+    DIV_REASON,
+    DIV_SATURATION,
+    DIV_TICKS,
+    DIV_VALUE,
     EV_LIMITED,
     EV_SHIFT_END,
     EV_SHIFT_START,
@@ -23,19 +32,31 @@ from rt_ctrl.safety import (
     EV_SINGULAR_END,
     ON_SINGULAR,
     apply_safety,
+    divergence_watchdog,
 )
 from rt_ctrl.shift import psi
 
 # Rows of the parameter block P[row, joint].
-P_K, P_LAM, P_W0, P_WTF, P_TF, P_TAU, P_TS, P_GMAX, P_LIMIT, P_SAFE = range(10)
-N_PARAMS = 10
+# P_PD: pd's K; P_KC: ctc's K_c; P[P_REF:P_REF + 4] is ctc's reference block (rt_ctrl.reference R rows).
+P_K, P_LAM, P_W0, P_WTF, P_TF, P_TAU, P_TS, P_GMAX, P_LIMIT, P_SAFE, P_PD, P_KC, P_REF = range(13)
+N_PARAMS = P_REF + 4
 # Rows of the internals block S[row, joint] (telemetry reads these).
+# S_NRATIO, S_NSAT: the divergence watchdog's counters; ctc's work rows: S_DDQD q̈_d, S_H the nominal
+# bias Ĉq̇ + Ĝ + F̂, S_V v = q̈_d − Λė − K_c s, and S[S_M:S_M + 2] M̂(q) (2 joints).
 (S_E, S_DE, S_S, S_W, S_DW, S_PSI, S_DPSI, S_XI, S_EPS, S_TAURAW, S_SING, S_SHIFT, S_T1, S_RHO,
- S_WCACHE, S_WINDOWS) = range(16)
-N_STATE = 16
-# Scalar block F[...].
-F_FAULT, F_SING_TICKS, F_LIMIT_TICKS, F_STEPS = range(4)
-N_SCALARS = 4
+ S_WCACHE, S_WINDOWS, S_NRATIO, S_NSAT, S_DDQD, S_H, S_V, S_M) = range(22)
+N_STATE = S_M + 2
+# Scalar block F[...]: run state up to F_CFG (cleared by reset; F[F_DIV:F_DIV + 4] is the divergence
+# watchdog's info, safety.DIV_*), then configuration: the watchdog's ratio and tick counts and
+# ctc's nominal model (the plant_emulator.models.paper_2dof parameter vector).
+F_FAULT, F_SING_TICKS, F_LIMIT_TICKS, F_STEPS, F_DIV = 0, 1, 2, 3, 4
+F_CFG = F_DIV + 4
+F_DIV_RATIO, F_DIV_TICKS, F_SAT_TICKS, F_MODEL = F_CFG, F_CFG + 1, F_CFG + 2, F_CFG + 3
+N_MODEL = 9
+N_SCALARS = F_MODEL + N_MODEL
+# |ξ| is clipped to this for ε = atanh(ξ) in the baselines (which have no barrier): ε stays finite.
+XI_CLIP = 1.0 - 1e-12
+KIND_PD, KIND_CTC = KINDS["pd"], KINDS["ctc"]
 
 
 @njit(cache=True, nogil=True)
@@ -98,6 +119,13 @@ def step_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq
     """One control step for every joint; writes the command into `out`, returns event bits."""
     n = q.shape[0]
     ev = 0
+    if kind == KIND_CTC:
+        # u = M̂(q) v + Ĉ(q, q̇)q̇ + Ĝ(q) + F̂(q̇), v = q̈_d − Λė − K_c s: nominally q̈ = v, so ṡ = −K_c s.
+        reference_accel(t, P[P_REF:P_REF + 4], S[S_DDQD])
+        paper_2dof_terms(F[F_MODEL:F_MODEL + N_MODEL], q, dq, S[S_M:S_M + 2], S[S_H])
+        for j in range(n):
+            e, de, s = sliding_error(q[j], dq[j], q_d[j], dq_d[j], P[P_LAM, j])
+            S[S_V, j] = S[S_DDQD, j] - P[P_LAM, j] * de - P[P_KC, j] * s
     for i in range(n):
         k = P[P_K, i]
         e, de, s = sliding_error(q[i], dq[i], q_d[i], dq_d[i], P[P_LAM, i])
@@ -127,7 +155,17 @@ def step_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq
                 shifting = 1.0
         theta = p * s  # (19)
         xi = theta / w  # (12)
-        if kind == 2:
+        if kind >= KIND_PD:  # pd, ctc
+            # Baselines: no barrier, no shift (ψ = 1); ξ = s/ω and a clipped ε only for telemetry.
+            if kind == KIND_PD:
+                u = -P[P_PD, i] * s  # u = −K s
+            else:
+                u = S[S_H, i]
+                for j in range(n):
+                    u += S[S_M + i, j] * S[S_V, j]
+            eps = eps_of_xi(min(max(xi, -XI_CLIP), XI_CLIP)) if math.isfinite(xi) else math.nan
+            sing = not math.isfinite(u)  # only a non-finite input: there is no |ξ| < 1 to lose
+        elif kind == 2:
             # NF-PPC-ED: beyond the knee ρ where the barrier's local gain k g'(ξ)/ω² reaches
             # gain_max, shift s by ψ = ρω/|s| (so |ξ| = ρ) and continue the law on its tangent.
             gamma = P[P_GMAX, i] * w * w / k
@@ -171,6 +209,8 @@ def step_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq
         S[S_XI, i] = xi
         S[S_EPS, i] = eps
         S[S_TAURAW, i] = u
+    ev |= divergence_watchdog(q, dq, S[S_S], S[S_W], S[S_TAURAW], P[P_LIMIT], F[F_DIV_RATIO], int(F[F_DIV_TICKS]),
+                              int(F[F_SAT_TICKS]), S[S_NRATIO], S[S_NSAT], F, F[F_DIV:F_DIV + 4])
     ev |= apply_safety(S[S_TAURAW], S[S_SING], P[P_LIMIT], P[P_SAFE], policy, latch, F, out)
     for i in range(n):
         if S[S_SING, i] != 0.0:
@@ -192,11 +232,20 @@ def _per_joint(value: Any, n: int, name: str) -> np.ndarray:
 
 
 class Controller:
-    """A controller for n joints; `step` allocates nothing and fills the internals arrays."""
+    """A controller for n joints; `step` allocates nothing and fills the internals arrays.
+
+    `pd_gain` (default: gain_max) is the `pd` baseline's K; `ctc_bandwidth` K_c, `model` (the
+    paper_2dof parameter vector of the nominal arm, default the paper's) and `reference` (the
+    4×n block of rt_ctrl.reference, for q̈_d; default none, q̈_d = 0) serve `ctc`. The divergence
+    watchdog (safety.divergence_watchdog) counts in ticks; `period_ms` only labels its events.
+    """
 
     def __init__(self, kind: str, n_joints: int, k: Any, lam: Any, omega0: Any, omega_tf: Any, t_f: Any,
                  tau: Any, t_s: Any, gain_max: Any = 5000.0, torque_limit: Sequence[float] | None = None,
-                 safe_torque: Any = 0.0, on_singular: str = "zero", latch: bool = True) -> None:
+                 safe_torque: Any = 0.0, on_singular: str = "zero", latch: bool = True, pd_gain: Any = None,
+                 ctc_bandwidth: Any = 100.0, model: Any = None, reference: Any = None,
+                 divergence_ratio: float = 10.0, divergence_ticks: int = 50, saturation_ticks: int = 500,
+                 period_ms: float = 1.0) -> None:
         self.kind = canonical_kind(kind)
         self.n = int(n_joints)
         n = self.n
@@ -204,14 +253,34 @@ class Controller:
         for row, name, val in ((P_K, "k", k), (P_LAM, "lambda", lam), (P_W0, "omega0", omega0),
                                (P_WTF, "omega_tf", omega_tf), (P_TF, "t_f", t_f), (P_TAU, "tau", tau),
                                (P_TS, "t_s", t_s), (P_GMAX, "gain_max", gain_max),
-                               (P_SAFE, "safe_torque", safe_torque)):
+                               (P_SAFE, "safe_torque", safe_torque),
+                               (P_PD, "pd_gain", gain_max if pd_gain is None else pd_gain),
+                               (P_KC, "ctc_bandwidth", ctc_bandwidth)):
             P[row] = _per_joint(val, n, name)
         P[P_LIMIT] = np.inf if not torque_limit else _per_joint(torque_limit, n, "torque_limit")
         if on_singular not in ON_SINGULAR:
             raise ValueError(f"on_singular must be one of {sorted(ON_SINGULAR)}")
+        if self.kind == "ctc" and n != 2:
+            raise ValueError("ctc: the nominal model is the paper's 2-DOF arm (2 joints)")
+        if int(divergence_ticks) < 1:
+            raise ValueError("divergence_ticks must be >= 1")
+        if reference is not None:
+            P[P_REF:P_REF + 4] = np.array(reference, dtype=np.float64).reshape(4, n)
+        d = PAPER_2DOF_DEFAULTS
+        self.divergence_ratio = float(divergence_ratio)
+        self.divergence_ticks = int(divergence_ticks)
+        self.saturation_ticks = int(saturation_ticks)
+        self.period_ms = float(period_ms)
+        self.F = np.zeros(N_SCALARS)
+        self.F[F_DIV_RATIO] = self.divergence_ratio
+        self.F[F_DIV_TICKS] = self.divergence_ticks
+        self.F[F_SAT_TICKS] = self.saturation_ticks
+        self.F[F_MODEL:] = (paper_2dof(d["m"], d["l"], d["J"], d["g"], d["friction"]).params if model is None
+                            else np.asarray(model, dtype=np.float64))
+        self.model = self.F[F_MODEL:]  # views: ctc's nominal model and reference block
+        self.R = P[P_REF:P_REF + 4]
         self.P = P
         self.S = np.zeros((N_STATE, n))
-        self.F = np.zeros(N_SCALARS)
         self._kind_id = KINDS[self.kind]
         self._policy = ON_SINGULAR[on_singular]
         self._latch = bool(latch)
@@ -231,13 +300,37 @@ class Controller:
         self.S[S_T1] = -np.inf
         self.S[S_RHO] = 0.5
         self.S[S_WCACHE] = np.nan
-        self.F[:] = 0.0
+        self.F[:F_CFG] = 0.0
         self.flags = 0
 
     @property
     def fault(self) -> bool:
-        """True once a singularity latched the safe torque."""
+        """True once a singularity or the divergence watchdog latched the safe torque."""
         return self.F[F_FAULT] != 0.0
+
+    @property
+    def divergence(self) -> str:
+        """Why the divergence watchdog latched the fault ("ratio", "saturation", "nonfinite"), or ""."""
+        return DIV_NAMES.get(int(self.F[F_DIV + DIV_REASON]), "")
+
+    @property
+    def divergence_joint(self) -> int:
+        return int(self.F[F_DIV + DIV_JOINT]) if self.divergence else -1
+
+    def divergence_detail(self) -> str:
+        """The divergence event's detail: which criterion fired, with its numbers."""
+        why = self.divergence
+        if not why:
+            return ""
+        v = self.F[F_DIV + DIV_VALUE]
+        ticks = int(self.F[F_DIV + DIV_TICKS])
+        j = self.divergence_joint
+        span = f"for {ticks * self.period_ms:.4g} ms ({ticks} ticks)"
+        if why == "ratio":
+            return f"reason=ratio |s|/omega={v:.4g} > {self.divergence_ratio:g} {span}"
+        if int(self.F[F_DIV + DIV_REASON]) == DIV_SATURATION:
+            return f"reason=saturation tau_raw={v:.4g} beyond the limit {self.P[P_LIMIT, j]:g} N·m {span}"
+        return f"reason=nonfinite state (q or dq = {v}) on joint {j}"
 
     @property
     def singular_ticks(self) -> int:
@@ -267,6 +360,18 @@ def make_controller(cfg: Any, n_joints: int, safety: Any = None) -> Controller:
     kw: dict[str, Any] = {}
     if safety is not None:
         kw = dict(torque_limit=safety.torque_limit, safe_torque=safety.safe_torque,
-                  on_singular=safety.on_singular, latch=safety.latch)
+                  on_singular=safety.on_singular, latch=safety.latch, divergence_ratio=safety.divergence_ratio,
+                  divergence_ticks=safety.divergence_ticks, saturation_ticks=safety.saturation_ticks,
+                  period_ms=safety.period_ms)
+    # ctc: the nominal model is the plant section's arm, q̈_d comes from the reference section
+    m = getattr(cfg, "model", None)
+    if m is not None:
+        kw["model"] = paper_2dof(m["m"], m["l"], m["J"], m["g"], m["friction"]).params
+    ref = getattr(cfg, "reference", None)
+    if ref is not None:
+        kw["reference"] = reference_block(ref, n_joints)
+    for key in ("pd_gain", "ctc_bandwidth"):
+        if getattr(cfg, key, None) is not None:
+            kw[key] = getattr(cfg, key)
     return Controller(cfg.kind, n_joints, k=cfg.k, lam=cfg.lam, omega0=omega0, omega_tf=cfg.omega_tf,
                       t_f=cfg.t_f, tau=cfg.tau, t_s=cfg.t_s, gain_max=cfg.gain_max, **kw)

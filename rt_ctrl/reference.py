@@ -1,6 +1,7 @@
-"""Reference trajectories q_d(t), q̇_d(t): the paper's circle, a set-point, per-joint sinusoids.
+"""Reference trajectories q_d(t), q̇_d(t), q̈_d(t): the paper's circle, a set-point, per-joint sinusoids.
 
-Every kind is q_d,i = offset_i + A_i sin(w_i t + φ_i), so one kernel serves them all.
+Every kind is q_d,i = offset_i + A_i sin(w_i t + φ_i), so one kernel serves them all; q̈_d,i = −A_i w_i² sin(w_i t + φ_i)
+(`reference_accel`, used by the computed-torque baseline `ctc`).
 """
 
 from __future__ import annotations
@@ -23,8 +24,16 @@ def reference_kernel(t: float, R: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray)
         dq_d[i] = R[R_AMP, i] * R[R_W, i] * math.cos(a)
 
 
+@njit(cache=True, nogil=True)
+def reference_accel(t: float, R: np.ndarray, ddq_d: np.ndarray) -> None:
+    """Write q̈_d(t) = −A w² sin(w t + φ) for every joint (the derivative of reference_kernel's q̇_d)."""
+    for i in range(ddq_d.shape[0]):
+        w = R[R_W, i]
+        ddq_d[i] = -R[R_AMP, i] * w * w * math.sin(w * t + R[R_PHASE, i])
+
+
 class Reference:
-    """A reference: `at(t)` fills the preallocated `q_d`, `dq_d` (and returns them)."""
+    """A reference: `at(t)` fills the preallocated `q_d`, `dq_d` (and returns them); `accel(t)` fills `ddq_d`."""
 
     def __init__(self, offset: Sequence[float], amplitude: Sequence[float], w: Sequence[float],
                  phase: Sequence[float]) -> None:
@@ -32,10 +41,30 @@ class Reference:
         n = self.R.shape[1]
         self.q_d = np.zeros(n)
         self.dq_d = np.zeros(n)
+        self.ddq_d = np.zeros(n)
 
     def at(self, t: float) -> tuple[np.ndarray, np.ndarray]:
         reference_kernel(t, self.R, self.q_d, self.dq_d)
         return self.q_d, self.dq_d
+
+    def accel(self, t: float) -> np.ndarray:
+        reference_accel(t, self.R, self.ddq_d)
+        return self.ddq_d
+
+
+def reference_block(section: dict, n: int) -> np.ndarray:
+    """The 4×n parameter block R of a `[reference]` config section (what rt_ctrl.sim.build_reference builds)."""
+    def joints(key: str) -> list[float]:
+        v = section[key]
+        vals = [float(x) for x in (v if isinstance(v, list) else [v])]
+        return vals * n if len(vals) == 1 else vals
+
+    kind = section["kind"]
+    if kind == "paper-circle":
+        return paper_circle(n, float(section["radius"])).R
+    if kind == "setpoint":
+        return setpoint(joints("target")).R
+    return sine(joints("offset"), joints("amplitude"), joints("freq_hz"), joints("phase")).R
 
 
 def paper_circle(n: int, radius: float = 0.8) -> Reference:

@@ -1,4 +1,4 @@
-"""Safety layer: finite check, singularity policy, fault latch and torque limit (no I/O)."""
+"""Safety layer: finite check, singularity policy, divergence watchdog, fault latch and torque limit (no I/O)."""
 
 from __future__ import annotations
 
@@ -16,6 +16,81 @@ EV_SHIFT_END = 4  # a shift window closed on some joint
 EV_FAULT = 8  # the fault latched this tick (safe torque from now on)
 EV_LIMITED = 16  # the torque limit clipped some joint
 EV_SINGULAR_END = 32  # a joint left a singularity
+EV_DIVERGENCE = 64  # the divergence watchdog fired this tick (the fault latched with it)
+
+# Why the divergence watchdog fired (info[DIV_REASON]).
+DIV_RATIO, DIV_SATURATION, DIV_NONFINITE = 1, 2, 3
+DIV_NAMES = {DIV_RATIO: "ratio", DIV_SATURATION: "saturation", DIV_NONFINITE: "nonfinite"}
+# Layout of the watchdog's info block: reason, joint, the value that tripped it, for how many ticks.
+DIV_REASON, DIV_JOINT, DIV_VALUE, DIV_TICKS = range(4)
+
+
+@njit(cache=True, nogil=True)
+def divergence_watchdog(
+    q: np.ndarray,
+    dq: np.ndarray,
+    s: np.ndarray,
+    w: np.ndarray,
+    tau_raw: np.ndarray,
+    limit: np.ndarray,
+    ratio: float,
+    ratio_ticks: int,
+    sat_ticks: int,
+    n_ratio: np.ndarray,
+    n_sat: np.ndarray,
+    fault: np.ndarray,
+    info: np.ndarray,
+) -> int:
+    """Catch a control failure that is not a singularity; return event bits.
+
+    Fires (latches `fault[0]`, fills `info`, returns EV_DIVERGENCE | EV_FAULT) on the tick when
+    (c) q or q̇ of a joint is not finite, at once; or (a) |s| > ratio·ω on a joint for `ratio_ticks`
+    consecutive ticks (it fires on the ratio_ticks-th); or (b) the law's torque is beyond the
+    torque limit on a joint for `sat_ticks` consecutive ticks. ratio <= 0 or sat_ticks <= 0 turns
+    that criterion off; an infinite limit never saturates. `n_ratio`, `n_sat` are the per-joint
+    counters. Once the fault is latched it watches nothing (the safe torque is already commanded).
+    """
+    if fault[0] != 0.0:
+        return 0
+    n = q.shape[0]
+    reason = 0
+    joint = -1
+    value = 0.0
+    ticks = 0
+    for i in range(n):
+        if not math.isfinite(q[i]) or not math.isfinite(dq[i]):
+            reason = DIV_NONFINITE
+            joint = i
+            value = q[i] if not math.isfinite(q[i]) else dq[i]
+            ticks = 1
+            break
+    for i in range(n):
+        if ratio > 0.0 and abs(s[i]) > ratio * w[i]:
+            n_ratio[i] += 1.0
+        else:
+            n_ratio[i] = 0.0
+        if sat_ticks > 0 and abs(tau_raw[i]) > limit[i]:
+            n_sat[i] += 1.0
+        else:
+            n_sat[i] = 0.0
+        if reason == 0 and n_ratio[i] >= ratio_ticks:
+            reason = DIV_RATIO
+            joint = i
+            value = abs(s[i]) / w[i]
+            ticks = int(n_ratio[i])
+        if reason == 0 and sat_ticks > 0 and n_sat[i] >= sat_ticks:
+            reason = DIV_SATURATION
+            joint = i
+            value = tau_raw[i]
+            ticks = int(n_sat[i])
+    if reason == 0:
+        return 0
+    fault[0] = 1.0
+    info[DIV_REASON] = reason
+    info[DIV_JOINT] = joint
+    info[DIV_VALUE] = value
+    info[DIV_TICKS] = ticks
+    return EV_DIVERGENCE | EV_FAULT
 
 
 @njit(cache=True, nogil=True)

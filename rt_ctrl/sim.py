@@ -27,7 +27,7 @@ from rt_ctrl.config import Config, ConfigError, load_config
 from rt_ctrl.envelope import omega0_auto
 from rt_ctrl.law import Controller, make_controller, sliding_error
 from rt_ctrl.reference import reference_kernel
-from rt_ctrl.safety import EV_FAULT, EV_SHIFT_END, EV_SHIFT_START, EV_SINGULAR, EV_SINGULAR_END
+from rt_ctrl.safety import EV_DIVERGENCE, EV_FAULT, EV_SHIFT_END, EV_SHIFT_START, EV_SINGULAR, EV_SINGULAR_END
 from rt_ctrl.tap import RowBlock, tap_row
 
 
@@ -179,9 +179,13 @@ class EventTracker:
                                     detail=f"s={c.s[i]:.6g} omega={c.omega[i]:.6g} window={int(c.windows[i])}"))
             self.prev_shift[:] = c.shifting
             self.prev_windows[:] = c.windows
+        if flags & EV_DIVERGENCE:
+            out.append(dict(t=t, tick=tick, kind="divergence", joint=c.divergence_joint,
+                            detail=c.divergence_detail()))
         if flags & EV_FAULT:
+            why = "divergence" if c.divergence else "singularity"
             out.append(dict(t=t, tick=tick, kind="fault", joint=-1,
-                            detail="singularity: safe torque latched for the rest of the run"))
+                            detail=f"{why}: safe torque latched for the rest of the run"))
         return out
 
 

@@ -27,6 +27,7 @@ from rt_ctrl.safety import EV_FAULT, EV_LIMITED, EV_SINGULAR, EV_SINGULAR_END
 from rt_ctrl.shift import psi
 
 K, LAM, W0, WTF, TF, TAU, TS, GMAX = 2.0, 20.0, 1.0, 0.03, 2.0, 0.2, 2.0, 5000.0
+PPC_KINDS = ["nfppc", "nfppc-ed", "tppc"]  # the prescribed performance laws (pd, ctc: tests/test_baselines.py)
 Z2 = np.zeros(2)
 
 
@@ -177,7 +178,7 @@ def test_nfppc_inside_window_matches_hand_computation() -> None:
         assert psi(t, t1, TS)[0] == pytest.approx(p, abs=1e-15)
 
 
-@pytest.mark.parametrize("kind", sorted(KINDS))
+@pytest.mark.parametrize("kind", PPC_KINDS + ["pd"])
 def test_torque_opposes_s(kind: str) -> None:
     for t in (0.0, 0.5, 3.0):
         w = omega(t, W0, WTF, TF)[0]
@@ -193,7 +194,7 @@ def test_torque_opposes_s(kind: str) -> None:
                 assert np.sign(out[1]) == -np.sign(c.s[1]) != 0.0
 
 
-@pytest.mark.parametrize("kind", sorted(KINDS))
+@pytest.mark.parametrize("kind", PPC_KINDS)
 def test_doubling_k_doubles_u(kind: str) -> None:
     # inside the envelope and, for nfppc-ed, inside its knee
     for t, s in ((0.1, 0.3), (3.0, 0.004), (3.0, -0.003)):

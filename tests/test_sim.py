@@ -79,11 +79,14 @@ def test_literal_nfppc_fails_case1_visibly(sims) -> None:
     assert ev_sing and all(e["joint"] in (0, 1) and math.isfinite(e["t"]) for e in ev_sing)
     assert [(e["t"], e["joint"]) for e in ev_sing] == [(d["t"], d["joint"]) for d in sing]
     assert rows["singular"].any()
-    # fault latched: one fault event, at the first singularity, safe torque (0) from there on
+    # fault latched: one fault event, by the divergence watchdog (|s| > 10 ω for 50 ms: s has left
+    # while θ = ψs is still inside) before the first singularity; safe torque (0) from there on
     faults = [e for e in res.events if e["kind"] == "fault"]
-    assert len(faults) == 1 and faults[0]["t"] == sing[0]["t"]
+    div = [e for e in res.events if e["kind"] == "divergence"]
+    assert len(faults) == 1 and len(div) == 1 and faults[0]["tick"] == div[0]["tick"]
+    assert div[0]["detail"].startswith("reason=ratio") and faults[0]["t"] < sing[0]["t"]
     assert res.fault and run.ctrl.fault
-    i0 = int(round(sing[0]["t"] * 1000))
+    i0 = faults[0]["tick"]
     assert np.all(rows["tau"][i0:] == 0.0)
     assert np.any(rows["tau"][:i0] != 0.0)
     no_nan_torque(res)
