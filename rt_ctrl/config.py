@@ -42,7 +42,7 @@ SCHEMA: dict[str, dict[str, str]] = {
            "dma_latency": "bool", "phase_us": "float>=0", "align": "str:stamp|arrival", "apply_phase": "float>=0"},
     "plant": {"model": "str:paper-2dof", "q0": "joints", "dq0": "joints", "substeps": "int+",
               "torque_limit": "joints+?", "m": "joints+", "l": "joints+", "J": "joints+", "g": "float>=0",
-              "friction": "joints>=0", "apply_phase": "float>=0", "delay_periods": "int>=0",
+              "friction": "joints>=0", "mass_scale": "joints+", "apply_phase": "float>=0", "delay_periods": "int>=0",
               "noise_q": "joints>=0", "noise_dq": "joints>=0", "encoder_bits": "int>=0",
               "velocity_filter_hz": "float>=0", "noise_seed": "int>=0"},
     "disturbance": {"base": "str:paper|none", "burst": "bursts"},
@@ -59,6 +59,7 @@ SCHEMA: dict[str, dict[str, str]] = {
     "controller": {"kind": "kind", "k": "joints+", "lambda": "joints+", "omega0": "auto|joints+",
                    "omega_tf": "joints+", "t_f": "joints+", "tau": "joints+", "t_s": "joints+",
                    "gain_max": "auto|joints+", "alpha": "float+", "gain_margin": "float+",
+                   "margin": "float>=0", "design_delay": "auto|float>=0",
                    "pd_gain": "auto|joints+", "ctc_bandwidth": "auto|joints+"},
 }
 BURST_KEYS = {"t0": "float>=0", "width": "float+", "shape": "str:step|half-sine", "amplitude": "joints"}
@@ -69,7 +70,7 @@ DEFAULTS: dict[str, Any] = {
            "freeze_gc": True, "spin_us": 80.0, "stall_periods": 5, "dma_latency": True, "phase_us": 250.0,
            "align": "stamp", "apply_phase": 0.7},
     "plant": {"model": "paper-2dof", "q0": [0.4, 0.4], "dq0": [0.0, 0.0], "substeps": 10, "torque_limit": [],
-              "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5],
+              "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5], "mass_scale": 1.0,
               "apply_phase": 0.7, "delay_periods": 0, "noise_q": 0.0, "noise_dq": 0.0, "encoder_bits": 0,
               "velocity_filter_hz": 200.0, "noise_seed": 0},
     "disturbance": {"base": "paper", "burst": []},
@@ -84,7 +85,8 @@ DEFAULTS: dict[str, Any] = {
                "on_singular": "zero", "latch": True, "divergence_ratio": 10.0, "divergence_ms": 50.0,
                "saturation_ms": 500.0},
     "controller": {"kind": "recommended", "k": 2.0, "lambda": 20.0, "omega0": 1.0, "omega_tf": 0.03,
-                   "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": "auto", "alpha": 0.197, "gain_margin": 1.0,
+                   "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": "auto", "alpha": 0.197, "gain_margin": 0.7,
+                   "margin": 0.1, "design_delay": "auto",
                    "pd_gain": "auto", "ctc_bandwidth": "auto"},
 }
 
@@ -102,6 +104,7 @@ class ControllerCfg:
     tau: list[float]
     t_s: list[float]
     gain_max: list[float]
+    margin: float = 0.0  # nfppc-ed: the fraction of ω kept free at the envelope's edge
     # the baselines: pd's K and ctc's K_c (resolved), ctc's nominal model (plant.m, l, J, g, friction) and
     # the [reference] section it takes q̈_d from
     pd_gain: list[float] | None = None
@@ -166,11 +169,20 @@ class Config:
         return dumps_toml(raw)
 
 
-def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float) -> list[float]:
-    """`gain_max = "auto"`: gain_margin / (α · dt), the largest gain for which the sampled s-loop
-    cannot overshoot (α bounds ‖M⁻¹‖, the paper's Property 1; docs/controllers.md)."""
+def design_delay_rule(c: dict[str, Any], rt_apply_phase: float) -> float:
+    """`design_delay = "auto"`: the real-time run's latch (rt.apply_phase) plus one period for a command
+    that misses its latch, in periods (docs/controllers.md)."""
+    return float(rt_apply_phase) + 1.0 if c["design_delay"] == "auto" else float(c["design_delay"])
+
+
+def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float, design_delay: float = 1.7) -> list[float]:
+    """`gain_max = "auto"`: gain_margin · a_max(D) / (α · dt), a fraction of the largest gain for which
+    the sampled s-loop with a command delay of D = design_delay periods is stable (α bounds ‖M⁻¹‖,
+    the paper's Property 1; rt_ctrl.gains, docs/controllers.md)."""
     if c["gain_max"] == "auto":
-        return [float(c["gain_margin"]) * rate_hz / float(c["alpha"])] * n
+        from rt_ctrl.gains import stable_gain_limit
+
+        return [float(c["gain_margin"]) * stable_gain_limit(design_delay) * rate_hz / float(c["alpha"])] * n
     return broadcast(c["gain_max"], n, "controller.gain_max")
 
 
@@ -242,6 +254,9 @@ def _check(name: str, kind: str, v: Any, n: int) -> None:
     elif kind == "auto|joints+":
         if v != "auto":
             _check(name, "joints+", v, n)
+    elif kind == "auto|float>=0":
+        if v != "auto":
+            _check(name, "float>=0", v, n)
     elif kind == "bursts":
         if not isinstance(v, list) or not all(isinstance(b, dict) for b in v):
             raise bad("a list of tables ([[disturbance.burst]])")
@@ -359,7 +374,11 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                          omega_tf=broadcast(c["omega_tf"], n, "controller.omega_tf"),
                          t_f=broadcast(c["t_f"], n, "controller.t_f"), tau=broadcast(c["tau"], n, "tau"),
                          t_s=broadcast(c["t_s"], n, "controller.t_s"),
-                         gain_max=gain_max_rule(c, n, float(raw["run"]["rate_hz"])))
+                         gain_max=gain_max_rule(c, n, float(raw["run"]["rate_hz"]),
+                                                design_delay_rule(c, raw["rt"]["apply_phase"])),
+                         margin=float(c["margin"]))
+    if not ctrl.margin < 0.5:
+        raise ConfigError(f"config: controller.margin must be in [0, 0.5) (a fraction of omega), got {ctrl.margin}")
     ctrl.pd_gain, ctrl.ctc_bandwidth = baseline_gains_rule(c, n, float(raw["run"]["rate_hz"]), ctrl.gain_max)
     ctrl.model = {key: broadcast(raw["plant"][key], n, f"plant.{key}") for key in ("m", "l", "J", "friction")}
     ctrl.model["g"] = float(raw["plant"]["g"])

@@ -37,8 +37,9 @@ from rt_ctrl.safety import (
 from rt_ctrl.shift import psi
 
 # Rows of the parameter block P[row, joint].
-# P_PD: pd's K; P_KC: ctc's K_c; P[P_REF:P_REF + 4] is ctc's reference block (rt_ctrl.reference R rows).
-P_K, P_LAM, P_W0, P_WTF, P_TF, P_TAU, P_TS, P_GMAX, P_LIMIT, P_SAFE, P_PD, P_KC, P_REF = range(13)
+# P_PD: pd's K; P_KC: ctc's K_c; P_MARGIN: nfppc-ed's margin m (its barrier's edge is (1 - m)ω);
+# P[P_REF:P_REF + 4] is ctc's reference block (rt_ctrl.reference R rows).
+P_K, P_LAM, P_W0, P_WTF, P_TF, P_TAU, P_TS, P_GMAX, P_LIMIT, P_SAFE, P_PD, P_KC, P_MARGIN, P_REF = range(14)
 N_PARAMS = P_REF + 4
 # Rows of the internals block S[row, joint] (telemetry reads these).
 # S_NRATIO, S_NSAT: the divergence watchdog's counters; ctc's work rows: S_DDQD q̈_d, S_H the nominal
@@ -166,8 +167,11 @@ def step_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq
             eps = eps_of_xi(min(max(xi, -XI_CLIP), XI_CLIP)) if math.isfinite(xi) else math.nan
             sing = not math.isfinite(u)  # only a non-finite input: there is no |ξ| < 1 to lose
         elif kind == 2:
-            # NF-PPC-ED: beyond the knee ρ where the barrier's local gain k g'(ξ)/ω² reaches
-            # gain_max, shift s by ψ = ρω/|s| (so |ξ| = ρ) and continue the law on its tangent.
+            # NF-PPC-ED: the barrier on the inner envelope w_m = (1 - m)ω, which keeps a margin m·ω
+            # from the prescribed edge; beyond the knee ρ where its local gain k g'(ξ)/w_m² reaches
+            # gain_max, shift s by ψ = ρ w_m/|s| (so |ξ| = ρ) and continue the law on its tangent.
+            w = (1.0 - P[P_MARGIN, i]) * w
+            xi = s / w
             gamma = P[P_GMAX, i] * w * w / k
             if w != S[S_WCACHE, i]:
                 S[S_RHO, i] = knee(gamma, S[S_RHO, i])
@@ -245,7 +249,7 @@ class Controller:
                  safe_torque: Any = 0.0, on_singular: str = "zero", latch: bool = True, pd_gain: Any = None,
                  ctc_bandwidth: Any = 100.0, model: Any = None, reference: Any = None,
                  divergence_ratio: float = 10.0, divergence_ticks: int = 50, saturation_ticks: int = 500,
-                 period_ms: float = 1.0) -> None:
+                 period_ms: float = 1.0, margin: Any = 0.0) -> None:
         self.kind = canonical_kind(kind)
         self.n = int(n_joints)
         n = self.n
@@ -255,7 +259,7 @@ class Controller:
                                (P_TS, "t_s", t_s), (P_GMAX, "gain_max", gain_max),
                                (P_SAFE, "safe_torque", safe_torque),
                                (P_PD, "pd_gain", gain_max if pd_gain is None else pd_gain),
-                               (P_KC, "ctc_bandwidth", ctc_bandwidth)):
+                               (P_KC, "ctc_bandwidth", ctc_bandwidth), (P_MARGIN, "margin", margin)):
             P[row] = _per_joint(val, n, name)
         P[P_LIMIT] = np.inf if not torque_limit else _per_joint(torque_limit, n, "torque_limit")
         if on_singular not in ON_SINGULAR:
@@ -370,7 +374,7 @@ def make_controller(cfg: Any, n_joints: int, safety: Any = None) -> Controller:
     ref = getattr(cfg, "reference", None)
     if ref is not None:
         kw["reference"] = reference_block(ref, n_joints)
-    for key in ("pd_gain", "ctc_bandwidth"):
+    for key in ("pd_gain", "ctc_bandwidth", "margin"):
         if getattr(cfg, key, None) is not None:
             kw[key] = getattr(cfg, key)
     return Controller(cfg.kind, n_joints, k=cfg.k, lam=cfg.lam, omega0=omega0, omega_tf=cfg.omega_tf,

@@ -47,7 +47,9 @@ def build_plant(cfg: Config) -> Plant:
     """The plant of cfg, with its lock-step timing (`apply_phase`, `delay_periods`) and its sensor."""
     p = cfg.section("plant")
     n = cfg.n
-    model = paper_2dof(m=cfg.joints("plant", "m"), l=cfg.joints("plant", "l"), J=cfg.joints("plant", "J"),
+    # the arm's true masses: plant.m (the nominal, what a model-based controller knows) × plant.mass_scale
+    true_m = [m * f for m, f in zip(cfg.joints("plant", "m"), cfg.joints("plant", "mass_scale"))]
+    model = paper_2dof(m=true_m, l=cfg.joints("plant", "l"), J=cfg.joints("plant", "J"),
                        g=float(p["g"]), friction=cfg.joints("plant", "friction"))
     d = cfg.section("disturbance")
     bursts = [dict(b, amplitude=_bc(b["amplitude"], n)) for b in d["burst"]]

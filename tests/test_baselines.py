@@ -97,7 +97,10 @@ def test_pd_telemetry_internals_far_outside_the_envelope() -> None:
 
 def test_pd_gain_auto_is_the_resolved_gain_max() -> None:
     cfg = load_config("paper-case1", controller="pd")
-    assert cfg.controller.pd_gain == cfg.controller.gain_max == [1000.0 / 0.197] * 2
+    from rt_ctrl.gains import stable_gain_limit
+
+    # gain_max auto: gain_margin 0.7 × a_max(D = rt.apply_phase 0.7 + 1) / (alpha · dt)
+    assert cfg.controller.pd_gain == cfg.controller.gain_max == [0.7 * stable_gain_limit(1.7) * 1000.0 / 0.197] * 2
     cfg = load_config("paper-case1", ["run.rate_hz=500", "controller.pd_gain=[100, 200]"], controller="pd")
     assert cfg.controller.pd_gain == [100.0, 200.0]
     assert cfg.controller.ctc_bandwidth == [50.0, 50.0]  # auto: 0.1 · rate_hz

@@ -384,14 +384,19 @@ def _max_ratio(out: str) -> list[float]:
 
 
 def test_cli_sim_with_the_runs_latch_reproduces_the_runs_envelope_violation() -> None:
-    # The real-time run of paper-case1 leaves the envelope by a hair (max |s|/omega about
-    # 1.001-1.005, README); the ideal-timing sim does not. This asserts the sim reproducing the
-    # run, not a desired result: NF-PPC-ED rides the envelope's edge (being fixed elsewhere).
+    # With the earlier NF-PPC-ED defaults (no margin, gain cap 1/(alpha dt)) the real-time run of
+    # paper-case1 left the envelope by a hair (max |s|/omega about 1.001-1.005); the ideal-timing sim
+    # did not. The sim with the run's latch reproduces that, and the current defaults (margin 0.1,
+    # a delay-derived cap) hold it with either timing.
     base = [sys.executable, "-m", "rt_ctrl.cli", "sim", "--preset", "paper-case1", "--duration", "3", "--no-log"]
-    ideal = subprocess.run(base, capture_output=True, text=True, timeout=120)
-    late = subprocess.run([*base, "--set", "plant.apply_phase=0.7"], capture_output=True, text=True, timeout=120)
-    assert ideal.returncode == 0 and late.returncode == 0, ideal.stderr + late.stderr
+    old = ["--set", "controller.margin=0", "--set", f"controller.gain_max={1000.0 / 0.197}"]
+    ideal = subprocess.run([*base, *old], capture_output=True, text=True, timeout=120)
+    late = subprocess.run([*base, *old, "--set", "plant.apply_phase=0.7"], capture_output=True, text=True,
+                          timeout=120)
+    now = subprocess.run([*base, "--set", "plant.apply_phase=0.7"], capture_output=True, text=True, timeout=120)
+    assert ideal.returncode == 0 and late.returncode == 0 and now.returncode == 0, ideal.stderr + late.stderr
     assert max(_max_ratio(ideal.stdout)) < 1.0 and "held" in ideal.stdout
     r = _max_ratio(late.stdout)
     assert max(r) > 1.0 and "VIOLATED" in late.stdout, late.stdout
     assert max(r) < 1.01  # a hair, as in the run
+    assert max(_max_ratio(now.stdout)) < 0.95 and "held" in now.stdout, now.stdout
