@@ -211,8 +211,12 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         if clock.tick >= run.ticks:
             rep.exit_reason = "duration reached"
             break
-        reference_kernel(t, R, q_d, dq_d)
-        ctrl.step(t, st.q, st.dq, q_d, dq_d, tau)
+        # The law runs at the time of the state it has: a state `quiet` ticks stale is that many
+        # periods old, and an error against the reference at this tick's time would be off by about
+        # Λ·q̇_d·dt per period (half of ω_Tf on the paper's circle).
+        t_state = t - quiet * dt
+        reference_kernel(t_state, R, q_d, dq_d)
+        ctrl.step(t_state, st.q, st.dq, q_d, dq_d, tau)
         cmd.seq = clock.tick
         cmd.state_seq = st.seq
         cmd.t = t
