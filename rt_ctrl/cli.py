@@ -173,6 +173,8 @@ def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: 
                      else f"  singularities: {len(sing)}")
     else:
         lines.append("  singularities: none")
+    for d in (e for e in events if e["kind"] == "divergence"):  # the watchdog: a failure without a singularity
+        lines.append(f"  divergence at t = {d['t']:.3f} s on joint {d['joint']}: {d['detail']}; control FAILED")
     lines.append(f"  shift windows: {len(windows)}")
     bound = [w / lam for w, lam in zip(cfg.controller.omega_tf, cfg.controller.lam)]
     lines.append(f"  tracking after t_f: max |e| = {js(trk['max_abs_e_after_tf'])} rad "
