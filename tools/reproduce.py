@@ -25,6 +25,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from rt_ctrl.config import ConfigError, load_config  # noqa: E402
+from rt_ctrl.law import knee  # noqa: E402
 from rt_ctrl.sim import build, simulate  # noqa: E402
 from telemetry import metrics, plots  # noqa: E402
 from telemetry.mcap_read import read_log  # noqa: E402
@@ -57,6 +58,15 @@ def run_case(case: str, kind: str, logdir: Path) -> tuple[plots.Series, dict[str
         "max_abs_tau": [float(np.nanmax(np.abs(log.rows["tau"][:, i]))) for i in range(cfg.n)],
         "nan_torques": int((~np.isfinite(log.rows["tau"])).sum()),
     }
+    faults = [e for e in log.events if e["kind"] == "fault"]
+    res["fault_t"] = faults[0]["t"] if faults else None
+    res["fault_reason"] = faults[0]["detail"].split(":")[0] if faults else None
+    div = [e for e in log.events if e["kind"] == "divergence"]
+    res["divergence_detail"] = div[0]["detail"] if div else None
+    res["gain_max"] = cfg.controller.gain_max
+    res["margin"] = getattr(cfg.controller, "margin", None)
+    res["k"], res["omega_tf"] = cfg.controller.k[0], cfg.controller.omega_tf[0]
+    res["bound_e"] = [w / lam for w, lam in zip(cfg.controller.omega_tf, cfg.controller.lam)]
     bursts = cfg.section("disturbance")["burst"]
     if bursts:
         t_end = max(b["t0"] + b["width"] for b in bursts)
@@ -64,6 +74,12 @@ def run_case(case: str, kind: str, logdir: Path) -> tuple[plots.Series, dict[str
         ok, rec, _ = metrics.survives(log.rows, t_start, t_end)
         res["burst_survived"] = ok
         res["recovery_s"] = rec
+        with np.errstate(invalid="ignore", divide="ignore"):
+            after = log.rows["t"] >= t_start
+            out = ~(np.abs(log.rows["s"][after]) / log.rows["omega"][after] < 1.0).all(axis=1)
+        t_out = log.rows["t"][after][out]
+        res["burst_t0"], res["burst_t_end"] = t_start, t_end
+        res["last_outside_t"] = float(t_out[-1]) if t_out.size else None
     return s, res
 
 
@@ -83,9 +99,13 @@ def figures(case: str, series: list[plots.Series], out: Path) -> list[Path]:
         figs.append(plots.grid(series, n, f"Fig. 4 — transformed error ε, {tag}", "ε", plots.draw_eps,
                                out / "fig4_eps_case1.png"))
         lit = [s for s in series if s.label == "nfppc"]
+        div = [e for e in lit[0].events if e["kind"] == "divergence"]
+        wd = (f" (the divergence watchdog had latched\nthe safe torque at t = {div[0]['t']:.3f} s, "
+              f"joint {div[0]['joint']}: {div[0]['detail'].split(' for ')[0].replace('reason=', '')})"
+              if div else "")
         figs.append(plots.mechanism(lit[0], 0, (0.0, 2.0), "Literal NF-PPC, case 1, joint 0: the window "
                                     "opens and ψ → 0 takes the torque with it;\n|s| leaves ω and keeps growing "
-                                    "while ω shrinks, so ξ = ψs/ω crosses −1", out / "fig_literal_mechanism.png"))
+                                    f"while ω shrinks, so ξ = ψs/ω crosses −1{wd}", out / "fig_literal_mechanism.png"))
     else:
         figs.append(plots.grid(series, n, f"Fig. 5 — tracking, {tag}", "q [rad]", plots.draw_tracking,
                                out / "fig5_tracking_case2.png"))
@@ -110,10 +130,111 @@ def _fmt(v: Any) -> str:
     return str(v)
 
 
-def write_md(results: list[dict[str, Any]], literal_msg: str, out: Path, cmd: str) -> Path:
+def _get(results: list[dict[str, Any]], case: str, kind: str) -> dict[str, Any]:
+    return next(r for r in results if r["case"] == case and r["controller"] == kind)
+
+
+def _joints(v: list[float], fmt: str = "{:.4g}") -> str:
+    return ", ".join(fmt.format(x) for x in v)
+
+
+def fragility_check() -> dict[str, Any]:
+    """Breaking amplitudes of TPPC and NF-PPC-ED for two bursts of the fragility map (no torque limit,
+    ideal timing; tools/fragility.py), so that the text quotes numbers this run computed."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import fragility
+
+    out: dict[str, Any] = {}
+    for kind in ("tppc", "nfppc-ed"):
+        b = fragility.Brancher(kind, overrides=fragility.NO_LIMIT)
+        for shape, width in (("half-sine", 0.05), ("step", 0.5)):
+            out[f"{kind}/{shape}/{width:g}"] = fragility.breaking_amplitude(b, shape, width)
+    return out
+
+
+def _amp(x: tuple[float, str]) -> str:
+    v, why = x
+    if v == float("inf"):
+        return "above 4000 N·m (it survives the map's whole range)"
+    return f"{v:.0f} N·m" + {"divergence": " (the divergence watchdog)", "singularity": " (a singularity)",
+                             "envelope": " (not back inside ±ω within 1 s)"}.get(why, "")
+
+
+def _findings(results: list[dict[str, Any]], frag: dict[str, Any]) -> list[str]:
+    """The prose under the table, from this run's numbers."""
+    t1, t2 = _get(results, "paper-case1", "tppc"), _get(results, "paper-case2", "tppc")
+    l1 = _get(results, "paper-case1", "nfppc")
+    e1, e2 = _get(results, "paper-case1", "nfppc-ed"), _get(results, "paper-case2", "nfppc-ed")
+    bound = e1["bound_e"][0]
+    out = []
+    ok1 = t1["envelope_held"] and t1["first_singularity_t"] is None
+    out.append(f"- **TPPC, case 1 — {'reproduces' if ok1 else 'does NOT reproduce'}.** "
+               + (f"The envelope holds and the tracking error after t_f is {_joints(t1['max_abs_e_after_tf'])} rad "
+                  f"(ω_Tf/Λ = {bound:.4g}), as the paper shows. Note how close it comes: during the transient "
+                  f"|ξ| reaches {_joints(t1['max_abs_xi'])}, a hair from the singularity, because the large initial "
+                  "ω makes the law's gain k/ω tiny until the barrier catches the falling arm."
+                  if ok1 else f"max |s|/ω = {_joints(t1['max_s_over_omega'])}."))
+    sing2 = t2["first_singularity_t"]
+    out.append(f"- **TPPC, case 2 — {'reproduces' if sing2 is not None else 'does NOT reproduce'}.** "
+               + (f"The burst drives it into a singularity (|ξ| ≥ 1) at t = {sing2:.3f} s, as the paper reports "
+                  "(it says about 12.8 s for its unstated burst). The mechanism here is sampling: the barrier's "
+                  "local gain k g'(ξ)/ω² grows like 1/(1−ξ²)², and above about |ξ| ≈ 0.6 it exceeds what a 1 kHz "
+                  "loop can apply without overshoot, so ξ jumps past 1 between samples. In continuous time the "
+                  "barrier would hold; a sampled controller cannot." if sing2 is not None else
+                  "No singularity in this run."))
+    lit = (f"the divergence watchdog latches the fault at t = {l1['fault_t']:.3f} s ({l1['divergence_detail']}) "
+           "and the safe torque (zero) takes over; the singularity the printed law was heading for follows at "
+           f"t = {l1['first_singularity_t']:.3f} s" if l1["fault_reason"] == "divergence" and
+           l1["first_singularity_t"] is not None else
+           f"a singularity at t = {l1['first_singularity_t']}, the fault latches and the safe torque (zero) takes over")
+    out.append("- **The literal NF-PPC (as printed) — does NOT reproduce; it fails already in case 1.** The shift "
+               "window opens when |s| nears ω; the printed ψ (7) then falls to 0 at mid-window, and because the "
+               "law carries P = ψ (26), the torque u = −kψLε falls with it. The arm is left nearly uncontrolled "
+               "under gravity, s leaves the envelope while θ = ψs stays inside for a while, but ω keeps shrinking "
+               f"(18) and ψ climbs back, so ξ = ψs/ω heads for ±1: {lit} (`fig_literal_mechanism.png`). The "
+               "stability proof misses this because it needs ‖LPε‖² ≥ z‖ε‖² with z > 0, which fails when P = ψ "
+               "reaches 0 (property (i) claims 0 < ψ < 1, but (7) reaches 0). The failure is logged as events "
+               "and never yields a NaN torque.")
+    gm = e1["gain_max"]
+    held1 = e1["envelope_held"] and all(x <= b for x, b in zip(e1["max_abs_e_after_tf"], e1["bound_e"]))
+    case1 = (f"the envelope holds throughout (max |s|/ω = {_joints(e1['max_s_over_omega'])}: the barrier sits "
+             f"on the inner envelope (1 − {e1['margin']:g})ω, so about {e1['margin']:g}·ω stays free at the edge) "
+             f"and |e| ≤ ω_Tf/Λ after t_f (max {_joints(e1['max_abs_e_after_tf'])} rad)" if held1 else
+             f"the envelope is **not** held (max |s|/ω = {_joints(e1['max_s_over_omega'])}, max |e| after t_f = "
+             f"{_joints(e1['max_abs_e_after_tf'])} rad against ω_Tf/Λ = {bound:.4g})")
+    back = e2.get("last_outside_t")
+    back_txt = ("" if back is None else
+                f"; it is back inside ±ω for good at t = {back + 0.001:.3f} s, "
+                + (f"{(e2['burst_t_end'] - back - 0.001) * 1000:.0f} ms before the burst ends"
+                   if back + 0.001 <= e2["burst_t_end"] else
+                   f"{(back + 0.001 - e2['burst_t_end']) * 1000:.0f} ms after the burst ends"))
+    case2 = (f"no singularity; s leaves ±ω during the burst, up to {_joints(e2['max_s_over_omega'], '{:.3g}')} ω "
+             "(no bounded-gain sampled controller can hold a 160 N·m burst inside a 0.03 rad/s envelope)"
+             + back_txt if e2["first_singularity_t"] is None and not e2["fault"] else
+             f"**fails** (singularity at {e2['first_singularity_t']}, fault {e2['fault_t']})")
+    k, wtf, m = e1["k"], e1["omega_tf"], e1["margin"]
+    gamma = gm[0] * ((1 - m) * wtf) ** 2 / k
+    rho = knee(gamma, 0.5)
+    after_tf = (f" After t_f its knee is at ρ = 0 (γ = gain_max·((1 − m)ω_Tf)²/k = {gamma:.3g} ≤ 1: the barrier's "
+                f"smallest local gain k/((1 − m)ω_Tf)² = {k / ((1 - m) * wtf) ** 2:.0f} N·m·s/rad is above the cap), "
+                "so from then on the law is u = −gain_max·s, exactly the `pd` baseline: ψ = 0 and ξ = 0 in Fig. 2 "
+                "and Fig. 6b, and the barrier only acts in the transient while ω is large." if rho == 0.0 else
+                f" After t_f its knee is at ρ = {rho:.4g}.")
+    out.append(f"- **NF-PPC-ED (the project's variant, `recommended`; gain cap {gm[0]:.0f} N·m·s/rad, margin "
+               f"{e1['margin']:g}).** Case 1: {case1}. Case 2: {case2}. In the fragility map "
+               "(`docs/fragility.md`, no torque limit, ideal timing; there also with 0.7, 1 and 2 periods of command "
+               "delay) its breaking amplitude is "
+               f"{_amp(frag['nfppc-ed/half-sine/0.05'])} for a 50 ms half-sine and "
+               f"{_amp(frag['nfppc-ed/step/0.5'])} for a 0.5 s step; TPPC's is {_amp(frag['tppc/half-sine/0.05'])} "
+               f"and {_amp(frag['tppc/step/0.5'])}." + after_tf)
+    return out
+
+
+def write_md(results: list[dict[str, Any]], literal_msg: str, out: Path, cmd: str, frag: dict[str, Any]) -> Path:
     cols = [("case", "case"), ("controller", "controller"), ("envelope_held", "|s| < ω held"),
             ("max_s_over_omega", "max |s|/ω"), ("max_abs_xi", "max |ξ|"),
-            ("first_singularity_t", "first singularity [s]"), ("shift_windows", "shift windows"),
+            ("first_singularity_t", "first singularity [s]"), ("fault_t", "fault latched [s]"),
+            ("shift_windows", "shift windows"),
             ("max_abs_e_after_tf", "max |e| after t_f [rad]"), ("max_abs_tau", "max |τ| [N·m]"),
             ("burst_survived", "burst survived"), ("recovery_s", "recovery after burst [s]")]
     lines = [
@@ -145,34 +266,14 @@ def write_md(results: list[dict[str, Any]], literal_msg: str, out: Path, cmd: st
     ]
     for r in results:
         lines.append("| " + " | ".join(_fmt(r.get(k)) for k, _ in cols) + " |")
+    peak = max(max(r["max_abs_tau"]) for r in results)
     lines += ["", "No run produced a NaN or infinite torque: "
-              + ("true" if all(r["nan_torques"] == 0 for r in results) else "FALSE") + ".", ""]
+              + ("true" if all(r["nan_torques"] == 0 for r in results) else "FALSE") + ". Every preset limits the "
+              f"torque to 1000 N·m per joint (plant and safety layer); the largest torque of these runs is "
+              f"{peak:.0f} N·m, so the limit " + ("never acts here." if peak < 1000.0 else "**acts** in some of them.")
+              + " A fault is latched by a singularity or by the divergence watchdog (`docs/controllers.md`).", ""]
+    lines += ["## What reproduces and what does not", ""] + _findings(results, frag) + ["", ]
     lines += [
-        "## What reproduces and what does not",
-        "",
-        "- **TPPC, case 1 — reproduces.** The envelope holds and the tracking error after t_f is within "
-        "ω_Tf/Λ, as the paper shows. Note how close it comes: during the transient |ξ| reaches the "
-        "value in the table, a hair from the singularity, because the large initial ω makes the law's "
-        "gain k/ω tiny until the barrier catches the falling arm.",
-        "- **TPPC, case 2 — reproduces.** A sudden burst drives it into a singularity (|ξ| ≥ 1) shortly "
-        "after t = 12 s, as the paper reports (it says about 12.8 s for its unstated burst). The "
-        "mechanism here is sampling: the barrier's local gain k g'(ξ)/ω² grows like 1/(1−ξ²)², and above "
-        "about |ξ| ≈ 0.6 it exceeds what a 1 kHz loop can apply without overshoot, so ξ jumps past 1 "
-        "between samples. In continuous time the barrier would hold; a sampled controller cannot.",
-        "- **The literal NF-PPC (as printed) — does NOT reproduce; it fails already in case 1.** The shift "
-        "window opens when |s| nears ω; the printed ψ (7) then falls to 0 at mid-window, and because the "
-        "law carries P = ψ (26), the torque u = −kψLε falls with it. The arm is left nearly uncontrolled "
-        "under gravity, s leaves the envelope while θ = ψs stays inside for a while, but ω keeps shrinking "
-        "(18) and ψ climbs back, so ξ = ψs/ω crosses 1: a singularity, the fault latches and the safe "
-        "torque (zero) takes over (`fig_literal_mechanism.png`). The stability proof misses this because it needs "
-        "‖LPε‖² ≥ z‖ε‖² with z > 0, which fails when P = ψ reaches 0 (property (i) claims 0 < ψ < 1, but "
-        "(7) reaches 0). The failure is logged as events and never yields a NaN torque.",
-        "- **NF-PPC-ED (the project's variant, `recommended`).** Case 1: the envelope holds throughout and "
-        "|e| ≤ ω_Tf/Λ after t_f. Case 2: no singularity; s leaves ±ω during the burst (no bounded-gain "
-        "sampled controller can hold a 160 N·m burst inside a 0.03 rad/s envelope) and is back inside "
-        "within the recovery time in the table. The fragility map shows it surviving every burst up to "
-        "the map's limit, where TPPC breaks at well under 100 N·m.",
-        "",
         "## Figures",
         "",
     ]
@@ -220,7 +321,9 @@ def main(argv: list[str] | None = None) -> int:
             results.append(res)
         for f in figures(case, series, out):
             print(f"  wrote {f}", file=sys.stderr)
-    md = write_md(results, literal_msg, out, "python tools/reproduce.py")
+    print("  fragility check (tools/fragility.py: breaking amplitudes of two bursts) ...", file=sys.stderr, flush=True)
+    frag = fragility_check()
+    md = write_md(results, literal_msg, out, "python tools/reproduce.py", frag)
     print(f"  wrote {md}", file=sys.stderr)
     if a.json:
         print(json.dumps(results, indent=1))
