@@ -168,25 +168,25 @@ def step_kernel(kind: int, policy: int, latch: bool, t: float, q: np.ndarray, dq
             sing = not math.isfinite(u)  # only a non-finite input: there is no |ξ| < 1 to lose
         elif kind == 2:
             # NF-PPC-ED: the barrier on the inner envelope w_m = (1 - m)ω, which keeps a margin m·ω
-            # from the prescribed edge; beyond the knee ρ where its local gain k g'(ξ)/w_m² reaches
-            # gain_max, shift s by ψ = ρ w_m/|s| (so |ξ| = ρ) and continue the law on its tangent.
-            w = (1.0 - P[P_MARGIN, i]) * w
-            xi = s / w
-            gamma = P[P_GMAX, i] * w * w / k
-            if w != S[S_WCACHE, i]:
+            # from the prescribed edge; beyond the knee ρ where its local gain k g'(x)/w_m² reaches
+            # gain_max, shift s by ψ = ρ w_m/|s| (so x = |θ|/w_m = ρ) and continue the law on its tangent.
+            wm = (1.0 - P[P_MARGIN, i]) * w
+            gamma = P[P_GMAX, i] * wm * wm / k
+            if wm != S[S_WCACHE, i]:
                 S[S_RHO, i] = knee(gamma, S[S_RHO, i])
-                S[S_WCACHE, i] = w
+                S[S_WCACHE, i] = wm
             rho = S[S_RHO, i]
-            x = abs(xi)
+            x = abs(s) / wm
             if x > rho and (x >= 1.0 or barrier_dg(x) > gamma):
                 g = barrier_g(rho) + gamma * (x - rho)
                 p = rho / x
-                xi = rho if s > 0.0 else -rho
+                x = rho
                 shifting = 1.0
             else:
                 g = barrier_g(x)
-            eps = eps_of_xi(xi)
-            u = -k / w * g if s > 0.0 else k / w * g
+            eps = eps_of_xi(x if s > 0.0 else -x)  # (22) of the law's own ξ_m = θ/w_m
+            u = -k / wm * g if s > 0.0 else k / wm * g
+            xi = p * s / w  # telemetry keeps the paper's ξ = θ/ω (12): |ξ| <= (1 - m)ρ
             was = S[S_SHIFT, i]
             if shifting != was:
                 ev |= EV_SHIFT_START if shifting != 0.0 else EV_SHIFT_END

@@ -114,8 +114,8 @@ def test_held_run_exits_0_with_the_contract_keys(logs: dict[str, Path]) -> None:
     assert all(m <= x for m, x in zip(env["max_ratio"], env["max_ratio_s"]))  # |xi| = psi|s|/omega <= |s|/omega
     assert rep["singularities"] == [] and rep["faults"] == []
     assert rep["shift_windows_source"] == "events"
-    for w in rep["shift_windows"]:
-        assert w["joint"] in (0, 1) and w["t_start"] < w["t_end"]
+    for w in rep["shift_windows"]:  # a window still open when the log ends has no end
+        assert w["joint"] in (0, 1) and w["t_start"] < (rep["duration_s"] if w["t_end"] is None else w["t_end"])
     trk = rep["tracking"]
     assert trk["checked"] and trk["bound"] == [pytest.approx(0.03 / 20.0)] * 2
     assert all(0 < e <= b for e, b in zip(trk["max_abs_e_after_tf"], trk["bound"]))
@@ -506,10 +506,12 @@ def test_a_lock_step_violation_is_the_controls(burst: Path) -> None:
     assert ev["skipped_ticks"] == 0 and ev["stall"] is False and ev["max_state_age_us"] is None
     assert ev["window_ticks"] == [env["violations"][0]["tick_start"] - audit.LOOP_WINDOW_PERIODS,
                                   env["violations"][0]["tick_start"]]
-    assert rep["verdict"] == "violated" and rep["verdict_detail"] == "control: 2 intervals"
+    # the two other problems: |e| after t_f above ω_Tf/Λ on both joints during the burst
+    assert rep["verdict"] == "violated" and rep["verdict_detail"] == "control: 2 intervals; 2 other problems"
+    assert sum(p.startswith("tracking:") for p in rep["problems"]) == 2
     assert any(p.startswith("envelope:") and "(control: 1)" in p for p in rep["problems"])
     r = run_audit(burst)
-    assert r.returncode == 1 and "VERDICT     VIOLATED (control: 2 intervals) (exit 1)" in r.stdout
+    assert r.returncode == 1 and "VERDICT     VIOLATED (control: 2 intervals; 2 other problems) (exit 1)" in r.stdout
     assert "held by the control" not in r.stdout
 
 
@@ -532,7 +534,8 @@ def test_a_violation_after_a_state_age_gap_is_the_loops(burst: Path, tmp_path: P
     assert ev["reasons"] == ["stale states"] and ev["stall"] is False and ev["skipped_ticks"] == 0
     assert env["loop_violations"] == 2 and env["control_violations"] == 0 and env["held_by_control"] is True
     # still exit 1 (the envelope was not held), but the verdict says whose it was
-    assert rep["exit_code"] == 1 and rep["verdict_detail"] == "loop only: 2 intervals after stale states"
+    assert rep["exit_code"] == 1  # the two other problems: tracking during the burst, as above
+    assert rep["verdict_detail"] == "loop only: 2 intervals after stale states; 2 other problems"
     assert any("(all after loop faults)" in p for p in rep["problems"])
 
 
@@ -556,9 +559,10 @@ def test_a_violation_after_skipped_ticks_and_a_stall_is_the_loops(burst: Path, t
     assert ev0["skipped_ticks"] == 3 and ev0["stall"] is True and ev0["events"] == []
     assert ev0["reasons"] == ["host stalls", "skipped ticks"] and ev0["max_lateness_us"] == pytest.approx(6000.0)
     assert env["held_by_control"] is True
-    assert rep["verdict_detail"] == "loop only: 2 intervals after host stalls, skipped ticks; 1 other problem"
+    # other problems: the overrun, and tracking during the burst on both joints
+    assert rep["verdict_detail"] == "loop only: 2 intervals after host stalls, skipped ticks; 3 other problems"
     r = run_audit(p)
-    assert "VERDICT     VIOLATED (loop only: 2 intervals after host stalls, skipped ticks; 1 other problem) " \
+    assert "VERDICT     VIOLATED (loop only: 2 intervals after host stalls, skipped ticks; 3 other problems) " \
            "(exit 1)" in r.stdout
     assert "the envelope was held by the control; lost only after loop faults" in r.stdout
     assert "loop (host stalls, skipped ticks; 3 tick(s) skipped" in r.stdout
