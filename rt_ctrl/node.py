@@ -4,8 +4,9 @@ Real time: absolute deadlines (rt_ctrl.rt.RateClock), aligned once to the arriva
 plant's first state; each tick takes the newest state, runs the law, sends the command and
 taps one telemetry row into a ring that another process drains (the loop never waits on it).
 Tick k runs at the controller's time t = k·dt (dt = 1/rate_hz, from tick 0's deadline): the
-reference, the law, the command's t and the row's t are all that; the state's own time and
-stamp are only its age (`state_age_ns`). The wall-clock time of tick 0's deadline goes to the
+command's t and the row's t are that. The reference and the law run at the time of the state
+used: t, or t − n·dt when no new state has come for n ticks; the state's stamp gives its age
+(`state_age_ns`). The wall-clock time of tick 0's deadline goes to the
 recorder once, as a `clock` event (telemetry.mcap_sink.CLOCK_EVENT), before the first tick.
 A state older than `safety.state_timeout_ms` is a fault: the safe torque is commanded, a
 `fault` event logged, and the node stops with a non-zero exit.
@@ -139,8 +140,8 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
                  startup_timeout_s: float = 15.0, stop: StopFlag | None = None) -> CtrlReport:
     """The real-time loop for run.ticks ticks (run.cfg.duration of tick time), a stop signal, or a fault.
 
-    Tick k evaluates the reference and the law at t = k·dt and logs that t; skipped ticks
-    (overruns) leave gaps in t, never repeats.
+    Tick k logs t = k·dt and evaluates the reference and the law at the state's time (t less the
+    periods the state is stale); skipped ticks (overruns) leave gaps in t, never repeats.
     """
     cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
     dt = run.dt
