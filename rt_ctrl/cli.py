@@ -38,7 +38,7 @@ def _common(p: argparse.ArgumentParser, controller: bool = True) -> None:
     if not controller:  # the plant logs nothing and shows nothing: the controller side does
         p.set_defaults(controller=None)
         return
-    p.add_argument("--controller", metavar="KIND", help="controller kind: tppc, nfppc, nfppc-ed, recommended")
+    p.add_argument("--controller", metavar="KIND", help="controller kind: tppc, nfppc, nfppc-ed, recommended, pd, ctc")
     p.add_argument("--out", metavar="FILE.mcap", help="MCAP log path (default runs/<time>-<preset>-<kind>.mcap)")
     p.add_argument("--no-log", action="store_true", help="write no MCAP log")
     _rerun_args(p)

@@ -104,7 +104,7 @@ class ControllerCfg:
     tau: list[float]
     t_s: list[float]
     gain_max: list[float]
-    margin: float = 0.0  # nfppc-ed: the fraction of ω kept free at the envelope's edge
+    margin: float = 0.1  # nfppc-ed: the fraction of ω kept free at the envelope's edge
     # the baselines: pd's K and ctc's K_c (resolved), ctc's nominal model (plant.m, l, J, g, friction) and
     # the [reference] section it takes q̈_d from
     pd_gain: list[float] | None = None
@@ -377,6 +377,8 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                          gain_max=gain_max_rule(c, n, float(raw["run"]["rate_hz"]),
                                                 design_delay_rule(c, raw["rt"]["apply_phase"])),
                          margin=float(c["margin"]))
+    if c["design_delay"] != "auto" and not float(c["design_delay"]) <= 20.0:
+        raise ConfigError(f"config: controller.design_delay must be in [0, 20] periods, got {c['design_delay']}")
     if not ctrl.margin < 0.5:
         raise ConfigError(f"config: controller.margin must be in [0, 0.5) (a fraction of omega), got {ctrl.margin}")
     ctrl.pd_gain, ctrl.ctc_bandwidth = baseline_gains_rule(c, n, float(raw["run"]["rate_hz"]), ctrl.gain_max)

@@ -5,9 +5,10 @@ plant's first state; each tick takes the newest state, runs the law, sends the c
 taps one telemetry row into a ring that another process drains (the loop never waits on it).
 Tick k runs at the controller's time t = k·dt (dt = 1/rate_hz, from tick 0's deadline): the
 command's t and the row's t are that. The reference and the law run at the time of the state
-used: t, or t − n·dt when no new state has come for n ticks; the state's stamp gives its age
-(`state_age_ns`). The wall-clock time of tick 0's deadline goes to the
-recorder once, as a `clock` event (telemetry.mcap_sink.CLOCK_EVENT), before the first tick.
+used: t, or t − n·dt when the state lags n plant periods behind the tick (none new for n ticks,
+or a plant that fell behind); the state's stamp gives its age (`state_age_ns`). The wall-clock
+time of tick 0's deadline goes to the recorder once, as a `clock` event
+(telemetry.mcap_sink.CLOCK_EVENT), before the first tick.
 A state older than `safety.state_timeout_ms` is a fault: the safe torque is commanded, a
 `fault` event logged, and the node stops with a non-zero exit.
 
@@ -124,6 +125,13 @@ def wall_offset_ns(wall: Callable[[], int] = time.time_ns, mono: Callable[[], in
     return best, (width + 1) // 2
 
 
+def state_time(tick: int, seq: int, seq0: int, dt: float) -> float:
+    """The controller time of the state with plant seq `seq` at tick `tick`: tick·dt less the periods
+    the state lags behind tick (tick 0 answers state seq0; a stale, late or stalled plant's state lags)."""
+    lag = tick - (seq - seq0)
+    return (tick - lag) * dt if lag > 0 else tick * dt
+
+
 def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop: StopFlag) -> int:
     """Block until the plant's first state; return its arrival time (CLOCK_MONOTONIC ns)."""
     end = time.monotonic() + timeout_s
@@ -161,8 +169,10 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     first = wait_first_state(port, st, 1.0, stop)
     clock = RateClock(cfg.rate_hz, spin_ns, stall_periods)
     t0 = (st.stamp_ns if align == "stamp" else first) + phase_ns
+    seq0 = st.seq  # the plant's state seq that tick 0 answers (one state per plant period)
     while t0 < time.monotonic_ns() + clock.period_ns // 4:
         t0 += clock.period_ns
+        seq0 += 1
     clock.start(t0)
     off, _ = wall_offset_ns()
     rep.wall_start_ns = t0 + off  # the wall time of tick 0's deadline, t = 0
@@ -212,10 +222,9 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         if clock.tick >= run.ticks:
             rep.exit_reason = "duration reached"
             break
-        # The law runs at the time of the state it has: a state `quiet` ticks stale is that many
-        # periods old, and an error against the reference at this tick's time would be off by about
-        # Λ·q̇_d·dt per period (half of ω_Tf on the paper's circle).
-        t_state = t - quiet * dt
+        # The law runs at the time of the state it has (an error against this tick's reference
+        # would be off by about Λ·q̇_d·dt per period of staleness: half of ω_Tf on the paper's circle).
+        t_state = state_time(clock.tick, st.seq, seq0, dt)
         reference_kernel(t_state, R, q_d, dq_d)
         ctrl.step(t_state, st.q, st.dq, q_d, dq_d, tau)
         cmd.seq = clock.tick

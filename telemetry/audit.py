@@ -46,9 +46,9 @@ FAULT_KINDS = ("fault", "plant_nonfinite", "producer_lost", "producer_stale", "d
 # A violation interval is the loop's when a loop problem shows within the K periods before its
 # first tick, or on that tick: a host stall, a missed deadline, skipped ticks, a stale state, or a
 # loop event. K = 5 from the s-loop's response time: per joint, ds/dt = (M^-1)_ii (tau - ...), and
-# the law's local gain g makes s contract by g·dt·(M^-1)_ii per tick: 0.5-0.9 beyond the
-# NF-PPC-ED knee at the auto gain (1/(alpha dt)), 0.23-0.4 inside it at omega_tf (TPPC, k/omega^2),
-# for the paper's arm ((M^-1)_ii = 0.10-0.18). That is a time constant of 1-4 periods, and a
+# the law's local gain g makes s contract by g·dt·(M^-1)_ii per tick: 0.26-0.47 beyond the
+# NF-PPC-ED knee at the auto gain (2612 at 1 kHz), 0.23-0.4 for the TPPC barrier at omega_tf
+# (k/omega^2), for the paper's arm ((M^-1)_ii = 0.10-0.18). That is a time constant of 2-4 periods, and a
 # command is held one more period by the plant. A loop fault therefore shows in s within those
 # 5 periods, and after them the control has had a whole time constant to correct what the fault left.
 LOOP_WINDOW_PERIODS = 5

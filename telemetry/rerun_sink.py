@@ -278,15 +278,34 @@ def terminate(proc: subprocess.Popen, timeout: float = 5.0) -> None:
 _PR_SET_PDEATHSIG = 1
 
 
-def die_with_parent() -> None:
-    """preexec_fn: the child gets SIGTERM when its parent dies, even by SIGKILL (Linux; elsewhere a no-op)."""
+def _resolve_prctl() -> Any:
+    """libc's prctl, looked up once in this (the parent) process: the forked child must not dlopen."""
     if not sys.platform.startswith("linux"):
-        return
-    with contextlib.suppress(Exception):
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() == 1:  # the parent died before prctl took effect
+        return None
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+
+
+_PRCTL = _resolve_prctl()
+
+
+def die_with_parent(parent_pid: int) -> Callable[[], None]:
+    """A preexec_fn: the child gets SIGTERM when parent_pid dies, even by SIGKILL (Linux; elsewhere a no-op).
+
+    The child only calls the prctl resolved before the fork, and compares its parent with the pid
+    taken before the fork (a subreaper, not only init, may adopt it if the parent died first).
+    """
+
+    def preexec() -> None:
+        if _PRCTL is None:
+            return
+        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != parent_pid:  # the parent died before prctl took effect
             os.kill(os.getpid(), signal.SIGTERM)
+
+    return preexec
 
 
 def free_port(bind: str = "127.0.0.1") -> int:
@@ -386,7 +405,7 @@ def start_viewer(args: Sequence[str], host: str, port: int, *, timeout: float = 
     env = dict(os.environ, RERUN_APP_ONLY="true")  # an app: no analytics opt-in prompt
     proc = subprocess.Popen([rerun_executable(), *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
                             stderr=log, env=env, start_new_session=True,
-                            preexec_fn=None if detach else die_with_parent)
+                            preexec_fn=None if detach else die_with_parent(os.getpid()))
     try:
         up = _wait_port(host, port, timeout, proc)
         if up:

@@ -119,11 +119,22 @@ def test_the_schema_and_the_defaults_name_the_same_keys():
 
 
 def test_other_docs_quote_the_codes_defaults():
-    # prose elsewhere that names a default must agree with the table
+    # prose elsewhere that names a default ("`key` (default X)") must agree with the code
     flat = _flat(DEFAULTS)
+    seen = 0
     for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
-        for m in re.finditer(r"`(plant\.apply_phase)` \(default ([0-9.]+)\)", path.read_text()):
-            assert float(m.group(2)) == flat[m.group(1)], f"{path.name}: {m.group(0)}"
+        for m in re.finditer(r"`([a-z_]+\.[a-z_.]+)` \(default ([^)]+)\)", path.read_text()):
+            key, cell = m.group(1), m.group(2).split(",")[0].strip()  # "(default 0.7, the same …)"
+            if key not in flat:
+                continue
+            seen += 1
+            doc = cell.strip("`")
+            try:
+                value = _value(cell)
+            except tomllib.TOMLDecodeError:
+                value = doc  # a bare word: a string default
+            assert _same(value, flat[key]), f"{path.name}: {m.group(0)} but the code says {flat[key]!r}"
+    assert seen >= 3  # the docs do quote defaults in prose; this test must see them
 
 
 def _python_blocks(text: str) -> list[str]:

@@ -185,3 +185,14 @@ def test_garbage_from_a_third_process_is_counted_and_the_run_goes_on(tmp_path: P
     assert inj.returncode == 0, inj.stderr
     bus = [ln for ln in out_s.splitlines() if ln.strip().startswith("bus:")][0]
     assert "rejected 0 " not in bus, bus
+
+
+def test_a_stale_or_lagging_state_is_used_at_its_own_time() -> None:
+    from rt_ctrl.node import state_time
+
+    dt = 1e-3
+    assert state_time(10, 110, 100, dt) == 10 * dt  # fresh: state 110 answers tick 10
+    assert state_time(10, 109, 100, dt) == 9 * dt  # one period stale
+    assert state_time(10, 105, 100, dt) == 5 * dt  # a plant that fell 5 periods behind
+    assert state_time(10, 111, 100, dt) == 10 * dt  # never ahead of the tick
+    assert state_time(0, 100, 100, dt) == 0.0

@@ -40,6 +40,7 @@ def test_the_delayed_loop_decays_below_the_limit_and_grows_above(delay: float) -
 def test_gain_max_auto_follows_the_rate_and_the_design_delay() -> None:
     c = load_config("paper-case1").controller
     assert c.gain_max[0] == pytest.approx(0.7 * stable_gain_limit(1.7) / (0.197 * 1e-3))
+    assert c.gain_max[0] == pytest.approx(2612.3, abs=0.1)  # the figure the docs quote
     c2 = load_config("paper-case1", ["run.rate_hz=2000", "controller.design_delay=2.0",
                                      "controller.gain_margin=0.5"]).controller
     assert c2.gain_max[0] == pytest.approx(0.5 * stable_gain_limit(2.0) / (0.197 * 0.5e-3))
