@@ -73,6 +73,11 @@ class Plant:
         if self.sensor is not None:
             self.sensor.measure(self.q, self.dq)
 
+    @property
+    def ideal_timing(self) -> bool:
+        """True when each command acts at once (apply_phase 0, no delay): `advance` is then `step`."""
+        return self._ideal
+
     def advance(self, t: float, dt: float, tau: np.ndarray) -> bool:
         """Lock-step: give the plant τ computed at t (tick k) and integrate [t, t + dt).
 

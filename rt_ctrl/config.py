@@ -175,7 +175,7 @@ def design_delay_rule(c: dict[str, Any], rt_apply_phase: float) -> float:
     return float(rt_apply_phase) + 1.0 if c["design_delay"] == "auto" else float(c["design_delay"])
 
 
-def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float, design_delay: float = 1.7) -> list[float]:
+def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float, design_delay: float) -> list[float]:
     """`gain_max = "auto"`: gain_margin · a_max(D) / (α · dt), a fraction of the largest gain for which
     the sampled s-loop with a command delay of D = design_delay periods is stable (α bounds ‖M⁻¹‖,
     the paper's Property 1; rt_ctrl.gains, docs/controllers.md)."""

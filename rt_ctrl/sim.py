@@ -214,7 +214,7 @@ def simulate(run: Run, sink: Sink | None = None, keep_rows: bool = True, block: 
     tau = np.zeros(n)
     q, dq = plant.q_meas, plant.dq_meas
     measure = plant.measure if plant.sensor is not None else None
-    advance = plant.advance
+    advance = plant.step if plant.ideal_timing else plant.advance  # one call less per tick when ideal
     q_d, dq_d = ref.q_d, ref.dq_d
     R = ref.R
     S = ctrl.S
