@@ -10,6 +10,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -18,8 +19,33 @@ class BusError(ConnectionError):
     """A bus could not be opened or used; the message says why and what to do (one line)."""
 
 
-# Rejection kinds, in the order they are checked.
-REJECT_KINDS = ("short", "corrupt", "version", "joints", "nonfinite", "stale", "repeated", "out_of_order")
+# Rejection kinds, in the order they are checked. "auth": a MAC that does not verify (CAN SecOC);
+# "implausible": a value outside FramePolicy's physical bounds; "seq_jump": a forward sequence jump
+# beyond FramePolicy.max_seq_jump (rejected, never adopted).
+REJECT_KINDS = ("short", "corrupt", "version", "joints", "auth", "nonfinite", "implausible", "stale", "repeated",
+                "out_of_order", "seq_jump")
+
+
+@dataclass(frozen=True)
+class FramePolicy:
+    """What a receiver accepts beyond integrity: the run's identity, a sequence window, physical bounds.
+
+    A frame whose run id is not `run_id` is foreign; |q|, |q̇| or |τ| above the bounds is "implausible";
+    a sequence number more than `max_seq_jump` ahead of the last accepted one is "seq_jump".
+    """
+
+    run_id: int = 0  # bus.run_id: `rt-ctrl run` draws one per run; separate nodes share the configured one
+    max_seq_jump: int = 1000  # bus.max_seq_jump, frames
+    max_abs_q: float = 1e3  # safety.max_abs_q, rad
+    max_abs_dq: float = 1e4  # safety.max_abs_dq, rad/s
+    max_abs_tau: float = 1e6  # safety.max_abs_tau, N·m
+
+    @classmethod
+    def from_config(cls, cfg: Any) -> FramePolicy:
+        """From an rt_ctrl.config.Config (bus.run_id, bus.max_seq_jump, safety.max_abs_*)."""
+        b, s = cfg.section("bus"), cfg.section("safety")
+        return cls(run_id=int(b["run_id"]), max_seq_jump=int(b["max_seq_jump"]), max_abs_q=float(s["max_abs_q"]),
+                   max_abs_dq=float(s["max_abs_dq"]), max_abs_tau=float(s["max_abs_tau"]))
 
 
 @dataclass

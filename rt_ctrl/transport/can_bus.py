@@ -264,6 +264,8 @@ class CanConfig:
     port: int = 43113  # udp_multicast only
     loopback_only: bool = True  # udp_multicast: send through lo only, never out of a real interface
     resync_ms: float = 1000.0  # silence after which the receiver re-anchors its sequence window
+    secoc: bool = False  # SecOC-style authentication (truncated MAC + freshness value; CAN FD)
+    secoc_key: str = ""  # path of the key file ("" = the per-run key that `rt-ctrl run` makes)
     options: dict[str, Any] = field(default_factory=dict)
 
     @classmethod

@@ -66,6 +66,7 @@ class ZenohConfig:
     tls_root_ca: str = ""  # paths; passed to transport/link/tls/...
     tls_cert: str = ""
     tls_key: str = ""
+    auth: str = "auto"  # "auto": TLS + access control when credentials are set or made per run; "none": plain
     robot: str = "arm"
     ring: int = 16  # RingChannel capacity of the state/cmd subscribers
     multicast_scouting: bool = False
@@ -75,7 +76,7 @@ class ZenohConfig:
     @classmethod
     def from_section(cls, section: dict[str, Any], robot: str = "arm") -> ZenohConfig:
         """From a `[bus.zenoh]` table (missing keys take the defaults)."""
-        known = {"mode", "listen", "connect", "tls_root_ca", "tls_cert", "tls_key"}
+        known = {"mode", "listen", "connect", "tls_root_ca", "tls_cert", "tls_key", "auth"}
         extra = set(section) - known
         if extra:
             raise ValueError(f"bus.zenoh: unknown key(s) {', '.join(sorted(extra))}")
