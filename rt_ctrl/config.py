@@ -162,6 +162,19 @@ class Config:
     def joints(self, section: str, key: str) -> list[float]:
         return broadcast(self.section(section)[key], self.n, f"{section}.{key}")
 
+    def with_values(self, values: dict[str, Any]) -> Config:
+        """A copy with raw values replaced by dotted key (e.g. {"bus.run_id": 7}); not re-validated."""
+        new = copy.deepcopy(self)
+        for key, value in values.items():
+            *path, last = key.split(".")
+            node = new.raw
+            for part in path:
+                node = node[part]
+            if last not in node:
+                raise KeyError(key)
+            node[last] = value
+        return new
+
     def to_toml(self) -> str:
         """The resolved configuration as TOML (what MCAP logs store)."""
         raw = copy.deepcopy(self.raw)
