@@ -1,10 +1,15 @@
 """Helper processes for the cross-process Zenoh tests (run with sys.executable).
 
-plant   ENDPOINT ROBOT N: a lock-step echo plant. Each accepted command is answered by a state
-        with q = tau, dq = -tau, t = cmd.t, flags = cmd.flags, cmd_seq = cmd.seq and the next seq;
-        it stops after a command flagged CTRL_STOPPING and prints its counters as JSON.
+plant   ENDPOINT ROBOT N [CREDS ROLE]: a lock-step echo plant. Each accepted command is answered by a
+        state with q = tau, dq = -tau, t = cmd.t, flags = cmd.flags, cmd_seq = cmd.seq and the next seq;
+        it stops after a command flagged CTRL_STOPPING and prints its counters as JSON. With CREDS (a
+        directory of rt_ctrl.transport.zenoh_security credentials) it uses ROLE's certificate.
 inject  ENDPOINT ROBOT N: a third process that publishes garbage on rt/ROBOT/state, paced, and
         prints as JSON how many frames of each expected rejection kind it sent.
+forge   ENDPOINT ROBOT N CA CERT KEY SECONDS: an attacker that dials ENDPOINT as given (tls/ or tcp/) with
+        the files given ("-" for none; no access control of its own) and, for SECONDS, puts forged valid
+        frames (huge seq, stop flags, wild values) on rt/ROBOT/state and rt/ROBOT/cmd, with deletes, one
+        per millisecond; prints as JSON how many it put and the most peers its session ever had.
 """
 
 from __future__ import annotations
@@ -13,17 +18,20 @@ import json
 import sys
 import time
 import zlib
+from pathlib import Path
 
 import numpy as np
 
 from rt_ctrl.transport.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, StateMsg
-from rt_ctrl.transport.codec import StateCodec
+from rt_ctrl.transport.codec import VERSION, CmdCodec, StateCodec
 from rt_ctrl.transport.zenoh_bus import ZenohConfig, open_plant, open_session
+from rt_ctrl.transport.zenoh_security import load_credentials
 
 
-def run_plant(endpoint: str, robot: str, n: int) -> int:
+def run_plant(endpoint: str, robot: str, n: int, creds: str = "", role: str = "plant") -> int:
     """Echo commands as states until told to stop."""
-    cfg = ZenohConfig(listen=[endpoint], robot=robot)
+    files = load_credentials(Path(creds)).for_role(role) if creds else {}
+    cfg = ZenohConfig(listen=[endpoint], robot=robot, **files)
     port = open_plant(cfg, n)
     try:
         if not port.wait_matching(10.0):
@@ -83,8 +91,8 @@ def garbage(n: int, rng: np.random.Generator) -> list[tuple[str, bytes]]:
         out.append(("corrupt", bytes(raw)))
     for _ in range(3):  # a valid frame of another joint count
         out.append(("joints", frame(10**6, joints=n + 1)))
-    raw = bytearray(frame(10**6))  # version 2, CRC fixed up
-    raw[4] = 2
+    raw = bytearray(frame(10**6))  # the next version, CRC fixed up
+    raw[4] = VERSION + 1
     raw[-4:] = zlib.crc32(raw[:-4]).to_bytes(4, "little")
     out.append(("version", bytes(raw)))
     for _ in range(2):
@@ -125,12 +133,55 @@ def run_inject(endpoint: str, robot: str, n: int) -> int:
         session.close()
 
 
+def forged(n: int) -> list[tuple[str, bytes]]:
+    """(key suffix, payload): valid frames (right CRC) an attacker would like a node to accept."""
+    sc, cc = StateCodec(n), CmdCodec(n)
+    out: list[tuple[str, bytes]] = []
+    for seq, flags, value in ((2**63, 0, 100.0), (2**64 - 1, PLANT_STOPPING, 1e300), (5, PLANT_STOPPING, 0.0)):
+        s = StateMsg(n)
+        s.seq, s.flags, s.stamp_ns, s.cmd_seq = seq, flags, time.monotonic_ns(), min(seq, 2**63 - 1)
+        s.q[:] = value
+        out.append(("state", bytes(sc.encode(s))))
+        c = CmdMsg(n)
+        c.seq, c.flags, c.stamp_ns, c.state_seq = seq, CTRL_STOPPING if flags else 0, time.monotonic_ns(), 0
+        c.tau[:] = value
+        out.append(("cmd", bytes(cc.encode(c))))
+    return out
+
+
+def run_forge(endpoint: str, robot: str, n: int, ca: str, cert: str, key: str, seconds: float) -> int:
+    """Dial as told and put forged frames on both keys for `seconds`."""
+    files = {k: v for k, v in (("tls_root_ca", ca), ("tls_cert", cert), ("tls_key", key)) if v != "-"}
+    cfg = ZenohConfig(auth="none", listen=[endpoint], robot=robot, **files)
+    session = open_session(cfg, "observer")
+    try:
+        pubs = {what: session.declare_publisher(f"rt/{robot}/{what}") for what in ("state", "cmd")}
+        items = forged(n)
+        put = peers = 0
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            what, payload = items[put % len(items)]
+            pubs[what].put(payload)
+            if put % 10 == 0:
+                pubs[what].delete()
+            put += 1
+            if put % 50 == 0:
+                peers = max(peers, len(list(session.info.peers_zid())))
+            time.sleep(0.001)
+        print(json.dumps({"put": put, "peers": peers}), flush=True)
+        return 0
+    finally:
+        session.close()
+
+
 def main(argv: list[str]) -> int:
     what, endpoint, robot, n = argv[0], argv[1], argv[2], int(argv[3])
     if what == "plant":
-        return run_plant(endpoint, robot, n)
+        return run_plant(endpoint, robot, n, *argv[4:6])
     if what == "inject":
         return run_inject(endpoint, robot, n)
+    if what == "forge":
+        return run_forge(endpoint, robot, n, argv[4], argv[5], argv[6], float(argv[7]))
     raise SystemExit(f"unknown mode {what}")
 
 

@@ -50,8 +50,9 @@ def finish(proc: subprocess.Popen, timeout: float = 10.0) -> dict:
 
 
 def random_tau(rng: np.random.Generator, out: np.ndarray) -> None:
-    """Finite values with varied bit patterns: wide exponents, signed zero, subnormals."""
-    out[:] = rng.standard_normal(N) * 10.0 ** rng.integers(-300, 300, N)
+    """Finite values with varied bit patterns: wide exponents, signed zero, subnormals; |x| < 1000 (the
+    plant echoes tau as q, which FramePolicy bounds at 1000 rad)."""
+    out[:] = rng.uniform(-9.99, 9.99, N) * 10.0 ** rng.integers(-300, 2, N)
     if rng.random() < 0.1:
         out[0] = -0.0
     if rng.random() < 0.1:
@@ -272,7 +273,9 @@ def test_through_a_router_in_client_mode() -> None:
 
 
 def test_config_from_the_project_config() -> None:
-    cfg = ZenohConfig.from_config(load_config("paper-case1"))
+    # auth "auto" needs credentials (tests/test_zenoh_security.py); "none" is the plain bus
+    cfg = ZenohConfig.from_config(load_config("paper-case1").with_values({"bus.zenoh.auth": "none"}))
+    assert not cfg.authenticated
     assert cfg.mode == "peer" and cfg.robot == "arm" and cfg.listen == ["tcp/127.0.0.1:7447"]
     assert cfg.keys.state == "rt/arm/state" and cfg.keys.cmd == "rt/arm/cmd"
     assert cfg.endpoints("controller") == (["tcp/127.0.0.1:7447"], [])
@@ -305,29 +308,39 @@ def test_config_tls_keys_and_errors(tmp_path: Path) -> None:
         ZenohConfig(mode="client", listen=["tcp/127.0.0.1:9"]).endpoints("controller")
 
 
-def make_certs(d: Path) -> tuple[str, str, str]:
-    """A CA and a certificate for 127.0.0.1 signed by it (openssl)."""
+def make_certs(d: Path) -> tuple[str, dict[str, tuple[str, str]]]:
+    """A CA (RSA, openssl) and a certificate for 127.0.0.1 signed by it per role: a PKI made without rt-ctrl."""
     def run(*args: str) -> None:
         subprocess.run(["openssl", *args], cwd=d, check=True, capture_output=True)
 
     run("req", "-x509", "-newkey", "rsa:2048", "-nodes", "-keyout", "ca.key", "-out", "ca.pem", "-days", "2",
         "-subj", "/CN=rt-ctrl test CA")
-    run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", "key.pem", "-out", "req.csr", "-subj", "/CN=127.0.0.1")
     (d / "ext.cnf").write_text("subjectAltName=IP:127.0.0.1\n")
-    run("x509", "-req", "-in", "req.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
-        "cert.pem", "-days", "2", "-extfile", "ext.cnf")
-    return str(d / "ca.pem"), str(d / "cert.pem"), str(d / "key.pem")
+    out = {}
+    for role in ("controller", "plant"):
+        run("req", "-newkey", "rsa:2048", "-nodes", "-keyout", f"{role}.key", "-out", f"{role}.csr", "-subj",
+            f"/CN=rtctrl-{role}")
+        run("x509", "-req", "-in", f"{role}.csr", "-CA", "ca.pem", "-CAkey", "ca.key", "-CAcreateserial", "-out",
+            f"{role}.pem", "-days", "2", "-extfile", "ext.cnf")
+        out[role] = (str(d / f"{role}.pem"), str(d / f"{role}.key"))
+    return str(d / "ca.pem"), out
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl to make certificates")
-def test_tls_link(tmp_path: Path) -> None:
-    ca, cert, key = make_certs(tmp_path)
-    cfg = ZenohConfig(listen=[f"tls/127.0.0.1:{free_port()}"], tls_root_ca=ca, tls_cert=cert, tls_key=key)
-    with open_controller(cfg, N) as ctrl, open_plant(cfg, N) as plant:
+def test_tls_link_with_certificates_made_elsewhere(tmp_path: Path) -> None:
+    ca, certs = make_certs(tmp_path)
+    ep = f"tcp/127.0.0.1:{free_port()}"  # used as tls/ with credentials
+
+    def cfg(role: str) -> ZenohConfig:
+        return ZenohConfig(listen=[ep], tls_root_ca=ca, tls_cert=certs[role][0], tls_key=certs[role][1])
+
+    assert cfg("plant").authenticated
+    with open_controller(cfg("controller"), N) as ctrl, open_plant(cfg("plant"), N) as plant:
         assert plant.wait_matching(5.0)
         state, got = StateMsg(N), StateMsg(N)
         state.seq, state.q[:] = 3, [0.25, 0.5]
         plant.send_state(state)
         assert ctrl.wait_state(got, 5.0) and got.q.tolist() == [0.25, 0.5]
-        links = [str(link) for link in ctrl.session.info.links()]
-        assert any("tls/" in link for link in links), links
+        links = list(ctrl.session.info.links())
+        assert [str(link.src).split("/")[0] for link in links] == ["tls"], links
+        assert [link.auth_identifier for link in links] == ["rtctrl-plant"]

@@ -12,6 +12,15 @@ same key (an empty sample, ignored by the receiver).
 Endpoints by role (ZenohConfig.endpoints): the controller listens on `listen` and dials
 `connect`; the plant and observers listen nowhere and dial `connect`, or the controller's
 `listen` endpoints when `connect` is empty. Multicast and gossip scouting are off by default.
+
+Security (docs/security.md): with credentials (tls_root_ca, tls_cert, tls_key) and auth "auto", every
+link is Zenoh's TLS with mutual authentication, `tcp/` endpoints are used as `tls/` ones, no other link
+protocol is accepted, and Zenoh's access control (rt_ctrl.transport.zenoh_security.acl_config) lets only
+the holder of the plant's certificate put states and only the controller's put commands.
+ZenohConfig.from_config refuses auth "auto" without credentials; auth "none" is plain TCP.
+
+A received payload's length is checked before it is copied: only a payload of the frame's exact size
+is copied out of Zenoh; one larger than any rt-ctrl frame is counted as foreign without a copy.
 """
 
 from __future__ import annotations
@@ -26,11 +35,27 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from rt_ctrl.transport.base import BusError, CmdMsg, ControllerPort, Counters, PlantPort, StateMsg
-from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec
+from rt_ctrl.transport.base import BusError, CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
+from rt_ctrl.transport.codec import (
+    FOREIGN,
+    KIND_STATE,
+    MAX_JOINTS,
+    CmdCodec,
+    FrameChecker,
+    Receiver,
+    StateCodec,
+    frame_size,
+)
+from rt_ctrl.transport.zenoh_security import acl_config
 
 ROLES = ("controller", "plant", "observer", "router")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
+AUTHS = ("auto", "none")
+# no rt-ctrl frame of any joint count is longer: a longer payload is foreign, and never copied
+MAX_FRAME = frame_size(KIND_STATE, MAX_JOINTS)
+NO_CREDENTIALS = ("bus.zenoh.auth = \"auto\" needs certificates: run `rt-ctrl certs DIR` and set "
+                  "bus.zenoh.tls_root_ca, tls_cert and tls_key to this node's files (docs/security.md), "
+                  "or set bus.zenoh.auth = \"none\" for an unauthenticated bus")
 
 
 @dataclass
@@ -66,7 +91,7 @@ class ZenohConfig:
     tls_root_ca: str = ""  # paths; passed to transport/link/tls/...
     tls_cert: str = ""
     tls_key: str = ""
-    auth: str = "auto"  # "auto": TLS + access control when credentials are set or made per run; "none": plain
+    auth: str = "auto"  # "auto": TLS + mTLS + access control when the three tls_* files are set; "none": plain
     robot: str = "arm"
     ring: int = 16  # RingChannel capacity of the state/cmd subscribers
     multicast_scouting: bool = False
@@ -86,13 +111,32 @@ class ZenohConfig:
 
     @classmethod
     def from_config(cls, config: Any) -> ZenohConfig:
-        """From an rt_ctrl.config.Config."""
+        """From an rt_ctrl.config.Config; auth "auto" without credentials is a ValueError (NO_CREDENTIALS).
+
+        `rt-ctrl run` and `sim --bus zenoh` give each node per-run credentials before they get here.
+        """
         bus = config.section("bus")
-        return cls.from_section(dict(bus.get("zenoh", {})), robot=str(bus.get("robot", "arm")))
+        cfg = cls.from_section(dict(bus.get("zenoh", {})), robot=str(bus.get("robot", "arm")))
+        if cfg.auth == "auto" and not cfg.tls_cert:
+            raise ValueError(NO_CREDENTIALS)
+        return cfg
 
     @property
     def keys(self) -> Keys:
         return Keys(self.robot)
+
+    @property
+    def authenticated(self) -> bool:
+        """True when sessions use TLS with mutual authentication and the access control (auth "auto" with
+        credentials). False means plain TCP that anyone who can reach the endpoint can drive."""
+        return self.auth == "auto" and bool(self.tls_cert)
+
+    def link_endpoints(self, role: str) -> tuple[list[str], list[str]]:
+        """(listen, connect) as sessions use them: when authenticated, tcp/ endpoints become tls/ ones."""
+        listen, connect = self.endpoints(role)
+        if self.authenticated:
+            listen, connect = [_as_tls(e) for e in listen], [_as_tls(e) for e in connect]
+        return listen, connect
 
     def validate(self) -> None:
         """Raise ValueError naming the first bad setting."""
@@ -108,6 +152,16 @@ class ZenohConfig:
             raise ValueError("ring capacity must be >= 1")
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ValueError("bus.zenoh: tls_cert and tls_key go together")
+        if self.auth not in AUTHS:
+            raise ValueError(f"bus.zenoh.auth = {self.auth!r} is not one of {', '.join(AUTHS)}")
+        if self.authenticated:
+            if not self.tls_root_ca:
+                raise ValueError("bus.zenoh: tls_cert needs tls_root_ca (the CA that signed every node's certificate)")
+            for name in ("listen", "connect"):
+                for e in getattr(self, name):
+                    if not e.startswith(("tcp/", "tls/")):
+                        raise ValueError(f"bus.zenoh.{name}: {e!r}: with credentials only tls/ (or tcp/, used as "
+                                         "tls/) endpoints are allowed")
 
     def endpoints(self, role: str) -> tuple[list[str], list[str]]:
         """(listen, connect) endpoints of a node with this role."""
@@ -125,8 +179,18 @@ class ZenohConfig:
 
     def zenoh_config(self, role: str) -> zenoh.Config:
         """The zenoh.Config of a node with this role."""
+        conf = zenoh.Config()
+        for key, value in self.zenoh_values(role).items():
+            try:
+                conf.insert_json5(key, value)
+            except Exception as exc:  # zenoh raises ZError, whose text names the key
+                raise ValueError(f"zenoh config {key} = {value}: {_short(exc)}") from None
+        return conf
+
+    def zenoh_values(self, role: str) -> dict[str, str]:
+        """The JSON5 values by config path that zenoh_config inserts (for docs, tests and debugging)."""
         self.validate()
-        listen, connect = self.endpoints(role)
+        listen, connect = self.link_endpoints(role)
         mode = "router" if role == "router" else self.mode
         values: dict[str, str] = {
             "mode": json.dumps(mode),
@@ -146,14 +210,18 @@ class ZenohConfig:
                 values[f"{tls}{side}_private_key"] = json.dumps(self.tls_key)
             if self.tls_root_ca:
                 values[tls + "enable_mtls"] = "true"
+        if self.authenticated:
+            values[tls + "verify_name_on_connect"] = "true"  # the dialled name must be in the peer's certificate
+            values["transport/link/protocols"] = json.dumps(["tls"])  # no plain link, in or out
+            # clients trust their router to carry the data; the router checks who put what (same ACL)
+            trust_router = self.mode == "client" and role != "router"
+            values["access_control"] = json.dumps(acl_config(self.robot, trust_router=trust_router))
         values.update(self.overrides)
-        conf = zenoh.Config()
-        for key, value in values.items():
-            try:
-                conf.insert_json5(key, value)
-            except Exception as exc:  # zenoh raises ZError, whose text names the key
-                raise ValueError(f"zenoh config {key} = {value}: {_short(exc)}") from None
-        return conf
+        return values
+
+
+def _as_tls(endpoint: str) -> str:
+    return "tls/" + endpoint[4:] if endpoint.startswith("tcp/") else endpoint
 
 
 def open_session(cfg: ZenohConfig, role: str = "observer") -> zenoh.Session:
@@ -169,9 +237,17 @@ def _short(exc: BaseException) -> str:
     return re.sub(r" at /\S+?\.rs:\d+\.?", "", str(exc)).strip()
 
 
-def open_router(listen: list[str], connect: list[str] | None = None) -> zenoh.Session:
-    """A Zenoh session in router mode listening on `listen` (for `rt-ctrl router`); close() it when done."""
-    cfg = ZenohConfig(mode="router", listen=list(listen), connect=list(connect or []))
+def open_router(listen: list[str], connect: list[str] | None = None, base: ZenohConfig | None = None) -> zenoh.Session:
+    """A Zenoh session in router mode listening on `listen` (for `rt-ctrl router`); close() it when done.
+
+    `base` gives the robot, auth and the router's credentials (ZenohConfig.from_config of the router's
+    config, with the router's certificate): an authenticated router enforces the access control for its
+    clients. Without `base`, a plain router.
+    """
+    b = base or ZenohConfig(auth="none")
+    cfg = ZenohConfig(mode="router", listen=list(listen), connect=list(connect or []), robot=b.robot, auth=b.auth,
+                      tls_root_ca=b.tls_root_ca, tls_cert=b.tls_cert, tls_key=b.tls_key,
+                      multicast_scouting=b.multicast_scouting, gossip=b.gossip, overrides=dict(b.overrides))
     return open_session(cfg, "router")
 
 
@@ -273,6 +349,7 @@ class _ZenohEnd:
             raise
         self.codec = tx_codec
         self.rx = rx
+        self._size = rx.codec.size  # the only payload length that can be a frame
         self.counters: Counters = rx.counters
         self.stamp_on_send = True  # write CLOCK_MONOTONIC into the message's stamp_ns at send
         self._drain = range(2 * cfg.ring)
@@ -299,14 +376,51 @@ class _ZenohEnd:
         got = False
         try_recv = self._try_recv
         feed = self.rx.feed
+        size = self._size
         for _ in self._drain:
             sample = try_recv()
             if sample is None:
                 break
-            buf = sample.payload.to_bytes()
-            if buf and feed(buf, out):  # empty: a delete or our own wake-up, not a frame
-                got = True
+            payload = sample.payload
+            if len(payload) == size:  # the length first: only a frame-sized payload is copied
+                try:
+                    if feed(payload.to_bytes(), out):
+                        got = True
+                except Exception:  # noqa: BLE001 - no sample may stop a node
+                    self._unreadable()
+            elif payload:  # empty: a delete or our own wake-up, not a frame
+                self._misfit(payload, out)
         return got
+
+    def take(self, sample: zenoh.Sample, out: StateMsg | CmdMsg) -> bool:
+        """Check one sample (its length before any copy) and load it into `out` if accepted."""
+        payload = sample.payload
+        n = len(payload)
+        if not n:  # a delete or our own wake-up, not a frame
+            return False
+        if n != self._size:
+            self._misfit(payload, out)
+            return False
+        try:
+            return self.rx.feed(payload.to_bytes(), out)
+        except Exception:  # noqa: BLE001 - no sample may stop a node
+            self._unreadable()
+            return False
+
+    def _misfit(self, payload: zenoh.ZBytes, out: StateMsg | CmdMsg) -> None:
+        """A payload of the wrong length: longer than any rt-ctrl frame is foreign (never copied); a short
+        or other-joint-count one is copied (at most MAX_FRAME bytes) for the codec to classify."""
+        try:
+            if len(payload) > MAX_FRAME:
+                self.rx.checker.reject(FOREIGN)
+            else:
+                self.rx.feed(payload.to_bytes(), out)  # rejected: its length is not ours
+        except Exception:  # noqa: BLE001 - no sample may stop a node
+            self._unreadable()
+
+    def _unreadable(self) -> None:
+        with contextlib.suppress(Exception):
+            self.rx.checker.reject(FOREIGN)
 
     def wait(self, out: StateMsg | CmdMsg, timeout_s: float) -> bool:
         """Block in recv() until a valid frame arrives or the deadline passes."""
@@ -320,15 +434,14 @@ class _ZenohEnd:
         self._waker.arm(deadline)
         self._waiting = True
         recv = self._sub.recv
-        feed = self.rx.feed
+        take = self.take
         try:
             while True:
                 try:
                     sample = recv()
                 except zenoh.ZError:  # the session was closed under us
                     return False
-                buf = sample.payload.to_bytes()
-                if buf and feed(buf, out):
+                if take(sample, out):
                     self.poll(out)  # anything newer already queued
                     return True
                 if time.monotonic() >= deadline:
@@ -428,11 +541,14 @@ class _ZenohPort:
 class ZenohControllerPort(_ZenohPort, ControllerPort):
     """The controller's port: subscribes rt/{robot}/state, publishes rt/{robot}/cmd."""
 
-    def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> None:
+    def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None,
+                 policy: FramePolicy | None = None) -> None:
         self.n = n
+        self.policy = policy or FramePolicy()
         k = cfg.keys
-        self.end = _ZenohEnd(cfg, "controller", k.cmd, k.state, CmdCodec(n),
-                             Receiver(StateCodec(n), FrameChecker(n, stale_ns)))
+        pol = self.policy
+        self.end = _ZenohEnd(cfg, "controller", k.cmd, k.state, CmdCodec(n, policy=pol),
+                             Receiver(StateCodec(n, policy=pol), FrameChecker(n, stale_ns, policy=pol)))
         self.counters = self.end.counters
 
     def poll_state(self, out: StateMsg) -> bool:
@@ -448,11 +564,14 @@ class ZenohControllerPort(_ZenohPort, ControllerPort):
 class ZenohPlantPort(_ZenohPort, PlantPort):
     """The plant's port: subscribes rt/{robot}/cmd, publishes rt/{robot}/state."""
 
-    def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> None:
+    def __init__(self, cfg: ZenohConfig, n: int, stale_ns: int | None = None,
+                 policy: FramePolicy | None = None) -> None:
         self.n = n
+        self.policy = policy or FramePolicy()
         k = cfg.keys
-        self.end = _ZenohEnd(cfg, "plant", k.state, k.cmd, StateCodec(n),
-                             Receiver(CmdCodec(n), FrameChecker(n, stale_ns)))
+        pol = self.policy
+        self.end = _ZenohEnd(cfg, "plant", k.state, k.cmd, StateCodec(n, policy=pol),
+                             Receiver(CmdCodec(n, policy=pol), FrameChecker(n, stale_ns, policy=pol)))
         self.counters = self.end.counters
 
     def poll_cmd(self, out: CmdMsg) -> bool:
@@ -465,11 +584,13 @@ class ZenohPlantPort(_ZenohPort, PlantPort):
         self.end.send(state)
 
 
-def open_controller(cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> ZenohControllerPort:
-    """The controller's port (listens on cfg.listen by default)."""
-    return ZenohControllerPort(cfg, n, stale_ns)
+def open_controller(cfg: ZenohConfig, n: int, stale_ns: int | None = None,
+                    policy: FramePolicy | None = None) -> ZenohControllerPort:
+    """The controller's port (listens on cfg.listen by default); `policy` None: FramePolicy() defaults."""
+    return ZenohControllerPort(cfg, n, stale_ns, policy)
 
 
-def open_plant(cfg: ZenohConfig, n: int, stale_ns: int | None = None) -> ZenohPlantPort:
-    """The plant's port (dials cfg.connect, or the controller's cfg.listen)."""
-    return ZenohPlantPort(cfg, n, stale_ns)
+def open_plant(cfg: ZenohConfig, n: int, stale_ns: int | None = None,
+               policy: FramePolicy | None = None) -> ZenohPlantPort:
+    """The plant's port (dials cfg.connect, or the controller's cfg.listen); `policy` None: FramePolicy()."""
+    return ZenohPlantPort(cfg, n, stale_ns, policy)
