@@ -11,6 +11,7 @@ import sys
 import threading
 import time
 import uuid
+import zlib
 from pathlib import Path
 
 import can
@@ -18,7 +19,16 @@ import numpy as np
 import pytest
 
 from rt_ctrl.transport import can_bus as cb
-from rt_ctrl.transport.base import PLANT_LIMITED, REJECT_KINDS, CmdMsg, ControllerPort, PlantPort, StateMsg
+from rt_ctrl.transport.base import (
+    PLANT_LIMITED,
+    REJECT_KINDS,
+    BusError,
+    CmdMsg,
+    ControllerPort,
+    FramePolicy,
+    PlantPort,
+    StateMsg,
+)
 
 PEER = Path(__file__).with_name("_can_peer.py")
 rng = np.random.default_rng(20240607)
@@ -39,9 +49,30 @@ def vcfg(**kw) -> cb.CanConfig:
 # ---------------------------------------------------------------------------------------------
 
 
+def _crc8_bitwise(data: bytes) -> int:
+    """CRC-8/SAE-J1850 bit by bit (an implementation independent of the codec's table)."""
+    reg = 0xFF
+    for byte in data:
+        reg ^= byte
+        for _ in range(8):
+            reg = ((reg << 1) ^ 0x1D) & 0xFF if reg & 0x80 else (reg << 1) & 0xFF
+    return reg ^ 0xFF
+
+
 def test_crc8_is_sae_j1850():
-    assert cb.crc8_sae_j1850(b"123456789") == 0x4B  # the catalogued check value
+    assert cb.crc8_sae_j1850(b"123456789") == 0x4B == _crc8_bitwise(b"123456789")  # the catalogued check value
     assert cb.crc8_sae_j1850(b"") == 0x00
+
+
+def test_classic_crc_covers_data_id_and_run_id():
+    """Byte 0 = CRC-8 over the data ID (version 2 | CAN ID), the 64-bit run id, then bytes 1..7."""
+    for run_id in (0, 1, 2**63 - 1, int(rng.integers(1, 2**63))):
+        for aid, frame in ((cb.ID_STATE_HEAD, cb.pack_head(cb.ID_STATE_HEAD, 77, 123456, 9, 3, run_id)),
+                           (cb.ID_STATE_J0 + 1, cb.pack_state_joint(cb.ID_STATE_J0 + 1, 5, 1, -3, 4, run_id)),
+                           (cb.ID_CMD_J0, cb.pack_cmd_joint(cb.ID_CMD_J0, 5, 0, 1000, run_id))):
+            prefix = (0x1000 | aid).to_bytes(2, "little") + run_id.to_bytes(8, "little")
+            assert frame[0] == _crc8_bitwise(prefix + frame[1:])
+    assert cb.data_id(0x181) == 0x1181 and cb.WIRE_VERSION == 2
 
 
 def test_dbc_describes_every_frame_the_codec_uses(db):
@@ -63,7 +94,16 @@ def test_dbc_describes_every_frame_the_codec_uses(db):
             assert (sig["CRC"].start, sig["Counter"].start, sig["Joint"].start) == (0, 8, 12)
     for fid in (cb.ID_CMD_FD64, cb.ID_CMD_FD32, cb.ID_STATE_FD64, cb.ID_STATE_FD32):
         assert (ids[fid].length, ids[fid].is_fd) == (64, True)
-    assert len(ids) == 2 * (1 + cb.MAX_JOINTS + 2)
+        s = {x.name: (x.start, x.length) for x in ids[fid].signals}
+        assert (s["CRC"], s["Version"], s["Joints"], s["Flags"], s["RunTag"], s["Seq"], s["StampNs"]) == (
+            (0, 32), (32, 8), (40, 8), (48, 8), (56, 8), (64, 32), (128, 64))
+    for fid in (cb.ID_CMD_SEC64, cb.ID_CMD_SEC32, cb.ID_STATE_SEC64, cb.ID_STATE_SEC32):
+        assert (ids[fid].length, ids[fid].is_fd) == (64, True)
+        s = {x.name: (x.start, x.length) for x in ids[fid].signals}
+        assert (s["Version"], s["Seq"], s["Ack"], s["Time"]) == ((0, 8), (32, 32), (64, 32), (96, 64))
+        assert s["FreshnessValue"] == (8 * cb.SEC_FV_OFF, cb.SEC_FV_BITS)
+        assert s["MAC"] == (8 * cb.SEC_MAC_OFF, 8 * cb.SEC_MAC_LEN)
+    assert len(ids) == 2 * (1 + cb.MAX_JOINTS + 2 + 2)
 
 
 def test_classic_codec_matches_cantools_bit_for_bit(db):
@@ -109,7 +149,8 @@ def test_classic_codec_matches_cantools_bit_for_bit(db):
                                                 ("cmd", 4, cb.ID_CMD_FD64), ("cmd", 8, cb.ID_CMD_FD32)])
 def test_fd_codec_matches_cantools(db, kind, n, fid):
     m = db.get_message_by_frame_id(fid)
-    tx = cb._Tx(kind, n, fd=True)
+    run_id = int(rng.integers(1, 2**63))
+    tx = cb._Tx(kind, n, fd=True, run_id=run_id)
     assert tx.fd_id == fid
     f32 = fid in (cb.ID_STATE_FD32, cb.ID_CMD_FD32)
     for _ in range(300):
@@ -120,6 +161,10 @@ def test_fd_codec_matches_cantools(db, kind, n, fid):
         dec = m.decode(data)
         assert (dec["Version"], dec["Joints"], dec["Flags"], dec["Seq"], dec["Ack"], dec["StampNs"], dec["Time"]) == (
             cb.WIRE_VERSION, n, 5, seq, ack, stamp, t)
+        assert dec["RunTag"] == cb.run_tag(run_id)
+        # the CRC covers the data ID and the run id, neither of which is sent
+        prefix = ((cb.WIRE_VERSION << 11) | fid).to_bytes(2, "little") + run_id.to_bytes(8, "little")
+        assert dec["CRC"] == zlib.crc32(prefix + data[4:])
         slots = len([s for s in m.signals if s.name.startswith(("Q", "Tau"))])
         names = ([f"Q{k}" for k in range(n)] + [f"DQ{k}" for k in range(n)]) if kind == "state" else [
             f"Tau{k}" for k in range(n)]
@@ -298,15 +343,17 @@ def test_counter_wraparound_and_time_extension():
 
 
 def test_seq_window_rules():
-    w = cb.SeqWindow(4, resync_ns=1000)
+    w = cb.SeqWindow(4, resync_ns=1000)  # max_jump defaults to half the window - 1 = 7
     assert w.check(14, 0) is None and w.last_full == 14
     assert w.check(15, 1) is None and w.check(0, 2) is None and w.last_full == 16  # wrapped
     assert w.check(0, 3) == "repeated"
     assert w.check(3, 4) is None and w.gap == 2 and w.last_full == 19
     assert w.check(1, 5) == "out_of_order"  # behind by 2
     assert w.check(12, 6) == "out_of_order"  # ahead by 9 = behind by 7 in a 16-window: taken as old
-    assert w.check(12, 6 + 1001) is None  # but after a silence longer than resync_ns it is taken
-    assert w.last_full == 28 and w.gap == 8
+    # after a silence longer than resync_ns one frame is not enough: it becomes a candidate ...
+    assert w.check(12, 6 + 1001) == "out_of_order" and w.last_full == 19
+    # ... and the window re-anchors on the next frame 0..max_jump ahead of it (counted, no gap)
+    assert w.check(13, 6 + 1002) is None and w.last_full == 29 and w.gap == 0 and w.resyncs == 1
     fd = cb.SeqWindow(32, resync_ns=10**9)
     assert fd.check(2**32 - 2, 0) is None and fd.check(1, 1) is None
     assert fd.last_full == 2**32 + 1 and fd.gap == 2
@@ -314,6 +361,27 @@ def test_seq_window_rules():
     assert cb.extend_own(0xFF, 8, 0x1_0003) == 0x1_0003 - 4
     assert cb.extend_own(5, 8, 3) == -1  # acks something we never sent
     assert cb.extend_own(0, 8, -1) == -1
+
+
+def test_seq_window_never_adopts_a_jump_beyond_max_seq_jump():
+    for bits in (12, 32):
+        w = cb.SeqWindow(bits, resync_ns=1000, max_jump=100)
+        assert w.check(0, 0) is None
+        assert w.check(100, 1) is None and w.gap == 99  # the largest jump taken
+        assert w.check(201, 2) == "seq_jump"  # 101 ahead
+        assert w.check((100 - 5) % w.mod, 3) == "out_of_order"
+        assert w.check(101, 4) is None and w.last_full == 101 and w.gap == 0  # the real sender goes on
+        # a forged huge sequence number while the sender is alive: rejected every time, never adopted
+        for k in range(50):
+            assert w.check(101 + k + 1500, 5 + k) == "seq_jump"
+            assert w.check(102 + k, 5 + k) is None
+        assert w.last_full == 151 and w.resyncs == 0
+        # after a silence: two frames that agree re-anchor, a lone one does not, a stale candidate expires
+        t = 5000
+        assert w.check(3000, t) is not None
+        assert w.check(3001, t + 1001) is not None  # the candidate 3000 came more than resync_ns ago
+        assert w.check(3001, t + 1002) is None and w.resyncs == 1  # the same frame again confirms (lock-step resend)
+        assert w.last_full == 151 + (3001 - 151) % w.mod
 
 
 def test_peer_restart_resyncs_after_silence():
@@ -327,14 +395,61 @@ def test_peer_restart_resyncs_after_silence():
         inj.send(*inj.state_frames(0))  # the plant restarted: looks old
         assert not port.poll_state(out) and port.counters.rejected["out_of_order"] == 1
         time.sleep(0.06)
-        inj.send(*inj.state_frames(1))  # after the silence it is taken; the reported seq stays monotonic
-        assert port.poll_state(out) and port.counters.accepted == 2 and out.seq == 1000 + (1 - 1000) % 4096
+        inj.send(*inj.state_frames(1))  # after the silence: a candidate, not yet taken
+        assert not port.poll_state(out) and port.counters.rejected["out_of_order"] == 2
+        inj.send(*inj.state_frames(2))  # it agrees with the candidate: re-anchored; the reported seq stays monotonic
+        assert port.poll_state(out) and port.counters.accepted == 2 and out.seq == 1000 + (2 - 1000) % 4096
+        assert port.counters.resyncs == 1 and port.counters.seq_gaps == 0
         port.reset()
         inj.send(*inj.state_frames(0))
         assert port.poll_state(out) and out.seq == 0
     finally:
         inj.close()
         port.close()
+
+
+@pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
+def test_physical_bounds_seq_jumps_and_run_identity(fd):
+    """FramePolicy on CAN: values beyond the bounds are implausible, far jumps are not adopted, other runs are out."""
+    cfg = vcfg(fd=fd)
+    pol = FramePolicy(run_id=42, max_seq_jump=50, max_abs_q=2.0, max_abs_dq=20.0, max_abs_tau=100.0)
+    ctl, plant = cb.open_controller(cfg, 2, None, pol), cb.open_plant(cfg, 2, None, pol)
+    stranger = cb.open_plant(cfg, 2, None, FramePolicy(run_id=43))  # a stale plant of another run
+    st, rs, cmd, rc = StateMsg(2), StateMsg(2), CmdMsg(2), CmdMsg(2)
+    c, pc = ctl.counters, plant.counters
+
+    def state(seq: int, q=(1.0, -1.0), dq=(10.0, -10.0), port=plant) -> bool:
+        st.seq, st.t = seq, seq * 1e-3
+        st.q[:], st.dq[:] = q, dq
+        port.send_state(st)
+        return ctl.poll_state(rs)
+
+    try:
+        assert state(0) and rs.seq == 0
+        assert not state(1, q=(2.5, 0.0)) and not state(2, dq=(0.0, -30.0)) and not state(3, q=(-1e3, 0.0))
+        assert c.rejected["implausible"] == 3 and c.accepted == 1 and list(rs.q) == [1.0, -1.0]
+        assert state(4) and rs.seq == 4 and c.seq_gaps == 3  # the three rejected ones are gaps
+        assert not state(4 + 51) and c.rejected["seq_jump"] == 1  # 51 ahead: never adopted
+        assert state(5) and rs.seq == 5
+        assert state(5 + 50) and rs.seq == 55  # 50 ahead: the largest jump taken
+        # a stale plant of another run on the same bus: nothing of it is taken
+        before = c.accepted
+        assert not any(state(56 + k, port=stranger) for k in range(20))
+        assert c.accepted == before
+        if fd:
+            assert cb.run_tag(42) != cb.run_tag(43) and c.foreign == 20
+        else:  # classic frames have no room for the run id: it is in the CRC, the frames fail it
+            assert c.rejected["corrupt"] == 3 * 20
+        # commands: tau beyond max_abs_tau is implausible at the plant
+        for seq, tau in enumerate(((99.0, -99.0), (150.0, 0.0), (0.0, -100.5), (1.0, 2.0))):
+            cmd.seq, cmd.tau[:] = seq, tau
+            ctl.send_cmd(cmd)
+            plant.poll_cmd(rc)
+        assert pc.rejected["implausible"] == 2 and pc.accepted == 2 and list(rc.tau) == [1.0, 2.0]
+        assert c.total_rejected() + c.foreign > 0 and ctl.counters.as_dict()["implausible"] == 3
+    finally:
+        for p in (ctl, plant, stranger):
+            p.close()
 
 
 def test_poll_is_bounded_on_a_flooded_or_failing_bus():
@@ -517,9 +632,45 @@ def test_config_from_project_config_and_mappings():
     assert ctl._closed and plant._closed
 
 
+def _one_line_error(cfg: cb.CanConfig) -> str:
+    with pytest.raises(cb.CanBusError) as ei:
+        cb.open_bus(cfg)
+    assert isinstance(ei.value, BusError)
+    msg = str(ei.value)
+    assert "\n" not in msg and msg.startswith("CAN: ")
+    return msg
+
+
 def test_open_failures_are_one_clear_error():
-    with pytest.raises(cb.CanBusError, match="cannot open no_such_interface"):
-        cb.open_bus(cb.CanConfig(interface="no_such_interface"))
+    msg = _one_line_error(cb.CanConfig(interface="no_such_interface"))
+    assert "unknown interface 'no_such_interface'" in msg and "socketcan" in msg and "virtual" in msg
+    # a SocketCAN channel that does not exist: the reason and the channels this host has
+    msg = _one_line_error(cb.CanConfig(interface="socketcan", channel="rtctrl-nope9"))
+    assert "cannot open socketcan channel 'rtctrl-nope9'" in msg and "available socketcan channels: " in msg
+    links = cb.socketcan_links()
+    assert (", ".join(links) if links else "none (no SocketCAN netdev on this host)") in msg
+    msg = _one_line_error(cb.CanConfig(interface="udp_multicast", channel="10.1.2.3"))
+    assert "'10.1.2.3' is not a multicast group" in msg
+    # a backend that fails with something that is not a CanError (kvaser without its library: NameError here)
+    try:
+        msg = _one_line_error(cb.CanConfig(interface="kvaser", channel="0"))
+    except pytest.fail.Exception:
+        pytest.skip("a kvaser channel opened here")
+    assert "cannot open kvaser channel" in msg and "available kvaser channels:" in msg
+
+
+def test_unknown_interface_from_the_command_line_is_one_line_and_exit_2():
+    for extra in (["bus.can.interface=no_such_interface"], ["bus.can.interface=socketcan", "bus.can.channel=nope9"],
+                  ["bus.can.secoc=true"]):
+        args = [sys.executable, "-m", "rt_ctrl.cli", "sim", "--bus", "can", "--duration", "0.01"]
+        for kv in extra:
+            args += ["--set", kv]
+        r = subprocess.run(args, capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+        lines = [ln for ln in r.stderr.splitlines() if ln.startswith("rt-ctrl: error:")]
+        assert r.returncode == 2, r.stderr
+        assert "Traceback" not in r.stderr and len(lines) == 1, r.stderr
+        assert ("CAN: unknown interface" in lines[0] or "cannot open socketcan channel 'nope9'" in lines[0]
+                or "needs bus.can.fd = true" in lines[0]), lines[0]
 
 
 def test_socketcan_path_present_or_skipped():
