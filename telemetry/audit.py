@@ -4,9 +4,11 @@
     main(argv) -> int              the command line: FILE [--json] [--report DIR]
     run(path, json_out, report_dir) -> int   the same without argv parsing (for rt_ctrl.cli)
 
-Exit codes: 0 held, 1 violations or faults found, 2 not auditable (missing, empty, garbage,
-foreign or damaged beyond recovery; one line on stderr). The rules that decide between 0 and
-1 are VIOLATION_RULES below; everything else in the report is informational.
+Exit codes: 0 held, 1 violations or faults found, 2 not auditable: missing, not a regular file,
+empty, garbage, foreign, nothing recoverable (one line on stderr), or damaged (a chunk or record
+lost, or the data-section CRC fails: the whole report is printed, with the verdict "damaged", and
+one line on stderr). The rules that decide between 0 and 1 are VIOLATION_RULES below; everything
+else in the report is informational.
 
 matplotlib is optional (the `plots` extra) and imported only to draw the --report figures.
 Without it, --report still audits, prints the report and writes audit.md without figures,
@@ -81,7 +83,12 @@ LIST_LIMIT = 1000
 PLOT_ROWS = 200_000
 
 _SHORT_BUS = {"acc": "accepted", "gaps": "seq_gaps"}
-_REJECT = ("short", "corrupt", "version", "joints", "nonfinite", "stale", "repeated", "out_of_order")
+# The rejection kinds of a `bus_counters` / `plant_bus_counters` detail (rt_ctrl.transport.base.REJECT_KINDS
+# and `foreign`); any other key but accepted and seq_gaps is counted as a rejection too.
+BUS_REJECT_KINDS = ("short", "corrupt", "version", "joints", "auth", "nonfinite", "implausible", "stale", "repeated",
+                    "out_of_order", "seq_jump", "foreign")
+# The events that carry the counters: the controller's port, and the plant's own.
+BUS_EVENTS = {"controller": "bus_counters", "plant": "plant_bus_counters"}
 
 
 class AuditError(Exception):
@@ -98,9 +105,7 @@ def audit(path: str | os.PathLike) -> dict[str, Any]:
 
 
 def _audit(path: str | os.PathLike) -> tuple[dict[str, Any], RunLog]:
-    if os.path.isdir(path):
-        raise LogError(f"{os.fspath(path)}: is a directory, not an MCAP log")
-    log = read_log(path)
+    log = read_log(path)  # refuses directories, FIFOs, devices and sockets before reading
     return audit_log(log), log
 
 
@@ -110,9 +115,10 @@ def audit_log(log: RunLog) -> dict[str, Any]:
     n = int(log.n_joints) if log.n_joints else (rows["q"].shape[1] if len(rows) else 0)
     faults = [_ev(e) for e in events if e["kind"] in FAULT_KINDS]
     if len(rows) == 0 and not faults:
-        what = "nothing recoverable before the cut" if log.truncated else "the log has no telemetry rows"
-        raise AuditError(f"{log.path}: no telemetry rows to audit ({what}"
-                         f"{'; ' + log.truncation_detail if log.truncation_detail else ''})")
+        what = ("nothing recoverable" + (" before the cut" if log.truncated else "") if log.truncated or log.damaged
+                else "the log has no telemetry rows")
+        why = "; ".join(x for x in (log.truncation_detail, log.damage_detail) if x)
+        raise AuditError(f"{log.path}: no telemetry rows to audit ({what}{'; ' + why if why else ''})")
     info = log.info
     params, notes = _params(log.config_toml, n)
     dt = _dt(rows, params)
@@ -126,12 +132,22 @@ def audit_log(log: RunLog) -> dict[str, Any]:
         "ticks": int(len(rows)),
         "duration_s": float(rows["t"][-1] - rows["t"][0] + dt) if len(rows) else 0.0,
         "truncated": bool(log.truncated),
+        "damaged": bool(log.damaged),
         "recovery": {
             "detail": log.truncation_detail,
             "rows_recovered": int(len(rows)),
             "events_recovered": int(len(events)),
-            "bytes_recovered": _recovered_bytes(log.path) if log.truncated else int(log.file_size),
+            "bytes_recovered": int(log.bytes_read - log.bytes_lost),
+            "bytes_lost": int(log.bytes_lost),
             "file_size": int(log.file_size),
+            "damaged": bool(log.damaged),
+            "damage_detail": log.damage_detail,
+            "chunks_lost": int(log.chunks_lost),
+            "rows_lost": log.rows_lost,
+            "rows_expected": log.rows_expected,
+            "damage": [d.as_dict() for d in log.damage[:LIST_LIMIT]],
+            "damage_total": len(log.damage),
+            "integrity": dict(log.integrity),
         },
         "run": {
             "mode": info.get("mode", ""),
@@ -146,10 +162,11 @@ def audit_log(log: RunLog) -> dict[str, Any]:
         },
     }
     if log.truncated:
-        rec = rep["recovery"]
         warnings.append(f"log truncated ({log.truncation_detail}): recovered {len(rows)} rows and {len(events)} "
-                        f"events from the first {rec['bytes_recovered']} of {log.file_size} bytes; the checks cover "
+                        f"events from the first {log.bytes_read} of {log.file_size} bytes; the checks cover "
                         "what was recovered")
+    _damage_warnings(log, warnings)
+    rep["expected_duration_s"], rep["short_by_s"] = _short(log, rep["duration_s"], dt, faults, warnings)
     if log.extra_topics:
         warnings.append("other topics in the log (ignored): "
                         + ", ".join(f"{k} ({v})" for k, v in sorted(log.extra_topics.items())))
@@ -189,7 +206,7 @@ def audit_log(log: RunLog) -> dict[str, Any]:
     rep["shift_windows"], rep["shift_windows_source"] = _shift_windows(rows, events)
     rep["tracking"] = _tracking(rows, params, n, problems, notes)
     rep["loop"] = _loop(rows, events, info, problems, warnings)
-    rep["bus"] = _bus(events, info, warnings)
+    rep["bus"] = _bus(events, info, warnings, notes)
     rep["telemetry"] = _telemetry(log, events, rep, warnings)
 
     rep["faults"] = faults
@@ -204,10 +221,67 @@ def audit_log(log: RunLog) -> dict[str, Any]:
     rep["problems"] = problems
     rep["warnings"] = warnings
     rep["notes"] = notes
-    rep["verdict"] = "violated" if problems else "held"
-    rep["exit_code"] = EXIT_VIOLATED if problems else EXIT_HELD
-    rep["verdict_detail"] = _verdict_detail(env, problems)
+    rep["recovered_verdict"] = "violated" if problems else "held"
+    rep["recovered_verdict_detail"] = _verdict_detail(env, problems)
+    if log.damaged:  # the checks ran on what was recovered, but the file is not what was written
+        rep["verdict"], rep["exit_code"] = "damaged", EXIT_UNREADABLE
+        rep["verdict_detail"] = log.damage_detail
+    else:
+        rep["verdict"] = rep["recovered_verdict"]
+        rep["exit_code"] = EXIT_VIOLATED if problems else EXIT_HELD
+        rep["verdict_detail"] = rep["recovered_verdict_detail"]
     return _clean(rep)
+
+
+def _damage_warnings(log: RunLog, warnings: list[str]) -> None:
+    """One warning per damage found (data section and summary), then what was lost with it."""
+    for d in log.damage[:LIST_LIMIT]:
+        if d.section == "summary":
+            warnings.append(f"summary: {d.detail} (the checks do not use it)")
+            continue
+        span = (f" (t = {_g(d.t_start, '{:.3f}')}–{_g(d.t_end, '{:.3f}') if d.t_end is not None else 'end'} s)"
+                if d.t_start is not None else "")
+        lost = ""
+        if d.chunks_lost:
+            rows = "an unknown number of rows" if d.rows_lost is None else _n(d.rows_lost, "row")
+            lost = f"; lost: {_n(d.chunks_lost, 'chunk')}, {rows}"
+            if d.events_lost:
+                lost += f", {_n(d.events_lost, 'event')} (a fault among them is not seen)"
+        warnings.append(f"damaged ({d.kind}){span}: {d.detail}{lost}{'; ' + d.note if d.note else ''}")
+
+
+def _config_duration(text: str) -> float | None:
+    """run.duration from the log's config, if it is a positive finite number."""
+    try:
+        run = tomllib.loads(text).get("run", {}) if text.strip() else {}
+    except tomllib.TOMLDecodeError:
+        return None
+    v = run.get("duration") if isinstance(run, dict) else None
+    if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0:
+        return float(v)
+    return None
+
+
+def _short(log: RunLog, span: float, dt: float, faults: list[dict[str, Any]],
+           warnings: list[str]) -> tuple[float | None, float | None]:
+    """(run.duration, how much shorter the log's span is); a warning when it is short by a tick or more."""
+    want = _config_duration(log.config_toml)
+    if want is None:
+        return None, None
+    short = max(0.0, want - span)
+    if short < max(dt, 1e-9) / 2:
+        return want, 0.0
+    if log.truncated:
+        why = "the file is cut"
+    elif log.damaged:
+        why = "damaged chunks were lost"
+    elif faults:
+        why = f"the run stopped at a {faults[0]['kind']} event"
+    else:
+        why = "the run ended early or its recorder stopped"
+    warnings.append(f"log shorter than the run: its rows span {span:.3f} s of run.duration = {want:g} s, "
+                    f"{short:.3f} s ({100 * short / want:.1f} %) short ({why})")
+    return want, short
 
 
 def _verdict_detail(env: dict[str, Any], problems: list[str]) -> str:
@@ -231,25 +305,6 @@ def _verdict_detail(env: dict[str, Any], problems: list[str]) -> str:
 
 def _n(k: int, what: str) -> str:
     return f"{k} {what}{'' if k == 1 else 's'}"
-
-
-def _recovered_bytes(path: str) -> int:
-    """Offset of the end of the last whole, CRC-valid record of a truncated file (the recovered prefix)."""
-    from mcap.records import Chunk
-    from mcap.stream_reader import StreamReader, breakup_chunk
-
-    pos = 0
-    try:
-        with open(path, "rb") as fh:
-            for rec in StreamReader(fh, emit_chunks=True).records:
-                if isinstance(rec, Chunk):
-                    if rec.compression == "" and len(rec.data) != rec.uncompressed_size:
-                        break
-                    breakup_chunk(rec, validate_crc=True)
-                pos = fh.tell()
-    except Exception:
-        pass
-    return pos
 
 
 def _ev(e: dict[str, Any]) -> dict[str, Any]:
@@ -589,24 +644,37 @@ def _loop(rows: np.ndarray, events: list[dict], info: dict[str, str], problems: 
     return out
 
 
-def _bus(events: list[dict], info: dict[str, str], warnings: list[str]) -> dict[str, Any]:
-    evs = [e for e in events if e["kind"] == "bus_counters"]
-    if not evs:
-        out: dict[str, Any] = {"present": False, "kind": info.get("bus", "") or "in-process",
-                               "seq_gaps": None, "crc_errors": None, "accepted": None, "rejected": None,
-                               "counters": {}}
-        if info.get("bus"):
-            warnings.append(f"bus {info['bus']}: no bus_counters event in the log (run cut short?)")
-        return out
-    counters = {_SHORT_BUS.get(k, k): v for k, v in _kv(evs[-1]["detail"]).items()}
-    rejected = sum(v for k, v in counters.items() if k in _REJECT)
-    out = {"present": True, "kind": info.get("bus", ""), "seq_gaps": counters.get("seq_gaps", 0),
-           "crc_errors": counters.get("corrupt", 0), "accepted": counters.get("accepted"), "rejected": rejected,
-           "counters": counters}
-    bad = {k: v for k, v in counters.items() if k != "accepted" and v}
-    if bad:
-        warnings.append("bus: " + ", ".join(f"{k}={v}" for k, v in bad.items())
-                        + " (dropped and counted, never applied)")
+def _counters(detail: str) -> dict[str, Any]:
+    """Counters from a `k=v ...` detail (rt_ctrl.node.counters_detail): totals and every rejection by kind."""
+    counters = {_SHORT_BUS.get(k, k): v for k, v in _kv(detail).items()}
+    by_kind = {k: counters.get(k, 0) for k in BUS_REJECT_KINDS}
+    by_kind.update({k: v for k, v in counters.items() if k not in by_kind and k not in ("accepted", "seq_gaps")})
+    return {"present": True, "seq_gaps": counters.get("seq_gaps", 0), "crc_errors": counters.get("corrupt", 0),
+            "accepted": counters.get("accepted"), "rejected": sum(by_kind.values()), "rejected_by_kind": by_kind,
+            "counters": counters}
+
+
+def _no_counters() -> dict[str, Any]:
+    return {"present": False, "seq_gaps": None, "crc_errors": None, "accepted": None, "rejected": None,
+            "rejected_by_kind": {}, "counters": {}}
+
+
+def _bus(events: list[dict], info: dict[str, str], warnings: list[str], notes: list[str]) -> dict[str, Any]:
+    """The controller's bus counters (the `bus_counters` event) and, under `plant`, the plant's own."""
+    last = {who: next((e for e in reversed(events) if e["kind"] == kind), None) for who, kind in BUS_EVENTS.items()}
+    out: dict[str, Any] = {"kind": info.get("bus", "") or ("" if last["controller"] else "in-process")}
+    out.update(_counters(last["controller"]["detail"]) if last["controller"] else _no_counters())
+    out["plant"] = _counters(last["plant"]["detail"]) if last["plant"] else _no_counters()
+    if not last["controller"] and info.get("bus"):
+        warnings.append(f"bus {info['bus']}: no bus_counters event in the log (run cut short?)")
+    if info.get("bus") and not last["plant"]:
+        notes.append(f"bus {info['bus']}: no plant_bus_counters event: the plant's own rejections are not in the log")
+    for who, label in (("controller", "bus"), ("plant", "plant bus")):
+        c = out if who == "controller" else out["plant"]
+        bad = {k: v for k, v in c["counters"].items() if k != "accepted" and v}
+        if bad:
+            warnings.append(f"{label}: " + ", ".join(f"{k}={v}" for k, v in bad.items())
+                            + " (dropped and counted, never applied)")
     return out
 
 
@@ -698,8 +766,23 @@ def format_report(rep: dict[str, Any], limit: int = 6) -> str:
              + f"; {rec['file_size']} bytes"
              + (f"; TRUNCATED ({rec['detail']}): recovered {rec['rows_recovered']} rows, "
                 f"{rec['events_recovered']} events, the first {rec['bytes_recovered']} bytes" if rep["truncated"] else
-                "; complete"))
+                ("; DAMAGED" if rep.get("damaged") else "; complete")))
+    if rep.get("expected_duration_s") is not None and rep.get("short_by_s"):
+        L.append(f"  short       {rep['short_by_s']:.3f} s shorter than run.duration = "
+                 f"{rep['expected_duration_s']:g} s")
+    integ = rec.get("integrity", {})
+    if integ:
+        L.append(f"  integrity   data section CRC {integ.get('data_section_crc', '?')}; summary CRC "
+                 f"{integ.get('summary_crc', '?')}; chunks: {integ.get('chunks_verified', 0)} verified"
+                 + (f", {integ['chunks_unverified']} without a CRC" if integ.get("chunks_unverified") else "")
+                 + (f", {integ['chunks_lost']} lost" if integ.get("chunks_lost") else ""))
+    if rec.get("damaged"):
+        lost = rec["rows_lost"]
+        L.append(f"  damage      {rec['damage_detail']}" + (f"; {lost} rows lost in all" if lost else ""))
     L.append(f"  VERDICT     {_verdict_line(rep)}")
+    if rep["verdict"] == "damaged":
+        d = rep.get("recovered_verdict_detail") or ""
+        L.append(f"              on what was recovered: {rep['recovered_verdict'].upper()}{f' ({d})' if d else ''}")
     if _lost_only_after_loop(rep):
         L.append("              the envelope was held by the control; lost only after loop faults")
     L.append("")
@@ -759,11 +842,17 @@ def format_report(rep: dict[str, Any], limit: int = 6) -> str:
     if b["present"]:
         L.append(f"bus {b['kind'] or ''}".rstrip() + f"  accepted {b['accepted']}, seq gaps {b['seq_gaps']}, "
                  f"crc errors {b['crc_errors']}, rejected {b['rejected']}")
-        others = {k: v for k, v in b["counters"].items() if k not in ("accepted", "seq_gaps", "corrupt") and v}
+        others = {k: v for k, v in b["rejected_by_kind"].items() if k != "corrupt" and v}
         if others:
-            L.append("  " + ", ".join(f"{k} {v}" for k, v in others.items()))
+            L.append("  rejected: " + ", ".join(f"{k} {v}" for k, v in others.items()))
     else:
         L.append(f"bus             no counters ({b['kind']})")
+    pb = b.get("plant", {})
+    if pb.get("present"):
+        others = {k: v for k, v in pb["rejected_by_kind"].items() if v}
+        L.append(f"  plant       accepted {pb['accepted']}, seq gaps {pb['seq_gaps']}, crc errors {pb['crc_errors']}, "
+                 f"rejected {pb['rejected']}" + (f" ({', '.join(f'{k} {v}' for k, v in others.items())})"
+                                                 if others else ""))
     t = rep["telemetry"]
     L.append("telemetry       " + (f"dropped rows {t['dropped_rows']}, dropped events {t['dropped_events']}"
                                    if t["recorder"] else "written directly (no ring, nothing dropped)"))
@@ -957,6 +1046,8 @@ def run(path: str | os.PathLike, json_out: bool = False, report_dir: str | os.Pa
         if report_dir is not None:
             out.write(f"report: {Path(report_dir) / 'audit.md'}\n")
     out.flush()
+    if rep["verdict"] == "damaged":
+        print(f"rt-ctrl audit: {rep['file']}: damaged: {' '.join(rep['verdict_detail'].split())}", file=err)
     if figures_error:
         print(f"rt-ctrl audit: error: {figures_error}", file=err)
         return EXIT_UNREADABLE

@@ -1,23 +1,108 @@
-"""Read an rt-ctrl MCAP log back, recovering what it can from a truncated file."""
+"""Read an rt-ctrl MCAP log back, recovering what it can from a truncated or damaged file.
+
+The reader parses the MCAP records itself, in file order (docs/telemetry-format.md, "Reading a
+truncated or damaged file"):
+
+- a chunk whose CRC fails, whose decompression fails, or whose declared uncompressed size is
+  above MAX_CHUNK_BYTES is skipped and counted (a `Damage` with its offsets, time range and the
+  rows it held), and reading goes on at the next record;
+- a record whose opcode or length is damaged is skipped by scanning forward for the next record
+  that proves itself: a chunk whose lengths fit and whose CRC verifies, a metadata record whose
+  fields fill it exactly, or the DataEnd record;
+- decompression never produces more than the chunk's declared uncompressed size (itself capped);
+- the data-section CRC (DataEnd), every chunk CRC and the summary CRC (Footer) are checked.
+
+Only regular files are read: a directory, FIFO, device or socket is refused before any read.
+"""
 
 from __future__ import annotations
 
 import os
+import re
+import stat
 import struct
+import zlib
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
-from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
-from mcap.stream_reader import StreamReader, breakup_chunk
 
 from telemetry import schema
-from telemetry.mcap_sink import CLOCK_METADATA, EVENTS_TOPIC, TELEMETRY_TOPIC
+from telemetry.mcap_sink import (
+    CLOCK_METADATA,
+    EVENTS_CHANNEL_ID,
+    EVENTS_TOPIC,
+    TELEMETRY_CHANNEL_ID,
+    TELEMETRY_TOPIC,
+)
 
-_MAGIC = b"\x89MCAP0\r\n"
+MAGIC = b"\x89MCAP0\r\n"
+# The most a chunk may declare uncompressed (bytes). A chunk above it is refused without being
+# decompressed; below it, decompression stops at the declared size. McapSink writes 64 KiB chunks.
+MAX_CHUNK_BYTES = 64 * 1024 * 1024
+# The most any other record is read into memory (metadata, schema, channel, summary records).
+MAX_RECORD_BYTES = 64 * 1024 * 1024
+# Why rows or records were lost, as Damage.kind says it.
+DAMAGE_KINDS = {
+    "chunk CRC": "the chunk's records do not match its CRC-32",
+    "decompression": "the chunk's compressed data does not decompress to its declared size",
+    "size cap": f"the chunk declares more than {MAX_CHUNK_BYTES // 2**20} MiB uncompressed (not decompressed)",
+    "compression": "the chunk names a compression this reader does not know",
+    "chunk size": "an uncompressed chunk whose data is not its declared size, or compressed data larger "
+                  "than any compressor makes",
+    "chunk records": "the chunk's CRC holds but its records do not parse",
+    "damaged record": "a record whose opcode, length or fields are damaged: skipped up to the next valid record",
+    "data section CRC": "the DataEnd record's CRC-32 of the data section does not match",
+    "summary CRC": "the footer's CRC-32 of the summary section does not match",
+    "summary": "the summary section's records do not parse",
+    "footer": "the footer or the closing magic is damaged",
+}
+_NAMES = {1: "header", 2: "footer", 3: "schema", 4: "channel", 5: "message", 6: "chunk", 7: "message index",
+          8: "chunk index", 9: "attachment", 10: "attachment index", 11: "statistics", 12: "metadata",
+          13: "metadata index", 14: "summary offset", 15: "data end"}
+_OP_HEADER, _OP_FOOTER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK, _OP_MSG_INDEX = 1, 2, 3, 4, 5, 6, 7
+_OP_CHUNK_INDEX, _OP_ATTACHMENT, _OP_STATISTICS, _OP_METADATA, _OP_DATA_END = 8, 9, 11, 12, 15
+_DATA_END = b"\x0f\x04\x00\x00\x00\x00\x00\x00\x00"
+_FOOTER_LEN = 9 + 20
+# Where a record may start after damage: a chunk (length < 2^40, uncompressed size < 2^32, a known
+# compression), a metadata record (name < 64 KiB) or DataEnd. Each candidate is then validated.
+_ANCHOR = re.compile(
+    rb"\x06[\x00-\xff]{5}\x00\x00\x00[\x00-\xff]{16}[\x00-\xff]{4}\x00\x00\x00\x00[\x00-\xff]{4}"
+    rb"(?:\x04\x00\x00\x00zstd|\x03\x00\x00\x00lz4|\x00\x00\x00\x00)"
+    rb"|\x0c[\x00-\xff]{5}\x00\x00\x00[\x00-\xff]{2}\x00\x00"
+    rb"|\x0f\x04\x00\x00\x00\x00\x00\x00\x00",
+    re.DOTALL,
+)
+_WINDOW = 1 << 20
 
 
 class LogError(Exception):
     """A file that is not a readable rt-ctrl MCAP log (message is one line)."""
+
+
+@dataclass
+class Damage:
+    """One place where the file is not as written: what was lost there and why (kind: DAMAGE_KINDS)."""
+
+    kind: str
+    offset: int  # byte offset of the damaged record (0 for the data-section CRC)
+    end: int  # where reading went on (the end of the section a CRC covers)
+    detail: str  # one line
+    section: str = "data"  # "data" (the run's records) or "summary" (indexes and copies only)
+    chunks_lost: int = 0
+    rows_lost: int | None = None  # telemetry rows in what was lost (None: not known)
+    events_lost: int | None = None
+    t_start: float | None = None  # time range of what was lost, s (None: not known)
+    t_end: float | None = None
+    note: str = ""  # what it means, where that needs saying
+    _at: dict[int, int] = field(default_factory=dict, repr=False)  # messages per channel read before it
+    _index: dict[int, int] = field(default_factory=dict, repr=False)  # message-index counts of a lost chunk
+
+    def as_dict(self) -> dict[str, Any]:
+        """JSON-safe view."""
+        return {"kind": self.kind, "section": self.section, "offset": self.offset, "end": self.end,
+                "chunks_lost": self.chunks_lost, "rows_lost": self.rows_lost, "events_lost": self.events_lost,
+                "t_start": self.t_start, "t_end": self.t_end, "detail": self.detail, "note": self.note}
 
 
 @dataclass
@@ -29,14 +114,18 @@ class RunLog:
     events: list[dict]
     config_toml: str
     metadata: dict[str, dict[str, str]]
-    truncated: bool
+    truncated: bool  # the file ends early (no valid footer and closing magic)
     n_joints: int
     message_count: int
-    truncation_detail: str = ""
-    bytes_read: int = 0
+    truncation_detail: str = ""  # where and how it ends early
+    bytes_read: int = 0  # end of the last whole, valid record of the data section
     file_size: int = 0
     library: str = ""
     extra_topics: dict[str, int] = field(default_factory=dict)
+    damage: list[Damage] = field(default_factory=list)
+    integrity: dict[str, Any] = field(default_factory=dict)
+    rows_expected: int | None = None  # /telemetry messages the summary's statistics count (None: no summary)
+    bytes_lost: int = 0  # bytes of records skipped in the data section
 
     @property
     def info(self) -> dict[str, str]:
@@ -52,145 +141,810 @@ class RunLog:
         except ValueError:
             return None
 
+    @property
+    def damaged(self) -> bool:
+        """True when the data section is not as written (a lost chunk or record, or its CRC fails)."""
+        return any(d.section == "data" for d in self.damage)
 
-def _records(stream: StreamReader):
-    """Records in file order, chunks broken up with their CRCs checked."""
-    for rec in stream.records:
-        if isinstance(rec, Chunk):
-            if rec.compression == "" and len(rec.data) != rec.uncompressed_size:
-                raise ValueError("chunk shorter than its declared size")
-            yield from breakup_chunk(rec, validate_crc=True)
+    @property
+    def chunks_lost(self) -> int:
+        """Chunks skipped as damaged."""
+        return sum(d.chunks_lost for d in self.damage)
+
+    @property
+    def rows_lost(self) -> int | None:
+        """Telemetry rows lost to damage (and, with the summary's statistics, to a cut): None if not known."""
+        if self.rows_expected is not None:
+            return max(0, self.rows_expected - len(self.rows))
+        known = [d.rows_lost for d in self.damage if d.chunks_lost]
+        return None if any(k is None for k in known) else sum(k for k in known if k is not None)
+
+    @property
+    def damage_detail(self) -> str:
+        """One line: what was lost and why; empty when nothing was."""
+        return describe_damage(self.damage)
+
+
+def describe_damage(damage: list[Damage]) -> str:
+    """'2 chunks lost (chunk CRC 1, decompression 1; 480 rows); data section CRC mismatch (...)'."""
+    parts = []
+    lost = [d for d in damage if d.chunks_lost]
+    if lost:
+        by: dict[str, int] = {}
+        for d in lost:
+            by[d.kind] = by.get(d.kind, 0) + d.chunks_lost
+        n = sum(by.values())
+        rows = [d.rows_lost for d in lost]
+        rows_txt = f"{sum(r for r in rows if r is not None)} rows" if None not in rows else "rows lost unknown"
+        kinds = next(iter(by)) if len(by) == 1 else ", ".join(f"{k} {v}" for k, v in by.items())
+        parts.append(f"{n} chunk{'s' if n != 1 else ''} lost ({kinds}; {rows_txt})")
+    other = [d for d in damage if not d.chunks_lost and d.kind not in ("data section CRC", "summary CRC")]
+    if other:
+        parts.append(f"{len(other)} damaged record{'s' if len(other) != 1 else ''} skipped")
+    parts += [d.detail for d in damage if d.kind in ("data section CRC", "summary CRC")]
+    return "; ".join(parts)
+
+
+class _RecordError(Exception):
+    """A record that does not parse. trust: its length field is consistent, so reading goes on after it."""
+
+    def __init__(self, kind: str, detail: str, trust: bool = False, t: tuple[int, int] | None = None) -> None:
+        super().__init__(detail)
+        self.kind, self.detail, self.trust, self.t = kind, detail, trust, t
+
+
+def _bad(detail: str) -> _RecordError:
+    """A damaged record whose length cannot be trusted (reading resynchronises after it)."""
+    return _RecordError("damaged record", detail)
+
+
+@dataclass
+class _Schema:
+    id: int
+    name: str
+    encoding: str
+
+
+@dataclass
+class _Channel:
+    id: int
+    schema_id: int
+    topic: str
+    message_encoding: str
+
+
+def _u32(b: bytes, p: int) -> int:
+    return struct.unpack_from("<I", b, p)[0]
+
+
+def _str(b: bytes, p: int, end: int) -> tuple[str, int]:
+    if p + 4 > end:
+        raise _bad("string length past the record")
+    n = _u32(b, p)
+    p += 4
+    if p + n > end:
+        raise _bad("string past the record")
+    try:
+        return bytes(b[p:p + n]).decode("utf-8"), p + n
+    except UnicodeDecodeError:
+        raise _bad("string is not UTF-8") from None
+
+
+def _map(b: bytes, p: int, end: int) -> tuple[dict[str, str], int]:
+    if p + 4 > end:
+        raise _bad("map length past the record")
+    m = _u32(b, p)
+    p += 4
+    stop = p + m
+    if stop > end:
+        raise _bad("map past the record")
+    out = {}
+    while p < stop:
+        k, p = _str(b, p, stop)
+        v, p = _str(b, p, stop)
+        out[k] = v
+    return out, stop
+
+
+def _metadata(b: bytes) -> tuple[str, dict[str, str]]:
+    """A metadata record's body, which its fields must fill exactly."""
+    name, p = _str(b, 0, len(b))
+    data, p = _map(b, p, len(b))
+    if p != len(b):
+        raise _bad("metadata fields do not fill the record")
+    return name, data
+
+
+def _schema(b: bytes) -> _Schema:
+    if len(b) < 2:
+        raise _bad("schema record too short")
+    sid = struct.unpack_from("<H", b, 0)[0]
+    name, p = _str(b, 2, len(b))
+    enc, p = _str(b, p, len(b))
+    if p + 4 > len(b) or p + 4 + _u32(b, p) > len(b):
+        raise _bad("schema data past the record")
+    return _Schema(sid, name, enc)
+
+
+def _channel(b: bytes) -> _Channel:
+    if len(b) < 4:
+        raise _bad("channel record too short")
+    cid, sid = struct.unpack_from("<HH", b, 0)
+    topic, p = _str(b, 4, len(b))
+    enc, p = _str(b, p, len(b))
+    _map(b, p, len(b))
+    return _Channel(cid, sid, topic, enc)
+
+
+def _inflate(compression: str, data: bytes, size: int) -> bytes:
+    """Decompress at most `size` bytes (size <= MAX_CHUNK_BYTES); _RecordError unless exactly `size` come out."""
+    out = bytearray()
+    try:
+        if compression == "zstd":
+            import zstandard
+
+            dctx = zstandard.ZstdDecompressor(max_window_size=MAX_CHUNK_BYTES)
+            reader = dctx.stream_reader(data, read_across_frames=True)
+            while len(out) <= size:
+                piece = reader.read(size + 1 - len(out))
+                if not piece:
+                    break
+                out += piece
+        elif compression == "lz4":
+            import lz4.frame
+
+            dec = lz4.frame.LZ4FrameDecompressor()
+            out += dec.decompress(data, max_length=size + 1)
+            while len(out) <= size and not dec.eof and not dec.needs_input:
+                piece = dec.decompress(b"", max_length=size + 1 - len(out))
+                if not piece:
+                    break
+                out += piece
         else:
-            yield rec
+            raise _RecordError("compression", f"unknown compression {compression!r}", trust=True)
+    except _RecordError:
+        raise
+    except Exception as exc:  # the decompressors' own errors on damaged data
+        text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise _RecordError("decompression", f"{compression} decompression failed ({text})", trust=True) from None
+    if len(out) > size:
+        raise _RecordError("decompression", f"{compression} data decompresses past the declared {size} bytes "
+                   "(stopped there)", trust=True)
+    if len(out) != size:
+        raise _RecordError("decompression", f"{compression} data decompresses to {len(out)} bytes, {size} declared",
+                   trust=True)
+    return bytes(out)
+
+
+def _inner(raw: bytes) -> tuple[list[_Schema], list[_Channel], list[tuple[int, bytes]]]:
+    """A chunk's records: schemas, channels and (channel id, data) of its messages."""
+    schemas, channels, msgs = [], [], []
+    p, n = 0, len(raw)
+    unpack = struct.unpack_from
+    while p < n:
+        if n - p < 9:
+            raise _RecordError("chunk records", "a record header cut short inside the chunk", trust=True)
+        op, length = unpack("<BQ", raw, p)
+        s = p + 9
+        e = s + length
+        if e > n:
+            raise _RecordError("chunk records", f"a {_NAMES.get(op, 'record')} past the end of the chunk", trust=True)
+        if op == _OP_MESSAGE:
+            if length < 22:
+                raise _RecordError("chunk records", "a message record too short", trust=True)
+            msgs.append((unpack("<H", raw, s)[0], raw[s + 22:e]))
+        elif op in (_OP_SCHEMA, _OP_CHANNEL):
+            try:
+                rec = _schema(raw[s:e]) if op == _OP_SCHEMA else _channel(raw[s:e])
+            except (_RecordError, struct.error) as exc:
+                raise _RecordError("chunk records", f"a {_NAMES[op]} record does not parse ({exc})",
+                                   trust=True) from None
+            (schemas if op == _OP_SCHEMA else channels).append(rec)
+        else:
+            what = _NAMES.get(op, f"0x{op:02x}")
+            raise _RecordError("chunk records", f"a {what} record inside the chunk", trust=True)
+        p = e
+    return schemas, channels, msgs
+
+
+class _Reader:
+    """One pass over a file descriptor of a regular file (pread; nothing beyond `size` is read)."""
+
+    def __init__(self, path: str, fd: int, size: int) -> None:
+        self.path, self.fd, self.size = path, fd, size
+        self.schemas: dict[int, _Schema] = {}
+        self.channels: dict[int, _Channel] = {}
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.msgs: dict[int, list[bytes]] = {}
+        self.count = 0
+        self.library = ""
+        self.header = False
+        self.damage: list[Damage] = []
+        self.truncation = ""
+        self.last_good = len(MAGIC)
+        self.bytes_lost = 0
+        self.chunks_ok = 0
+        self.chunks_unverified = 0
+        self.data_end: int | None = None
+        self.data_end_hint: int | None = None
+        self.footer: tuple[int, int, int, int] | None = None  # footer offset, summary start, offset start, crc
+        self.lost: Damage | None = None  # the chunk just lost (its message indexes follow)
+        self.cache: dict[int, tuple] = {}
+        self.sum_schemas: dict[int, _Schema] = {}
+        self.sum_channels: dict[int, _Channel] = {}
+        self.sum_chunks: list[tuple[int, int, int, int]] = []  # offset, length, t_start, t_end (ns)
+        self.sum_counts: dict[int, int] | None = None
+        self.summary_ok = False
+        self.integrity: dict[str, Any] = {}
+
+    def read(self, pos: int, n: int) -> bytes:
+        if pos >= self.size or n <= 0:
+            return b""
+        return os.pread(self.fd, min(n, self.size - pos), pos)
+
+    # -- the tail: footer and closing magic --------------------------------------------
+
+    def tail(self) -> None:
+        if self.size < len(MAGIC) + _FOOTER_LEN + len(MAGIC):
+            return
+        pos = self.size - 8 - _FOOTER_LEN
+        op, length, ss, sos, crc = struct.unpack("<BQQQI", self.read(pos, _FOOTER_LEN))
+        if op != _OP_FOOTER or length != 20 or ss > pos or sos > pos or (sos and sos < ss):
+            return
+        if self.read(self.size - 8, 8) != MAGIC:  # the footer is whole: the closing magic was damaged
+            self.damage.append(Damage("footer", self.size - 8, self.size, "the closing magic is damaged",
+                                      section="summary"))
+        self.footer = (pos, ss, sos, crc)
+        de = (ss if ss else pos) - len(_DATA_END) - 4
+        if de >= len(MAGIC) and self.read(de, 9) == _DATA_END:
+            self.data_end_hint = de
+
+    # -- the data section ------------------------------------------------------------------
+
+    def data(self) -> None:
+        pos = len(MAGIC)
+        size = self.size
+        while True:
+            if pos >= size:
+                self.truncation = f"the file ends at offset {pos}, after a whole record, with no DataEnd record"
+                return
+            hdr = self.read(pos, 9)
+            if len(hdr) < 9:
+                self.truncation = f"the file ends inside a record header at offset {pos}"
+                return
+            op, length = struct.unpack("<BQ", hdr)
+            end = pos + 9 + length
+            name = _NAMES.get(op, f"opcode 0x{op:02x}")
+            if op not in _NAMES or (op == _OP_FOOTER and end + len(MAGIC) != size):
+                if op == 0 and self.zeros(pos):
+                    self.truncation = (f"the file ends in {size - pos} zero bytes from offset {pos} "
+                                       "(space allocated, never written)")
+                    return
+                nxt = self.skip(pos, f"unknown opcode 0x{op:02x}" if op not in _NAMES else "a footer out of place")
+                if nxt is None:
+                    return
+                pos = nxt
+                continue
+            if end > size:
+                nxt = self.resync(pos + 1)
+                if nxt is None:
+                    self.truncation = (f"the file ends inside a {name} record at offset {pos} ({length} bytes "
+                                       f"declared, {size - pos - 9} present)")
+                    return
+                self.lose(pos, nxt, "damaged record",
+                          f"a {name} record at offset {pos} declares {length} bytes, past the end of the file")
+                pos = nxt
+                continue
+            if op == _OP_FOOTER:
+                self.last_good = pos
+                return
+            if op == _OP_DATA_END:
+                if length != 4:
+                    nxt = self.skip(pos, f"a data end record of {length} bytes")
+                    if nxt is None:
+                        return
+                    pos = nxt
+                    continue
+                self.data_end = pos
+                self.last_good = end
+                return
+            try:
+                self.record(op, pos, length)
+            except (_RecordError, struct.error) as exc:
+                bad = exc if isinstance(exc, _RecordError) else _bad(f"fields past its end ({exc})")
+                if bad.trust:
+                    self.lose_chunk(pos, end, bad)
+                    pos = end
+                    continue
+                nxt = self.skip(pos, f"a {name} record ({bad.detail})")
+                if nxt is None:
+                    return
+                pos = nxt
+                continue
+            if op != _OP_MSG_INDEX:
+                self.lost = None
+            self.last_good = end
+            pos = end
+
+    def zeros(self, pos: int) -> bool:
+        while pos < self.size:
+            block = self.read(pos, _WINDOW)
+            if block.strip(b"\x00"):
+                return False
+            pos += len(block)
+        return True
+
+    def skip(self, pos: int, what: str) -> int | None:
+        """Skip a damaged record at pos up to the next valid one; None (and the data section's rest lost)."""
+        nxt = self.resync(pos + 1)
+        stop = self.footer[1] if self.footer is not None and self.footer[1] > pos else self.size
+        self.lose(pos, stop if nxt is None else nxt, "damaged record", f"{what} at offset {pos}")
+        return nxt
+
+    def lose(self, pos: int, nxt: int, kind: str, what: str) -> None:
+        """Record the bytes [pos, nxt) as lost, with the chunks the summary places there."""
+        self.lost = None
+        self.bytes_lost += nxt - pos
+        chunks = [c for c in self.sum_chunks if pos <= c[0] < nxt] if self.summary_ok else []
+        span = (min(c[2] for c in chunks), max(c[3] for c in chunks)) if chunks else None
+        where = f"offset {nxt}" if nxt < self.size else "none: the rest of the data section is lost"
+        d = Damage(kind, pos, nxt, f"{what}: {nxt - pos} bytes skipped (next valid record: {where})",
+                   chunks_lost=len(chunks), _at=self.at())
+        if span:
+            d.t_start, d.t_end = span[0] / 1e9, span[1] / 1e9
+        self.damage.append(d)
+
+    def lose_chunk(self, pos: int, end: int, bad: _RecordError) -> None:
+        self.bytes_lost += end - pos
+        d = Damage(bad.kind, pos, end, f"chunk at offset {pos}: {bad.detail}", chunks_lost=1, _at=self.at())
+        idx = [c for c in self.sum_chunks if c[0] == pos] if self.summary_ok else []
+        t = (idx[0][2], idx[0][3]) if idx else bad.t
+        if t and t[0] <= t[1]:
+            d.t_start, d.t_end = t[0] / 1e9, t[1] / 1e9
+        self.damage.append(d)
+        self.lost = d
+
+    def at(self) -> dict[int, int]:
+        return {cid: len(v) for cid, v in self.msgs.items()}
+
+    def record(self, op: int, pos: int, length: int) -> None:
+        """Parse one data-section record at pos whose length fits in the file."""
+        if op == _OP_CHUNK:
+            got = self.cache.pop(pos, None) or self.chunk(pos, length)
+            schemas, channels, msgs, crc = got
+            for s in schemas:
+                self.schemas[s.id] = s
+            for c in channels:
+                self.channels[c.id] = c
+            store = self.msgs
+            for cid, data in msgs:
+                lst = store.get(cid)
+                if lst is None:
+                    lst = store[cid] = []
+                lst.append(data)
+            self.count += len(msgs)
+            if crc:
+                self.chunks_ok += 1
+            else:
+                self.chunks_unverified += 1
+            return
+        if op == _OP_MSG_INDEX:
+            b = self.read(pos + 9, 6)
+            if len(b) < 6:
+                raise _bad("message index cut short")
+            cid, nbytes = struct.unpack("<HI", b)
+            if 6 + nbytes != length or nbytes % 16:
+                raise _bad("message index fields do not fill the record")
+            if self.lost is not None:
+                self.lost._index[cid] = self.lost._index.get(cid, 0) + nbytes // 16
+            return
+        if op == _OP_ATTACHMENT:
+            return  # allowed in the data section, not needed: skipped by its length
+        if op not in (_OP_HEADER, _OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_METADATA):
+            raise _bad("a summary record inside the data section")
+        if op == _OP_MESSAGE and (self.chunks_ok or self.chunks_unverified or self.damage):
+            raise _bad("a message outside the chunks of a chunked file")
+        if length > MAX_RECORD_BYTES:
+            raise _bad(f"{length} bytes, above the {MAX_RECORD_BYTES // 2**20} MiB record cap")
+        b = self.read(pos + 9, length)
+        if op == _OP_HEADER:
+            _, p = _str(b, 0, len(b))
+            self.library, p = _str(b, p, len(b))
+            if p != len(b):
+                raise _bad("header fields do not fill the record")
+            self.header = True
+        elif op == _OP_METADATA:
+            name, data = _metadata(b)
+            self.metadata[name] = data
+        elif op == _OP_SCHEMA:
+            s = _schema(b)
+            self.schemas[s.id] = s
+        elif op == _OP_CHANNEL:
+            c = _channel(b)
+            self.channels[c.id] = c
+        else:  # a message outside chunks
+            if length < 22:
+                raise _bad("message record too short")
+            self.msgs.setdefault(struct.unpack_from("<H", b, 0)[0], []).append(b[22:])
+            self.count += 1
+
+    def chunk(self, pos: int, length: int) -> tuple:
+        """A chunk's records (schemas, channels, messages, crc); _RecordError(trust=True) once its lengths add up."""
+        if length < 40:
+            raise _bad(f"a chunk of {length} bytes is too short")
+        h = self.read(pos + 9, min(length, 28 + 4 + 16 + 8))
+        t0, t1, usize, crc = struct.unpack_from("<QQQI", h, 0)
+        clen = _u32(h, 28)
+        if clen > 16 or 32 + clen + 8 > len(h):
+            raise _bad("chunk compression name too long")
+        comp_raw = h[32:32 + clen]
+        rlen = struct.unpack_from("<Q", h, 32 + clen)[0]
+        if 28 + 4 + clen + 8 + rlen != length:
+            raise _bad("chunk fields do not fill its length")
+        try:
+            comp = comp_raw.decode("ascii")
+        except UnicodeDecodeError:
+            raise _RecordError("compression", f"compression name {comp_raw!r}", trust=True, t=(t0, t1)) from None
+        if comp not in ("", "zstd", "lz4"):
+            raise _RecordError("compression", f"unknown compression {comp!r}", trust=True, t=(t0, t1))
+        t = (t0, t1)
+        if usize > MAX_CHUNK_BYTES:
+            raise _RecordError("size cap", f"declares {usize} bytes uncompressed, above the "
+                               f"{MAX_CHUNK_BYTES // 2**20} MiB cap (not decompressed)", trust=True, t=t)
+        if comp == "" and rlen != usize:
+            raise _RecordError("chunk size", f"{rlen} bytes of uncompressed data, {usize} declared", trust=True, t=t)
+        if comp and rlen > usize + usize // 8 + 1024:
+            raise _RecordError("chunk size", f"{rlen} compressed bytes for {usize} uncompressed", trust=True, t=t)
+        data = self.read(pos + 9 + 32 + clen + 8, rlen)
+        if len(data) != rlen:
+            raise _bad("chunk data cut short")
+        try:
+            raw = _inflate(comp, data, usize) if comp else data
+        except _RecordError as exc:
+            exc.t = (t0, t1)
+            raise
+        if crc:
+            got = zlib.crc32(raw)
+            if got != crc:
+                raise _RecordError("chunk CRC", f"CRC mismatch (stored 0x{crc:08x}, computed 0x{got:08x})", trust=True,
+                           t=(t0, t1))
+        try:
+            schemas, channels, msgs = _inner(raw)
+        except _RecordError as exc:
+            exc.t = (t0, t1)
+            raise
+        return schemas, channels, msgs, crc
+
+    # -- resynchronisation -----------------------------------------------------------------
+
+    def resync(self, start: int) -> int | None:
+        """Offset of the first record at or after start that proves itself valid, or None."""
+        p = start
+        while p < self.size:
+            buf = self.read(p, _WINDOW + 64)
+            if not buf:
+                return None
+            last = p + len(buf) >= self.size
+            k = 0
+            while True:
+                m = _ANCHOR.search(buf, k)
+                if m is None or (m.start() >= _WINDOW and not last):
+                    break
+                off = p + m.start()
+                if self.valid_anchor(off):
+                    return off
+                k = m.start() + 1
+            p += _WINDOW
+        return None
+
+    def valid_anchor(self, off: int) -> bool:
+        hdr = self.read(off, 9)
+        op, length = struct.unpack("<BQ", hdr)
+        if off + 9 + length > self.size:
+            return False
+        if op == _OP_DATA_END:
+            if self.data_end_hint is not None:
+                return off == self.data_end_hint
+            nxt = self.read(off + 13, 9)
+            if len(nxt) < 9:
+                return False
+            nop, nlen = struct.unpack("<BQ", nxt)
+            return nop in (2, 3, 4, 8, 10, 11, 13, 14) and off + 13 + 9 + nlen <= self.size
+        if op == _OP_METADATA:
+            if length > MAX_RECORD_BYTES:
+                return False
+            try:
+                _metadata(self.read(off + 9, length))
+            except (_RecordError, struct.error):
+                return False
+            return True
+        try:
+            got = self.chunk(off, length)
+        except (_RecordError, struct.error):
+            return False
+        if not got[3]:
+            return False  # a chunk without a CRC proves nothing
+        self.cache = {off: got}
+        return True
+
+    # -- integrity and the summary ---------------------------------------------------------
+
+    def crc_range(self, start: int, stop: int, tail: bytes = b"") -> int:
+        crc, p = 0, start
+        while p < stop:
+            block = self.read(p, min(_WINDOW * 4, stop - p))
+            if not block:
+                break
+            crc = zlib.crc32(block, crc)
+            p += len(block)
+        return zlib.crc32(tail, crc)
+
+    def summary(self) -> None:
+        """Check the summary CRC and read the summary's schemas, channels, statistics and chunk indexes."""
+        if self.footer is None:
+            self.integrity["summary_crc"] = "not checked (no footer: the file is truncated)"
+            return
+        fpos, ss, sos, crc = self.footer
+        if not ss:
+            self.integrity["summary_crc"] = "no summary section"
+            return
+        if crc:
+            got = self.crc_range(ss, fpos, self.read(fpos, 25))
+            if got != crc:
+                self.integrity["summary_crc"] = "mismatch"
+                self.damage.append(Damage("summary CRC", ss, fpos, f"summary section CRC mismatch (stored 0x{crc:08x}, "
+                                          f"computed 0x{got:08x}; covers the summary: repeated schemas and channels, "
+                                          "statistics and indexes, not used while the data section reads)",
+                                          section="summary"))
+                return
+            self.integrity["summary_crc"] = "ok"
+        else:
+            self.integrity["summary_crc"] = "not written"
+        pos, stop = ss, (sos or fpos)
+        try:
+            while pos < stop:
+                op, length = struct.unpack("<BQ", self.read(pos, 9))
+                end = pos + 9 + length
+                if end > stop or length > MAX_RECORD_BYTES:
+                    raise _RecordError("summary", f"a {_NAMES.get(op, 'record')} at offset {pos} runs past the summary")
+                if op in (_OP_SCHEMA, _OP_CHANNEL, _OP_STATISTICS, _OP_CHUNK_INDEX):
+                    b = self.read(pos + 9, length)
+                    if op == _OP_SCHEMA:
+                        s = _schema(b)
+                        self.sum_schemas[s.id] = s
+                    elif op == _OP_CHANNEL:
+                        c = _channel(b)
+                        self.sum_channels[c.id] = c
+                    elif op == _OP_STATISTICS:
+                        (m,) = struct.unpack_from("<I", b, 42)
+                        counts = {}
+                        for q in range(46, 46 + m, 10):
+                            cid, k = struct.unpack_from("<HQ", b, q)
+                            counts[cid] = k
+                        self.sum_counts = counts
+                    else:
+                        t0, t1, off, clen = struct.unpack_from("<QQQQ", b, 0)
+                        self.sum_chunks.append((off, clen, t0, t1))
+                pos = end
+        except (_RecordError, struct.error) as exc:
+            self.damage.append(Damage("summary", pos, stop, f"summary record at offset {pos} does not parse ({exc})",
+                                      section="summary"))
+            return
+        self.summary_ok = True
+
+    def data_crc(self) -> None:
+        de = self.data_end
+        if de is None:
+            self.integrity["data_section_crc"] = ("not checked (the DataEnd record is damaged)"
+                                                  if self.data_end_hint is not None or self.footer is not None
+                                                  else "not checked (no DataEnd record: the file is truncated)")
+            return
+        (stored,) = struct.unpack("<I", self.read(de + 9, 4))
+        if not stored:
+            self.integrity["data_section_crc"] = "not written"
+            return
+        got = self.crc_range(0, de)
+        if got == stored:
+            self.integrity["data_section_crc"] = "ok"
+            return
+        self.integrity.update(data_section_crc="mismatch", data_section_crc_stored=f"0x{stored:08x}",
+                              data_section_crc_computed=f"0x{got:08x}")
+        names = ", ".join(self.metadata)
+        n = self.chunks_ok + self.chunks_unverified + sum(d.chunks_lost for d in self.damage)
+        lost = sum(1 for d in self.damage if d.section == "data")
+        why = (f"stored 0x{stored:08x}, computed 0x{got:08x}; "
+               + (f"explained at least by the {lost} damaged record{'s' if lost != 1 else ''} above, though not "
+                  "necessarily only by them" if lost else
+                  "every chunk passed its own CRC, so the change is in a record without one of its own: the "
+                  "header, a metadata record (the config among them) or a message index"))
+        self.damage.append(Damage(
+            "data section CRC", 0, de,
+            f"data section CRC mismatch (covers the header, the {names + ' ' if names else ''}metadata, the schemas, "
+            f"channels and all {n} chunks)", note=why))
+
+
+def _open(p: str) -> tuple[int, int]:
+    """A read-only descriptor of a regular file and its size; LogError (one line) for anything else."""
+    try:
+        st = os.stat(p)
+    except OSError as exc:
+        raise LogError(f"{p}: cannot open: {exc.strerror or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise LogError(f"{p}: is a directory, not an MCAP log")
+    if not stat.S_ISREG(st.st_mode):
+        raise LogError(f"{p}: is {_file_kind(st.st_mode)}, not a regular file: refused (an MCAP log is a regular file)")
+    try:  # non-blocking: if p became a FIFO after the stat, the open does not wait for a writer
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise LogError(f"{p}: cannot open: {exc.strerror or exc}") from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        raise LogError(f"{p}: is {_file_kind(st.st_mode)}, not a regular file: refused (an MCAP log is a regular file)")
+    return fd, st.st_size
+
+
+def _file_kind(mode: int) -> str:
+    for test, what in ((stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return what
+    return "a special file"
 
 
 def read_log(path: str | os.PathLike) -> RunLog:
-    """Read an rt-ctrl MCAP log; raises LogError if it is not one."""
+    """Read an rt-ctrl MCAP log (a regular file), recovering what a cut or damage left; LogError if it is not one."""
     p = os.fspath(path)
+    fd, size = _open(p)
     try:
-        size = os.path.getsize(p)
-        fh = open(p, "rb")  # noqa: SIM115
-    except OSError as exc:
-        raise LogError(f"{p}: cannot open: {exc.strerror or exc}") from None
-    with fh:
-        head = fh.read(len(_MAGIC))
-        if not head:
+        if size == 0:
             raise LogError(f"{p}: empty file, not an MCAP log")
-        if head != _MAGIC:
+        head = os.pread(fd, len(MAGIC), 0)
+        if head != MAGIC:
             raise LogError(f"{p}: not an MCAP file (bad magic)")
-        fh.seek(0)
-        return _read(p, fh, size)
+        r = _Reader(p, fd, size)
+        r.tail()
+        r.summary()
+        r.data()
+        r.data_crc()
+        return _finish(r)
+    except OSError as exc:
+        raise LogError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
 
 
-def _read(p: str, fh, size: int) -> RunLog:
-    schemas: dict[int, Schema] = {}
-    channels: dict[int, Channel] = {}
-    metadata: dict[str, dict[str, str]] = {}
-    tel_msgs: list[bytes] = []
-    ev_msgs: list[bytes] = []
-    other: dict[str, int] = {}
-    library = ""
-    seen_header = False
-    footer = False
-    detail = ""
-    count = 0
-    reader = StreamReader(fh, emit_chunks=True)
-    try:
-        for rec in _records(reader):
-            if isinstance(rec, Message):
-                count += 1
-                ch = channels.get(rec.channel_id)
-                topic = ch.topic if ch else f"<channel {rec.channel_id}>"
-                if topic == TELEMETRY_TOPIC and _is_ours(ch, schemas, schema.TELEMETRY_SCHEMA):
-                    tel_msgs.append(rec.data)
-                elif topic == EVENTS_TOPIC and _is_ours(ch, schemas, schema.EVENT_SCHEMA):
-                    ev_msgs.append(rec.data)
-                else:
-                    other[topic] = other.get(topic, 0) + 1
-            elif isinstance(rec, Schema):
-                schemas[rec.id] = rec
-            elif isinstance(rec, Channel):
-                channels[rec.id] = rec
-            elif isinstance(rec, Metadata):
-                metadata[rec.name] = dict(rec.metadata)
-            elif isinstance(rec, Header):
-                seen_header = True
-                library = rec.library
-            elif isinstance(rec, Footer):
-                footer = True
-    except Exception as exc:  # any read error after the magic: keep what came before
-        detail = _describe(exc)
-    if not seen_header:
-        raise LogError(f"{p}: damaged MCAP file, no header record{_sep(detail)}")
-    ours = "rtctrl" in metadata or any(
-        s.name == schema.TELEMETRY_SCHEMA and s.encoding == schema.SCHEMA_ENCODING for s in schemas.values()
-    )
+def _finish(r: _Reader) -> RunLog:
+    p = r.path
+    schemas = {**(r.sum_schemas if r.summary_ok else {}), **r.schemas}
+    channels = {**(r.sum_channels if r.summary_ok else {}), **r.channels}
+    ours = "rtctrl" in r.metadata or any(
+        s.name == schema.TELEMETRY_SCHEMA and s.encoding == schema.SCHEMA_ENCODING for s in schemas.values())
+    detail = r.truncation or (r.damage[0].detail if r.damage else "")
     if not ours:
-        if footer:
+        if not r.header:
+            raise LogError(f"{p}: damaged MCAP file, no header record{_sep(detail)}")
+        if r.footer is not None and not r.damage:
             topics = sorted({c.topic for c in channels.values()}) or ["none"]
-            raise LogError(
-                f"{p}: MCAP file is not an rt-ctrl log (no {schema.TELEMETRY_SCHEMA} schema; "
-                f"topics: {', '.join(topics)})"
-            )
+            raise LogError(f"{p}: MCAP file is not an rt-ctrl log (no {schema.TELEMETRY_SCHEMA} schema; "
+                           f"topics: {', '.join(topics)})")
         raise LogError(f"{p}: damaged MCAP file with no rt-ctrl data{_sep(detail)}")
-
-    n = _n_joints(metadata, tel_msgs)
+    assumed = False
+    if (r.library.startswith("rt-ctrl/") or "rtctrl" in r.metadata) and any(c not in channels for c in r.msgs):
+        for cid, topic, sname in ((TELEMETRY_CHANNEL_ID, TELEMETRY_TOPIC, schema.TELEMETRY_SCHEMA),
+                                  (EVENTS_CHANNEL_ID, EVENTS_TOPIC, schema.EVENT_SCHEMA)):
+            if cid not in channels and cid in r.msgs:
+                channels[cid] = _Channel(cid, -cid, topic, schema.MESSAGE_ENCODING)
+                schemas[-cid] = _Schema(-cid, sname, schema.SCHEMA_ENCODING)
+                assumed = True
+    tel_ids = [c for c in r.msgs if _is_ours(channels.get(c), schemas, TELEMETRY_TOPIC, schema.TELEMETRY_SCHEMA)]
+    ev_ids = [c for c in r.msgs if _is_ours(channels.get(c), schemas, EVENTS_TOPIC, schema.EVENT_SCHEMA)]
+    tel_msgs = [m for c in tel_ids for m in r.msgs[c]]
+    ev_msgs = [m for c in ev_ids for m in r.msgs[c]]
+    other: dict[str, int] = {}
+    for cid, lst in r.msgs.items():
+        if cid not in tel_ids and cid not in ev_ids:
+            ch = channels.get(cid)
+            topic = ch.topic if ch else f"<channel {cid}>"
+            other[topic] = other.get(topic, 0) + len(lst)
+    n = _n_joints(r.metadata, tel_msgs)
     try:
         rows = schema.decode_telemetry(tel_msgs, n) if tel_msgs else schema.empty_rows(0, max(n, 1))
         events = [schema.decode_event(m) for m in ev_msgs]
     except ValueError as exc:
         raise LogError(f"{p}: bad telemetry message: {exc}") from None
+    log_start = sum(1 for e in events if e["kind"] == "log_start")
     events = [e for e in events if e["kind"] != "log_start"]
-    truncated = not footer or bool(detail)
-    if truncated and not detail:
-        detail = "no footer"
+    _count_lost(r.damage, rows, tel_ids, ev_ids)
+    expected = None
+    if r.summary_ok and r.sum_counts is not None and not r.truncation:
+        expected = sum(r.sum_counts.get(c, 0) for c in tel_ids) if tel_ids else r.sum_counts.get(TELEMETRY_CHANNEL_ID)
+    integrity = dict(r.integrity)
+    integrity.update(chunks_verified=r.chunks_ok, chunks_unverified=r.chunks_unverified,
+                     chunks_lost=sum(d.chunks_lost for d in r.damage), channels_assumed=assumed,
+                     log_start_events=log_start)
+    truncated = r.footer is None
     return RunLog(
         path=p,
         rows=rows,
         events=events,
-        config_toml=metadata.get("config", {}).get("toml", ""),
-        metadata=metadata,
+        config_toml=r.metadata.get("config", {}).get("toml", ""),
+        metadata=r.metadata,
         truncated=truncated,
         n_joints=n,
-        message_count=count,
-        truncation_detail=detail if truncated else "",
-        bytes_read=fh.tell() if not fh.closed else size,
-        file_size=size,
-        library=library,
+        message_count=r.count,
+        truncation_detail=_truncation(r) if truncated else "",
+        bytes_read=r.last_good if truncated else r.size,
+        file_size=r.size,
+        library=r.library,
         extra_topics=other,
+        damage=r.damage,
+        integrity=integrity,
+        rows_expected=expected,
+        bytes_lost=r.bytes_lost,
     )
 
 
-def _is_ours(ch: Channel | None, schemas: dict[int, Schema], name: str) -> bool:
-    if ch is None or ch.message_encoding != schema.MESSAGE_ENCODING:
+def _truncation(r: _Reader) -> str:
+    if r.truncation:
+        return r.truncation
+    if r.data_end is not None:
+        return (f"the file ends inside the summary section, with no footer; the data section is complete "
+                f"(DataEnd reached, data section CRC {r.integrity.get('data_section_crc', 'not checked')})")
+    return "no footer"
+
+
+def _count_lost(damage: list[Damage], rows: np.ndarray, tel_ids: list[int], ev_ids: list[int]) -> None:
+    """Rows and events of each loss: from the lost chunk's message indexes, else from the tick gap it left."""
+    ticks, t = rows["tick"], rows["t"]
+    seen: set[int] = set()
+    for d in damage:
+        if d.section != "data" or d.kind == "data section CRC":
+            continue
+        k = sum(d._at.get(c, 0) for c in tel_ids)  # rows read before the loss
+        if d._index:
+            d.rows_lost = sum(d._index.get(c, 0) for c in tel_ids)
+            d.events_lost = sum(d._index.get(c, 0) for c in ev_ids)
+        elif k in seen:
+            d.rows_lost = 0  # the gap at k is counted with the loss before
+        elif 0 < k < len(rows):
+            d.rows_lost = int(ticks[k] - ticks[k - 1] - 1)
+        elif k == 0 and len(rows):
+            d.rows_lost = int(ticks[0])
+        seen.add(k)
+        if d.rows_lost and not d.chunks_lost:
+            d.chunks_lost = 1  # at least one (no summary to say how many)
+        if d.rows_lost and d.t_start is None:
+            d.t_start = float(t[k - 1]) if k else 0.0
+            d.t_end = float(t[k]) if k < len(rows) else None
+
+
+def _is_ours(ch: _Channel | None, schemas: dict[int, _Schema], topic: str, name: str) -> bool:
+    if ch is None or ch.topic != topic or ch.message_encoding != schema.MESSAGE_ENCODING:
         return False
     s = schemas.get(ch.schema_id)
     return s is not None and s.name == name
 
 
 def _n_joints(metadata: dict[str, dict[str, str]], tel_msgs: list[bytes]) -> int:
-    raw = metadata.get("rtctrl", {}).get("n_joints", "")
-    try:
-        n = int(raw)
-        if n >= 1:
-            return n
-    except ValueError:
-        pass
+    """The joint count: the first telemetry message's own (its chunk's CRC covers it), else the metadata's."""
     if tel_msgs:
         msg = schema.telemetry_class()()
         try:
             msg.ParseFromString(tel_msgs[0])
+            n = int(msg.n_joints) or len(msg.q)
         except Exception:
-            return 0
-        return int(msg.n_joints) or len(msg.q)
+            n = 0
+        if n >= 1:
+            return n
+    raw = metadata.get("rtctrl", {}).get("n_joints", "")
+    try:
+        n = int(raw)
+        if 1 <= n <= 1024:
+            return n
+    except ValueError:
+        pass
     return 0
-
-
-def _describe(exc: Exception) -> str:
-    if isinstance(exc, struct.error) or type(exc).__name__ == "EndOfFile":
-        return "file ends inside a record"
-    text = str(exc).splitlines()[0] if str(exc) else ""
-    return f"{type(exc).__name__}: {text}" if text else type(exc).__name__
 
 
 def _sep(detail: str) -> str:

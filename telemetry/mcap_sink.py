@@ -18,6 +18,14 @@ from telemetry import schema
 
 TELEMETRY_TOPIC = "/telemetry"
 EVENTS_TOPIC = "/events"
+# The channel ids the sink gives its two topics (registered first, in this order). A reader that
+# lost a damaged file's channel records, with no summary to fall back on, assumes them.
+TELEMETRY_CHANNEL_ID = 1
+EVENTS_CHANNEL_ID = 2
+# Default chunk size (uncompressed bytes): about 240 rows of 2 joints. A damaged chunk loses
+# its rows only, so smaller chunks lose less; below this the files grow (0.6 % at 64 KiB
+# against 256 KiB on a 20 s paper-case2 log).
+CHUNK_SIZE = 64 * 1024
 LOG_START_EVENT = "log_start"
 # The wall-clock start: the metadata record's name, and the producer event that carries it
 # from the real-time loop to the recorder (never written as an /events message).
@@ -72,7 +80,10 @@ class McapSink:
 
     Timestamps: a row's log_time = publish_time = round(t * 1e9) ns of the tick time
     t = tick * dt (simulated or controller time, not wall time); sequence = tick mod
-    2**32. Rows are expected in tick order. log_time never goes backwards in the file,
+    2**32. Rows are expected in tick order. Integrity: every chunk carries the CRC-32 of its
+    uncompressed records, the DataEnd record the CRC-32 of the whole data section (from the
+    leading magic up to DataEnd: header, metadata, chunks, message indexes) and the footer the
+    CRC-32 of the summary; telemetry.mcap_read checks all three. log_time never goes backwards in the file,
     and events keep the order they were written in: an event whose t is ahead of the
     rows written so far (or that follows one still waiting) waits in memory and is
     written right after the row of its time (or at close); an event older than the rows
@@ -94,7 +105,7 @@ class McapSink:
         flush_period_s: float = 0.25,
         compression: str | None = "zstd",
         fsync: bool = True,
-        chunk_size: int = 256 * 1024,
+        chunk_size: int = CHUNK_SIZE,
     ) -> None:
         if compression not in _COMPRESSION:
             raise ValueError(f"unknown compression {compression!r} (zstd, lz4 or none)")
@@ -122,6 +133,8 @@ class McapSink:
                 compression=_COMPRESSION[compression],
                 # No attachments: an empty attachment-index group is flagged by validators.
                 index_types=IndexType.ALL & ~IndexType.ATTACHMENT,
+                enable_crcs=True,  # chunk and summary CRCs
+                enable_data_crcs=True,  # the DataEnd record's data-section CRC (0 otherwise)
             )
             self._writer.start(profile="", library=f"rt-ctrl/{_package_version()}")
             fds = schema.file_descriptor_set()
@@ -131,6 +144,8 @@ class McapSink:
                 TELEMETRY_TOPIC, schema.MESSAGE_ENCODING, tel_schema, {"n_joints": str(self.n_joints)}
             )
             self._ev = self._writer.register_channel(EVENTS_TOPIC, schema.MESSAGE_ENCODING, ev_schema)
+            if (self._tel, self._ev) != (TELEMETRY_CHANNEL_ID, EVENTS_CHANNEL_ID):  # the reader's fallback
+                raise RuntimeError(f"mcap Writer numbered the channels {self._tel}, {self._ev}")
             self._writer.add_metadata("config", {"toml": config_toml})
             info = {
                 "version": _package_version(),

@@ -179,7 +179,10 @@ def test_bus_and_loop_counters_are_parsed(logs: dict[str, Path], tmp_path: Path)
     assert rep["verdict"] == "held", rep["problems"]
     b = rep["bus"]
     assert b["present"] and b["seq_gaps"] == 3 and b["crc_errors"] == 2 and b["accepted"] == 4000
-    assert b["rejected"] == 3 and b["counters"]["foreign"] == 5
+    assert b["rejected"] == 8 and b["counters"]["foreign"] == 5  # every rejection counts, foreign traffic too
+    assert b["rejected_by_kind"] == {k: {"corrupt": 2, "stale": 1, "foreign": 5}.get(k, 0)
+                                     for k in audit.BUS_REJECT_KINDS}
+    assert b["plant"]["present"] is False and b["plant"]["rejected"] is None
     assert rep["loop"]["source"] == "loop_summary" and rep["loop"]["no_new_state"] == 4
     assert rep["telemetry"]["recorder"] and rep["telemetry"]["dropped_rows"] == 0
     assert any(w.startswith("bus:") for w in rep["warnings"])  # informational only
@@ -195,6 +198,38 @@ def test_bus_and_loop_counters_are_parsed(logs: dict[str, Path], tmp_path: Path)
                                                                1.0, 1000)])
     rep = audit.audit(cut)
     assert rep["loop"]["overruns"] == 1 and rep["loop"]["source"] == "overrun events" and rep["exit_code"] == 1
+
+
+def test_rejections_by_kind_from_both_ends(logs: dict[str, Path], tmp_path: Path) -> None:
+    """bus_counters (the controller's port) and plant_bus_counters (the plant's), as counters_detail writes them."""
+    from rt_ctrl.node import counters_detail
+    from rt_ctrl.transport.base import REJECT_KINDS, Counters
+
+    assert set(audit.BUS_REJECT_KINDS) == {*REJECT_KINDS, "foreign"}  # the audit knows every kind the ports count
+    ctrl, plant = Counters(), Counters()
+    ctrl.accepted, ctrl.seq_gaps, ctrl.foreign = 3990, 1, 7
+    ctrl.rejected.update(auth=12, implausible=3, seq_jump=2)
+    plant.accepted = 3995
+    plant.rejected.update(auth=40, corrupt=1, seq_jump=5, stale=2)
+    log = read_log(logs["held"])
+    p = rewrite(log, tmp_path / "both.mcap", extra_events=[ev("bus_counters", counters_detail(ctrl.as_dict())),
+                                                           ev("plant_bus_counters", counters_detail(plant.as_dict()))])
+    rep = audit.audit(p)
+    assert rep["verdict"] == "held"  # rejections are informational: they were dropped, never applied
+    b = rep["bus"]
+    assert b["accepted"] == 3990 and b["seq_gaps"] == 1 and b["crc_errors"] == 0 and b["rejected"] == 24
+    assert {k: v for k, v in b["rejected_by_kind"].items() if v} == {"auth": 12, "implausible": 3, "seq_jump": 2,
+                                                                     "foreign": 7}
+    pb = b["plant"]
+    assert pb["present"] and pb["accepted"] == 3995 and pb["crc_errors"] == 1 and pb["rejected"] == 48
+    assert {k: v for k, v in pb["rejected_by_kind"].items() if v} == {"auth": 40, "corrupt": 1, "seq_jump": 5,
+                                                                      "stale": 2}
+    assert set(pb["rejected_by_kind"]) == set(audit.BUS_REJECT_KINDS)
+    assert any(w.startswith("plant bus: ") and "auth=40" in w for w in rep["warnings"])
+    text = run_audit(p).stdout
+    assert "rejected: auth 12, implausible 3, seq_jump 2, foreign 7" in text
+    assert ("plant       accepted 3995, seq gaps 0, crc errors 1, rejected 48 "
+            "(corrupt 1, auth 40, stale 2, seq_jump 5)") in text
 
 
 def test_drops_warn_and_faults_fail(logs: dict[str, Path], tmp_path: Path) -> None:

@@ -346,7 +346,7 @@ def test_cut_before_first_chunk_is_an_empty_truncated_log(tmp_path: Path) -> Non
         assert log.truncated and len(log.rows) == 0
 
 
-def test_corrupt_chunk_is_reported_as_truncated(tmp_path: Path) -> None:
+def test_corrupt_chunk_loses_only_its_rows(tmp_path: Path) -> None:
     rows = make_rows(200, 2)
     path = tmp_path / "c.mcap"
     write_log(path, rows, batches=4)
@@ -357,9 +357,35 @@ def test_corrupt_chunk_is_reported_as_truncated(tmp_path: Path) -> None:
     data[target.chunk_start_offset + target.chunk_length // 2] ^= 0xFF
     path.write_bytes(bytes(data))
     log = read_log(path)
-    assert log.truncated
-    same_bits(log.rows, rows[: len(log.rows)])
-    assert len(log.rows) == 50  # the first batch only
+    assert not log.truncated and log.damaged  # the file is whole; one chunk in it is not
+    same_bits(log.rows, np.concatenate([rows[:50], rows[100:]]))  # reading went on after the chunk
+    kinds = [d.kind for d in log.damage]
+    assert kinds == ["chunk CRC", "data section CRC"], log.damage
+    lost = log.damage[0]
+    assert (lost.offset, lost.end) == (target.chunk_start_offset, target.chunk_start_offset + target.chunk_length)
+    assert lost.chunks_lost == 1 and lost.rows_lost == 50 and lost.events_lost == 1  # its message indexes say so
+    assert (lost.t_start, lost.t_end) == (0.05, 0.099) and log.rows_lost == 50 and log.rows_expected == 200
+    assert "chunk CRC" in log.damage_detail and "50 rows" in log.damage_detail
+    assert log.integrity["data_section_crc"] == "mismatch" and log.integrity["summary_crc"] == "ok"
+
+
+def test_sink_writes_the_data_section_crc(tmp_path: Path) -> None:
+    """The DataEnd record's CRC-32 covers every byte from the magic up to it (the mcap Writer writes 0)."""
+    import zlib
+
+    path = tmp_path / "crc.mcap"
+    write_log(path, make_rows(100, 2))
+    data = path.read_bytes()
+    footer = data[-8 - 29:-8]
+    assert footer[0] == 0x02
+    ss = int.from_bytes(footer[9:17], "little")
+    data_end = ss - 13
+    assert data[data_end] == 0x0F and int.from_bytes(data[data_end + 1:data_end + 9], "little") == 4
+    stored = int.from_bytes(data[data_end + 9:data_end + 13], "little")
+    assert stored != 0 and stored == zlib.crc32(data[:data_end])
+    log = read_log(path)
+    assert log.integrity["data_section_crc"] == "ok" and log.integrity["summary_crc"] == "ok"
+    assert log.integrity["chunks_verified"] >= 4 and not log.damage
 
 
 @pytest.mark.parametrize(
