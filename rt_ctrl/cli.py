@@ -1,22 +1,48 @@
-"""The `rt-ctrl` command line."""
+"""The `rt-ctrl` command line.
+
+Exit status (docs/cli.md): 0 held; 1 violations or faults (the audit's verdict on the run's log,
+a fault of the loop, the plant or the recorder); 2 bad input (one line on stderr, nothing run);
+130 stopped by SIGINT or SIGTERM; 141 the output pipe closed; 70 an internal error (a bug).
+"""
 
 from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import math
 import os
 import signal
+import socket
+import stat
 import sys
 import time
+import traceback
 from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
 
 from rt_ctrl import __version__
-from rt_ctrl.config import Config, ConfigError, list_presets, load_config
+from rt_ctrl.config import (
+    Config,
+    ConfigError,
+    check_key_chunk,
+    check_realtime,
+    list_presets,
+    load_config,
+    parse_endpoint,
+)
 from rt_ctrl.transport.base import BusError
+
+EXIT_HELD, EXIT_FAULT, EXIT_BAD_INPUT = 0, 1, 2
+EXIT_INTERNAL = 70  # EX_SOFTWARE: a bug; RTCTRL_TRACEBACK=1 prints the traceback
+EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130, also for SIGTERM (the loops stop on either)
+EXIT_PIPE = 128 + signal.SIGPIPE  # 141
+
+
+class FaultError(Exception):
+    """A fault found by the command line (one line; exit 1)."""
 
 
 class _Parser(argparse.ArgumentParser):
@@ -39,7 +65,9 @@ def _common(p: argparse.ArgumentParser, controller: bool = True) -> None:
         p.set_defaults(controller=None)
         return
     p.add_argument("--controller", metavar="KIND", help="controller kind: tppc, nfppc, nfppc-ed, recommended, pd, ctc")
-    p.add_argument("--out", metavar="FILE.mcap", help="MCAP log path (default runs/<time>-<preset>-<kind>.mcap)")
+    p.add_argument("--out", metavar="FILE.mcap", help="MCAP log path (default runs/<time>-<preset>-<kind>.mcap); "
+                                                     "an existing file is refused unless --force")
+    p.add_argument("--force", action="store_true", help="replace an existing --out file (once every check passed)")
     p.add_argument("--no-log", action="store_true", help="write no MCAP log")
     _rerun_args(p)
     p.add_argument("--quiet", action="store_true", help="no progress display")
@@ -86,7 +114,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--from", dest="endpoints", action="append", default=[], metavar="ENDPOINT",
                    help="the run's telemetry endpoint (telemetry.publish_listen), default tcp/127.0.0.1:7448")
     p.add_argument("--robot", default="arm", help="robot name in the keys rt/{robot}/... (default arm)")
-    p.add_argument("--out", metavar="FILE.mcap", help="MCAP path (default runs/<time>-record.mcap)")
+    p.add_argument("--out", metavar="FILE.mcap", help="MCAP path (default runs/<time>-record.mcap); an existing "
+                                                     "file is refused unless --force")
+    p.add_argument("--force", action="store_true", help="replace an existing --out file")
     p.add_argument("--no-log", action="store_true", help="write no MCAP (view only)")
     p.add_argument("--duration", type=float, metavar="S", help="stop after this long (default: until the run ends)")
     p.add_argument("--wait", type=float, default=30.0, metavar="S", help="give up after S s without telemetry")
@@ -106,13 +136,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", dest="json_out", action="store_true", help="print the report as JSON")
     p.add_argument("--report", dest="report_dir", metavar="DIR", help="write DIR/audit.md and PNG figures")
     command("presets", "list presets and controller kinds")
+    p = command("certs", "make TLS certificates for a two-host Zenoh bus (a CA, then one certificate per role)",
+                "Writes ca.pem and <role>.pem / <role>.key for the controller, plant, observer and router "
+                "into DIR (mode 0700, keys 0600); point bus.zenoh.tls_root_ca / tls_cert / tls_key at them "
+                "(docs/security.md). rt-ctrl run needs none: it makes its own for each run.")
+    p.add_argument("dir", metavar="DIR", help="a new or empty directory")
+    p.add_argument("--force", action="store_true", help="replace the certificates already in DIR")
+    p.add_argument("--days", type=int, default=365, metavar="N", help="validity in days (default 365)")
+    p.add_argument("--host", dest="hosts", action="append", default=[], metavar="H",
+                   help="a host name or address the certificates are valid for (repeatable)")
     return ap
 
 
-def _load(a: argparse.Namespace) -> Config:
+def _load(a: argparse.Namespace, realtime: bool = False) -> Config:
+    """The command's config; realtime=True adds the checks against one period (run, ctrl, plant --mode paced)."""
     if a.duration is not None and not (math.isfinite(a.duration) and a.duration > 0):
         raise ConfigError(f"--duration must be a positive number of seconds, got {a.duration}")
-    return load_config(a.config or a.preset, a.overrides, a.controller, a.duration, preset=a.preset is not None)
+    cfg = load_config(a.config or a.preset, a.overrides, a.controller, a.duration, preset=a.preset is not None)
+    if realtime:
+        check_realtime(cfg)
+    return cfg
 
 
 def _default_out(cfg: Config) -> Path:
@@ -185,16 +228,270 @@ def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: 
     return "\n".join(lines)
 
 
-def _out_path(a: argparse.Namespace, cfg: Config) -> Path | None:
-    out = None if a.no_log else Path(a.out) if a.out else _default_out(cfg)
-    if out is not None:
+_FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def _file_kind(mode: int) -> str:
+    return next((what for test, what in _FILE_KINDS if test(mode)), "not a regular file")
+
+
+class LogTarget:
+    """An output log (--out): refused when it exists unless --force; taken only when the run starts.
+
+    `check()` runs with the other checks, before anything runs. Entering the context takes the
+    path: a new file is reserved (O_EXCL), and with --force the old file is first moved aside in
+    the same directory. On leaving, the new file is kept when it holds a row or an event; when the
+    command failed before writing any (bad input found late, a bus that cannot open, no plant),
+    it is removed and the old file put back. So no log already written is lost on a failure path.
+    """
+
+    def __init__(self, path: Path | None, force: bool, flag: str = "--out") -> None:
+        self.path = path
+        self.force = force
+        self.flag = flag
+        self.backup: Path | None = None
+        self.taken = False
+        self.keep: bool | None = None  # set by the command when it knows (None: look at the file)
+
+    def check(self) -> None:
+        """Refuse an existing path (unless --force onto a regular file) and make the directory."""
+        p = self.path
+        if p is None:
+            return
         try:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            with open(out, "ab"):
-                pass
+            st: os.stat_result | None = os.stat(p)
+        except FileNotFoundError:
+            st = None
         except OSError as exc:
-            raise ConfigError(f"cannot write the log {out}: {exc.strerror or exc}") from None
-    return out
+            raise ConfigError(f"cannot write the log {p}: {exc.strerror or exc}") from None
+        if st is not None:
+            if not stat.S_ISREG(st.st_mode):
+                raise ConfigError(f"cannot write the log {p}: it is {_file_kind(st.st_mode)}, not a file")
+            if not self.force:
+                raise ConfigError(f"{self.flag} {p} exists ({st.st_size} bytes); pass --force to replace it, "
+                                  "or choose another path")
+            return
+        try:
+            p.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise ConfigError(f"cannot write the log {p}: {exc.strerror or exc}") from None
+
+    def __enter__(self) -> LogTarget:
+        p = self.path
+        if p is None:
+            return self
+        if self.force and p.is_file():
+            self.backup = p.with_name(f".{p.name}.{os.getpid()}.replaced")
+            try:
+                os.replace(p, self.backup)
+            except OSError as exc:
+                self.backup = None
+                raise ConfigError(f"cannot replace the log {p}: {exc.strerror or exc}") from None
+        try:
+            os.close(os.open(p, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0), 0o644))
+        except OSError as exc:
+            self._restore()
+            if isinstance(exc, FileExistsError):
+                raise ConfigError(f"{self.flag} {p} appeared meanwhile; pass --force to replace it") from None
+            raise ConfigError(f"cannot write the log {p}: {exc.strerror or exc}") from None
+        self.taken = True
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if not self.taken:
+            return
+        keep = self.keep if self.keep is not None else _has_data(self.path)
+        self.taken = False
+        if keep:
+            if self.backup is not None:
+                self.backup.unlink(missing_ok=True)
+                self.backup = None
+            return
+        assert self.path is not None
+        self.path.unlink(missing_ok=True)
+        self._restore()
+
+    def _restore(self) -> None:
+        if self.backup is not None and self.path is not None:
+            with contextlib.suppress(OSError):
+                os.replace(self.backup, self.path)
+            self.backup = None
+
+
+# Events a recorder writes for any run, even one that never ticked: not data worth keeping a log for.
+_BOOKKEEPING = ("telemetry_drop", "clock", "bus_counters", "loop_summary")
+
+
+def _has_data(path: Path | None) -> bool:
+    """True when the log at path holds a row or an event of the run (what a failed start never writes)."""
+    if path is None or not path.is_file() or path.stat().st_size == 0:
+        return False
+    from telemetry.mcap_read import LogError, read_log
+
+    try:
+        log = read_log(path)
+    except LogError:
+        return path.stat().st_size > 65536  # unreadable but more than a start's header: keep it to look at
+    except Exception:  # noqa: BLE001 - a reader bug must not lose a log
+        return True
+    return bool(len(log.rows)) or any(e["kind"] not in _BOOKKEEPING for e in log.events)
+
+
+def _out_target(a: argparse.Namespace, cfg: Config) -> LogTarget:
+    t = LogTarget(None if a.no_log else Path(a.out) if a.out else _default_out(cfg), a.force)
+    t.check()
+    return t
+
+
+# -- checks that need no run: ports in use, interfaces that do not exist ----------------------------
+
+def _check_listen_free(ep: str, name: str) -> None:
+    """A listen endpoint (host:port) that this host can bind now; ConfigError if in use or not local."""
+    import errno
+
+    proto, host, port = parse_endpoint(ep, name)
+    if port is None:
+        return
+    kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
+    try:
+        infos = socket.getaddrinfo(host, port, type=kind, flags=socket.AI_PASSIVE)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise ConfigError(f"{name}: {ep}: cannot resolve {host}: {getattr(exc, 'strerror', None) or exc}") from None
+    fam, typ, _, _, addr = infos[0]
+    with socket.socket(fam, typ) as s:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # as the listeners do: TIME_WAIT is no conflict
+        try:
+            s.bind(addr)
+        except OSError as exc:
+            if exc.errno == errno.EADDRINUSE:
+                raise ConfigError(f"{name}: {ep}: port {port} is already in use (another rt-ctrl run or router?); "
+                                  f"choose another with --set '{name}=[...]'") from None
+            raise ConfigError(f"{name}: {ep}: cannot listen there: {exc.strerror or exc}") from None
+
+
+def _check_can_interface(cfg: Config) -> None:
+    import can
+
+    iface = cfg.section("bus.can")["interface"]
+    if iface not in can.VALID_INTERFACES:
+        known = ", ".join(sorted(can.VALID_INTERFACES))
+        raise ConfigError(f"CAN: unknown interface {iface!r} (python-can has: {known})")
+
+
+def _preflight(cfg: Config, bus: str, role: str, publish: bool = False) -> None:
+    """What can be checked before a node starts: the controller's listen ports free (and the telemetry
+    publisher's with publish=True), a CAN interface python-can knows."""
+    if bus == "zenoh" and role == "controller" and cfg.section("bus.zenoh")["mode"] != "client":
+        for ep in cfg.section("bus.zenoh")["listen"]:
+            _check_listen_free(ep, "bus.zenoh.listen")
+    if bus == "can":
+        _check_can_interface(cfg)
+    if publish and cfg.section("telemetry")["publish"]:
+        for ep in cfg.section("telemetry")["publish_listen"]:
+            _check_listen_free(ep, "telemetry.publish_listen")
+
+
+def _special_file(path: str) -> str:
+    """'' for a regular file, a directory or nothing there; else what it is (a FIFO, a device, a socket)."""
+    try:
+        mode = os.stat(path).st_mode
+    except OSError:
+        return ""
+    return "" if stat.S_ISREG(mode) or stat.S_ISDIR(mode) else _file_kind(mode)
+
+
+# -- the verdict ----------------------------------------------------------------------------------
+
+def _audit_of(log: Any) -> dict[str, Any] | None:
+    """The audit's report of a log read back (or built in memory); None when it has no rows to audit."""
+    from telemetry.audit import AuditError, audit_log
+
+    try:
+        return audit_log(log)
+    except AuditError:
+        return None
+
+
+def _memory_log(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], mode: str, bus: str = "") -> Any:
+    """The run's rows and events as a RunLog, for the audit's rules when no log was written (--no-log)."""
+    from telemetry.mcap_read import RunLog
+
+    info = {"mode": mode, "controller": cfg.controller.kind, "source": cfg.source, "bus": bus}
+    return RunLog(path="(no log)", rows=rows, events=list(events), config_toml=cfg.to_toml(),
+                  metadata={"rtctrl": info}, truncated=False, n_joints=cfg.n, message_count=len(rows))
+
+
+def _read_back(out: Path | None, faults: list[str]) -> Any:
+    """The run's log read back, or None (no log; an unreadable one is a fault)."""
+    if out is None or not out.exists():
+        return None
+    from telemetry.mcap_read import LogError, read_log
+
+    try:
+        return read_log(out)
+    except LogError as exc:
+        faults.append(f"the log cannot be read back: {exc}")
+        return None
+
+
+def _loop_problems(rep: Any) -> list[str]:
+    """Without rows (run --no-log): the audit's rules that the loop's own report can still apply."""
+    from telemetry.audit import FAULT_KINDS
+
+    probs = [f"{e['kind']} at t = {e['t']:.4f} s" for e in rep.events if e["kind"] in (*FAULT_KINDS, "singularity")]
+    if rep.overruns:
+        probs.append(f"loop: {rep.overruns} overrun(s)")
+    return probs
+
+
+PROBLEM_LINES = 3  # the audit's problems shown above the verdict
+
+
+def verdict(audit: dict[str, Any] | None, faults: list[str], interrupted: bool = False,
+            loop_only: list[str] | None = None) -> tuple[int, str]:
+    """(exit status, the summary's last lines: the first problems, then the verdict) of a run.
+
+    `audit`: the audit's report of the run's log (the same rules as `rt-ctrl audit` on that file), None when
+    nothing was logged; `faults`: what failed outside the log (the loop's fault, the plant's or the
+    recorder's end); `loop_only`: with no log at all, the problems the loop's own report shows.
+    """
+    if audit is not None:
+        word, detail = audit["verdict"].upper(), audit.get("verdict_detail") or ""
+        violated = audit["exit_code"] == 1
+    elif loop_only is not None:
+        violated = bool(loop_only)
+        word = "VIOLATED" if violated else "HELD"
+        detail = (f"{len(loop_only)} problem{'s' * (len(loop_only) != 1)} in the loop's report; " if violated
+                  else "") + "no log: the envelope is not checked"
+    else:
+        word, detail, violated = "EMPTY", "no rows to audit", False
+    if faults:
+        more = f"{len(faults)} run fault{'s' * (len(faults) != 1)}"
+        if violated:
+            detail = f"{detail}; {more}" if detail else more
+        else:
+            detail = more + ("; the log alone audits HELD" if word == "HELD" else "")
+            word = "FAULT"
+    code = EXIT_FAULT if violated or faults or audit is None and loop_only is None else EXIT_HELD
+    if interrupted:
+        code = EXIT_INTERRUPTED
+        detail = f"what ran: {word}" + (f", {detail}" if detail else "")
+        word = "INTERRUPTED"
+    probs = list(audit["problems"]) if audit is not None else list(loop_only or [])
+    lines = [f"  problem: {x}" for x in probs[:PROBLEM_LINES]]
+    if len(probs) > PROBLEM_LINES:
+        lines.append(f"  problem: ... and {len(probs) - PROBLEM_LINES} more (`rt-ctrl audit` of the log lists all)")
+    lines.append(f"  verdict: {word}{f' ({detail})' if detail else ''} (exit {code})")
+    return code, "\n".join(lines)
+
+
+def _say_faults(faults: list[str], warnings: list[str] | None = None) -> None:
+    for w in warnings or []:
+        print(f"rt-ctrl: warning: {w}", file=sys.stderr)
+    for f in faults:
+        print(f"rt-ctrl: fault: {f}", file=sys.stderr)
+    sys.stderr.flush()
 
 
 def _check_rerun(a: argparse.Namespace) -> None:
@@ -211,6 +508,9 @@ def _check_ports(mode: str, grpc_port: int | None, web_port: int | None, flag: s
         raise ConfigError(f"--web-port goes with {flag}web")
     if grpc_port is not None and mode not in ("web", "spawn"):
         raise ConfigError(f"--grpc-port goes with {flag}web or {flag}spawn")
+    for port, name in ((grpc_port, "--grpc-port"), (web_port, "--web-port")):
+        if port is not None and not 0 < port < 65536:
+            raise ConfigError(f"{name} {port} is not a TCP port (1-65535)")
     if mode not in ("web", "spawn"):
         return
     from telemetry.rerun_sink import DEFAULT_VIEWER_PORT, _listens, check_display, check_port_free
@@ -255,13 +555,18 @@ def _open_sinks(a: argparse.Namespace, cfg: Config, out: Path | None, mode: str)
 
         sinks.append(McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind,
                                                                     "source": cfg.source, "mode": mode}))
-    ro = _rerun_options(a, out)
-    if ro is not None:
-        from telemetry.rerun_sink import make_sink
+    try:
+        ro = _rerun_options(a, out)
+        if ro is not None:
+            from telemetry.rerun_sink import make_sink
 
-        rs = make_sink(cfg.n, cfg.to_toml(), {"controller": cfg.controller.kind, "mode": mode}, **ro)
-        print(f"rt-ctrl: {rs.describe()}", file=sys.stderr)
-        sinks.append(rs)
+            rs = make_sink(cfg.n, cfg.to_toml(), {"controller": cfg.controller.kind, "mode": mode}, **ro)
+            print(f"rt-ctrl: {rs.describe()}", file=sys.stderr)
+            sinks.append(rs)
+    except BaseException:  # the log opened already: close it (LogTarget then removes it, empty)
+        for x in sinks:
+            x.close()
+        raise
     return FanSink(sinks) if sinks else None
 
 
@@ -274,24 +579,39 @@ def cmd_sim(a: argparse.Namespace, mode: str) -> int:
     if bus != "inproc":
         return cmd_sim_bus(a, cfg, bus)
     run = build(cfg)
-    out = _out_path(a, cfg)
-    sink = _open_sinks(a, cfg, out, mode)
-    prog = _Progress(not a.quiet, run.dt)
-    t0 = time.perf_counter()
-    try:
-        res = simulate(run, sink=sink, progress=prog)
-        wall = time.perf_counter() - t0
-        assert res.rows is not None
-        print(_summary(cfg, res.rows, res.events, wall, out, mode), flush=True)
-        if a.rerun == "web" and sink is not None:  # keep the web viewer up after the run
-            print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr, flush=True)
-            for s_ in sink.sinks:
-                if hasattr(s_, "serve"):
+    target = _out_target(a, cfg)
+    out = target.path
+    with target:
+        sink = _open_sinks(a, cfg, out, mode)
+        open_sinks = list(sink.sinks) if sink is not None else []
+        try:
+            t0 = time.perf_counter()
+            try:
+                res = simulate(run, sink=sink, progress=_Progress(not a.quiet, run.dt))
+            except OSError as exc:  # the log's disk is full or gone
+                raise FaultError(f"cannot write the log {out}: {exc.strerror or exc}") from None
+            wall = time.perf_counter() - t0
+            assert res.rows is not None
+            target.keep = True
+            serving = [s_ for s_ in open_sinks if a.rerun == "web" and hasattr(s_, "serve")]
+            for s_ in [s_ for s_ in open_sinks if s_ not in serving]:  # the log is closed before it is audited
+                open_sinks.remove(s_)
+                s_.close()
+            faults: list[str] = []
+            log = _read_back(out, faults)
+            code, line = verdict(_audit_of(log if log is not None else _memory_log(cfg, res.rows, res.events, mode)),
+                                 faults)
+            print(_summary(cfg, res.rows, res.events, wall, out, mode) + "\n" + line, flush=True)
+            _say_faults(faults)
+            if serving:  # keep the web viewer up after the run
+                print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr,
+                      flush=True)
+                for s_ in serving:
                     s_.serve()
-    finally:
-        if sink is not None:
-            sink.close()
-    return 0
+        finally:
+            for s_ in open_sinks:
+                s_.close()
+    return code
 
 
 def _skip_numba_blas_probe() -> None:
@@ -308,7 +628,7 @@ def _pct(x: np.ndarray, scale: float = 1e-3) -> str:
     return f"p50 {p[0]:.1f}, p99 {p[1]:.1f}, p99.9 {p[2]:.1f}, max {x.max() * scale:.1f} µs"
 
 
-def _bus_lines(br) -> list[str]:
+def _bus_lines(br: Any) -> list[str]:
     from rt_ctrl.transport.base import REJECT_KINDS
 
     c = br.counters
@@ -325,69 +645,84 @@ def _serve(br: Any) -> None:
         br.serve_until_stopped()
 
 
+def _run_faults(br: Any) -> tuple[list[str], list[str]]:
+    """The run's faults (the loop's own, then the launcher's: plant, recorder, disk) and warnings."""
+    faults = [br.report.fault] if br.report.fault else []
+    faults += [f for f in getattr(br, "faults", []) if f and f not in faults]
+    return faults, list(getattr(br, "warnings", []))
+
+
 def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True) -> int:
     from rt_ctrl.launch import lockstep_over_bus
 
-    out = _out_path(a, cfg)
-    br = lockstep_over_bus(cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn,
-                           rerun=_rerun_options(a, out))
-    rep = br.report
-    if br.rows is not None and len(br.rows):
-        print(_summary(cfg, br.rows, rep.events, br.wall_s, out, f"sim --bus {bus}"))
-    print("\n".join(_bus_lines(br) + [f"  lock-step re-sends: {rep.resends}; plant exit: {br.plant_exit}"]))
+    _preflight(cfg, bus, "controller")
+    target = _out_target(a, cfg)
+    out = target.path
+    with target:
+        br = lockstep_over_bus(cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn,
+                               rerun=_rerun_options(a, out))
+        rep = br.report
+        faults, warnings = _run_faults(br)
+        rows = br.rows if br.rows is not None else np.zeros(0)
+        log = _read_back(out, faults)
+        audit = _audit_of(log if log is not None else _memory_log(cfg, rows, rep.events, "sim --bus", bus))
+        target.keep = True
+        code, line = verdict(audit, faults, interrupted="signal" in rep.exit_reason)
+        if len(rows):
+            print(_summary(cfg, rows, rep.events, br.wall_s, out, f"sim --bus {bus}"))
+        print("\n".join(_bus_lines(br) + [f"  lock-step re-sends: {rep.resends}; plant exit: {br.plant_exit}", line]),
+              flush=True)
+        _say_faults(faults, warnings)
     _serve(br)
-    if rep.fault:
-        print(f"rt-ctrl: fault: {rep.fault}", file=sys.stderr)
-        return 1
-    return 0
+    return code
 
 
 def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
     from rt_ctrl.launch import realtime_run
 
     _check_rerun(a)
-    cfg = _load(a)
+    cfg = _load(a, realtime=True)
     bus = a.bus or cfg.section("bus")["kind"]
-    out = _out_path(a, cfg)
+    _preflight(cfg, bus, "controller", publish=True)
+    target = _out_target(a, cfg)
+    out = target.path
     ro = _rerun_options(a, out)
-    br = realtime_run(cfg, bus, out, spawn=spawn,
-                      sinks=[("telemetry.rerun_sink:make_sink", ro)] if ro is not None else None)
-    rep = br.report
-    rows, events = None, rep.events
-    if out is not None and out.exists():
-        from telemetry.mcap_read import LogError, read_log
-
-        try:
-            log = read_log(out)
-            rows, events = log.rows, log.events
-        except LogError as exc:
-            print(f"rt-ctrl: warning: could not read the log back: {exc}", file=sys.stderr)
-    mode = "run" if spawn else "ctrl"
-    if rows is not None and len(rows):
-        print(_summary(cfg, rows, events, br.wall_s, out, mode))
-        drops = [e for e in events if e["kind"] == "telemetry_drop"]
-        if drops:
-            print(f"  telemetry: {drops[-1]['detail']}")
-    else:
-        print(f"rt-ctrl {mode}: {rep.ticks} ticks in {br.wall_s:.2f} s (no log)")
-    print(f"  loop: wake-up lateness {_pct(rep.lateness_ns)}")
-    print(f"  loop: compute {_pct(rep.compute_ns)}; state age {_pct(rep.state_age_ns)}")
-    print(f"  loop: {rep.overruns} overruns ({rep.skipped} ticks skipped), {rep.stalls} host stalls, "
-          f"{rep.no_new_state} ticks without a new state; exit: {rep.fault or rep.exit_reason}")
-    print("\n".join(_bus_lines(br) + [f"  plant exit: {br.plant_exit}"]))
+    with target:
+        br = realtime_run(cfg, bus, out, spawn=spawn,
+                          sinks=[("telemetry.rerun_sink:make_sink", ro)] if ro is not None else None)
+        rep = br.report
+        faults, warnings = _run_faults(br)
+        log = _read_back(out, faults)
+        rows, events = (log.rows, log.events) if log is not None else (None, rep.events)
+        audit = _audit_of(log) if log is not None else None
+        target.keep = True  # the run ran: its log is the record, whatever it holds
+        code, line = verdict(audit, faults, interrupted="signal" in rep.exit_reason,
+                             loop_only=_loop_problems(rep) if out is None else None)
+        mode = "run" if spawn else "ctrl"
+        if rows is not None and len(rows):
+            print(_summary(cfg, rows, events, br.wall_s, out, mode))
+            drops = [e for e in events if e["kind"] == "telemetry_drop"]
+            if drops:
+                print(f"  telemetry: {drops[-1]['detail']}")
+        else:
+            print(f"rt-ctrl {mode}: {rep.ticks} ticks in {br.wall_s:.2f} s" + ("" if out is not None else " (no log)"))
+        print(f"  loop: wake-up lateness {_pct(rep.lateness_ns)}")
+        print(f"  loop: compute {_pct(rep.compute_ns)}; state age {_pct(rep.state_age_ns)}")
+        print(f"  loop: {rep.overruns} overruns ({rep.skipped} ticks skipped), {rep.stalls} host stalls, "
+              f"{rep.no_new_state} ticks without a new state; exit: {rep.fault or rep.exit_reason}")
+        print("\n".join(_bus_lines(br) + [f"  plant exit: {br.plant_exit}", line]), flush=True)
+        _say_faults(faults, warnings)
     _serve(br)
-    if rep.fault:
-        print(f"rt-ctrl: fault: {rep.fault}", file=sys.stderr)
-        return 1
-    return 0
+    return code
 
 
 def cmd_plant(a: argparse.Namespace) -> int:
     from plant_emulator.node import main_exit
     from rt_ctrl.launch import plant_node, plant_port
 
-    cfg = _load(a)
+    cfg = _load(a, realtime=a.mode == "paced")
     bus = a.bus or cfg.section("bus")["kind"]
+    _preflight(cfg, bus, "plant")
     port = plant_port(cfg, bus)
     try:
         rep = plant_node(cfg, port, a.mode)
@@ -396,27 +731,38 @@ def cmd_plant(a: argparse.Namespace) -> int:
     return main_exit(rep)
 
 
+def _positive_s(value: float | None, flag: str) -> None:
+    if value is not None and not (math.isfinite(value) and 0 < value <= 1e9):
+        raise ConfigError(f"{flag} must be a positive number of seconds, got {value}")
+
+
 def cmd_record(a: argparse.Namespace) -> int:
     from telemetry.zenoh_sink import record
 
     _check_rerun(a)
-    if a.duration is not None and not (math.isfinite(a.duration) and a.duration > 0):
-        raise ConfigError(f"--duration must be a positive number of seconds, got {a.duration}")
-    out = None
-    if not a.no_log:
-        out = Path(a.out) if a.out else Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap"
-        out.parent.mkdir(parents=True, exist_ok=True)
+    _positive_s(a.duration, "--duration")
+    _positive_s(a.wait, "--wait")
+    check_key_chunk(a.robot, "--robot")
+    endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
+    for ep in endpoints:
+        parse_endpoint(ep, "--from")
+    target = LogTarget(None if a.no_log else Path(a.out) if a.out else
+                       Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap", a.force)
+    target.check()
+    out = target.path
     ro = _rerun_options(a, out)
     extra = []
     if ro is not None:
         from telemetry.rerun_sink import RerunSink
 
         extra.append(lambda n, toml: RerunSink(n, toml, {"mode": "record"}, **ro))
-    try:
-        res = record(a.endpoints or ["tcp/127.0.0.1:7448"], a.robot, str(out) if out else None, a.duration,
-                     extra_sinks=extra, wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
-    except (TimeoutError, ConnectionError) as exc:
-        raise ConfigError(str(exc)) from None
+    with target:
+        try:
+            res = record(endpoints, a.robot, str(out) if out else None, a.duration,
+                         extra_sinks=extra, wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
+        except (TimeoutError, ConnectionError) as exc:
+            raise ConfigError(str(exc)) from None
+        target.keep = bool(res["rows"]) or None
     print(f"rt-ctrl record: {res['rows']} rows, {res['n_joints']} joints"
           + (f", log {out}" if out else "") + ("" if res["ended"] else " (the run had not ended)"))
     return 0
@@ -426,6 +772,9 @@ def cmd_replay(a: argparse.Namespace) -> int:
     from telemetry.mcap_read import LogError
     from telemetry.replay import replay
 
+    what = _special_file(a.file)
+    if what:
+        raise ConfigError(f"replay: {a.file} is {what}, not an MCAP log")
     modes = [m for m, on in (("spawn", a.spawn), ("web", a.web), ("connect", a.rerun_url is not None)) if on]
     if len(modes) > 1:
         raise ConfigError("choose one of --spawn, --web, --connect")
@@ -456,10 +805,25 @@ def cmd_replay(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_audit(a: argparse.Namespace) -> int:
+    from telemetry import audit
+
+    what = _special_file(a.file)
+    if what:  # refused before the audit opens it (a FIFO would block)
+        msg = f"{a.file}: is {what}, not a regular file: refused (an MCAP log is a regular file)"
+        print(f"rt-ctrl audit: {msg}", file=sys.stderr)
+        if a.json_out:
+            print(json.dumps({"verdict": "unreadable", "exit_code": EXIT_BAD_INPUT, "error": msg}))
+        return EXIT_BAD_INPUT
+    return audit.run(a.file, json_out=a.json_out, report_dir=a.report_dir)
+
+
 def cmd_router(a: argparse.Namespace) -> int:
     from rt_ctrl.transport import zenoh_bus
 
     listen = a.listen or ["tcp/127.0.0.1:7447"]
+    for ep in listen:
+        _check_listen_free(ep, "--listen")
     router = zenoh_bus.open_router(listen)
     print(f"rt-ctrl router: Zenoh router listening on {', '.join(listen)} (Ctrl-C to stop)", file=sys.stderr)
     from rt_ctrl.rt import StopFlag
@@ -473,44 +837,86 @@ def cmd_router(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_certs(a: argparse.Namespace) -> int:
+    if not 1 <= a.days <= 36500:
+        raise ConfigError(f"--days must be 1-36500, got {a.days}")
+    try:
+        from rt_ctrl.transport.zenoh_security import write_certs_command
+    except ImportError:
+        raise ConfigError("certs: certificates are not available in this build (rt_ctrl.transport.zenoh_security "
+                          "is missing)") from None
+    try:
+        files = write_certs_command(Path(a.dir), a.force, a.days, a.hosts)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    except OSError as exc:
+        raise ConfigError(f"certs: cannot write {exc.filename or a.dir}: {exc.strerror or exc}") from None
+    print(f"rt-ctrl certs: {len(files)} files in {a.dir}: " + ", ".join(Path(f).name for f in files))
+    return 0
+
+
+def _dispatch(ap: argparse.ArgumentParser, a: argparse.Namespace, argv: list[str] | None) -> int:
+    if a.cmd in (None, "run"):
+        if a.cmd is None:
+            a = ap.parse_args(["run", *(argv if argv is not None else sys.argv[1:])])
+        return cmd_realtime(a, spawn=True)
+    if a.cmd == "sim":
+        return cmd_sim(a, "sim")
+    if a.cmd == "ctrl":
+        if a.mode == "lockstep":
+            _check_rerun(a)
+            cfg = _load(a)
+            return cmd_sim_bus(a, cfg, a.bus or cfg.section("bus")["kind"], spawn=False)
+        return cmd_realtime(a, spawn=False)
+    handlers = {"plant": cmd_plant, "router": cmd_router, "record": cmd_record, "replay": cmd_replay,
+                "audit": cmd_audit, "certs": cmd_certs}
+    if a.cmd in handlers:
+        return handlers[a.cmd](a)
+    if a.cmd == "presets":
+        print(list_presets())
+        return 0
+    ap.error(f"unknown command {a.cmd}")
+
+
+def _one_line(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return text or type(exc).__name__
+
+
 def main(argv: list[str] | None = None) -> int:
+    """The command line; returns the exit status (docs/cli.md)."""
     _skip_numba_blas_probe()
     ap = build_parser()
     a = ap.parse_args(argv)
     try:
-        if a.cmd in (None, "run"):
-            if a.cmd is None:
-                a = ap.parse_args(["run", *(argv if argv is not None else sys.argv[1:])])
-            return cmd_realtime(a, spawn=True)
-        if a.cmd == "sim":
-            return cmd_sim(a, "sim")
-        if a.cmd == "ctrl":
-            if a.mode == "lockstep":
-                cfg = _load(a)
-                return cmd_sim_bus(a, cfg, a.bus or cfg.section("bus")["kind"], spawn=False)
-            return cmd_realtime(a, spawn=False)
-        if a.cmd == "plant":
-            return cmd_plant(a)
-        if a.cmd == "router":
-            return cmd_router(a)
-        if a.cmd == "record":
-            return cmd_record(a)
-        if a.cmd == "replay":
-            return cmd_replay(a)
-        if a.cmd == "audit":
-            from telemetry import audit
-
-            return audit.run(a.file, json_out=a.json_out, report_dir=a.report_dir)
-        if a.cmd == "presets":
-            print(list_presets())
-            return 0
-    except (ConfigError, BusError) as exc:
-        print(f"rt-ctrl: error: {exc}", file=sys.stderr)
-        return 2
+        return _dispatch(ap, a, argv)
     except KeyboardInterrupt:
         print("rt-ctrl: interrupted", file=sys.stderr)
-        return 130
-    ap.error(f"unknown command {a.cmd}")
+        return EXIT_INTERRUPTED
+    except BrokenPipeError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - one line, never a traceback (unless asked for)
+        code, line = failure(exc)
+        if code == EXIT_INTERNAL and os.environ.get("RTCTRL_TRACEBACK"):
+            traceback.print_exc()
+        print(line, file=sys.stderr)
+        return code
+
+
+def failure(exc: BaseException) -> tuple[int, str]:
+    """(exit status, the one line on stderr) of a command that raised exc."""
+    node = sys.modules.get("rt_ctrl.node")
+    if node is not None and isinstance(exc, node.NodeError):  # the controller node stopped on a fault (no plant)
+        return EXIT_FAULT, f"rt-ctrl: fault: {_one_line(exc)}"
+    if isinstance(exc, (ConfigError, BusError)):
+        return EXIT_BAD_INPUT, f"rt-ctrl: error: {_one_line(exc)}"
+    if isinstance(exc, FaultError):
+        return EXIT_FAULT, f"rt-ctrl: fault: {_one_line(exc)}"
+    if isinstance(exc, OSError):  # the disk full or gone under a running command
+        where = f" ({exc.filename})" if exc.filename else ""
+        return EXIT_FAULT, f"rt-ctrl: fault: {exc.strerror or _one_line(exc)}{where}"
+    return EXIT_INTERNAL, (f"rt-ctrl: internal error: {type(exc).__name__}: {_one_line(exc)} (a bug; "
+                           "RTCTRL_TRACEBACK=1 prints the traceback)")
 
 
 def entry() -> None:
@@ -524,7 +930,7 @@ def entry() -> None:
         rc = main()
         sys.stdout.flush()
     except BrokenPipeError:
-        rc = 128 + signal.SIGPIPE
+        rc = EXIT_PIPE
     with contextlib.suppress(BrokenPipeError):
         sys.stderr.flush()
     os._exit(rc)

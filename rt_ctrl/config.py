@@ -6,7 +6,11 @@ Every bad input raises ConfigError with one line naming what is wrong.
 from __future__ import annotations
 
 import copy
+import ipaddress
 import math
+import os
+import re
+import stat
 import sys
 from dataclasses import dataclass, field
 from importlib import resources
@@ -96,6 +100,27 @@ DEFAULTS: dict[str, Any] = {
 }
 
 MODEL_JOINTS = {"paper-2dof": 2}
+
+# -- bounds (docs/config.md, "Bounds"): every value that could hang a loop, exhaust memory or overflow ----
+MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 20_000.0  # the Python loop's whole tick is 15 µs p50 back to back (docs/benchmarks.md)
+MAX_TICKS = 10_000_000  # run.duration × run.rate_hz: 2.8 h at 1 kHz; rows in memory 232 B a tick (2.3 GB at the cap)
+MAX_SUBSTEPS = 1000  # RK4 steps a period: about 0.5 µs each, 0.5 ms a period at the cap
+RING_CAPACITY = (16, 1_048_576)  # telemetry ring rows: 232 B each, 243 MB of shared memory at the top
+MAX_MAGNITUDE = 1e12  # any number: |x| <= this (beyond it the law's products overflow float64)
+MIN_POSITIVE = 1e-12  # a number that must be positive: >= this (below it a division underflows to 0)
+MAX_PERIOD_US = 1e6  # rt.phase_us and rt.spin_us: under 1 s everywhere, under one period for a real-time run
+MAX_WAIT_S = 3600.0  # run.startup_timeout_s
+MAX_TIMEOUT_MS = 60_000.0  # safety.state_timeout_ms, safety.command_timeout_ms, bus.resend_ms
+MAX_ORPHAN_HOLD_S = 60.0  # safety.orphan_hold_s: the plant exits within this of losing its controller
+PRIORITY_RANGE = (1, 99)  # SCHED_FIFO
+MAX_RUN_ID = 2**63 - 1
+MAX_SEQ_JUMP = 2**32
+MAX_CONFIG_BYTES = 1 << 20  # a config file is read whole, at most 1 MiB
+# Zenoh's link protocols; those with host:port addresses are checked in full
+ZENOH_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream", "unixpipe", "serial", "vsock")
+_HOST_PORT_PROTOCOLS = ("tcp", "udp", "tls", "quic", "ws")
+_HOSTNAME = re.compile(r"(?=.{1,253}$)[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?"
+                       r"(?:\.[A-Za-z0-9](?:[A-Za-z0-9-]{0,61}[A-Za-z0-9])?)*\.?")
 
 
 @dataclass
@@ -316,6 +341,246 @@ def _validate(raw: dict[str, Any]) -> int:
     return n
 
 
+def _bad(name: str, v: Any, want: str) -> ConfigError:
+    return ConfigError(f"config: {name} = {_show(v)} is out of bounds: {want}")
+
+
+def _show(v: Any) -> str:
+    return f"{v:g}" if isinstance(v, float) else repr(v) if isinstance(v, str) else str(v)
+
+
+def _numbers(v: Any) -> list[Any]:
+    return [x for x in (v if isinstance(v, list) else [v]) if _is_num(x)]
+
+
+def _magnitudes(name: str, kind: str, v: Any) -> None:
+    """The bounds every number has: |x| <= MAX_MAGNITUDE, positive kinds >= MIN_POSITIVE; integer keys fit int64."""
+    if kind == "bursts":
+        for j, b in enumerate(v):
+            for key, sub in BURST_KEYS.items():
+                _magnitudes(f"{name}[{j}].{key}", sub, b[key])
+        return
+    for x in _numbers(v):
+        if isinstance(x, int) and kind.startswith("int"):  # integer keys: 64 bits, then their own bounds
+            if not -MAX_RUN_ID - 1 <= x <= MAX_RUN_ID:
+                raise _bad(name, x, "an integer must fit in 64 bits")
+            continue
+        if abs(x) > MAX_MAGNITUDE:
+            raise _bad(name, x, f"|x| <= {MAX_MAGNITUDE:g}")
+        if "+" in kind and not kind.startswith("int") and x < MIN_POSITIVE:
+            raise _bad(name, x, f"a positive number >= {MIN_POSITIVE:g}")
+
+
+def _at_most(name: str, v: Any, limit: float, what: str) -> None:
+    if not all(abs(x) <= limit for x in _numbers(v)):
+        raise _bad(name, v, f"|x| <= {limit:g} ({what})")
+
+
+def check_key_chunk(value: Any, name: str) -> str:
+    """A Zenoh key chunk (the robot name in rt/{robot}/...): non-empty, no / * $ ? #, no spaces, not @..."""
+    if (not isinstance(value, str) or not value or len(value) > 128 or any(c in value for c in "/*$?#")
+            or value.startswith("@") or not value.isprintable() or any(c.isspace() for c in value)):
+        raise ConfigError(f"config: {name} = {value!r} is not a Zenoh key chunk (1-128 printable characters, "
+                          f"no spaces and none of / * $ ? #, not starting with @)")
+    return value
+
+
+def parse_endpoint(ep: Any, name: str) -> tuple[str, str, int | None]:
+    """A Zenoh endpoint `proto/host:port` (then an optional `?metadata` or `#config`) -> (proto, host, port).
+
+    Protocols without a host:port address (unixsock-stream, serial, ...) give (proto, address, None).
+    Raises ConfigError naming what is wrong.
+    """
+    example = "like 'tcp/127.0.0.1:7447'"
+    if not isinstance(ep, str) or not ep or len(ep) > 512 or not ep.isprintable() or any(c.isspace() for c in ep):
+        raise ConfigError(f"config: {name}: {ep!r} is not an endpoint {example}")
+    proto, sep, rest = ep.partition("/")
+    if not sep or proto not in ZENOH_PROTOCOLS:
+        raise ConfigError(f"config: {name}: {ep!r} does not start with a Zenoh link protocol "
+                          f"({', '.join(ZENOH_PROTOCOLS)}), e.g. 'tcp/127.0.0.1:7447'")
+    addr = re.split(r"[?#]", rest, maxsplit=1)[0]
+    if not addr:
+        raise ConfigError(f"config: {name}: {ep!r} has no address after '{proto}/'")
+    if proto not in _HOST_PORT_PROTOCOLS:
+        return proto, addr, None
+    if addr.startswith("["):
+        host, close, tail = addr[1:].partition("]")
+        try:
+            ipaddress.IPv6Address(host)
+        except ValueError:
+            raise ConfigError(f"config: {name}: {ep!r}: [{host}] is not an IPv6 address") from None
+        if not close or not tail.startswith(":"):
+            raise ConfigError(f"config: {name}: {ep!r} needs a port after the address ({example})")
+        port_text = tail[1:]
+    else:
+        host, colon, port_text = addr.rpartition(":")
+        if not colon or not host:
+            raise ConfigError(f"config: {name}: {ep!r} needs host:port ({example})")
+        if ":" in host:
+            raise ConfigError(f"config: {name}: {ep!r}: an IPv6 address goes in brackets, e.g. 'tcp/[::1]:7447'")
+        if re.fullmatch(r"[0-9.]+", host):
+            try:
+                ipaddress.IPv4Address(host)
+            except ValueError:
+                raise ConfigError(f"config: {name}: {ep!r}: {host} is not an IPv4 address") from None
+        elif not _HOSTNAME.fullmatch(host):
+            raise ConfigError(f"config: {name}: {ep!r}: {host!r} is not a host name or address")
+    if not re.fullmatch(r"[0-9]{1,5}", port_text) or not 1 <= int(port_text) <= 65535:
+        raise ConfigError(f"config: {name}: {ep!r}: the port must be 1-65535, got {port_text!r}")
+    return proto, host, int(port_text)
+
+
+def _check_bounds(raw: dict[str, Any], n: int) -> None:
+    """The bounds of docs/config.md ("Bounds"), checked after the types and before anything is resolved."""
+    run, rt, plant, ref, s = raw["run"], raw["rt"], raw["plant"], raw["reference"], raw["safety"]
+    rate = float(run["rate_hz"])
+    if not MIN_RATE_HZ <= rate <= MAX_RATE_HZ:
+        raise _bad("run.rate_hz", rate, f"{MIN_RATE_HZ:g}-{MAX_RATE_HZ:g} Hz (a Python loop's tick costs "
+                                        "15-60 µs; docs/config.md, Bounds)")
+    ticks = float(run["duration"]) * rate
+    if not ticks <= MAX_TICKS:
+        raise ConfigError(f"config: run.duration × run.rate_hz = {float(run['duration']):g} s × {rate:g} Hz = "
+                          f"{ticks:.3g} ticks, above the cap of {MAX_TICKS:g} ticks (the rows are kept in memory, "
+                          f"232 B a tick; docs/config.md, Bounds)")
+    if not float(run["startup_timeout_s"]) <= MAX_WAIT_S:
+        raise _bad("run.startup_timeout_s", run["startup_timeout_s"], f"at most {MAX_WAIT_S:g} s")
+    for key in ("priority", "plant_priority"):
+        lo, hi = PRIORITY_RANGE
+        if not lo <= rt[key] <= hi:
+            raise _bad(f"rt.{key}", rt[key], f"a SCHED_FIFO priority {lo}-{hi}")
+    for key in ("phase_us", "spin_us"):
+        if not float(rt[key]) < MAX_PERIOD_US:
+            raise _bad(f"rt.{key}", rt[key], f"below {MAX_PERIOD_US:g} µs (and below one period in a real-time run)")
+    if not plant["substeps"] <= MAX_SUBSTEPS:
+        raise _bad("plant.substeps", plant["substeps"], f"1-{MAX_SUBSTEPS} RK4 steps a period")
+    lo, hi = RING_CAPACITY
+    if not lo <= raw["telemetry"]["ring_capacity"] <= hi:
+        raise _bad("telemetry.ring_capacity", raw["telemetry"]["ring_capacity"], f"{lo}-{hi} rows")
+    max_q, max_dq, max_tau = float(s["max_abs_q"]), float(s["max_abs_dq"]), float(s["max_abs_tau"])
+    _at_most("plant.q0", plant["q0"], max_q, "safety.max_abs_q")
+    _at_most("plant.dq0", plant["dq0"], max_dq, "safety.max_abs_dq")
+    _at_most("reference.radius", ref["radius"], min(max_q, max_dq), "safety.max_abs_q and max_abs_dq: "
+             "the circle's speed is its radius")
+    _at_most("reference.target", ref["target"], max_q, "safety.max_abs_q")
+    off, amp, freq = (broadcast(ref[k], n, f"reference.{k}") for k in ("offset", "amplitude", "freq_hz"))
+    for i in range(n):
+        if not abs(off[i]) + abs(amp[i]) <= max_q:
+            raise ConfigError(f"config: reference.offset + amplitude on joint {i} = {abs(off[i]) + abs(amp[i]):g} rad "
+                              f"is out of bounds: at most safety.max_abs_q = {max_q:g}")
+        if not abs(freq[i]) <= rate / 2:
+            raise _bad("reference.freq_hz", freq[i], f"at most half the rate, {rate / 2:g} Hz (or it aliases)")
+        if not 2 * math.pi * abs(freq[i] * amp[i]) <= max_dq:
+            raise ConfigError(f"config: reference.amplitude × 2π freq_hz on joint {i} = "
+                              f"{2 * math.pi * abs(freq[i] * amp[i]):g} rad/s is out of bounds: at most "
+                              f"safety.max_abs_dq = {max_dq:g}")
+    for key in ("state_timeout_ms", "command_timeout_ms"):
+        if not float(s[key]) <= MAX_TIMEOUT_MS:
+            raise _bad(f"safety.{key}", s[key], f"at most {MAX_TIMEOUT_MS:g} ms")
+    if not float(s["orphan_hold_s"]) <= MAX_ORPHAN_HOLD_S:
+        raise _bad("safety.orphan_hold_s", s["orphan_hold_s"], f"at most {MAX_ORPHAN_HOLD_S:g} s")
+    if s["torque_limit"] != []:
+        _at_most("safety.torque_limit", s["torque_limit"], max_tau, "safety.max_abs_tau, or every command at the "
+                 "limit is rejected as implausible")
+    _at_most("safety.safe_torque", s["safe_torque"], max_tau, "safety.max_abs_tau")
+    b = raw["bus"]
+    if not float(b["resend_ms"]) <= MAX_TIMEOUT_MS:
+        raise _bad("bus.resend_ms", b["resend_ms"], f"at most {MAX_TIMEOUT_MS:g} ms")
+    if not b["max_seq_jump"] <= MAX_SEQ_JUMP:
+        raise _bad("bus.max_seq_jump", b["max_seq_jump"], f"at most 2^32 = {MAX_SEQ_JUMP}")
+    check_key_chunk(b["robot"], "bus.robot")
+    for key in ("listen", "connect"):
+        for ep in b["zenoh"][key]:
+            parse_endpoint(ep, f"bus.zenoh.{key}")
+    for ep in raw["telemetry"]["publish_listen"]:
+        parse_endpoint(ep, "telemetry.publish_listen")
+    c = raw["controller"]
+    if c["design_delay"] != "auto" and not float(c["design_delay"]) <= 20.0:
+        raise ConfigError(f"config: controller.design_delay must be in [0, 20] periods, got {c['design_delay']}")
+    if not float(c["margin"]) < 0.5:
+        raise ConfigError(f"config: controller.margin must be in [0, 0.5) (a fraction of omega), got {c['margin']}")
+    for sec in ("plant", "rt"):
+        if not raw[sec]["apply_phase"] < 1.0:
+            raise ConfigError(f"config: {sec}.apply_phase must be in [0, 1) (fraction of the period), "
+                              f"got {raw[sec]['apply_phase']!r}")
+    for section, keys in SCHEMA.items():  # last: the specific bounds above name the better reason
+        node: Any = raw
+        for part in section.split("."):
+            node = node[part]
+        for key, kind in keys.items():
+            if kind not in ("bool", "kind", "strlist") and not kind.startswith("str"):
+                _magnitudes(f"{section}.{key}", kind, node[key])
+
+
+def check_realtime(cfg: Config) -> None:
+    """The real-time loop's timing against one period (`run`, `ctrl`, `plant --mode paced`): rt.phase_us and
+    rt.spin_us below 1/run.rate_hz. `sim` does not read them, so load_config checks only their absolute cap."""
+    period_us = 1e6 / cfg.rate_hz
+    r = cfg.section("rt")
+    for key, why in (("phase_us", "the tick after the plant's publish"), ("spin_us", "the busy-spin before a tick")):
+        v = float(r[key])
+        if not v < period_us:
+            raise ConfigError(f"config: rt.{key} = {v:g} µs ({why}) must be less than one period, {period_us:g} µs "
+                              f"at {cfg.rate_hz:g} Hz (lower it with --set rt.{key}=...)")
+
+
+def read_config_file(source: str) -> str:
+    """A config file's text, read without blocking and without bound: a regular file of at most 1 MiB, UTF-8.
+
+    stat first (a FIFO, a device, a directory or a socket is refused before any open), then open with
+    O_NONBLOCK and fstat again (the path may have changed in between), then read at most 1 MiB + 1 bytes.
+    """
+    path = Path(source)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        hint = f" (and not a preset: {', '.join(PRESET_HELP)})" if not path.suffix else ""
+        raise ConfigError(f"config: file not found: {source}{hint}") from None
+    except OSError as exc:
+        raise ConfigError(f"config: cannot read {source}: {exc.strerror or exc}") from None
+    _regular(source, st)
+    flags = os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0) | getattr(os, "O_NOCTTY", 0)
+    try:
+        fd = os.open(path, flags)
+    except OSError as exc:
+        raise ConfigError(f"config: cannot read {source}: {exc.strerror or exc}") from None
+    try:
+        _regular(source, os.fstat(fd))
+        chunks, left = [], MAX_CONFIG_BYTES + 1
+        while left > 0:
+            try:
+                b = os.read(fd, min(left, 1 << 16))
+            except BlockingIOError:  # cannot happen for a regular file; never wait
+                break
+            except OSError as exc:
+                raise ConfigError(f"config: cannot read {source}: {exc.strerror or exc}") from None
+            if not b:
+                break
+            chunks.append(b)
+            left -= len(b)
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config: {source} is larger than 1 MiB; a config file is at most 1 MiB")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"config: {source} is not a text file (not UTF-8 at byte {exc.start})") from None
+
+
+_FILE_KINDS = ((stat.S_ISDIR, "a directory"), (stat.S_ISFIFO, "a FIFO"), (stat.S_ISCHR, "a character device"),
+               (stat.S_ISBLK, "a block device"), (stat.S_ISSOCK, "a socket"))
+
+
+def _regular(source: str, st: os.stat_result) -> None:
+    if stat.S_ISREG(st.st_mode):
+        if st.st_size > MAX_CONFIG_BYTES:
+            raise ConfigError(f"config: {source} is {st.st_size / 2**20:.1f} MiB; a config file is at most 1 MiB")
+        return
+    what = next((w for test, w in _FILE_KINDS if test(st.st_mode)), "not a regular file")
+    raise ConfigError(f"config: {source} is {what}, not a TOML file")
+
+
 def parse_toml(text: str, origin: str) -> dict[str, Any]:
     try:
         return tomllib.loads(text)
@@ -357,19 +622,7 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
     if source is None or source in PRESET_HELP:
         _merge(raw, parse_toml(preset_text(origin), f"preset {origin}"))
     else:
-        path = Path(source)
-        try:
-            text = path.read_text()
-        except FileNotFoundError:
-            hint = f" (and not a preset: {', '.join(PRESET_HELP)})" if not path.suffix else ""
-            raise ConfigError(f"config: file not found: {source}{hint}") from None
-        except IsADirectoryError:
-            raise ConfigError(f"config: {source} is a directory, not a TOML file") from None
-        except OSError as exc:
-            raise ConfigError(f"config: cannot read {source}: {exc.strerror}") from None
-        except UnicodeDecodeError:
-            raise ConfigError(f"config: {source} is not a text file") from None
-        _merge(raw, parse_toml(text, source))
+        _merge(raw, parse_toml(read_config_file(source), source))
     tree: dict[str, Any] = {}
     for item in overrides or []:
         keys, value = parse_override(item)
@@ -385,6 +638,7 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
     if duration is not None:
         raw["run"]["duration"] = duration
     n = _validate(raw)
+    _check_bounds(raw, n)
     c = raw["controller"]
     ctrl = ControllerCfg(kind=canonical_kind(c["kind"]), k=broadcast(c["k"], n, "controller.k"),
                          lam=broadcast(c["lambda"], n, "controller.lambda"),
@@ -395,10 +649,6 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                          gain_max=gain_max_rule(c, n, float(raw["run"]["rate_hz"]),
                                                 design_delay_rule(c, raw["rt"]["apply_phase"])),
                          margin=float(c["margin"]))
-    if c["design_delay"] != "auto" and not float(c["design_delay"]) <= 20.0:
-        raise ConfigError(f"config: controller.design_delay must be in [0, 20] periods, got {c['design_delay']}")
-    if not ctrl.margin < 0.5:
-        raise ConfigError(f"config: controller.margin must be in [0, 0.5) (a fraction of omega), got {ctrl.margin}")
     ctrl.pd_gain, ctrl.ctc_bandwidth = baseline_gains_rule(c, n, float(raw["run"]["rate_hz"]), ctrl.gain_max)
     ctrl.model = {key: broadcast(raw["plant"][key], n, f"plant.{key}") for key in ("m", "l", "J", "friction")}
     ctrl.model["g"] = float(raw["plant"]["g"])
@@ -422,10 +672,6 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
     saf.saturation_ticks = max(1, round(float(s["saturation_ms"]) * per_ms)) if s["saturation_ms"] > 0 else 0
     saf.period_ms = 1.0 / per_ms
     rate = float(raw["run"]["rate_hz"])
-    for sec in ("plant", "rt"):
-        if not raw[sec]["apply_phase"] < 1.0:
-            raise ConfigError(f"config: {sec}.apply_phase must be in [0, 1) (fraction of the period), "
-                              f"got {raw[sec]['apply_phase']!r}")
     if not raw["plant"]["delay_periods"] <= 100:
         raise ConfigError(f"config: plant.delay_periods must be an integer 0-100 (whole periods), "
                           f"got {raw['plant']['delay_periods']!r}")

@@ -12,7 +12,7 @@ import pytest
 from rt_ctrl.cli import build_parser
 
 RT_CTRL = shutil.which("rt-ctrl") or os.path.join(os.path.dirname(sys.executable), "rt-ctrl")
-COMMANDS = ("run", "sim", "plant", "ctrl", "router", "record", "replay", "audit", "presets")
+COMMANDS = ("run", "sim", "plant", "ctrl", "router", "record", "replay", "audit", "presets", "certs")
 
 
 def _help_text(cmd: str) -> str:
@@ -34,7 +34,7 @@ def test_plant_help_lists_only_what_applies_to_the_plant() -> None:
     text = _help_text("plant")
     for opt in ("--config", "--preset", "--set", "--bus", "--mode"):
         assert opt in text
-    for opt in ("--rerun", "--out", "--no-log", "--controller", "--rrd", "--quiet"):
+    for opt in ("--rerun", "--out", "--force", "--no-log", "--controller", "--rrd", "--quiet"):
         assert opt not in text, opt
     with pytest.raises(SystemExit):
         build_parser().parse_args(["plant", "--rerun", "save"])
@@ -58,4 +58,22 @@ def test_a_bus_that_cannot_open_is_one_line_and_exit_2(tmp_path) -> None:
                        text=True, timeout=120)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2, r.stderr
-    assert len(lines) == 1 and lines[0].startswith("rt-ctrl: error: CAN: cannot open no_such_interface"), r.stderr
+    assert len(lines) == 1 and lines[0].startswith("rt-ctrl: error: CAN: unknown interface 'no_such_interface'"), \
+        r.stderr
+    assert "socketcan" in lines[0] and "virtual" in lines[0]  # what python-can has instead
+
+
+@pytest.mark.parametrize("cmd", ("run", "sim", "ctrl", "record"))
+def test_the_commands_that_log_take_force(cmd: str) -> None:
+    text = _help_text(cmd)
+    assert "--force" in text and "--out" in text
+    a = build_parser().parse_args([cmd, "--out", "x.mcap", "--force"])
+    assert a.force and a.out == "x.mcap"
+
+
+def test_certs_help_names_its_options() -> None:
+    text = _help_text("certs")
+    for opt in ("DIR", "--force", "--days", "--host"):
+        assert opt in text, opt
+    a = build_parser().parse_args(["certs", "d", "--days", "30", "--host", "a", "--host", "10.0.0.2"])
+    assert (a.dir, a.days, a.hosts, a.force) == ("d", 30, ["a", "10.0.0.2"], False)
