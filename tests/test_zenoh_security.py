@@ -25,7 +25,7 @@ from cryptography.x509.oid import NameOID
 from cryptography.x509.verification import PolicyBuilder, Store
 
 from rt_ctrl.config import load_config
-from rt_ctrl.transport.base import CmdMsg, StateMsg
+from rt_ctrl.transport.base import BusError, CmdMsg, StateMsg
 from rt_ctrl.transport.codec import StateCodec
 from rt_ctrl.transport.zenoh_bus import (
     MAX_FRAME,
@@ -175,11 +175,14 @@ def test_acl_grants_each_key_to_one_role() -> None:
         assert who("ingress", message, "rt/r2/cmd") == {"controller"}
         assert who("egress", message, "rt/r2/state") == {"controller"}
         assert who("egress", message, "rt/r2/cmd") == {"plant"}
-        assert who("ingress", message, "rt/r2/telemetry") == {"plant", "controller"}
+        assert who("ingress", message, "rt/r2/telemetry") == {"controller"}
         assert who("egress", message, "rt/r2/event") == {"plant", "controller", "observer"}
     assert who("ingress", "declare_subscriber", "rt/r2/state") == {"controller"}
     assert who("ingress", "declare_subscriber", "rt/r2/cmd") == {"plant"}
     assert who("ingress", "query", "rt/r2/state") == set()
+    assert who("ingress", "query", "rt/r2/config") == {"observer"}
+    assert who("ingress", "reply", "rt/r2/config") == {"controller"}
+    assert who("ingress", "declare_queryable", "rt/r2/config") == {"controller"}
     routed = acl_config("r2", trust_router=True)
     assert {p["subjects"][0]: set(p["rules"]) for p in routed["policies"]}["router"] == set(rules)
 
@@ -326,6 +329,8 @@ def _routed_pair(creds: Credentials, router_creds: Credentials, ep: str, timeout
                     raise TimeoutError("the controller and the plant never matched through the router")
                 tel = watcher.declare_subscriber("rt/arm/telemetry", zenoh.handlers.FifoChannel(16))
                 snoop = watcher.declare_subscriber("rt/arm/cmd", zenoh.handlers.FifoChannel(16))
+                real = ctrl.session.declare_queryable("rt/arm/config", lambda q: q.reply(q.key_expr, b"toml"))
+                fake = attacker.declare_queryable("rt/arm/config", lambda q: q.reply(q.key_expr, b"forged"))
                 pub = ctrl.publisher("telemetry")
                 deadline = time.monotonic() + 5.0
                 while not pub.matching():
@@ -337,6 +342,7 @@ def _routed_pair(creds: Credentials, router_creds: Credentials, ep: str, timeout
                 for _ in range(20):  # the observer's forgeries, on both keys
                     attacker.put("rt/arm/state", bytes(forged.encode(s)))
                     attacker.put("rt/arm/cmd", b"RTCC" + bytes(56))
+                    attacker.put("rt/arm/telemetry", b"forged")
                 cmd, got = CmdMsg(N), CmdMsg(N)
                 cmd.seq, cmd.tau[:] = 1, [1.5, -2.5]
                 ctrl.send_cmd(cmd)
@@ -352,8 +358,14 @@ def _routed_pair(creds: Credentials, router_creds: Credentials, ep: str, timeout
                     sample = tel.try_recv()
                     time.sleep(0.001)
                 assert sample is not None and sample.payload.to_bytes() == b"row"
+                replies = [r.ok.payload.to_bytes() for r in watcher.get("rt/arm/config", timeout=2.0)
+                           if r.ok is not None]
+                assert replies == [b"toml"]  # the controller's config, not the attacker's
                 time.sleep(0.1)
+                assert tel.try_recv() is None  # the attacker's telemetry never came
                 assert snoop.try_recv() is None  # an observer receives telemetry and events only
+                fake.undeclare()
+                real.undeclare()
                 assert ctrl.counters.accepted == 1 and ctrl.counters.total_rejected() == 0
                 assert ctrl.counters.foreign == 0
                 assert plant.counters.accepted == 1 and plant.counters.total_rejected() == 0
@@ -408,6 +420,17 @@ def test_a_16mb_payload_is_counted_without_a_copy(creds: Credentials) -> None:
             assert c.foreign == 4 and c.rejected["short"] == 2 and c.accepted == 2, c.as_dict()
         finally:
             bad.close()
+
+
+def test_unreadable_certificate_files_are_one_line(creds: Credentials, tmp_path: Path) -> None:
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    (tmp_path / "empty.pem").write_text("")
+    for key, path, why in (("tls_cert", tmp_path / "none.pem", "No such file"), ("tls_key", fifo, "regular"),
+                           ("tls_root_ca", tmp_path / "empty.pem", "empty")):
+        cfg = ZenohConfig(listen=[], connect=["tcp/127.0.0.1:9"], **{**creds.for_role("plant"), key: str(path)})
+        with pytest.raises(BusError, match=f"bus.zenoh.{key}: cannot read .*{why}"):
+            open_session(cfg, "plant")  # a dialling session would otherwise retry for ever
 
 
 @pytest.mark.skipif(not hasattr(os, "geteuid"), reason="POSIX modes")

@@ -5,7 +5,9 @@
    command (wait_state; state.cmd_seq = the command's seq). Timed at the controller with
    CLOCK_MONOTONIC, paced at --rate (1 kHz), after a warm-up. Transports:
    - inproc: the in-process link, the plant echo in a thread (GIL hand-offs included);
-   - Zenoh: two processes on loopback, the controller listening on a free TCP port;
+   - Zenoh: two processes on loopback, the controller listening on a free TCP port; and the same
+     with the bus secured as `rt-ctrl run` does it (per-run certificates: TLS with mTLS and the
+     access control, docs/security.md);
    - CAN virtual (python-can, one process, echo in a thread), classic frames and CAN FD;
    - CAN udp_multicast across two processes inside a private network namespace (root and
      iproute2 needed; skipped with the reason otherwise), classic and FD.
@@ -19,6 +21,8 @@
    frames): bit identity.
 
     python tools/bench_bus.py [--quick] [--json] [--rtt N] [--duration S] [--sim-duration S]
+    python tools/bench_bus.py --tls-vs-tcp [--json] [--rtt N]   # only Zenoh: plain TCP, TLS + mTLS,
+                                                                 # TLS + mTLS + ACL, interleaved
 
 The machine is shared: the load average and other real-time threads seen are printed with the figures.
 """
@@ -192,20 +196,42 @@ def rtt_can_virtual(count: int, rate: float, warm: int, fd: bool) -> dict[str, A
     return rtt_threaded(lambda: (cb.open_controller(cfg, N), cb.open_plant(cfg, N)), count, rate, warm)
 
 
-def rtt_zenoh(count: int, rate: float, warm: int) -> dict[str, Any]:
+NO_ACL = {"access_control/enabled": "false"}
+
+
+def rtt_zenoh(count: int, rate: float, warm: int, secure: bool = False, acl: bool = True) -> dict[str, Any]:
+    """The Zenoh round trip across two processes; `secure`: per-run credentials, TLS with mTLS and (with
+    `acl`, as `rt-ctrl run` has it) the access control."""
+    from rt_ctrl.transport import zenoh_bus as zb
+    from rt_ctrl.transport.zenoh_security import make_credentials
+
+    ep = f"tcp/127.0.0.1:{free_port()}"  # used as tls/ when secure
+    with contextlib.ExitStack() as stack:
+        creds = ""
+        files: dict[str, str] = {}
+        if secure:
+            creds = str(Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="bench-bus-creds-"))) / "c")
+            files = make_credentials(Path(creds)).for_role("controller")
+        cfg = zb.ZenohConfig(listen=[ep], **files, overrides={} if acl else dict(NO_ACL))
+        r = _rtt_zenoh(cfg, json.dumps([ep, creds, acl]), count, rate, warm)
+        r["authenticated"] = secure
+        r["acl"] = secure and acl
+        return r
+
+
+def _rtt_zenoh(cfg: Any, spec: str, count: int, rate: float, warm: int) -> dict[str, Any]:
     from rt_ctrl.transport import zenoh_bus as zb
 
-    ep = f"tcp/127.0.0.1:{free_port()}"
-    cport = zb.open_controller(zb.ZenohConfig(listen=[ep]), N)
-    p = subprocess.Popen([sys.executable, __file__, "--child", "echo-zenoh", ep], stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    cport = zb.open_controller(cfg, N)
+    p = subprocess.Popen([sys.executable, __file__, "--child", "echo-zenoh", spec],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         assert p.stdout is not None
         if not p.stdout.readline():
             raise RuntimeError(f"zenoh echo died: {p.stderr.read() if p.stderr else ''}")
         cport.wait_matching(10.0)
         r = round_trips(cport, count, rate, warm)
-        r["endpoint"] = ep
+        r["endpoint"] = cfg.link_endpoints("controller")[0][0]
         return r
     finally:
         cport.close()
@@ -216,10 +242,13 @@ def rtt_zenoh(count: int, rate: float, warm: int) -> dict[str, Any]:
             p.wait()
 
 
-def child_echo_zenoh(ep: str) -> int:
+def child_echo_zenoh(spec: str) -> int:
     from rt_ctrl.transport import zenoh_bus as zb
+    from rt_ctrl.transport.zenoh_security import load_credentials
 
-    pport = zb.open_plant(zb.ZenohConfig(listen=[ep]), N)
+    ep, creds, acl = json.loads(spec)
+    files = load_credentials(Path(creds)).for_role("plant") if creds else {}
+    pport = zb.open_plant(zb.ZenohConfig(listen=[ep], **files, overrides={} if acl else dict(NO_ACL)), N)
     print(json.dumps({"ready": True}), flush=True)
     try:
         echo(pport)
@@ -460,6 +489,119 @@ def lockstep(tmp: Path, duration: float, can_ok: bool) -> dict[str, Any]:
     return res
 
 
+LINKS = {"tcp": "tcp (plain)", "tls": "tls + mTLS", "tls+acl": "tls + mTLS + ACL (as rt-ctrl run)"}
+
+
+def tls_vs_tcp(count: int, rate: float, warm: int) -> dict[str, Any]:
+    """Zenoh over plain TCP, TLS + mTLS, and TLS + mTLS + ACL, side by side: three controller/plant pairs
+    (the plants in their own processes) alive at once, one round trip on each in turn, the order rotated
+    every round, so that the shared host's noise falls on all three alike."""
+    from rt_ctrl.transport import zenoh_bus as zb
+    from rt_ctrl.transport.base import CTRL_STOPPING, CmdMsg, StateMsg
+    from rt_ctrl.transport.zenoh_security import make_credentials
+
+    links = list(LINKS)
+    ports: dict[str, Any] = {}
+    kids: list[subprocess.Popen] = []
+    with tempfile.TemporaryDirectory(prefix="bench-bus-creds-") as tmpd:
+        creds = Path(tmpd) / "c"
+        files = make_credentials(creds).for_role("controller")
+        try:
+            for link in links:
+                ep = f"tcp/127.0.0.1:{free_port()}"
+                secure, acl = link != "tcp", link == "tls+acl"
+                cfg = zb.ZenohConfig(listen=[ep], **(files if secure else {}), overrides={} if acl else dict(NO_ACL))
+                ports[link] = zb.open_controller(cfg, N)
+                spec = json.dumps([ep, str(creds) if secure else "", acl])
+                kids.append(subprocess.Popen([sys.executable, __file__, "--child", "echo-zenoh", spec],
+                                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+            for k in kids:
+                assert k.stdout is not None
+                if not k.stdout.readline():
+                    raise RuntimeError(f"zenoh echo died: {k.stderr.read() if k.stderr else ''}")
+            cmd, st = CmdMsg(N), StateMsg(N)
+            seq = 0
+
+            def one(port: Any, timeout_s: float) -> int:
+                nonlocal seq
+                seq += 1
+                cmd.seq, cmd.state_seq, cmd.t, cmd.flags = seq, seq, seq * 1e-3, 0
+                cmd.tau[:] = (seq % 1000) * 0.01
+                t0 = time.monotonic_ns()
+                port.send_cmd(cmd)
+                end = time.monotonic() + timeout_s
+                while True:
+                    left = end - time.monotonic()
+                    if left <= 0 or not port.wait_state(st, left):
+                        return -1
+                    if st.cmd_seq == seq:
+                        return time.monotonic_ns() - t0
+
+            for link in links:  # until each plant answers
+                end = time.monotonic() + 15.0
+                while one(ports[link], 0.1) < 0:
+                    if time.monotonic() > end:
+                        raise RuntimeError(f"no answer from the {link} echo within 15 s")
+            lat = {link: np.zeros(count, np.int64) for link in links}
+            got = dict.fromkeys(links, 0)
+            lost = dict.fromkeys(links, 0)
+            period = len(links) / rate  # one round trip per 1/rate s on the whole: each link at rate / 3
+            nxt = time.perf_counter()
+            for i in range(warm + count):
+                k = i % len(links)
+                for link in links[k:] + links[:k]:
+                    r = one(ports[link], 0.1)
+                    if i >= warm:
+                        if r < 0:
+                            lost[link] += 1
+                        else:
+                            lat[link][got[link]] = r
+                            got[link] += 1
+                nxt += period
+                left = nxt - time.perf_counter()
+                if left > 0:
+                    time.sleep(left)
+                else:
+                    nxt = time.perf_counter()
+            cmd.flags = CTRL_STOPPING
+            for _ in range(3):
+                for port in ports.values():
+                    seq += 1
+                    cmd.seq = seq
+                    port.send_cmd(cmd)
+                time.sleep(0.01)
+        finally:
+            for port in ports.values():
+                port.close()
+            for kid in kids:
+                try:
+                    kid.wait(5)
+                except subprocess.TimeoutExpired:
+                    kid.kill()
+                    kid.wait()
+    out: dict[str, Any] = {"method": "interleaved", "count": count, "rate_hz": rate, "warm": warm, "links": {}}
+    for link in links:
+        out["links"][link] = {"name": LINKS[link], "rtt_us": pct_us(lat[link][:got[link]]), "lost": lost[link]}
+    base = out["links"]["tcp"]["rtt_us"]
+    for link in ("tls", "tls+acl"):
+        r = out["links"][link]["rtt_us"]
+        out["links"][link]["minus_tcp_us"] = {q: r[q] - base[q] for q in ("p50", "p99")}
+    return out
+
+
+def report_tls(tv: dict[str, Any]) -> list[str]:
+    L = [f"Zenoh round trip, 2 processes per link, µs: {tv['count']} round trips per link after {tv['warm']} "
+         f"warm-up, {tv['rate_hz']:g} round trips per second in all, the three links in turn (order rotated)"]
+    rows = []
+    for r in tv["links"].values():
+        s = r["rtt_us"]
+        d = r.get("minus_tcp_us", {})
+        rows.append([r["name"], s["p50"], s["p99"], s["p99.9"], s["max"], r["lost"],
+                     f"{d['p50']:+.1f}" if d else "", f"{d['p99']:+.1f}" if d else ""])
+    L.append(bench.table(["zenoh link", "p50", "p99", "p99.9", "max", "lost", "p50 - tcp", "p99 - tcp"], rows))
+    return L
+
+
 # ------------------------------------------------------------------------------------------------
 # report
 
@@ -492,6 +634,9 @@ def report(doc: dict[str, Any]) -> str:
     L.append(bench.table(["transport", "p50", "p99", "p99.9", "max", "lost", "p50 / inproc"], rows))
     L += skipped
     L.append("")
+    if "tls_vs_tcp" in doc:
+        L += report_tls(doc["tls_vs_tcp"])
+        L.append("")
     for zr in doc["zenoh_run"]:
         L.append(f"Zenoh real-time run, watchdogs {zr['watchdogs']}: {zr['cmd']}")
         if not zr.get("completed"):
@@ -554,6 +699,8 @@ def main() -> int:
                                                         "(default 20; --quick 2)")
     ap.add_argument("--no-netns", action="store_true", help="skip CAN udp_multicast in a network namespace")
     ap.add_argument("--no-host-check", action="store_true", help="skip the 2 s cyclictest noise check at the start")
+    ap.add_argument("--tls-vs-tcp", action="store_true", help="only the Zenoh round trip over plain TCP, TLS + mTLS "
+                    "and TLS + mTLS + access control, side by side (interleaved)")
     ap.add_argument("--child", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
@@ -563,6 +710,18 @@ def main() -> int:
     bench.setup(a)
     count = a.rtt or (500 if a.quick else 10000)
     warm = 100 if a.quick else 500
+    if a.tls_vs_tcp:
+        t0 = time.perf_counter()
+        doc = {"bench": "bus-tls-vs-tcp", "machine": bench.machine(), "loadavg_start": loadavg(), "rtt_count": count,
+               "rtt_rate": a.rate, "rtt_warm": warm, "tls_vs_tcp": tls_vs_tcp(count, a.rate, warm),
+               "loadavg_end": loadavg()}
+        doc["wall_s"] = time.perf_counter() - t0
+        m = doc["machine"]
+        head = [f"bench_bus --tls-vs-tcp: n = {N}",
+                f"machine: {m['cpu']} x{m['cpus']}, Python {m['python']}, kernel {m['kernel']}; {m['time']}",
+                f"load average {doc['loadavg_start']} at the start, {doc['loadavg_end']} at the end", ""]
+        bench.emit(doc, a.json, "\n".join(head + report_tls(doc["tls_vs_tcp"])))
+        return 0
     dur = a.duration or (2.0 if a.quick else 20.0)
     sdur = a.sim_duration or (2.0 if a.quick else 20.0)
     sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -588,6 +747,7 @@ def main() -> int:
         tmp = Path(tmpd)
         attempt("inproc (thread)", rtt_inproc, count, a.rate, warm)
         attempt("zenoh (2 processes, tcp loopback)", rtt_zenoh, count, a.rate, warm)
+        attempt("zenoh (2 processes, tls + mTLS + ACL loopback)", rtt_zenoh, count, a.rate, warm, True)
         for fd in (False, True):
             name = f"CAN virtual {'FD' if fd else 'classic'} (thread)"
             if can_why:

@@ -27,7 +27,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 import re
+import stat
 import threading
 import time
 from dataclasses import dataclass, field
@@ -225,9 +227,24 @@ def _as_tls(endpoint: str) -> str:
 
 
 def open_session(cfg: ZenohConfig, role: str = "observer") -> zenoh.Session:
-    """A Zenoh session for a node with this role (see ZenohConfig.endpoints)."""
+    """A Zenoh session for a node with this role (see ZenohConfig.endpoints).
+
+    The certificate files are read first: a dialling session would otherwise retry for ever in silence.
+    """
+    conf = cfg.zenoh_config(role)
+    for name in ("tls_root_ca", "tls_cert", "tls_key"):
+        path = getattr(cfg, name)
+        if path:
+            try:
+                if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO would block the open
+                    raise OSError("not a regular file")
+                with open(path, "rb") as f:
+                    if not f.read(1 << 20):
+                        raise OSError("empty file")
+            except OSError as exc:
+                raise BusError(f"bus.zenoh.{name}: cannot read {path}: {exc.strerror or exc}") from None
     try:
-        return zenoh.open(cfg.zenoh_config(role))
+        return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise BusError(f"zenoh: cannot open a {role} session: {_short(exc)}") from None
 

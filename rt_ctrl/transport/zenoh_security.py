@@ -205,16 +205,20 @@ def acl_config(robot: str, trust_router: bool = False) -> dict[str, Any]:
 
     Default deny, both directions. By remote subject (its certificate's common name):
     the plant may put (and delete) on rt/{robot}/state, the controller on rt/{robot}/cmd, each only to the
-    other; the controller (and the plant) may put on telemetry and event, which every authenticated node
-    may receive (observers receive nothing else). Subscriptions are allowed where the data may flow.
+    other; the controller may put on telemetry and event, which every authenticated node may receive;
+    observers may also query rt/{robot}/config, which only the controller answers. Observers
+    receive nothing else and put nothing. Subscriptions are allowed where the data may flow; the key
+    expressions are exact keys (a subscription to rt/{robot}/** is not one of them: it is denied).
     With `trust_router` (a client's view of its router) the router subject may carry all of it both ways:
     the router, with this same ACL, is then the one that checks who put what.
     """
     ks = f"rt/{robot}/state"
     kc = f"rt/{robot}/cmd"
     kt = [f"rt/{robot}/telemetry", f"rt/{robot}/event"]
+    kq = [f"rt/{robot}/config"]
     data = ["put", "delete"]
     sub = ["declare_subscriber"]
+    qbl = ["declare_queryable"]
     rules = [
         # who may send data to us (ingress), by key
         _rule("state-in", ["ingress"], data, [ks]),
@@ -231,14 +235,23 @@ def acl_config(robot: str, trust_router: bool = False) -> dict[str, Any]:
         _rule("cmd-sub-out", ["egress"], sub, [kc]),
         _rule("telemetry-sub-in", ["ingress"], sub, kt),
         _rule("telemetry-sub-out", ["egress"], sub, kt),
+        # the run's config: the controller side declares a queryable and replies, observers query
+        _rule("config-queryable-in", ["ingress"], qbl, kq),
+        _rule("config-queryable-out", ["egress"], qbl, kq),
+        _rule("config-query-in", ["ingress"], ["query"], kq),
+        _rule("config-query-out", ["egress"], ["query"], kq),
+        _rule("config-reply-in", ["ingress"], ["reply"], kq),
+        _rule("config-reply-out", ["egress"], ["reply"], kq),
     ]
     subjects = [{"id": role, "cert_common_names": [common_name(role)]} for role in ROLES]
     grants = {
-        "plant": ["state-in", "cmd-out", "telemetry-in", "telemetry-out", "cmd-sub-in", "state-sub-out",
-                  "telemetry-sub-in", "telemetry-sub-out"],
+        "plant": ["state-in", "cmd-out", "telemetry-out", "cmd-sub-in", "state-sub-out", "telemetry-sub-in",
+                  "telemetry-sub-out"],
         "controller": ["cmd-in", "state-out", "telemetry-in", "telemetry-out", "state-sub-in", "cmd-sub-out",
-                       "telemetry-sub-in", "telemetry-sub-out"],
-        "observer": ["telemetry-out", "telemetry-sub-in"],
+                       "telemetry-sub-in", "telemetry-sub-out", "config-queryable-in", "config-query-out",
+                       "config-reply-in"],
+        "observer": ["telemetry-out", "telemetry-sub-in", "config-queryable-out", "config-query-in",
+                     "config-reply-out"],
     }
     if trust_router:
         grants["router"] = [r["id"] for r in rules]
