@@ -1,29 +1,120 @@
 """One side of a lock-step CAN run, as its own process (driven by tests/test_can.py).
 
-    python tests/_can_peer.py ctrl|plant|garbage --interface udp_multicast --channel 239.74.163.2 ...
+    python tests/_can_peer.py ctrl|plant|garbage|attack --interface udp_multicast --channel 239.74.163.2 ...
 
-Prints one JSON line {"ready": true} once its bus is open, then (plant and garbage) waits for a
-line on stdin before starting, and prints one JSON line with its results at the end. The plant
-sends states with known values (q_j = sin(0.01 seq + j), dq_j = 20 cos(0.01 seq + j)); the
+Prints one JSON line {"ready": true} once its bus is open, then (plant, garbage and attack) waits
+for a line on stdin before starting, and prints one JSON line with its results at the end. The
+plant sends states with known values (q_j = sin(0.01 seq + j), dq_j = 20 cos(0.01 seq + j)); the
 controller checks them and answers tau_j = 100 q_j - 7 dq_j, which the plant checks in turn.
 The garbage peer sends frames on the rt-ctrl IDs that must all be rejected, plus unknown IDs and
-datagrams that are no CAN frame at all.
+datagrams that are no CAN frame at all. The attack peer is a third party on a SecOC-secured bus
+(without the key): forged, replayed, stale, bit-flipped and truncated frames, forged stop frames,
+huge sequence numbers and absurd values; it reports what each receiver must have counted.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
+import os
+import select
+import shutil
 import socket
+import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from pathlib import Path
 
 import can
 import numpy as np
 
 from rt_ctrl.transport import can_bus as cb
-from rt_ctrl.transport.base import PLANT_STOPPING, CmdMsg, StateMsg
+from rt_ctrl.transport.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, FramePolicy, StateMsg
+
+# --- helpers for the tests that start these peers ---------------------------------------------------
+
+
+class NetnsUnavailableError(RuntimeError):
+    """No private network namespace can be made here (the reason is the message)."""
+
+
+def ip(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
+
+
+@contextlib.contextmanager
+def private_netns() -> Iterator[str]:
+    """A private network namespace with multicast on its loopback only; deleted afterwards."""
+    if os.geteuid() != 0:
+        raise NetnsUnavailableError("network namespaces need root")
+    if shutil.which("ip") is None:
+        raise NetnsUnavailableError("no `ip` (iproute2) to create a network namespace")
+    name = f"rtctrl-test-{os.getpid()}"
+    ip("netns", "del", name)
+    r = ip("netns", "add", name)
+    if r.returncode != 0:
+        raise NetnsUnavailableError(f"cannot create a network namespace: {r.stderr.strip()}")
+    try:
+        for cmd in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
+                    ("route", "add", "224.0.0.0/4", "dev", "lo")):
+            r = ip("netns", "exec", name, "ip", *cmd)
+            if r.returncode != 0:
+                raise NetnsUnavailableError(f"cannot set up the namespace ({' '.join(cmd)}): {r.stderr.strip()}")
+        yield name
+    finally:
+        ip("netns", "del", name)
+
+
+class Peers:
+    """Peer processes (this script) inside a network namespace; each prints {"ready": true} first."""
+
+    def __init__(self, ns: str) -> None:
+        self.ns = ns
+        self.procs: list[subprocess.Popen] = []
+
+    def start(self, *args: str) -> subprocess.Popen:
+        p = subprocess.Popen(["ip", "netns", "exec", self.ns, sys.executable, str(Path(__file__)), *args],
+                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        self.procs.append(p)
+        line = p.stdout.readline() if p.stdout is not None else ""
+        if not line:
+            raise AssertionError(f"peer {args[0]} died: {p.stderr.read() if p.stderr else ''}")
+        assert json.loads(line) == {"ready": True}
+        return p
+
+    @staticmethod
+    def go(*ps: subprocess.Popen) -> None:
+        for p in ps:
+            assert p.stdin is not None
+            p.stdin.write("go\n")
+            p.stdin.flush()
+
+    @staticmethod
+    def result(p: subprocess.Popen) -> dict:
+        out, err = p.communicate(timeout=30)
+        assert p.returncode == 0, err
+        return json.loads(out.strip().splitlines()[-1])
+
+    def close(self) -> None:
+        for p in self.procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+
+
+def need_msgpack() -> str:
+    """'' if python-can's udp_multicast can run here, else why not."""
+    try:
+        import msgpack  # noqa: F401
+    except ImportError:
+        return "python-can's udp_multicast needs msgpack: install python-can[multicast]"
+    return ""
+
+
+# --- the peers ---------------------------------------------------------------------------------------
 
 
 def expected_state(seq: int, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -41,7 +132,16 @@ def emit(obj: dict) -> None:
 
 
 def config(a: argparse.Namespace) -> cb.CanConfig:
-    return cb.CanConfig(interface=a.interface, channel=a.channel, fd=a.fd, port=a.port)
+    return cb.CanConfig(interface=a.interface, channel=a.channel, fd=a.fd, port=a.port, secoc=bool(a.secoc_key),
+                        secoc_key=a.secoc_key, secoc_window_ms=a.secoc_window_ms)
+
+
+def policy(a: argparse.Namespace) -> FramePolicy:
+    return FramePolicy(run_id=a.run_id)
+
+
+def stdin_has_line() -> bool:
+    return bool(select.select([sys.stdin], [], [], 0)[0])
 
 
 def pct(xs: list[float], p: float) -> float:
@@ -49,7 +149,7 @@ def pct(xs: list[float], p: float) -> float:
 
 
 def run_ctrl(a: argparse.Namespace) -> dict:
-    port = cb.open_controller(config(a), a.n, stale_ns=int(a.stale_ms * 1e6))
+    port = cb.open_controller(config(a), a.n, stale_ns=int(a.stale_ms * 1e6), policy=policy(a))
     emit({"ready": True})
     st, cmd = StateMsg(a.n), CmdMsg(a.n)
     answered = 0
@@ -80,19 +180,22 @@ def run_ctrl(a: argparse.Namespace) -> dict:
 
 
 def run_plant(a: argparse.Namespace) -> dict:
-    port = cb.open_plant(config(a), a.n, stale_ns=int(a.stale_ms * 1e6))
+    port = cb.open_plant(config(a), a.n, stale_ns=int(a.stale_ms * 1e6), policy=policy(a))
     emit({"ready": True})
     sys.stdin.readline()
     st, cmd = StateMsg(a.n), CmdMsg(a.n)
     rtt: list[float] = []
-    timeouts = wrong_ack = 0
+    timeouts = wrong_ack = stop_seen = 0
     max_tau_err = 0.0
     last_cmd = -1
+    i = 0
     try:
-        for i in range(a.rounds):
-            st.seq = i
-            st.t = i * 1e-3
-            st.q[:], st.dq[:] = expected_state(i, a.n)
+        while i < a.rounds or (a.until_stdin and not stdin_has_line()):  # --until-stdin: also until told to stop
+            i += 1
+            k = i - 1
+            st.seq = k
+            st.t = k * 1e-3
+            st.q[:], st.dq[:] = expected_state(k, a.n)
             st.cmd_seq = last_cmd
             st.stamp_ns = time.monotonic_ns()
             t0 = time.perf_counter()
@@ -101,19 +204,22 @@ def run_plant(a: argparse.Namespace) -> dict:
                 timeouts += 1
                 continue
             rtt.append(time.perf_counter() - t0)
-            wrong_ack += cmd.state_seq != i
+            if cmd.flags & CTRL_STOPPING:  # our controller never sends one: it would be a forged stop taken
+                stop_seen += 1
+                break
+            wrong_ack += cmd.state_seq != k
             last_cmd = cmd.seq
             # the controller saw q, dq after quantisation; tau is checked against what it computed
             # from the exact values, so allow the propagated state LSBs plus the torque LSB
             max_tau_err = max(max_tau_err, float(np.abs(cmd.tau - expected_tau(st.q, st.dq)).max()))
-        st.seq = a.rounds
+        st.seq = i
         st.flags = PLANT_STOPPING
         for _ in range(3):
             port.send_state(st)
             time.sleep(0.01)
     finally:
         port.close()
-    return {"role": "plant", "rounds": a.rounds, "replies": len(rtt), "timeouts": timeouts,
+    return {"role": "plant", "rounds": i, "replies": len(rtt), "timeouts": timeouts, "stop_seen": stop_seen,
             "wrong_ack": wrong_ack, "max_tau_err": max_tau_err, "rtt_p50_us": pct(rtt, 50) * 1e6,
             "rtt_p99_us": pct(rtt, 99) * 1e6, "counters": port.counters.as_dict()}
 
@@ -168,6 +274,92 @@ def run_garbage(a: argparse.Namespace) -> dict:
     return {"role": "garbage", "sent": sent}
 
 
+SEC_IDS = {cb.ID_STATE_SEC64: "state", cb.ID_CMD_SEC64: "cmd"}
+
+
+def forged_secured(kind: str, seq: int, flags: int = 0, values: float = 0.5, fv_shift_us: int = 0,
+                   run_id: int = 0) -> bytes:
+    """A secured frame of the right shape under a key the attacker made up (so the MAC is wrong)."""
+    tx = cb._Tx(kind, 2, fd=True, run_id=run_id, key=os.urandom(16),
+                clock=lambda: time.time_ns() + fv_shift_us * 1000)
+    v = [values, -values]
+    return bytes(tx.encode(seq, seq * 1e-3, seq, flags, v, v if kind == "state" else None, 0)[0].data)
+
+
+def run_attack(a: argparse.Namespace) -> dict:
+    """A third party on a SecOC bus, without the key; returns what each direction's receiver must count."""
+    bus = cb.open_bus(cb.CanConfig(interface=a.interface, channel=a.channel, fd=True, port=a.port))
+    emit({"ready": True})
+    sys.stdin.readline()
+    want = {d: {"auth": 0, "stale": 0, "replay": 0, "short": 0} for d in ("state", "cmd")}
+    own: set[bytes] = set()  # what we sent ourselves (udp_multicast loops it back to us)
+    latest: dict[str, bytes] = {}  # the newest authentic frame seen per direction
+    old: dict[str, list[tuple[float, bytes]]] = {"state": [], "cmd": []}  # authentic frames to replay when stale
+    ids = {"state": cb.ID_STATE_SEC64, "cmd": cb.ID_CMD_SEC64}
+    stop_flag = {"state": PLANT_STOPPING, "cmd": CTRL_STOPPING}
+
+    def send(kind: str, aid: int, data: bytes, counted_as: str | None) -> None:
+        own.add(data)
+        bus.send(can.Message(arbitration_id=aid, data=data, is_extended_id=False, is_fd=True))
+        if counted_as is not None:
+            want[kind][counted_as] += 1
+
+    def sniff(until: float) -> None:
+        while True:
+            m = bus.recv(max(0.0, until - time.monotonic()))
+            if m is None:
+                return
+            kind = SEC_IDS.get(m.arbitration_id)
+            data = bytes(m.data)
+            if kind is not None and data not in own and len(data) == cb.FD_LEN:
+                latest[kind] = data
+                if len(old[kind]) < 20:
+                    old[kind].append((time.monotonic(), data))
+            if time.monotonic() >= until:
+                return
+
+    t0 = time.monotonic()
+    sniff(t0 + 0.05)
+    end = t0 + a.seconds
+    k = 0
+    while time.monotonic() < end:
+        for kind in ("state", "cmd"):
+            aid = ids[kind]
+            send(kind, aid, forged_secured(kind, k, run_id=a.run_id), "auth")  # fresh, plausible, wrong key
+            send(kind, aid, forged_secured(kind, k + 1, stop_flag[kind], run_id=a.run_id), "auth")  # forged stop
+            send(kind, aid, forged_secured(kind, 2**32 - 1, run_id=a.run_id), "auth")  # huge sequence number
+            send(kind, aid, forged_secured(kind, k + 2, values=1e300, run_id=a.run_id), "auth")  # absurd values
+            send(kind, aid, forged_secured(kind, k + 3, fv_shift_us=-10_000_000, run_id=a.run_id), "stale")
+            # unauthenticated frames that a plain FD or classic port would take (sound CRC, our run id)
+            plain = cb._Tx(kind, 2, fd=True, run_id=a.run_id).encode(k, 0.0, -1, stop_flag[kind], [0.1, 0.1],
+                                                                      [0.0, 0.0] if kind == "state" else None, 0)[0]
+            send(kind, plain.arbitration_id, bytes(plain.data), "auth")
+            head = cb.ID_STATE_HEAD if kind == "state" else cb.ID_CMD_HEAD
+            msg = can.Message(arbitration_id=head, data=cb.pack_head(head, k, 0, 0, stop_flag[kind], a.run_id),
+                              is_extended_id=False)
+            bus.send(msg)
+            want[kind]["auth"] += 1
+            if kind in latest:
+                real = latest[kind]
+                send(kind, aid, real, None)  # replayed authentic frame, a few ms old
+                want[kind]["replay"] += 1
+                flipped = bytearray(real)
+                flipped[25] ^= 0x01  # one bit of a value
+                send(kind, aid, bytes(flipped), "auth")
+                flipped = bytearray(real)
+                flipped[2] |= stop_flag[kind]  # an authentic frame turned into a stop frame
+                if bytes(flipped) != real:
+                    send(kind, aid, bytes(flipped), "auth")
+                send(kind, aid, real[:32], "short")
+            now = time.monotonic()
+            while old[kind] and now - old[kind][0][0] > 2.0 * a.secoc_window_ms * 1e-3:
+                send(kind, aid, old[kind].pop(0)[1], "stale")  # authentic but older than the window
+        k += 4
+        sniff(time.monotonic() + 0.001)
+    bus.shutdown()
+    return {"role": "attack", "want": want, "sniffed": sorted(latest)}
+
+
 def run_leakcheck(a: argparse.Namespace) -> dict:
     """Send frames with loopback_only on, in a namespace whose routes lead out through `a.dev`."""
     stats = f"/sys/class/net/{a.dev}/statistics/tx_packets"
@@ -193,7 +385,7 @@ def run_leakcheck(a: argparse.Namespace) -> dict:
 
 def main() -> int:
     ap = argparse.ArgumentParser()
-    ap.add_argument("role", choices=["ctrl", "plant", "garbage", "leakcheck"])
+    ap.add_argument("role", choices=["ctrl", "plant", "garbage", "attack", "leakcheck"])
     ap.add_argument("--interface", default="udp_multicast")
     ap.add_argument("--channel", default=cb.UDP_DEFAULT_GROUP)
     ap.add_argument("--port", type=int, default=43113)
@@ -204,8 +396,13 @@ def main() -> int:
     ap.add_argument("--stale-ms", type=float, default=500.0)
     ap.add_argument("--timeout", type=float, default=20.0)
     ap.add_argument("--dev", default="veth0")
+    ap.add_argument("--run-id", type=int, default=0)
+    ap.add_argument("--secoc-key", default="", help="key file: SecOC on (needs --fd)")
+    ap.add_argument("--secoc-window-ms", type=float, default=cb.SECOC_WINDOW_MS)
+    ap.add_argument("--until-stdin", action="store_true", help="plant: go on past --rounds until a line on stdin")
     a = ap.parse_args()
-    res = {"ctrl": run_ctrl, "plant": run_plant, "garbage": run_garbage, "leakcheck": run_leakcheck}[a.role](a)
+    res = {"ctrl": run_ctrl, "plant": run_plant, "garbage": run_garbage, "attack": run_attack,
+           "leakcheck": run_leakcheck}[a.role](a)
     emit(res)
     return 0
 

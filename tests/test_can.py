@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import shutil
 import subprocess
 import sys
 import threading
@@ -14,6 +12,7 @@ import uuid
 import zlib
 from pathlib import Path
 
+import _can_peer
 import can
 import numpy as np
 import pytest
@@ -30,7 +29,6 @@ from rt_ctrl.transport.base import (
     StateMsg,
 )
 
-PEER = Path(__file__).with_name("_can_peer.py")
 rng = np.random.default_rng(20240607)
 
 
@@ -691,72 +689,24 @@ def test_socketcan_path_present_or_skipped():
 # ---------------------------------------------------------------------------------------------
 
 
-def _ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
+_ip = _can_peer.ip
+Peers = _can_peer.Peers
 
 
 @pytest.fixture
 def netns():
     """A private network namespace with multicast on its loopback only; deleted afterwards."""
-    if os.geteuid() != 0:
-        pytest.skip("network namespaces need root")
-    if shutil.which("ip") is None:
-        pytest.skip("no `ip` (iproute2) to create a network namespace")
-    name = f"rtctrl-test-{os.getpid()}"
-    _ip("netns", "del", name)
-    r = _ip("netns", "add", name)
-    if r.returncode != 0:
-        pytest.skip(f"cannot create a network namespace: {r.stderr.strip()}")
     try:
-        for cmd in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
-                    ("route", "add", "224.0.0.0/4", "dev", "lo")):
-            r = _ip("netns", "exec", name, "ip", *cmd)
-            if r.returncode != 0:
-                pytest.skip(f"cannot set up the namespace ({' '.join(cmd)}): {r.stderr.strip()}")
-        yield name
-    finally:
-        _ip("netns", "del", name)
-
-
-class Peers:
-    def __init__(self, ns: str) -> None:
-        self.ns = ns
-        self.procs: list[subprocess.Popen] = []
-
-    def start(self, *args: str) -> subprocess.Popen:
-        p = subprocess.Popen(["ip", "netns", "exec", self.ns, sys.executable, str(PEER), *args],
-                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-        self.procs.append(p)
-        line = p.stdout.readline()
-        if not line:
-            raise AssertionError(f"peer {args[0]} died: {p.stderr.read()}")
-        assert json.loads(line) == {"ready": True}
-        return p
-
-    @staticmethod
-    def go(*ps: subprocess.Popen) -> None:
-        for p in ps:
-            p.stdin.write("go\n")
-            p.stdin.flush()
-
-    @staticmethod
-    def result(p: subprocess.Popen) -> dict:
-        out, err = p.communicate(timeout=30)
-        assert p.returncode == 0, err
-        return json.loads(out.strip().splitlines()[-1])
-
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait(5)
+        with _can_peer.private_netns() as name:
+            yield name
+    except _can_peer.NetnsUnavailableError as e:
+        pytest.skip(str(e))
 
 
 def _need_msgpack() -> None:
-    try:
-        import msgpack  # noqa: F401
-    except ImportError:
-        pytest.skip("python-can's udp_multicast needs msgpack: install python-can[multicast]")
+    why = _can_peer.need_msgpack()
+    if why:
+        pytest.skip(why)
 
 
 @pytest.mark.parametrize("fd", [False, True], ids=["classic", "fd"])
@@ -832,8 +782,9 @@ def test_udp_multicast_stays_on_loopback_even_with_a_route_out(netns):
         r = _ip("netns", "exec", netns, "ip", *cmd)
         if r.returncode != 0:
             pytest.skip(f"cannot build the veth setup ({' '.join(cmd)}): {r.stderr.strip()}")
-    r = subprocess.run(["ip", "netns", "exec", netns, sys.executable, str(PEER), "leakcheck", "--rounds", "200",
-                        "--port", "43214", "--dev", "veth0"], capture_output=True, text=True, timeout=30)
+    r = subprocess.run(["ip", "netns", "exec", netns, sys.executable, _can_peer.__file__, "leakcheck",
+                        "--rounds", "200", "--port", "43214", "--dev", "veth0"], capture_output=True, text=True,
+                       timeout=30)
     assert r.returncode == 0, r.stderr
     res = json.loads(r.stdout.strip().splitlines()[-1])
     assert res["received"] == 200
