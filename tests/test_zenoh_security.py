@@ -81,7 +81,7 @@ def cert(path: Path) -> x509.Certificate:
 
 def test_credentials_files_modes_names_and_chain(tmp_path: Path) -> None:
     d = tmp_path / "c"
-    cr = make_credentials(d, hosts=("ctrl.example", "10.1.2.3"))
+    cr = make_credentials(d, hosts=("ctrl.example", "10.1.2.3", "::1", "ctrl.example"))
     assert stat.S_IMODE(d.stat().st_mode) == 0o700
     names = sorted(p.name for p in d.iterdir())
     roles = ("controller", "plant", "observer")
@@ -100,7 +100,9 @@ def test_credentials_files_modes_names_and_chain(tmp_path: Path) -> None:
         san = leaf.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
         assert set(san.get_values_for_type(x509.DNSName)) == {"localhost", "ctrl.example"}
         assert set(san.get_values_for_type(x509.IPAddress)) == {ipaddress.ip_address("127.0.0.1"),
-                                                                ipaddress.ip_address("10.1.2.3")}
+                                                                ipaddress.ip_address("10.1.2.3"),
+                                                                ipaddress.ip_address("::1")}
+        assert len(san.get_values_for_type(x509.DNSName)) == 2  # no duplicates
         assert leaf.not_valid_after_utc > ca.not_valid_before_utc
         # what a TLS peer checks: the chain to the CA, the name dialled, the server and client usages
         for name in (x509.DNSName("localhost"), x509.IPAddress(ipaddress.ip_address("127.0.0.1")),
@@ -120,7 +122,8 @@ def test_credentials_files_modes_names_and_chain(tmp_path: Path) -> None:
 def test_credentials_bad_arguments(tmp_path: Path) -> None:
     for kw, msg in (({"roles": ("pilot",)}, "unknown role"), ({"roles": ("plant", "plant")}, "distinct"),
                     ({"roles": ()}, "distinct"), ({"days": 0}, "days"), ({"days": 1.5}, "days"),
-                    ({"hosts": ("a b",)}, "host"), ({"hosts": ("",)}, "host")):
+                    ({"hosts": ("a b",)}, "host"), ({"hosts": ("",)}, "host"), ({"hosts": ("héllo.example",)}, "host"),
+                    ({"hosts": ("*.example",)}, "host"), ({"hosts": ("a..b",)}, "host")):
         with pytest.raises(ValueError, match=msg):
             make_credentials(tmp_path / "x", **kw)  # type: ignore[arg-type]
     make_credentials(tmp_path / "y", roles=("plant",))
@@ -154,6 +157,11 @@ def test_certs_command_refuses_a_used_directory_unless_forced(tmp_path: Path) ->
     (tmp_path / "file").write_text("x")
     with pytest.raises(ValueError, match="not a directory"):
         write_certs_command(tmp_path / "file", force=True, days=1)
+    (tmp_path / "link").symlink_to(empty)
+    with pytest.raises(ValueError, match="symbolic link"):
+        write_certs_command(tmp_path / "link", force=True, days=1)
+    with pytest.raises(ValueError, match="symbolic link"):
+        make_credentials(tmp_path / "link")
 
 
 def test_acl_grants_each_key_to_one_role() -> None:

@@ -14,6 +14,7 @@ from __future__ import annotations
 import datetime as _dt
 import ipaddress
 import os
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +25,7 @@ CN_PREFIX = "rtctrl-"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost")
 CA_FILE = "ca.pem"
 MAX_DAYS = 3650
+_DNS_NAME = re.compile(r"[A-Za-z0-9._-]+")
 
 
 def common_name(role: str) -> str:
@@ -70,11 +72,15 @@ def load_credentials(directory: Path) -> Credentials:
 
 
 def _check_hosts(hosts: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Addresses (IPv4, IPv6) and DNS names (ASCII letters, digits, '-', '.', '_'), without duplicates."""
     out: list[str] = []
     for h in hosts:
         h = str(h).strip()
-        if not h or len(h) > 253 or any(c.isspace() or c in "/,*" for c in h):
-            raise ValueError(f"bad host name or address {h!r} for a certificate")
+        try:
+            ipaddress.ip_address(h)
+        except ValueError:
+            if not h or len(h) > 253 or not _DNS_NAME.fullmatch(h) or ".." in h or h.startswith((".", "-")):
+                raise ValueError(f"bad host name or address {h!r} for a certificate") from None
         if h not in out:
             out.append(h)
     return tuple(out)
@@ -127,6 +133,8 @@ def make_credentials(directory: Path, roles: tuple[str, ...] | list[str] = DEFAU
         raise ValueError(f"days must be a whole number 1..{MAX_DAYS}, got {days!r}")
     all_hosts = _check_hosts(LOOPBACK_HOSTS + tuple(hosts))
     directory = Path(directory)
+    if directory.is_symlink():
+        raise ValueError(f"{directory} is a symbolic link: give the directory itself")
     directory.mkdir(mode=0o700, parents=True, exist_ok=True)
     os.chmod(directory, 0o700)
 
@@ -182,7 +190,9 @@ def write_certs_command(out_dir: Path, force: bool = False, days: int = 365,
     """
     out_dir = Path(out_dir)
     names = [CA_FILE] + [f"{r}.{ext}" for r in ROLES for ext in ("pem", "key")]
-    if out_dir.exists() or out_dir.is_symlink():
+    if out_dir.is_symlink():
+        raise ValueError(f"certs: {out_dir} is a symbolic link: give the directory itself")
+    if out_dir.exists():
         if not out_dir.is_dir():
             raise ValueError(f"certs: {out_dir} exists and is not a directory")
         present = sorted(p.name for p in out_dir.iterdir())
