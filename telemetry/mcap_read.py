@@ -276,30 +276,35 @@ def _channel(b: bytes) -> _Channel:
     return _Channel(cid, sid, topic, enc)
 
 
-def _inflate(compression: str, data: bytes, size: int) -> bytes:
-    """Decompress at most `size` bytes (size <= MAX_CHUNK_BYTES); _RecordError unless exactly `size` come out."""
-    out = bytearray()
+def _inflate(compression: str, data: bytes, size: int) -> memoryview:
+    """Decompress at most `size` bytes (size <= MAX_CHUNK_BYTES) into one buffer of size + 1 bytes;
+    _RecordError unless exactly `size` come out."""
+    buf = bytearray(size + 1)
+    view = memoryview(buf)
+    n = 0
     try:
         if compression == "zstd":
             import zstandard
 
             dctx = zstandard.ZstdDecompressor(max_window_size=MAX_CHUNK_BYTES)
             reader = dctx.stream_reader(data, read_across_frames=True)
-            while len(out) <= size:
-                piece = reader.read(size + 1 - len(out))
-                if not piece:
+            while n <= size:
+                k = reader.readinto(view[n:])
+                if not k:
                     break
-                out += piece
+                n += k
         elif compression == "lz4":
             import lz4.frame
 
             dec = lz4.frame.LZ4FrameDecompressor()
-            out += dec.decompress(data, max_length=size + 1)
-            while len(out) <= size and not dec.eof and not dec.needs_input:
-                piece = dec.decompress(b"", max_length=size + 1 - len(out))
+            src: bytes = data
+            while n <= size and not dec.eof:
+                piece = dec.decompress(src, max_length=min(size + 1 - n, 1 << 20))  # pieces: no second buffer
+                src = b""
                 if not piece:
                     break
-                out += piece
+                view[n:n + len(piece)] = piece
+                n += len(piece)
         else:
             raise _RecordError("compression", f"unknown compression {compression!r}", trust=True)
     except _RecordError:
@@ -307,16 +312,16 @@ def _inflate(compression: str, data: bytes, size: int) -> bytes:
     except Exception as exc:  # the decompressors' own errors on damaged data
         text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise _RecordError("decompression", f"{compression} decompression failed ({text})", trust=True) from None
-    if len(out) > size:
+    if n > size:
         raise _RecordError("decompression", f"{compression} data decompresses past the declared {size} bytes "
-                   "(stopped there)", trust=True)
-    if len(out) != size:
-        raise _RecordError("decompression", f"{compression} data decompresses to {len(out)} bytes, {size} declared",
-                   trust=True)
-    return bytes(out)
+                           "(stopped there)", trust=True)
+    if n != size:
+        raise _RecordError("decompression", f"{compression} data decompresses to {n} bytes, {size} declared",
+                           trust=True)
+    return view[:size]
 
 
-def _inner(raw: bytes) -> tuple[list[_Schema], list[_Channel], list[tuple[int, bytes]]]:
+def _inner(raw: bytes | memoryview) -> tuple[list[_Schema], list[_Channel], list[tuple[int, bytes]]]:
     """A chunk's records: schemas, channels and (channel id, data) of its messages."""
     schemas, channels, msgs = [], [], []
     p, n = 0, len(raw)
@@ -332,10 +337,11 @@ def _inner(raw: bytes) -> tuple[list[_Schema], list[_Channel], list[tuple[int, b
         if op == _OP_MESSAGE:
             if length < 22:
                 raise _RecordError("chunk records", "a message record too short", trust=True)
-            msgs.append((unpack("<H", raw, s)[0], raw[s + 22:e]))
+            msgs.append((unpack("<H", raw, s)[0], bytes(raw[s + 22:e])))
         elif op in (_OP_SCHEMA, _OP_CHANNEL):
             try:
-                rec = _schema(raw[s:e]) if op == _OP_SCHEMA else _channel(raw[s:e])
+                body = bytes(raw[s:e])
+                rec = _schema(body) if op == _OP_SCHEMA else _channel(body)
             except (_RecordError, struct.error) as exc:
                 raise _RecordError("chunk records", f"a {_NAMES[op]} record does not parse ({exc})",
                                    trust=True) from None

@@ -36,7 +36,7 @@ def replay(
     on_ready: Callable[[dict[str, Any]], None] | None = None,
     **sink_options: Any,
 ) -> dict[str, Any]:
-    """Read mcap_path (recovering a truncated file) and send it to Rerun; returns a summary dict.
+    """Read mcap_path (recovering a truncated or damaged file) and send it to Rerun; returns a summary dict.
 
     mode "save" writes rrd (default FILE.rrd), "spawn" opens a viewer, "connect" streams
     to url, "web" serves a web viewer on bind; the servers live in this process, so
@@ -44,7 +44,8 @@ def replay(
     when it is a number. sink_options go to RerunSink (e.g. grpc_port, web_port for
     "web"; port for "spawn"). Raises LogError for an unreadable, empty or foreign file;
     ConnectionError when nothing listens at url; ViewerError (one line) when the viewer
-    or a server cannot start, PortInUseError (a ViewerError) for a port in use.
+    or a server cannot start, PortInUseError (a ViewerError) for a port in use. Only regular files are
+    read: a FIFO, a device or a directory is a LogError before anything is read or started.
     on_ready(summary) is called before blocking (to print the web viewer's URL).
     """
     if mode not in MODES:
@@ -77,6 +78,8 @@ def replay_log(
     metadata["replay_of"] = os.path.basename(log.path)
     if log.truncated:
         metadata["truncated"] = log.truncation_detail or "yes"
+    if log.damaged:
+        metadata["damaged"] = log.damage_detail
     sink = RerunSink(n, log.config_toml, metadata, mode=mode, bind=bind, min_batch=batch, max_chunk=batch,
                      **sink_options)
     try:
@@ -110,14 +113,17 @@ def summary(log: RunLog, sink: RerunSink) -> dict[str, Any]:
         "duration_s": duration,
         "truncated": bool(log.truncated),
         "truncation_detail": log.truncation_detail,
+        "damaged": bool(log.damaged),
+        "damage_detail": log.damage_detail,
         "bytes_read": int(log.bytes_read),
         "file_size": int(log.file_size),
         "recording_id": sink.recording_id,
     }
-    if log.truncated:
-        out["message"] = (f"{log.path}: truncated log ({log.truncation_detail}); recovered {len(rows)} rows "
-                          f"({duration:.3f} s) and {len(log.events)} events from {log.bytes_read} of "
-                          f"{log.file_size} bytes")
+    if log.truncated or log.damaged:
+        what = "; ".join([f"truncated log ({log.truncation_detail})"] * log.truncated
+                         + [f"damaged log ({log.damage_detail})"] * log.damaged)
+        out["message"] = (f"{log.path}: {what}; recovered {len(rows)} rows ({duration:.3f} s) and "
+                          f"{len(log.events)} events from {log.bytes_read - log.bytes_lost} of {log.file_size} bytes")
     else:
         out["message"] = f"{log.path}: {len(rows)} rows ({duration:.3f} s), {len(log.events)} events"
     out["message"] += f" -> {sink.describe()}"

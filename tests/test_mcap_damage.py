@@ -1,0 +1,249 @@
+"""Damaged MCAP logs: the corpus of tools/damage_corpus.py (about 70 files from one real 2 s sim log).
+
+Truncations, one-byte flips in every part of the file, zstd and lz4 bombs, foreign files and special
+files. Every case: no traceback, exit 0/1/2 with one line on stderr for 2, and the rows it must give
+(a cut keeps a prefix, a flip in a chunk loses that chunk's rows and no other, a flip elsewhere loses
+none). Most cases run in-process; the peak memory of the bombs is measured in a child process, and a
+handful go through the `rt-ctrl` command line with a 20 s timeout as the hang guard.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from telemetry import audit
+from telemetry.mcap_read import MAX_CHUNK_BYTES, LogError, read_log
+from telemetry.mcap_sink import McapSink
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tools"))
+
+import damage_corpus as dc  # noqa: E402
+
+HANG_S = 20.0  # the hang guard of every child process (not a speed target)
+
+
+@pytest.fixture(scope="module")
+def corpus(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
+    d = tmp_path_factory.mktemp("damage")
+    base = dc.make_base(d / "base.mcap")
+    cases, lay = dc.build_corpus(base, d / "corpus")
+    log = read_log(base)
+    return {"dir": d, "base": base, "log": log, "report": audit.audit_log(log), "cases": {c.name: c for c in cases},
+            "layout": lay}
+
+
+def in_process(path: Path) -> tuple[int, str, dict[str, Any] | None, np.ndarray | None]:
+    """audit.run(path, json_out=True) as `rt-ctrl audit PATH --json` runs it: exit code, stderr, report, rows."""
+    o, e = io.StringIO(), io.StringIO()
+    code = audit.run(path, json_out=True, stdout=o, stderr=e)
+    rep = json.loads(o.getvalue())
+    if rep.get("verdict") == "unreadable":
+        return code, e.getvalue(), None, None
+    return code, e.getvalue(), rep, read_log(path).rows
+
+
+def check_class(corpus: dict[str, Any], cls: str) -> dict[str, tuple]:
+    """Audit every case of a class in-process; assert each is as expected; return the results by name."""
+    out, bad = {}, {}
+    for name, case in corpus["cases"].items():
+        if case.cls != cls:
+            continue
+        code, err, rep, rows = in_process(case.path)
+        problems = dc.check(case, code, err, rep, corpus["report"]["verdict"], rows, corpus["layout"],
+                            corpus["log"].rows)
+        if problems:
+            bad[name] = problems
+        out[name] = (code, err, rep, rows)
+    assert not bad, bad
+    assert out
+    return out
+
+
+def test_the_base_log_is_whole_and_held(corpus: dict[str, Any]) -> None:
+    log, lay = corpus["log"], corpus["layout"]
+    assert corpus["report"]["verdict"] == "held" and len(log.rows) == 2000
+    assert log.integrity["data_section_crc"] == "ok" and log.integrity["summary_crc"] == "ok"
+    assert log.integrity["chunks_verified"] == len(lay.chunks) >= 8 and not log.damage
+    assert sum(len(c.ticks) for c in lay.chunks) == 2000 and len(lay.chunks[0].ticks) == 0  # chunk 0: log_start
+    assert len(corpus["cases"]) >= 60 and {c.cls for c in corpus["cases"].values()} == set(dc.CLASSES)
+
+
+def test_truncations_keep_a_prefix(corpus: dict[str, Any]) -> None:
+    res = check_class(corpus, "truncation")
+    kept = [len(rows) for code, _, rep, rows in res.values() if rows is not None]
+    assert len(kept) >= 10 and min(kept) < 1000 and max(kept) == 2000
+    code, err, rep, _ = res["t_half"]
+    assert code == 0 and err == "" and rep["truncated"] and not rep["damaged"]
+    assert rep["recovery"]["detail"].startswith("the file ends inside")
+    assert rep["expected_duration_s"] == 2.0 and 0.5 < rep["short_by_s"] < 1.5  # the audit says how much is missing
+    assert any(w.startswith("log shorter than the run") and "(the file is cut)" in w for w in rep["warnings"])
+    _, _, rep, rows = res["t_in_summary"]  # the data section is whole: every row, the truncation still said
+    assert len(rows) == 2000 and rep["truncated"] and "the data section is complete" in rep["recovery"]["detail"]
+    assert rep["short_by_s"] == 0.0
+    assert "no telemetry rows" in res["t_in_chunk1"][1] and res["t_in_chunk1"][1].count("\n") == 1
+
+
+def test_a_flip_loses_only_the_chunk_it_hit(corpus: dict[str, Any]) -> None:
+    res = check_class(corpus, "flip")
+    lay = corpus["layout"]
+    for i, c in enumerate(lay.chunks):
+        code, err, rep, rows = res[f"f_chunk{i}"]
+        assert code == 2 and rep["verdict"] == "damaged" and rep["recovered_verdict"] == "held"
+        assert len(rows) == 2000 - len(c.ticks)
+        lost = rep["recovery"]["damage"][0]
+        assert (lost["offset"], lost["end"]) == (c.offset, c.offset + c.length)
+        if len(c.ticks):  # the time range lost is the chunk's own
+            assert lost["t_start"] == pytest.approx(c.ticks[0] * 1e-3) and lost["t_end"] == pytest.approx(
+                c.ticks[-1] * 1e-3)
+        assert err.startswith("rt-ctrl audit: ") and ": damaged: 1 chunk lost (" in err and err.count("\n") == 1
+    # the damaged length or opcode of a chunk: reading resynchronises on the next chunk whose CRC verifies
+    for name in ("f_chunk_length", "f_chunk_opcode"):
+        rep = res[name][2]
+        lost = [d for d in rep["recovery"]["damage"] if d["chunks_lost"]]
+        nxt = lay.chunks[corpus["cases"][name].chunk + 1]
+        assert lost[0]["kind"] == "damaged record" and lost[0]["end"] == nxt.offset
+
+
+def test_one_byte_in_the_config_is_caught_by_the_data_section_crc(corpus: dict[str, Any]) -> None:
+    """t_f = 2.0 becomes t_f = 0.0: the checks alone would call the run violated; the CRC says damaged."""
+    code, err, rep, rows = in_process(corpus["cases"]["f_config_t_f"].path)
+    assert code == 2 and rep["verdict"] == "damaged" and len(rows) == 2000
+    assert rep["recovered_verdict"] == "violated" and any(p.startswith("tracking:") for p in rep["problems"])
+    assert rep["verdict_detail"].startswith("data section CRC mismatch (covers the header, the config, rtctrl")
+    assert "all 10 chunks" in rep["verdict_detail"] or f"all {len(corpus['layout'].chunks)} chunks" in err
+    note = rep["recovery"]["damage"][0]["note"]
+    assert "every chunk passed its own CRC" in note and "the config" in note
+    assert err == f"rt-ctrl audit: {corpus['cases']['f_config_t_f'].path}: damaged: {rep['verdict_detail']}\n"
+    integ = rep["recovery"]["integrity"]
+    assert integ["data_section_crc"] == "mismatch" and integ["summary_crc"] == "ok" and integ["chunks_lost"] == 0
+
+
+def test_damage_outside_the_data_section_keeps_the_verdict(corpus: dict[str, Any]) -> None:
+    for name in ("f_summary_statistics", "f_summary_chunk_index", "f_summary_offsets", "f_footer_crc",
+                 "f_magic_closing"):
+        code, err, rep, rows = in_process(corpus["cases"][name].path)
+        assert code == 0 and err == "" and rep["verdict"] == "held" and len(rows) == 2000, name
+        assert rep["recovery"]["integrity"]["data_section_crc"] == "ok", name
+        assert any(w.startswith("summary: ") for w in rep["warnings"]), (name, rep["warnings"])
+
+
+def test_bombs_cost_no_more_than_the_cap(corpus: dict[str, Any]) -> None:
+    res = check_class(corpus, "bomb")
+    lost = {n: r[2]["recovery"]["damage"][0] for n, r in res.items() if r[2] is not None}
+    assert lost["b_zstd_above_cap"]["kind"] == "size cap" and "64 MiB cap" in lost["b_zstd_above_cap"]["detail"]
+    assert "past the declared" in lost["b_zstd_declared"]["detail"]
+    assert f"past the declared {MAX_CHUNK_BYTES} bytes" in lost["b_zstd_at_cap"]["detail"]
+    assert "memory" in lost["b_zstd_window"]["detail"]  # the decompressor refuses a 2 GiB window
+    assert "1 chunk lost (decompression" in res["b_zstd_alone"][1]
+
+
+def test_bomb_memory_and_time_in_a_child(corpus: dict[str, Any]) -> None:
+    """The bombs audited in one child process: peak RSS (resource, and VmHWM) well under 1 GiB."""
+    paths = [c.path for c in corpus["cases"].values() if c.cls == "bomb"]
+    got = dc.audit_in_child(paths, timeout=HANG_S)
+    assert not got.get("hang") and not got.get("crash"), got
+    assert [r["exit"] for r in got["results"]] == [2] * len(paths)
+    assert all("Traceback" not in r["stderr"] for r in got["results"])
+    assert got["maxrss_kib"] <= 1024 * 1024  # includes this process's RSS at the fork (Linux)
+    if got["hwm_kib"] is not None:
+        assert got["hwm_kib"] <= 1024 * 1024
+        assert got["hwm_kib"] <= 512 * 1024  # the child's own peak: the cap (64 MiB) and the interpreter
+
+
+def test_foreign_and_special_files_are_refused_in_one_line(corpus: dict[str, Any]) -> None:
+    res = check_class(corpus, "foreign")
+    assert "is a FIFO, not a regular file" in res["x_fifo"][1]
+    assert "is a character device" in res["x_dev_zero"][1]
+    for name in ("x_fifo", "x_dev_zero", "x_directory"):
+        with pytest.raises(LogError):
+            read_log(corpus["cases"][name].path)
+
+
+def _cli() -> list[str]:
+    exe = shutil.which("rt-ctrl")
+    return [exe] if exe else [sys.executable, "-m", "rt_ctrl.cli"]
+
+
+def test_the_command_line_never_blocks_or_traces_back(corpus: dict[str, Any], tmp_path: Path) -> None:
+    cases = corpus["cases"]
+    runs = [
+        (["audit", cases["x_fifo"].path], 2, "FIFO"),
+        (["audit", cases["x_dev_zero"].path, "--json"], 2, "character device"),
+        (["audit", cases["x_directory"].path], 2, "directory"),
+        (["audit", cases["b_zstd_at_cap"].path], 2, "damaged: 1 chunk lost (decompression"),
+        (["audit", cases["f_chunk3"].path, "--json"], 2, "damaged: 1 chunk lost"),
+        (["audit", cases["t_half"].path], 0, ""),
+        (["replay", cases["x_fifo"].path, "--rrd", tmp_path / "fifo.rrd"], 2, "FIFO"),
+        (["replay", cases["x_dev_zero"].path, "--rrd", tmp_path / "zero.rrd"], 2, "character device"),
+    ]
+    for args, code, words in runs:
+        r = subprocess.run([*_cli(), *map(str, args)], capture_output=True, text=True, timeout=HANG_S, cwd=REPO)
+        assert r.returncode == code, (args, r.stdout[-500:], r.stderr)
+        assert "Traceback" not in r.stderr, (args, r.stderr)
+        if words:
+            assert r.stderr.count("\n") == 1 and words in r.stderr, (args, r.stderr)
+    assert not (tmp_path / "fifo.rrd").exists() and not (tmp_path / "zero.rrd").exists()
+
+
+def test_a_damaged_length_without_a_summary_is_counted_from_the_tick_gap(corpus: dict[str, Any],
+                                                                           tmp_path: Path) -> None:
+    """A chunk's length field damaged in a file that is also cut: no summary, no message index to count with."""
+    lay, data = corpus["layout"], corpus["base"].read_bytes()
+    c = lay.chunks[4]
+    d = bytearray(data[:lay.chunks[-2].offset])  # cut before the last two chunks
+    d[c.offset + 3] ^= 0x01
+    p = tmp_path / "len_cut.mcap"
+    p.write_bytes(bytes(d))
+    log = read_log(p)
+    lost = [x for x in log.damage if x.chunks_lost]
+    keep = np.concatenate([x.ticks for x in lay.chunks[:-2] if x is not c])
+    np.testing.assert_array_equal(log.rows["tick"], keep)
+    assert log.truncated and log.damaged and len(lost) == 1 and lost[0].kind == "damaged record"
+    assert lost[0].rows_lost == len(c.ticks) and lost[0].end == lay.chunks[5].offset
+    assert lost[0].t_start == pytest.approx((c.ticks[0] - 1) * 1e-3)  # the rows around the gap bound it
+
+
+def test_lost_channel_records_fall_back_to_the_sinks_ids(corpus: dict[str, Any], tmp_path: Path) -> None:
+    """Chunk 0 (schemas, channels) damaged and no summary: the rows still decode, on McapSink's channel ids."""
+    lay, data = corpus["layout"], corpus["base"].read_bytes()
+    c0 = lay.chunks[0]
+    d = bytearray(data[:lay.data_end])
+    d[c0.records_offset + 10] ^= 0x10
+    p = tmp_path / "no_channels.mcap"
+    p.write_bytes(bytes(d))
+    log = read_log(p)
+    assert log.integrity["channels_assumed"] is True and len(log.rows) == 2000
+    np.testing.assert_array_equal(log.rows.view(np.int64), corpus["log"].rows.view(np.int64))
+
+
+@pytest.mark.parametrize("compression", ["lz4", "none"])
+def test_other_compressions_read_back_and_lose_only_the_damaged_chunk(corpus: dict[str, Any], tmp_path: Path,
+                                                                       compression: str) -> None:
+    rows = corpus["log"].rows
+    p = tmp_path / f"{compression}.mcap"
+    with McapSink(p, 2, corpus["log"].config_toml, compression=compression, fsync=False,
+                  chunk_size=1 << 20) as sink:  # one chunk per flush
+        for k in range(0, len(rows), 500):
+            sink.write_rows(rows[k:k + 500])
+            sink.flush()
+    log = read_log(p)
+    assert not log.damage and log.integrity["chunks_verified"] == 5
+    np.testing.assert_array_equal(log.rows.view(np.int64), rows.view(np.int64))
+    lay = dc.layout(p)
+    c = lay.chunks[2]
+    data = bytearray(p.read_bytes())
+    data[c.records_offset + 200] ^= 0x04
+    p.write_bytes(bytes(data))
+    log = read_log(p)
+    np.testing.assert_array_equal(log.rows["tick"], np.concatenate([rows["tick"][:500], rows["tick"][1000:]]))
+    assert [d.kind for d in log.damage][-1] == "data section CRC" and log.damage[0].rows_lost == 500
