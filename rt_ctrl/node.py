@@ -29,7 +29,14 @@ from rt_ctrl.reference import reference_kernel
 from rt_ctrl.rt import RateClock, StopFlag
 from rt_ctrl.sim import EventTracker, Run, set_wall_start
 from rt_ctrl.tap import columns, tap_ring, tap_row
-from rt_ctrl.transport.base import CTRL_FAULT, CTRL_STOPPING, PLANT_STOPPING, CmdMsg, ControllerPort, StateMsg
+from rt_ctrl.transport.base import (
+    CTRL_FAULT,
+    CTRL_STOPPING,
+    PLANT_STOPPING,
+    CmdMsg,
+    ControllerPort,
+    StateMsg,
+)
 from telemetry.mcap_sink import CLOCK_EVENT, clock_detail
 
 
@@ -46,7 +53,18 @@ class RowOut(Protocol):
 
 
 class NodeError(Exception):
-    """The controller node stopped on a fault (message is one line)."""
+    """The controller node stopped on a fault (no plant, or its port failed); message is one line."""
+
+
+AGE_LIMIT_NS = 2**63 - 1  # a state age is kept in int64 columns: a hostile stamp cannot overflow them
+# "stamp" alignment trusts the plant's stamp only when it reads as this host's recent CLOCK_MONOTONIC
+STAMP_ALIGN_WINDOW_NS = 1_000_000_000
+
+
+def one_line(exc: BaseException, limit: int = 200) -> str:
+    """An exception as one short line: 'Type: message' (newlines folded, cut at `limit` characters)."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    return text if len(text) <= limit else text[: limit - 1] + "…"
 
 
 @dataclass
@@ -59,6 +77,7 @@ class CtrlReport:
     skipped: int = 0
     stalls: int = 0
     resends: int = 0
+    bus_errors: int = 0  # exceptions raised by the port (each a fault: the node stops)
     fault: str = ""
     exit_reason: str = ""
     wall_start_ns: int | None = None  # wall-clock time (ns since the Unix epoch) of t = 0
@@ -86,10 +105,44 @@ def counters_detail(counters: dict[str, int]) -> str:
 
 def summary_events(rep: CtrlReport, port: ControllerPort, t: float, tick: int) -> list[dict[str, Any]]:
     """The closing `bus_counters` and `loop_summary` events of a run (the audit reads them)."""
+    errs = f" bus_errors={rep.bus_errors}" if rep.bus_errors else ""
     return [dict(t=t, tick=tick, kind="bus_counters", joint=-1, detail=counters_detail(port.counters.as_dict())),
             dict(t=t, tick=tick, kind="loop_summary", joint=-1,
                  detail=f"overruns={rep.overruns} skipped={rep.skipped} stalls={rep.stalls} "
-                        f"no_new_state={rep.no_new_state} ticks={rep.ticks}")]
+                        f"no_new_state={rep.no_new_state} ticks={rep.ticks}{errs}")]
+
+
+def send_safe_stop(port: ControllerPort, cmd: CmdMsg, safe: np.ndarray, seq: int, rep: CtrlReport) -> bool:
+    """Command the safe torque with CTRL_FAULT | CTRL_STOPPING; False (counted) if the port raised."""
+    cmd.tau[:] = safe
+    cmd.flags = CTRL_FAULT | CTRL_STOPPING
+    cmd.seq = seq
+    cmd.stamp_ns = time.monotonic_ns()
+    try:
+        port.send_cmd(cmd)
+    except Exception:  # noqa: BLE001 - the bus is gone: nothing more to do than say so
+        rep.bus_errors += 1
+        return False
+    return True
+
+
+def rejected_note(port: ControllerPort) -> str:
+    """'; states arriving but rejected: seq_jump=5 ...' when the port rejected frames (for a timeout's message)."""
+    c = port.counters
+    bad = {k: v for k, v in c.rejected.items() if v}
+    if c.foreign:
+        bad["foreign"] = c.foreign
+    return "; frames rejected so far: " + " ".join(f"{k}={v}" for k, v in bad.items()) if bad else ""
+
+
+def bus_fault(rep: CtrlReport, port: ControllerPort, cmd: CmdMsg, safe: np.ndarray, seq: int, what: str,
+              exc: BaseException, t: float) -> str:
+    """A port call raised: count it, set rep.fault (one line) and try to command the safe torque."""
+    rep.bus_errors += 1
+    sent = send_safe_stop(port, cmd, safe, seq, rep)
+    rep.fault = (f"bus error in {what} at t = {t:.3f} s: {one_line(exc)}; "
+                 + ("safe torque commanded" if sent else "the safe-torque command could not be sent"))
+    return rep.fault
 
 
 def warm_up(run: Run, n: int, out: RowOut | None = None) -> None:
@@ -133,10 +186,17 @@ def state_time(tick: int, seq: int, seq0: int, dt: float) -> float:
 
 
 def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop: StopFlag) -> int:
-    """Block until the plant's first state; return its arrival time (CLOCK_MONOTONIC ns)."""
+    """Block until the plant's first state; return its arrival time (CLOCK_MONOTONIC ns).
+
+    Raises NodeError (one line) when none comes in time or the port raises.
+    """
     end = time.monotonic() + timeout_s
     while not stop.flag:
-        if port.wait_state(st, 0.05):
+        try:
+            got = port.wait_state(st, 0.05)
+        except Exception as exc:  # noqa: BLE001 - any port failure is one line, not a traceback
+            raise NodeError(f"bus error while waiting for the plant's first state: {one_line(exc)}") from None
+        if got:
             return time.monotonic_ns()
         if time.monotonic() > end:
             raise NodeError(f"no state from the plant within {timeout_s:g} s (is the plant running on this bus?)")
@@ -168,11 +228,16 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     # arrival ("arrival": any hosts, but the arrival carries the bus latency of that one frame).
     first = wait_first_state(port, st, 1.0, stop)
     clock = RateClock(cfg.rate_hz, spin_ns, stall_periods)
-    t0 = (st.stamp_ns if align == "stamp" else first) + phase_ns
+    # The stamp is used only when it reads as this host's clock a moment ago (not another host's
+    # clock, nor a value that would put tick 0 years away); otherwise the arrival.
+    stamp_ok = align == "stamp" and 0 <= first - st.stamp_ns <= STAMP_ALIGN_WINDOW_NS
+    t0 = (st.stamp_ns if stamp_ok else first) + phase_ns
     seq0 = st.seq  # the plant's state seq that tick 0 answers (one state per plant period)
-    while t0 < time.monotonic_ns() + clock.period_ns // 4:
-        t0 += clock.period_ns
-        seq0 += 1
+    behind = time.monotonic_ns() + clock.period_ns // 4 - t0
+    if behind > 0:  # whole periods up to the first deadline not yet passed
+        m = -(-behind // clock.period_ns)
+        t0 += m * clock.period_ns
+        seq0 += m
     clock.start(t0)
     off, _ = wall_offset_ns()
     rep.wall_start_ns = t0 + off  # the wall time of tick 0's deadline, t = 0
@@ -192,10 +257,17 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     quiet = 0
     last_rx = first
     k = 0
+    sent = 0  # commands sent: their seq (one per frame, whatever ticks were skipped: the plant's window)
     while not stop.flag:
         late = clock.wait()
         wake = time.monotonic_ns()
-        port.poll_state(st)
+        try:
+            port.poll_state(st)
+        except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
+            t = clock.tick * dt
+            bus_fault(rep, port, cmd, safe, sent, "poll_state", exc, t)
+            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            break
         if st.seq == last_seq:
             rep.no_new_state += 1
             quiet += 1
@@ -204,6 +276,8 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
             last_rx = wake
         last_seq = st.seq
         a = wake - st.stamp_ns  # state age (sender's stamp: meaningful on one host)
+        if not -AGE_LIMIT_NS <= a <= AGE_LIMIT_NS:  # a stamp near 2**64 must not overflow the int64 columns
+            a = AGE_LIMIT_NS if a > 0 else -AGE_LIMIT_NS
         if st.flags & PLANT_STOPPING:
             rep.exit_reason = "plant stopped"
             break
@@ -211,12 +285,9 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         if wake - last_rx > timeout_ns and quiet >= quiet_ticks:
             rep.fault = (f"plant state timeout: no new state for {(wake - last_rx) / 1e6:.1f} ms (limit "
                          f"{cfg.safety.state_timeout_ms:g} ms) at t = {t:.3f} s, last state seq {st.seq} "
-                         f"(state t = {st.t:.3f} s)")
-            tau[:] = safe
-            cmd.flags = CTRL_FAULT | CTRL_STOPPING
-            cmd.seq = clock.tick
-            cmd.stamp_ns = time.monotonic_ns()
-            port.send_cmd(cmd)
+                         f"(state t = {st.t:.3f} s){rejected_note(port)}")
+            if not send_safe_stop(port, cmd, safe, sent, rep):
+                rep.fault += "; the safe-torque command could not be sent"
             _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
             break
         if clock.tick >= run.ticks:
@@ -227,12 +298,18 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         t_state = state_time(clock.tick, st.seq, seq0, dt)
         reference_kernel(t_state, R, q_d, dq_d)
         ctrl.step(t_state, st.q, st.dq, q_d, dq_d, tau)
-        cmd.seq = clock.tick
-        cmd.state_seq = st.seq
+        cmd.seq = sent
+        cmd.state_seq = st.seq  # any seq the codec decoded: the wire's ref_seq carries it (u64)
         cmd.t = t
         cmd.flags = CTRL_FAULT if ctrl.fault else 0
         cmd.stamp_ns = time.monotonic_ns()
-        port.send_cmd(cmd)
+        try:
+            port.send_cmd(cmd)
+        except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
+            bus_fault(rep, port, cmd, safe, sent + 1, "send_cmd", exc, t)
+            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            break
+        sent += 1
         c = time.monotonic_ns() - wake
         if out is not None:
             tap_ring(out.H, out.F, out.I, cols, t, clock.tick, st.q, st.dq, q_d, dq_d, S, tau, late, c, a)
@@ -251,10 +328,15 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         rep.exit_reason = "stopped by signal"
     if not rep.fault:
         cmd.flags = CTRL_STOPPING
-        cmd.seq = clock.tick + 1
+        cmd.seq = sent
         tau[:] = safe
         cmd.stamp_ns = time.monotonic_ns()
-        port.send_cmd(cmd)
+        try:
+            port.send_cmd(cmd)
+        except Exception as exc:  # noqa: BLE001 - the last command could not go out: a fault
+            rep.bus_errors += 1
+            rep.fault = f"bus error in send_cmd (the stop command) at t = {clock.tick * dt:.3f} s: {one_line(exc)}"
+            _emit(rep, out, [dict(t=clock.tick * dt, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
     rep.ticks = k
     rep.overruns, rep.skipped, rep.stalls = clock.overruns, clock.skipped, clock.stalls
     _emit(rep, out, summary_events(rep, port, clock.tick * dt, clock.tick))
@@ -287,15 +369,34 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
     k = 0
     have = True  # st holds state 0 already
     last_heard = time.monotonic()
+    safe = np.array(cfg.safety.safe_torque)
+    bus_failed = False
+
+    def emit(evs: list[dict[str, Any]]) -> None:
+        rep.events.extend(evs)
+        if sink is not None:
+            for ev in evs:
+                sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+
+    def failed(what: str, exc: Exception) -> None:
+        bus_fault(rep, port, cmd, safe, k + 1, what, exc, st.t)
+        emit([dict(t=st.t, tick=k, kind="fault", joint=-1, detail=rep.fault)])
+
     while k < run.ticks and not stop.flag:
         if not have:
-            if not port.wait_state(st, resend_ms * 1e-3):
+            try:
+                got = port.wait_state(st, resend_ms * 1e-3)
+                if not got and k > 0 and time.monotonic() - last_heard <= idle_timeout_s:
+                    rep.resends += 1
+                    port.send_cmd(cmd)
+            except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
+                failed("wait_state/send_cmd", exc)
+                bus_failed = True
+                break
+            if not got:
                 if time.monotonic() - last_heard > idle_timeout_s:
                     rep.fault = f"plant silent for {idle_timeout_s:g} s at tick {k} (lock-step)"
                     break
-                if k > 0:
-                    rep.resends += 1
-                    port.send_cmd(cmd)
                 continue
             last_heard = time.monotonic()
         have = False
@@ -312,27 +413,31 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
         cmd.t = t
         cmd.flags = 0
         cmd.stamp_ns = time.monotonic_ns()
-        port.send_cmd(cmd)
+        try:
+            port.send_cmd(cmd)
+        except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
+            failed("send_cmd", exc)
+            bus_failed = True
+            break
         tap_row(rb.F, rb.I, k, rb.cols, t, k, st.q, st.dq, q_d, dq_d, S, tau, 0, 0, 0)
         if ctrl.flags:
-            evs = tracker.events(t, k, ctrl.flags)
-            rep.events.extend(evs)
-            if sink is not None:
-                for ev in evs:
-                    sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+            emit(tracker.events(t, k, ctrl.flags))
         k += 1
         if progress is not None and (k % 1000 == 0 or k == run.ticks):
             progress(k, run.ticks)
-    cmd.flags = CTRL_STOPPING
-    cmd.seq = k  # a new seq, or the plant would drop it as a repeat
-    cmd.stamp_ns = time.monotonic_ns()
-    port.send_cmd(cmd)
+    if not bus_failed:  # (after a bus error the fault path already sent the safe stop, if it could)
+        cmd.flags = CTRL_STOPPING
+        cmd.seq = k  # a new seq, or the plant would drop it as a repeat
+        cmd.stamp_ns = time.monotonic_ns()
+        try:
+            port.send_cmd(cmd)
+        except Exception as exc:  # noqa: BLE001 - the last command could not go out: a fault
+            rep.bus_errors += 1
+            rep.fault = rep.fault or f"bus error in send_cmd (the stop command) at tick {k}: {one_line(exc)}"
+            emit([dict(t=st.t, tick=k, kind="fault", joint=-1, detail=rep.fault)])
     rep.ticks = k
-    rep.exit_reason = "done" if k == run.ticks else (rep.fault or "stopped by signal")
-    for ev in summary_events(rep, port, st.t, k):
-        rep.events.append(ev)
-        if sink is not None:
-            sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+    rep.exit_reason = "done" if k == run.ticks and not rep.fault else (rep.fault or "stopped by signal")
+    emit(summary_events(rep, port, st.t, k))
     rows = rb.rows[:k]
     if sink is not None and k:
         sink.write_rows(rows)

@@ -11,15 +11,19 @@ import zlib
 import numpy as np
 import pytest
 
-from rt_ctrl.transport.base import REJECT_KINDS, CmdMsg, StateMsg
+from rt_ctrl.transport.base import REJECT_KINDS, CmdMsg, FramePolicy, StateMsg
 from rt_ctrl.transport.codec import (
     CRC_RESIDUE,
+    FIRST_SEQ_LIMIT,
+    FLAG_NO_REF,
     FOREIGN,
     HEADER_SIZE,
     KIND_CMD,
     KIND_STATE,
     MAGIC_CMD,
     MAGIC_STATE,
+    U64_MAX,
+    VERSION,
     CmdCodec,
     FrameChecker,
     Receiver,
@@ -28,11 +32,16 @@ from rt_ctrl.transport.codec import (
 )
 from rt_ctrl.transport.inproc import inproc_pair
 
+DBL_MAX = 1.7976931348623157e308
+# Bounds at DBL_MAX: only finiteness is checked (to test the codec over the whole float64 range).
+ANY = FramePolicy(max_abs_q=float("inf"), max_abs_dq=float("inf"), max_abs_tau=float("inf"))
 
-def state_msg(n: int, seq: int = 1, seed: int = 0) -> StateMsg:
+
+def state_msg(n: int, seq: int = 1, seed: int = 0, wide: bool = False) -> StateMsg:
+    """A state with plausible values, or (wide) values spread over the whole float64 range."""
     rng = np.random.default_rng(seed)
     m = StateMsg(n)
-    m.q[:] = rng.standard_normal(n) * 10.0 ** rng.integers(-200, 200, n)
+    m.q[:] = rng.standard_normal(n) * (10.0 ** rng.integers(-200, 200, n) if wide else 1.0)
     m.dq[:] = rng.standard_normal(n)
     m.seq, m.stamp_ns, m.cmd_seq, m.t, m.flags = seq, time.monotonic_ns(), seq - 1, seq * 1e-3, 5
     return m
@@ -57,12 +66,12 @@ def with_crc(body: bytes | bytearray) -> bytes:
 
 @pytest.mark.parametrize("n", [1, 2, 7])
 def test_round_trip_state(n: int) -> None:
-    codec = StateCodec(n)
-    m = state_msg(n, seq=2**40 + 3)
+    codec = StateCodec(n, ANY)
+    m = state_msg(n, seq=2**40 + 3, wide=True)
     frame = bytes(codec.encode(m))
-    assert len(frame) == frame_size(KIND_STATE, n) == 44 + 16 * n == codec.size
+    assert len(frame) == frame_size(KIND_STATE, n) == 52 + 16 * n == codec.size
     out = StateMsg(n)
-    assert StateCodec(n).decode_into(frame, out) is None
+    assert StateCodec(n, ANY).decode_into(frame, out) is None
     assert out.q.tobytes() == m.q.tobytes() and out.dq.tobytes() == m.dq.tobytes()
     assert (out.seq, out.stamp_ns, out.cmd_seq, out.t, out.flags) == (m.seq, m.stamp_ns, m.cmd_seq, m.t, m.flags)
 
@@ -72,7 +81,7 @@ def test_round_trip_cmd(n: int) -> None:
     codec = CmdCodec(n)
     m = cmd_msg(n, seq=9)
     frame = bytes(codec.encode(m))
-    assert len(frame) == frame_size(KIND_CMD, n) == 44 + 8 * n
+    assert len(frame) == frame_size(KIND_CMD, n) == 52 + 8 * n
     out = CmdMsg(n)
     assert CmdCodec(n).decode_into(frame, out) is None
     assert out.tau.tobytes() == m.tau.tobytes()
@@ -80,28 +89,71 @@ def test_round_trip_cmd(n: int) -> None:
 
 
 def test_layout_matches_the_documented_offsets() -> None:
+    pol = FramePolicy(run_id=0x1122334455667788)
     m = state_msg(2, seq=0x0102030405060708)
-    frame = bytes(StateCodec(2).encode(m))
-    assert frame[0:4] == MAGIC_STATE and frame[4] == 1 and frame[5] == KIND_STATE and frame[6] == 2
-    assert frame[7] == m.flags
-    assert struct.unpack_from("<QQqd", frame, 8) == (m.seq, m.stamp_ns, m.cmd_seq, m.t)
+    frame = bytes(StateCodec(2, pol).encode(m))
+    assert len(frame) == 84 and HEADER_SIZE == 48
+    assert frame[0:4] == MAGIC_STATE and frame[4] == VERSION == 2 and frame[5] == KIND_STATE and frame[6] == 2
+    assert frame[7] == m.flags  # a ref_seq is present: bit 7 clear
+    assert struct.unpack_from("<QQQQd", frame, 8) == (pol.run_id, m.seq, m.stamp_ns, m.cmd_seq, m.t)
     assert struct.unpack_from("<4d", frame, HEADER_SIZE) == (*m.q, *m.dq)
-    assert struct.unpack_from("<I", frame, 72)[0] == zlib.crc32(frame[:72])
+    assert struct.unpack_from("<I", frame, 80)[0] == zlib.crc32(frame[:80])
     assert zlib.crc32(frame) == CRC_RESIDUE
-    c = bytes(CmdCodec(2).encode(cmd_msg(2)))
-    assert c[0:4] == MAGIC_CMD and c[5] == KIND_CMD and len(c) == 60
+    c = bytes(CmdCodec(2, pol).encode(cmd_msg(2)))  # state_seq -1: nothing answered
+    assert c[0:4] == MAGIC_CMD and c[5] == KIND_CMD and len(c) == 68
+    assert c[7] == 1 | FLAG_NO_REF and struct.unpack_from("<Q", c, 32)[0] == 0
 
 
-def test_bad_joint_counts_and_fields_are_refused() -> None:
+def test_ref_seq_carries_every_u64_and_none() -> None:
+    # the controller answers whatever state seq it decoded: 2**64 - 1 must go back out unchanged
+    for ref in (-1, 0, 1, 2**63 - 1, 2**63, U64_MAX):
+        m = cmd_msg(2)
+        m.state_seq = ref
+        out = CmdMsg(2)
+        assert CmdCodec(2).decode_into(bytes(CmdCodec(2).encode(m)), out) is None
+        assert out.state_seq == ref
+        s = state_msg(2)
+        s.cmd_seq = ref
+        so = StateMsg(2)
+        assert StateCodec(2).decode_into(bytes(StateCodec(2).encode(s)), so) is None
+        assert so.cmd_seq == ref
+
+
+def test_encoders_clamp_fields_the_wire_cannot_carry_and_never_raise() -> None:
     for n in (0, 256):
         with pytest.raises(ValueError):
-            StateCodec(n)
-    with pytest.raises(ValueError, match="seq -1"):
-        StateCodec(2).encode(StateMsg(2))  # seq -1: nothing to send yet
-    m = cmd_msg(2)
-    m.flags = 256
-    with pytest.raises(ValueError, match="flags"):
-        CmdCodec(2).encode(m)
+            StateCodec(n)  # construction with a bad joint count is the caller's error
+    sc, out = StateCodec(2, ANY), StateMsg(2)
+    m = StateMsg(2)  # seq -1 (nothing sent yet) -> 0
+    assert sc.decode_into(bytes(sc.encode(m)), out) is None and out.seq == 0 and sc.tx_fixed == 1
+    cases = [  # field, value, what the receiver gets
+        ("seq", 2**64, U64_MAX), ("seq", 10**30, U64_MAX), ("seq", -(10**30), 0), ("seq", 7.9, 7),
+        ("seq", float("inf"), U64_MAX), ("seq", float("nan"), 0), ("stamp_ns", -5, 0), ("stamp_ns", 2**70, U64_MAX),
+        ("cmd_seq", 2**64, U64_MAX), ("cmd_seq", -(2**70), -1), ("flags", 256 | 5, 5), ("flags", -1, 0x7F),
+        ("flags", 0x80, 0), ("t", 10**400, float("inf")),
+    ]
+    for field, value, got in cases:
+        m = state_msg(2, seq=3)
+        setattr(m, field, value)
+        frame = bytes(StateCodec(2, ANY).encode(m))  # no exception, whatever the value
+        why = StateCodec(2, ANY).decode_into(frame, out)
+        if field == "t":
+            assert why == "nonfinite"  # t = inf is sent and refused by the receiver
+            continue
+        assert why is None, (field, value)
+        assert getattr(out, field) == got, (field, value)
+    # a payload that is not n float64 values goes out as NaN: every receiver refuses it
+    m = state_msg(2)
+    m.q = np.zeros(5)
+    cc = StateCodec(2)
+    assert StateCodec(2).check(bytes(cc.encode(m))) == "nonfinite" and cc.tx_fixed == 1
+    mc = cmd_msg(2)
+    mc.tau = ["a", "b"]  # type: ignore[assignment]
+    assert CmdCodec(2).check(bytes(CmdCodec(2).encode(mc))) == "nonfinite"
+    mc = cmd_msg(2)
+    mc.tau[0] = np.inf
+    mc.seq, mc.t = -3, None  # type: ignore[assignment]
+    assert CmdCodec(2).check(bytes(CmdCodec(2).encode(mc))) == "nonfinite"
 
 
 # -- rejection kinds --------------------------------------------------------------------------
@@ -120,12 +172,16 @@ def test_every_flipped_bit_is_corrupt() -> None:
 def test_short_long_and_foreign() -> None:
     codec = StateCodec(2)
     frame = bytes(StateCodec(2).encode(state_msg(2)))
-    for k in (4, 7, 8, 39, 40, len(frame) - 1):
+    for k in (4, 7, 8, 47, 48, len(frame) - 1):
         assert codec.check(frame[:k]) == "short", k
     assert codec.check(frame + b"\0") == "short"
+    assert codec.check(frame + bytes(16 * 2**20)) == "short"  # 16 MB: classified from its first bytes
     assert codec.check(b"") == FOREIGN
+    assert codec.check(b"RTC") == FOREIGN
     assert codec.check(b"GET / HTTP/1.1\r\n\r\n") == FOREIGN
     assert codec.check(bytes(CmdCodec(2).encode(cmd_msg(2)))) == FOREIGN  # a command on the state key
+    assert codec.check(None) == FOREIGN  # type: ignore[arg-type]  # not even bytes: still no exception
+    assert codec.check(memoryview(frame)) is None
     # our length but not our magic: corrupt
     assert codec.check(b"XXXX" + frame[4:]) == "corrupt"
     assert codec.check(bytes(len(frame))) == "corrupt"
@@ -136,12 +192,15 @@ def test_short_long_and_foreign() -> None:
 def test_version_joints_kind_nonfinite() -> None:
     codec = StateCodec(2)
     frame = bytearray(StateCodec(2).encode(state_msg(2)))
-    v2 = bytearray(frame)
-    v2[4] = 2
-    assert codec.check(with_crc(v2)) == "version"
-    v2_long = bytearray(frame) + b"\0" * 8  # a future layout of another length
-    v2_long[4] = 2
-    assert codec.check(with_crc(v2_long)) == "version"
+    v3 = bytearray(frame)
+    v3[4] = 3
+    assert codec.check(with_crc(v3)) == "version"
+    v3_long = bytearray(frame) + b"\0" * 8  # a future layout of another length
+    v3_long[4] = 3
+    assert codec.check(with_crc(v3_long)) == "version"
+    # a version-1 frame (40-byte header, no run id): refused as "version", whatever its length
+    v1 = struct.pack("<4sBBBBQQqd2d2d", MAGIC_STATE, 1, KIND_STATE, 2, 0, 5, 1, -1, 0.0, 0, 0, 0, 0)
+    assert codec.check(v1 + zlib.crc32(v1).to_bytes(4, "little")) == "version"
     for other in (1, 3, 7):
         assert codec.check(bytes(StateCodec(other).encode(state_msg(other)))) == "joints"
     # joint count byte lies (same length): still "joints"
@@ -163,12 +222,69 @@ def test_version_joints_kind_nonfinite() -> None:
     mc.tau[0] = np.nan
     assert CmdCodec(2).check(bytes(CmdCodec(2).encode(mc))) == "nonfinite"
     big = state_msg(2)
-    big.q[:] = [1.7976931348623157e308, -1.7976931348623157e308]
-    assert codec.check(bytes(StateCodec(2).encode(big))) is None
+    big.q[:] = [DBL_MAX, -DBL_MAX]
+    assert codec.check(bytes(StateCodec(2).encode(big))) == "implausible"
+    assert StateCodec(2, ANY).check(bytes(StateCodec(2).encode(big))) is None  # finite: only the bounds refuse it
+
+
+def test_run_id_mismatch_is_foreign() -> None:
+    ours, theirs = FramePolicy(run_id=7), FramePolicy(run_id=8)
+    m = state_msg(2)
+    rx = Receiver(StateCodec(2, ours), FrameChecker(2, policy=ours))
+    out = StateMsg(2)
+    assert not rx.feed(bytes(StateCodec(2, theirs).encode(m)), out)
+    assert not rx.feed(bytes(StateCodec(2).encode(m)), out)  # run id 0
+    assert not rx.feed(bytes(StateCodec(3, theirs).encode(state_msg(3))), out)  # another run and joint count
+    assert rx.counters.foreign == 3 and rx.counters.total_rejected() == 0 and out.seq == -1
+    assert rx.feed(bytes(StateCodec(2, ours).encode(m)), out) and out.seq == m.seq
+    # a command of a stale run on the plant's side
+    assert CmdCodec(2, ours).check(bytes(CmdCodec(2, theirs).encode(cmd_msg(2)))) == FOREIGN
+    big = FramePolicy(run_id=U64_MAX)
+    assert CmdCodec(2, big).check(bytes(CmdCodec(2, big).encode(cmd_msg(2)))) is None
+    with pytest.raises(ValueError, match="run_id"):
+        FramePolicy(run_id=2**64)
+
+
+@pytest.mark.parametrize("field,limit", [("q", 2.0), ("dq", 30.0), ("tau", 400.0)])
+def test_each_bound_is_implausible_beyond_and_accepted_at_it(field: str, limit: float) -> None:
+    pol = FramePolicy(max_abs_q=2.0, max_abs_dq=30.0, max_abs_tau=400.0)
+    is_state = field != "tau"
+    codec = StateCodec(2, pol) if is_state else CmdCodec(2, pol)
+    for value, want in ((limit, None), (-limit, None), (np.nextafter(limit, np.inf), "implausible"),
+                        (-np.nextafter(limit, np.inf), "implausible"), (1e300, "implausible"), (5e-324, None)):
+        m = state_msg(2) if is_state else cmd_msg(2)
+        for arr in ((m.q, m.dq) if is_state else (m.tau,)):
+            arr[:] = 0.0
+        getattr(m, field)[1] = value
+        assert codec.check(bytes(codec.encode(m))) == want, (field, value)
+    # an implausible value and a non-finite one in the same frame: "nonfinite" (checked first)
+    m = state_msg(2) if is_state else cmd_msg(2)
+    getattr(m, field)[0] = 1e300
+    (m.dq if is_state else m.tau)[1] = np.nan
+    assert codec.check(bytes(codec.encode(m))) == "nonfinite"
+    # the bound of one group does not leak into the other: dq may exceed max_abs_q
+    if field == "dq":
+        m = state_msg(2)
+        m.q[:], m.dq[:] = 1.0, 29.0
+        assert codec.check(bytes(codec.encode(m))) is None
+
+
+def test_default_bounds_are_the_policy_defaults() -> None:
+    m = state_msg(2)
+    m.q[0] = 1000.0
+    m.dq[0] = 1e4
+    assert StateCodec(2).check(bytes(StateCodec(2).encode(m))) is None
+    m.q[0] = 1000.5
+    assert StateCodec(2).check(bytes(StateCodec(2).encode(m))) == "implausible"
+    c = cmd_msg(2)
+    c.tau[:] = [1e6, -1e6]
+    assert CmdCodec(2).check(bytes(CmdCodec(2).encode(c))) is None
+    c.tau[1] = -2e6
+    assert CmdCodec(2).check(bytes(CmdCodec(2).encode(c))) == "implausible"
 
 
 def test_all_codec_kinds_are_base_kinds() -> None:
-    assert {"short", "corrupt", "version", "joints", "nonfinite"} <= set(REJECT_KINDS)
+    assert {"short", "corrupt", "version", "joints", "nonfinite", "implausible", "seq_jump"} <= set(REJECT_KINDS)
 
 
 # -- sequence and age ---------------------------------------------------------------------------
@@ -192,15 +308,56 @@ def test_checker_sequence_rules() -> None:
     assert c.foreign == 1 and c.rejected["short"] == 1 and c.total_rejected() == 4
 
 
+def test_seq_jump_is_rejected_and_never_adopted() -> None:
+    ck = FrameChecker(2, policy=FramePolicy(max_seq_jump=10))
+    c = ck.counters
+    assert ck.check(100, 0) is None
+    assert ck.check(111, 0) == "seq_jump" and ck.last_seq == 100  # 11 ahead: beyond the window
+    assert ck.check(U64_MAX, 0) == "seq_jump" and ck.last_seq == 100
+    assert ck.check(101, 0) is None  # the real sender goes on as if nothing happened
+    assert ck.check(111, 0) is None and c.seq_gaps == 9  # exactly 10 ahead: inside, a gap of 9
+    assert (c.accepted, c.rejected["seq_jump"]) == (3, 2)
+    # the default window is bus.max_seq_jump's default
+    d = FrameChecker(2)
+    assert d.check(0, 0) is None and d.check(1001, 0) == "seq_jump" and d.check(1000, 0) is None
+
+
+def test_first_frame_sets_the_baseline_below_2_63() -> None:
+    ck = FrameChecker(2, policy=FramePolicy(max_seq_jump=10))
+    # a sender that started long before us: its first seq is adopted
+    assert ck.check(FIRST_SEQ_LIMIT, 0) == "seq_jump" and ck.last_seq == -1
+    assert ck.check(U64_MAX, 0) == "seq_jump" and ck.last_seq == -1
+    assert ck.check(FIRST_SEQ_LIMIT - 1, 0) is None and ck.last_seq == 2**63 - 1
+    ck.reset()
+    assert ck.check(123_456_789, 0) is None and ck.check(123_456_790, 0) is None
+    assert ck.counters.accepted == 3 and ck.counters.rejected["seq_jump"] == 2 and ck.counters.seq_gaps == 0
+
+
+def test_codec_seq_extremes_through_the_receiver() -> None:
+    # a state with seq 2**64 - 1 decodes (never raises), is refused, and the controller's answer encodes
+    rx = Receiver(StateCodec(2), FrameChecker(2))
+    out, m = StateMsg(2), state_msg(2)
+    m.seq = U64_MAX
+    assert not rx.feed(bytes(StateCodec(2).encode(m)), out) and rx.counters.rejected["seq_jump"] == 1
+    m.seq = 5
+    assert rx.feed(bytes(StateCodec(2).encode(m)), out) and out.seq == 5
+    cmd = cmd_msg(2)
+    cmd.state_seq = U64_MAX  # what a port that bypassed the checker could hand the loop
+    assert CmdCodec(2).check(bytes(CmdCodec(2).encode(cmd))) is None
+
+
 def test_checker_stale() -> None:
     ck = FrameChecker(2, stale_ns=1_000_000)
     now = 10**12
     assert ck.check(1, now - 1_000_000, now) is None  # exactly at the limit: fresh
     assert ck.check(2, now - 1_000_001, now) == "stale"
     assert ck.check(2, now, now) is None
-    assert ck.check(3, time.monotonic_ns()) is None  # default now: CLOCK_MONOTONIC
-    assert ck.check(4, time.monotonic_ns() - 10**9) == "stale"
-    assert ck.counters.rejected["stale"] == 2 and ck.counters.accepted == 3
+    assert ck.check(3, now + 1_000_001, now) == "stale"  # from the future (one host): forged or broken
+    assert ck.check(3, now + 1_000_000, now) is None
+    assert ck.check(4, U64_MAX, now) == "stale"
+    assert ck.check(4, time.monotonic_ns()) is None  # default now: CLOCK_MONOTONIC
+    assert ck.check(5, time.monotonic_ns() - 10**9) == "stale"
+    assert ck.counters.rejected["stale"] == 4 and ck.counters.accepted == 4
 
 
 def test_receiver_loads_only_accepted_frames() -> None:
@@ -251,9 +408,18 @@ def test_encode_allocates_nothing() -> None:
             sc.encode(sm)
             cc.encode(cm)
 
+    bad = state_msg(2, seq=2**41)
+    bad.q[0] = 1e9
+    rejected = [bytes(sc.encode(bad)), bytes(StateCodec(2, FramePolicy(run_id=3)).encode(sm)), frame[:50],
+                bytes(StateCodec(2, ANY).encode(bad))[:-1] + b"\0"]
+    sm.seq = 2**42  # a seq jump
+    rejected.append(bytes(sc.encode(sm)))
+
     def decode(k: int) -> None:
         for _ in range(k):
             rx.feed(frame, out)
+            for r in rejected:
+                rx.feed(r, out)
 
     encode(100)
     decode(100)
@@ -269,7 +435,9 @@ def test_encode_allocates_nothing() -> None:
     finally:
         tracemalloc.stop()
     assert after_encode == before
-    assert after_20k == after_10k  # decoding does not grow either
+    # decoding (accepted and each kind of rejection) keeps nothing per frame: 60,000 more frames, the
+    # same memory but for the few int objects the counters and fields hold at the time (< 256 bytes)
+    assert abs(after_20k - after_10k) < 256
 
 
 # -- in-process link ----------------------------------------------------------------------------
@@ -348,6 +516,43 @@ def test_inproc_wait_times_out() -> None:
     assert not plant.wait_cmd(CmdMsg(2), 0.05)
     assert 0.05 <= time.monotonic() - t0 < 1.0
     # a rejected frame does not end the wait early as a success
-    plant.inject(b"\0" * 60)
+    plant.inject(b"\0" * CmdCodec(2).size)
     assert not plant.wait_cmd(CmdMsg(2), 0.02)
     assert plant.counters.rejected["corrupt"] == 1
+
+
+def test_inproc_pair_gives_both_ends_the_policy() -> None:
+    pol = FramePolicy(run_id=42, max_seq_jump=5, max_abs_tau=10.0, max_abs_q=3.0)
+    ctrl, plant = inproc_pair(2, pol)
+    assert ctrl.codec.run_id == plant.codec.run_id == 42
+    st, cmd, got_s, got_c = state_msg(2, seq=0), cmd_msg(2, seq=0), StateMsg(2), CmdMsg(2)
+    cmd.tau[:] = [1.0, -1.0]
+    plant.send_state(st)
+    assert ctrl.poll_state(got_s)
+    ctrl.send_cmd(cmd)
+    assert plant.poll_cmd(got_c)
+    # frames of another run (run id 0) are foreign on both ends
+    plant.inject(bytes(CmdCodec(2).encode(cmd_msg(2, seq=1))))
+    ctrl.inject(bytes(StateCodec(2).encode(state_msg(2, seq=1))))
+    assert not plant.poll_cmd(got_c) and not ctrl.poll_state(got_s)
+    assert plant.counters.foreign == 1 and ctrl.counters.foreign == 1
+    # the bounds and the window are the policy's on both ends
+    cmd.seq, cmd.tau[:] = 1, [11.0, 0.0]
+    ctrl.send_cmd(cmd)
+    assert not plant.poll_cmd(got_c) and plant.counters.rejected["implausible"] == 1
+    cmd.seq, cmd.tau[:] = 7, [1.0, 0.0]
+    ctrl.send_cmd(cmd)
+    assert not plant.poll_cmd(got_c) and plant.counters.rejected["seq_jump"] == 1
+    st.seq, st.q[:] = 1, [3.5, 0.0]
+    plant.send_state(st)
+    assert not ctrl.poll_state(got_s) and ctrl.counters.rejected["implausible"] == 1
+    # a 16 MB frame on the slot is counted from its length, never copied into the receiver's buffer
+    ctrl.inject(MAGIC_STATE + bytes([VERSION]) + bytes(16 * 2**20))
+    assert not ctrl.poll_state(got_s) and ctrl.counters.rejected["short"] == 1
+    assert len(ctrl._end.copy) == StateCodec(2).size
+    for c in (ctrl.counters, plant.counters):
+        assert c.frames() == c.accepted + c.total_rejected() + c.foreign
+    assert (ctrl.counters.frames(), plant.counters.frames()) == (4, 4)
+    # the default policy: run id 0 on both ends
+    a, b = inproc_pair(2)
+    assert a.codec.run_id == b.codec.run_id == 0 and a._end.rx.checker.max_jump == 1000

@@ -22,6 +22,8 @@ from telemetry.mcap_read import read_log
 FIELDS = ("t", "q", "dq", "q_ref", "dq_ref", "s", "omega", "psi", "xi", "eps", "tau", "singular", "shifting")
 # Generous watchdogs for tests on a shared 2-core VM: they assert outcomes, not timing.
 LOOSE = ["--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"]
+# Separate nodes, or a third process on the bus, need the bus without per-run credentials.
+OPEN_BUS = ["--set", 'bus.zenoh.auth="none"']
 
 
 def free_port() -> int:
@@ -45,17 +47,20 @@ def test_lockstep_over_zenoh_is_bit_identical_to_in_process(tmp_path: Path):
     r1 = subprocess.run(rtctrl("sim", *common, "--out", str(a)), capture_output=True, text=True, timeout=60)
     r2 = subprocess.run(rtctrl("sim", "--bus", "zenoh", *common, "--out", str(b)), capture_output=True, text=True,
                         timeout=120)
-    assert r1.returncode == 0, r1.stderr
-    assert r2.returncode == 0, r2.stderr
+    # the exit status is the audit's verdict of the same rows (paper-case2's burst: violations, 1)
+    assert r1.returncode in (0, 1) and not r1.stderr.strip(), r1.stderr
+    assert r2.returncode == r1.returncode, r2.stderr
     la, lb = read_log(a), read_log(b)
     assert len(la.rows) == len(lb.rows) == 12200
     for f in FIELDS:
         assert np.array_equal(la.rows[f], lb.rows[f], equal_nan=True), f
     # the burst at 12 s is in the compared span, and the control events agree too (the bus run
-    # adds its closing bus_counters / loop_summary records)
-    bus_only = {"bus_counters", "loop_summary"}
+    # adds its closing bus_counters / loop_summary records and the plant's own plant_* summaries)
+    def bus_only(kind: str) -> bool:
+        return kind in ("bus_counters", "loop_summary") or kind.startswith("plant_")
+
     assert [(e["tick"], e["kind"], e["joint"]) for e in la.events] == \
-           [(e["tick"], e["kind"], e["joint"]) for e in lb.events if e["kind"] not in bus_only]
+           [(e["tick"], e["kind"], e["joint"]) for e in lb.events if not bus_only(e["kind"])]
     assert {"bus_counters", "loop_summary"} <= {e["kind"] for e in lb.events}
     assert la.wall_start_ns is not None and lb.wall_start_ns is not None  # both record when they started
 
@@ -99,7 +104,9 @@ def test_short_realtime_run_end_to_end(tmp_path: Path):
     p = subprocess.run(rtctrl("run", "--duration", "2", "--out", str(out), *LOOSE, *bus_args(free_port())),
                        capture_output=True, text=True, timeout=90)
     after = time.time_ns()
-    assert p.returncode == 0, p.stdout + p.stderr
+    # the exit status is the audit's verdict: 1 if this loaded host made the loop overrun
+    assert p.returncode in (0, 1) and "rt-ctrl: fault" not in p.stderr, p.stdout + p.stderr
+    assert "exit: duration reached" in p.stdout
     assert "loop: wake-up lateness" in p.stdout and "bus:" in p.stdout
     log = read_log(out)
     assert not log.truncated
@@ -151,9 +158,9 @@ def test_plant_killed_controller_faults_with_one_line(tmp_path: Path):
 
 def test_controller_killed_plant_holds_safe_torque():
     port = free_port()
-    plant = subprocess.Popen(rtctrl("plant", *bus_args(port), "--set", "safety.command_timeout_ms=50"),
+    plant = subprocess.Popen(rtctrl("plant", *bus_args(port), *OPEN_BUS, "--set", "safety.command_timeout_ms=50"),
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    ctrl = subprocess.Popen(rtctrl("ctrl", "--duration", "60", "--no-log", *bus_args(port), *LOOSE),
+    ctrl = subprocess.Popen(rtctrl("ctrl", "--duration", "60", "--no-log", *bus_args(port), *LOOSE, *OPEN_BUS),
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         time.sleep(6.0)
@@ -175,13 +182,14 @@ def test_controller_killed_plant_holds_safe_torque():
 def test_garbage_from_a_third_process_is_counted_and_the_run_goes_on(tmp_path: Path):
     port = free_port()
     out = tmp_path / "g.mcap"
-    run = subprocess.Popen(rtctrl("run", "--duration", "4", "--out", str(out), *LOOSE, *bus_args(port)),
+    run = subprocess.Popen(rtctrl("run", "--duration", "4", "--out", str(out), *LOOSE, *OPEN_BUS, *bus_args(port)),
                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     time.sleep(2.0)
     inj = subprocess.run([sys.executable, str(Path(__file__).with_name("_zenoh_peer.py")), "inject",
                           f"tcp/127.0.0.1:{port}", "arm", "2"], capture_output=True, text=True, timeout=60)
     out_s, err = run.communicate(timeout=90)
-    assert run.returncode == 0, out_s + err
+    assert run.returncode in (0, 1) and "rt-ctrl: fault" not in err, out_s + err  # 1: overruns on a loaded host
+    assert "exit: duration reached" in out_s, out_s
     assert inj.returncode == 0, inj.stderr
     bus = [ln for ln in out_s.splitlines() if ln.strip().startswith("bus:")][0]
     assert "rejected 0 " not in bus, bus
@@ -196,3 +204,241 @@ def test_a_stale_or_lagging_state_is_used_at_its_own_time() -> None:
     assert state_time(10, 105, 100, dt) == 5 * dt  # a plant that fell 5 periods behind
     assert state_time(10, 111, 100, dt) == 10 * dt  # never ahead of the tick
     assert state_time(0, 100, 100, dt) == 0.0
+
+
+# -- one frame cannot stop or crash the controller; a bus error is a fault --------------------------------
+
+import threading  # noqa: E402
+
+import pytest  # noqa: E402
+
+from rt_ctrl.node import NodeError, one_line, run_lockstep, run_realtime, wait_first_state  # noqa: E402
+from rt_ctrl.rt import StopFlag  # noqa: E402
+from rt_ctrl.transport.base import (  # noqa: E402
+    CTRL_FAULT,
+    CTRL_STOPPING,
+    PLANT_STOPPING,
+    CmdMsg,
+    ControllerPort,
+    Counters,
+    FramePolicy,
+    StateMsg,
+)
+from rt_ctrl.transport.codec import U64_MAX, CmdCodec, StateCodec  # noqa: E402
+from rt_ctrl.transport.inproc import InprocControllerPort, inproc_pair  # noqa: E402
+
+N = 2
+RT_SETS = ["safety.state_timeout_ms=1000", "safety.command_timeout_ms=1000"]  # outcomes, not timing
+
+
+def _run(duration: float = 0.3):
+    return build(load_config("paper-case1", RT_SETS, duration=duration))
+
+
+class ScriptedPlant(threading.Thread):
+    """A plant on a real in-process port that follows the reference exactly, one state per period (1 kHz)."""
+
+    def __init__(self, port, ref) -> None:
+        super().__init__(daemon=True)
+        self.port, self.ref, self.halt = port, ref, threading.Event()
+
+    def run(self) -> None:
+        st, k, t0 = StateMsg(N), 0, time.monotonic()
+        while not self.halt.is_set():
+            st.q[:], st.dq[:] = self.ref.at(k * 1e-3)
+            st.seq, st.t = k, k * 1e-3
+            self.port.send_state(st)
+            k += 1
+            time.sleep(max(0.0, t0 + k * 1e-3 - time.monotonic()))
+
+
+class HostilePort(InprocControllerPort):
+    """The real in-process controller port; at chosen polls a forged frame goes through its receiver
+    (the codec and the sequence rules) before the slot is polled, as if a third process had sent it
+    just then (deterministic: the plant's next state cannot overwrite it first)."""
+
+    def __init__(self, pair_args, forge) -> None:
+        super().__init__(*pair_args)
+        self.forge, self.polls = forge, 0
+
+    def poll_state(self, out: StateMsg) -> bool:
+        self.polls += 1
+        frame = self.forge(self.polls, self._end.rx.checker.last_seq)
+        if frame is not None and self._end.rx.feed(frame, out):
+            return True
+        return super().poll_state(out)
+
+
+def test_forged_and_hostile_states_neither_stop_nor_crash_the_real_time_loop():
+    pol = FramePolicy(run_id=77)
+    run, plant_run = _run(0.4), _run(0.4)
+    ctrl_real, pport = inproc_pair(N, pol, stale_ns=10**9)
+    theirs = StateCodec(N, FramePolicy(run_id=78))
+    ours = StateCodec(N, pol)
+
+    def frame(codec, seq, flags=PLANT_STOPPING, q=0.0, stamp=None):
+        s = StateMsg(N)
+        s.seq, s.flags, s.q[:], s.stamp_ns = seq, flags, q, time.monotonic_ns() if stamp is None else stamp
+        return bytes(codec.encode(s))
+
+    plan = {  # poll -> forged frame (given the controller's last accepted seq)
+        50: lambda last: frame(theirs, last + 1),  # STOPPING from another run: foreign
+        60: lambda last: frame(StateCodec(N), last + 1),  # run id 0: foreign
+        70: lambda last: frame(ours, last + 10**6),  # STOPPING far ahead: seq_jump, never adopted
+        80: lambda last: frame(ours, U64_MAX),  # the seq that crashed the loop in issue 9
+        90: lambda last: frame(ours, max(0, last - 5)),  # a replay: out_of_order
+        100: lambda last: frame(ours, last + 1, 0, 1e300),  # q = 1e300: implausible
+        110: lambda last: frame(ours, last + 1, stamp=U64_MAX),  # from the future: stale
+        120: lambda last: frame(ours, last + 1)[:-1] + bytes(16 * 2**20),  # 16 MB: short
+        130: lambda last: b"\xff" * 64,  # garbage: foreign
+    }
+    port = HostilePort((N, ctrl_real._tx, ctrl_real._end.slot, 10**9, pol),
+                       lambda k, last: plan[k](last) if k in plan else None)
+    plant = ScriptedPlant(pport, plant_run.ref)
+    plant.start()
+    try:
+        rep = run_realtime(run, port, None, stop=StopFlag())
+    finally:
+        plant.halt.set()
+        plant.join(5.0)
+    assert rep.exit_reason == "duration reached" and not rep.fault, (rep.exit_reason, rep.fault)
+    c = port.counters
+    assert c.foreign == 3 and c.accepted > 200
+    for kind in ("seq_jump", "out_of_order", "implausible", "stale", "short"):
+        want = 2 if kind == "seq_jump" else 1
+        assert c.rejected[kind] == want, (kind, c.as_dict())
+    counted = [e["detail"] for e in rep.events if e["kind"] == "bus_counters"][0]
+    assert "seq_jump=2" in counted and "implausible=1" in counted and "foreign=3" in counted
+    assert np.isfinite(rep.state_age_ns).all() and rep.state_age_ns.max() < 10**9
+
+
+def test_only_a_stopping_state_that_passes_every_check_stops_the_loop():
+    pol = FramePolicy(run_id=77)
+    run, plant_run = _run(1.0), _run(1.0)
+    ctrl_real, pport = inproc_pair(N, pol)
+    ours = StateCodec(N, pol)
+
+    def forge(k: int, last: int) -> bytes | None:
+        if k != 50:
+            return None
+        s = StateMsg(N)
+        s.seq, s.flags, s.stamp_ns = last + 1, PLANT_STOPPING, time.monotonic_ns()
+        return bytes(ours.encode(s))
+
+    port = HostilePort((N, ctrl_real._tx, ctrl_real._end.slot, None, pol), forge)
+    plant = ScriptedPlant(pport, plant_run.ref)
+    plant.start()
+    try:
+        rep = run_realtime(run, port, None, stop=StopFlag())
+    finally:
+        plant.halt.set()
+        plant.join(5.0)
+    assert rep.exit_reason == "plant stopped" and not rep.fault
+    assert port.polls == 50 and port.counters.total_rejected() == 0
+
+
+class ScriptPort(ControllerPort):
+    """A controller port that decodes each state with the real codec alone, without the sequence rules:
+    whatever the codec can decode reaches the loop (seq and stamp up to 2**64 - 1). Each command is
+    encoded by the real command codec and decoded back. `fail` = (method, call number) raises there."""
+
+    def __init__(self, ref, hostile=None, fail=None) -> None:
+        self.ref, self.hostile, self.fail = ref, hostile or {}, fail
+        self.tx, self.rx, self.cmd_tx, self.cmd_rx = StateCodec(N), StateCodec(N), CmdCodec(N), CmdCodec(N)
+        self.counters = Counters()
+        self.calls = {"poll_state": 0, "send_cmd": 0, "wait_state": 0}
+        self.k = 0
+        self.sent: list[CmdMsg] = []
+
+    def _maybe_fail(self, what: str) -> None:
+        self.calls[what] += 1
+        if self.fail is not None and self.fail[0] == what and self.calls[what] >= self.fail[1]:
+            raise OSError("link down:\nthe adapter went away")
+
+    def _state(self, out: StateMsg) -> bool:
+        s = StateMsg(N)
+        s.q[:], s.dq[:] = self.ref.at(self.k * 1e-3)
+        s.seq, s.t, s.stamp_ns = self.k, self.k * 1e-3, time.monotonic_ns()
+        for name, value in self.hostile.get(self.calls["poll_state"], {}).items():
+            setattr(s, name, value)
+        self.k += 1
+        assert self.rx.decode_into(bytes(self.tx.encode(s)), out) is None
+        return True
+
+    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+        self._maybe_fail("wait_state")
+        return self._state(out)
+
+    def poll_state(self, out: StateMsg) -> bool:
+        self._maybe_fail("poll_state")
+        return self._state(out)
+
+    def send_cmd(self, cmd: CmdMsg) -> None:
+        self._maybe_fail("send_cmd")
+        got = CmdMsg(N)
+        assert self.cmd_rx.decode_into(bytes(self.cmd_tx.encode(cmd)), got) is None
+        self.sent.append(got)
+
+
+def test_any_decoded_state_is_answered_and_the_loop_runs_on():
+    hostile = {40: {"seq": U64_MAX}, 41: {"stamp_ns": U64_MAX}, 42: {"stamp_ns": 0}, 43: {"seq": 2**63},
+               44: {"cmd_seq": U64_MAX, "t": 1e300}}
+    run = _run(0.2)
+    port = ScriptPort(_run(0.2).ref, hostile)
+    t_start = time.monotonic_ns()
+    rep = run_realtime(run, port, None, stop=StopFlag())
+    assert rep.exit_reason == "duration reached" and not rep.fault and rep.bus_errors == 0
+    answered = [c.state_seq for c in port.sent]
+    assert U64_MAX in answered and 2**63 in answered  # cmd.state_seq = st.seq went out unchanged
+    assert port.cmd_tx.tx_fixed == 0  # nothing had to be clamped
+    seqs = [c.seq for c in port.sent]
+    assert seqs == list(range(len(seqs)))  # one command seq per frame: the plant's window never sees a jump
+    assert port.sent[-1].flags == CTRL_STOPPING
+    ages = rep.state_age_ns
+    assert ages.dtype == np.int64 and ages.min() == -(2**63 - 1)  # stamp 2**64 - 1: clamped, not overflowed
+    assert ages.max() >= t_start  # stamp 0: as old as CLOCK_MONOTONIC
+
+
+@pytest.mark.parametrize("what", ["poll_state", "send_cmd"])
+def test_a_bus_error_in_the_loop_is_a_fault_with_one_line_and_the_safe_torque(what: str):
+    run = _run(0.3)
+    port = ScriptPort(_run(0.3).ref, fail=(what, 60))
+    rep = run_realtime(run, port, None, stop=StopFlag())
+    assert rep.fault.startswith(f"bus error in {what} at t = ") and "\n" not in rep.fault
+    assert "OSError: link down: the adapter went away" in rep.fault
+    faults = [e for e in rep.events if e["kind"] == "fault"]
+    assert len(faults) == 1 and faults[0]["detail"] == rep.fault
+    summary = [e["detail"] for e in rep.events if e["kind"] == "loop_summary"][0]
+    if what == "poll_state":  # the safe stop still went out
+        assert rep.bus_errors == 1 and "safe torque commanded" in rep.fault
+        last = port.sent[-1]
+        assert last.flags == CTRL_FAULT | CTRL_STOPPING
+        assert np.array_equal(last.tau, np.array(run.cfg.safety.safe_torque, float) * np.ones(N))
+        assert "bus_errors=1" in summary
+    else:  # the send that failed and the safe stop after it
+        assert rep.bus_errors == 2 and "could not be sent" in rep.fault and "bus_errors=2" in summary
+        assert all(not c.flags & CTRL_STOPPING for c in port.sent)
+
+
+def test_a_bus_error_while_waiting_for_the_first_state_is_one_line():
+    port = ScriptPort(_run(0.1).ref, fail=("wait_state", 1))
+    with pytest.raises(NodeError) as ei:
+        wait_first_state(port, StateMsg(N), 1.0, StopFlag())
+    assert "\n" not in str(ei.value)
+    assert str(ei.value).endswith("OSError: link down: the adapter went away")
+    assert one_line(ValueError("a\n  b"), 5) == "Valu…"
+
+
+def test_a_bus_error_in_lock_step_is_a_fault():
+    class LockStepPort(ScriptPort):
+        def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+            self._maybe_fail("wait_state")
+            self.k = len(self.sent)  # state k answers command k - 1
+            return self._state(out)
+
+    run = _run(0.1)
+    port = LockStepPort(_run(0.1).ref, fail=("send_cmd", 30))
+    rep, rows = run_lockstep(run, port, None, stop=StopFlag())
+    assert rep.fault.startswith("bus error in send_cmd") and rep.exit_reason == rep.fault
+    assert rep.ticks == 29 and len(rows) == 29 and rep.bus_errors == 2
+    assert [e["kind"] for e in rep.events].count("fault") == 1

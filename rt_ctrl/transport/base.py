@@ -40,6 +40,16 @@ class FramePolicy:
     max_abs_dq: float = 1e4  # safety.max_abs_dq, rad/s
     max_abs_tau: float = 1e6  # safety.max_abs_tau, N·m
 
+    def __post_init__(self) -> None:
+        if isinstance(self.run_id, bool) or not isinstance(self.run_id, int) or not 0 <= self.run_id < 2**64:
+            raise ValueError(f"run_id must be an integer 0..2**64-1, got {self.run_id!r}")
+        if isinstance(self.max_seq_jump, bool) or not isinstance(self.max_seq_jump, int) or self.max_seq_jump < 1:
+            raise ValueError(f"max_seq_jump must be an integer >= 1, got {self.max_seq_jump!r}")
+        for name in ("max_abs_q", "max_abs_dq", "max_abs_tau"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not v > 0:  # NaN fails too; inf = no bound
+                raise ValueError(f"{name} must be a number > 0, got {v!r}")
+
     @classmethod
     def from_config(cls, cfg: Any) -> FramePolicy:
         """From an rt_ctrl.config.Config (bus.run_id, bus.max_seq_jump, safety.max_abs_*)."""
@@ -59,6 +69,10 @@ class Counters:
 
     def total_rejected(self) -> int:
         return sum(self.rejected.values())
+
+    def frames(self) -> int:
+        """Every frame counted: accepted + rejected (any kind) + foreign."""
+        return self.accepted + self.total_rejected() + self.foreign
 
     def as_dict(self) -> dict[str, int]:
         return {"accepted": self.accepted, "seq_gaps": self.seq_gaps, "foreign": self.foreign, **self.rejected}

@@ -1,40 +1,55 @@
 """Binary frames of the controller-plant link, and their checks (docs/wire-format.md).
 
-A frame is a fixed little-endian layout: a 40-byte header, the float64 payload, a CRC32.
+A frame is a fixed little-endian layout: a 48-byte header, the float64 payload, a CRC32.
 Encoders write into one preallocated buffer; decoders copy the received bytes into their own
 preallocated buffer and check them there, so the hot path allocates (almost) nothing.
 
 Checking runs in two stages. `FrameCodec.check` looks at the bytes alone (length, magic, CRC,
-version, kind, joint count, finiteness); `FrameChecker.check` applies the sequence and age rules.
-Only a frame that passes both is loaded into the caller's message (`Receiver.feed` does all three).
+version, run id, joint count, finiteness, physical bounds); `FrameChecker.check` applies the
+sequence and age rules. Only a frame that passes both is loaded into the caller's message
+(`Receiver.feed` does all three). Neither the encoders nor the decoders raise on any input:
+an encoder clamps what the wire cannot carry, a decoder returns why it refused.
 """
 
 from __future__ import annotations
 
+import numbers
+import operator
 import struct
+import sys
 import time
 import zlib
 from math import isfinite
+from typing import Any
 
 import numpy as np
 
-from rt_ctrl.transport.base import CmdMsg, Counters, StateMsg
+from rt_ctrl.transport.base import CmdMsg, Counters, FramePolicy, StateMsg
 
-VERSION = 1
+VERSION = 2
 KIND_STATE = 1
 KIND_CMD = 2
 MAGIC_STATE = b"RTCS"
 MAGIC_CMD = b"RTCC"
 MAX_JOINTS = 255
 
-# magic, version, kind, n_joints, flags, seq, stamp_ns, ref_seq, t
-HEADER = struct.Struct("<4sBBBBQQqd")
-HEADER_SIZE = HEADER.size  # 40
+# magic, version, kind, n_joints, flags, run_id, seq, stamp_ns, ref_seq, t
+HEADER = struct.Struct("<4sBBBBQQQQd")
+HEADER_SIZE = HEADER.size  # 48
 CRC = struct.Struct("<I")
 CRC_SIZE = CRC.size  # 4
 # zlib.crc32 over a frame including its own little-endian CRC always gives this constant.
 CRC_RESIDUE = 0x2144DF1C
 FOREIGN = "foreign"  # not one of REJECT_KINDS: counted in Counters.foreign
+
+U64_MAX = 2**64 - 1
+FLAGS_MASK = 0x7F  # bits 0-6 of the flags byte: the sender's flags (PLANT_* / CTRL_*)
+FLAG_NO_REF = 0x80  # bit 7: the frame answers nothing (the message's ref -1); the ref_seq field is 0
+# The first frame after start or reset() may carry any seq below this (a sender that started
+# earlier is fine); no sender counting from 0 gets there, and every accepted seq stays an int64.
+FIRST_SEQ_LIMIT = 2**63
+_DBL_MAX = sys.float_info.max
+_NDBL_MAX = -_DBL_MAX
 
 
 def frame_size(kind: int, n: int) -> int:
@@ -43,16 +58,66 @@ def frame_size(kind: int, n: int) -> int:
     return HEADER_SIZE + 8 * per_joint * n + CRC_SIZE
 
 
+def _clamp_int(v: Any, lo: int, hi: int) -> int:
+    """v as an int in lo..hi: clamped; a real number is truncated (±inf to the ends); anything else (NaN,
+    a string, None) is lo."""
+    try:
+        i = operator.index(v)
+    except Exception:  # noqa: BLE001 - not an integer: a real number, or nothing
+        if not isinstance(v, numbers.Real):
+            return lo
+        try:
+            f = float(v)
+        except Exception:  # noqa: BLE001
+            return lo
+        if f != f:
+            return lo
+        if not isfinite(f):
+            return hi if f > 0 else lo
+        i = int(f)
+    return lo if i < lo else hi if i > hi else i
+
+
+def _flag_bits(v: Any) -> int:
+    """The bits of `flags` the wire carries: the low 7 of the integer (a real truncated first; else 0)."""
+    try:
+        return operator.index(v) & FLAGS_MASK
+    except Exception:  # noqa: BLE001 - not an integer
+        if isinstance(v, numbers.Real) and isfinite(v):
+            return int(v) & FLAGS_MASK
+        return 0
+
+
+def _as_float(v: Any) -> float:
+    """v as a float: a real too large for a double becomes ±inf, anything else NaN (receivers reject both)."""
+    if not isinstance(v, numbers.Real):
+        return float("nan")
+    try:
+        return float(v)
+    except OverflowError:
+        return float("inf") if v > 0 else float("-inf")
+    except Exception:  # noqa: BLE001
+        return float("nan")
+
+
+def _bounds(x: float) -> tuple[float, float]:
+    """A policy bound as (-b, b) for the checks, b at most DBL_MAX so that ±inf and NaN always fail."""
+    b = min(float(x), _DBL_MAX)
+    return -b, b
+
+
 class FrameCodec:
-    """Encoder and structural checker of one frame kind with n joints (use StateCodec/CmdCodec)."""
+    """Encoder and checker of one frame kind with n joints (use StateCodec/CmdCodec)."""
 
     kind: int = 0
     magic: bytes = b""
     per_joint: int = 0
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, policy: FramePolicy | None = None) -> None:
         if not 1 <= n <= MAX_JOINTS:
             raise ValueError(f"joint count must be 1..{MAX_JOINTS}, got {n}")
+        self.policy = policy = FramePolicy() if policy is None else policy
+        self.run_id = policy.run_id
         self.n = n
         self.size = frame_size(self.kind, n)
         self._m = self.per_joint * n  # float64 payload values
@@ -61,12 +126,18 @@ class FrameCodec:
         self.tx = bytearray(self.size)
         self._tx_body = memoryview(self.tx)[: self._body]
         self._tx_pay = np.frombuffer(self.tx, dtype="<f8", count=self._m, offset=HEADER_SIZE)
+        self.tx_fixed = 0  # encodes that had to clamp or replace a field the wire cannot carry as given
         # receive side
         self.rx = bytearray(self.size)
         self._rx_pay = np.frombuffer(self.rx, dtype="<f8", count=self._m, offset=HEADER_SIZE)
-        self._rx_vals = struct.Struct(f"<{self._m}d")  # for the finite check (no FP warnings)
+        self._rx_vals = struct.Struct(f"<{self._m}d")  # the whole payload (classifying a refusal)
+        self._rx_group = struct.Struct(f"<{n}d")  # one n-value group: q, dq or tau
+        self._off_b = HEADER_SIZE + 8 * n  # dq (state frames only)
         self._tx_a, self._tx_b = self._tx_pay[:n], self._tx_pay[n:]  # q, dq (state) or tau, empty (cmd)
         self._rx_a, self._rx_b = self._rx_pay[:n], self._rx_pay[n:]
+        # (lo, hi) of the first value group (q or tau) and the second (dq; None for a command)
+        self._lim_a: tuple[float, float] = (_NDBL_MAX, _DBL_MAX)
+        self._lim_b: tuple[float, float] | None = None
         # fields of the last frame that passed check()
         self.seq = -1
         self.stamp_ns = 0
@@ -77,61 +148,100 @@ class FrameCodec:
 
     # -- encode -------------------------------------------------------------------------------
 
-    def _pack(self, flags: int, seq: int, stamp_ns: int, ref_seq: int, t: float) -> bytearray:
+    def _pack(self, flags: Any, seq: Any, stamp_ns: Any, ref_seq: Any, t: Any) -> bytearray:
         try:
-            HEADER.pack_into(self.tx, 0, self.magic, VERSION, self.kind, self.n, flags, seq, stamp_ns, ref_seq, t)
-        except struct.error:
-            raise ValueError(f"cannot encode: seq {seq} and stamp_ns {stamp_ns} must be 0..2**64-1, ref_seq "
-                             f"{ref_seq} >= -1, flags {flags} 0..255") from None
+            if ref_seq >= 0:
+                f, ref = flags & FLAGS_MASK, ref_seq
+            else:
+                f, ref = (flags & FLAGS_MASK) | FLAG_NO_REF, 0
+            HEADER.pack_into(self.tx, 0, self.magic, VERSION, self.kind, self.n, f, self.run_id, seq, stamp_ns,
+                             ref, t)
+        except Exception:  # noqa: BLE001 - a field the wire cannot carry as given: clamp it
+            self._pack_clamped(flags, seq, stamp_ns, ref_seq, t)
         CRC.pack_into(self.tx, self._body, zlib.crc32(self._tx_body))
         return self.tx
 
+    def _pack_clamped(self, flags: Any, seq: Any, stamp_ns: Any, ref_seq: Any, t: Any) -> None:
+        """The slow path of _pack: every field brought into its wire range (docs/wire-format.md)."""
+        self.tx_fixed += 1
+        ref = _clamp_int(ref_seq, -1, U64_MAX)
+        f = _flag_bits(flags)
+        if ref < 0:
+            f, ref = f | FLAG_NO_REF, 0
+        HEADER.pack_into(self.tx, 0, self.magic, VERSION, self.kind, self.n, f, self.run_id,
+                         _clamp_int(seq, 0, U64_MAX), _clamp_int(stamp_ns, 0, U64_MAX), ref, _as_float(t))
+
+    def _poison(self) -> None:
+        """A payload that cannot be written as float64[n] is sent as NaN: every receiver rejects it."""
+        self.tx_fixed += 1
+        self._tx_pay.fill(np.nan)
+
     # -- decode -------------------------------------------------------------------------------
 
-    def check(self, buf: bytes | bytearray) -> str | None:
+    def check(self, buf: bytes | bytearray | memoryview) -> str | None:
         """Check a received frame; None if sound (fields kept in self, payload in self.rx), else why not.
 
-        Returns one of REJECT_KINDS "short", "corrupt", "version", "joints", "nonfinite", or
-        FOREIGN for bytes that are not an rt-ctrl frame of this kind at all.
+        Returns one of REJECT_KINDS "short", "corrupt", "version", "joints", "nonfinite",
+        "implausible", or FOREIGN for bytes that are not an rt-ctrl frame of this kind and this
+        run at all. Never raises.
         """
-        size = len(buf)
-        if size != self.size:
-            return self._misfit(buf, size)
-        self.rx[:] = buf
-        if zlib.crc32(self.rx) != CRC_RESIDUE:
+        try:
+            size = len(buf)
+            if size != self.size:  # before any copy: a 16 MB payload costs no more than a short one
+                return self._misfit(buf, size)
+            rx = self.rx
+            rx[:] = buf
+        except Exception:  # noqa: BLE001 - not a bytes-like object
+            return FOREIGN
+        if zlib.crc32(rx) != CRC_RESIDUE:
             return "corrupt"
-        magic, version, kind, n, flags, seq, stamp_ns, ref_seq, t = HEADER.unpack_from(self.rx)
+        magic, version, kind, n, flags, run_id, seq, stamp_ns, ref_seq, t = HEADER.unpack_from(rx)
         self.n_rx = n
         if magic != self.magic or kind != self.kind:
             return "corrupt"
         if version != VERSION:
             return "version"
+        if run_id != self.run_id:
+            return FOREIGN
         if n != self.n:
             return "joints"
-        if not isfinite(t):
+        # One comparison per value is both checks: NaN and ±inf fail it as well (the bounds are finite).
+        if not _NDBL_MAX <= t <= _DBL_MAX:
             return "nonfinite"
+        lo, hi = self._lim_a
+        for v in self._rx_group.unpack_from(rx, HEADER_SIZE):
+            if not lo <= v <= hi:
+                return self._refusal()
+        if self._lim_b is not None:
+            lo, hi = self._lim_b
+            for v in self._rx_group.unpack_from(rx, self._off_b):
+                if not lo <= v <= hi:
+                    return self._refusal()
+        self.seq = seq
+        self.stamp_ns = stamp_ns
+        self.ref_seq = -1 if flags & FLAG_NO_REF else ref_seq
+        self.t = t
+        self.flags = flags & FLAGS_MASK
+        return None
+
+    def _refusal(self) -> str:
+        """A payload value failed its bound: "nonfinite" if any value is NaN or ±inf, else "implausible"."""
         for v in self._rx_vals.unpack_from(self.rx, HEADER_SIZE):
             if not isfinite(v):
                 return "nonfinite"
-        self.seq = seq
-        self.stamp_ns = stamp_ns
-        self.ref_seq = ref_seq
-        self.t = t
-        self.flags = flags
-        return None
+        return "implausible"
 
-    def _misfit(self, buf: bytes | bytearray, size: int) -> str:
-        """Classify a frame whose length is not ours."""
-        if buf[:4] != self.magic:
+    def _misfit(self, buf: bytes | bytearray | memoryview, size: int) -> str:
+        """Classify a frame whose length is not ours (only its first bytes are read, nothing is copied)."""
+        if size < 4 or bytes(buf[:4]) != self.magic:
             return FOREIGN
         if size < 8:
             return "short"
         self.n_rx = n = buf[6]
         if buf[4] != VERSION:
             return "version"
-        if (n != self.n and buf[5] == self.kind and size == frame_size(self.kind, n)
-                and zlib.crc32(buf) == CRC_RESIDUE):
-            return "joints"
+        if n != self.n and buf[5] == self.kind and size == frame_size(self.kind, n) and zlib.crc32(buf) == CRC_RESIDUE:
+            return FOREIGN if int.from_bytes(buf[8:16], "little") != self.run_id else "joints"
         return "short"
 
 
@@ -142,10 +252,18 @@ class StateCodec(FrameCodec):
     magic = MAGIC_STATE
     per_joint = 2
 
+    def __init__(self, n: int, policy: FramePolicy | None = None) -> None:
+        super().__init__(n, policy)
+        self._lim_a = _bounds(self.policy.max_abs_q)
+        self._lim_b = _bounds(self.policy.max_abs_dq)
+
     def encode(self, msg: StateMsg) -> bytearray:
-        """Encode into the preallocated buffer and return it (valid until the next encode)."""
-        self._tx_a[...] = msg.q
-        self._tx_b[...] = msg.dq
+        """Encode into the preallocated buffer and return it (valid until the next encode). Never raises."""
+        try:
+            self._tx_a[...] = msg.q
+            self._tx_b[...] = msg.dq
+        except Exception:  # noqa: BLE001 - not n float64 values: refuse the payload
+            self._poison()
         return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.cmd_seq, msg.t)
 
     def load(self, out: StateMsg) -> None:
@@ -158,7 +276,7 @@ class StateCodec(FrameCodec):
         out.t = self.t
         out.flags = self.flags
 
-    def decode_into(self, buf: bytes | bytearray, out: StateMsg) -> str | None:
+    def decode_into(self, buf: bytes | bytearray | memoryview, out: StateMsg) -> str | None:
         """Check `buf` and, if sound, load it into `out`; returns None or the rejection kind."""
         why = self.check(buf)
         if why is None:
@@ -173,9 +291,16 @@ class CmdCodec(FrameCodec):
     magic = MAGIC_CMD
     per_joint = 1
 
+    def __init__(self, n: int, policy: FramePolicy | None = None) -> None:
+        super().__init__(n, policy)
+        self._lim_a = _bounds(self.policy.max_abs_tau)
+
     def encode(self, msg: CmdMsg) -> bytearray:
-        """Encode into the preallocated buffer and return it (valid until the next encode)."""
-        self._tx_a[...] = msg.tau
+        """Encode into the preallocated buffer and return it (valid until the next encode). Never raises."""
+        try:
+            self._tx_a[...] = msg.tau
+        except Exception:  # noqa: BLE001 - not n float64 values: refuse the payload
+            self._poison()
         return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.state_seq, msg.t)
 
     def load(self, out: CmdMsg) -> None:
@@ -187,7 +312,7 @@ class CmdCodec(FrameCodec):
         out.t = self.t
         out.flags = self.flags
 
-    def decode_into(self, buf: bytes | bytearray, out: CmdMsg) -> str | None:
+    def decode_into(self, buf: bytes | bytearray | memoryview, out: CmdMsg) -> str | None:
         """Check `buf` and, if sound, load it into `out`; returns None or the rejection kind."""
         why = self.check(buf)
         if why is None:
@@ -198,13 +323,20 @@ class CmdCodec(FrameCodec):
 class FrameChecker:
     """Sequence and age rules for one receiving direction; counts everything in `counters`.
 
-    Accepts only seq > the last accepted seq (== is "repeated", < is "out_of_order"); with
-    `stale_ns` set, a frame whose stamp is more than stale_ns behind now (CLOCK_MONOTONIC, so
-    only meaningful on one host) is "stale". A jump of k > 1 adds k - 1 to seq_gaps.
+    Accepts only seq > the last accepted seq (== is "repeated", < is "out_of_order") and at most
+    `policy.max_seq_jump` ahead of it (further is "seq_jump": rejected and never adopted, so one
+    forged or corrupt-but-valid huge seq cannot lock the real sender out). The first frame (after
+    start or reset()) sets the baseline with any seq below FIRST_SEQ_LIMIT (2**63): the sender may
+    have started long before this receiver. With `stale_ns` set, a frame whose stamp is more than
+    stale_ns away from now (CLOCK_MONOTONIC, so only meaningful on one host), behind or ahead, is
+    "stale". A jump of k > 1 adds k - 1 to seq_gaps.
     """
 
-    def __init__(self, n: int, stale_ns: int | None = None, counters: Counters | None = None) -> None:
+    def __init__(self, n: int, stale_ns: int | None = None, counters: Counters | None = None,
+                 policy: FramePolicy | None = None) -> None:
         self.n = n
+        self.policy = FramePolicy() if policy is None else policy
+        self.max_jump = self.policy.max_seq_jump
         self.stale_ns = None if stale_ns is None else int(stale_ns)
         self.counters = Counters() if counters is None else counters
         self._rejected = self.counters.rejected
@@ -215,7 +347,8 @@ class FrameChecker:
         if self.stale_ns is not None:
             if now_ns is None:
                 now_ns = time.monotonic_ns()
-            if now_ns - stamp_ns > self.stale_ns:
+            age = now_ns - stamp_ns
+            if age > self.stale_ns or age < -self.stale_ns:
                 self._rejected["stale"] += 1
                 return "stale"
         last = self.last_seq
@@ -223,7 +356,14 @@ class FrameChecker:
             why = "repeated" if seq == last else "out_of_order"
             self._rejected[why] += 1
             return why
-        if last >= 0 and seq > last + 1:
+        if last < 0:
+            if seq >= FIRST_SEQ_LIMIT:
+                self._rejected["seq_jump"] += 1
+                return "seq_jump"
+        elif seq - last > self.max_jump:
+            self._rejected["seq_jump"] += 1
+            return "seq_jump"
+        elif seq > last + 1:
             self.counters.seq_gaps += seq - last - 1
         self.last_seq = seq
         self.counters.accepted += 1
@@ -249,8 +389,8 @@ class Receiver:
         self.checker = checker
         self.counters = checker.counters
 
-    def feed(self, buf: bytes | bytearray, out: StateMsg | CmdMsg) -> bool:
-        """Check one received frame; load it into `out` and return True if accepted."""
+    def feed(self, buf: bytes | bytearray | memoryview, out: StateMsg | CmdMsg) -> bool:
+        """Check one received frame; load it into `out` and return True if accepted (counted either way)."""
         codec = self.codec
         why = codec.check(buf)
         if why is None:
@@ -261,6 +401,3 @@ class Receiver:
             return False
         self.checker.reject(why)
         return False
-
-
-

@@ -10,7 +10,7 @@ from __future__ import annotations
 import threading
 import time
 
-from rt_ctrl.transport.base import CmdMsg, ControllerPort, Counters, PlantPort, StateMsg
+from rt_ctrl.transport.base import CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
 from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec
 
 
@@ -38,18 +38,23 @@ class _End:
         self.copy = bytearray(len(slot.buf))
         self.seen = 0
 
-    def _take(self) -> bool:
+    def _take(self, out: StateMsg | CmdMsg) -> bool:
+        """True when a new frame of our length was copied out; a frame of another length (injected) is
+        checked and counted in place, from its first bytes only, and never copied."""
         # caller holds slot.cond
         slot = self.slot
         if slot.version == self.seen:
             return False
         self.seen = slot.version
+        if len(slot.buf) != len(self.copy):
+            self.rx.feed(slot.buf, out)  # never accepted: the length is not a frame's
+            return False
         self.copy[:] = slot.buf
         return True
 
     def poll(self, out: StateMsg | CmdMsg) -> bool:
         with self.slot.cond:
-            fresh = self._take()
+            fresh = self._take(out)
         return fresh and self.rx.feed(self.copy, out)
 
     def wait(self, out: StateMsg | CmdMsg, timeout_s: float) -> bool:
@@ -57,10 +62,10 @@ class _End:
         cond = self.slot.cond
         while True:
             with cond:
-                while not self._take():
+                while not self._take(out):
                     left = deadline - time.monotonic()
                     if left <= 0 or not cond.wait(left):
-                        if not self._take():
+                        if not self._take(out):
                             return False
                         break
             if self.rx.feed(self.copy, out):
@@ -70,11 +75,11 @@ class _End:
 class InprocControllerPort(ControllerPort):
     """Controller side of an in-process link."""
 
-    def __init__(self, n: int, tx: _Slot, rx: _Slot, stale_ns: int | None) -> None:
+    def __init__(self, n: int, tx: _Slot, rx: _Slot, stale_ns: int | None, policy: FramePolicy | None = None) -> None:
         self.n = n
-        self.codec = CmdCodec(n)
+        self.codec = CmdCodec(n, policy)
         self._tx = tx
-        self._end = _End(rx, Receiver(StateCodec(n), FrameChecker(n, stale_ns)))
+        self._end = _End(rx, Receiver(StateCodec(n, policy), FrameChecker(n, stale_ns, policy=policy)))
         self.counters: Counters = self._end.rx.counters
         self.stamp_on_send = True  # write CLOCK_MONOTONIC into cmd.stamp_ns at send
 
@@ -101,11 +106,11 @@ class InprocControllerPort(ControllerPort):
 class InprocPlantPort(PlantPort):
     """Plant side of an in-process link."""
 
-    def __init__(self, n: int, tx: _Slot, rx: _Slot, stale_ns: int | None) -> None:
+    def __init__(self, n: int, tx: _Slot, rx: _Slot, stale_ns: int | None, policy: FramePolicy | None = None) -> None:
         self.n = n
-        self.codec = StateCodec(n)
+        self.codec = StateCodec(n, policy)
         self._tx = tx
-        self._end = _End(rx, Receiver(CmdCodec(n), FrameChecker(n, stale_ns)))
+        self._end = _End(rx, Receiver(CmdCodec(n, policy), FrameChecker(n, stale_ns, policy=policy)))
         self.counters: Counters = self._end.rx.counters
         self.stamp_on_send = True  # write CLOCK_MONOTONIC into state.stamp_ns at send
 
@@ -129,8 +134,11 @@ class InprocPlantPort(PlantPort):
         self._end.slot.put(frame)
 
 
-def inproc_pair(n: int, stale_ns: int | None = None) -> tuple[InprocControllerPort, InprocPlantPort]:
-    """A connected (controller port, plant port) pair for n joints."""
+def inproc_pair(n: int, policy: FramePolicy | None = None,
+                stale_ns: int | None = None) -> tuple[InprocControllerPort, InprocPlantPort]:
+    """A connected (controller port, plant port) pair for n joints; both ends use `policy` (None: the defaults)."""
+    policy = FramePolicy() if policy is None else policy
     state = _Slot(StateCodec(n).size)
     cmd = _Slot(CmdCodec(n).size)
-    return InprocControllerPort(n, cmd, state, stale_ns), InprocPlantPort(n, state, cmd, stale_ns)
+    return (InprocControllerPort(n, cmd, state, stale_ns, policy),
+            InprocPlantPort(n, state, cmd, stale_ns, policy))
