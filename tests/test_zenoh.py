@@ -171,11 +171,14 @@ def test_poll_cost_and_wait_timeout(endpoint: str) -> None:
             state.seq = i
             plant.send_state(state)
             time.sleep(0.002)
-            t0 = time.perf_counter_ns()
-            got = ctrl.poll_state(out)
-            dt = time.perf_counter_ns() - t0
-            if got:  # (rarely the frame is still on its way)
-                one.append(dt)
+            for _ in range(500):  # on a loaded host the frame may still be on its way: poll again (bounded)
+                t0 = time.perf_counter_ns()
+                got = ctrl.poll_state(out)
+                dt = time.perf_counter_ns() - t0
+                if got:
+                    one.append(dt)
+                    break
+                time.sleep(0.001)
         assert len(one) > 250
         one_us = np.median(one) / 1e3
         print(f"poll_state: empty {empty_us:.2f} us; one frame waiting, after 2 ms idle: {one_us:.2f} us (median)")
