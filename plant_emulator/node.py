@@ -6,21 +6,35 @@ publishes the state sampled at the period start (as its sensor measures it, `pla
 `plant.encoder_bits`), latches the newest valid command at `rt.apply_phase` of the period
 (zero-order hold; the previous command holds until then), and integrates the period. A command
 older than `safety.command_timeout_ms` trips the watchdog: the safe torque is held until
-commands come back.
+commands come back, or for at most `safety.orphan_hold_s`: then the controller is taken for
+gone and the node ends (exit 1). With no first command within `run.startup_timeout_s` it ends
+too (exit 1). Both timeouts need the wall time and as many loop periods (a pause of the whole
+host is not a missing controller).
 
 Lock-step mode: publishes state k (measured), waits for the command answering it, integrates one
 period with the plant's lock-step timing (`Plant.advance`: `plant.delay_periods`,
 `plant.apply_phase`, as `rt-ctrl sim` in one process), publishes state k + 1. Each side re-sends
 its last message when the other is silent for `bus.resend_ms`, so a lost frame does not stall
-the run (a re-sent state is the same measurement, not a new sample).
+the run (a re-sent state is the same measurement, not a new sample); no command for
+`run.startup_timeout_s` ends it (exit 1).
+
+Exit status (`main_exit`): 0 only when the controller stopped the plant (its STOPPING frame);
+1 when the controller is gone or never came (watchdog hold over, no first command, parent
+gone), 128 + the signal for SIGTERM/SIGINT, 1 for anything else. The process also writes one
+JSON line with its report and its bus counters to the file descriptor named by the
+environment variable RTCTRL_REPORT_FD, when set (the launcher reads it after the plant exits).
 """
 
 from __future__ import annotations
 
+import contextlib
+import json
+import os
+import signal
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
@@ -36,6 +50,15 @@ from rt_ctrl.transport.base import (
     StateMsg,
 )
 
+REPORT_FD_ENV = "RTCTRL_REPORT_FD"
+
+# PlantReport.status values
+STOPPED = "stopped"  # the controller's STOPPING frame: the only clean end
+ORPHANED = "orphaned"  # the controller went away (watchdog hold over, lock-step silence, parent gone)
+NO_CONTROLLER = "no_controller"  # no first command within the startup timeout
+SIGNALLED = "signal"  # SIGTERM / SIGINT
+PERIOD_LIMIT = "period_limit"  # max_periods reached (tests)
+
 
 @dataclass
 class PlantReport:
@@ -48,8 +71,32 @@ class PlantReport:
     watchdog_periods: int = 0
     resends: int = 0
     exit_reason: str = ""
+    status: str = ""  # one of STOPPED, ORPHANED, NO_CONTROLLER, SIGNALLED, PERIOD_LIMIT
+    signum: int = 0  # the signal that stopped it (status SIGNALLED)
+    counters: dict[str, int] = field(default_factory=dict)  # the plant port's bus counters (set by the launcher)
     messages: list[str] = field(default_factory=list)
     lateness_ns: list[int] = field(default_factory=list)
+
+    def exit_code(self) -> int:
+        """0 only for STOPPED; 128 + signum for a signal; 1 otherwise."""
+        if self.status == STOPPED:
+            return 0
+        if self.status == SIGNALLED and self.signum:
+            return 128 + self.signum
+        return 1
+
+    def as_dict(self) -> dict:
+        """The report without the per-period lateness list (for the JSON report line)."""
+        d = asdict(self)
+        d.pop("lateness_ns")
+        d["exit_code"] = self.exit_code()
+        return d
+
+
+def _signalled(rep: PlantReport, stop: StopFlag) -> None:
+    rep.status, rep.signum = SIGNALLED, stop.signum
+    name = signal.Signals(stop.signum).name if stop.signum else "a signal"
+    rep.exit_reason = f"stopped by {name}"
 
 
 def warm_up(plant: Plant, tau: np.ndarray, apply_phase: float) -> None:
@@ -66,8 +113,12 @@ def warm_up(plant: Plant, tau: np.ndarray, apply_phase: float) -> None:
 
 def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float, command_timeout_ms: float,
               safe_torque: np.ndarray, clock_factory: Callable, max_periods: int | None = None,
-              log: Callable[[str], None] = print, stop: StopFlag | None = None) -> PlantReport:
-    """The paced plant loop; returns when the controller says stop, on SIGTERM/SIGINT, or after max_periods.
+              log: Callable[[str], None] = print, stop: StopFlag | None = None,
+              orphan_hold_s: float | None = None, startup_timeout_s: float | None = None,
+              mono: Callable[[], int] = time.monotonic_ns) -> PlantReport:
+    """The paced plant loop; returns when the controller says stop, on SIGTERM/SIGINT, after max_periods,
+    after the watchdog held the safe torque for orphan_hold_s, or with no first command within
+    startup_timeout_s (None: no limit). `mono` is the clock of the timeouts (CLOCK_MONOTONIC ns).
 
     `apply_phase` is the latch point (`rt.apply_phase`); the plant's own lock-step timing
     (`plant.apply_phase`, `plant.delay_periods`) is not used here: the bus gives the real one.
@@ -92,13 +143,21 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
     quiet_periods = max(1, timeout_ns // clock.period_ns)
     quiet = 0
     limited = False
+    # The controller is gone after orphan_hold_s on the safe torque; it never came after startup_timeout_s.
+    # Each needs the wall time and as many periods of this loop.
+    hold_ns = None if orphan_hold_s is None else int(orphan_hold_s * 1e9)
+    hold_periods = 0 if hold_ns is None else max(1, hold_ns // clock.period_ns)
+    start_ns = None if startup_timeout_s is None else int(startup_timeout_s * 1e9)
+    start_periods = 0 if start_ns is None else max(1, start_ns // clock.period_ns)
+    trip_ns = trip_k = 0
     warm_up(plant, tau_hold, apply_phase)
     # The arm holds its initial state (brakes on) until the first command; its time starts then.
     k0: int | None = None
     clock.start()
+    begin_ns = mono()
     while not stop.flag and (max_periods is None or k < max_periods):
         late = clock.wait()
-        now = time.monotonic_ns()
+        now = mono()
         t = 0.0 if k0 is None else (k - k0) * dt
         plant.measure()
         st.q[:] = plant.q_meas
@@ -118,39 +177,53 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
         if port.poll_cmd(cmd):
             quiet = 0
             if cmd.flags & CTRL_STOPPING:
-                rep.exit_reason = "controller stopped"
+                rep.exit_reason, rep.status = "controller stopped", STOPPED
                 break
             tau_hold[:] = cmd.tau
             applied_seq = cmd.seq
             if k0 is None:
                 k0 = k
-            last_cmd_ns = time.monotonic_ns()  # local receive time (the sender's clock may differ)
+            last_cmd_ns = mono()  # local receive time (the sender's clock may differ)
             rep.commands += 1
             if cmd.state_seq < k:
                 rep.late_commands += 1
             if tripped:
                 tripped = False
                 log(f"plant: commands are back at t = {t:.3f} s (seq {cmd.seq}); watchdog cleared")
-        now = time.monotonic_ns()
+        now = mono()
         if last_cmd_ns and now - last_cmd_ns > timeout_ns and quiet >= quiet_periods:
             if not tripped:
                 tripped = True
+                trip_ns, trip_k = now, k
                 rep.watchdog_trips += 1
                 log(f"plant: no command for {(now - last_cmd_ns) / 1e6:.1f} ms (limit {command_timeout_ms:g} ms) "
                     f"at t = {t:.3f} s: holding the safe torque")
             tau_hold[:] = safe_torque
         if tripped:
             rep.watchdog_periods += 1
+            if hold_ns is not None and now - trip_ns >= hold_ns and k - trip_k >= hold_periods:
+                rep.status = ORPHANED
+                rep.exit_reason = (f"controller gone: no command for {(now - last_cmd_ns) / 1e6:.0f} ms; "
+                                   f"held the safe torque for {orphan_hold_s:g} s (safety.orphan_hold_s)")
+                break
+        elif k0 is None and start_ns is not None and now - begin_ns >= start_ns and k >= start_periods:
+            rep.status = NO_CONTROLLER
+            rep.exit_reason = (f"no command within {startup_timeout_s:g} s of the start (run.startup_timeout_s; "
+                               "is the controller running on this bus?)")
+            break
         if k0 is not None:
             limited = plant.step_latched(t, dt, tau_prev, tau_hold, apply_phase)
         k += 1
         clock.advance()
     rep.periods = k
-    if not rep.exit_reason:
-        rep.exit_reason = "stopped by signal" if stop.flag else "period limit"
+    if not rep.status:
+        if stop.flag:
+            _signalled(rep, stop)
+        else:
+            rep.status, rep.exit_reason = PERIOD_LIMIT, "period limit"
     st.flags = PLANT_STOPPING
     st.seq = k
-    st.stamp_ns = time.monotonic_ns()
+    st.stamp_ns = mono()
     port.send_state(st)
     return rep
 
@@ -182,7 +255,13 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
     while not stop.flag:
         if not port.wait_cmd(cmd, resend_ms * 1e-3):
             if time.monotonic() - last_heard > idle_timeout_s:
-                rep.exit_reason = f"no command for {idle_timeout_s:g} s"
+                if rep.commands:
+                    rep.status = ORPHANED
+                    rep.exit_reason = f"controller gone: no command for {idle_timeout_s:g} s"
+                else:
+                    rep.status = NO_CONTROLLER
+                    rep.exit_reason = (f"no command within {idle_timeout_s:g} s of the start "
+                                       "(is the controller running on this bus?)")
                 log(f"plant: {rep.exit_reason}; stopping")
                 break
             rep.resends += 1
@@ -190,7 +269,7 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
             continue
         last_heard = time.monotonic()
         if cmd.flags & CTRL_STOPPING:
-            rep.exit_reason = "controller stopped"
+            rep.exit_reason, rep.status = "controller stopped", STOPPED
             break
         if cmd.state_seq != k:
             continue  # an answer to an older state (a re-send crossed ours): ignore
@@ -201,13 +280,35 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
         plant.measure()
         publish()
     rep.periods = k
-    if not rep.exit_reason:
-        rep.exit_reason = "stopped by signal"
+    if not rep.status:
+        _signalled(rep, stop)
     return rep
 
 
+def write_report(rep: PlantReport, fd: int | None = None) -> bool:
+    """One JSON line {"plant": report} to fd (default: $RTCTRL_REPORT_FD); False when there is none."""
+    if fd is None:
+        raw = os.environ.get(REPORT_FD_ENV, "")
+        if not raw.isdigit():
+            return False
+        fd = int(raw)
+    data = (json.dumps({"plant": rep.as_dict()}) + "\n").encode()
+    try:
+        while data:
+            data = data[os.write(fd, data):]
+    except OSError:  # the launcher is gone or never asked: the stderr line still says it
+        return False
+    finally:
+        with contextlib.suppress(OSError):
+            os.close(fd)
+    return True
+
+
 def main_exit(rep: PlantReport) -> int:
+    """Say how the plant ended (one line on stderr, the JSON report to the launcher); the exit status."""
+    code = rep.exit_code()
     print(f"plant: {rep.exit_reason}; {rep.periods} periods, {rep.commands} commands, "
-          f"{rep.late_commands} late, {rep.watchdog_trips} watchdog trips, {rep.resends} re-sends",
-          file=sys.stderr)
-    return 0
+          f"{rep.late_commands} late, {rep.watchdog_trips} watchdog trips, {rep.resends} re-sends"
+          + ("" if code == 0 else f"; exit {code}"), file=sys.stderr, flush=True)
+    write_report(rep)
+    return code

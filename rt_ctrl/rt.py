@@ -14,7 +14,9 @@ import gc
 import os
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 CLOCK_MONOTONIC = 1
 TIMER_ABSTIME = 1
@@ -28,6 +30,41 @@ class _Timespec(ctypes.Structure):
 _libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
 _libc.clock_nanosleep.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.POINTER(_Timespec), ctypes.c_void_p]
 _libc.clock_nanosleep.restype = ctypes.c_int
+
+PR_SET_PDEATHSIG = 1
+
+
+def _resolve_prctl() -> Any:
+    """libc's prctl, looked up now, in the parent: a forked child must not dlopen or dlsym."""
+    try:
+        fn = _libc.prctl
+    except AttributeError:  # not Linux
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong, ctypes.c_ulong]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+_PRCTL = _resolve_prctl()
+
+
+def die_with_parent(parent_pid: int, sig: int = signal.SIGTERM) -> Callable[[], None]:
+    """A subprocess preexec_fn: the child gets `sig` when parent_pid dies, even by SIGKILL (Linux; else a no-op).
+
+    PR_SET_PDEATHSIG fires when the thread that forked the child ends, so fork from the thread
+    that lives as long as the process (the main thread). The child only calls the prctl resolved
+    before the fork, then compares its parent with parent_pid (taken before the fork): when the
+    parent died before prctl took effect, the child signals itself.
+    """
+
+    def preexec() -> None:
+        if _PRCTL is None:
+            return
+        _PRCTL(PR_SET_PDEATHSIG, int(sig), 0, 0, 0)
+        if os.getppid() != parent_pid:
+            os.kill(os.getpid(), int(sig))
+
+    return preexec
 
 
 @dataclass
@@ -167,12 +204,15 @@ class RateClock:
 
 
 class StopFlag:
-    """Set by SIGTERM/SIGINT (once installed); loops poll `flag`."""
+    """Set by SIGTERM/SIGINT (once installed); loops poll `flag`; `signum` is the signal that set it (0: none)."""
 
     def __init__(self) -> None:
         self.flag = False
+        self.signum = 0
 
-    def __call__(self, *_: object) -> None:
+    def __call__(self, signum: object = 0, *_: object) -> None:
+        if isinstance(signum, int) and not self.signum:
+            self.signum = signum
         self.flag = True
 
     @classmethod

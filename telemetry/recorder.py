@@ -10,9 +10,13 @@ Run by `start_recorder(...)` (the controller node's API) or by hand:
 The recorder drains the ring every `poll` seconds and ends when the producer marks
 the ring closed, on SIGTERM/SIGINT/SIGHUP, or when the producer is gone (its pid is
 dead or a zombie, or it stopped making progress for `stale` seconds after it had
-started). At the end it drains what is left, writes a `telemetry_drop` event and a
-`telemetry` metadata record with the dropped counts, closes every sink and exits 0
-(1 if a sink failed, 2 if it could not start). On stdout it prints one JSON line
+started; a producer stopped by SIGSTOP is not stale). At the end it drains what is left,
+writes a `telemetry_drop` event and a `telemetry` metadata record with the dropped counts,
+closes every sink and exits 0 (1 if a sink failed, 2 if it could not start, 3 if the disk was
+full). A sink that hits a full disk (ENOSPC, EFBIG from RLIMIT_FSIZE, EDQUOT) is a fault: the
+recorder says so once on stderr, stops writing to that sink (its file ends at the last
+complete chunk; `telemetry.mcap_read.read_log` recovers it), keeps draining the ring into the
+others, and names the fault in its summary (`"faults": [...]`). On stdout it prints one JSON line
 `{"ready": ...}` once it is recording and one JSON summary line at the end. A Rerun web
 sink made with keep_serving is only flushed then (the summary says `"serving": [URL]`)
 and keeps serving until SIGTERM/SIGINT/SIGHUP or the producer is gone.
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import errno
 import importlib
 import json
 import os
@@ -29,6 +34,7 @@ import select
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -37,7 +43,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from telemetry.mcap_sink import CLOCK_EVENT, McapSink, wall_start_from_detail
-from telemetry.ring import ShmRing
+from telemetry.ring import ShmRing, pid_alive, pid_state
+
+__all__ = ["Recorder", "RecorderHandle", "pid_alive", "start_recorder", "main"]
 
 DROP_EVENT = "telemetry_drop"
 LOST_EVENT = "producer_lost"
@@ -47,6 +55,9 @@ STATS_METADATA = "telemetry"
 EXIT_OK = 0
 EXIT_SINK_FAILED = 1
 EXIT_START_FAILED = 2
+EXIT_DISK_FULL = 3
+
+DISK_FULL_ERRNOS = {errno.ENOSPC: "ENOSPC", errno.EFBIG: "EFBIG", errno.EDQUOT: "EDQUOT"}
 
 # Runs first in the child: leave SCHED_FIFO before any import does real work, so a
 # recorder started from a real-time process never competes with the loop's class.
@@ -69,27 +80,6 @@ class Sink(Protocol):
     def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None: ...
 
     def close(self) -> None: ...
-
-
-def pid_alive(pid: int) -> bool:
-    """False when pid is gone or a zombie; True when alive or unknown (pid <= 0)."""
-    if pid <= 0:
-        return True
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        pass
-    try:
-        with open(f"/proc/{pid}/stat", "rb") as fh:
-            stat = fh.read()
-    except FileNotFoundError:
-        return not os.path.isdir("/proc/self")
-    except OSError:
-        return True
-    state = stat[stat.rfind(b")") + 2 :][:1]
-    return state not in (b"Z", b"X")
 
 
 class Recorder:
@@ -123,6 +113,8 @@ class Recorder:
         self.dropped_events = 0
         self.sink_errors = 0
         self._failed: set[int] = set()
+        self._dead: set[int] = set()  # sinks on a full disk: not written any more
+        self.faults: list[str] = []
         self._stop = ""
         self.serving: list[Any] = []  # sinks finish() left serving (keep_serving web viewers)
 
@@ -163,13 +155,12 @@ class Recorder:
             fn = getattr(sink, "set_wall_start_ns", None)
             if fn is None:
                 continue
+            if i in self._dead:
+                continue
             try:
                 fn(ns)
             except Exception as exc:
-                self.sink_errors += 1
-                if i not in self._failed:
-                    self._failed.add(i)
-                    print(f"recorder: {type(sink).__name__}.set_wall_start_ns failed: {exc}", file=self.log, flush=True)
+                self.sink_error(i, "set_wall_start_ns", exc)
 
     def _event(self, t: float, kind: str, joint: int, detail: str, tick: int) -> None:
         self._fan("write_event", t, kind, joint, detail, tick)
@@ -177,13 +168,39 @@ class Recorder:
 
     def _fan(self, method: str, *args: Any) -> None:
         for i, sink in enumerate(self.sinks):
+            if i in self._dead:
+                continue
             try:
                 getattr(sink, method)(*args)
             except Exception as exc:  # a failing sink never stops the others
-                self.sink_errors += 1
-                if i not in self._failed:
-                    self._failed.add(i)
-                    print(f"recorder: {type(sink).__name__}.{method} failed: {exc}", file=self.log, flush=True)
+                self.sink_error(i, method, exc)
+
+    def sink_error(self, i: int, method: str, exc: BaseException) -> None:
+        """Count a sink's failure; a full disk is a fault and ends that sink's writing (said once)."""
+        self.sink_errors += 1
+        sink = self.sinks[i]
+        code = DISK_FULL_ERRNOS.get(getattr(exc, "errno", None) or 0)
+        if code is not None and i not in self._dead:
+            self._dead.add(i)
+            self._failed.add(i)
+            where = getattr(sink, "path", None) or type(sink).__name__
+            why = getattr(exc, "strerror", None) or exc
+            fault = f"disk full: writing {where}: {why} ({code}) after about {self.rows} rows; the log ends there"
+            self.faults.append(fault)
+            print(f"recorder: {fault}", file=self.log, flush=True)
+        elif i not in self._failed:
+            self._failed.add(i)
+            print(f"recorder: {type(sink).__name__}.{method} failed: {exc}", file=self.log, flush=True)
+
+    def thread_error(self, args: Any) -> None:
+        """threading.excepthook: a sink's own thread (e.g. McapSink's flusher) failed: count it, no traceback."""
+        name = args.thread.name if args.thread is not None else "?"
+        for i, sink in enumerate(self.sinks):
+            if args.thread is not None and getattr(sink, "_thread", None) is args.thread:
+                self.sink_error(i, f"thread {name}", args.exc_value)
+                return
+        self.sink_errors += 1
+        print(f"recorder: thread {name} failed: {args.exc_value}", file=self.log, flush=True)
 
     # -- main loop -----------------------------------------------------------------
 
@@ -211,7 +228,10 @@ class Recorder:
                 elif not pid_alive(self.producer_pid):
                     reason = LOST_EVENT
                 elif self.stale_s is not None and moving and now - last_change > self.stale_s:
-                    reason = STALE_EVENT
+                    if pid_state(self.producer_pid) in ("T", "t"):  # stopped (SIGSTOP) or traced: it may go on
+                        last_change = now
+                    else:
+                        reason = STALE_EVENT
                 elif got < self.batch:
                     time.sleep(self.poll_s)
         except Exception as exc:  # e.g. a corrupt ring: still finish the files
@@ -242,12 +262,11 @@ class Recorder:
         stats = self.stats()
         for i, sink in enumerate(self.sinks):
             add = getattr(sink, "add_metadata", None)
-            if add is not None:
+            if add is not None and i not in self._dead:
                 try:
-                    add(STATS_METADATA, {k: str(v) for k, v in stats.items()})
+                    add(STATS_METADATA, {k: str(v) for k, v in stats.items() if k != "faults"})
                 except Exception as exc:
-                    self.sink_errors += 1
-                    print(f"recorder: {type(sink).__name__}.add_metadata failed: {exc}", file=self.log, flush=True)
+                    self.sink_error(i, "add_metadata", exc)
             try:
                 if getattr(sink, "keep_serving", False) and not reason.startswith(("error", "signal")):
                     sink.finish()  # a web viewer: everything sent, still serving (see serve())
@@ -255,9 +274,9 @@ class Recorder:
                 else:
                     sink.close()
             except Exception as exc:
-                self.sink_errors += 1
-                self._failed.add(i)
-                print(f"recorder: {type(sink).__name__}.close failed: {exc}", file=self.log, flush=True)
+                if i in self._dead:  # its disk is full: closing fails again, already said
+                    continue
+                self.sink_error(i, "close", exc)
 
     def serve(self) -> None:
         """Keep the sinks left serving by finish() (web viewers) up until SIGTERM/SIGINT/SIGHUP or the
@@ -284,7 +303,14 @@ class Recorder:
             "end": self.end,
             "ring_capacity": self.ring.capacity,
             "sink_errors": self.sink_errors,
+            "faults": list(self.faults),
         }
+
+    def exit_code(self) -> int:
+        """EXIT_DISK_FULL after a full disk, EXIT_SINK_FAILED after another sink error, else EXIT_OK."""
+        if self.faults:
+            return EXIT_DISK_FULL
+        return EXIT_SINK_FAILED if self.sink_errors else EXIT_OK
 
 
 # ---------------------------------------------------------------------------
@@ -533,6 +559,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     for sig in (signal.SIGTERM, signal.SIGINT, signal.SIGHUP):
         signal.signal(sig, on_signal)
+    # A file over RLIMIT_FSIZE: EFBIG from write() (a disk-full fault), not death by SIGXFSZ.
+    with contextlib.suppress(AttributeError, ValueError, OSError):
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     with contextlib.suppress(AttributeError, OSError):
         if os.sched_getscheduler(0) != os.SCHED_OTHER:
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
@@ -590,6 +619,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_START_FAILED
 
     rec = Recorder(ring, sinks, poll_s=args.poll_ms * 1e-3, stale_s=args.stale_s or None)
+    threading.excepthook = rec.thread_error  # a sink thread's failure: one line and a fault, no traceback
     for reason in pending:
         rec.request_stop(reason)
     ring.set_consumer(os.getpid())
@@ -603,7 +633,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         end["serving"] = [getattr(s, "url", "") for s in rec.serving]
     _say(end)
     rec.serve()
-    return EXIT_SINK_FAILED if rec.sink_errors else EXIT_OK
+    return rec.exit_code()
 
 
 if __name__ == "__main__":

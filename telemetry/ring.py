@@ -16,6 +16,10 @@ Layout of the segment (all words int64, little-endian):
 
 head and tail count rows ever written and consumed; slot = index % capacity.
 
+Names and leftovers. A ring's name is `rtctrl-<pid>-<random>` (the creating pid), so a ring
+left by a killed run (SIGKILL runs no cleanup) is recognised by its dead pid: `stale_rings()`
+lists them and `remove_stale_rings()` unlinks them (the launcher does at every start).
+
 Memory ordering. The producer writes a row, then stores head + 1; the consumer
 loads head, then copies the rows below it, then stores the new tail. Each index is
 one aligned 8-byte store, which is atomic on x86-64, and x86-64 (TSO) keeps stores
@@ -33,6 +37,8 @@ from __future__ import annotations
 import contextlib
 import mmap
 import os
+import re
+import secrets
 import sys
 from multiprocessing.shared_memory import SharedMemory
 
@@ -77,6 +83,10 @@ EVENT_DTYPE = np.dtype(
     [("t", "<f8"), ("tick", "<i8"), ("joint", "<i8"), ("kind", f"S{KIND_BYTES}"), ("detail", f"S{DETAIL_BYTES}")]
 )
 assert EVENT_DTYPE.itemsize == 160
+
+NAME_PREFIX = "rtctrl-"
+SHM_DIR = "/dev/shm"
+_NAME_RE = re.compile(r"^rtctrl-(\d+)-[0-9a-f]+$")
 
 DEFAULT_CAPACITY = 1 << 15  # 32.8 s of rows at 1 kHz
 DEFAULT_EV_CAPACITY = 1024
@@ -150,6 +160,103 @@ def _clip(text: str, size: int) -> bytes:
 
 def _align(n: int, a: int = 64) -> int:
     return (n + a - 1) // a * a
+
+
+def pid_alive(pid: int) -> bool:
+    """False when pid is gone or a zombie; True when alive or unknown (pid <= 0)."""
+    if pid <= 0:
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        pass
+    return pid_state(pid) not in ("Z", "X", "")
+
+
+def pid_state(pid: int) -> str:
+    """The process state letter from /proc (R, S, T, Z, ...); "" when the process is gone, "?" if unknown."""
+    try:
+        with open(f"/proc/{pid}/stat", "rb") as fh:
+            stat = fh.read()
+    except FileNotFoundError:
+        return "" if os.path.isdir("/proc/self") else "?"
+    except OSError:
+        return "?"
+    return stat[stat.rfind(b")") + 2 :][:1].decode("ascii", "replace") or "?"
+
+
+def ring_name(pid: int | None = None) -> str:
+    """A fresh ring name holding the creating pid: rtctrl-<pid>-<8 hex digits>."""
+    return f"{NAME_PREFIX}{os.getpid() if pid is None else int(pid)}-{secrets.token_hex(4)}"
+
+
+def ring_pid(name: str) -> int | None:
+    """The creating pid in a ring name made by ring_name, or None."""
+    m = _NAME_RE.match(name.lstrip("/"))
+    return int(m.group(1)) if m else None
+
+
+def stale_rings(directory: str = SHM_DIR) -> list[str]:
+    """Names of rings left by dead processes: rtctrl-<pid>-* whose pid is gone, owned by this user.
+
+    Also rings with the old default names (psm_*) whose header says they are rt-ctrl rings of a
+    dead producer. Never a ring of a live process.
+    """
+    try:
+        entries = list(os.scandir(directory))
+    except OSError:
+        return []
+    uid = os.getuid()
+    out: list[str] = []
+    for e in entries:
+        try:
+            if not e.is_file(follow_symlinks=False) or e.stat(follow_symlinks=False).st_uid != uid:
+                continue
+        except OSError:
+            continue
+        pid = ring_pid(e.name)
+        if pid is None and e.name.startswith("psm_"):
+            pid = _legacy_producer(e.path)
+        if pid is not None and pid > 0 and not pid_alive(pid):
+            out.append(e.name)
+    return sorted(out)
+
+
+def _legacy_producer(path: str) -> int | None:
+    """The producer pid in the header of an rt-ctrl ring at path (None when it is not one)."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_NOFOLLOW", 0))
+    except OSError:
+        return None
+    try:
+        head = os.pread(fd, 8 * (W_PRODUCER_PID + 1), 0)
+    except OSError:
+        return None
+    finally:
+        os.close(fd)
+    if len(head) < 8 * (W_PRODUCER_PID + 1):
+        return None
+    words = np.frombuffer(head, dtype="<i8")
+    return int(words[W_PRODUCER_PID]) if int(words[W_MAGIC]) == MAGIC else None
+
+
+def remove_stale_rings(directory: str = SHM_DIR) -> list[str]:
+    """Unlink the rings stale_rings finds; returns the names removed."""
+    removed = []
+    for name in stale_rings(directory):
+        try:
+            if directory == SHM_DIR:
+                import _posixshmem
+
+                _posixshmem.shm_unlink("/" + name)
+            else:
+                os.unlink(os.path.join(directory, name))
+        except (ImportError, OSError):
+            continue
+        removed.append(name)
+    return removed
 
 
 class _Mapping:
@@ -246,7 +353,7 @@ class ShmRing:
         cls, n_joints: int, capacity: int = DEFAULT_CAPACITY, name: str | None = None,
         ev_capacity: int = DEFAULT_EV_CAPACITY,
     ) -> ShmRing:
-        """Create a ring (producer side; this object unlinks it on close)."""
+        """Create a ring (producer side; this object unlinks it on close). The default name holds this pid."""
         n = _check_n(n_joints)
         capacity, ev_capacity = int(capacity), int(ev_capacity)
         if capacity < 1 or ev_capacity < 1:
@@ -255,7 +362,7 @@ class ShmRing:
         rows_off = HEADER_BYTES
         ev_off = _align(rows_off + capacity * dt.itemsize)
         size = ev_off + ev_capacity * EVENT_DTYPE.itemsize
-        shm = SharedMemory(name=name, create=True, size=size)
+        shm = SharedMemory(name=name or ring_name(), create=True, size=size)
         try:
             H = np.ndarray((HEADER_WORDS,), dtype=np.int64, buffer=shm.buf)
             # Touch every page now, so the loop never takes a first-touch page fault.
