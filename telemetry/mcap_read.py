@@ -66,12 +66,12 @@ _DATA_END = b"\x0f\x04\x00\x00\x00\x00\x00\x00\x00"
 _FOOTER_LEN = 9 + 20
 # Where a record may start after damage: a chunk (length < 2^40, uncompressed size < 2^32, a known
 # compression), a metadata record (name < 64 KiB) or DataEnd. Each candidate is then validated.
-_ANCHOR = re.compile(
-    rb"\x06[\x00-\xff]{5}\x00\x00\x00[\x00-\xff]{16}[\x00-\xff]{4}\x00\x00\x00\x00[\x00-\xff]{4}"
-    rb"(?:\x04\x00\x00\x00zstd|\x03\x00\x00\x00lz4|\x00\x00\x00\x00)"
-    rb"|\x0c[\x00-\xff]{5}\x00\x00\x00[\x00-\xff]{2}\x00\x00"
-    rb"|\x0f\x04\x00\x00\x00\x00\x00\x00\x00",
-    re.DOTALL,
+# Three patterns, each with a literal first byte, search faster than one alternation.
+_ANCHORS = (
+    re.compile(rb"\x06[\x00-\xff]{5}\x00\x00\x00[\x00-\xff]{16}[\x00-\xff]{4}\x00\x00\x00\x00[\x00-\xff]{4}"
+               rb"(?:\x04\x00\x00\x00zstd|\x03\x00\x00\x00lz4|\x00\x00\x00\x00)", re.DOTALL),
+    re.compile(rb"\x0c[\x00-\xff]{5}\x00\x00\x00[\x00-\xff]{2}\x00\x00", re.DOTALL),
+    re.compile(re.escape(_DATA_END)),
 )
 _WINDOW = 1 << 20
 
@@ -627,19 +627,19 @@ class _Reader:
         """Offset of the first record at or after start that proves itself valid, or None."""
         p = start
         while p < self.size:
-            buf = self.read(p, _WINDOW + 64)
+            buf = self.read(p, _WINDOW + 64)  # windows overlap by more than a candidate's pattern
             if not buf:
                 return None
-            last = p + len(buf) >= self.size
-            k = 0
+            limit = len(buf) if p + len(buf) >= self.size else _WINDOW
+            nxt = [pat.search(buf, 0) for pat in _ANCHORS]
             while True:
-                m = _ANCHOR.search(buf, k)
-                if m is None or (m.start() >= _WINDOW and not last):
+                live = [(m.start(), i) for i, m in enumerate(nxt) if m is not None and m.start() < limit]
+                if not live:
                     break
-                off = p + m.start()
-                if self.valid_anchor(off):
-                    return off
-                k = m.start() + 1
+                at, i = min(live)
+                if self.valid_anchor(p + at):
+                    return p + at
+                nxt[i] = _ANCHORS[i].search(buf, at + 1)
             p += _WINDOW
         return None
 

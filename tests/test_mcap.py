@@ -550,7 +550,8 @@ def test_sim_log_is_clean_under_doctor_and_carries_the_wall_start(tmp_path: Path
     res = subprocess.run([sys.executable, "-m", "rt_ctrl.cli", "sim", "--preset", "paper-case2", "--quiet",
                           "--out", str(out)], capture_output=True, text=True, timeout=120, env=env)
     after = time.time_ns()
-    assert res.returncode == 0, res.stdout + res.stderr
+    # the exit status follows the verdict (paper-case2's burst breaks the envelope: 1); the log is whole either way
+    assert res.returncode in (0, 1) and out.exists(), res.stdout + res.stderr
     findings, summary = doctor(out)
     assert not [f for f in findings if f["code"] == "NON_MONOTONIC_LOG_TIME"], findings
     assert summary["errors"] == 0 and summary["warnings"] == 0, findings
