@@ -140,6 +140,18 @@ def policy(a: argparse.Namespace) -> FramePolicy:
     return FramePolicy(run_id=a.run_id)
 
 
+def big_receive_buffer(bus: can.BusABC, size: int = 1 << 22) -> None:
+    """udp_multicast: a larger socket receive buffer, so that a flood does not drop our peer's datagrams
+    while this process waits for the CPU (a busy 2-core host); best effort."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is not None:
+        for opt in (getattr(socket, "SO_RCVBUFFORCE", None), socket.SO_RCVBUF):
+            if opt is not None:
+                with contextlib.suppress(OSError):
+                    sock.setsockopt(socket.SOL_SOCKET, opt, size)
+                    return
+
+
 def stdin_has_line() -> bool:
     return bool(select.select([sys.stdin], [], [], 0)[0])
 
@@ -150,6 +162,7 @@ def pct(xs: list[float], p: float) -> float:
 
 def run_ctrl(a: argparse.Namespace) -> dict:
     port = cb.open_controller(config(a), a.n, stale_ns=int(a.stale_ms * 1e6), policy=policy(a))
+    big_receive_buffer(port.bus)
     emit({"ready": True})
     st, cmd = StateMsg(a.n), CmdMsg(a.n)
     answered = 0
@@ -181,6 +194,7 @@ def run_ctrl(a: argparse.Namespace) -> dict:
 
 def run_plant(a: argparse.Namespace) -> dict:
     port = cb.open_plant(config(a), a.n, stale_ns=int(a.stale_ms * 1e6), policy=policy(a))
+    big_receive_buffer(port.bus)
     emit({"ready": True})
     sys.stdin.readline()
     st, cmd = StateMsg(a.n), CmdMsg(a.n)
@@ -355,7 +369,7 @@ def run_attack(a: argparse.Namespace) -> dict:
             while old[kind] and now - old[kind][0][0] > 2.0 * a.secoc_window_ms * 1e-3:
                 send(kind, aid, old[kind].pop(0)[1], "stale")  # authentic but older than the window
         k += 4
-        sniff(time.monotonic() + 0.001)
+        sniff(time.monotonic() + 0.002)
     bus.shutdown()
     return {"role": "attack", "want": want, "sniffed": sorted(latest)}
 

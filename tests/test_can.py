@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import struct
 import subprocess
 import sys
 import threading
@@ -11,11 +12,14 @@ import time
 import uuid
 import zlib
 from pathlib import Path
+from typing import Any
 
 import _can_peer
 import can
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, event, given, settings
+from hypothesis import strategies as st
 
 from rt_ctrl.transport import can_bus as cb
 from rt_ctrl.transport.base import (
@@ -791,3 +795,197 @@ def test_udp_multicast_stays_on_loopback_even_with_a_route_out(netns):
     # python-can's own group join may send an IGMP report or two through the routed interface;
     # none of the 200 data frames may
     assert res["dev_tx_packets"] <= 3, res
+
+
+# ---------------------------------------------------------------------------------------------
+# property-based: the decoders never raise and follow the documented rules; the encoders never raise
+# ---------------------------------------------------------------------------------------------
+
+FUZZ = settings(derandomize=True, database=None, deadline=None, max_examples=150,
+                suppress_health_check=[HealthCheck.too_slow])
+FUZZ_POLICY = FramePolicy(run_id=0x5EED_0000_0000_0009, max_seq_jump=50, max_abs_q=4.0, max_abs_dq=40.0,
+                          max_abs_tau=300.0)
+FUZZ_KEY = bytes(range(16))
+NOW_NS, WALL_OFF_NS, WINDOW_US = 10**12, 1_700_000_000 * 10**9, 1_000_000
+FLOAT_EDGES = [0.0, -0.0, 5e-324, 1.0, -1.0, 4.0, -4.0, math.nextafter(4.0, math.inf), 40.0,
+               math.nextafter(40.0, math.inf), 300.0, -math.nextafter(300.0, math.inf), 3.4028234663852886e38,
+               1e300, -1.7976931348623157e308, math.inf, -math.inf, math.nan]
+floats = st.one_of(st.sampled_from(FLOAT_EDGES), st.floats(allow_nan=True, allow_infinity=True))
+S0 = 1000  # the sequence number of the sound frame each example starts from
+
+
+def _window_verdict(seq: int) -> str | None:
+    d = (seq - S0) % 2**32
+    if d == 0:
+        return "repeated"
+    if d <= FUZZ_POLICY.max_seq_jump:
+        return None
+    return "seq_jump" if d < 2**31 else "out_of_order"
+
+
+def _values_verdict(kind: str, t: float, vals: list[float]) -> str | None:
+    if not all(math.isfinite(v) for v in (t, *vals)):
+        return "nonfinite"
+    lims = ([FUZZ_POLICY.max_abs_q] * 2 + [FUZZ_POLICY.max_abs_dq] * 2 if kind == "state"
+            else [FUZZ_POLICY.max_abs_tau] * 2)
+    return "implausible" if any(abs(v) > lim for v, lim in zip(vals, lims)) else None
+
+
+def _fuzz_rx(kind: str, secoc: bool) -> tuple[cb._Rx, Any]:
+    rx = cb._Rx(kind, 2, None, True, 10**9, cb._Tx("cmd" if kind == "state" else "state", 2, True), FUZZ_POLICY,
+                FUZZ_KEY if secoc else None, WINDOW_US * 1000)
+    out = StateMsg(2) if kind == "state" else CmdMsg(2)
+    now_us = (NOW_NS + WALL_OFF_NS) // 1000
+    tx = cb._Tx(kind, 2, True, FUZZ_POLICY.run_id, FUZZ_KEY if secoc else None, clock=lambda: (now_us - 100) * 1000)
+    m = tx.encode(S0, 0.5, -1, 0, [0.25, -0.25], [1.0, -1.0] if kind == "state" else None, NOW_NS - 1)[0]
+    assert rx.feed(m, out, NOW_NS, WALL_OFF_NS) and rx.counters.accepted == 1
+    return rx, out
+
+
+def _frame_fields():
+    """Fields of one frame: mostly sound, with at most one structural defect, hostile values and numbers often."""
+    inbound = st.lists(st.floats(-3.9, 3.9), min_size=4, max_size=4)
+    hostile = st.lists(floats, min_size=4, max_size=4)
+    return st.fixed_dictionaries({
+        "kind": st.sampled_from(["state", "cmd"]),
+        "defect": st.sampled_from(["none"] * 8 + ["length", "good", "version", "n", "tag"]),
+        "version": st.sampled_from([1, 0, 3, 255]),
+        "n": st.sampled_from([1, 3, 0, 255]),
+        "length": st.sampled_from([63, 65, 8, 0]),
+        "flags": st.integers(0, 255),
+        "seq": st.one_of(st.integers(S0 + 1, S0 + 50), st.integers(S0 + 1, S0 + 50),
+                         st.sampled_from([S0, S0 + 51, S0 - 1, S0 + 2**31, S0 + 2**31 - 1, 2**32 - 1, 0]),
+                         st.integers(0, 2**32 - 1)),
+        "ack": st.integers(0, 2**32 - 1),
+        "t": st.one_of(st.floats(0, 1e6), floats),
+        "vals": st.one_of(inbound, inbound, hostile),
+        "age_us": st.one_of(st.integers(-WINDOW_US, 99), st.integers(-WINDOW_US, 99),
+                            st.sampled_from([99, 100, 101, WINDOW_US, WINDOW_US + 1, -WINDOW_US - 1, 2**31,
+                                             2**32 + 5, -(2**32) + 5]), st.integers(-(2**40), 2**40)),
+        "stamp": st.integers(0, 2**64 - 1),
+    })
+
+
+def _apply_defect(f: dict) -> dict:
+    d = f["defect"]
+    return {**f, "version": f["version"] if d == "version" else 2, "n": f["n"] if d == "n" else 2,
+            "length": f["length"] if d == "length" else 64, "good": d != "good", "tag_ok": d != "tag"}
+
+
+@FUZZ
+@given(_frame_fields())
+def test_fd_decoder_follows_the_rules_on_any_fields(f):
+    f = _apply_defect(f)
+    kind = f["kind"]
+    rx, out = _fuzz_rx(kind, secoc=False)
+    vals = f["vals"] if kind == "state" else f["vals"][:2] + [0.0, 0.0]
+    buf = bytearray(64)
+    tag = cb.run_tag(FUZZ_POLICY.run_id) if f["tag_ok"] else cb.run_tag(FUZZ_POLICY.run_id) ^ 0x5A
+    cb.FD_HEADER.pack_into(buf, 0, 0, f["version"], f["n"], f["flags"], tag, f["seq"], f["ack"], f["stamp"], f["t"])
+    struct.pack_into("<4d", buf, cb.FD_HEADER.size, *vals)
+    fid = rx.fd_id
+    crc = zlib.crc32(bytes(buf[4:]), cb._crc32_start(fid, FUZZ_POLICY.run_id))
+    struct.pack_into("<I", buf, 0, crc if f["good"] else crc ^ 0x00010000)
+    data = bytes(buf[:f["length"]]) + bytes(max(0, f["length"] - 64))
+    before, snapshot = dict(rx.counters.as_dict()), (out.seq, out.flags, out.t)
+    got = rx.feed(can.Message(arbitration_id=fid, data=data, is_fd=True, is_extended_id=False), out, NOW_NS, 0)
+    if len(data) != 64:
+        want = "short"
+    elif not f["good"]:
+        want = "version" if f["version"] != 2 else ("foreign" if not f["tag_ok"] else "corrupt")
+    elif f["version"] != 2:
+        want = "version"
+    elif not f["tag_ok"]:
+        want = "foreign"
+    elif f["n"] != 2:
+        want = "joints"
+    else:
+        want = _values_verdict(kind, f["t"], vals[:4 if kind == "state" else 2]) or _window_verdict(f["seq"])
+    event(f"verdict {want}")
+    after = rx.counters.as_dict()
+    assert sum(after[k] - before[k] for k in ("accepted", "foreign", "ignored", "bus_errors", *REJECT_KINDS)) == 1
+    if want is None:
+        assert got and after["accepted"] == before["accepted"] + 1 and out.flags == f["flags"]
+        assert out.seq == S0 + (f["seq"] - S0) % 2**32
+    else:
+        assert not got and after[want] == before[want] + 1, (want, {k: after[k] - before[k] for k in after})
+        assert (out.seq, out.flags, out.t) == snapshot
+
+
+@settings(FUZZ, max_examples=300)
+@given(_frame_fields())
+def test_secoc_decoder_follows_the_rules_on_any_fields(f):
+    """Frames authentic (under the right key and run id) or not, with hostile fields and freshness values."""
+    f = _apply_defect(f)
+    kind = f["kind"]
+    rx, out = _fuzz_rx(kind, secoc=True)
+    vals = f["vals"] if kind == "state" else f["vals"][:2] + [0.0, 0.0]
+    now_us = (NOW_NS + WALL_OFF_NS) // 1000
+    fv = now_us - f["age_us"]
+    buf = bytearray(64)
+    cb.SEC_HEADER.pack_into(buf, 0, f["version"], f["n"], f["flags"], 0, f["seq"], f["ack"], f["t"])
+    struct.pack_into("<4d", buf, cb.SEC_VALUES_OFF, *vals)
+    struct.pack_into("<I", buf, cb.SEC_FV_OFF, fv % 2**32)
+    mac = cb.SecOCAuth(FUZZ_KEY if f["good"] else bytes(16), rx.fd_id, FUZZ_POLICY.run_id).mac(bytes(buf[:52]), fv)
+    buf[cb.SEC_MAC_OFF:] = mac
+    data = bytes(buf[:f["length"]]) + bytes(max(0, f["length"] - 64))
+    before, snapshot = dict(rx.counters.as_dict()), (out.seq, out.flags, out.t)
+    got = rx.feed(can.Message(arbitration_id=rx.fd_id, data=data, is_fd=True, is_extended_id=False), out, NOW_NS,
+                  WALL_OFF_NS)
+    seen_age = (f["age_us"] + 2**31) % 2**32 - 2**31  # what the receiver rebuilds from the 32 bits sent
+    if len(data) != 64:
+        want = "short"
+    elif abs(seen_age) > WINDOW_US:
+        want = "stale"
+    elif not f["good"] or seen_age != f["age_us"]:
+        want = "auth"
+    elif f["version"] != 2:
+        want = "version"
+    elif f["n"] != 2:
+        want = "joints"
+    elif f["age_us"] >= 100:  # not newer than the sound frame accepted first
+        want = "repeated" if f["age_us"] == 100 else "out_of_order"
+    else:
+        want = _values_verdict(kind, f["t"], vals[:4 if kind == "state" else 2]) or _window_verdict(f["seq"])
+    event(f"verdict {want}")
+    after = rx.counters.as_dict()
+    assert sum(after[k] - before[k] for k in ("accepted", "foreign", "ignored", "bus_errors", *REJECT_KINDS)) == 1
+    if want is None:
+        assert got and out.flags == f["flags"] and out.stamp_ns == NOW_NS - f["age_us"] * 1000
+        assert rx.last_fv == fv
+    else:
+        assert not got and after[want] == before[want] + 1, (want, {k: after[k] - before[k] for k in after})
+        assert (out.seq, out.flags, out.t) == snapshot
+
+
+@FUZZ
+@given(st.sampled_from([cb.ID_STATE_HEAD, cb.ID_STATE_J0, cb.ID_STATE_J0 + 1, cb.ID_STATE_J0 + 7, cb.ID_CMD_HEAD,
+                        cb.ID_STATE_FD64, cb.ID_STATE_SEC64, 0x7FF, 0]) | st.integers(0, 2**29 + 5),
+       st.binary(max_size=70), st.booleans(), st.booleans(), st.booleans(),
+       st.one_of(st.sampled_from([math.nan, math.inf, -1.0, 0.0, 1e300]), st.floats()),
+       st.sampled_from(["classic", "fd", "secoc"]))
+def test_any_frame_on_any_port_is_counted_and_never_raises(aid, data, ext, remote, err, ts, mode):
+    rx = cb._Rx("state", 2, 10**9, mode != "classic", 10**9, cb._Tx("cmd", 2, mode != "classic"), FUZZ_POLICY,
+                FUZZ_KEY if mode == "secoc" else None)
+    out = StateMsg(2)
+    msg = can.Message(arbitration_id=aid, data=data, is_extended_id=ext or aid > 0x7FF, is_remote_frame=remote,
+                      is_error_frame=err, is_fd=len(data) > 8, timestamp=ts, check=False)
+    for _ in range(2):
+        c0 = dict(rx.counters.as_dict())
+        got = rx.feed(msg, out, NOW_NS, WALL_OFF_NS)
+        c1 = rx.counters.as_dict()
+        assert not got or c1["accepted"] == c0["accepted"] + 1
+        assert all(c1[k] >= c0[k] for k in c1)
+        if got:  # whatever was accepted is within the bounds
+            assert np.all(np.abs(out.q) <= FUZZ_POLICY.max_abs_q) and np.all(np.abs(out.dq) <= FUZZ_POLICY.max_abs_dq)
+
+
+@FUZZ
+@given(st.sampled_from(["classic", "fd", "secoc"]), st.sampled_from(["state", "cmd"]),
+       st.integers(-(2**80), 2**80), floats, st.integers(-(2**80), 2**80), st.integers(-(2**80), 2**80),
+       st.lists(floats, min_size=8, max_size=8), st.integers(-(2**80), 2**80))
+def test_encoders_never_raise_on_any_message_field(mode, kind, seq, t, ack, flags, vals, stamp):
+    for n in (2, 4):
+        tx = cb._Tx(kind, n, mode != "classic", FUZZ_POLICY.run_id, FUZZ_KEY if mode == "secoc" else None)
+        msgs = tx.encode(seq, t, ack, flags, vals[:n], vals[n:2 * n] if kind == "state" else None, stamp)
+        assert msgs and all(len(m.data) == (8 if mode == "classic" else 64) for m in msgs)

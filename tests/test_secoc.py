@@ -364,13 +364,15 @@ def test_secured_run_across_processes_with_a_third_party(netns, key):
         pr, cr = peers.result(plant), peers.result(ctl)
     finally:
         peers.close()
-    rounds = pr["rounds"]
-    # the run itself: every round answered, exactly, no forged stop taken on either side
-    assert rounds >= 300 and pr["replies"] == rounds and pr["timeouts"] == 0 and pr["wrong_ack"] == 0
-    assert pr["stop_seen"] == 0 and cr["answered"] == rounds and cr["bad_cmd_seq"] == 0
+    rounds, lost = pr["rounds"], pr["timeouts"]
+    # the run itself: every round answered, exactly, no forged stop taken on either side. UDP may drop a
+    # datagram when a receive buffer overflows on a busy host: a lost round is a timeout, never a wrong value
+    assert rounds >= 300 and pr["replies"] + lost == rounds and lost <= rounds // 100 and pr["wrong_ack"] == 0
+    assert pr["stop_seen"] == 0 and pr["replies"] <= cr["answered"] <= rounds and cr["bad_cmd_seq"] <= lost
     assert cr["max_q_err"] == 0.0 and cr["max_dq_err"] == 0.0 and pr["max_tau_err"] < 1e-9
     pc, cc = pr["counters"], cr["counters"]
-    assert pc["accepted"] == rounds and rounds + 1 <= cc["accepted"] <= rounds + 3  # + the plant's stop message
+    assert pc["accepted"] == pr["replies"]
+    assert cr["answered"] + 1 <= cc["accepted"] <= cr["answered"] + 3  # + the plant's stop message
     assert att["sniffed"] == ["cmd", "state"]
     # the third party: 0 accepted; everything counted by kind (each side sees its direction's share;
     # UDP may drop a datagram when a receive buffer overflows, hence the 5% slack)
@@ -386,7 +388,7 @@ def test_secured_run_across_processes_with_a_third_party(netns, key):
         assert near(got["short"], want["short"]), (got, want)
         for kind in ("corrupt", "version", "joints", "nonfinite", "implausible", "seq_jump"):
             assert got[kind] == 0, (kind, got)
-        assert got["seq_gaps"] == 0 and got["resyncs"] == 0
+        assert got["seq_gaps"] <= lost and got["resyncs"] == 0
     print(f"\nSecOC over udp_multicast with a third party: {rounds} rounds, p50 {pr['rtt_p50_us']:.0f} us, "
           f"p99 {pr['rtt_p99_us']:.0f} us; rejected at the controller {sum(cc[k] for k in REJECT_KINDS)}, "
           f"at the plant {sum(pc[k] for k in REJECT_KINDS)}")

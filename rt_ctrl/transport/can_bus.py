@@ -663,9 +663,10 @@ class _Tx:
         if ack < 0:
             wflags |= ACK_NONE
             ack = 0
-        if math.isfinite(t):
-            t_us = max(0, round(t * 1e6))
-        else:  # nothing to send for it: 0, counted
+        us = t * 1e6
+        if math.isfinite(us):
+            t_us = max(0, round(us))
+        else:  # nothing to send for it (nan, inf, or beyond float range in us): 0, counted
             t_us = 0
             self.saturated += 1
         rid = self.run_id
