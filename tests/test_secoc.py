@@ -103,6 +103,9 @@ def test_secoc_needs_fd_and_a_key(key):
         cb.open_plant(cb.CanConfig(fd=True, secoc=True), 2)
     c = cb.CanConfig.coerce({"fd": True, "secoc": True, "secoc_key": str(key)})
     assert c.secoc and c.secoc_key == str(key) and c.options == {}
+    for bad in (0.0, -1.0, math.nan):
+        with pytest.raises(cb.CanBusError, match="secoc_window_ms > 0"):
+            cb.open_plant(scfg(key, secoc_window_ms=bad), 2)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1074,6 +1074,9 @@ class _CanPort:
         if not 1 <= n <= MAX_JOINTS:
             raise ValueError(f"CAN: joint count must be 1..{MAX_JOINTS}, got {n}")
         self.policy = FramePolicy() if policy is None else policy
+        if not (self.cfg.resync_ms >= 0 and self.cfg.secoc_window_ms > 0):  # NaN fails too
+            raise CanBusError(f"CAN: resync_ms must be >= 0 and secoc_window_ms > 0 (got {self.cfg.resync_ms!r}, "
+                              f"{self.cfg.secoc_window_ms!r})")
         key = None
         if self.cfg.secoc:
             if not self.cfg.fd:
