@@ -365,8 +365,9 @@ def _check_listen_free(ep: str, name: str) -> None:
             s.bind(addr)
         except OSError as exc:
             if exc.errno == errno.EADDRINUSE:
-                raise ConfigError(f"{name}: {ep}: port {port} is already in use (another rt-ctrl run or router?); "
-                                  f"choose another with --set '{name}=[...]'") from None
+                hint = f"; choose another with --set '{name}=[...]'" if "." in name else ""
+                raise ConfigError(f"{name}: {ep}: port {port} is already in use (another rt-ctrl run or "
+                                  f"router?){hint}") from None
             raise ConfigError(f"{name}: {ep}: cannot listen there: {exc.strerror or exc}") from None
 
 
@@ -645,11 +646,18 @@ def _serve(br: Any) -> None:
         br.serve_until_stopped()
 
 
-def _run_faults(br: Any) -> tuple[list[str], list[str]]:
-    """The run's faults (the loop's own, then the launcher's: plant, recorder, disk) and warnings."""
-    faults = [br.report.fault] if br.report.fault else []
-    faults += [f for f in getattr(br, "faults", []) if f and f not in faults]
-    return faults, list(getattr(br, "warnings", []))
+def _run_faults(br: Any) -> tuple[list[str], list[str], list[str]]:
+    """(every fault line to say, the faults the log does not show, warnings) of a run over a bus.
+
+    The loop's own fault is in its events (a `fault` event the audit counts) when it logged one; the
+    launcher's (`BusRun.faults`: the plant's or the recorder's end, a full disk) never are.
+    """
+    rep = br.report
+    launcher = [f for f in getattr(br, "faults", []) if f]
+    said = ([rep.fault] if rep.fault else []) + [f for f in launcher if f != rep.fault]
+    logged = any(e["kind"] == "fault" and e["detail"] == rep.fault for e in rep.events)
+    unlogged = ([rep.fault] if rep.fault and not logged else []) + [f for f in launcher if f != rep.fault]
+    return said, unlogged, list(getattr(br, "warnings", []))
 
 
 def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True) -> int:
@@ -662,17 +670,17 @@ def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True
         br = lockstep_over_bus(cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn,
                                rerun=_rerun_options(a, out))
         rep = br.report
-        faults, warnings = _run_faults(br)
+        said, faults, warnings = _run_faults(br)
         rows = br.rows if br.rows is not None else np.zeros(0)
         log = _read_back(out, faults)
-        audit = _audit_of(log if log is not None else _memory_log(cfg, rows, rep.events, "sim --bus", bus))
+        audit = _audit_of(log if log is not None else _memory_log(cfg, rows, rep.events, f"sim --bus {bus}"))
         target.keep = True
         code, line = verdict(audit, faults, interrupted="signal" in rep.exit_reason)
         if len(rows):
             print(_summary(cfg, rows, rep.events, br.wall_s, out, f"sim --bus {bus}"))
         print("\n".join(_bus_lines(br) + [f"  lock-step re-sends: {rep.resends}; plant exit: {br.plant_exit}", line]),
               flush=True)
-        _say_faults(faults, warnings)
+        _say_faults(said + [f for f in faults if f not in said], warnings)
     _serve(br)
     return code
 
@@ -691,7 +699,7 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
         br = realtime_run(cfg, bus, out, spawn=spawn,
                           sinks=[("telemetry.rerun_sink:make_sink", ro)] if ro is not None else None)
         rep = br.report
-        faults, warnings = _run_faults(br)
+        said, faults, warnings = _run_faults(br)
         log = _read_back(out, faults)
         rows, events = (log.rows, log.events) if log is not None else (None, rep.events)
         audit = _audit_of(log) if log is not None else None
@@ -711,7 +719,7 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
         print(f"  loop: {rep.overruns} overruns ({rep.skipped} ticks skipped), {rep.stalls} host stalls, "
               f"{rep.no_new_state} ticks without a new state; exit: {rep.fault or rep.exit_reason}")
         print("\n".join(_bus_lines(br) + [f"  plant exit: {br.plant_exit}", line]), flush=True)
-        _say_faults(faults, warnings)
+        _say_faults(said + [f for f in faults if f not in said], warnings)
     _serve(br)
     return code
 
@@ -903,10 +911,21 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
 
+def _stopped_by_signal() -> bool:
+    """True when a loop's StopFlag (rt_ctrl.rt) is the SIGINT or SIGTERM handler and a signal has set it."""
+    rt = sys.modules.get("rt_ctrl.rt")
+    if rt is None:
+        return False
+    handlers = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
+    return any(isinstance(h, rt.StopFlag) and h.flag for h in handlers)
+
+
 def failure(exc: BaseException) -> tuple[int, str]:
     """(exit status, the one line on stderr) of a command that raised exc."""
     node = sys.modules.get("rt_ctrl.node")
     if node is not None and isinstance(exc, node.NodeError):  # the controller node stopped on a fault (no plant)
+        if _stopped_by_signal():  # ... or Ctrl-C / SIGTERM while it waited for the plant
+            return EXIT_INTERRUPTED, "rt-ctrl: interrupted"
         return EXIT_FAULT, f"rt-ctrl: fault: {_one_line(exc)}"
     if isinstance(exc, (ConfigError, BusError)):
         return EXIT_BAD_INPUT, f"rt-ctrl: error: {_one_line(exc)}"

@@ -97,6 +97,23 @@ BAD: dict[str, tuple[list[str], list[str]]] = {
     "friction-negative": (["--set", "plant.friction=-1.0", "--duration", "0.05"], ["plant.friction"]),
     "bus-can-unknown-interface": (["--bus", "can", "--set", "bus.can.interface=no_such_interface"],
                                   ["CAN", "no_such_interface"]),
+    # hostile numbers (issue 9): each once hung, never finished or traced back
+    "rate-huge": (["--set", "run.rate_hz=1e7"], ["run.rate_hz", "1-20000 Hz"]),
+    "phase-huge": (["--set", "rt.phase_us=1e9"], ["rt.phase_us", "out of bounds"]),
+    "substeps-huge": (["--set", "plant.substeps=1000000000"], ["plant.substeps", "1-1000"]),
+    "duration-opt-huge": (["--duration", "1e12"], ["1e+15 ticks", "cap"]),
+    "duration-opt-inf": (["--duration", "inf"], ["--duration"]),
+    "q0-huge": (["--set", "plant.q0=1e300"], ["plant.q0", "safety.max_abs_q"]),
+    "ring-huge": (["--set", "telemetry.ring_capacity=1000000000000"], ["telemetry.ring_capacity"]),
+    "robot-not-a-chunk": (["--set", "bus.robot=a/b"], ["bus.robot", "'a/b'", "key chunk"]),
+    "listen-garbage": (["--set", 'bus.zenoh.listen=["garbage"]'], ["bus.zenoh.listen", "'garbage'"]),
+    "listen-port-range": (["--set", 'bus.zenoh.listen=["tcp/127.0.0.1:99999"]'], ["bus.zenoh.listen", "1-65535"]),
+    "publish-listen-garbage": (["--set", 'telemetry.publish_listen=["tcp/:7448"]'], ["telemetry.publish_listen"]),
+    "config-fifo": (["--config", "{dir}/fifo.toml"], ["fifo.toml", "is a FIFO"]),
+    "config-dev-zero": (["--config", "/dev/zero"], ["/dev/zero", "character device"]),
+    "config-too-big": (["--config", "{dir}/big.toml"], ["big.toml", "at most 1 MiB"]),
+    "config-not-utf8": (["--config", "{dir}/latin1.toml"], ["latin1.toml", "not UTF-8"]),
+    "out-exists": (["--out", "{dir}/exists.mcap", "--duration", "0.01"], ["exists.mcap", "exists", "--force"]),
     "out-under-a-file": (["--out", "{dir}/afile/x.mcap", "--duration", "0.01"], ["cannot write", "afile"]),
     "out-is-a-directory": (["--out", "{dir}", "--duration", "0.01"], ["cannot write"]),
 }
@@ -110,6 +127,10 @@ def _write_inputs(d: Path) -> None:
     (d / "syntax.toml").write_text("[run]\nduration = = 3\n")
     (d / "binary.toml").write_bytes(b"\xff\xfe\x00\x81")
     (d / "afile").write_text("not a directory\n")
+    os.mkfifo(d / "fifo.toml")  # nobody writes it: a read would block for ever
+    (d / "big.toml").write_text("# padding\n" * 200_000)  # 2 MB of valid TOML
+    (d / "latin1.toml").write_bytes("[run]\nduration = 1.0 # durée\n".encode("latin-1"))
+    (d / "exists.mcap").write_bytes(b"an earlier log\n")
 
 
 def cli(args: list[str], cwd: Path, timeout: float = 60.0) -> subprocess.CompletedProcess:
@@ -132,7 +153,11 @@ def bad_results(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess
 
     with ThreadPoolExecutor(max_workers=4) as ex:
         out = {name: (proc, words) for name, proc, words in ex.map(one, BAD)}
+    _BAD_DIR.append(d)
     return out
+
+
+_BAD_DIR: list[Path] = []  # where the bad cases ran (set by the fixture)
 
 
 @pytest.mark.parametrize("name", list(BAD))
@@ -147,6 +172,14 @@ def test_bad_input_is_one_line_exit_2(name: str, bad_results) -> None:
     for w in words:
         assert w in lines[0], (w, lines[0])
     assert proc.stdout == ""
+
+
+def test_bad_input_changed_no_file(bad_results) -> None:
+    d = _BAD_DIR[-1]
+    assert (d / "exists.mcap").read_bytes() == b"an earlier log\n"  # refused, not replaced
+    made = sorted(p.name for p in d.iterdir())
+    assert made == sorted(["unknown.toml", "wrongtype.toml", "negduration.toml", "syntax.toml", "binary.toml",
+                           "afile", "fifo.toml", "big.toml", "latin1.toml", "exists.mcap"]), made  # no log, no runs/
 
 
 # -- good input ----------------------------------------------------------------------------------
