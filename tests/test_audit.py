@@ -232,6 +232,53 @@ def test_rejections_by_kind_from_both_ends(logs: dict[str, Path], tmp_path: Path
             "(corrupt 1, auth 40, stale 2, seq_jump 5)") in text
 
 
+def test_a_log_shorter_than_run_duration_is_said(logs: dict[str, Path], tmp_path: Path) -> None:
+    log = read_log(logs["held"])  # run.duration = 4 s, 4000 rows
+    rep = audit.audit(logs["held"])
+    assert rep["expected_duration_s"] == 4.0 and rep["short_by_s"] == 0.0
+    assert not any(w.startswith("log shorter") for w in rep["warnings"])
+    short = rewrite(log, tmp_path / "short.mcap", rows=log.rows[:2500])  # a whole file: the recorder stopped early
+    rep = audit.audit(short)
+    assert rep["verdict"] == "held" and not rep["truncated"] and not rep["damaged"]  # informational
+    assert rep["short_by_s"] == pytest.approx(1.5)
+    assert ("log shorter than the run: its rows span 2.500 s of run.duration = 4 s, 1.500 s (37.5 %) short "
+            "(the run ended early or its recorder stopped)") in rep["warnings"]
+    assert "  short       1.500 s shorter than run.duration = 4 s" in audit.format_report(rep)
+    lost = rewrite(log, tmp_path / "lost.mcap", rows=log.rows[:2500],
+                   extra_events=[ev("producer_lost", "producer pid 1 is gone; log ends here", 2.499, 2499)])
+    rep = audit.audit(lost)
+    assert rep["verdict"] == "violated" and any("(the run stopped at a producer_lost event)" in w
+                                                for w in rep["warnings"])
+    no_duration = rewrite(RunLog(**{**log.__dict__, "config_toml": "[run]\nrate_hz = 1000.0\n"}),
+                          tmp_path / "nodur.mcap", rows=log.rows[:2500])
+    rep = audit.audit(no_duration)
+    assert rep["expected_duration_s"] is None and rep["short_by_s"] is None
+
+
+def test_a_damaged_chunk_makes_the_verdict_damaged(logs: dict[str, Path], tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    log = read_log(logs["held"])
+    p = rewrite(log, tmp_path / "small.mcap", chunk_size=64 * 1024)
+    with open(p, "rb") as fh:
+        chunks = sorted(make_reader(fh).get_summary().chunk_indexes, key=lambda c: c.chunk_start_offset)
+    c = chunks[len(chunks) // 2]
+    data = bytearray(p.read_bytes())
+    data[c.chunk_start_offset + c.chunk_length // 2] ^= 0x20
+    p.write_bytes(bytes(data))
+    r = run_audit(p)
+    assert r.returncode == 2 and "Traceback" not in r.stderr
+    assert r.stderr.startswith(f"rt-ctrl audit: {p}: damaged: 1 chunk lost (") and r.stderr.count("\n") == 1
+    assert "VERDICT     DAMAGED (1 chunk lost (" in r.stdout and "on what was recovered: HELD" in r.stdout
+    assert "data section CRC mismatch; summary CRC ok" in r.stdout
+    rep = json.loads(run_audit(p, "--json").stdout)
+    lost = rep["recovery"]["damage"][0]
+    assert rep["verdict"] == "damaged" and rep["exit_code"] == 2 and rep["recovered_verdict"] == "held"
+    assert rep["ticks"] == 4000 - lost["rows_lost"] and rep["tick_gaps"] == lost["rows_lost"] > 0
+    assert lost["t_start"] == pytest.approx(c.message_start_time / 1e9)
+    assert lost["t_end"] == pytest.approx(c.message_end_time / 1e9)
+
+
 def test_drops_warn_and_faults_fail(logs: dict[str, Path], tmp_path: Path) -> None:
     log = read_log(logs["held"])
     rows = np.delete(log.rows, np.s_[1000:1100])
