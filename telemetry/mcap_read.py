@@ -178,10 +178,11 @@ def describe_damage(damage: list[Damage]) -> str:
         rows_txt = f"{sum(r for r in rows if r is not None)} rows" if None not in rows else "rows lost unknown"
         kinds = next(iter(by)) if len(by) == 1 else ", ".join(f"{k} {v}" for k, v in by.items())
         parts.append(f"{n} chunk{'s' if n != 1 else ''} lost ({kinds}; {rows_txt})")
-    other = [d for d in damage if not d.chunks_lost and d.kind not in ("data section CRC", "summary CRC")]
+    other = [d for d in damage if not d.chunks_lost and d.section == "data" and d.kind != "data section CRC"]
     if other:
         parts.append(f"{len(other)} damaged record{'s' if len(other) != 1 else ''} skipped")
-    parts += [d.detail for d in damage if d.kind in ("data section CRC", "summary CRC")]
+    parts += [d.detail for d in damage if d.kind == "data section CRC"]
+    parts += [d.detail for d in damage if d.section == "summary"]
     return "; ".join(parts)
 
 
@@ -384,6 +385,7 @@ class _Reader:
         self.integrity: dict[str, Any] = {}
 
     def read(self, pos: int, n: int) -> bytes:
+        """Up to n bytes at pos, never past the size the file had when it was opened."""
         if pos >= self.size or n <= 0:
             return b""
         return os.pread(self.fd, min(n, self.size - pos), pos)
@@ -391,6 +393,7 @@ class _Reader:
     # -- the tail: footer and closing magic --------------------------------------------
 
     def tail(self) -> None:
+        """The footer (if whole) and where DataEnd must be; a damaged closing magic is noted."""
         if self.size < len(MAGIC) + _FOOTER_LEN + len(MAGIC):
             return
         pos = self.size - 8 - _FOOTER_LEN
@@ -408,6 +411,7 @@ class _Reader:
     # -- the data section ------------------------------------------------------------------
 
     def data(self) -> None:
+        """Read the data section in order, skipping damage, up to DataEnd (or the end of the file)."""
         pos = len(MAGIC)
         size = self.size
         while True:
@@ -473,6 +477,7 @@ class _Reader:
             pos = end
 
     def zeros(self, pos: int) -> bool:
+        """True if every byte from pos to the end is zero."""
         while pos < self.size:
             block = self.read(pos, _WINDOW)
             if block.strip(b"\x00"):
@@ -484,16 +489,16 @@ class _Reader:
         """Skip a damaged record at pos up to the next valid one; None (and the data section's rest lost)."""
         nxt = self.resync(pos + 1)
         stop = self.footer[1] if self.footer is not None and self.footer[1] > pos else self.size
-        self.lose(pos, stop if nxt is None else nxt, "damaged record", f"{what} at offset {pos}")
+        self.lose(pos, stop if nxt is None else nxt, "damaged record", f"{what} at offset {pos}", nxt is not None)
         return nxt
 
-    def lose(self, pos: int, nxt: int, kind: str, what: str) -> None:
+    def lose(self, pos: int, nxt: int, kind: str, what: str, found: bool = True) -> None:
         """Record the bytes [pos, nxt) as lost, with the chunks the summary places there."""
         self.lost = None
         self.bytes_lost += nxt - pos
         chunks = [c for c in self.sum_chunks if pos <= c[0] < nxt] if self.summary_ok else []
         span = (min(c[2] for c in chunks), max(c[3] for c in chunks)) if chunks else None
-        where = f"offset {nxt}" if nxt < self.size else "none: the rest of the data section is lost"
+        where = f"offset {nxt}" if found else "none: the rest of the data section is lost"
         d = Damage(kind, pos, nxt, f"{what}: {nxt - pos} bytes skipped (next valid record: {where})",
                    chunks_lost=len(chunks), _at=self.at())
         if span:
@@ -501,6 +506,7 @@ class _Reader:
         self.damage.append(d)
 
     def lose_chunk(self, pos: int, end: int, bad: _RecordError) -> None:
+        """Record the chunk [pos, end) as lost; its message indexes, which follow, will count its messages."""
         self.bytes_lost += end - pos
         d = Damage(bad.kind, pos, end, f"chunk at offset {pos}: {bad.detail}", chunks_lost=1, _at=self.at())
         idx = [c for c in self.sum_chunks if c[0] == pos] if self.summary_ok else []
@@ -511,6 +517,7 @@ class _Reader:
         self.lost = d
 
     def at(self) -> dict[int, int]:
+        """Messages read so far per channel id."""
         return {cid: len(v) for cid, v in self.msgs.items()}
 
     def record(self, op: int, pos: int, length: int) -> None:
@@ -644,6 +651,7 @@ class _Reader:
         return None
 
     def valid_anchor(self, off: int) -> bool:
+        """Whether a record at off proves itself (a chunk is kept in the cache for the reading that follows)."""
         hdr = self.read(off, 9)
         op, length = struct.unpack("<BQ", hdr)
         if off + 9 + length > self.size:
@@ -676,6 +684,7 @@ class _Reader:
     # -- integrity and the summary ---------------------------------------------------------
 
     def crc_range(self, start: int, stop: int, tail: bytes = b"") -> int:
+        """CRC-32 of the bytes [start, stop), then of tail."""
         crc, p = 0, start
         while p < stop:
             block = self.read(p, min(_WINDOW * 4, stop - p))
@@ -739,6 +748,7 @@ class _Reader:
         self.summary_ok = True
 
     def data_crc(self) -> None:
+        """Check the DataEnd record's CRC-32 of the data section."""
         de = self.data_end
         if de is None:
             self.integrity["data_section_crc"] = ("not checked (the DataEnd record is damaged)"
