@@ -338,8 +338,19 @@ def _has_data(path: Path | None) -> bool:
     return bool(len(log.rows)) or any(e["kind"] not in _BOOKKEEPING for e in log.events)
 
 
+def _fresh(path: Path) -> Path:
+    """path, or path with -2, -3, ... before its suffix when that exists (the default log path of a run)."""
+    k = 1
+    out = path
+    while os.path.lexists(out):
+        k += 1
+        out = path.with_name(f"{path.stem}-{k}{path.suffix}")
+    return out
+
+
 def _out_target(a: argparse.Namespace, cfg: Config) -> LogTarget:
-    t = LogTarget(None if a.no_log else Path(a.out) if a.out else _default_out(cfg), a.force)
+    """--out (refused when it exists, unless --force), or a new default path, or None for --no-log."""
+    t = LogTarget(None if a.no_log else Path(a.out) if a.out else _fresh(_default_out(cfg)), a.force)
     t.check()
     return t
 
@@ -755,7 +766,7 @@ def cmd_record(a: argparse.Namespace) -> int:
     for ep in endpoints:
         parse_endpoint(ep, "--from")
     target = LogTarget(None if a.no_log else Path(a.out) if a.out else
-                       Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap", a.force)
+                       _fresh(Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap"), a.force)
     target.check()
     out = target.path
     ro = _rerun_options(a, out)

@@ -297,8 +297,9 @@ def test_out_refuses_an_existing_log_and_force_never_loses_it(tmp_path: Path) ->
     r = run_cli(["sim", "--quiet", "--duration", "0.2", "--out", str(log)], tmp_path)
     assert r.returncode == 0, r.stderr
     before = md5(log)
-    line = one_error_line(run_cli(["sim", "--quiet", "--duration", "0.1", "--out", str(log)], tmp_path))
-    assert "exists" in line and "--force" in line and md5(log) == before
+    for cmd in (["sim"], ["run"], ["ctrl"], ["record", "--wait", "1"]):  # refused before anything runs
+        line = one_error_line(run_cli([*cmd, "--out", str(log)], tmp_path))
+        assert f"--out {log} exists" in line and "--force" in line and md5(log) == before
     # --force, then a failure found only as the bus opens (after the config, the ports, the interface):
     # the old log is put back, bit for bit, and nothing else is left in the directory
     nocan = ["--bus", "can", "--set", "bus.can.interface=socketcan", "--set", "bus.can.channel=rtctrl-nocan0"]
@@ -317,6 +318,16 @@ def test_out_refuses_an_existing_log_and_force_never_loses_it(tmp_path: Path) ->
     line = one_error_line(run_cli(["sim", "--quiet", "--duration", "0.1", "--out", str(tmp_path), "--force"],
                                   tmp_path))
     assert "is a directory" in line
+
+
+def test_the_default_log_path_is_always_new(tmp_path: Path) -> None:
+    p = tmp_path / "runs" / "20260101-000000-paper-case1-tppc.mcap"
+    assert cli._fresh(p) == p
+    p.parent.mkdir()
+    p.write_bytes(b"x")
+    assert cli._fresh(p).name == "20260101-000000-paper-case1-tppc-2.mcap"
+    cli._fresh(p).write_bytes(b"y")
+    assert cli._fresh(p).name == "20260101-000000-paper-case1-tppc-3.mcap"
 
 
 def test_ctrl_without_a_plant_is_a_fault_line_and_leaves_no_log(tmp_path: Path) -> None:
