@@ -550,6 +550,9 @@ def test_real_time_run_has_loop_timing_and_bus_counters(tmp_path: Path) -> None:
     assert rep["run"]["mode"] == "run" and rep["loop"]["measured"] is True
     assert rep["loop"]["source"] == "loop_summary" and rep["loop"]["lateness_us"]["max"] > 0
     assert rep["bus"]["present"] is True and rep["bus"]["accepted"] > 0 and rep["bus"]["seq_gaps"] is not None
+    plant = rep["bus"]["plant"]  # the plant's own counters, from the launcher's plant_bus_counters event
+    assert plant["present"] is True and plant["accepted"] > 0 and set(plant["rejected_by_kind"]) >= {"auth", "seq_jump"}
+    assert rep["recovery"]["integrity"]["data_section_crc"] == "ok" and rep["expected_duration_s"] == 0.5
     assert rep["telemetry"]["recorder"] is True
     env = rep["envelope"]  # whatever this host did: every interval is attributed, and the counts add up
     assert env["control_violations"] + env["loop_violations"] == env["violations_total"]
