@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from rt_ctrl.config import Config, ConfigError
-from rt_ctrl.rt import RateClock, RtSetup, StopFlag, die_with_parent, restore_gc, setup_realtime
+from rt_ctrl.rt import RateClock, RtSetup, StopFlag, die_with_parent, leave_realtime, setup_realtime
 from rt_ctrl.sim import Run, build, build_plant
 from rt_ctrl.transport.base import ControllerPort, FramePolicy, PlantPort
 
@@ -409,7 +409,7 @@ def plant_node(cfg: Config, port: PlantPort, mode: str, log=None, stop: StopFlag
                                  startup_timeout_s=startup_s)
         finally:
             if rt:
-                restore_gc()
+                leave_realtime()  # the teardown at normal priority
     parent = os.environ.get(PARENT_ENV, "")
     if rep.status == node.SIGNALLED and rep.signum == signal.SIGTERM and parent.isdigit() and _parent_dies(int(parent)):
         rep.status, rep.exit_reason = node.ORPHANED, "controller gone: its process died (parent-death signal)"
@@ -972,7 +972,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
                 started.check(exc)
                 raise
         finally:
-            restore_gc()
+            leave_realtime()  # the teardown, the read-back and the audit at normal priority
             scope.shield()
             if watch is not None:
                 watch.ending = True

@@ -129,6 +129,21 @@ def restore_gc() -> None:
     gc.unfreeze()
 
 
+def leave_realtime() -> None:
+    """After the loop: back to SCHED_OTHER, release /dev/cpu_dma_latency, GC on (never raises).
+
+    A process's teardown (closing the bus, reading the log back, the audit) must not run at a
+    real-time priority: it would starve the other processes finishing the same run.
+    """
+    restore_gc()
+    with contextlib.suppress(AttributeError, OSError):
+        if os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    while _DMA_FD:
+        with contextlib.suppress(OSError):
+            os.close(_DMA_FD.pop())
+
+
 class RateClock:
     """Absolute-deadline ticking at a fixed rate.
 

@@ -1,4 +1,4 @@
-"""A real-time run killed with SIGKILL: the log is recovered, audited and replayed."""
+"""A real-time run killed with SIGKILL: the log is recovered, audited and replayed; no process is left."""
 
 from __future__ import annotations
 
@@ -49,8 +49,9 @@ def test_sigkill_of_every_process_loses_only_the_tail(tmp_path: Path):
         # controller, plant and recorder (its own session) at once: a power cut
         kids = [int(x) for x in subprocess.run(["pgrep", "-P", str(p.pid)], capture_output=True,
                                                text=True).stdout.split()]
-        for pid in [p.pid, *kids]:
-            os.kill(pid, signal.SIGKILL)
+        for sig in (signal.SIGSTOP, signal.SIGKILL):  # frozen first: none can finish its file meanwhile
+            for pid in [p.pid, *kids]:
+                os.kill(pid, sig)
         p.wait(10)
     finally:
         subprocess.run(["pkill", "-KILL", "-s", str(p.pid)], capture_output=True)
@@ -72,12 +73,13 @@ def test_sigkill_of_the_controller_the_recorder_closes_the_log(tmp_path: Path):
         wait_rows(out)
         os.kill(p.pid, signal.SIGKILL)  # the controller only: the recorder notices and finishes the file
         p.wait(10)
-        end = time.monotonic() + 20
-        while time.monotonic() < end:
+        # the plant (same session) follows by its parent-death signal; nothing of the session is left after 5 s
+        end = time.monotonic() + 5
+        alive = ["?"]
+        while time.monotonic() < end and alive:
             alive = subprocess.run(["pgrep", "-s", str(p.pid)], capture_output=True, text=True).stdout.split()
-            if not alive:
-                break
-            time.sleep(0.2)
+            time.sleep(0.1)
+        assert not alive, alive
     finally:
         subprocess.run(["pkill", "-KILL", "-s", str(p.pid)], capture_output=True)
     log = read_log(out)

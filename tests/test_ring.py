@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import errno
 import io
 import json
 import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 import tracemalloc
 from multiprocessing.shared_memory import SharedMemory
@@ -20,8 +22,26 @@ from numba import njit
 from rt_ctrl.law import N_STATE, S_SHIFT, S_SING
 from rt_ctrl.tap import RowBlock, columns, tap_row
 from telemetry.mcap_read import read_log
-from telemetry.recorder import DROP_EVENT, LOST_EVENT, STALE_EVENT, Recorder, pid_alive, start_recorder
-from telemetry.ring import DETAIL_BYTES, HEAD, TAIL, ShmRing, ring_commit, ring_reserve
+from telemetry.recorder import (
+    DROP_EVENT,
+    EXIT_DISK_FULL,
+    LOST_EVENT,
+    STALE_EVENT,
+    Recorder,
+    pid_alive,
+    start_recorder,
+)
+from telemetry.ring import (
+    DETAIL_BYTES,
+    HEAD,
+    TAIL,
+    ShmRing,
+    pid_state,
+    ring_commit,
+    ring_pid,
+    ring_reserve,
+    stale_rings,
+)
 from telemetry.schema import row_dtype
 
 REPO = Path(__file__).resolve().parents[1]
@@ -163,6 +183,12 @@ def test_attach_refuses_missing_and_foreign_segments() -> None:
     finally:
         shm.close()
         shm.unlink()
+
+
+def test_the_name_holds_the_creating_pid(ring: ShmRing) -> None:
+    assert ring.name.startswith(f"rtctrl-{os.getpid()}-") and ring_pid(ring.name) == os.getpid()
+    assert ring_pid("psm_1234") is None and ring_pid("rtctrl-12-zz") is None
+    assert ring.name not in stale_rings()  # this process lives
 
 
 def test_close_unlinks_and_is_idempotent() -> None:
@@ -641,3 +667,81 @@ def test_a_failing_sink_does_not_stop_the_others() -> None:
     assert np.concatenate(good.rows)["tick"].tolist() == list(range(50))
     assert good.closed and bad.closed and rec.sink_errors >= 1
     assert good.events[-1][1] == DROP_EVENT
+
+
+class _FullDisk(_ListSink):
+    """A sink whose disk fills after `ok` row batches (ENOSPC), and whose close fails the same way."""
+
+    def __init__(self, ok: int, err: int = errno.ENOSPC) -> None:
+        super().__init__()
+        self.ok, self.err, self.path = ok, err, "/mnt/full/log.mcap"
+        self.writes = 0
+
+    def write_rows(self, rows: np.ndarray) -> None:
+        self.writes += 1
+        if self.writes > self.ok:
+            raise OSError(self.err, os.strerror(self.err))
+        self.rows.append(rows)
+
+    def close(self) -> None:
+        self.closed = True
+        raise OSError(self.err, os.strerror(self.err))
+
+
+@pytest.mark.parametrize("err,code", [(errno.ENOSPC, "ENOSPC"), (errno.EFBIG, "EFBIG")])
+def test_a_full_disk_is_a_fault_said_once_and_that_sink_is_left_alone(err: int, code: str) -> None:
+    said = io.StringIO()
+    with ShmRing.create(N, 64) as ring:
+        full, good = _FullDisk(ok=1, err=err), _ListSink()
+        rec = Recorder(ShmRing.attach(ring.name), [full, good], poll_s=0.001, batch=10, log=said)
+        for k in range(50):
+            row = np.zeros((), dtype=row_dtype(N))
+            row["tick"] = k
+            ring.push(row)
+        ring.mark_closed()
+        assert rec.run() == "closed"
+        rec.ring.close()
+    assert full.writes == 2  # one batch written, one refused, then never called again
+    assert np.concatenate(good.rows)["tick"].tolist() == list(range(50))
+    assert rec.faults == [f"disk full: writing /mnt/full/log.mcap: {os.strerror(err)} ({code}) after about 10 rows; "
+                          "the log ends there"]
+    assert said.getvalue().splitlines() == [f"recorder: {rec.faults[0]}"]  # the failing close is not said again
+    assert rec.stats()["faults"] == rec.faults and rec.exit_code() == EXIT_DISK_FULL
+    assert good.events[-1][1] == DROP_EVENT and not any(e[1] == DROP_EVENT for e in full.events)
+
+
+def test_a_sink_threads_failure_is_the_sinks_fault_not_a_traceback() -> None:
+    said = io.StringIO()
+    with ShmRing.create(N, 8) as ring:
+        sink = _ListSink()
+        sink._thread = threading.Thread(target=lambda: None, name="mcap-flush")
+        rec = Recorder(ShmRing.attach(ring.name), [sink], log=said)
+        args = threading.ExceptHookArgs((OSError, OSError(errno.ENOSPC, "No space left on device"), None,
+                                         sink._thread))
+        rec.thread_error(args)
+        rec.ring.close()
+    assert len(rec.faults) == 1 and "ENOSPC" in rec.faults[0] and "Traceback" not in said.getvalue()
+
+
+def test_a_stopped_producer_is_not_stale() -> None:
+    """SIGSTOP of the producer (state T) holds the stale clock; after SIGCONT a silent producer is stale again."""
+    sleeper = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        with ShmRing.create(N, 64) as ring:
+            rec = Recorder(ShmRing.attach(ring.name), [_ListSink()], poll_s=0.005, stale_s=0.1,
+                           producer_pid=sleeper.pid, log=io.StringIO())
+            ring.push(np.zeros((), dtype=row_dtype(N)))  # it has started: silence can now be stale
+            os.kill(sleeper.pid, signal.SIGSTOP)
+            while pid_state(sleeper.pid) != "T":
+                time.sleep(0.005)
+            th = threading.Thread(target=rec.run)
+            th.start()
+            th.join(0.5)  # five times stale_s while stopped
+            assert th.is_alive()
+            os.kill(sleeper.pid, signal.SIGCONT)
+            th.join(30)
+            assert not th.is_alive() and rec.end == STALE_EVENT
+            rec.ring.close()
+    finally:
+        sleeper.kill()
+        sleeper.wait()
