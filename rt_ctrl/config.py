@@ -253,9 +253,17 @@ def _is_num(v: Any) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+def _finite(x: float) -> bool:
+    """math.isfinite, also False for an integer too large for a float (TOML integers have no bound)."""
+    try:
+        return math.isfinite(x)
+    except OverflowError:
+        return False
+
+
 def _check(name: str, kind: str, v: Any, n: int) -> None:
     def bad(want: str) -> ConfigError:
-        return ConfigError(f"config: {name} must be {want}, got {v!r}")
+        return ConfigError(f"config: {name} must be {want}, got {_short(repr(v))}")
 
     if kind == "strlist":
         if not isinstance(v, list) or not all(isinstance(x, str) for x in v):
@@ -281,13 +289,13 @@ def _check(name: str, kind: str, v: Any, n: int) -> None:
         if not isinstance(v, int) or isinstance(v, bool) or (v <= 0 if kind == "int+" else v < 0):
             raise bad("a positive integer" if kind == "int+" else "an integer >= 0")
     elif kind in ("float+", "float>=0"):
-        if not _is_num(v) or not math.isfinite(v) or (v <= 0 if kind == "float+" else v < 0):
+        if not _is_num(v) or not _finite(v) or (v <= 0 if kind == "float+" else v < 0):
             raise bad("a positive number" if kind == "float+" else "a number >= 0")
     elif kind in ("joints", "joints+", "joints+?", "joints>=0"):
         vals = v if isinstance(v, list) else [v]
         if kind == "joints+?" and isinstance(v, list) and not v:
             return
-        if not vals or not all(_is_num(x) and math.isfinite(x) for x in vals):
+        if not vals or not all(_is_num(x) and _finite(x) for x in vals):
             raise bad("a number or a list of numbers (one per joint)")
         if kind in ("joints+", "joints+?") and not all(x > 0 for x in vals):
             raise bad("positive")
@@ -346,7 +354,12 @@ def _bad(name: str, v: Any, want: str) -> ConfigError:
 
 
 def _show(v: Any) -> str:
-    return f"{v:g}" if isinstance(v, float) else repr(v) if isinstance(v, str) else str(v)
+    return _short(f"{v:g}" if isinstance(v, float) else repr(v) if isinstance(v, str) else str(v))
+
+
+def _short(text: str, limit: int = 80) -> str:
+    """A value as shown in an error line: at most `limit` characters."""
+    return text if len(text) <= limit else text[:limit - 3] + "..."
 
 
 def _numbers(v: Any) -> list[Any]:
