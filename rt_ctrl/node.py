@@ -395,7 +395,10 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
                 break
             if not got:
                 if time.monotonic() - last_heard > idle_timeout_s:
-                    rep.fault = f"plant silent for {idle_timeout_s:g} s at tick {k} (lock-step)"
+                    rep.fault = (f"no new state from the plant for {idle_timeout_s:g} s at tick {k} (lock-step)"
+                                 f"{rejected_note(port)}")
+                    if port.counters.rejected["repeated"]:
+                        rep.fault += " (a plant that re-sends its state has not accepted our command: see its counters)"
                     break
                 continue
             last_heard = time.monotonic()

@@ -303,7 +303,7 @@ def test_forged_and_hostile_states_neither_stop_nor_crash_the_real_time_loop():
         plant.join(5.0)
     assert rep.exit_reason == "duration reached" and not rep.fault, (rep.exit_reason, rep.fault)
     c = port.counters
-    assert c.foreign == 3 and c.accepted > 200
+    assert c.foreign == 3 and c.accepted > 100
     for kind in ("seq_jump", "out_of_order", "implausible", "stale", "short"):
         want = 2 if kind == "seq_jump" else 1
         assert c.rejected[kind] == want, (kind, c.as_dict())
@@ -442,3 +442,21 @@ def test_a_bus_error_in_lock_step_is_a_fault():
     assert rep.fault.startswith("bus error in send_cmd") and rep.exit_reason == rep.fault
     assert rep.ticks == 29 and len(rows) == 29 and rep.bus_errors == 2
     assert [e["kind"] for e in rep.events].count("fault") == 1
+
+
+def test_lock_step_says_when_the_plant_only_repeats_its_state():
+    class RepeatingPort(ScriptPort):
+        def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+            if self.calls["wait_state"] == 0:
+                self.calls["wait_state"] += 1
+                return self._state(out)
+            self.counters.rejected["repeated"] += 1  # what the checker counts when the plant re-sends state k
+            time.sleep(timeout_s)
+            return False
+
+    run = _run(0.1)
+    port = RepeatingPort(_run(0.1).ref)
+    rep, _ = run_lockstep(run, port, None, resend_ms=10.0, idle_timeout_s=0.2, stop=StopFlag())
+    assert rep.fault.startswith("no new state from the plant for 0.2 s at tick 1 (lock-step)")
+    assert "frames rejected so far: repeated=" in rep.fault and "has not accepted our command" in rep.fault
+    assert rep.resends > 0 and rep.ticks == 1

@@ -3,7 +3,7 @@
 For n = 2 and n = 7 joints: state and command frames, encoded into the codec's buffer and fed
 through `Receiver.feed` (the path every port takes), each timed as the mean over --frames
 frames, best of --repeat rounds (gc off). Also a rejected frame (one flipped bit: "corrupt")
-and an implausible one (a value beyond the bounds), which cost a little less than an accepted one.
+and, with the policy API, an implausible one (a value beyond the default bounds).
 
     python tools/bench_codec.py [--frames N] [--repeat R] [--json]
 """
@@ -16,6 +16,7 @@ import inspect
 import json
 import sys
 import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -55,6 +56,8 @@ def bench(n: int, k: int, repeat: int) -> dict[str, float]:
         bad = bytearray(frames[0])
         bad[len(bad) // 2] ^= 1
         bad_b = bytes(bad)
+        (msg.q if name == "state" else msg.tau)[0] = 1e9  # beyond the default bounds
+        huge = bytes(tx.encode(msg))
         out = msg_cls(n)
 
         def enc(m: int, tx: Any = tx, msg: Any = msg) -> None:
@@ -74,6 +77,8 @@ def bench(n: int, k: int, repeat: int) -> dict[str, float]:
         res[f"{name}_encode_us"] = _best(enc, k, repeat)
         res[f"{name}_feed_us"] = _best(feed, k, repeat)
         res[f"{name}_reject_corrupt_us"] = _best(reject, k, repeat)
+        if _has_policy():
+            res[f"{name}_reject_implausible_us"] = _best(partial(reject, bad_b=huge), k, repeat)
     return res
 
 

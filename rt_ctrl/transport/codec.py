@@ -36,6 +36,9 @@ MAX_JOINTS = 255
 # magic, version, kind, n_joints, flags, run_id, seq, stamp_ns, ref_seq, t
 HEADER = struct.Struct("<4sBBBBQQQQd")
 HEADER_SIZE = HEADER.size  # 48
+# The same 48 bytes as six words: the first holds magic, version, kind, n_joints and (top byte) flags.
+HEADER_WORDS = struct.Struct("<QQQQQd")
+_W0_FIXED = (1 << 56) - 1  # the first word without its flags byte
 CRC = struct.Struct("<I")
 CRC_SIZE = CRC.size  # 4
 # zlib.crc32 over a frame including its own little-endian CRC always gives this constant.
@@ -144,7 +147,9 @@ class FrameCodec:
         self.ref_seq = -1
         self.t = 0.0
         self.flags = 0
-        self.n_rx = 0  # joint count in the last frame looked at (for "joints" diagnostics)
+        self.n_rx = 0  # joint count byte of the last frame refused after its header was read (diagnostics)
+        # what the first word of a sound frame holds, flags aside (one comparison for four fields)
+        self._w0 = int.from_bytes(self.magic + bytes([VERSION, self.kind, n]), "little")
 
     # -- encode -------------------------------------------------------------------------------
 
@@ -154,8 +159,7 @@ class FrameCodec:
                 f, ref = flags & FLAGS_MASK, ref_seq
             else:
                 f, ref = (flags & FLAGS_MASK) | FLAG_NO_REF, 0
-            HEADER.pack_into(self.tx, 0, self.magic, VERSION, self.kind, self.n, f, self.run_id, seq, stamp_ns,
-                             ref, t)
+            HEADER_WORDS.pack_into(self.tx, 0, self._w0 | f << 56, self.run_id, seq, stamp_ns, ref, t)
         except Exception:  # noqa: BLE001 - a field the wire cannot carry as given: clamp it
             self._pack_clamped(flags, seq, stamp_ns, ref_seq, t)
         CRC.pack_into(self.tx, self._body, zlib.crc32(self._tx_body))
@@ -195,16 +199,10 @@ class FrameCodec:
             return FOREIGN
         if zlib.crc32(rx) != CRC_RESIDUE:
             return "corrupt"
-        magic, version, kind, n, flags, run_id, seq, stamp_ns, ref_seq, t = HEADER.unpack_from(rx)
-        self.n_rx = n
-        if magic != self.magic or kind != self.kind:
-            return "corrupt"
-        if version != VERSION:
-            return "version"
-        if run_id != self.run_id:
-            return FOREIGN
-        if n != self.n:
-            return "joints"
+        w0, run_id, seq, stamp_ns, ref_seq, t = HEADER_WORDS.unpack_from(rx)
+        if w0 & _W0_FIXED != self._w0 or run_id != self.run_id:
+            return self._header_refusal()
+        flags = w0 >> 56
         # One comparison per value is both checks: NaN and ±inf fail it as well (the bounds are finite).
         if not _NDBL_MAX <= t <= _DBL_MAX:
             return "nonfinite"
@@ -223,6 +221,18 @@ class FrameCodec:
         self.t = t
         self.flags = flags & FLAGS_MASK
         return None
+
+    def _header_refusal(self) -> str:
+        """Why a CRC-sound header is not ours, in the documented order."""
+        magic, version, kind, n, _, run_id = HEADER.unpack_from(self.rx)[:6]
+        self.n_rx = n
+        if magic != self.magic or kind != self.kind:
+            return "corrupt"
+        if version != VERSION:
+            return "version"
+        if run_id != self.run_id:
+            return FOREIGN
+        return "joints"
 
     def _refusal(self) -> str:
         """A payload value failed its bound: "nonfinite" if any value is NaN or ±inf, else "implausible"."""
