@@ -152,10 +152,17 @@ def _load(a: argparse.Namespace, realtime: bool = False) -> Config:
     """The command's config; realtime=True adds the checks against one period (run, ctrl, plant --mode paced)."""
     if a.duration is not None and not (math.isfinite(a.duration) and a.duration > 0):
         raise ConfigError(f"--duration must be a positive number of seconds, got {a.duration}")
+    _not_empty(a, "config", "--config needs a file name")
+    _not_empty(a, "out", "--out needs a file name")
     cfg = load_config(a.config or a.preset, a.overrides, a.controller, a.duration, preset=a.preset is not None)
     if realtime:
         check_realtime(cfg)
     return cfg
+
+
+def _not_empty(a: argparse.Namespace, attr: str, message: str) -> None:
+    if getattr(a, attr, None) == "":
+        raise ConfigError(message)
 
 
 def _default_out(cfg: Config) -> Path:
@@ -762,6 +769,7 @@ def cmd_record(a: argparse.Namespace) -> int:
     _positive_s(a.duration, "--duration")
     _positive_s(a.wait, "--wait")
     check_key_chunk(a.robot, "--robot")
+    _not_empty(a, "out", "--out needs a file name")
     endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
     for ep in endpoints:
         parse_endpoint(ep, "--from")
@@ -857,6 +865,7 @@ def cmd_router(a: argparse.Namespace) -> int:
 
 
 def cmd_certs(a: argparse.Namespace) -> int:
+    _not_empty(a, "dir", "certs needs a directory name")
     if not 1 <= a.days <= 36500:
         raise ConfigError(f"--days must be 1-36500, got {a.days}")
     try:

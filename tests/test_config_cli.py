@@ -113,6 +113,8 @@ BAD: dict[str, tuple[list[str], list[str]]] = {
     "config-dev-zero": (["--config", "/dev/zero"], ["/dev/zero", "character device"]),
     "config-too-big": (["--config", "{dir}/big.toml"], ["big.toml", "at most 1 MiB"]),
     "config-not-utf8": (["--config", "{dir}/latin1.toml"], ["latin1.toml", "not UTF-8"]),
+    "config-empty": (["--config", ""], ["--config needs a file name"]),
+    "out-empty": (["--out", "", "--duration", "0.01"], ["--out needs a file name"]),
     "out-exists": (["--out", "{dir}/exists.mcap", "--duration", "0.01"], ["exists.mcap", "exists", "--force"]),
     "out-under-a-file": (["--out", "{dir}/afile/x.mcap", "--duration", "0.01"], ["cannot write", "afile"]),
     "out-is-a-directory": (["--out", "{dir}", "--duration", "0.01"], ["cannot write"]),
