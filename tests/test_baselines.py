@@ -324,7 +324,7 @@ def test_saturated_pd_is_caught_by_the_saturation_criterion_with_the_presets_lim
 
 def test_the_node_lockstep_path_emits_the_divergence_event() -> None:
     """The controller node (rt_ctrl.node) logs the same events through the same EventTracker."""
-    sets = [*NO_LIMITS, "controller.pd_gain=11000"]
+    sets = [*NO_LIMITS, "controller.pd_gain=11000", "safety.max_abs_tau=1e12"]
     ref = simulate(build(load_config("paper-case1", sets, controller="pd", duration=0.2)))
     br = lockstep_over_bus(load_config("paper-case1", sets, controller="pd", duration=0.2), "inproc", None)
     kinds = ("divergence", "fault")
