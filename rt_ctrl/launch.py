@@ -339,6 +339,8 @@ class RunScope:
         clean_stale(self.log)
         self.dir = Path(tempfile.mkdtemp(prefix=f"{RUN_DIR_PREFIX}{os.getpid()}-"))
         os.chmod(self.dir, 0o700)
+        with contextlib.suppress(ValueError):  # the loops install their own flags: put both back at the end
+            self._saved.setdefault(signal.SIGINT, signal.getsignal(signal.SIGINT))
         self._set({signal.SIGTERM: self._raise})
         if hasattr(signal, "SIGXFSZ"):  # a file beyond RLIMIT_FSIZE: EFBIG (a disk-full fault), not death
             self._set({signal.SIGXFSZ: signal.SIG_IGN})

@@ -677,7 +677,9 @@ def test_lockstep_over_bus_logs_the_plants_counters_before_the_log_closes(tmp_pa
     cfg = load_config("paper-case1", [], duration=0.05)
     out = tmp_path / "l.mcap"
     before = set(os.listdir(tempfile.gettempdir()))
+    handlers = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     br = lockstep_over_bus(cfg, "inproc", out)
+    assert (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)) == handlers  # Ctrl-C works again
     assert br.faults == [] and br.plant_report["status"] == "stopped"
     # 50 commands and the stop frame (the in-process slot keeps the newest: the stop may overwrite the last)
     assert br.plant_counters["accepted"] in (50, 51) and br.run_id % 2 == 1
