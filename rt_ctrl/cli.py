@@ -689,7 +689,12 @@ def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True
                                rerun=_rerun_options(a, out))
         rep = br.report
         said, faults, warnings = _run_faults(br)
-        rows = br.rows if br.rows is not None else np.zeros(0)
+        if br.rows is not None:
+            rows = br.rows
+        else:
+            from telemetry.schema import empty_rows
+
+            rows = empty_rows(0, cfg.n)
         log = _read_back(out, faults)
         audit = _audit_of(log if log is not None else _memory_log(cfg, rows, rep.events, f"sim --bus {bus}"))
         target.keep = True
