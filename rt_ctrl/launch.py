@@ -58,14 +58,16 @@ def _stderr(msg: str) -> None:
 class FanSink:
     """Several telemetry sinks as one (MCAP and Rerun in the same run).
 
-    A sink that fails is not called again; a full disk (ENOSPC, EFBIG, EDQUOT) is a fault
-    (`faults`), any other failure a fault too, each said once on stderr.
+    With guard, a sink that fails is not called again and the others go on: a full disk (ENOSPC,
+    EFBIG, EDQUOT) or any other failure is a fault (`faults`), said once on stderr. Without
+    guard, a sink's exception reaches the caller.
     """
 
-    def __init__(self, sinks: list[Any], log: Log | None = None) -> None:
+    def __init__(self, sinks: list[Any], log: Log | None = None, guard: bool = False) -> None:
         self.sinks = sinks
         self.faults: list[str] = []
         self.log = log or _stderr
+        self.guard = guard
         self._dead: set[int] = set()
 
     def _each(self, method: str, *args: Any) -> None:
@@ -75,6 +77,8 @@ class FanSink:
             try:
                 getattr(s, method)(*args)
             except Exception as exc:
+                if not self.guard:
+                    raise
                 self.failed(i, method, exc)
 
     def failed(self, i: int, method: str, exc: BaseException) -> None:
@@ -113,6 +117,8 @@ class FanSink:
                 try:
                     fn(ns)
                 except Exception as exc:
+                    if not self.guard:
+                        raise
                     self.failed(i, "set_wall_start_ns", exc)
 
     def close(self, keep: Any = None) -> None:
@@ -124,6 +130,8 @@ class FanSink:
                 else:
                     s.close()
             except Exception as exc:
+                if not self.guard:
+                    raise
                 if i not in self._dead:
                     self.failed(i, "close", exc)
 
@@ -861,7 +869,7 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
                 parts.append(make_sink(cfg.n, cfgs.log.to_toml(), meta, **rerun))
                 if parts[-1].mode == "web":
                     viewer = parts[-1]  # kept serving after the run (BusRun.serve_until_stopped), like `sim`
-            sink = FanSink(parts, log) if parts else None
+            sink = FanSink(parts, log, guard=True) if parts else None
             if sink is not None:
                 fan = sink
                 threading.excepthook = lambda a: fan.thread_failed(a) or hook(a)

@@ -540,7 +540,9 @@ class _Sink:
 def test_fan_sink_a_full_disk_is_a_fault_and_that_sink_is_left_alone() -> None:
     said: list[str] = []
     full, good = _Sink(errno.ENOSPC), _Sink()
-    fan = FanSink([full, good], log=said.append)
+    with pytest.raises(OSError):  # unguarded (the CLI's `sim`): the caller sees the error
+        FanSink([_Sink(errno.ENOSPC)]).write_rows(np.zeros(1))
+    fan = FanSink([full, good], log=said.append, guard=True)
     rows = np.zeros(3)
     for _ in range(3):
         fan.write_rows(rows)
