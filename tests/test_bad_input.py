@@ -367,8 +367,8 @@ def test_run_exit_status_agrees_with_the_audit_of_its_log(tmp_path: Path) -> Non
     v = verdict_of(r.stdout)
     assert v.endswith(f"(exit {r.returncode})")
     a = run_cli(["audit", str(out)], tmp_path)
-    if v.startswith("FAULT"):  # a fault the log cannot show (the plant's or the recorder's end): said on stderr
-        assert r.returncode == 1 and "rt-ctrl: fault:" in r.stderr
+    if "run fault" in v:  # a fault the log cannot show (the plant's or the recorder's end): said on stderr
+        assert r.returncode == 1 and "rt-ctrl: fault:" in r.stderr and a.returncode in (0, 1)
     else:  # by content: a host stall can make either verdict; run and audit must agree on it
         assert a.returncode == r.returncode and verdict_of(a.stdout, "VERDICT") == v, (a.stdout, r.stdout)
 
