@@ -109,7 +109,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paced: the real-time loop; lockstep: answer the plant's states one by one")
     p = command("router", "a Zenoh router session, for deployments without zenohd")
     p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
-                   help="endpoint to listen on (repeatable), default tcp/127.0.0.1:7447")
+                   help="endpoint to listen on (repeatable), default bus.zenoh.listen (tcp/127.0.0.1:7447)")
+    src = p.add_mutually_exclusive_group()
+    src.add_argument("--config", metavar="FILE.toml",
+                     help="the router config: bus.robot, bus.zenoh.auth, the router tls_* files (docs/security.md)")
+    src.add_argument("--preset", metavar="NAME", help="a preset (see 'rt-ctrl presets')")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config key, e.g. --set 'bus.zenoh.auth=\"none\"' for a plain router")
     p = command("record", "record (or view) a run's telemetry over Zenoh from another process or host")
     p.add_argument("--from", dest="endpoints", action="append", default=[], metavar="ENDPOINT",
                    help="the run's telemetry endpoint (telemetry.publish_listen), default tcp/127.0.0.1:7448")
@@ -130,7 +136,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grpc-port", type=int, metavar="N",
                    help="with --web: the gRPC server's port; with --spawn: the viewer's (default 9876)")
     p.add_argument("--web-port", type=int, metavar="N", help="with --web: the web viewer's HTTP port")
-    p = command("audit", "check a log: exit 0 held, 1 violations or faults, 2 unreadable")
+    p = command("audit", "check a log: exit 0 held, 1 violations or faults, 2 unreadable or damaged")
     # the same arguments as telemetry.audit.add_arguments (not imported here: keeps start-up fast)
     p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log")
     p.add_argument("--json", dest="json_out", action="store_true", help="print the report as JSON")
@@ -477,7 +483,7 @@ def verdict(audit: dict[str, Any] | None, faults: list[str], interrupted: bool =
     """
     if audit is not None:
         word, detail = audit["verdict"].upper(), audit.get("verdict_detail") or ""
-        violated = audit["exit_code"] == 1
+        violated = audit["exit_code"] != 0  # 1 violated, 2 damaged
     elif loop_only is not None:
         violated = bool(loop_only)
         word = "VIOLATED" if violated else "HELD"
@@ -851,13 +857,22 @@ def cmd_audit(a: argparse.Namespace) -> int:
 
 
 def cmd_router(a: argparse.Namespace) -> int:
+    from rt_ctrl.launch import security_notes
     from rt_ctrl.transport import zenoh_bus
 
-    listen = a.listen or ["tcp/127.0.0.1:7447"]
+    cfg = load_config(a.config or a.preset, a.overrides, preset=a.preset is not None)
+    listen = a.listen or list(cfg.section("bus.zenoh")["listen"])
     for ep in listen:
         _check_listen_free(ep, "--listen")
-    router = zenoh_bus.open_router(listen)
-    print(f"rt-ctrl router: Zenoh router listening on {', '.join(listen)} (Ctrl-C to stop)", file=sys.stderr)
+    try:  # auth "auto" needs the router's certificate (rtctrl-router): it enforces the access control
+        base = zenoh_bus.ZenohConfig.from_config(cfg)
+    except ValueError as exc:
+        raise ConfigError(f"router: {exc}") from None
+    for note in security_notes(cfg, "zenoh"):
+        print(note, file=sys.stderr)
+    router = zenoh_bus.open_router(listen, list(base.connect), base=base)
+    kind = "authenticated (TLS, access control)" if base.authenticated else "plain"
+    print(f"rt-ctrl router: {kind} Zenoh router listening on {', '.join(listen)} (Ctrl-C to stop)", file=sys.stderr)
     from rt_ctrl.rt import StopFlag
 
     stop = StopFlag.install()
@@ -871,13 +886,10 @@ def cmd_router(a: argparse.Namespace) -> int:
 
 def cmd_certs(a: argparse.Namespace) -> int:
     _not_empty(a, "dir", "certs needs a directory name")
-    if not 1 <= a.days <= 36500:
-        raise ConfigError(f"--days must be 1-36500, got {a.days}")
-    try:
-        from rt_ctrl.transport.zenoh_security import write_certs_command
-    except ImportError:
-        raise ConfigError("certs: certificates are not available in this build (rt_ctrl.transport.zenoh_security "
-                          "is missing)") from None
+    from rt_ctrl.transport.zenoh_security import MAX_DAYS, write_certs_command
+
+    if not 1 <= a.days <= MAX_DAYS:
+        raise ConfigError(f"--days must be 1-{MAX_DAYS}, got {a.days}")
     try:
         files = write_certs_command(Path(a.dir), a.force, a.days, a.hosts)
     except ValueError as exc:

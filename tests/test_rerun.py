@@ -186,7 +186,7 @@ def case2_mcap(tmp_path_factory: pytest.TempPathFactory) -> Path:
     cmd = [exe] if exe else [sys.executable, "-m", "rt_ctrl.cli"]
     res = subprocess.run([*cmd, "sim", "--preset", "paper-case2", "--duration", "13", "--out", str(out)],
                          capture_output=True, text=True, timeout=120)
-    assert res.returncode == 0, res.stderr
+    assert res.returncode == 1, res.stderr  # paper-case2's burst violates the envelope: exit 1 (the verdict)
     return out
 
 
@@ -763,7 +763,7 @@ def test_run_web_keeps_serving_after_the_run_until_sigterm(tmp_path: Path) -> No
         assert "Rerun" in urllib.request.urlopen(page, timeout=10).read().decode()
         assert len(_procs_with(f"--web-viewer-port {wport}")) == 1  # the recorder's child, still up
         proc.send_signal(signal.SIGTERM)
-        assert proc.wait(timeout=20) == 0
+        assert proc.wait(timeout=20) in (0, 1)  # the run's verdict (a loop overrun on a busy host is 1)
         assert _until(lambda: not _procs_with(f"--web-viewer-port {wport}"), 5.0)
         assert not _listening(wport)
     finally:

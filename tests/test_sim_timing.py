@@ -394,7 +394,8 @@ def test_cli_sim_with_the_runs_latch_reproduces_the_runs_envelope_violation() ->
     late = subprocess.run([*base, *old, "--set", "plant.apply_phase=0.7"], capture_output=True, text=True,
                           timeout=120)
     now = subprocess.run([*base, "--set", "plant.apply_phase=0.7"], capture_output=True, text=True, timeout=120)
-    assert ideal.returncode == 0 and late.returncode == 0 and now.returncode == 0, ideal.stderr + late.stderr
+    # the exit status is the verdict: the late timing with the old gains violates (1)
+    assert ideal.returncode == 0 and late.returncode == 1 and now.returncode == 0, ideal.stderr + late.stderr
     assert max(_max_ratio(ideal.stdout)) < 1.0 and "held" in ideal.stdout
     r = _max_ratio(late.stdout)
     assert max(r) > 1.0 and "VIOLATED" in late.stdout, late.stdout

@@ -411,7 +411,7 @@ def zenoh_run_once(tmp: Path, duration: float, extra: list[str], tag: str) -> di
         "age_p1_us": float(np.percentile(age, 1)) / 1e3, "age_p10_us": float(np.percentile(age, 10)) / 1e3,
         "log_truncated": bool(log.truncated),
     })
-    r["completed"] = r["exit"] == 0 and r["ticks"] >= r["expected_ticks"] - 1
+    r["completed"] = r["exit"] in (0, 1) and r["ticks"] >= r["expected_ticks"] - 1
     return r
 
 
@@ -467,7 +467,7 @@ def lockstep(tmp: Path, duration: float, can_ok: bool) -> dict[str, Any]:
         out = tmp / f"sim-{name}.mcap"
         r = run_cmd(base + ["--out", str(out)] + extra, timeout=duration * 20 + 120)
         r["cmd"] = r["cmd"].replace(str(out), f"{name}.mcap")
-        if r["exit"] == 0 and out.exists():
+        if r["exit"] in (0, 1) and out.exists():  # 1: a violation (the verdict), still a run
             rows[name] = read_log(out).rows
         res["runs"][name] = r
     if "inproc" not in rows:
@@ -674,7 +674,7 @@ def report(doc: dict[str, Any]) -> str:
             check = f"max |q - q_float64| {d:.2e} rad ({bench.verdict(d, TARGET_CAN_DQ_RAD)} <= 1e-4)"
         else:
             check = "reference" if name == "inproc" else ""
-        if r["exit"] != 0:
+        if r["exit"] not in (0, 1):
             check = f"FAILED (exit {r['exit']}): {' | '.join(r['stderr'][-3:])}"
         rows.append([name, r["wall_s"], r["run_wall_s"], r["wall_ratio"], r["run_wall_ratio"], check])
     L.append(bench.table(["bus", "wall s", "summary wall s", "wall / inproc", "summary / inproc", "check"], rows))

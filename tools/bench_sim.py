@@ -104,7 +104,7 @@ def _run(cmd: list[str], **kw: Any) -> tuple[float, subprocess.CompletedProcess]
 
 
 def command_wall(tmp: Path, runs: int) -> dict[str, Any]:
-    cmd = rt_ctrl_cmd() + ["sim", "--preset", PRESET, "--out", str(tmp / "bench.mcap"), "--quiet"]
+    cmd = rt_ctrl_cmd() + ["sim", "--preset", PRESET, "--out", str(tmp / "bench.mcap"), "--force", "--quiet"]
     cold, _ = _run(cmd)  # warms numba's caches (cold only if they were empty)
     walls, loops = [], []
     for _ in range(runs):

@@ -258,7 +258,7 @@ def _one_run(tmp: Path, rate: int, dur: float) -> dict[str, Any]:
     for f in (mcap, rrd):
         f.unlink(missing_ok=True)
     cmd = CLI + ["--duration", str(dur), "--rerun", "save", "--rrd", str(rrd), "--out", str(mcap),
-                 "--set", f"run.rate_hz={rate}"] + WATCHDOGS
+                 "--set", f"run.rate_hz={rate}", "--set", f"rt.phase_us={min(250.0, 0.25e6 / rate):g}"] + WATCHDOGS
     t0 = time.perf_counter()
     p = subprocess.run(cmd, capture_output=True, text=True, timeout=dur + 120)
     d: dict[str, Any] = {"rate_hz": rate, "duration_s": dur, "exit": p.returncode,
