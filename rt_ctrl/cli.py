@@ -561,6 +561,8 @@ def _rerun_options(a: argparse.Namespace, out: Path | None) -> dict[str, Any] | 
     if a.rerun == "save" and rrd is None:
         rrd = str(out.with_suffix(".rrd")) if out else str(Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}.rrd")
         Path(rrd).parent.mkdir(parents=True, exist_ok=True)
+    if a.rerun == "save" and Path(rrd).exists() and not getattr(a, "force", False):
+        raise ConfigError(f"--rrd {rrd} exists; pass --force to replace it, or choose another path")
     extra: dict[str, Any] = {}
     if a.grpc_port is not None:
         extra["port" if a.rerun == "spawn" else "grpc_port"] = a.grpc_port

@@ -251,7 +251,10 @@ def run_configs(cfg: Config, bus: str, run_dir: Path, launch_plant: bool, log: L
     ctrl = plant = base
     if bus == "zenoh" and not plant_in_process(cfg, bus):
         z = cfg.section("bus.zenoh")
-        if z["auth"] == "auto" and not z["tls_cert"]:
+        if z["auth"] == "auto":  # both nodes on this host: per-run credentials, one role each (the configured
+            if z["tls_cert"]:  # tls_* files are one node's, for nodes started apart: the plant needs its own)
+                log("rt-ctrl: note: this run launches its plant, so it uses per-run credentials; the configured "
+                    "bus.zenoh.tls_* files are for nodes started apart (rt-ctrl ctrl / plant)")
             creds = make_zenoh_credentials(run_dir / "tls")
             ctrl, plant = (base.with_values({f"bus.zenoh.{k}": v for k, v in creds.for_role(role).items()})
                            for role in ("controller", "plant"))

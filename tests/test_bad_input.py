@@ -322,6 +322,20 @@ def test_out_refuses_an_existing_log_and_force_never_loses_it(tmp_path: Path) ->
     assert "is a directory" in line
 
 
+def test_rrd_refuses_an_existing_recording_unless_forced(tmp_path: Path) -> None:
+    rrd = tmp_path / "old.rrd"
+    rrd.write_bytes(b"an earlier recording")
+    for cmd in (["sim"], ["run"]):  # refused before anything runs: no log either
+        line = one_error_line(run_cli([*cmd, "--quiet", "--duration", "0.1", "--out", "new.mcap", "--rerun", "save",
+                                       "--rrd", str(rrd)], tmp_path))
+        assert f"--rrd {rrd} exists" in line and "--force" in line
+        assert sorted(p.name for p in tmp_path.iterdir()) == ["old.rrd"] and rrd.read_bytes() == b"an earlier recording"
+    r = run_cli(["sim", "--quiet", "--duration", "0.1", "--no-log", "--rerun", "save", "--rrd", str(rrd), "--force"],
+                tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert rrd.read_bytes()[:4] == b"RRF2"  # a Rerun recording now
+
+
 def test_the_default_log_path_is_always_new(tmp_path: Path) -> None:
     p = tmp_path / "runs" / "20260101-000000-paper-case1-tppc.mcap"
     assert cli._fresh(p) == p
