@@ -636,8 +636,15 @@ def cmd_sim(a: argparse.Namespace, mode: str) -> int:
                 for s_ in serving:
                     s_.serve()
         finally:
+            lost = None
             for s_ in open_sinks:
-                s_.close()
+                try:
+                    s_.close()
+                except OSError as exc:  # the last chunk could not be written (the disk is full or gone)
+                    lost = lost or exc
+            if lost is not None:
+                raise FaultError(f"cannot write the log {out}: {lost.strerror or lost}; the log holds what was "
+                                 "written before (rt-ctrl audit reads it)") from None
     return code
 
 

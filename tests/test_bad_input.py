@@ -426,3 +426,21 @@ def test_certs_command(tmp_path: Path) -> None:
     assert run_cli(["certs", str(d), "--force"], tmp_path).returncode == 0
     assert (d / "ca.pem").read_bytes() != before
     assert "--days" in one_error_line(run_cli(["certs", str(tmp_path / "e"), "--days", "0"], tmp_path))
+
+
+@pytest.mark.skipif(os.geteuid() != 0 or shutil.which("unshare") is None, reason="needs root and unshare(1) for a "
+                    "private tmpfs")
+def test_sim_onto_a_full_disk_is_one_fault_line_and_the_log_reads(tmp_path: Path) -> None:
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    log = mnt / "a.mcap"
+    script = (f"mount -t tmpfs -o size=200k tmpfs {mnt} && {RT_CTRL} sim --quiet --duration 5 --out {log}; "
+              f"echo rc=$?; {RT_CTRL} audit {log} --json > {tmp_path}/audit.json; echo audit=$?")
+    r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
+    assert "Traceback" not in r.stderr and "rc=1" in r.stdout, (r.stdout, r.stderr)
+    lines = [x for x in r.stderr.strip().splitlines() if x.startswith("rt-ctrl")]
+    assert len(lines) == 1 and lines[0].startswith("rt-ctrl: fault: cannot write the log") and "No space" in lines[0]
+    import json
+
+    rep = json.loads((tmp_path / "audit.json").read_text())
+    assert rep["truncated"] and 0 < rep["ticks"] < 5000  # what was written before the disk filled
