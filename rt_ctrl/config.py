@@ -100,6 +100,8 @@ DEFAULTS: dict[str, Any] = {
 }
 
 MODEL_JOINTS = {"paper-2dof": 2}
+# Paths of certificates and keys: never written into a log or served to observers (Config.to_toml)
+CREDENTIAL_KEYS = ("bus.zenoh.tls_root_ca", "bus.zenoh.tls_cert", "bus.zenoh.tls_key", "bus.can.secoc_key")
 
 # -- bounds (docs/config.md, "Bounds"): every value that could hang a loop, exhaust memory or overflow ----
 MIN_RATE_HZ, MAX_RATE_HZ = 1.0, 20_000.0  # the Python loop's whole tick is 15 µs p50 back to back (docs/benchmarks.md)
@@ -200,9 +202,18 @@ class Config:
             node[last] = value
         return new
 
-    def to_toml(self) -> str:
-        """The resolved configuration as TOML (what MCAP logs store)."""
+    def to_toml(self, credentials: bool = False) -> str:
+        """The resolved configuration as TOML (what MCAP logs store): the credential paths
+        (CREDENTIAL_KEYS) blanked unless `credentials` (the plant's own config file in the run's
+        private directory)."""
         raw = copy.deepcopy(self.raw)
+        if not credentials:
+            for key in CREDENTIAL_KEYS:
+                *path, last = key.split(".")
+                node = raw
+                for part in path:
+                    node = node[part]
+                node[last] = ""
         if isinstance(self.controller.omega0, list):
             raw["controller"]["omega0"] = self.controller.omega0
         raw["controller"]["kind"] = self.controller.kind

@@ -507,7 +507,7 @@ def spawn_plant(cfg: Config, bus: str, mode: str, run_dir: Path) -> PlantProcess
     The plant gets SIGTERM when this process dies (PR_SET_PDEATHSIG; call from the main thread)
     and writes its JSON report to a pipe the launcher reads after it ends.
     """
-    name = _write_private(run_dir / f"plant-{mode}.toml", cfg.to_toml())
+    name = _write_private(run_dir / f"plant-{mode}.toml", cfg.to_toml(credentials=True))
     cmd = [sys.executable, "-m", "rt_ctrl.cli", "plant", "--config", str(name), "--bus", bus, "--mode", mode]
     from plant_emulator.node import REPORT_FD_ENV
 

@@ -278,10 +278,13 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         a = wake - st.stamp_ns  # state age (sender's stamp: meaningful on one host)
         if not -AGE_LIMIT_NS <= a <= AGE_LIMIT_NS:  # a stamp near 2**64 must not overflow the int64 columns
             a = AGE_LIMIT_NS if a > 0 else -AGE_LIMIT_NS
-        if st.flags & PLANT_STOPPING:
-            rep.exit_reason = "plant stopped"
-            break
         t = clock.tick * dt  # the controller's time of this tick
+        if st.flags & PLANT_STOPPING:  # an accepted frame of this run: the plant ended before the run did
+            rep.exit_reason = "plant stopped"
+            rep.fault = (f"the plant stopped (its stopping frame, state seq {st.seq}) at t = {t:.3f} s, before "
+                         f"the run's end")
+            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            break
         if wake - last_rx > timeout_ns and quiet >= quiet_ticks:
             rep.fault = (f"plant state timeout: no new state for {(wake - last_rx) / 1e6:.1f} ms (limit "
                          f"{cfg.safety.state_timeout_ms:g} ms) at t = {t:.3f} s, last state seq {st.seq} "

@@ -326,3 +326,16 @@ def test_load_config_errors_in_process(tmp_path) -> None:
         load_config("paper-case1", ["plant.mass=3"])
     with pytest.raises(ConfigError, match="'controller' is not a table"):
         load_config("paper-case1", ["controller=1", "controller.k=2"])
+
+
+def test_logged_config_never_carries_credential_paths() -> None:
+    from rt_ctrl.config import CREDENTIAL_KEYS, load_config
+
+    secret = {"bus.zenoh.tls_root_ca": "/k/ca.pem", "bus.zenoh.tls_cert": "/k/plant.pem",
+              "bus.zenoh.tls_key": "/k/plant.key", "bus.can.secoc_key": "/k/secoc.key"}
+    cfg = load_config().with_values(secret)
+    assert set(secret) == set(CREDENTIAL_KEYS)
+    logged = cfg.to_toml()
+    assert "/k/" not in logged and 'tls_key = ""' in logged and 'secoc_key = ""' in logged
+    own = cfg.to_toml(credentials=True)  # the plant's private config file keeps them
+    assert all(v in own for v in secret.values())

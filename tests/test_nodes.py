@@ -333,7 +333,7 @@ def test_only_a_stopping_state_that_passes_every_check_stops_the_loop():
     finally:
         plant.halt.set()
         plant.join(5.0)
-    assert rep.exit_reason == "plant stopped" and not rep.fault
+    assert rep.exit_reason == "plant stopped" and "the plant stopped" in rep.fault  # early: a fault (exit 1)
     assert port.polls == 50 and port.counters.total_rejected() == 0
 
 
