@@ -113,6 +113,7 @@ MIN_POSITIVE = 1e-12  # a number that must be positive: >= this (below it a divi
 MAX_PERIOD_US = 1e6  # rt.phase_us and rt.spin_us: under 1 s everywhere, under one period for a real-time run
 MAX_WAIT_S = 3600.0  # run.startup_timeout_s
 MAX_TIMEOUT_MS = 60_000.0  # safety.state_timeout_ms, safety.command_timeout_ms, bus.resend_ms
+MAX_SECOC_WINDOW_MS = 60_000.0  # bus.can.secoc_window_ms
 MAX_ORPHAN_HOLD_S = 60.0  # safety.orphan_hold_s: the plant exits within this of losing its controller
 PRIORITY_RANGE = (1, 99)  # SCHED_FIFO
 MAX_RUN_ID = 2**63 - 1
@@ -502,6 +503,10 @@ def _check_bounds(raw: dict[str, Any], n: int) -> None:
             raise _bad(f"safety.{key}", s[key], f"at most {MAX_TIMEOUT_MS:g} ms")
     if not float(s["orphan_hold_s"]) <= MAX_ORPHAN_HOLD_S:
         raise _bad("safety.orphan_hold_s", s["orphan_hold_s"], f"at most {MAX_ORPHAN_HOLD_S:g} s")
+    win = raw["bus"]["can"]["secoc_window_ms"]
+    if not float(win) <= MAX_SECOC_WINDOW_MS:  # the freshness value travels as its low 32 bits (µs)
+        raise _bad("bus.can.secoc_window_ms", win, f"at most {MAX_SECOC_WINDOW_MS:g} ms (the 32 bits of freshness "
+                   "that travel tell apart ±35 min; a wider window would not be checked)")
     if s["torque_limit"] != []:
         _at_most("safety.torque_limit", s["torque_limit"], max_tau, "safety.max_abs_tau, or every command at the "
                  "limit is rejected as implausible")

@@ -105,6 +105,7 @@ PAST: dict[str, list[str]] = {
     "safety.state_timeout_ms=60001": ["safety.state_timeout_ms", "60000"],
     "safety.command_timeout_ms=1e9": ["safety.command_timeout_ms"],
     "safety.orphan_hold_s=61": ["safety.orphan_hold_s", "60"],
+    "bus.can.secoc_window_ms=60001": ["bus.can.secoc_window_ms", "60000", "32 bits"],
     "bus.resend_ms=1e300": ["bus.resend_ms"],
     "bus.run_id=9223372036854775808": ["bus.run_id", "64 bits"],
     "bus.max_seq_jump=4294967297": ["bus.max_seq_jump", "2^32"],
@@ -135,6 +136,7 @@ EXTRA = {'reference.offset=[999.0, 0.0]': ["reference.amplitude=2.0", 'reference
 AT = ["run.rate_hz=20000", "run.rate_hz=1", "run.duration=10000", "rt.phase_us=999999", "plant.substeps=1000",
       "telemetry.ring_capacity=16", "telemetry.ring_capacity=1048576", "plant.q0=[1000.0, -1000.0]",
       "plant.dq0=10000.0", "reference.freq_hz=500", "safety.torque_limit=1e6", "safety.orphan_hold_s=60",
+      "bus.can.secoc_window_ms=60000",
       "bus.run_id=9223372036854775807", "bus.max_seq_jump=4294967296", "run.startup_timeout_s=3600",
       "bus.robot=arm-2_left.v1", 'bus.zenoh.listen=["tcp/[::1]:7447", "udp/localhost:65535"]',
       'bus.zenoh.connect=["tls/ctrl-host.example:7447#iface=lo", "unixsock-stream//tmp/rtctrl.sock"]']

@@ -441,6 +441,15 @@ def test_unreadable_certificate_files_are_one_line(creds: Credentials, tmp_path:
             open_session(cfg, "plant")  # a dialling session would otherwise retry for ever
 
 
+def test_a_private_key_readable_by_others_is_refused(creds: Credentials, tmp_path: Path) -> None:
+    key = tmp_path / "plant.key"
+    key.write_bytes(Path(creds.for_role("plant")["tls_key"]).read_bytes())
+    key.chmod(0o644)
+    cfg = ZenohConfig(listen=[], connect=["tcp/127.0.0.1:9"], **{**creds.for_role("plant"), "tls_key": str(key)})
+    with pytest.raises(BusError, match=r"bus.zenoh.tls_key: .* readable by others \(mode 0644.*chmod 600"):
+        open_session(cfg, "plant")
+
+
 @pytest.mark.skipif(not hasattr(os, "geteuid"), reason="POSIX modes")
 def test_keys_are_private_even_with_a_permissive_umask(tmp_path: Path) -> None:
     old = os.umask(0)

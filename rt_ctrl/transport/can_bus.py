@@ -101,7 +101,8 @@ SECOC_KEY_BYTES = 16  # AES-128
 SECOC_KEY_MAX_FILE = 4096  # bytes read from a key file at most
 SECOC_WINDOW_MS = 1000.0  # default freshness acceptance window (CanConfig.secoc_window_ms)
 
-MAX_DRAIN = 1024  # frames read by one poll at most (the rest wait for the next poll)
+MAX_DRAIN = 64  # frames read by one poll at most (the rest wait for the next poll): a flood costs a tick at most
+# about 64 checks (≤ 0.5 ms), and a legitimate tick needs n + 1 classic frames or one FD frame
 UDP_DEFAULT_GROUP = "239.74.163.2"  # python-can's IPv4 group; its IPv6 default needs an IPv6 mcast route
 
 

@@ -235,18 +235,33 @@ def open_session(cfg: ZenohConfig, role: str = "observer") -> zenoh.Session:
     for name in ("tls_root_ca", "tls_cert", "tls_key"):
         path = getattr(cfg, name)
         if path:
-            try:
-                if not stat.S_ISREG(os.stat(path).st_mode):  # a FIFO would block the open
-                    raise OSError("not a regular file")
-                with open(path, "rb") as f:
-                    if not f.read(1 << 20):
-                        raise OSError("empty file")
-            except OSError as exc:
-                raise BusError(f"bus.zenoh.{name}: cannot read {path}: {exc.strerror or exc}") from None
+            _check_credential_file(name, path)
     try:
         return zenoh.open(conf)
     except zenoh.ZError as exc:
         raise BusError(f"zenoh: cannot open a {role} session: {_short(exc)}") from None
+
+
+def _check_credential_file(name: str, path: str) -> None:
+    """A readable, non-empty regular file (opened without blocking: a FIFO is refused, never waited on);
+    the private key also private: owned by this user, no access for group or others."""
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    except OSError as exc:
+        raise BusError(f"bus.zenoh.{name}: cannot read {path}: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise BusError(f"bus.zenoh.{name}: cannot read {path}: not a regular file")
+        if not os.read(fd, 1 << 20):
+            raise BusError(f"bus.zenoh.{name}: cannot read {path}: empty file")
+        if name == "tls_key" and (st.st_mode & 0o077 or st.st_uid != os.geteuid()):
+            raise BusError(f"bus.zenoh.tls_key: {path} is readable by others (mode "
+                           f"{stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid}); make it private: chmod 600 {path}")
+    except OSError as exc:
+        raise BusError(f"bus.zenoh.{name}: cannot read {path}: {exc.strerror or exc}") from None
+    finally:
+        os.close(fd)
 
 
 def _short(exc: BaseException) -> str:
