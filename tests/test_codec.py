@@ -346,18 +346,31 @@ def test_codec_seq_extremes_through_the_receiver() -> None:
     assert CmdCodec(2).check(bytes(CmdCodec(2).encode(cmd))) is None
 
 
-def test_checker_stale() -> None:
+def test_checker_stale_is_relative_to_the_best_transit() -> None:
     ck = FrameChecker(2, stale_ns=1_000_000)
     now = 10**12
-    assert ck.check(1, now - 1_000_000, now) is None  # exactly at the limit: fresh
-    assert ck.check(2, now - 1_000_001, now) == "stale"
-    assert ck.check(2, now, now) is None
-    assert ck.check(3, now + 1_000_001, now) == "stale"  # from the future (one host): forged or broken
-    assert ck.check(3, now + 1_000_000, now) is None
-    assert ck.check(4, U64_MAX, now) == "stale"
-    assert ck.check(4, time.monotonic_ns()) is None  # default now: CLOCK_MONOTONIC
-    assert ck.check(5, time.monotonic_ns() - 10**9) == "stale"
-    assert ck.counters.rejected["stale"] == 4 and ck.counters.accepted == 4
+    assert ck.check(1, now - 50_000, now) is None and ck.base_ns == 50_000  # the first frame sets the pairing
+    assert ck.check(2, now - 1_050_000, now) is None  # exactly stale_ns later than the best transit: fresh
+    assert ck.check(3, now - 1_050_001, now) == "stale"
+    assert ck.check(3, now + 950_001, now) == "stale"  # ahead of the pairing by more than stale_ns
+    assert ck.check(3, U64_MAX, now) == "stale"
+    assert ck.check(3, now + 950_000, now) is None  # exactly stale_ns ahead: fresh, base moves by stale_ns // 8
+    assert ck.base_ns == 50_000 - 125_000
+    assert ck.check(4, now - 50_000, now) is None and ck.base_ns == -75_000  # base only goes down
+    assert ck.counters.rejected["stale"] == 3 and ck.counters.accepted == 4
+    ck.reset()
+    assert ck.base_ns is None and ck.check(0, 5, now) is None and ck.base_ns == now - 5
+
+
+def test_checker_clock_is_monotonic_by_default_and_injectable() -> None:
+    ck = FrameChecker(2, stale_ns=10**8)
+    assert ck.check(0, time.monotonic_ns()) is None  # default now: CLOCK_MONOTONIC
+    assert ck.check(1, time.monotonic_ns() - 10**9) == "stale"
+    t = [10**15]
+    ck = FrameChecker(2, stale_ns=10**6, clock=lambda: t[0])
+    assert ck.check(0, 10**15 - 7) is None and ck.base_ns == 7
+    t[0] += 2 * 10**6  # a frame stamped 2 ms before its receipt is 2 ms later than the first
+    assert ck.check(1, 10**15) == "stale"
 
 
 def test_receiver_loads_only_accepted_frames() -> None:

@@ -64,6 +64,8 @@ def _f64(bits: int) -> float:
 
 
 u64 = st.one_of(st.sampled_from(U64_EDGES), st.integers(0, 120), st.integers(0, U64_MAX))
+RESYNC = 1_000_000  # the fuzzed receivers' resync_ns
+gap_ns = st.sampled_from([0, 0, 0, 1_000, 100_000, RESYNC, RESYNC + 1, 3 * RESYNC, 10**12])  # receiver time steps
 f64 = st.one_of(st.sampled_from(FLOAT_EDGES), st.floats(-5.0, 5.0),
                 st.integers(0, U64_MAX).map(_f64))  # every bit pattern: signalling NaNs, denormals, ...
 
@@ -121,7 +123,7 @@ class Model:
         self.kind, self.magic, _, _, self.bounds = SIDES[side]
         self.n, self.policy = n, policy
         self.size = frame_size(self.kind, n)
-        self.last = -1
+        self.rules = RulesModel(policy.max_seq_jump, None, RESYNC)
 
     def structural(self, f: bytes) -> tuple[str | None, dict[str, Any]]:
         if len(f) != self.size:
@@ -155,22 +157,57 @@ class Model:
         return None, dict(seq=seq, stamp_ns=stamp, ref=-1 if flags & FLAG_NO_REF else ref, t=t,
                           flags=flags & 0x7F, groups=groups)
 
-    def sequence(self, seq: int) -> str | None:
-        last = self.last
-        if seq == last:
-            return "repeated"
-        if seq < last:
-            return "out_of_order"
-        if (last < 0 and seq >= FIRST_SEQ_LIMIT) or (last >= 0 and seq - last > self.policy.max_seq_jump):
-            return "seq_jump"
-        self.last = seq
-        return None
-
-    def feed(self, f: bytes) -> tuple[str | None, dict[str, Any]]:
+    def feed(self, f: bytes, now: int = 0) -> tuple[str | None, dict[str, Any]]:
         why, fields = self.structural(f)
         if why is None:
-            why = self.sequence(fields["seq"])
+            why = self.rules.feed(fields["seq"], fields["stamp_ns"], now)
         return why, fields
+
+
+class RulesModel:
+    """The documented sequence and age rules (docs/wire-format.md), written independently of FrameChecker."""
+
+    def __init__(self, max_jump: int, stale: int | None, resync: int) -> None:
+        self.max_jump, self.stale, self.resync = max_jump, stale, resync
+        self.last: int | None = None  # last accepted seq
+        self.last_t = 0  # when it was accepted
+        self.base: int | None = None  # lowest now - stamp of the accepted frames
+        self.cand: tuple[int, int, int, bool] | None = None  # seq, now - stamp, now, ahead
+        self.resyncs = 0
+
+    def lowered(self, d: int) -> int:
+        """The base after an accepted frame with now - stamp = d: down by at most stale // 8."""
+        assert self.stale is not None and self.base is not None
+        return max(min(self.base, d), self.base - self.stale // 8)
+
+    def feed(self, seq: int, stamp: int, now: int) -> str | None:
+        d = now - stamp
+        ahead = False
+        if self.stale is not None and self.base is not None:
+            if d > self.base + self.stale:
+                return "stale"
+            ahead = d < self.base - self.stale
+        if not ahead:
+            fits = seq < FIRST_SEQ_LIMIT if self.last is None else 1 <= seq - self.last <= self.max_jump
+            if fits:
+                if self.stale is not None:
+                    self.base = d if self.base is None else self.lowered(d)
+                self.last, self.last_t, self.cand = seq, now, None
+                return None
+            if seq == self.last:
+                return "repeated"
+        why = "stale" if ahead else "out_of_order" if self.last is not None and seq < self.last else "seq_jump"
+        if self.last is not None and now - self.last_t > self.resync and seq < FIRST_SEQ_LIMIT:
+            c = self.cand
+            if (c is not None and now - c[2] <= self.resync and 1 <= seq - c[0] <= self.max_jump
+                    and (self.stale is None or abs(d - c[1]) <= self.stale)):
+                if self.stale is not None:
+                    self.base = min(d, c[1]) if ahead or c[3] else self.lowered(min(d, c[1]))
+                self.last, self.last_t, self.cand = seq, now, None
+                self.resyncs += 1
+                return None
+            self.cand = (seq, d, now, ahead)
+        return why
 
 
 def snapshot(msg: StateMsg | CmdMsg) -> tuple:
@@ -188,10 +225,11 @@ def one_counter_moved(before: dict[str, int], after: dict[str, int], accepted: b
     return next(iter(moved))
 
 
-def check_feed(rx: Receiver, model: Model, out: StateMsg | CmdMsg, f: bytes) -> None:
+def check_feed(rx: Receiver, model: Model, out: StateMsg | CmdMsg, f: bytes, now: int = 0) -> None:
     before, snap = rx.counters.as_dict(), snapshot(out)
+    rx.checker.clock = lambda: now
     accepted = rx.feed(f, out)  # never raises
-    want, fields = model.feed(f)
+    want, fields = model.feed(f, now)
     assert accepted == (want is None), (want, f.hex())
     moved = one_counter_moved(before, rx.counters.as_dict(), accepted)
     assert moved == ("accepted" if accepted else want), (moved, want, f.hex())
@@ -209,14 +247,18 @@ def check_feed(rx: Receiver, model: Model, out: StateMsg | CmdMsg, f: bytes) -> 
         assert np.isfinite(a).all() and (np.abs(a) <= b).all()
 
 
-def run_stream(side: str, stream: list[bytes]) -> Counters:
+def run_stream(side: str, stream: list[bytes], gaps: list[int] | None = None) -> Counters:
+    """Feed the stream to a receiver and the model; gaps[i]: receiver time (ns) before frame i (default 0)."""
     _, _, codec_cls, msg_cls, _ = SIDES[side]
-    rx = Receiver(codec_cls(N, POLICY), FrameChecker(N, None, policy=POLICY))
+    rx = Receiver(codec_cls(N, POLICY), FrameChecker(N, None, policy=POLICY, resync_ns=RESYNC))
     model, out = Model(side), msg_cls(N)
-    for f in stream:
-        check_feed(rx, model, out, f)
+    now = 10**15
+    for i, f in enumerate(stream):
+        now += gaps[i % len(gaps)] if gaps else 0
+        check_feed(rx, model, out, f, now)
     c = rx.counters
     assert c.accepted + c.total_rejected() + c.foreign == len(stream) == c.frames()
+    assert rx.checker.resyncs == model.rules.resyncs
     return c
 
 
@@ -224,15 +266,15 @@ def run_stream(side: str, stream: list[bytes]) -> Counters:
 
 
 @FUZZ
-@given(st.lists(frames("controller"), min_size=1, max_size=10))
-def test_controller_state_receiver_matches_the_rules(stream: list[bytes]) -> None:
-    run_stream("controller", stream)
+@given(st.lists(frames("controller"), min_size=1, max_size=10), st.lists(gap_ns, min_size=1, max_size=10))
+def test_controller_state_receiver_matches_the_rules(stream: list[bytes], gaps: list[int]) -> None:
+    run_stream("controller", stream, gaps)
 
 
 @FUZZ
-@given(st.lists(frames("plant"), min_size=1, max_size=10))
-def test_plant_command_receiver_matches_the_rules(stream: list[bytes]) -> None:
-    run_stream("plant", stream)
+@given(st.lists(frames("plant"), min_size=1, max_size=10), st.lists(gap_ns, min_size=1, max_size=10))
+def test_plant_command_receiver_matches_the_rules(stream: list[bytes], gaps: list[int]) -> None:
+    run_stream("plant", stream, gaps)
 
 
 @FUZZ
@@ -243,9 +285,10 @@ def test_random_bytes_are_never_accepted(side: str, data: bytes) -> None:
 
 
 @FUZZ
-@given(side=st.sampled_from(sorted(SIDES)), seqs=st.lists(u64, min_size=1, max_size=30))
-def test_sequence_window_on_valid_frames(side: str, seqs: list[int]) -> None:
-    # valid frames with extreme and near seqs: accepted exactly per the window, never adopting a jump
+@given(side=st.sampled_from(sorted(SIDES)), seqs=st.lists(u64, min_size=1, max_size=30),
+       gaps=st.lists(gap_ns, min_size=1, max_size=30))
+def test_sequence_window_on_valid_frames(side: str, seqs: list[int], gaps: list[int]) -> None:
+    # valid frames with extreme and near seqs: accepted exactly per the window, a jump only after a silence
     kind, magic, codec_cls, msg_cls, _ = SIDES[side]
     tx = codec_cls(N, POLICY)
     msg = msg_cls(N)
@@ -253,23 +296,57 @@ def test_sequence_window_on_valid_frames(side: str, seqs: list[int]) -> None:
     for s in seqs:
         msg.seq = s
         stream.append(bytes(tx.encode(msg)))
-    c = run_stream(side, stream)
+    c = run_stream(side, stream, gaps)
     assert c.rejected["seq_jump"] + c.rejected["repeated"] + c.rejected["out_of_order"] + c.accepted == len(seqs)
 
 
 @FUZZ
-@given(seq=u64, stamp=u64, now=st.sampled_from([0, 10**12, 2**63 - 1, U64_MAX]),
+@given(seq=u64, stamp=u64, stamp2=u64, now=st.sampled_from([0, 10**12, 2**63 - 1, U64_MAX]),
        stale=st.sampled_from([None, 0, 5_000_000]))
-def test_checker_stale_window_at_the_extremes(seq: int, stamp: int, now: int, stale: int | None) -> None:
+def test_checker_stale_window_at_the_extremes(seq: int, stamp: int, stamp2: int, now: int,
+                                              stale: int | None) -> None:
     ck = FrameChecker(N, stale, policy=POLICY)
     why = ck.check(seq, stamp, now)
-    if stale is not None and abs(now - stamp) > stale:
-        assert why == "stale"
-    elif seq >= FIRST_SEQ_LIMIT:
-        assert why == "seq_jump" and ck.last_seq == -1
+    if seq >= FIRST_SEQ_LIMIT:  # the first frame is not age-checked: it sets the clock pairing
+        assert why == "seq_jump" and ck.last_seq == -1 and ck.base_ns is None
+        return
+    assert why is None and ck.last_seq == seq
+    why = ck.check(seq + 1, stamp2, now)
+    if stale is not None and abs((now - stamp2) - (now - stamp)) > stale:
+        assert why == "stale" and ck.last_seq == seq
     else:
-        assert why is None and ck.last_seq == seq
-    assert ck.counters.frames() == 1
+        assert why is None and ck.last_seq == seq + 1
+    assert ck.counters.frames() == 2
+
+
+OFFSETS = [0, 5 * 3600 * 10**9, -5 * 3600 * 10**9, 10**6]  # clock offsets between the hosts
+STALE = 5_000_000
+DELTAS = [0, 1, 40_000, STALE // 8, STALE // 8 + 1, STALE, STALE + 1, -STALE, -STALE - 1, 3 * STALE, -3 * STALE,
+          10**12, -(10**12)]
+
+
+@FUZZ
+@given(offset=st.sampled_from(OFFSETS),
+       items=st.lists(st.tuples(st.one_of(st.sampled_from([0, 1, 2, 49, 50, 51, 120, 2**63, U64_MAX]),
+                                          st.integers(0, 200)),
+                                st.one_of(st.sampled_from(DELTAS), st.integers(-2 * STALE, 2 * STALE)),
+                                gap_ns), min_size=1, max_size=40))
+def test_checker_sequence_and_age_rules_against_the_model(offset: int, items: list[tuple[int, int, int]]) -> None:
+    # seq, transit (added to the hosts' clock offset) and receiver time step per frame, against the model
+    ck = FrameChecker(N, STALE, policy=POLICY, resync_ns=RESYNC)
+    model = RulesModel(POLICY.max_seq_jump, STALE, RESYNC)
+    now = 10**18
+    for seq, delta, gap in items:
+        now += gap
+        stamp = now - offset - delta
+        before = ck.counters.as_dict()
+        why = ck.check(seq, stamp, now)
+        assert why == model.feed(seq, stamp, now), (seq, delta, gap)
+        moved = one_counter_moved(before, ck.counters.as_dict(), why is None)
+        assert moved == ("accepted" if why is None else why)
+        assert ck.base_ns == model.base and ck.resyncs == model.resyncs
+        assert ck.last_seq == (-1 if model.last is None else model.last)
+        assert ck.last_seq < FIRST_SEQ_LIMIT
 
 
 @FUZZ_SMALL
@@ -277,6 +354,8 @@ def test_checker_stale_window_at_the_extremes(seq: int, stamp: int, now: int, st
                 min_size=1, max_size=6))
 def test_inproc_ports_count_every_frame_on_both_ends(items: list[tuple[str, bytes, bytes]]) -> None:
     ctrl, plant = inproc_pair(N, POLICY)
+    for port in (ctrl, plant):
+        port._end.rx.checker.clock = lambda: 0  # no silence: the receiver's time stands still
     models = {"controller": Model("controller"), "plant": Model("plant")}
     outs = {"controller": StateMsg(N), "plant": CmdMsg(N)}
     fed = {"controller": 0, "plant": 0}

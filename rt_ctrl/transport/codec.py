@@ -19,6 +19,7 @@ import struct
 import sys
 import time
 import zlib
+from collections.abc import Callable
 from math import isfinite
 from typing import Any
 
@@ -51,6 +52,11 @@ FLAG_NO_REF = 0x80  # bit 7: the frame answers nothing (the message's ref -1); t
 # The first frame after start or reset() may carry any seq below this (a sender that started
 # earlier is fine); no sender counting from 0 gets there, and every accepted seq stays an int64.
 FIRST_SEQ_LIMIT = 2**63
+# After this long without an accepted frame (or stale_ns, when longer) the checker may re-anchor its
+# sequence window (and its clock pairing) on two frames that agree (FrameChecker).
+RESYNC_NS = 1_000_000_000
+# One accepted frame moves the age baseline down by at most stale_ns // BASE_STEP_DIV.
+BASE_STEP_DIV = 8
 _DBL_MAX = sys.float_info.max
 _NDBL_MAX = -_DBL_MAX
 
@@ -333,51 +339,114 @@ class CmdCodec(FrameCodec):
 class FrameChecker:
     """Sequence and age rules for one receiving direction; counts everything in `counters`.
 
-    Accepts only seq > the last accepted seq (== is "repeated", < is "out_of_order") and at most
-    `policy.max_seq_jump` ahead of it (further is "seq_jump": rejected and never adopted, so one
+    Sequence: accepts only seq > the last accepted seq (== is "repeated", < is "out_of_order") and
+    at most `policy.max_seq_jump` ahead of it (further is "seq_jump": rejected, not adopted, so one
     forged or corrupt-but-valid huge seq cannot lock the real sender out). The first frame (after
-    start or reset()) sets the baseline with any seq below FIRST_SEQ_LIMIT (2**63): the sender may
-    have started long before this receiver. With `stale_ns` set, a frame whose stamp is more than
-    stale_ns away from now (CLOCK_MONOTONIC, so only meaningful on one host), behind or ahead, is
-    "stale". A jump of k > 1 adds k - 1 to seq_gaps.
+    start or reset()) sets the baseline with any seq below FIRST_SEQ_LIMIT (2**63). A jump of k > 1
+    adds k - 1 to seq_gaps. After `resync_ns` without an accepted frame (the receiver stalled, the
+    sender restarted or was cut off) the window may re-anchor, as CAN's SeqWindow does: on two
+    frames in a row that agree (0 < seq2 - seq1 <= max_seq_jump, within resync_ns of each other)
+    and are fresh; the second is accepted and counted in `resyncs`.
+
+    Age (`stale_ns` set): the sender's and the receiver's CLOCK_MONOTONIC differ by any offset across
+    hosts, so the age is relative: `base` is the lowest (now - stamp) of the accepted frames (the
+    best transit plus the clock offset) and a frame is "stale" when its (now - stamp) is more than
+    stale_ns above base (late) or below it (ahead of the clock pairing). One accepted frame moves
+    base down by at most stale_ns // 8, so no single frame can make the real sender's frames
+    stale. Frames ahead of base can re-anchor it like the sequence, after the silence, on two
+    that agree within stale_ns; late frames never do (a backlog is never adopted). The first frame
+    sets base. docs/wire-format.md has the rules and what they do not catch.
+
+    `clock` (CLOCK_MONOTONIC ns by default) is the receiver's now when check() is not given one.
     """
 
     def __init__(self, n: int, stale_ns: int | None = None, counters: Counters | None = None,
-                 policy: FramePolicy | None = None) -> None:
+                 policy: FramePolicy | None = None, resync_ns: int | None = None,
+                 clock: Callable[[], int] | None = None) -> None:
         self.n = n
         self.policy = FramePolicy() if policy is None else policy
         self.max_jump = self.policy.max_seq_jump
         self.stale_ns = None if stale_ns is None else int(stale_ns)
+        if resync_ns is None:
+            resync_ns = max(RESYNC_NS, self.stale_ns or 0)
+        self.resync_ns = int(resync_ns)
+        self._step = 0 if self.stale_ns is None else self.stale_ns // BASE_STEP_DIV
+        self.clock: Callable[[], int] = time.monotonic_ns if clock is None else clock
         self.counters = Counters() if counters is None else counters
         self._rejected = self.counters.rejected
+        self.resyncs = 0  # re-anchorings after a silence (base.Counters has no field for it)
         self.last_seq = -1
+        self.last_ns = 0  # the receiver's now at the last accepted frame
+        self.base_ns: int | None = None  # lowest (now - stamp) of the accepted frames (with stale_ns set)
+        self._cand_seq = -1  # re-anchoring candidate: seq, (now - stamp), now, and whether it was ahead
+        self._cand_d = 0
+        self._cand_ns = 0
+        self._cand_ahead = False
 
     def check(self, seq: int, stamp_ns: int, now_ns: int | None = None) -> str | None:
         """Apply the rules to a structurally sound frame; None = accepted (and counted)."""
-        if self.stale_ns is not None:
-            if now_ns is None:
-                now_ns = time.monotonic_ns()
-            age = now_ns - stamp_ns
-            if age > self.stale_ns or age < -self.stale_ns:
+        if now_ns is None:
+            now_ns = self.clock()
+        d = now_ns - stamp_ns
+        stale = self.stale_ns
+        base = self.base_ns
+        ahead = False
+        if stale is not None and base is not None:
+            age = d - base
+            if age > stale:  # late: never adopted, never a candidate
                 self._rejected["stale"] += 1
                 return "stale"
+            ahead = age < -stale
         last = self.last_seq
-        if seq <= last:
-            why = "repeated" if seq == last else "out_of_order"
-            self._rejected[why] += 1
-            return why
-        if last < 0:
-            if seq >= FIRST_SEQ_LIMIT:
-                self._rejected["seq_jump"] += 1
-                return "seq_jump"
-        elif seq - last > self.max_jump:
-            self._rejected["seq_jump"] += 1
-            return "seq_jump"
-        elif seq > last + 1:
-            self.counters.seq_gaps += seq - last - 1
+        if ahead:
+            why = "stale"
+        elif last < seq <= last + self.max_jump or (last < 0 and seq < FIRST_SEQ_LIMIT):
+            if last >= 0 and seq > last + 1:
+                self.counters.seq_gaps += seq - last - 1
+            self.last_seq = seq
+            self.last_ns = now_ns
+            self._cand_seq = -1
+            if stale is not None:
+                if base is None:
+                    self.base_ns = d
+                elif d < base:
+                    self.base_ns = d if d >= base - self._step else base - self._step
+            self.counters.accepted += 1
+            return None
+        elif seq == last:
+            self._rejected["repeated"] += 1
+            return "repeated"
+        else:
+            why = "out_of_order" if seq < last else "seq_jump"
+        if last >= 0 and now_ns - self.last_ns > self.resync_ns and seq < FIRST_SEQ_LIMIT:
+            if self._agrees(seq, d, now_ns):
+                self._reanchor(seq, d, now_ns, ahead)
+                return None
+            self._cand_seq, self._cand_d, self._cand_ns, self._cand_ahead = seq, d, now_ns, ahead
+        self._rejected[why] += 1
+        return why
+
+    def _agrees(self, seq: int, d: int, now_ns: int) -> bool:
+        """Does this frame confirm the candidate (seq 1..max_jump ahead, within resync_ns, same clock pairing)?"""
+        c = self._cand_seq
+        if c < 0 or now_ns - self._cand_ns > self.resync_ns or not 0 < seq - c <= self.max_jump:
+            return False
+        return self.stale_ns is None or abs(d - self._cand_d) <= self.stale_ns
+
+    def _reanchor(self, seq: int, d: int, now_ns: int, ahead: bool) -> None:
+        """Adopt seq after a silence (and, when either frame was ahead of base, their clock pairing)."""
+        if self.stale_ns is not None and self.base_ns is not None:
+            lo = min(d, self._cand_d)
+            base = self.base_ns
+            if ahead or self._cand_ahead:
+                self.base_ns = lo
+            elif lo < base:
+                self.base_ns = lo if lo >= base - self._step else base - self._step
         self.last_seq = seq
+        self.last_ns = now_ns
+        self._cand_seq = -1
+        self.resyncs += 1
         self.counters.accepted += 1
-        return None
 
     def reject(self, why: str) -> None:
         """Count a frame rejected before the sequence rules (a REJECT_KINDS entry or FOREIGN)."""
@@ -387,8 +456,10 @@ class FrameChecker:
             self._rejected[why] += 1
 
     def reset(self) -> None:
-        """Forget the last accepted seq (the sender restarted); counters are kept."""
+        """Forget the last accepted seq and the clock pairing (the sender restarted); counters are kept."""
         self.last_seq = -1
+        self.base_ns = None
+        self._cand_seq = -1
 
 
 class Receiver:
