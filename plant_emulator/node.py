@@ -5,6 +5,9 @@ command arrives the arm holds its initial state (brakes on) and its time stays 0
 publishes the state sampled at the period start (as its sensor measures it, `plant.noise_*`,
 `plant.encoder_bits`), latches the newest valid command at `rt.apply_phase` of the period
 (zero-order hold; the previous command holds until then), and integrates the period. A command
+that answers a state older than the watchdog's quiet window (more than `safety.command_timeout_ms`
+of periods ago) is not applied and does not feed the watchdog (`stale_commands`): it was computed
+from a world that is gone (a controller that was stopped and resumed). A command
 older than `safety.command_timeout_ms` trips the watchdog: the safe torque is held until
 commands come back, or for at most `safety.orphan_hold_s`: then the controller is taken for
 gone and the node ends (exit 1). With no first command within `run.startup_timeout_s` it ends
@@ -18,9 +21,12 @@ its last message when the other is silent for `bus.resend_ms`, so a lost frame d
 the run (a re-sent state is the same measurement, not a new sample); no command for
 `run.startup_timeout_s` ends it (exit 1).
 
+An exception from the port (`send_state`, `poll_cmd`, `wait_cmd`) ends either loop with status
+`bus_error` and one line naming the call, never a traceback.
+
 Exit status (`main_exit`): 0 only when the controller stopped the plant (its STOPPING frame);
 1 when the controller is gone or never came (watchdog hold over, no first command, parent
-gone), 128 + the signal for SIGTERM/SIGINT, 1 for anything else. The process also writes one
+gone) or the port failed, 128 + the signal for SIGTERM/SIGINT, 1 for anything else. The process also writes one
 JSON line with its report and its bus counters to the file descriptor named by the
 environment variable RTCTRL_REPORT_FD, when set (the launcher reads it after the plant exits).
 """
@@ -58,6 +64,7 @@ ORPHANED = "orphaned"  # the controller went away (watchdog hold over, lock-step
 NO_CONTROLLER = "no_controller"  # no first command within the startup timeout
 SIGNALLED = "signal"  # SIGTERM / SIGINT
 PERIOD_LIMIT = "period_limit"  # max_periods reached (tests)
+BUS_ERROR = "bus_error"  # the port raised (send_state, poll_cmd, wait_cmd)
 
 
 @dataclass
@@ -67,11 +74,12 @@ class PlantReport:
     periods: int = 0
     commands: int = 0
     late_commands: int = 0  # arrived after the latch point (used one period later)
+    stale_commands: int = 0  # answered a state older than the watchdog's quiet window: not applied
     watchdog_trips: int = 0
     watchdog_periods: int = 0
     resends: int = 0
     exit_reason: str = ""
-    status: str = ""  # one of STOPPED, ORPHANED, NO_CONTROLLER, SIGNALLED, PERIOD_LIMIT
+    status: str = ""  # one of STOPPED, ORPHANED, NO_CONTROLLER, SIGNALLED, PERIOD_LIMIT, BUS_ERROR
     signum: int = 0  # the signal that stopped it (status SIGNALLED)
     counters: dict[str, int] = field(default_factory=dict)  # the plant port's bus counters (set by the launcher)
     messages: list[str] = field(default_factory=list)
@@ -97,6 +105,22 @@ def _signalled(rep: PlantReport, stop: StopFlag) -> None:
     rep.status, rep.signum = SIGNALLED, stop.signum
     name = signal.Signals(stop.signum).name if stop.signum else "a signal"
     rep.exit_reason = f"stopped by {name}"
+
+
+def _bus_error(rep: PlantReport, call: str, exc: Exception, t: float) -> None:
+    """End the loop on an exception from the port: status BUS_ERROR and one line that names the call."""
+    text = " ".join(f"{type(exc).__name__}: {exc}".split())
+    rep.status = BUS_ERROR
+    rep.exit_reason = f"bus error in {call} at t = {t:.3f} s: {text[:200]}"
+
+
+def _send_last(port: PlantPort, st: StateMsg, rep: PlantReport) -> None:
+    """Send the PLANT_STOPPING state; a port that fails now is noted, the status stays as it is."""
+    try:
+        port.send_state(st)
+    except Exception as exc:  # noqa: BLE001 - the port is broken: nothing more to tell the controller
+        rep.messages.append(" ".join(f"bus error in send_state (the stopping state): {type(exc).__name__}: {exc}"
+                                     .split())[:240])
 
 
 def warm_up(plant: Plant, tau: np.ndarray, apply_phase: float) -> None:
@@ -167,18 +191,32 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
         st.cmd_seq = applied_seq
         st.t = t
         st.flags = (PLANT_WATCHDOG if tripped else 0) | (PLANT_LIMITED if limited else 0)
-        port.send_state(st)
+        try:
+            port.send_state(st)
+        except Exception as exc:  # noqa: BLE001 - any port failure ends the loop with one line
+            _bus_error(rep, "send_state", exc, t)
+            break
         if len(rep.lateness_ns) < 10_000_000:
             rep.lateness_ns.append(late)
         # latch the newest command at the latch point of this period
         clock.sleep_until(clock.deadline_ns + latch_ns)
         tau_prev[:] = tau_hold
         quiet += 1
-        if port.poll_cmd(cmd):
+        try:
+            got = port.poll_cmd(cmd)
+        except Exception as exc:  # noqa: BLE001
+            _bus_error(rep, "poll_cmd", exc, t)
+            break
+        if got and cmd.flags & CTRL_STOPPING:  # the controller's last word ends the run, whatever it answers
+            rep.exit_reason, rep.status = "controller stopped", STOPPED
+            break
+        if got and 0 <= cmd.state_seq < k - quiet_periods:
+            # computed from a state older than the quiet window (a controller stopped and resumed, a
+            # backlog): not applied, and it does not feed the watchdog
+            got = False
+            rep.stale_commands += 1
+        if got:
             quiet = 0
-            if cmd.flags & CTRL_STOPPING:
-                rep.exit_reason, rep.status = "controller stopped", STOPPED
-                break
             tau_hold[:] = cmd.tau
             applied_seq = cmd.seq
             if k0 is None:
@@ -224,7 +262,8 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
     st.flags = PLANT_STOPPING
     st.seq = k
     st.stamp_ns = mono()
-    port.send_state(st)
+    if rep.status != BUS_ERROR:
+        _send_last(port, st, rep)
     return rep
 
 
@@ -251,9 +290,18 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
         port.send_state(st)
 
     plant.measure()
-    publish()
+    try:
+        publish()
+    except Exception as exc:  # noqa: BLE001 - any port failure ends the loop with one line
+        _bus_error(rep, "send_state", exc, 0.0)
+        return rep
     while not stop.flag:
-        if not port.wait_cmd(cmd, resend_ms * 1e-3):
+        try:
+            got = port.wait_cmd(cmd, resend_ms * 1e-3)
+        except Exception as exc:  # noqa: BLE001
+            _bus_error(rep, "wait_cmd", exc, k * dt)
+            break
+        if not got:
             if time.monotonic() - last_heard > idle_timeout_s:
                 if rep.commands:
                     rep.status = ORPHANED
@@ -265,7 +313,11 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
                 log(f"plant: {rep.exit_reason}; stopping")
                 break
             rep.resends += 1
-            publish()
+            try:
+                publish()
+            except Exception as exc:  # noqa: BLE001
+                _bus_error(rep, "send_state", exc, k * dt)
+                break
             continue
         last_heard = time.monotonic()
         if cmd.flags & CTRL_STOPPING:
@@ -278,7 +330,11 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
         plant.advance(k * dt, dt, cmd.tau)
         k += 1
         plant.measure()
-        publish()
+        try:
+            publish()
+        except Exception as exc:  # noqa: BLE001
+            _bus_error(rep, "send_state", exc, k * dt)
+            break
     rep.periods = k
     if not rep.status:
         _signalled(rep, stop)
@@ -308,7 +364,8 @@ def main_exit(rep: PlantReport) -> int:
     """Say how the plant ended (one line on stderr, the JSON report to the launcher); the exit status."""
     code = rep.exit_code()
     print(f"plant: {rep.exit_reason}; {rep.periods} periods, {rep.commands} commands, "
-          f"{rep.late_commands} late, {rep.watchdog_trips} watchdog trips, {rep.resends} re-sends"
+          f"{rep.late_commands} late, " + (f"{rep.stale_commands} stale (not applied), " if rep.stale_commands else "")
+          + f"{rep.watchdog_trips} watchdog trips, {rep.resends} re-sends"
           + ("" if code == 0 else f"; exit {code}"), file=sys.stderr, flush=True)
     write_report(rep)
     return code
