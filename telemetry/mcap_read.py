@@ -3,13 +3,16 @@
 The reader parses the MCAP records itself, in file order (docs/telemetry-format.md, "Reading a
 truncated or damaged file"):
 
-- a chunk whose CRC fails, whose decompression fails, or whose declared uncompressed size is
-  above MAX_CHUNK_BYTES is skipped and counted (a `Damage` with its offsets, time range and the
-  rows it held), and reading goes on at the next record;
+- a chunk whose CRC fails, whose decompression fails, whose declared uncompressed size is
+  above MAX_CHUNK_BYTES or above what its compressed size could hold (MAX_RATIO), or that
+  would take the file past its decompression budget (decompression_budget) is skipped and
+  counted (a `Damage` with its offsets, time range and the rows it held), and reading goes on
+  at the next record;
 - a record whose opcode or length is damaged is skipped by scanning forward for the next record
   that proves itself: a chunk whose lengths fit and whose CRC verifies, a metadata record whose
   fields fill it exactly, or the DataEnd record;
-- decompression never produces more than the chunk's declared uncompressed size (itself capped);
+- decompression never produces more than the chunk's declared uncompressed size (itself capped),
+  and a whole file never more than its budget: once spent, no further chunk is decompressed;
 - the data-section CRC (DataEnd), every chunk CRC and the summary CRC (Footer) are checked.
 
 Only regular files are read: a directory, FIFO, device or socket is refused before any read.
@@ -40,6 +43,17 @@ MAGIC = b"\x89MCAP0\r\n"
 # The most a chunk may declare uncompressed (bytes). A chunk above it is refused without being
 # decompressed; below it, decompression stops at the declared size. McapSink writes 64 KiB chunks.
 MAX_CHUNK_BYTES = 64 * 1024 * 1024
+# The most a compressed chunk may declare uncompressed per byte of its compressed data, plus RATIO_SLACK bytes.
+# A chunk above it is refused without being decompressed. Real rt-ctrl chunks compress 2.7x (paper-case1) to
+# 16.4x (an arm at rest, every value 0); zstd's RLE blocks reach 32768x (64 MiB from a 2 KB frame). The slack
+# lets any chunk up to 64 KiB (McapSink's chunk size) through whatever its ratio.
+MAX_RATIO = 256
+RATIO_SLACK = 64 * 1024
+# The decompression budget of a file: output bytes, BUDGET_RATIO x its size, at least BUDGET_FLOOR. Whole rt-ctrl
+# logs hold 2.2x (paper-case1) to 7.9x (an arm at rest) their size uncompressed; the floor lets a small file hold
+# a few chunks at the cap.
+BUDGET_RATIO = 64
+BUDGET_FLOOR = 4 * MAX_CHUNK_BYTES
 # The most any other record is read into memory (metadata, schema, channel, summary records).
 MAX_RECORD_BYTES = 64 * 1024 * 1024
 # Why rows or records were lost, as Damage.kind says it.
@@ -47,6 +61,10 @@ DAMAGE_KINDS = {
     "chunk CRC": "the chunk's records do not match its CRC-32",
     "decompression": "the chunk's compressed data does not decompress to its declared size",
     "size cap": f"the chunk declares more than {MAX_CHUNK_BYTES // 2**20} MiB uncompressed (not decompressed)",
+    "size ratio": f"the chunk declares more than {MAX_RATIO} x its compressed size + {RATIO_SLACK // 1024} KiB "
+                  "uncompressed, more than telemetry compresses (not decompressed)",
+    "decompression budget": f"the decompression budget of this file spent ({BUDGET_RATIO} x its size, at least "
+                            f"{BUDGET_FLOOR // 2**20} MiB, of output): the chunk is not decompressed",
     "compression": "the chunk names a compression this reader does not know",
     "chunk size": "an uncompressed chunk whose data is not its declared size, or compressed data larger "
                   "than any compressor makes",
@@ -74,6 +92,11 @@ _ANCHORS = (
     re.compile(re.escape(_DATA_END)),
 )
 _WINDOW = 1 << 20
+
+
+def decompression_budget(file_size: int) -> int:
+    """The most bytes the reader decompresses from a file of file_size bytes, all chunks together."""
+    return max(BUDGET_FLOOR, BUDGET_RATIO * file_size)
 
 
 class LogError(Exception):
@@ -178,6 +201,11 @@ def describe_damage(damage: list[Damage]) -> str:
         rows_txt = f"{sum(r for r in rows if r is not None)} rows" if None not in rows else "rows lost unknown"
         kinds = next(iter(by)) if len(by) == 1 else ", ".join(f"{k} {v}" for k, v in by.items())
         parts.append(f"{n} chunk{'s' if n != 1 else ''} lost ({kinds}; {rows_txt})")
+    spent = [d for d in lost if d.kind == "decompression budget"]
+    if spent:
+        k = sum(d.chunks_lost for d in spent)
+        parts.append(f"decompression budget of this file spent at offset {spent[0].offset} ({k} chunk"
+                     f"{'s' if k != 1 else ''} from there not decompressed)")
     other = [d for d in damage if not d.chunks_lost and d.section == "data" and d.kind != "data section CRC"]
     if other:
         parts.append(f"{len(other)} damaged record{'s' if len(other) != 1 else ''} skipped")
@@ -383,6 +411,9 @@ class _Reader:
         self.sum_counts: dict[int, int] | None = None
         self.summary_ok = False
         self.integrity: dict[str, Any] = {}
+        self.budget = decompression_budget(size)  # output bytes left to decompress, all chunks together
+        self.inflated = 0  # output bytes decompressed so far (declared sizes of the chunks decompressed)
+        self.spent_at: int | None = None  # the chunk that found the budget spent
 
     def read(self, pos: int, n: int) -> bytes:
         """Up to n bytes at pos, never past the size the file had when it was opened."""
@@ -506,8 +537,21 @@ class _Reader:
         self.damage.append(d)
 
     def lose_chunk(self, pos: int, end: int, bad: _RecordError) -> None:
-        """Record the chunk [pos, end) as lost; its message indexes, which follow, will count its messages."""
+        """Record the chunk [pos, end) as lost; its message indexes, which follow, will count its messages.
+
+        Chunks skipped one after another for the spent budget (only message indexes between) are one Damage."""
         self.bytes_lost += end - pos
+        prev = self.lost
+        if bad.kind == "decompression budget" and prev is not None and prev.kind == bad.kind:
+            prev.chunks_lost += 1
+            prev.end = end
+            prev.detail = f"{prev.chunks_lost} chunks from offset {prev.offset} to {end}: {bad.detail}"
+            idx = [c for c in self.sum_chunks if c[0] == pos] if self.summary_ok else []
+            t = (idx[0][2], idx[0][3]) if idx else bad.t
+            if t and t[0] <= t[1]:
+                prev.t_start = t[0] / 1e9 if prev.t_start is None else min(prev.t_start, t[0] / 1e9)
+                prev.t_end = t[1] / 1e9 if prev.t_end is None else max(prev.t_end, t[1] / 1e9)
+            return
         d = Damage(bad.kind, pos, end, f"chunk at offset {pos}: {bad.detail}", chunks_lost=1, _at=self.at())
         idx = [c for c in self.sum_chunks if c[0] == pos] if self.summary_ok else []
         t = (idx[0][2], idx[0][3]) if idx else bad.t
@@ -608,9 +652,22 @@ class _Reader:
             raise _RecordError("chunk size", f"{rlen} bytes of uncompressed data, {usize} declared", trust=True, t=t)
         if comp and rlen > usize + usize // 8 + 1024:
             raise _RecordError("chunk size", f"{rlen} compressed bytes for {usize} uncompressed", trust=True, t=t)
+        if comp and usize > MAX_RATIO * rlen + RATIO_SLACK:
+            raise _RecordError("size ratio", f"declares {usize} bytes uncompressed from {rlen} compressed, above "
+                               f"{MAX_RATIO} x + {RATIO_SLACK // 1024} KiB ({MAX_RATIO * rlen + RATIO_SLACK} bytes; "
+                               "not decompressed)", trust=True, t=t)
+        if comp and (self.spent_at is not None or self.inflated + usize > self.budget):
+            if self.spent_at is None:
+                self.spent_at = pos
+            raise _RecordError("decompression budget", f"not decompressed: the decompression budget of this file "
+                               f"spent ({self.budget} bytes: {BUDGET_RATIO} x its size, at least "
+                               f"{BUDGET_FLOOR // 2**20} MiB; {self.inflated} decompressed before offset "
+                               f"{self.spent_at})", trust=True, t=t)
         data = self.read(pos + 9 + 32 + clen + 8, rlen)
         if len(data) != rlen:
             raise _bad("chunk data cut short")
+        if comp:
+            self.inflated += usize  # charged whatever comes out: the buffer is the declared size
         try:
             raw = _inflate(comp, data, usize) if comp else data
         except _RecordError as exc:
@@ -674,7 +731,9 @@ class _Reader:
             return True
         try:
             got = self.chunk(off, length)
-        except (_RecordError, struct.error):
+        except _RecordError as exc:  # once the budget is spent, a chunk whose lengths add up is taken as one
+            return exc.kind == "decompression budget"
+        except struct.error:
             return False
         if not got[3]:
             return False  # a chunk without a CRC proves nothing
@@ -878,7 +937,7 @@ def _finish(r: _Reader) -> RunLog:
     integrity = dict(r.integrity)
     integrity.update(chunks_verified=r.chunks_ok, chunks_unverified=r.chunks_unverified,
                      chunks_lost=sum(d.chunks_lost for d in r.damage), channels_assumed=assumed,
-                     log_start_events=log_start)
+                     log_start_events=log_start, decompressed_bytes=r.inflated, decompression_budget=r.budget)
     truncated = r.footer is None
     return RunLog(
         path=p,

@@ -1,10 +1,12 @@
-"""Damaged MCAP logs: the corpus of tools/damage_corpus.py (about 70 files from one real 2 s sim log).
+"""Damaged MCAP logs: the corpus of tools/damage_corpus.py (about 80 files from one real 2 s sim log).
 
-Truncations, one-byte flips in every part of the file, zstd and lz4 bombs, foreign files and special
-files. Every case: no traceback, exit 0/1/2 with one line on stderr for 2, and the rows it must give
-(a cut keeps a prefix, a flip in a chunk loses that chunk's rows and no other, a flip elsewhere loses
-none). Most cases run in-process; the peak memory of the bombs is measured in a child process, and a
-handful go through the `rt-ctrl` command line with a 20 s timeout as the hang guard.
+Truncations, one-byte flips in every part of the file, zstd and lz4 bombs, files of up to 1000 bomb
+chunks (alone and between the intact chunks), foreign files and special files. Every case: no
+traceback, exit 0/1/2 with one line on stderr for 2, and the rows it must give (a cut keeps a
+prefix, a flip in a chunk loses that chunk's rows and no other, a flip elsewhere loses none, good
+chunks between bombs are read). Most cases run in-process; the peak memory of the bombs is measured
+in a child process, and a handful go through the `rt-ctrl` command line with a 20 s timeout as the
+hang guard.
 """
 
 from __future__ import annotations
@@ -21,7 +23,13 @@ import numpy as np
 import pytest
 
 from telemetry import audit
-from telemetry.mcap_read import MAX_CHUNK_BYTES, LogError, read_log
+from telemetry.mcap_read import (
+    BUDGET_FLOOR,
+    MAX_CHUNK_BYTES,
+    LogError,
+    decompression_budget,
+    read_log,
+)
 from telemetry.mcap_sink import McapSink
 
 REPO = Path(__file__).resolve().parents[1]
@@ -137,14 +145,86 @@ def test_damage_outside_the_data_section_keeps_the_verdict(corpus: dict[str, Any
         assert any(w.startswith("summary: ") for w in rep["warnings"]), (name, rep["warnings"])
 
 
-def test_bombs_cost_no_more_than_the_cap(corpus: dict[str, Any]) -> None:
+def test_a_bomb_is_refused_or_stopped_at_its_declared_size(corpus: dict[str, Any]) -> None:
     res = check_class(corpus, "bomb")
     lost = {n: r[2]["recovery"]["damage"][0] for n, r in res.items() if r[2] is not None}
     assert lost["b_zstd_above_cap"]["kind"] == "size cap" and "64 MiB cap" in lost["b_zstd_above_cap"]["detail"]
     assert "past the declared" in lost["b_zstd_declared"]["detail"]
-    assert f"past the declared {MAX_CHUNK_BYTES} bytes" in lost["b_zstd_at_cap"]["detail"]
+    # 64 MiB from a 32 KB chunk is more than telemetry compresses: refused before any decompression
+    assert lost["b_zstd_at_cap"]["kind"] == "size ratio" and "not decompressed" in lost["b_zstd_at_cap"]["detail"]
+    room = corpus["layout"].chunks[2].length - len(dc.chunk_record("zstd", b"", 0))
+    assert f"past the declared {dc.at_ratio(room)} bytes" in lost["b_zstd_at_ratio"]["detail"]
     assert "memory" in lost["b_zstd_window"]["detail"]  # the decompressor refuses a 2 GiB window
     assert "1 chunk lost (decompression" in res["b_zstd_alone"][1]
+    assert "1 chunk lost (decompression" in res["b_zstd_alone_at_cap"][1]  # padded to declare the cap: stopped there
+
+
+def test_many_bombs_spend_the_files_budget_and_no_more(corpus: dict[str, Any]) -> None:
+    """Bomb chunks by the thousand: refused by the ratio rule, or decompressed until the file's budget is
+    spent; the chunks after that are counted, never decompressed, and good chunks between bombs are read."""
+    res = check_class(corpus, "multibomb")
+    cases, lay, rows = corpus["cases"], corpus["layout"], corpus["log"].rows
+    for name in ("m_zstd_100", "m_zstd_1000"):  # the reviewer's file: 2 KB frames declaring 64 MiB each
+        log = read_log(cases[name].path)
+        assert {d.kind for d in log.damage} == {"size ratio"} and log.chunks_lost == int(name.split("_")[-1])
+        assert log.integrity["decompressed_bytes"] < 65536  # chunk 0 only: no bomb was decompressed
+    for name in ("m_zstd_1000_at_ratio", "m_lz4_1000_at_ratio", "m_zstd_40_padded", "m_mix_budget"):
+        log = read_log(cases[name].path)
+        budget = decompression_budget(log.file_size)
+        assert budget == max(BUDGET_FLOOR, 64 * log.file_size)
+        assert log.integrity["decompression_budget"] == budget
+        assert budget - MAX_CHUNK_BYTES < log.integrity["decompressed_bytes"] <= budget, name
+        spent = [d for d in log.damage if d.kind == "decompression budget"]
+        assert len(spent) == 1 and spent[0].chunks_lost > 0, name  # one Damage for the chunks after the budget
+        assert "decompression budget of this file spent" in spent[0].detail
+        assert f"decompression budget of this file spent at offset {spent[0].offset}" in log.damage_detail
+        after = [d for d in log.damage if d.offset >= spent[0].offset and d is not spent[0]]
+        assert not after, (name, after[:2])  # every chunk after it is in it: none was decompressed
+    assert read_log(cases["m_zstd_40_padded"].path).integrity["decompression_budget"] > BUDGET_FLOOR
+    # every good chunk between 900 bombs is read: all the rows, as written
+    code, err, rep, got = res["m_mix"]
+    np.testing.assert_array_equal(got.view(np.int64), rows.view(np.int64))
+    assert rep["recovery"]["chunks_lost"] == 900 and rep["recovered_verdict"] == "held"
+    assert rep["recovery"]["integrity"]["chunks_verified"] == len(lay.chunks)
+    # the budget spent after chunk 5: chunks 0-5 read, chunks 6-9 counted lost with their rows, not decompressed
+    log = read_log(cases["m_mix_budget"].path)
+    np.testing.assert_array_equal(log.rows.view(np.int64), rows[:cases["m_mix_budget"].keep].view(np.int64))
+    spent = next(d for d in log.damage if d.kind == "decompression budget")
+    assert spent.rows_lost == sum(len(c.ticks) for c in lay.chunks[6:])  # from the chunks' message indexes
+    assert log.integrity["chunks_verified"] == 6
+
+
+def test_a_thousand_bomb_chunks_in_one_child(corpus: dict[str, Any]) -> None:
+    """The files of many bombs audited in one child process, inside the hang guard, well under 1 GiB."""
+    names = ["m_zstd_1000", "m_zstd_1000_at_ratio", "m_lz4_1000_at_ratio", "m_zstd_40_padded", "m_mix",
+             "m_mix_budget"]
+    got = dc.audit_in_child([corpus["cases"][n].path for n in names], timeout=HANG_S)
+    assert not got.get("hang") and not got.get("crash"), got
+    assert [r["exit"] for r in got["results"]] == [2] * len(names)
+    for name, r in zip(names, got["results"]):
+        assert "Traceback" not in r["stderr"] and r["stderr"].count("\n") == 1, (name, r["stderr"][:300])
+    assert "decompression budget of this file spent" in got["results"][1]["stderr"]
+    assert got["results"][4]["report"]["ticks"] == 2000  # m_mix: every row
+    if got["hwm_kib"] is not None:
+        assert got["hwm_kib"] <= 512 * 1024
+
+
+@pytest.mark.parametrize("kind", ["paper-case1", "at-rest"])
+def test_real_logs_are_far_inside_the_ratio_rule_and_the_budget(tmp_path: Path, kind: str) -> None:
+    """A 20 s sim log, and one of an arm at rest (every value 0, the most compressible): nothing refused, and
+    their chunks and the whole file well inside the limits (tools/damage_corpus.py measures 600 s ones)."""
+    p = tmp_path / f"{kind}.mcap"
+    if kind == "at-rest":
+        dc.make_base(p, 20.0, dc.AT_REST, "pd")
+    else:
+        dc.make_base(p, 20.0)
+    log = read_log(p)
+    assert not log.damage and len(log.rows) == 20000
+    assert log.integrity["chunks_verified"] == len(dc.layout(p).chunks) >= 80
+    r = dc.compression(p)
+    assert r["decompressed"] == log.integrity["decompressed_bytes"]
+    assert r["worst_chunk_limit"] < 0.1 and r["budget_used"] < 0.1  # at rest: 16 x per chunk, 7.9 x per file
+    assert r["worst_chunk_ratio"] > (10 if kind == "at-rest" else 2)
 
 
 def test_bomb_memory_and_time_in_a_child(corpus: dict[str, Any]) -> None:
@@ -180,7 +260,8 @@ def test_the_command_line_never_blocks_or_traces_back(corpus: dict[str, Any], tm
         (["audit", cases["x_fifo"].path], 2, "FIFO"),
         (["audit", cases["x_dev_zero"].path, "--json"], 2, "character device"),
         (["audit", cases["x_directory"].path], 2, "directory"),
-        (["audit", cases["b_zstd_at_cap"].path], 2, "damaged: 1 chunk lost (decompression"),
+        (["audit", cases["b_zstd_at_ratio"].path], 2, "damaged: 1 chunk lost (decompression"),
+        (["audit", cases["m_zstd_1000_at_ratio"].path], 2, "decompression budget of this file spent"),
         (["audit", cases["f_chunk3"].path, "--json"], 2, "damaged: 1 chunk lost"),
         (["audit", cases["t_half"].path], 0, ""),
         (["replay", cases["x_fifo"].path, "--rrd", tmp_path / "fifo.rrd"], 2, "FIFO"),

@@ -11,7 +11,14 @@ it) this makes files in four classes:
   CRC, compression), in a message index, the config / rtctrl / clock metadata, the header, the
   leading magic, the DataEnd record, the summary, the footer and the closing magic;
 - bomb: chunks whose zstd or lz4 data expands to 1 GiB (a 32 KB zstd frame of RLE blocks),
-  declaring more than the reader's cap, their real size, exactly the cap, or a 2 GiB window;
+  declaring more than the reader's cap, their real size, exactly the cap, the most the reader's
+  ratio rule lets through (MAX_RATIO x compressed + RATIO_SLACK), or a 2 GiB window;
+- multibomb: files of many small bomb chunks (100 and 1000 2 KB zstd frames declaring 64 MiB
+  each, wrong CRC; 1000 zstd or lz4 frames declaring the most the ratio rule lets through, and
+  40 chunks padded to declare 64 MiB within it, which spend the file's decompression budget);
+  the intact log's chunks with 100 bombs before each but the first (every row must still be
+  read), and with 600 bombs after its 6th chunk, which spend the budget (the chunks before them
+  must be read, the rest is counted lost, never decompressed);
 - foreign: someone else's MCAP, a PNG, text, random bytes, an empty file, the MCAP magic
   followed by garbage or zeros, a directory, a FIFO, a symlink to it, /dev/zero, a missing path,
   an rt-ctrl log with no rows.
@@ -50,10 +57,10 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from telemetry.mcap_read import MAX_CHUNK_BYTES  # noqa: E402
+from telemetry.mcap_read import MAX_CHUNK_BYTES, MAX_RATIO, RATIO_SLACK  # noqa: E402
 from telemetry.mcap_sink import TELEMETRY_TOPIC, McapSink  # noqa: E402
 
-CLASSES = ("truncation", "flip", "bomb", "foreign")
+CLASSES = ("truncation", "flip", "bomb", "multibomb", "foreign")
 HANG_S = 20.0  # the hang guard: a child still auditing after this is a hang
 RSS_LIMIT_MIB = 1024.0
 GIB = 1 << 30
@@ -96,23 +103,31 @@ class Case:
     name: str
     cls: str
     path: Path
-    expect: str  # "prefix", "chunk", "damaged", "intact", "refused"
+    expect: str  # "prefix", "chunk", "damaged", "intact", "refused", "bombs"
     chunk: int | None = None  # "chunk": the index of the chunk hit
-    keep: int | None = None  # "prefix": rows that must survive
-    kinds: tuple[str, ...] = ()  # "chunk": the damage kinds allowed for the lost chunk
-    words: str = ""  # "refused": words in the one-line message
+    keep: int | None = None  # "prefix", "bombs": rows that must survive (the first keep rows of the intact log)
+    kinds: tuple[str, ...] = ()  # "chunk": the damage kinds allowed for the lost chunk; "bombs": for every loss
+    words: str = ""  # "refused", "bombs": words in the one-line message
+    chunks: int | None = None  # "bombs": the chunks that must be counted lost
     note: str = ""
 
 
 # -- the intact log ----------------------------------------------------------------------------
 
 
-def make_base(path: Path, duration: float = 2.0) -> Path:
+# An arm at rest (no disturbance, no gravity or friction, a zero setpoint from zero): every value stays 0, the most
+# compressible log a simulation writes.
+AT_REST = ["disturbance.base=none", "reference.kind=setpoint", "reference.target=[0.0, 0.0]", "plant.q0=[0.0, 0.0]",
+           "plant.g=0.0", "plant.friction=[0.0, 0.0]"]
+
+
+def make_base(path: Path, duration: float = 2.0, overrides: list[str] | None = None,
+              controller: str | None = None) -> Path:
     """A real lock-step simulation log (paper-case1), written as `rt-ctrl sim --duration D --out PATH` does."""
     from rt_ctrl.config import load_config
     from rt_ctrl.sim import build, simulate
 
-    cfg = load_config("paper-case1", duration=duration)
+    cfg = load_config("paper-case1", overrides=overrides, controller=controller, duration=duration)
     run = build(cfg)
     meta = {"controller": cfg.controller.kind, "source": "paper-case1", "mode": "sim"}
     with McapSink(path, cfg.n, cfg.to_toml(), metadata=meta, fsync=False) as sink:
@@ -201,6 +216,47 @@ def replace_chunk(data: bytes, ch: ChunkInfo, compression: str, payload: bytes, 
     rec = chunk_record(compression, padded, usize, t0, t1, crc=0xDEADBEEF)
     assert len(rec) == ch.length
     return data[:ch.offset] + rec + data[ch.offset + ch.length:]
+
+
+def at_ratio(n: int) -> int:
+    """The most a compressed chunk with n bytes of data may declare uncompressed and still be decompressed."""
+    return MAX_RATIO * n + RATIO_SLACK
+
+
+def padded(payload: bytes, n: int) -> bytes:
+    """payload followed by a skippable frame, n bytes in all (n >= len(payload) + 8)."""
+    return payload + skippable(n - len(payload))
+
+
+def closed(records: bytes) -> bytes:
+    """A data section (from the leading magic) closed by DataEnd with its CRC and a footer without a summary."""
+    return (records + struct.pack("<BQI", 0x0F, 4, zlib.crc32(records)) + struct.pack("<BQQQI", 0x02, 20, 0, 0, 0)
+            + MAGIC)
+
+
+def compression(path: Path) -> dict[str, Any]:
+    """How much a log's chunks expand, against the reader's limits (read with the mcap library).
+
+    file_ratio: bytes decompressed / file size; budget_used: bytes decompressed / the file's decompression
+    budget; worst_chunk_ratio: the largest uncompressed / compressed size of a chunk; worst_chunk_limit: the
+    largest declared size / what the ratio rule allows for that chunk (above 1 it would be refused)."""
+    from mcap.records import Chunk
+    from mcap.stream_reader import StreamReader
+
+    from telemetry.mcap_read import decompression_budget
+
+    size = path.stat().st_size
+    total, worst, limit, n = 0, 0.0, 0.0, 0
+    with open(path, "rb") as fh:
+        for rec in StreamReader(fh, emit_chunks=True).records:
+            if isinstance(rec, Chunk) and rec.compression:
+                n += 1
+                total += rec.uncompressed_size
+                worst = max(worst, rec.uncompressed_size / max(1, len(rec.data)))
+                limit = max(limit, rec.uncompressed_size / at_ratio(len(rec.data)))
+    return {"path": str(path), "bytes": size, "chunks": n, "decompressed": total, "file_ratio": total / size,
+            "budget_used": total / decompression_budget(size), "worst_chunk_ratio": worst,
+            "worst_chunk_limit": limit}
 
 
 def standalone(data: bytes, lay: Layout, chunk: bytes) -> bytes:
@@ -295,8 +351,10 @@ def build_corpus(base: Path, out: Path) -> tuple[list[Case], Layout]:
     zb = zstd_rle_bomb(GIB)
     b = 2
     u = C[b].uncompressed_size
+    room = C[b].length - len(chunk_record("zstd", b"", 0))  # the bomb's compressed data, padded to the chunk
     for name, usize, kinds in (("b_zstd_above_cap", GIB, ("size cap",)), ("b_zstd_declared", u, ("decompression",)),
-                               ("b_zstd_at_cap", MAX_CHUNK_BYTES, ("decompression",))):
+                               ("b_zstd_at_cap", MAX_CHUNK_BYTES, ("size ratio",)),
+                               ("b_zstd_at_ratio", at_ratio(room), ("decompression",))):
         add(name, "bomb", replace_chunk(data, C[b], "zstd", zb, usize), "chunk", chunk=b, kinds=kinds)
     add("b_zstd_window", "bomb", replace_chunk(data, C[b + 1], "zstd", zstd_rle_bomb(1 << 24, window_exp=21),
                                                C[b + 1].uncompressed_size), "chunk", chunk=b + 1,
@@ -311,6 +369,46 @@ def build_corpus(base: Path, out: Path) -> tuple[list[Case], Layout]:
     add("b_lz4_alone_at_cap", "bomb", standalone(data, lay, chunk_record("lz4", lz4_bomb(80 << 20),
                                                                          MAX_CHUNK_BYTES, crc=1)),
         "refused", words="no telemetry rows", note="an lz4 chunk declaring the cap, expanding past it")
+    n_cap = -(-(MAX_CHUNK_BYTES - RATIO_SLACK) // MAX_RATIO)  # compressed bytes that may declare the cap
+    add("b_zstd_alone_at_cap", "bomb", standalone(data, lay, chunk_record("zstd", padded(zb, n_cap), MAX_CHUNK_BYTES,
+                                                                          crc=1)),
+        "refused", words="no telemetry rows", note="a zstd chunk padded to declare the cap within the ratio rule")
+
+    # many small bombs: the file's decompression budget
+    head = data[:C[1].offset]  # magic, header, metadata, chunk 0 (schemas, channels, log_start) and its indexes
+    zs = zstd_rle_bomb(MAX_CHUNK_BYTES)  # 2 KB expanding to 64 MiB
+    ls = lz4_bomb(MAX_CHUNK_BYTES // 128)  # 2 KB expanding to 512 KiB
+    big = chunk_record("zstd", zs, MAX_CHUNK_BYTES, crc=0xDEADBEEF)  # refused by the ratio rule
+    near = chunk_record("zstd", zs, at_ratio(len(zs)), crc=0xDEADBEEF)  # decompressed, expands past what it declares
+    lnear = chunk_record("lz4", ls, at_ratio(len(ls)), crc=0xDEADBEEF)  # decompressed, expands short of it
+    for k in (100, 1000):
+        add(f"m_zstd_{k}", "multibomb", closed(head + big * k), "refused", words="no telemetry rows",
+            note=f"{k} 2 KB zstd frames declaring 64 MiB each, wrong CRC")
+    add("m_zstd_1000_at_ratio", "multibomb", closed(head + near * 1000), "refused",
+        words="decompression budget of this file spent", note="1000 2 KB zstd frames declaring the ratio limit")
+    wide = chunk_record("zstd", padded(zs, n_cap), MAX_CHUNK_BYTES, crc=0xDEADBEEF)  # passes the ratio rule
+    add("m_zstd_40_padded", "multibomb", closed(head + wide * 40), "refused",
+        words="decompression budget of this file spent",
+        note="40 chunks of 256 KiB, each a 2 KB frame of exactly the declared 64 MiB and padding, wrong CRC: "
+             "the most output per byte of file (the budget)")
+    add("m_lz4_1000_at_ratio", "multibomb", closed(head + lnear * 1000), "refused",
+        words="decompression budget of this file spent", note="1000 2 KB lz4 frames declaring the ratio limit")
+
+    def chunk_bytes(i: int) -> bytes:  # chunk i and its message indexes
+        stop = C[i + 1].offset if i + 1 < n else lay.data_end
+        return data[C[i].offset:stop]
+
+    mixed = head + b"".join((big * 90 + near * 10) + chunk_bytes(i) for i in range(1, n))
+    add("m_mix", "multibomb", closed(mixed), "bombs", keep=int(sum(len(c.ticks) for c in C)),
+        kinds=("size ratio", "decompression"), chunks=100 * (n - 1), words="lost (size ratio",
+        note="the intact chunks, 100 bombs before each but the first: 90 refused by the ratio rule, 10 decompressed")
+    k = 5
+    spend = 600  # more bombs at the ratio limit than the budget of a file this small lets through
+    mixed = head + b"".join(chunk_bytes(i) + near * spend * (i == k) for i in range(1, n))
+    add("m_mix_budget", "multibomb", closed(mixed), "bombs", keep=int(sum(len(c.ticks) for c in C[:k + 1])),
+        kinds=("decompression", "decompression budget"), chunks=spend + n - 1 - k,
+        words="decompression budget of this file spent",
+        note=f"{spend} bombs at the ratio limit after chunk {k}: the chunks after them are counted, not decompressed")
 
     # foreign and garbage
     rng = random.Random(9)
@@ -372,7 +470,7 @@ def expected_rows(case: Case, lay: Layout, base_rows: np.ndarray) -> np.ndarray 
     """The rows auditing the case must recover (None: no rows, the file is refused)."""
     if case.expect == "refused":
         return None
-    if case.expect == "prefix":
+    if case.expect in ("prefix", "bombs"):
         return base_rows[:case.keep]
     if case.expect == "chunk":
         lost = set(lay.chunks[case.chunk].ticks.tolist())
@@ -416,6 +514,19 @@ def check(case: Case, code: int, stderr: str, rep: dict[str, Any] | None, base_v
             bad.append(f"lost chunks {[(d['kind'], d['rows_lost']) for d in lost]}, expected one of {case.kinds}")
         elif lost[0]["rows_lost"] != len(lay.chunks[case.chunk].ticks):
             bad.append(f"rows_lost {lost[0]['rows_lost']}, the chunk held {len(lay.chunks[case.chunk].ticks)}")
+    elif case.expect == "bombs":
+        lost = [d for d in rec.get("damage", []) if d.get("chunks_lost")]
+        if rep.get("verdict") != "damaged" or code != 2:
+            bad.append(f"verdict {rep.get('verdict')} exit {code}, not damaged / 2")
+        if {d["kind"] for d in lost} - set(case.kinds):
+            bad.append(f"lost chunks of kinds {sorted({d['kind'] for d in lost})}, expected only {case.kinds}")
+        if rec.get("chunks_lost") != case.chunks:
+            bad.append(f"chunks_lost {rec.get('chunks_lost')}, expected {case.chunks}")
+        want = len(base_rows) - (case.keep or 0)  # None is right too where rows were lost: bombs have no index
+        if rec.get("rows_lost") != want and not (rec.get("rows_lost") is None and want):
+            bad.append(f"rows_lost {rec.get('rows_lost')}, expected {want}")
+        if stderr.count("\n") != 1 or case.words not in stderr:
+            bad.append(f"stderr not one line with {case.words!r}: {stderr[:300]!r}")
     elif case.expect == "damaged":
         if rep.get("verdict") != "damaged" or code != 2:
             bad.append(f"verdict {rep.get('verdict')} exit {code}, not damaged / 2")
@@ -481,13 +592,21 @@ def audit_in_child(paths: list[Path], timeout: float = HANG_S) -> dict[str, Any]
     return out
 
 
-def run_corpus(out: Path, timeout: float) -> dict[str, Any]:
-    """Build the corpus in out, audit each file in its own child, and summarise per class."""
+def run_corpus(out: Path, timeout: float, legit: list[Path] | None = None) -> dict[str, Any]:
+    """Build the corpus in out, audit each file in its own child, and summarise per class; measure how much
+    real logs expand (the base, 20 s of paper-case1 and of an arm at rest, and the legit files) against the
+    reader's limits."""
     from telemetry import audit
     from telemetry.mcap_read import read_log
 
     out.mkdir(parents=True, exist_ok=True)
     base = make_base(out / "base.mcap")
+    real = [base, make_base(out / "paper-case1-20s.mcap", 20.0),
+            make_base(out / "at-rest-20s.mcap", 20.0, AT_REST, "pd"), *(legit or [])]
+    ratios = []
+    for p in real:
+        got = read_log(p)
+        ratios.append(compression(p) | {"damaged": got.damaged, "chunks_verified": got.integrity["chunks_verified"]})
     cases, lay = build_corpus(base, out / "corpus")
     base_log = read_log(base)
     base_verdict = audit.audit_log(base_log)["verdict"]
@@ -529,7 +648,7 @@ def run_corpus(out: Path, timeout: float) -> dict[str, Any]:
     return {"base": {"path": str(base), "bytes": lay.size, "chunks": len(lay.chunks), "rows": int(len(base_log.rows)),
                      "verdict": base_verdict},
             "idle_rss_mib": idle.get("maxrss_kib", 0) / 1024, "idle_peak_mib": _mib(idle.get("hwm_kib")),
-            "hang_guard_s": timeout, "classes": summary,
+            "hang_guard_s": timeout, "classes": summary, "real_logs": ratios,
             "files": per, "total": len(per), "failed": sum(1 for e in per if e["problems"])}
 
 
@@ -554,6 +673,13 @@ def _table(res: dict[str, Any]) -> str:
                      f"{f(s['max_seconds'], '{:.3f}'):>7} {f(s['max_peak_mib'], '{:.0f}'):>8} "
                      f"{f(s['max_rss_mib'], '{:.0f}'):>13}")
     lines.append(f"total {res['total']} files, {res['failed']} not as expected")
+    lines.append("real logs against the reader's limits (decompressed / file size; / the file's decompression budget; "
+                 "the most a chunk expands; its declared size / what the ratio rule allows it):")
+    for r in res["real_logs"]:
+        lines.append(f"  {Path(r['path']).name}: {r['bytes']} bytes, {r['chunks']} chunks, {r['file_ratio']:.2f} x, "
+                     f"{100 * r['budget_used']:.2f} % of the budget, worst chunk {r['worst_chunk_ratio']:.2f} x, "
+                     f"{100 * r['worst_chunk_limit']:.1f} % of its limit"
+                     + ("; DAMAGED" if r["damaged"] else f"; all {r['chunks_verified']} chunks verified"))
     for e in res["files"]:
         if e["problems"]:
             lines.append(f"  {e['name']}: {'; '.join(e['problems'])}")
@@ -566,14 +692,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", type=Path, help="directory for the corpus (default: a temporary one, removed after)")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.add_argument("--timeout", type=float, default=HANG_S, help=f"hang guard per file, s (default {HANG_S:g})")
+    p.add_argument("--legit", type=Path, nargs="*", default=[], metavar="LOG.mcap",
+                   help="real logs to measure against the reader's limits too (e.g. a 600 s rt-ctrl sim log)")
     a = p.parse_args(argv)
+    for f in a.legit:
+        if not f.is_file():
+            print(f"damage_corpus: --legit {f}: not a file", file=sys.stderr)
+            return 2
     tmp = None
     out = a.out
     if out is None:
         tmp = tempfile.mkdtemp(prefix="rtctrl-damage-")
         out = Path(tmp)
     try:
-        res = run_corpus(out, a.timeout)
+        res = run_corpus(out, a.timeout, a.legit)
     finally:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
