@@ -275,11 +275,15 @@ def test_sigstop_controller_trips_the_plants_watchdog_a_fault(tmp_path: Path, ru
     assert r.finish() == 1, r.output
     r.assert_nothing_left()
     assert "holding the safe torque" in r.output and "plant watchdog: 1 trip(s)" in r.output, r.output
+    # the watchdog, not a sequence lockout: after the stall both receivers re-anchor on the senders' new seqs
+    assert "seq_jump" not in r.output and "state timeout" not in r.output, r.output
     log = read_log(r.out)
     assert not log.truncated
     kinds = [e["kind"] for e in log.events]
     assert "plant_summary" in kinds and any(e["kind"] == "fault" and "plant watchdog" in e["detail"]
                                             for e in log.events), kinds
+    counters = [e["detail"] for e in log.events if e["kind"] in ("bus_counters", "plant_bus_counters")]
+    assert len(counters) == 2 and not any("seq_jump=" in d for d in counters), counters  # zero kinds left out
 
 
 def test_sigstop_controller_beyond_the_hold_the_plant_leaves_by_itself(tmp_path: Path, runs) -> None:
