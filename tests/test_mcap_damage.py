@@ -22,9 +22,10 @@ from typing import Any
 import numpy as np
 import pytest
 
-from telemetry import audit
+from telemetry import audit, schema
 from telemetry.mcap_read import (
     BUDGET_FLOOR,
+    BUDGET_RATIO,
     MAX_CHUNK_BYTES,
     LogError,
     decompression_budget,
@@ -209,13 +210,21 @@ def test_a_thousand_bomb_chunks_in_one_child(corpus: dict[str, Any]) -> None:
         assert got["hwm_kib"] <= 512 * 1024
 
 
-@pytest.mark.parametrize("kind", ["paper-case1", "at-rest"])
+@pytest.mark.parametrize("kind", ["paper-case1", "at-rest", "zeros-7"])
 def test_real_logs_are_far_inside_the_ratio_rule_and_the_budget(tmp_path: Path, kind: str) -> None:
-    """A 20 s sim log, and one of an arm at rest (every value 0, the most compressible): nothing refused, and
-    their chunks and the whole file well inside the limits (tools/damage_corpus.py measures 600 s ones)."""
+    """A 20 s sim log, one of an arm at rest (every value 0, the most compressible a sim writes), and 20 000
+    all-zero rows of 7 joints through McapSink (wider rows compress more): nothing refused, their chunks and
+    the whole file well inside the limits (tools/damage_corpus.py --legit measures 600 s logs)."""
     p = tmp_path / f"{kind}.mcap"
     if kind == "at-rest":
         dc.make_base(p, 20.0, dc.AT_REST, "pd")
+    elif kind == "zeros-7":
+        rows = schema.empty_rows(20000, 7)
+        rows["tick"] = np.arange(20000)
+        rows["t"] = rows["tick"] * 1e-3
+        with McapSink(p, 7, "[run]\nrate_hz = 1000.0\n", fsync=False) as sink:
+            for k in range(0, 20000, 1000):
+                sink.write_rows(rows[k:k + 1000])
     else:
         dc.make_base(p, 20.0)
     log = read_log(p)
@@ -223,21 +232,10 @@ def test_real_logs_are_far_inside_the_ratio_rule_and_the_budget(tmp_path: Path, 
     assert log.integrity["chunks_verified"] == len(dc.layout(p).chunks) >= 80
     r = dc.compression(p)
     assert r["decompressed"] == log.integrity["decompressed_bytes"]
-    assert r["worst_chunk_limit"] < 0.1 and r["budget_used"] < 0.1  # at rest: 16 x per chunk, 7.9 x per file
-    assert r["worst_chunk_ratio"] > (10 if kind == "at-rest" else 2)
-
-
-def test_bomb_memory_and_time_in_a_child(corpus: dict[str, Any]) -> None:
-    """The bombs audited in one child process: peak RSS (resource, and VmHWM) well under 1 GiB."""
-    paths = [c.path for c in corpus["cases"].values() if c.cls == "bomb"]
-    got = dc.audit_in_child(paths, timeout=HANG_S)
-    assert not got.get("hang") and not got.get("crash"), got
-    assert [r["exit"] for r in got["results"]] == [2] * len(paths)
-    assert all("Traceback" not in r["stderr"] for r in got["results"])
-    assert got["maxrss_kib"] <= 1024 * 1024  # includes this process's RSS at the fork (Linux)
-    if got["hwm_kib"] is not None:
-        assert got["hwm_kib"] <= 1024 * 1024
-        assert got["hwm_kib"] <= 512 * 1024  # the child's own peak: the cap (64 MiB) and the interpreter
+    # the ratio rule and the budget with room to spare, the budget's floor aside (a long log of the same rows
+    # has the same file ratio): 2.1 x, 7.9 x and 17.7 x the file, 2.7 x, 16 x and 36 x the worst chunk
+    assert r["worst_chunk_limit"] < 0.2 and r["file_ratio"] < BUDGET_RATIO / 3
+    assert r["worst_chunk_ratio"] > {"paper-case1": 2, "at-rest": 10, "zeros-7": 25}[kind]
 
 
 def test_foreign_and_special_files_are_refused_in_one_line(corpus: dict[str, Any]) -> None:
