@@ -454,6 +454,30 @@ def test_physical_bounds_seq_jumps_and_run_identity(fd):
             p.close()
 
 
+def test_fd_age_is_relative_to_the_best_transit_across_hosts():
+    """Another host's monotonic clock (5 h ahead here) is no reason to reject; a frame late by more than
+    stale_ns against the best transit seen is stale."""
+    cfg = vcfg(fd=True)
+    ctl = cb.open_controller(cfg, 2, stale_ns=50_000_000)
+    plant = cb.open_plant(cfg, 2)
+    try:
+        st, got = StateMsg(2), StateMsg(2)
+        offset = 5 * 3600 * 10**9
+        for k in range(5):
+            st.seq, st.stamp_ns = k, time.monotonic_ns() + offset
+            plant.send_state(st)
+            assert ctl.wait_state(got, 1.0) and got.seq == k
+        st.seq, st.stamp_ns = 5, time.monotonic_ns() + offset - 200_000_000  # sent 200 ms "ago"
+        plant.send_state(st)
+        assert not ctl.wait_state(got, 0.2) and ctl.counters.rejected["stale"] == 1
+        st.seq, st.stamp_ns = 6, time.monotonic_ns() + offset
+        plant.send_state(st)
+        assert ctl.wait_state(got, 1.0) and got.seq == 6
+    finally:
+        ctl.close()
+        plant.close()
+
+
 def test_poll_is_bounded_on_a_flooded_or_failing_bus():
     cfg = vcfg()
     port = cb.open_controller(cfg, 2)

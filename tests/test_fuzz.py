@@ -217,8 +217,10 @@ def snapshot(msg: StateMsg | CmdMsg) -> tuple:
 
 
 def one_counter_moved(before: dict[str, int], after: dict[str, int], accepted: bool) -> str:
-    """The one counter (other than seq_gaps) that moved, by exactly 1."""
-    moved = {k: after[k] - before[k] for k in after if k != "seq_gaps" and after[k] != before[k]}
+    """The one counter (other than seq_gaps, and resyncs that goes with an accepted re-anchor) that moved, by 1."""
+    moved = {k: after[k] - before[k] for k in after if k not in ("seq_gaps", "resyncs") and after[k] != before[k]}
+    if after.get("resyncs", 0) != before.get("resyncs", 0):
+        assert accepted and after["resyncs"] - before["resyncs"] == 1 and moved.get("accepted") == 1
     assert len(moved) == 1 and next(iter(moved.values())) == 1, moved
     if not accepted:
         assert after["seq_gaps"] == before["seq_gaps"]

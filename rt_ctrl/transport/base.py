@@ -66,6 +66,7 @@ class Counters:
     seq_gaps: int = 0  # frames missing between accepted ones (seq jumped by more than 1)
     rejected: dict[str, int] = field(default_factory=lambda: {k: 0 for k in REJECT_KINDS})
     foreign: int = 0  # traffic on our keys/IDs that is not an rt-ctrl frame at all
+    resyncs: int = 0  # the sequence window re-anchored after a silence (two agreeing fresh frames)
 
     def total_rejected(self) -> int:
         return sum(self.rejected.values())
@@ -75,7 +76,8 @@ class Counters:
         return self.accepted + self.total_rejected() + self.foreign
 
     def as_dict(self) -> dict[str, int]:
-        return {"accepted": self.accepted, "seq_gaps": self.seq_gaps, "foreign": self.foreign, **self.rejected}
+        return {"accepted": self.accepted, "seq_gaps": self.seq_gaps, "foreign": self.foreign, "resyncs": self.resyncs,
+                **self.rejected}
 
 
 class StateMsg:

@@ -756,6 +756,7 @@ class _Rx:
         self._tx = tx
         self.run_id = policy.run_id
         self.win = SeqWindow(32 if fd else SEQ_BITS, resync_ns, policy.max_seq_jump)
+        self._fd_base: int | None = None  # FD stamps: the lowest (receive − stamp) accepted, ns (two hosts' clocks)
         self._last_t_us = -1
         self.last_fv = 0  # SecOC: the newest freshness value accepted (us)
         self._window_us = max(1, int(window_ns // 1000))
@@ -978,13 +979,22 @@ class _Rx:
         if why is not None:
             rej[why] += 1
             return False
-        if self.stale_ns is not None and abs(now_ns - stamp) > self.stale_ns:  # too old, or from the future
+        # The age is relative to the best transit seen (the sender's monotonic clock is another host's
+        # on a real bus, as in codec.FrameChecker): late or ahead by more than stale_ns is stale.
+        d = now_ns - stamp
+        base = self._fd_base
+        if self.stale_ns is not None and base is not None and not -self.stale_ns <= d - base <= self.stale_ns:
             rej["stale"] += 1
             return False
         why = self.win.check(seq32, now_ns)
         if why is not None:
             rej[why] += 1
             return False
+        if base is None:
+            self._fd_base = d
+        elif d < base:  # one frame moves the base by at most 1/8 of the window (it cannot lock the sender out)
+            step = (self.stale_ns or 0) // 8
+            self._fd_base = d if d >= base - step else base - step
         self._load_fd(out, flags, ack32, stamp, t, vals)
         return True
 
@@ -1054,6 +1064,7 @@ class _Rx:
     def reset(self) -> None:
         """Forget the sequence and time anchors and any open cycle (counters and the SecOC freshness are kept)."""
         self.win.reset()
+        self._fd_base = None
         self._last_t_us = -1
         self._open_ctr = -1
 

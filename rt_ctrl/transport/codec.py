@@ -374,7 +374,7 @@ class FrameChecker:
         self.clock: Callable[[], int] = time.monotonic_ns if clock is None else clock
         self.counters = Counters() if counters is None else counters
         self._rejected = self.counters.rejected
-        self.resyncs = 0  # re-anchorings after a silence (base.Counters has no field for it)
+        self.resyncs = 0  # re-anchorings after a silence (also in counters.resyncs)
         self.last_seq = -1
         self.last_ns = 0  # the receiver's now at the last accepted frame
         self.base_ns: int | None = None  # lowest (now - stamp) of the accepted frames (with stale_ns set)
@@ -446,6 +446,7 @@ class FrameChecker:
         self.last_ns = now_ns
         self._cand_seq = -1
         self.resyncs += 1
+        self.counters.resyncs += 1
         self.counters.accepted += 1
 
     def reject(self, why: str) -> None:
