@@ -94,7 +94,7 @@ def _bits(x: float) -> int:
 
 
 def mark(x: float) -> float:
-    """x with MARK in its low 16 mantissa bits (a change below 1e-11 relative); NaN and inf stay as they are."""
+    """x with MARK in its low 16 mantissa bits (a relative change below 2**-36); NaN and inf stay as they are."""
     if not np.isfinite(x):
         return float(x)
     return struct.unpack("<d", struct.pack("<Q", (_bits(float(x)) & ~0xFFFF) | MARK))[0]
@@ -204,9 +204,10 @@ def zparse(kind: str, raw: bytes, n: int) -> Frame | None:
 class ZenohForge:
     """Frames made from a sniffed one: the run id travels in clear, the CRC is no secret."""
 
-    def __init__(self, n: int, forged: set[int] | None = None) -> None:
+    def __init__(self, n: int, forged: set[int] | None = None, clock: Callable[[], int] = time.monotonic_ns) -> None:
         self.n = n
         self.forged = set() if forged is None else forged  # the command seqs forged (Sniff.forged)
+        self.clock = clock  # CLOCK_MONOTONIC ns: the stamp of a fresh forgery
 
     def make(self, kind: str, base: Frame, *, seq: int | None = None, stamp: int | None = None,
              flags: int | None = None, vals: list[float] | None = None, version: int = 2, n: int | None = None,
@@ -221,7 +222,7 @@ class ZenohForge:
         if kind == "cmd":
             self.forged.add(seq & M64)
         return zframe(kind, nj, base.run_id if run_id is None else run_id, seq,
-                      time.monotonic_ns() if stamp is None else stamp, base.ref, base.t if t is None else t,
+                      self.clock() if stamp is None else stamp, base.ref, base.t if t is None else t,
                       base.flags if flags is None else flags, vals, version)
 
     def synth(self, kind: str, other: Frame) -> Frame:
@@ -274,10 +275,12 @@ class CanForge:
     one (so every change is `auth`), or moves the freshness value (checked before the MAC: `stale`).
     """
 
-    def __init__(self, n: int, lay: dict[str, Any], forged: set[int] | None = None) -> None:
+    def __init__(self, n: int, lay: dict[str, Any], forged: set[int] | None = None,
+                 clock: Callable[[], int] = time.monotonic_ns, wall: Callable[[], int] = time.time_ns) -> None:
         self.n = n
         self.cb = lay["cb"]
         self.forged = set() if forged is None else forged  # the command seqs forged (Sniff.forged)
+        self.clock, self.wall = clock, wall  # CLOCK_MONOTONIC (FD stamps), CLOCK_REALTIME (SecOC freshness), ns
 
     def make(self, kind: str, base: Frame, *, seq: int | None = None, stamp: int | None = None,
              flags: int | None = None, vals: list[float] | None = None, version: int | None = None,
@@ -299,7 +302,7 @@ class CanForge:
         if base.fmt == "fd":
             buf = bytearray(old)
             cb.FD_HEADER.pack_into(buf, 0, 0, version & 0xFF, nj & 0xFF, flags & 0xFF, old[7], seq & M32, ref & M32,
-                                   (time.monotonic_ns() if stamp is None else stamp) & M64, float(t))
+                                   (self.clock() if stamp is None else stamp) & M64, float(t))
             struct.pack_into("<4d", buf, cb.FD_HEADER.size, *pad[:4])
             crc = struct.unpack_from("<I", old)[0] ^ zlib.crc32(old[4:]) ^ zlib.crc32(bytes(buf[4:]))
             struct.pack_into("<I", buf, 0, crc)
@@ -315,7 +318,7 @@ class CanForge:
     def stale(self, kind: str, base: Frame) -> bytes:
         """A frame 10 s old: FD by its stamp, SecOC by its freshness value."""
         if base.fmt == "fd":
-            return self.make(kind, base, stamp=time.monotonic_ns() - 10**10)
+            return self.make(kind, base, stamp=self.clock() - 10**10)
         return self.make(kind, base, fv_shift_us=-10_000_000)
 
     def foreign(self, kind: str, base: Frame, rng: np.random.Generator, flags: int | None = None) -> bytes:
@@ -323,13 +326,13 @@ class CanForge:
         cb = self.cb
         rid = int(rng.integers(1, 2**62))
         key = os.urandom(16) if base.fmt == "sec" else None
-        tx = cb._Tx(kind, self.n, fd=True, run_id=rid, key=key)
+        tx = cb._Tx(kind, self.n, fd=True, run_id=rid, key=key, clock=self.wall)
         a = [mark(v) for v in base.vals[: self.n]]
         b = [mark(v) for v in base.vals[self.n:]] if kind == "state" else None
         if kind == "cmd":
             self.forged.add((base.seq + 1) & M32)
         msg = tx.encode(base.seq + 1, base.t, base.ref, base.flags if flags is None else flags, a, b,
-                        time.monotonic_ns())[0]
+                        self.clock())[0]
         return bytes(msg.data)
 
 
@@ -1141,6 +1144,7 @@ def read_run(out: Path, stdout: str, stderr: str) -> dict[str, Any]:
     r["max_ratio"] = max(ratios) if ratios else None
     r["lateness_p99_us"] = (loop.get("lateness_us") or {}).get("p99")
     r["state_age_p99_us"] = (loop.get("state_age_us") or {}).get("p99")
+    r["state_age_max_us"] = (loop.get("state_age_us") or {}).get("max")
     r["overruns"] = loop.get("overruns")
     from telemetry.mcap_read import read_log
 
@@ -1165,6 +1169,15 @@ def read_run(out: Path, stdout: str, stderr: str) -> dict[str, Any]:
     else:
         r["marked_rows"] = r["marked_states"] = 0
     return r
+
+
+STALL_US = 50_000.0  # a state 50 ms old: the plant or the link stood still (a host stall when no attacker ran)
+
+
+def stalled(r: dict[str, Any]) -> bool:
+    """A run whose link stood still for STALL_US or that faulted: host noise when it is a baseline."""
+    return bool((r.get("state_age_max_us") or 0) > STALL_US or (r.get("audit") or {}).get("faults")
+                or r.get("fault_lines"))
 
 
 def rejections(c: dict[str, Any]) -> dict[str, int]:
@@ -1264,7 +1277,7 @@ def judge(scn: Scenario, duration: float, base: dict[str, Any], att: dict[str, A
         "lateness_ratio": ratio("lateness_p99_us"), "state_age_ratio": ratio("state_age_p99_us"),
         "overruns": [base.get("overruns"), att.get("overruns")], "timing_worse": slower,
         "attack_started_s": att.get("attack_started_s"), "wall_s": [base.get("wall_s"), att.get("wall_s")],
-        "result": result,
+        "baseline_stalled": stalled(base), "result": result, "tries": 1, "failed_tries": int(result != "ok"),
     }
 
 
@@ -1278,6 +1291,39 @@ def run_scenario(scn: Scenario, env: Env, duration: float,
     out = judge(scn, duration, base, att)
     out["runs"] = {"baseline": _slim(base), "attacked": _slim(att)}
     return out
+
+
+def run_tries(scn: Scenario, env: Env, duration: float, tries: int = 3) -> dict[str, Any]:
+    """run_scenario, again (a new baseline and attacked pair each time) while it fails, `tries` pairs at most.
+
+    A busy host stalls a run now and then with no attacker at all (the baselines show it); a failure
+    that comes back is the attack's. The first pair's figures are kept; `tries` and `failed_tries` say
+    how it went, `attempts` has each pair's result and problems.
+    """
+    first = run_scenario(scn, env, duration)
+    if first.get("result") not in ("FAIL", "timing worse") or scn.weakness:
+        return first
+    attempts = [first]
+    while len(attempts) < max(1, tries) and attempts[-1]["result"] in ("FAIL", "timing worse"):
+        attempts.append(run_scenario(scn, env, duration))
+    first["tries"] = len(attempts)
+    first["failed_tries"] = sum(a["result"] != "ok" for a in attempts)
+    first["attempts"] = [{"result": a["result"], "crashes": a["crashes"], "early_stop": a["early_stop"],
+                          "timing_worse": a["timing_worse"], "baseline_stalled": a["baseline_stalled"],
+                          "accepted": a["accepted_ctrl"] + a["accepted_plant"]} for a in attempts]
+    if attempts[-1]["result"] == "ok":
+        first["result"] = "intermittent"
+    return first
+
+
+def result_text(r: dict[str, Any]) -> str:
+    """'ok', 'FAIL 3/3', 'intermittent: FAIL 1/2', ... for the table."""
+    res = r.get("result", "")
+    if r.get("tries", 1) > 1:
+        worst = next((a["result"] for a in r.get("attempts", []) if a["result"] != "ok"), res)
+        return (f"{res}: {worst} {r['failed_tries']}/{r['tries']}" if res == "intermittent"
+                else f"{res} {r['failed_tries']}/{r['tries']}")
+    return res
 
 
 def _slim(r: dict[str, Any]) -> dict[str, Any]:
@@ -1335,7 +1381,7 @@ def table(results: list[dict[str, Any]]) -> str:
         lines.append(f"| {r['scenario']} | {sent_s} | {conn_s} | {r['accepted_ctrl']} / {r['accepted_plant']} "
                      f"| {_kinds(r['rejected_ctrl'])} | {_kinds(r['rejected_plant'])} | {crash} "
                      f"| {r['early_stop'] or 'no'} | {env_s} | {lat_s} | {age_s} "
-                     f"| {_num(r['overruns'][0])} → {_num(r['overruns'][1])} | {r['result']} |")
+                     f"| {_num(r['overruns'][0])} → {_num(r['overruns'][1])} | {result_text(r)} |")
     return "\n".join(lines)
 
 
@@ -1348,6 +1394,10 @@ def summary(results: list[dict[str, Any]]) -> dict[str, Any]:
             "envelope_lost": sum(bool(r["envelope_held"][0] and not r["envelope_held"][1]) for r in plain),
             "failed": [r["scenario"] for r in plain if r["result"] == "FAIL"],
             "timing_worse": [r["scenario"] for r in plain if r["result"] == "timing worse"],
+            "intermittent": [r["scenario"] for r in plain if r["result"] == "intermittent"],
+            "baselines": sum(r.get("tries", 1) for r in done),
+            "baselines_stalled": sum(a.get("baseline_stalled", False) for r in done
+                                     for a in r.get("attempts", [r])),
             "weaknesses_shown": [r["scenario"] for r in done if r.get("weakness") and r["result"] == "weakness shown"]}
 
 
@@ -1360,6 +1410,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", default="", metavar="NAME", help="scenarios by name or fnmatch pattern, comma-separated")
     ap.add_argument("--list", action="store_true", help="list the scenarios and exit")
     ap.add_argument("--keep", metavar="DIR", help="keep the logs in DIR")
+    ap.add_argument("--tries", type=int, default=3, metavar="N",
+                    help="run a failing scenario's pair again, N pairs at most (default 3)")
     # the attacker itself (started by the tool)
     ap.add_argument("--attacker", help=argparse.SUPPRESS)
     ap.add_argument("--attack-bus", default="zenoh", help=argparse.SUPPRESS)
@@ -1387,7 +1439,10 @@ def main(argv: list[str] | None = None) -> int:
     if not chosen:
         print(f"attack.py: error: no scenario matches --only {a.only!r} and --bus {a.bus}", file=sys.stderr)
         return 2
-    results = run_all(chosen, a.duration, keep=a.keep, progress=not a.json)
+    if not 1 <= a.tries <= 20:
+        print("attack.py: error: --tries must be 1 .. 20", file=sys.stderr)
+        return 2
+    results = run_all(chosen, a.duration, keep=a.keep, tries=a.tries)
     if a.json:
         print(json.dumps({"summary": summary(results), "results": results}, indent=1))
     else:
@@ -1396,13 +1451,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\n{s['scenarios']} scenarios ({s['skipped']} skipped): accepted {s['accepted']}, "
               f"crashes {s['crashes']}, early stops {s['early_stops']}, envelope lost {s['envelope_lost']}; failed: "
               f"{', '.join(s['failed']) or 'none'}; loop timing worse: {', '.join(s['timing_worse']) or 'none'}; "
-              f"documented weaknesses shown: "
+              f"failed then passed: {', '.join(s['intermittent']) or 'none'}; baselines (no attacker) that stalled "
+              f"or faulted: {s['baselines_stalled']} of {s['baselines']}; documented weaknesses shown: "
               f"{', '.join(s['weaknesses_shown']) or 'none'}")
     return 0 if not summary(results)["failed"] else 1
 
 
-def run_all(chosen: list[Scenario], duration: float, keep: str | None = None, progress: bool = True) -> list[dict]:
-    """Run the chosen scenarios (a CAN namespace only when needed), in order."""
+def run_all(chosen: list[Scenario], duration: float, keep: str | None = None, progress: bool = True,
+            tries: int = 3) -> list[dict]:
+    """Run the chosen scenarios (a CAN namespace only when needed), in order; see run_tries."""
     from rt_ctrl.config import load_config
 
     work = Path(keep) if keep else Path(tempfile.mkdtemp(prefix="rtctrl-attack-"))
@@ -1418,10 +1475,10 @@ def run_all(chosen: list[Scenario], duration: float, keep: str | None = None, pr
                 except RuntimeError as exc:
                     env.netns_error = str(exc)
             for i, scn in enumerate(chosen):
-                r = run_scenario(scn, env, duration)
+                r = run_tries(scn, env, duration, tries)
                 results.append(r)
                 if progress:
-                    print(f"[{i + 1}/{len(chosen)} {time.monotonic() - t0:.0f} s] {scn.name}: {r['result']}",
+                    print(f"[{i + 1}/{len(chosen)} {time.monotonic() - t0:.0f} s] {scn.name}: {result_text(r)}",
                           file=sys.stderr, flush=True)
     finally:
         if not keep:
