@@ -353,12 +353,14 @@ def test_disk_full_on_a_tiny_tmpfs_is_a_fault_and_the_log_reads_back(tmp_path: P
 
 
 def test_disk_full_by_rlimit_fsize_is_a_fault_and_the_log_reads_back(tmp_path: Path, runs) -> None:
-    limit = 300_000  # above the ring (256 rows and the event queue), below a 2 s log (about 350 kB)
+    # above the ring's shared memory (64 rows and the event queue: 179 kB), well below a 2 s log (about
+    # 350 kB): about 1.1 s of rows, so a busy host that skips ticks still fills it
+    limit = 200_000
 
     def small_files() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    r = Run(tmp_path / "f.mcap", "telemetry.ring_capacity=256", preexec=small_files)
+    r = Run(tmp_path / "f.mcap", "telemetry.ring_capacity=64", preexec=small_files)
     runs.append(r)
     assert r.finish() == 1, r.output
     r.assert_nothing_left()
