@@ -221,7 +221,9 @@ def attacked(scn: attack.Scenario, env: attack.Env, baseline: dict[str, Any] | N
             break
     assert not r["crashes"] and not r["early_stop"], r
     held_b, held_a = r["envelope_held"]
-    assert held_a or not held_b, r  # held stays held
+    # held stays held, but for what host stalls or overruns cost (the audit's loop cause; the tool, not this test,
+    # compares the timing): the control never loses the envelope because of an attacker
+    assert held_a or not held_b or r["control_held"][1], r
     assert r["verdict"][1] in ("held", "violated"), r
     return r
 

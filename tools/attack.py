@@ -1140,6 +1140,8 @@ def read_run(out: Path, stdout: str, stderr: str) -> dict[str, Any]:
                   "faults": [f.get("detail", "") if isinstance(f, dict) else str(f) for f in rep.get("faults") or []],
                   "problems": rep.get("problems") or [], "bus": rep.get("bus")}
     r["envelope_held"] = env.get("held")
+    # held by the control: no violation the audit attributes to the control (loop-caused ones follow host stalls)
+    r["control_held"] = not any(v.get("cause") == "control" for v in env.get("violations") or [])
     ratios = env.get("max_ratio_s") or env.get("max_ratio") or []
     r["max_ratio"] = max(ratios) if ratios else None
     r["lateness_p99_us"] = (loop.get("lateness_us") or {}).get("p99")
@@ -1271,7 +1273,8 @@ def judge(scn: Scenario, duration: float, base: dict[str, Any], att: dict[str, A
         "baseline_early_stop": early(base),
         "verdict": [(r.get("audit") or {}).get("verdict") for r in (base, att)],
         "exit": [base.get("rc"), att.get("rc")],
-        "envelope_held": [held_b, held_a], "max_ratio": [base.get("max_ratio"), att.get("max_ratio")],
+        "envelope_held": [held_b, held_a], "control_held": [base.get("control_held"), att.get("control_held")],
+        "max_ratio": [base.get("max_ratio"), att.get("max_ratio")],
         "lateness_p99_us": [base.get("lateness_p99_us"), att.get("lateness_p99_us")],
         "state_age_p99_us": [base.get("state_age_p99_us"), att.get("state_age_p99_us")],
         "lateness_ratio": ratio("lateness_p99_us"), "state_age_ratio": ratio("state_age_p99_us"),
