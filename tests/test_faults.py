@@ -28,6 +28,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _sim_clock import SimClock
 
 from plant_emulator.node import NO_CONTROLLER, ORPHANED, SIGNALLED, STOPPED, PlantReport, run_paced, write_report
 from rt_ctrl.config import load_config
@@ -384,32 +385,6 @@ def test_a_plant_without_a_controller_leaves_after_the_startup_timeout() -> None
     assert "Traceback" not in p.stderr
 
 
-class _Clock:
-    """A paced-loop clock on simulated time: every wait returns at once and moves `now` to the deadline."""
-
-    def __init__(self, rate_hz: float, sim: _Sim) -> None:
-        self.period_ns = int(round(1e9 / rate_hz))
-        self.deadline_ns = 0
-        self.sim = sim
-
-    def start(self) -> None:
-        self.deadline_ns = self.sim.now + self.period_ns
-
-    def wait(self) -> int:
-        self.sim.now = max(self.sim.now, self.deadline_ns)
-        return 0
-
-    def sleep_until(self, ns: int) -> int:
-        self.sim.now = max(self.sim.now, ns)
-        return 0
-
-    def advance(self) -> None:  # as RateClock: deadlines already past are skipped
-        nxt = self.deadline_ns + self.period_ns
-        if self.sim.now > nxt:
-            nxt += ((self.sim.now - nxt) // self.period_ns + 1) * self.period_ns
-        self.deadline_ns = nxt
-
-
 class _Sim:
     """Simulated CLOCK_MONOTONIC and a plant port whose controller answers for `answer` periods."""
 
@@ -443,7 +418,7 @@ class _Sim:
 
 def paced(sim: _Sim, **kw) -> PlantReport:
     cfg = load_config("paper-case1", [], duration=1.0)
-    return run_paced(build_plant(cfg), sim, 1000.0, 0.7, 50.0, np.zeros(2), lambda rate: _Clock(rate, sim),
+    return run_paced(build_plant(cfg), sim, 1000.0, 0.7, 50.0, np.zeros(2), lambda rate: SimClock(rate, sim),
                      max_periods=kw.pop("max_periods", 100_000), log=lambda m: None, stop=StopFlag(),
                      mono=sim.mono, **kw)
 

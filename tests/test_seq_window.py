@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from _sim_clock import SimClock
 
 from plant_emulator.node import BUS_ERROR, ORPHANED, PlantReport, main_exit, run_lockstep, run_paced
 from rt_ctrl.config import load_config
@@ -243,31 +244,10 @@ class _Sim:
         return True
 
 
-class _Clock:
-    def __init__(self, rate_hz: float, sim: _Sim) -> None:
-        self.period_ns = int(round(1e9 / rate_hz))
-        self.deadline_ns = 0
-        self.sim = sim
-
-    def start(self) -> None:
-        self.deadline_ns = self.sim.now + self.period_ns
-
-    def wait(self) -> int:
-        self.sim.now = max(self.sim.now, self.deadline_ns)
-        return 0
-
-    def sleep_until(self, ns: int) -> int:
-        self.sim.now = max(self.sim.now, ns)
-        return 0
-
-    def advance(self) -> None:
-        self.deadline_ns += self.period_ns
-
-
 def paced(sim: _Sim, logs: list[str] | None = None, **kw) -> PlantReport:
     cfg = load_config("paper-case1", [], duration=1.0)
     logs = [] if logs is None else logs
-    return run_paced(build_plant(cfg), sim, 1000.0, 0.7, 50.0, np.zeros(2), lambda rate: _Clock(rate, sim),
+    return run_paced(build_plant(cfg), sim, 1000.0, 0.7, 50.0, np.zeros(2), lambda rate: SimClock(rate, sim),
                      max_periods=kw.pop("max_periods", 2000), log=logs.append, stop=StopFlag(), mono=sim.mono,
                      orphan_hold_s=kw.pop("orphan_hold_s", 30.0), **kw)
 
