@@ -151,9 +151,14 @@ class RateClock:
     skipped (counted in `skipped`) and the clock moves to the first deadline still ahead — no
     catch-up burst. A wake-up later than `stall_periods` periods counts as a host stall, apart
     from ordinary overruns.
+
+    `now` (CLOCK_MONOTONIC ns) and `sleep_abs` (sleep until an absolute time of that clock) are
+    injectable, so the deadline logic is tested on a simulated clock; the defaults are the host's
+    clock and libc clock_nanosleep(TIMER_ABSTIME).
     """
 
-    def __init__(self, rate_hz: float, spin_ns: int = 30_000, stall_periods: int = 5) -> None:
+    def __init__(self, rate_hz: float, spin_ns: int = 30_000, stall_periods: int = 5,
+                 now: Callable[[], int] = time.monotonic_ns, sleep_abs: Callable[[int], None] | None = None) -> None:
         if not rate_hz > 0:
             raise ValueError("rate_hz must be > 0")
         self.period_ns = int(round(1e9 / rate_hz))
@@ -166,26 +171,31 @@ class RateClock:
         self.skipped = 0
         self.stalls = 0
         self._ts = _Timespec()
+        self._now = now
+        self._sleep_abs = self._nanosleep_abs if sleep_abs is None else sleep_abs
+
+    def _nanosleep_abs(self, wake_ns: int) -> None:
+        ts = self._ts
+        ts.tv_sec, ts.tv_nsec = divmod(wake_ns, 1_000_000_000)
+        while _libc.clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts, None) == 4:  # EINTR
+            pass
 
     def start(self, t0_ns: int | None = None) -> int:
         """Set tick 0's deadline (default: one period from now) and return it."""
-        self.t0_ns = time.monotonic_ns() + self.period_ns if t0_ns is None else int(t0_ns)
+        self.t0_ns = self._now() + self.period_ns if t0_ns is None else int(t0_ns)
         self.deadline_ns = self.t0_ns
         self.tick = 0
         return self.t0_ns
 
     def sleep_until(self, deadline_ns: int) -> int:
         """Sleep (then spin) until deadline_ns on CLOCK_MONOTONIC; return the lateness in ns."""
+        now_ns = self._now
         wake = deadline_ns - self.spin_ns
-        now = time.monotonic_ns()
-        if wake > now:
-            ts = self._ts
-            ts.tv_sec, ts.tv_nsec = divmod(wake, 1_000_000_000)
-            while _libc.clock_nanosleep(CLOCK_MONOTONIC, TIMER_ABSTIME, ts, None) == 4:  # EINTR
-                pass
-        now = time.monotonic_ns()
+        if wake > now_ns():
+            self._sleep_abs(wake)
+        now = now_ns()
         while now < deadline_ns:
-            now = time.monotonic_ns()
+            now = now_ns()
         return now - deadline_ns
 
     def wait(self) -> int:
@@ -201,7 +211,7 @@ class RateClock:
         Returns the number of deadlines skipped (0 on time).
         """
         nxt = self.deadline_ns + self.period_ns
-        now = time.monotonic_ns()
+        now = self._now()
         missed = 0
         if now > nxt:
             missed = (now - nxt) // self.period_ns + 1
