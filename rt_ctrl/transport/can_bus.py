@@ -175,7 +175,10 @@ def _quantise(x: float, inv_scale: float, raw_max: int, nan_code: int) -> tuple[
     """Physical value -> raw integer (round half to even, like cantools); (raw, saturated)."""
     if not math.isfinite(x):
         return nan_code, False
-    r = round(x * inv_scale)
+    y = x * inv_scale
+    if not math.isfinite(y):  # a finite value beyond the float range once scaled: saturated, never a raise
+        return (raw_max, True) if y > 0 else (-raw_max, True)
+    r = round(y)
     if r > raw_max:
         return raw_max, True
     if r < -raw_max:
