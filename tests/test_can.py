@@ -1004,6 +1004,14 @@ def test_any_frame_on_any_port_is_counted_and_never_raises(aid, data, ext, remot
             assert np.all(np.abs(out.q) <= FUZZ_POLICY.max_abs_q) and np.all(np.abs(out.dq) <= FUZZ_POLICY.max_abs_dq)
 
 
+def test_classic_quantisation_saturates_a_value_beyond_the_float_range_once_scaled():
+    # found by the fuzz below (a random, not a derandomized, run): 1.37e303 / DQ_SCALE is inf
+    assert cb._quantise(1.3715310171984222e303, 1.0 / cb.DQ_SCALE, cb.DQ_RAW_MAX, cb.DQ_NAN) == (cb.DQ_RAW_MAX, True)
+    assert cb._quantise(-1.7e308, 1.0 / cb.Q_SCALE, cb.Q_RAW_MAX, cb.Q_NAN)[0] == -cb.Q_RAW_MAX
+    tx = cb._Tx("state", 2, False, FUZZ_POLICY.run_id, None)
+    assert len(tx.encode(0, 0.0, 0, 0, [0.0, 0.0], [0.0, 1.3715310171984222e303], 0)) == 3
+
+
 @FUZZ
 @given(st.sampled_from(["classic", "fd", "secoc"]), st.sampled_from(["state", "cmd"]),
        st.integers(-(2**80), 2**80), floats, st.integers(-(2**80), 2**80), st.integers(-(2**80), 2**80),
