@@ -20,7 +20,6 @@ import json
 import math
 import os
 import select
-import shutil
 import socket
 import subprocess
 import sys
@@ -31,41 +30,21 @@ from pathlib import Path
 import can
 import numpy as np
 
-from rt_ctrl.transport import can_bus as cb
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # also when run as a peer script
+import _hostnet  # noqa: E402
+from _hostnet import NetnsUnavailableError, ip  # noqa: E402, F401 - for the tests
+
+from rt_ctrl.transport import can_bus as cb  # noqa: E402
 from rt_ctrl.transport.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, FramePolicy, StateMsg
 
 # --- helpers for the tests that start these peers ---------------------------------------------------
 
 
-class NetnsUnavailableError(RuntimeError):
-    """No private network namespace can be made here (the reason is the message)."""
-
-
-def ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
-
-
 @contextlib.contextmanager
 def private_netns() -> Iterator[str]:
     """A private network namespace with multicast on its loopback only; deleted afterwards."""
-    if os.geteuid() != 0:
-        raise NetnsUnavailableError("network namespaces need root")
-    if shutil.which("ip") is None:
-        raise NetnsUnavailableError("no `ip` (iproute2) to create a network namespace")
-    name = f"rtctrl-test-{os.getpid()}"
-    ip("netns", "del", name)
-    r = ip("netns", "add", name)
-    if r.returncode != 0:
-        raise NetnsUnavailableError(f"cannot create a network namespace: {r.stderr.strip()}")
-    try:
-        for cmd in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
-                    ("route", "add", "224.0.0.0/4", "dev", "lo")):
-            r = ip("netns", "exec", name, "ip", *cmd)
-            if r.returncode != 0:
-                raise NetnsUnavailableError(f"cannot set up the namespace ({' '.join(cmd)}): {r.stderr.strip()}")
+    with _hostnet.private_netns("rtctrl-test") as name:
         yield name
-    finally:
-        ip("netns", "del", name)
 
 
 class Peers:

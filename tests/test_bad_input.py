@@ -22,6 +22,7 @@ import threading
 from pathlib import Path
 
 import pytest
+from _hostnet import free_port
 
 from rt_ctrl import cli
 from rt_ctrl.config import (
@@ -57,12 +58,6 @@ def one_error_line(r: subprocess.CompletedProcess, code: int = 2, prefix: str = 
     lines = [x for x in r.stderr.strip().splitlines() if not x.startswith(INFO)]
     assert len(lines) == 1 and lines[0].startswith(prefix), r.stderr
     return lines[0]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def md5(p: Path) -> str:

@@ -4,21 +4,16 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
+from _hostnet import free_port
+
 from telemetry.mcap_read import read_log
 
 LOOSE = ["--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def start_run(out: Path) -> subprocess.Popen:

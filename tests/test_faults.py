@@ -18,7 +18,6 @@ import os
 import resource
 import shutil
 import signal
-import socket
 import stat
 import subprocess
 import sys
@@ -28,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _hostnet import free_port
 from _sim_clock import SimClock
 
 from plant_emulator.node import NO_CONTROLLER, ORPHANED, SIGNALLED, STOPPED, PlantReport, run_paced, write_report
@@ -52,12 +52,6 @@ from telemetry.ring import MAGIC, SHM_DIR, W_PRODUCER_PID, ring_name, stale_ring
 REPO = Path(__file__).resolve().parents[1]
 DUR = "2"
 HANG_S = 90  # hang protection only; nothing below asserts a duration
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def run_args(out: Path, *sets: str, duration: str = DUR) -> list[str]:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
+from _hostnet import free_port
 
 from rt_ctrl.config import load_config
 from rt_ctrl.launch import lockstep_over_bus
@@ -24,12 +24,6 @@ FIELDS = ("t", "q", "dq", "q_ref", "dq_ref", "s", "omega", "psi", "xi", "eps", "
 LOOSE = ["--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"]
 # Separate nodes, or a third process on the bus, need the bus without per-run credentials.
 OPEN_BUS = ["--set", 'bus.zenoh.auth="none"']
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def bus_args(port: int) -> list[str]:

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -14,6 +13,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zenoh
+from _hostnet import free_port
 
 from rt_ctrl.config import load_config
 from rt_ctrl.transport.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, StateMsg
@@ -21,16 +21,6 @@ from rt_ctrl.transport.zenoh_bus import ZenohConfig, open_controller, open_plant
 
 PEER = str(Path(__file__).with_name("_zenoh_peer.py"))
 N = 2
-
-
-def free_port() -> int:
-    """A free TCP port on loopback (never 7447)."""
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port != 7447:
-            return port
 
 
 @pytest.fixture

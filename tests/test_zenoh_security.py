@@ -10,7 +10,6 @@ from __future__ import annotations
 import ipaddress
 import json
 import os
-import socket
 import stat
 import subprocess
 import sys
@@ -20,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import zenoh
+from _hostnet import free_port
 from cryptography import x509
 from cryptography.x509.oid import NameOID
 from cryptography.x509.verification import PolicyBuilder, Store
@@ -47,15 +47,6 @@ from rt_ctrl.transport.zenoh_security import (
 
 PEER = str(Path(__file__).with_name("_zenoh_peer.py"))
 N = 2
-
-
-def free_port() -> int:
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port != 7447:
-            return port
 
 
 @pytest.fixture(scope="module")

@@ -62,7 +62,7 @@ import threading
 import time
 import zlib
 from collections import deque
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -70,8 +70,11 @@ from typing import Any
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
-if str(ROOT) not in sys.path:
-    sys.path.insert(0, str(ROOT))
+for _p in (str(ROOT), str(ROOT / "tools")):
+    if _p not in sys.path:
+        sys.path.insert(0, _p)
+
+from _hostnet import NetnsUnavailableError, free_port, private_netns  # noqa: E402, F401 - NetnsUnavailableError for callers
 
 from rt_ctrl.transport.base import REJECT_KINDS  # noqa: E402
 
@@ -893,41 +896,6 @@ def select(names: str, bus: str) -> list[Scenario]:
             if bus in ("all", s.bus) and (not pats or any(fnmatch.fnmatch(s.name, p) for p in pats))]
 
 
-def free_port() -> int:
-    while True:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            port = s.getsockname()[1]
-        if port != 7447:
-            return port
-
-
-@contextlib.contextmanager
-def private_netns() -> Iterator[str]:
-    """A network namespace with multicast on its loopback only (deleted afterwards); RuntimeError if none."""
-    if os.geteuid() != 0:
-        raise RuntimeError("CAN scenarios need root (a private network namespace)")
-    if shutil.which("ip") is None:
-        raise RuntimeError("CAN scenarios need iproute2 (`ip`)")
-    name = f"rtctrl-attack-{os.getpid()}"
-
-    def ip(*args: str) -> subprocess.CompletedProcess:
-        return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
-
-    ip("netns", "del", name)
-    r = ip("netns", "add", name)
-    if r.returncode != 0:
-        raise RuntimeError(f"cannot create a network namespace: {r.stderr.strip()}")
-    try:
-        for cmd in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
-                    ("route", "add", "224.0.0.0/4", "dev", "lo")):
-            r = ip("netns", "exec", name, "ip", *cmd)
-            if r.returncode != 0:
-                raise RuntimeError(f"cannot set up the namespace ({' '.join(cmd)}): {r.stderr.strip()}")
-        yield name
-    finally:
-        ip("netns", "del", name)
-
 
 @dataclass
 class Env:
@@ -1474,7 +1442,7 @@ def run_all(chosen: list[Scenario], duration: float, keep: str | None = None, pr
         with contextlib.ExitStack() as stack:
             if any(s.bus == "can" for s in chosen):
                 try:
-                    env.netns = stack.enter_context(private_netns())
+                    env.netns = stack.enter_context(private_netns("rtctrl-attack"))
                 except RuntimeError as exc:
                     env.netns_error = str(exc)
             for i, scn in enumerate(chosen):

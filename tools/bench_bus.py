@@ -35,7 +35,6 @@ import json
 import os
 import re
 import shutil
-import socket
 import subprocess
 import sys
 import tempfile
@@ -50,6 +49,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import _bench as bench  # noqa: E402
+from _hostnet import NetnsUnavailableError, free_port, private_netns  # noqa: E402
 
 PRESET = "paper-case1"
 N = 2
@@ -64,12 +64,6 @@ def pct_us(x_ns: np.ndarray) -> dict[str, float]:
     p = np.percentile(x_ns, [50, 99, 99.9]) / 1e3
     return {"n": int(x_ns.size), "p50": float(p[0]), "p99": float(p[1]), "p99.9": float(p[2]),
             "max": float(x_ns.max()) / 1e3}
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def loadavg() -> str:
@@ -299,35 +293,14 @@ def child_rtt_can_udp(spec: str) -> int:
     return 0
 
 
-def _ip(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(["ip", *args], capture_output=True, text=True, timeout=10)
-
-
 @contextlib.contextmanager
 def netns() -> Any:
     """A private network namespace with multicast on its loopback only (yields its name, or why not)."""
-    if os.geteuid() != 0:
-        yield None, "network namespaces need root"
-        return
-    if shutil.which("ip") is None:
-        yield None, "no `ip` (iproute2) to create a network namespace"
-        return
-    name = f"rtctrl-bench-{os.getpid()}"
-    _ip("netns", "del", name)
-    r = _ip("netns", "add", name)
-    if r.returncode != 0:
-        yield None, f"cannot create a network namespace: {r.stderr.strip()}"
-        return
     try:
-        for cmd in (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
-                    ("route", "add", "224.0.0.0/4", "dev", "lo")):
-            r = _ip("netns", "exec", name, "ip", *cmd)
-            if r.returncode != 0:
-                yield None, f"cannot set up the namespace (ip {' '.join(cmd)}): {r.stderr.strip()}"
-                return
-        yield name, ""
-    finally:
-        _ip("netns", "del", name)
+        with private_netns("rtctrl-bench") as name:
+            yield name, ""
+    except NetnsUnavailableError as exc:
+        yield None, str(exc)
 
 
 def rtt_can_udp(ns: str, count: int, rate: float, warm: int, fd: bool) -> dict[str, Any]:
