@@ -45,8 +45,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from plant_emulator.plant import Plant
-from rt_ctrl.rt import StopFlag
-from rt_ctrl.transport.base import (
+from rt_link.base import (
     CTRL_STOPPING,
     PLANT_LIMITED,
     PLANT_STOPPING,
@@ -55,6 +54,7 @@ from rt_ctrl.transport.base import (
     PlantPort,
     StateMsg,
 )
+from rt_link.rt import StopFlag
 
 REPORT_FD_ENV = "RTCTRL_REPORT_FD"
 

@@ -33,7 +33,7 @@ from rt_ctrl.config import (
     load_config,
     parse_endpoint,
 )
-from rt_ctrl.transport.base import BusError
+from rt_link.base import BusError
 
 EXIT_HELD, EXIT_FAULT, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_INTERNAL = 70  # EX_SOFTWARE: a bug; RTCTRL_TRACEBACK=1 prints the traceback
@@ -663,7 +663,7 @@ def _pct(x: np.ndarray, scale: float = 1e-3) -> str:
 
 
 def _bus_lines(br: Any) -> list[str]:
-    from rt_ctrl.transport.base import REJECT_KINDS
+    from rt_link.base import REJECT_KINDS
 
     c = br.counters
     rej = {k: v for k, v in c.items() if k in REJECT_KINDS and v}
@@ -867,7 +867,7 @@ def cmd_audit(a: argparse.Namespace) -> int:
 
 def cmd_router(a: argparse.Namespace) -> int:
     from rt_ctrl.launch import security_notes
-    from rt_ctrl.transport import zenoh_bus
+    from rt_link import zenoh_bus
 
     cfg = load_config(a.config or a.preset, a.overrides, preset=a.preset is not None)
     listen = a.listen or list(cfg.section("bus.zenoh")["listen"])
@@ -882,7 +882,7 @@ def cmd_router(a: argparse.Namespace) -> int:
     router = zenoh_bus.open_router(listen, list(base.connect), base=base)
     kind = "authenticated (TLS, access control)" if base.authenticated else "plain"
     print(f"rt-ctrl router: {kind} Zenoh router listening on {', '.join(listen)} (Ctrl-C to stop)", file=sys.stderr)
-    from rt_ctrl.rt import StopFlag
+    from rt_link.rt import StopFlag
 
     stop = StopFlag.install()
     try:
@@ -895,7 +895,7 @@ def cmd_router(a: argparse.Namespace) -> int:
 
 def cmd_certs(a: argparse.Namespace) -> int:
     _not_empty(a, "dir", "certs needs a directory name")
-    from rt_ctrl.transport.zenoh_security import MAX_DAYS, write_certs_command
+    from rt_link.zenoh_security import MAX_DAYS, write_certs_command
 
     if not 1 <= a.days <= MAX_DAYS:
         raise ConfigError(f"--days must be 1-{MAX_DAYS}, got {a.days}")
@@ -958,12 +958,18 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _stopped_by_signal() -> bool:
-    """True when a loop's StopFlag (rt_ctrl.rt) is the SIGINT or SIGTERM handler and a signal has set it."""
-    rt = sys.modules.get("rt_ctrl.rt")
+    """True when a loop's StopFlag (rt_link.rt) is the SIGINT or SIGTERM handler and a signal has set it."""
+    rt = sys.modules.get("rt_link.rt")
     if rt is None:
         return False
     handlers = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
     return any(isinstance(h, rt.StopFlag) and h.flag for h in handlers)
+
+
+def _is_viewer_error(exc: BaseException) -> bool:
+    """A Rerun viewer that cannot start here: bad input (the sink module is loaded when one was tried)."""
+    rs = sys.modules.get("telemetry.rerun_sink")
+    return rs is not None and isinstance(exc, rs.ViewerError)
 
 
 def failure(exc: BaseException) -> tuple[int, str]:
@@ -973,7 +979,7 @@ def failure(exc: BaseException) -> tuple[int, str]:
         if _stopped_by_signal():  # ... or Ctrl-C / SIGTERM while it waited for the plant
             return EXIT_INTERRUPTED, "rt-ctrl: interrupted"
         return EXIT_FAULT, f"rt-ctrl: fault: {_one_line(exc)}"
-    if isinstance(exc, (ConfigError, BusError)):
+    if isinstance(exc, (ConfigError, BusError)) or _is_viewer_error(exc):
         return EXIT_BAD_INPUT, f"rt-ctrl: error: {_one_line(exc)}"
     if isinstance(exc, FaultError):
         return EXIT_FAULT, f"rt-ctrl: fault: {_one_line(exc)}"

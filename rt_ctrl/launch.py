@@ -39,9 +39,9 @@ from typing import Any
 import numpy as np
 
 from rt_ctrl.config import Config, ConfigError
-from rt_ctrl.rt import RateClock, RtSetup, StopFlag, die_with_parent, leave_realtime, setup_realtime
 from rt_ctrl.sim import Run, build, build_plant
-from rt_ctrl.transport.base import ControllerPort, FramePolicy, PlantPort
+from rt_link.base import ControllerPort, FramePolicy, PlantPort
+from rt_link.rt import RateClock, RtSetup, StopFlag, die_with_parent, leave_realtime, setup_realtime
 
 PARENT_ENV = "RTCTRL_LAUNCHER_PID"  # set for a plant the launcher started: the launcher's pid
 RUN_DIR_PREFIX = "rtctrl-"
@@ -146,11 +146,11 @@ def _port(cfg: Config, bus: str, role: str) -> Any:
     """Open one side's port on a bus that reaches other processes (zenoh or can)."""
     timeout_ms = cfg.safety.state_timeout_ms if role == "controller" else cfg.safety.command_timeout_ms
     if bus == "zenoh":
-        from rt_ctrl.transport import zenoh_bus as mod
+        from rt_link import zenoh_bus as mod
 
         config_cls: Any = mod.ZenohConfig
     elif bus == "can":
-        from rt_ctrl.transport import can_bus as mod
+        from rt_link import can_bus as mod
 
         config_cls = mod.CanConfig
     else:
@@ -180,11 +180,11 @@ def same_process_ports(cfg: Config, bus: str) -> tuple[ControllerPort, PlantPort
     """Both ports in this process (in-process link, or CAN on the `virtual` interface)."""
     policy = FramePolicy.from_config(cfg)
     if bus == "inproc":
-        from rt_ctrl.transport.inproc import inproc_pair
+        from rt_link.inproc import inproc_pair
 
         return inproc_pair(cfg.n, policy=policy)
     if bus == "can":
-        from rt_ctrl.transport import can_bus
+        from rt_link import can_bus
 
         cc = can_bus.CanConfig.from_config(cfg)
         return (can_bus.open_controller(cc, cfg.n, None, policy=policy),
@@ -206,9 +206,9 @@ def security_notes(cfg: Config, bus: str) -> list[str]:
 
 
 def make_zenoh_credentials(directory: Path) -> Any:
-    """Per-run Zenoh certificates (CA, controller, plant, observer) in directory (rt_ctrl.transport.zenoh_security)."""
+    """Per-run Zenoh certificates (CA, controller, plant, observer) in directory (rt_link.zenoh_security)."""
     try:
-        from rt_ctrl.transport.zenoh_security import make_credentials
+        from rt_link.zenoh_security import make_credentials
     except ImportError as exc:
         raise ConfigError(f'bus.zenoh.auth = "auto" needs per-run credentials, which this install cannot make '
                           f'({exc}); set bus.zenoh.auth = "none" or give bus.zenoh.tls_cert') from None
@@ -216,8 +216,8 @@ def make_zenoh_credentials(directory: Path) -> Any:
 
 
 def make_can_key(path: Path) -> Path:
-    """A per-run CAN SecOC key file at path (rt_ctrl.transport.can_bus.make_secoc_key); returns path."""
-    from rt_ctrl.transport import can_bus
+    """A per-run CAN SecOC key file at path (rt_link.can_bus.make_secoc_key); returns path."""
+    from rt_link import can_bus
 
     fn = getattr(can_bus, "make_secoc_key", None)
     if fn is None:

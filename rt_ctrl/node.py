@@ -1,6 +1,6 @@
 """The controller node: the law on a fixed-rate loop (real time) or in lock-step, over a port.
 
-Real time: absolute deadlines (rt_ctrl.rt.RateClock), aligned once to the arrival of the
+Real time: absolute deadlines (rt_link.rt.RateClock), aligned once to the arrival of the
 plant's first state; each tick takes the newest state, runs the law, sends the command and
 taps one telemetry row into a ring that another process drains (the loop never waits on it).
 Tick k runs at the controller's time t = k·dt (dt = 1/rate_hz, from tick 0's deadline): the
@@ -26,10 +26,9 @@ from typing import Any, Protocol
 import numpy as np
 
 from rt_ctrl.reference import reference_kernel
-from rt_ctrl.rt import RateClock, StopFlag
 from rt_ctrl.sim import EventTracker, Run, set_wall_start
 from rt_ctrl.tap import columns, tap_ring, tap_row
-from rt_ctrl.transport.base import (
+from rt_link.base import (
     CTRL_FAULT,
     CTRL_STOPPING,
     PLANT_STOPPING,
@@ -37,6 +36,7 @@ from rt_ctrl.transport.base import (
     ControllerPort,
     StateMsg,
 )
+from rt_link.rt import RateClock, StopFlag
 from telemetry.mcap_sink import CLOCK_EVENT, clock_detail
 
 

@@ -60,7 +60,7 @@ LOOP_WINDOW_PERIODS = 5
 STALE_STATE_PERIODS = 1.5
 # A wake-up later than this many periods is a missed deadline (the clock then skips ticks).
 LATE_PERIODS = 1.0
-# rt.stall_periods when the config does not say (rt_ctrl.rt.RateClock counts a stall above it).
+# rt.stall_periods when the config does not say (rt_link.rt.RateClock counts a stall above it).
 STALL_PERIODS_DEFAULT = 5
 # Events that are loop problems, and fault/watchdog events whose detail says the state stopped.
 LOOP_EVENT_KINDS = ("overrun", "stall", "host_stall", "stale_state", "producer_stale")
@@ -83,7 +83,7 @@ LIST_LIMIT = 1000
 PLOT_ROWS = 200_000
 
 _SHORT_BUS = {"acc": "accepted", "gaps": "seq_gaps"}
-# The rejection kinds of a `bus_counters` / `plant_bus_counters` detail (rt_ctrl.transport.base.REJECT_KINDS
+# The rejection kinds of a `bus_counters` / `plant_bus_counters` detail (rt_link.base.REJECT_KINDS
 # and `foreign`); any other key but accepted and seq_gaps is counted as a rejection too.
 BUS_REJECT_KINDS = ("short", "corrupt", "version", "joints", "auth", "nonfinite", "implausible", "stale", "repeated",
                     "out_of_order", "seq_jump", "foreign")

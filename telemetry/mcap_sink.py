@@ -66,12 +66,6 @@ def _package_version() -> str:
 
         return version("rt-ctrl")
     except Exception:
-        pass
-    try:
-        from rt_ctrl import __version__
-
-        return str(__version__)
-    except Exception:
         return "unknown"
 
 

@@ -41,7 +41,6 @@ import rerun as rr
 import rerun.blueprint as rrb
 from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
 
-from rt_ctrl.config import ConfigError
 from telemetry import schema
 
 MODES = ("save", "spawn", "connect", "web")
@@ -232,11 +231,10 @@ def config_t_f(config_toml: str) -> list[float] | None:
 # Helpers
 
 
-class ViewerError(ConfigError, RuntimeError):
+class ViewerError(RuntimeError):
     """A Rerun viewer or server cannot start here (no display, the viewer died, a port in use).
 
-    One line, naming what to use instead. A RuntimeError, and also a ConfigError, so the
-    command line prints it as one line and exits 2.
+    One line, naming what to use instead; the command line prints it as one line and exits 2.
     """
 
 

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from rt_ctrl.transport import zenoh_bus
+from rt_link import zenoh_bus
 from telemetry import schema
 
 END_EVENT = "stream_end"
@@ -138,7 +138,7 @@ def record(connect: list[str], robot: str, out: str | None, duration: float | No
 
     extra_sinks: factories called as f(n_joints, config_toml) once the first row shows n.
     """
-    from rt_ctrl.rt import StopFlag
+    from rt_link.rt import StopFlag
     from telemetry.mcap_sink import McapSink
 
     stop = StopFlag.install()

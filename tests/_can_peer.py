@@ -34,8 +34,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))  # also w
 import _hostnet  # noqa: E402
 from _hostnet import NetnsUnavailableError, ip  # noqa: E402, F401 - for the tests
 
-from rt_ctrl.transport import can_bus as cb  # noqa: E402
-from rt_ctrl.transport.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, FramePolicy, StateMsg
+from rt_link import can_bus as cb  # noqa: E402
+from rt_link.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, FramePolicy, StateMsg
 
 # --- helpers for the tests that start these peers ---------------------------------------------------
 

@@ -3,7 +3,7 @@
 plant   ENDPOINT ROBOT N [CREDS ROLE]: a lock-step echo plant. Each accepted command is answered by a
         state with q = tau, dq = -tau, t = cmd.t, flags = cmd.flags, cmd_seq = cmd.seq and the next seq;
         it stops after a command flagged CTRL_STOPPING and prints its counters as JSON. With CREDS (a
-        directory of rt_ctrl.transport.zenoh_security credentials) it uses ROLE's certificate.
+        directory of rt_link.zenoh_security credentials) it uses ROLE's certificate.
 inject  ENDPOINT ROBOT N: a third process that publishes garbage on rt/ROBOT/state, paced, and
         prints as JSON how many frames of each expected rejection kind it sent.
 forge   ENDPOINT ROBOT N CA CERT KEY SECONDS: an attacker that dials ENDPOINT as given (tls/ or tcp/) with
@@ -22,10 +22,10 @@ from pathlib import Path
 
 import numpy as np
 
-from rt_ctrl.transport.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, StateMsg
-from rt_ctrl.transport.codec import VERSION, CmdCodec, StateCodec
-from rt_ctrl.transport.zenoh_bus import ZenohConfig, open_plant, open_session
-from rt_ctrl.transport.zenoh_security import load_credentials
+from rt_link.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, StateMsg
+from rt_link.codec import VERSION, CmdCodec, StateCodec
+from rt_link.zenoh_bus import ZenohConfig, open_plant, open_session
+from rt_link.zenoh_security import load_credentials
 
 
 def run_plant(endpoint: str, robot: str, n: int, creds: str = "", role: str = "plant") -> int:

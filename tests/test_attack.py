@@ -24,9 +24,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
 import attack  # noqa: E402
 
-from rt_ctrl.transport import can_bus as cb  # noqa: E402
-from rt_ctrl.transport.base import CmdMsg, FramePolicy, StateMsg  # noqa: E402
-from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec  # noqa: E402
+from rt_link import can_bus as cb  # noqa: E402
+from rt_link.base import CmdMsg, FramePolicy, StateMsg  # noqa: E402
+from rt_link.codec import CmdCodec, FrameChecker, Receiver, StateCodec  # noqa: E402
 
 N = 2
 RUN_ID = 0x1234_5678_9ABC_DEF1

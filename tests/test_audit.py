@@ -203,7 +203,7 @@ def test_bus_and_loop_counters_are_parsed(logs: dict[str, Path], tmp_path: Path)
 def test_rejections_by_kind_from_both_ends(logs: dict[str, Path], tmp_path: Path) -> None:
     """bus_counters (the controller's port) and plant_bus_counters (the plant's), as counters_detail writes them."""
     from rt_ctrl.node import counters_detail
-    from rt_ctrl.transport.base import REJECT_KINDS, Counters
+    from rt_link.base import REJECT_KINDS, Counters
 
     assert set(audit.BUS_REJECT_KINDS) == {*REJECT_KINDS, "foreign"}  # the audit knows every kind the ports count
     ctrl, plant = Counters(), Counters()

@@ -34,7 +34,7 @@ from rt_ctrl.config import (
     parse_endpoint,
     read_config_file,
 )
-from rt_ctrl.transport.base import BusError
+from rt_link.base import BusError
 
 _BIN = Path(sys.executable).parent / "rt-ctrl"
 RT_CTRL = str(_BIN) if _BIN.exists() else shutil.which("rt-ctrl")
@@ -412,7 +412,7 @@ def test_certs_command(tmp_path: Path) -> None:
     d = tmp_path / "certs"
     r = run_cli(["certs", str(d), "--days", "2", "--host", "ctrl-host"], tmp_path)
     if "not available" in r.stderr:
-        pytest.skip("rt_ctrl.transport.zenoh_security is not in this tree")
+        pytest.skip("rt_link.zenoh_security is not in this tree")
     assert r.returncode == 0, r.stderr
     names = sorted(p.name for p in d.iterdir())
     assert "ca.pem" in names and "controller.pem" in names and "plant.key" in names, names

@@ -21,8 +21,8 @@ import pytest
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
-from rt_ctrl.transport import can_bus as cb
-from rt_ctrl.transport.base import (
+from rt_link import can_bus as cb
+from rt_link.base import (
     PLANT_LIMITED,
     REJECT_KINDS,
     BusError,

@@ -11,8 +11,8 @@ import zlib
 import numpy as np
 import pytest
 
-from rt_ctrl.transport.base import REJECT_KINDS, CmdMsg, FramePolicy, StateMsg
-from rt_ctrl.transport.codec import (
+from rt_link.base import REJECT_KINDS, CmdMsg, FramePolicy, StateMsg
+from rt_link.codec import (
     CRC_RESIDUE,
     FIRST_SEQ_LIMIT,
     FLAG_NO_REF,
@@ -30,7 +30,7 @@ from rt_ctrl.transport.codec import (
     StateCodec,
     frame_size,
 )
-from rt_ctrl.transport.inproc import inproc_pair
+from rt_link.inproc import inproc_pair
 
 DBL_MAX = 1.7976931348623157e308
 # Bounds at DBL_MAX: only finiteness is checked (to test the codec over the whole float64 range).

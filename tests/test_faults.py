@@ -43,9 +43,9 @@ from rt_ctrl.launch import (
     stale_run_dirs,
 )
 from rt_ctrl.node import counters_detail
-from rt_ctrl.rt import StopFlag
 from rt_ctrl.sim import build_plant
-from rt_ctrl.transport.base import CTRL_STOPPING, CmdMsg, FramePolicy
+from rt_link.base import CTRL_STOPPING, CmdMsg, FramePolicy
+from rt_link.rt import StopFlag
 from telemetry.mcap_read import read_log
 from telemetry.ring import MAGIC, SHM_DIR, W_PRODUCER_PID, ring_name, stale_rings
 

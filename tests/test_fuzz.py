@@ -20,8 +20,8 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from rt_ctrl.transport.base import CmdMsg, Counters, FramePolicy, StateMsg
-from rt_ctrl.transport.codec import (
+from rt_link.base import CmdMsg, Counters, FramePolicy, StateMsg
+from rt_link.codec import (
     CRC_RESIDUE,
     FIRST_SEQ_LIMIT,
     FLAG_NO_REF,
@@ -39,7 +39,7 @@ from rt_ctrl.transport.codec import (
     StateCodec,
     frame_size,
 )
-from rt_ctrl.transport.inproc import inproc_pair
+from rt_link.inproc import inproc_pair
 
 FUZZ = settings(derandomize=True, database=None, deadline=None, max_examples=120,
                 suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

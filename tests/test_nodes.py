@@ -207,8 +207,7 @@ import threading  # noqa: E402
 import pytest  # noqa: E402
 
 from rt_ctrl.node import NodeError, one_line, run_lockstep, run_realtime, wait_first_state  # noqa: E402
-from rt_ctrl.rt import StopFlag  # noqa: E402
-from rt_ctrl.transport.base import (  # noqa: E402
+from rt_link.base import (  # noqa: E402
     CTRL_FAULT,
     CTRL_STOPPING,
     PLANT_STOPPING,
@@ -218,8 +217,9 @@ from rt_ctrl.transport.base import (  # noqa: E402
     FramePolicy,
     StateMsg,
 )
-from rt_ctrl.transport.codec import U64_MAX, CmdCodec, StateCodec  # noqa: E402
-from rt_ctrl.transport.inproc import InprocControllerPort, inproc_pair  # noqa: E402
+from rt_link.codec import U64_MAX, CmdCodec, StateCodec  # noqa: E402
+from rt_link.inproc import InprocControllerPort, inproc_pair  # noqa: E402
+from rt_link.rt import StopFlag  # noqa: E402
 
 N = 2
 RT_SETS = ["safety.state_timeout_ms=1000", "safety.command_timeout_ms=1000"]  # outcomes, not timing

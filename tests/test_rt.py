@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 
-from rt_ctrl.rt import RateClock, restore_gc, setup_realtime
+from rt_link.rt import RateClock, restore_gc, setup_realtime
 
 
 class SimTime:

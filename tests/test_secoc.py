@@ -17,8 +17,8 @@ from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 from test_can import _closed_loop, _lockstep_threaded
 
-from rt_ctrl.transport import can_bus as cb
-from rt_ctrl.transport.base import (
+from rt_link import can_bus as cb
+from rt_link.base import (
     CTRL_STOPPING,
     PLANT_STOPPING,
     REJECT_KINDS,

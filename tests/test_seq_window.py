@@ -12,10 +12,10 @@ from _sim_clock import SimClock
 
 from plant_emulator.node import BUS_ERROR, ORPHANED, PlantReport, main_exit, run_lockstep, run_paced
 from rt_ctrl.config import load_config
-from rt_ctrl.rt import StopFlag
 from rt_ctrl.sim import build_plant
-from rt_ctrl.transport.base import BusError, CmdMsg, FramePolicy, StateMsg
-from rt_ctrl.transport.codec import BASE_STEP_DIV, RESYNC_NS, U64_MAX, CmdCodec, FrameChecker, Receiver, StateCodec
+from rt_link.base import BusError, CmdMsg, FramePolicy, StateMsg
+from rt_link.codec import BASE_STEP_DIV, RESYNC_NS, U64_MAX, CmdCodec, FrameChecker, Receiver, StateCodec
+from rt_link.rt import StopFlag
 
 MS = 1_000_000
 HOURS_5 = 5 * 3600 * 10**9

@@ -21,9 +21,9 @@ from plant_emulator.plant import Plant
 from plant_emulator.sensor import Sensor, filter_gain
 from rt_ctrl.config import DEFAULTS, ConfigError, load_config
 from rt_ctrl.launch import lockstep_over_bus
-from rt_ctrl.rt import StopFlag
 from rt_ctrl.sim import build, build_plant, simulate
-from rt_ctrl.transport.base import PLANT_STOPPING, CmdMsg
+from rt_link.base import PLANT_STOPPING, CmdMsg
+from rt_link.rt import StopFlag
 
 DT = 1e-3
 FIELDS = ("t", "q", "dq", "q_ref", "dq_ref", "s", "omega", "psi", "xi", "eps", "tau")

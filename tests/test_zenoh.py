@@ -16,8 +16,8 @@ import zenoh
 from _hostnet import free_port
 
 from rt_ctrl.config import load_config
-from rt_ctrl.transport.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, StateMsg
-from rt_ctrl.transport.zenoh_bus import ZenohConfig, open_controller, open_plant, open_router, open_session
+from rt_link.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, StateMsg
+from rt_link.zenoh_bus import ZenohConfig, open_controller, open_plant, open_router, open_session
 
 PEER = str(Path(__file__).with_name("_zenoh_peer.py"))
 N = 2

@@ -25,9 +25,9 @@ from cryptography.x509.oid import NameOID
 from cryptography.x509.verification import PolicyBuilder, Store
 
 from rt_ctrl.config import load_config
-from rt_ctrl.transport.base import BusError, CmdMsg, StateMsg
-from rt_ctrl.transport.codec import StateCodec
-from rt_ctrl.transport.zenoh_bus import (
+from rt_link.base import BusError, CmdMsg, StateMsg
+from rt_link.codec import StateCodec
+from rt_link.zenoh_bus import (
     MAX_FRAME,
     NO_CREDENTIALS,
     ZenohConfig,
@@ -36,7 +36,7 @@ from rt_ctrl.transport.zenoh_bus import (
     open_router,
     open_session,
 )
-from rt_ctrl.transport.zenoh_security import (
+from rt_link.zenoh_security import (
     ROLES,
     Credentials,
     acl_config,

@@ -76,7 +76,7 @@ for _p in (str(ROOT), str(ROOT / "tools")):
 
 from _hostnet import NetnsUnavailableError, free_port, private_netns  # noqa: E402, F401 - NetnsUnavailableError for callers
 
-from rt_ctrl.transport.base import REJECT_KINDS  # noqa: E402
+from rt_link.base import REJECT_KINDS  # noqa: E402
 
 M32, M64 = 2**32 - 1, 2**64 - 1
 MARK = 0xA77C  # the low 16 mantissa bits of every value a forged state or command carries
@@ -239,7 +239,7 @@ class ZenohForge:
 
 
 def _can_layout() -> dict[str, Any]:
-    from rt_ctrl.transport import can_bus as cb
+    from rt_link import can_bus as cb
 
     return {"cb": cb, "fd_ids": {cb.ID_STATE_FD64: "state", cb.ID_CMD_FD64: "cmd"},
             "sec_ids": {cb.ID_STATE_SEC64: "state", cb.ID_CMD_SEC64: "cmd"}}
@@ -566,7 +566,7 @@ def run_zenoh_attacker(a: argparse.Namespace) -> dict[str, Any]:
     """Dial the controller's listener (peer, client or both) and send the class's frames until SIGTERM."""
     import zenoh
 
-    from rt_ctrl.transport.zenoh_bus import ZenohConfig, open_session
+    from rt_link.zenoh_bus import ZenohConfig, open_session
 
     files = {k: v for k, v in (("tls_root_ca", a.ca), ("tls_cert", a.cert), ("tls_key", a.key)) if v}
     modes = ["peer", "client"] if a.mode == "both" else [a.mode]
@@ -910,7 +910,7 @@ class Env:
 
     def rogue_files(self) -> Any:
         if self.rogue is None:
-            from rt_ctrl.transport.zenoh_security import make_credentials
+            from rt_link.zenoh_security import make_credentials
 
             self.rogue = make_credentials(self.work / "rogue", roles=("plant", "controller"))
         return self.rogue

@@ -83,7 +83,7 @@ def rt_cmd() -> list[str]:
 
 def echo(pport: Any, stop: threading.Event | None = None, idle_s: float = 10.0) -> int:
     """The plant side: answer each command with a state (cmd_seq = its seq) until CTRL_STOPPING."""
-    from rt_ctrl.transport.base import CTRL_STOPPING, CmdMsg, StateMsg
+    from rt_link.base import CTRL_STOPPING, CmdMsg, StateMsg
 
     cmd, st = CmdMsg(N), StateMsg(N)
     last = time.monotonic()
@@ -107,7 +107,7 @@ def echo(pport: Any, stop: threading.Event | None = None, idle_s: float = 10.0) 
 
 def round_trips(cport: Any, count: int, rate: float, warm: int, first_timeout_s: float = 15.0) -> dict[str, Any]:
     """count timed round trips (after warm untimed ones), one per 1/rate s; lost = no answer in 100 ms."""
-    from rt_ctrl.transport.base import CTRL_STOPPING, CmdMsg, StateMsg
+    from rt_link.base import CTRL_STOPPING, CmdMsg, StateMsg
 
     cmd, st = CmdMsg(N), StateMsg(N)
     seq = 0
@@ -178,13 +178,13 @@ def rtt_threaded(make_pair: Any, count: int, rate: float, warm: int) -> dict[str
 
 
 def rtt_inproc(count: int, rate: float, warm: int) -> dict[str, Any]:
-    from rt_ctrl.transport.inproc import inproc_pair
+    from rt_link.inproc import inproc_pair
 
     return rtt_threaded(lambda: inproc_pair(N), count, rate, warm)
 
 
 def rtt_can_virtual(count: int, rate: float, warm: int, fd: bool) -> dict[str, Any]:
-    from rt_ctrl.transport import can_bus as cb
+    from rt_link import can_bus as cb
 
     cfg = cb.CanConfig(interface="virtual", channel=f"bench-bus-{os.getpid()}-{int(fd)}", fd=fd)
     return rtt_threaded(lambda: (cb.open_controller(cfg, N), cb.open_plant(cfg, N)), count, rate, warm)
@@ -196,8 +196,8 @@ NO_ACL = {"access_control/enabled": "false"}
 def rtt_zenoh(count: int, rate: float, warm: int, secure: bool = False, acl: bool = True) -> dict[str, Any]:
     """The Zenoh round trip across two processes; `secure`: per-run credentials, TLS with mTLS and (with
     `acl`, as `rt-ctrl run` has it) the access control."""
-    from rt_ctrl.transport import zenoh_bus as zb
-    from rt_ctrl.transport.zenoh_security import make_credentials
+    from rt_link import zenoh_bus as zb
+    from rt_link.zenoh_security import make_credentials
 
     ep = f"tcp/127.0.0.1:{free_port()}"  # used as tls/ when secure
     with contextlib.ExitStack() as stack:
@@ -214,7 +214,7 @@ def rtt_zenoh(count: int, rate: float, warm: int, secure: bool = False, acl: boo
 
 
 def _rtt_zenoh(cfg: Any, spec: str, count: int, rate: float, warm: int) -> dict[str, Any]:
-    from rt_ctrl.transport import zenoh_bus as zb
+    from rt_link import zenoh_bus as zb
 
     cport = zb.open_controller(cfg, N)
     p = subprocess.Popen([sys.executable, __file__, "--child", "echo-zenoh", spec],
@@ -237,8 +237,8 @@ def _rtt_zenoh(cfg: Any, spec: str, count: int, rate: float, warm: int) -> dict[
 
 
 def child_echo_zenoh(spec: str) -> int:
-    from rt_ctrl.transport import zenoh_bus as zb
-    from rt_ctrl.transport.zenoh_security import load_credentials
+    from rt_link import zenoh_bus as zb
+    from rt_link.zenoh_security import load_credentials
 
     ep, creds, acl = json.loads(spec)
     files = load_credentials(Path(creds)).for_role("plant") if creds else {}
@@ -252,13 +252,13 @@ def child_echo_zenoh(spec: str) -> int:
 
 
 def _udp_cfg(fd: bool) -> Any:
-    from rt_ctrl.transport import can_bus as cb
+    from rt_link import can_bus as cb
 
     return cb.CanConfig(interface="udp_multicast", channel=UDP_GROUP, fd=fd)
 
 
 def child_echo_can_udp(fd: str) -> int:
-    from rt_ctrl.transport import can_bus as cb
+    from rt_link import can_bus as cb
 
     pport = cb.open_plant(_udp_cfg(fd == "1"), N)
     print(json.dumps({"ready": True}), flush=True)
@@ -271,7 +271,7 @@ def child_echo_can_udp(fd: str) -> int:
 
 def child_rtt_can_udp(spec: str) -> int:
     """Inside the namespace: the controller here, the echo in another process."""
-    from rt_ctrl.transport import can_bus as cb
+    from rt_link import can_bus as cb
 
     s = json.loads(spec)
     cport = cb.open_controller(_udp_cfg(s["fd"]), N)
@@ -313,11 +313,11 @@ def rtt_can_udp(ns: str, count: int, rate: float, warm: int, fd: bool) -> dict[s
 
 
 def can_available() -> str:
-    """'' if rt_ctrl.transport.can_bus imports, else why not."""
+    """'' if rt_link.can_bus imports, else why not."""
     try:
-        from rt_ctrl.transport import can_bus  # noqa: F401
+        from rt_link import can_bus  # noqa: F401
     except Exception as exc:  # noqa: BLE001 - any failure: skip with the reason
-        return f"rt_ctrl.transport.can_bus unavailable: {exc}"
+        return f"rt_link.can_bus unavailable: {exc}"
     return ""
 
 
@@ -469,9 +469,9 @@ def tls_vs_tcp(count: int, rate: float, warm: int) -> dict[str, Any]:
     """Zenoh over plain TCP, TLS + mTLS, and TLS + mTLS + ACL, side by side: three controller/plant pairs
     (the plants in their own processes) alive at once, one round trip on each in turn, the order rotated
     every round, so that the shared host's noise falls on all three alike."""
-    from rt_ctrl.transport import zenoh_bus as zb
-    from rt_ctrl.transport.base import CTRL_STOPPING, CmdMsg, StateMsg
-    from rt_ctrl.transport.zenoh_security import make_credentials
+    from rt_link import zenoh_bus as zb
+    from rt_link.base import CTRL_STOPPING, CmdMsg, StateMsg
+    from rt_link.zenoh_security import make_credentials
 
     links = list(LINKS)
     ports: dict[str, Any] = {}

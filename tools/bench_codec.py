@@ -22,8 +22,8 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from rt_ctrl.transport.base import CmdMsg, StateMsg  # noqa: E402
-from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec  # noqa: E402
+from rt_link.base import CmdMsg, StateMsg  # noqa: E402
+from rt_link.codec import CmdCodec, FrameChecker, Receiver, StateCodec  # noqa: E402
 
 
 def _has_policy() -> bool:

@@ -1,7 +1,7 @@
 """Benchmark of the real-time loop: rt_ctrl.node.run_realtime on RateClock, against cyclictest, same run.
 
 1. The loop. A child process with the real-time setup (SCHED_FIFO --priority, pinned to --cpu,
-   mlockall, gc frozen and disabled: rt_ctrl.rt.setup_realtime) runs the controller node's own
+   mlockall, gc frozen and disabled: rt_link.rt.setup_realtime) runs the controller node's own
    loop, `rt_ctrl.node.run_realtime`, at 1 kHz for --duration seconds. Each tick is the real one:
    the newest state through the port (the codec's checks and decode), the reference, one
    `Controller.step` (paper-case1, nfppc-ed, n = 2), the command encoded, one telemetry row into
@@ -185,7 +185,7 @@ def child_reader(ring_name: str) -> int:
 
 
 class _LibcShim:
-    """Stands in for rt_ctrl.rt._libc: records when each clock_nanosleep returns against its target.
+    """Stands in for rt_link.rt._libc: records when each clock_nanosleep returns against its target.
 
     The extra Python call happens before the spin, so the loop's lateness does not see it.
     """
@@ -211,8 +211,8 @@ class _LibcShim:
 
 
 def _make_replay_port(frames: list[bytes], n: int) -> Any:
-    from rt_ctrl.transport.base import CTRL_STOPPING, ControllerPort
-    from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec
+    from rt_link.base import CTRL_STOPPING, ControllerPort
+    from rt_link.codec import CmdCodec, FrameChecker, Receiver, StateCodec
 
     class ReplayPort(ControllerPort):
         """A controller port that hands out pre-encoded state frames, one per poll, through the codec.
@@ -256,7 +256,7 @@ def _make_replay_port(frames: list[bytes], n: int) -> Any:
 
 def _timed_clock_class(cap: int) -> type:
     """A RateClock that notes the end of each tick (the call to advance) and whether it overran."""
-    from rt_ctrl.rt import RateClock
+    from rt_link.rt import RateClock
 
     class TimedClock(RateClock):
         def __init__(self, *args: Any, **kw: Any) -> None:
@@ -282,8 +282,8 @@ def _prepare(rate: float, duration: float) -> dict[str, Any]:
     """Build the run at `rate` and the state frames of its in-process simulation."""
     from rt_ctrl.config import load_config
     from rt_ctrl.sim import build, simulate
-    from rt_ctrl.transport.base import StateMsg
-    from rt_ctrl.transport.codec import StateCodec
+    from rt_link.base import StateMsg
+    from rt_link.codec import StateCodec
 
     cfg = load_config(PRESET, [f"run.rate_hz={rate:g}"], KIND, duration, preset=True)
     run = build(cfg)
@@ -358,8 +358,8 @@ def _one_run(p: dict[str, Any], ring: Any, shim: _LibcShim) -> dict[str, Any]:
 
 
 def child_loop(spec: dict[str, Any]) -> int:
-    import rt_ctrl.rt as rtmod
-    from rt_ctrl.rt import restore_gc, setup_realtime
+    import rt_link.rt as rtmod
+    from rt_link.rt import restore_gc, setup_realtime
     from telemetry.ring import ShmRing
 
     os.environ.setdefault("PYTHONUNBUFFERED", "1")

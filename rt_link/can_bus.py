@@ -41,7 +41,7 @@ from typing import Any, TypeVar
 
 import can
 
-from rt_ctrl.transport.base import BusError, CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
+from rt_link.base import BusError, CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
 
 DBC_PATH = Path(__file__).with_name("rtctrl.dbc")
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from rt_ctrl.transport.base import CmdMsg, Counters, FramePolicy, StateMsg
+from rt_link.base import CmdMsg, Counters, FramePolicy, StateMsg
 
 VERSION = 2
 KIND_STATE = 1

@@ -10,8 +10,8 @@ from __future__ import annotations
 import threading
 import time
 
-from rt_ctrl.transport.base import CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
-from rt_ctrl.transport.codec import CmdCodec, FrameChecker, Receiver, StateCodec
+from rt_link.base import CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
+from rt_link.codec import CmdCodec, FrameChecker, Receiver, StateCodec
 
 
 class _Slot:

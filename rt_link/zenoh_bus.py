@@ -15,7 +15,7 @@ Endpoints by role (ZenohConfig.endpoints): the controller listens on `listen` an
 
 Security (docs/security.md): with credentials (tls_root_ca, tls_cert, tls_key) and auth "auto", every
 link is Zenoh's TLS with mutual authentication, `tcp/` endpoints are used as `tls/` ones, no other link
-protocol is accepted, and Zenoh's access control (rt_ctrl.transport.zenoh_security.acl_config) lets only
+protocol is accepted, and Zenoh's access control (rt_link.zenoh_security.acl_config) lets only
 the holder of the plant's certificate put states and only the controller's put commands.
 ZenohConfig.from_config refuses auth "auto" without credentials; auth "none" is plain TCP.
 
@@ -37,8 +37,8 @@ from typing import Any, TypeVar
 
 import zenoh
 
-from rt_ctrl.transport.base import BusError, CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
-from rt_ctrl.transport.codec import (
+from rt_link.base import BusError, CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
+from rt_link.codec import (
     FOREIGN,
     KIND_STATE,
     MAX_JOINTS,
@@ -48,7 +48,7 @@ from rt_ctrl.transport.codec import (
     StateCodec,
     frame_size,
 )
-from rt_ctrl.transport.zenoh_security import acl_config
+from rt_link.zenoh_security import acl_config
 
 ROLES = ("controller", "plant", "observer", "router")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"

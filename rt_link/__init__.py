@@ -1,0 +1,1 @@
+"""The link layer both nodes share: messages and codecs, ports (in-process, Zenoh, CAN), clock, stop flag."""
