@@ -21,6 +21,7 @@ import sys
 import time
 import tracemalloc
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -232,6 +233,45 @@ def emit(doc: dict[str, Any], as_json: bool, text: str) -> None:
         sys.stdout.write("\n")
     else:
         print(text)
+
+
+@dataclass(frozen=True)
+class Counts:
+    """The iteration counts of a bench that times one call, traces its allocation and runs a naive version of it.
+
+    Each pair is (default, with --quick). The options are --<unit>, --alloc-<unit> and --naive-<unit>; a
+    --<unit> given wins over --quick, --quick caps --alloc-<unit> and --naive-<unit>.
+    """
+
+    unit: str  # "steps", "periods": what one timed call is
+    timed: tuple[int, int]
+    alloc: tuple[int, int]
+    naive: tuple[int, int]
+    warmup: tuple[int, int]
+    naive_what: str = "version"  # what the naive version is, for --help
+
+
+def counted_main(argv: list[str] | None, doc: str, run: Callable[..., dict[str, Any]],
+                 report: Callable[[dict[str, Any]], str], c: Counts) -> int:
+    """The main() of such a bench: parse the common options and the counts, run(timed, alloc, naive,
+    warmup=...), print the report or the JSON document."""
+    u = c.unit
+    ap = argparse.ArgumentParser(description=doc.split("\n\n")[0])
+    add_common_args(ap)
+    ap.add_argument(f"--{u}", type=int, help=f"timed {u} (default {c.timed[0]}; --quick {c.timed[1]})")
+    ap.add_argument(f"--alloc-{u}", type=int, default=c.alloc[0],
+                    help=f"{u} under tracemalloc (default {c.alloc[0]}; --quick at most {c.alloc[1]})")
+    ap.add_argument(f"--naive-{u}", type=int, default=c.naive[0],
+                    help=f"{u} of the naive {c.naive_what} (default {c.naive[0]}; --quick at most {c.naive[1]})")
+    a = ap.parse_args(argv)
+    setup(a)
+    q = int(a.quick)
+    alloc, naive = getattr(a, f"alloc_{u}"), getattr(a, f"naive_{u}")
+    if a.quick:
+        alloc, naive = min(alloc, c.alloc[1]), min(naive, c.naive[1])
+    res = run(getattr(a, u) or c.timed[q], alloc, naive, warmup=c.warmup[q])
+    emit(res, a.json, report(res))
+    return 0
 
 
 # -- looking inside one call: the numba kernel it makes, and what calling into numba costs ---------------

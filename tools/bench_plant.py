@@ -21,7 +21,6 @@ Target: p50 <= 20 µs per period.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 from pathlib import Path
@@ -280,20 +279,12 @@ def report(doc: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+COUNTS = bench.Counts("periods", timed=(40_000, 5000), alloc=(10_000, 2000), naive=(2000, 300), warmup=(2000, 500),
+                      naive_what="RK4")  # 40000 periods: two 20 s runs
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    bench.add_common_args(ap)
-    ap.add_argument("--periods", type=int, help="timed periods (default 40000 = two 20 s runs; --quick 5000)")
-    ap.add_argument("--alloc-periods", type=int, default=10_000, help="periods under tracemalloc (default 10000)")
-    ap.add_argument("--naive-periods", type=int, default=2000, help="periods of the naive RK4 (default 2000)")
-    a = ap.parse_args(argv)
-    bench.setup(a)
-    periods = a.periods or (5000 if a.quick else 40_000)
-    alloc = min(a.alloc_periods, 2000) if a.quick else a.alloc_periods
-    naive = min(a.naive_periods, 300) if a.quick else a.naive_periods
-    doc = run_bench(periods, alloc, naive, warmup=500 if a.quick else 2000)
-    bench.emit(doc, a.json, report(doc))
-    return 0
+    return bench.counted_main(argv, __doc__, run_bench, report, COUNTS)
 
 
 if __name__ == "__main__":
