@@ -15,6 +15,11 @@ truncated or damaged file"):
   and a whole file never more than its budget: once spent, no further chunk is decompressed;
 - the data-section CRC (DataEnd), every chunk CRC and the summary CRC (Footer) are checked.
 
+Events come back as typed records (telemetry.events), in file order: from the ``/event/<topic>``
+topics when the log has any, else (a log written before typed events) from the text of
+``/events`` through `events.from_text`, the one fallback. A message that does not decode is
+counted (`RunLog.undecodable`), never raised.
+
 Only regular files are read: a directory, FIFO, device or socket is refused before any read.
 """
 
@@ -30,7 +35,8 @@ from typing import Any
 
 import numpy as np
 
-from telemetry import schema
+from telemetry import events, schema
+from telemetry.events import Event
 from telemetry.mcap_sink import (
     CLOCK_METADATA,
     EVENTS_CHANNEL_ID,
@@ -134,7 +140,7 @@ class RunLog:
 
     path: str
     rows: np.ndarray
-    events: list[dict]
+    events: list[Event]  # typed records in file order (not the log's own LogStart)
     config_toml: str
     metadata: dict[str, dict[str, str]]
     truncated: bool  # the file ends early (no valid footer and closing magic)
@@ -149,6 +155,7 @@ class RunLog:
     integrity: dict[str, Any] = field(default_factory=dict)
     rows_expected: int | None = None  # /telemetry messages the summary's statistics count (None: no summary)
     bytes_lost: int = 0  # bytes of records skipped in the data section
+    undecodable: dict[str, int] = field(default_factory=dict)  # event messages that do not decode, by topic
 
     @property
     def info(self) -> dict[str, str]:
@@ -157,12 +164,15 @@ class RunLog:
 
     @property
     def wall_start_ns(self) -> int | None:
-        """Wall-clock time of t = 0 (ns since the Unix epoch, `clock` metadata); None in older logs."""
+        """Wall-clock time of t = 0 (ns since the Unix epoch): the `clock` metadata, else a Clock record; None in
+        older logs."""
         raw = self.metadata.get(CLOCK_METADATA, {}).get("wall_start_ns")
         try:
-            return int(raw) if raw is not None else None
+            if raw is not None:
+                return int(raw)
         except ValueError:
-            return None
+            pass
+        return next((e.wall_start_ns for e in self.events if isinstance(e, events.Clock)), None)
 
     @property
     def damaged(self) -> bool:
@@ -184,8 +194,14 @@ class RunLog:
 
     @property
     def damage_detail(self) -> str:
-        """One line: what was lost and why; empty when nothing was."""
-        return describe_damage(self.damage)
+        """One line: what was lost and why, and the event messages that do not decode; empty when neither."""
+        text = describe_damage(self.damage)
+        if self.undecodable:
+            n = sum(self.undecodable.values())
+            bad = (f"{n} event message{'s' if n != 1 else ''} do{'es' if n == 1 else ''} not decode ("
+                   + ", ".join(f"{k} {v}" for k, v in self.undecodable.items()) + ")")
+            text = f"{text}; {bad}" if text else bad
+        return text
 
 
 def describe_damage(damage: list[Damage]) -> str:
@@ -391,6 +407,7 @@ class _Reader:
         self.channels: dict[int, _Channel] = {}
         self.metadata: dict[str, dict[str, str]] = {}
         self.msgs: dict[int, list[bytes]] = {}
+        self.order: dict[int, list[int]] = {}  # file-order index of each message, channels other than /telemetry's
         self.count = 0
         self.library = ""
         self.header = False
@@ -573,12 +590,14 @@ class _Reader:
                 self.schemas[s.id] = s
             for c in channels:
                 self.channels[c.id] = c
-            store = self.msgs
-            for cid, data in msgs:
+            store, order, at = self.msgs, self.order, self.count
+            for k, (cid, data) in enumerate(msgs):
                 lst = store.get(cid)
                 if lst is None:
                     lst = store[cid] = []
                 lst.append(data)
+                if cid != TELEMETRY_CHANNEL_ID:
+                    order.setdefault(cid, []).append(at + k)
             self.count += len(msgs)
             if crc:
                 self.chunks_ok += 1
@@ -622,7 +641,10 @@ class _Reader:
         else:  # a message outside chunks
             if length < 22:
                 raise _bad("message record too short")
-            self.msgs.setdefault(struct.unpack_from("<H", b, 0)[0], []).append(b[22:])
+            cid = struct.unpack_from("<H", b, 0)[0]
+            self.msgs.setdefault(cid, []).append(b[22:])
+            if cid != TELEMETRY_CHANNEL_ID:
+                self.order.setdefault(cid, []).append(self.count)
             self.count += 1
 
     def chunk(self, pos: int, length: int) -> tuple:
@@ -914,22 +936,23 @@ def _finish(r: _Reader) -> RunLog:
                 assumed = True
     tel_ids = [c for c in r.msgs if _is_ours(channels.get(c), schemas, TELEMETRY_TOPIC, schema.TELEMETRY_SCHEMA)]
     ev_ids = [c for c in r.msgs if _is_ours(channels.get(c), schemas, EVENTS_TOPIC, schema.EVENT_SCHEMA)]
+    typed_ids = [c for c in r.msgs if _is_typed(channels.get(c), schemas)]
     tel_msgs = [m for c in tel_ids for m in r.msgs[c]]
-    ev_msgs = [m for c in ev_ids for m in r.msgs[c]]
     other: dict[str, int] = {}
     for cid, lst in r.msgs.items():
-        if cid not in tel_ids and cid not in ev_ids:
+        if cid not in tel_ids and cid not in ev_ids and cid not in typed_ids:
             ch = channels.get(cid)
             topic = ch.topic if ch else f"<channel {cid}>"
             other[topic] = other.get(topic, 0) + len(lst)
     n = _n_joints(r.metadata, tel_msgs)
     try:
         rows = schema.decode_telemetry(tel_msgs, n) if tel_msgs else schema.empty_rows(0, max(n, 1))
-        events = [schema.decode_event(m) for m in ev_msgs]
     except ValueError as exc:
         raise LogError(f"{p}: bad telemetry message: {exc}") from None
-    log_start = sum(1 for e in events if e["kind"] == "log_start")
-    events = [e for e in events if e["kind"] != "log_start"]
+    undecodable: dict[str, int] = {}
+    evs = _events(r, channels, schemas, typed_ids or ev_ids, undecodable)
+    log_start = sum(1 for e in evs if isinstance(e, events.LogStart))
+    evs = [e for e in evs if not isinstance(e, events.LogStart)]
     _count_lost(r.damage, rows, tel_ids, ev_ids)
     expected = None
     if r.summary_ok and r.sum_counts is not None and not r.truncation:
@@ -937,12 +960,13 @@ def _finish(r: _Reader) -> RunLog:
     integrity = dict(r.integrity)
     integrity.update(chunks_verified=r.chunks_ok, chunks_unverified=r.chunks_unverified,
                      chunks_lost=sum(d.chunks_lost for d in r.damage), channels_assumed=assumed,
-                     log_start_events=log_start, decompressed_bytes=r.inflated, decompression_budget=r.budget)
+                     log_start_events=log_start, decompressed_bytes=r.inflated, decompression_budget=r.budget,
+                     event_source="typed" if typed_ids else "text", undecodable_events=sum(undecodable.values()))
     truncated = r.footer is None
     return RunLog(
         path=p,
         rows=rows,
-        events=events,
+        events=evs,
         config_toml=r.metadata.get("config", {}).get("toml", ""),
         metadata=r.metadata,
         truncated=truncated,
@@ -957,7 +981,36 @@ def _finish(r: _Reader) -> RunLog:
         integrity=integrity,
         rows_expected=expected,
         bytes_lost=r.bytes_lost,
+        undecodable=undecodable,
     )
+
+
+def _events(r: _Reader, channels: dict[int, _Channel], schemas: dict[int, _Schema], ids: list[int],
+            bad: dict[str, int]) -> list[Event]:
+    """The event records of channels `ids` (the /event/* topics, or /events), in file order; messages that do not
+    decode (or whose schema is not their topic's) are counted in `bad` by topic."""
+    msgs: list[tuple[int, int, bytes]] = []
+    for cid in ids:
+        lst = r.msgs[cid]
+        at = r.order.get(cid, [])
+        if len(at) != len(lst):  # no file order kept for it (channel 1 of a foreign writer): after the others
+            at = list(range(r.count, r.count + len(lst)))
+        msgs += zip(at, [cid] * len(lst), lst, strict=True)
+    msgs.sort(key=lambda m: m[0])
+    out: list[Event] = []
+    for _, cid, data in msgs:
+        ch = channels[cid]
+        try:
+            if ch.topic == EVENTS_TOPIC:
+                out.append(schema.decode_event(data))
+                continue
+            cls = events.BY_TOPIC.get(ch.topic[len(events.TOPIC_PREFIX):])
+            if cls is None or schemas[ch.schema_id].name != events.schema_name(cls):
+                raise ValueError(f"{ch.topic}: not a topic of this version, or not its schema")
+            out.append(events.decode(ch.topic, data))
+        except ValueError:
+            bad[ch.topic] = bad.get(ch.topic, 0) + 1
+    return out
 
 
 def _truncation(r: _Reader) -> str:
@@ -999,6 +1052,15 @@ def _is_ours(ch: _Channel | None, schemas: dict[int, _Schema], topic: str, name:
         return False
     s = schemas.get(ch.schema_id)
     return s is not None and s.name == name
+
+
+def _is_typed(ch: _Channel | None, schemas: dict[int, _Schema]) -> bool:
+    """A typed event channel: /event/<topic> in protobuf with an rtctrl.event schema (a topic this version does not
+    know counts as undecodable)."""
+    if ch is None or not ch.topic.startswith(events.TOPIC_PREFIX) or ch.message_encoding != schema.MESSAGE_ENCODING:
+        return False
+    s = schemas.get(ch.schema_id)
+    return s is not None and s.name.startswith(events.PACKAGE + ".")
 
 
 def _n_joints(metadata: dict[str, dict[str, str]], tel_msgs: list[bytes]) -> int:

@@ -1,4 +1,4 @@
-"""MCAP writer for telemetry rows and events (protobuf encoding)."""
+"""MCAP writer for telemetry rows and typed event records (protobuf encoding)."""
 
 from __future__ import annotations
 
@@ -14,7 +14,8 @@ from types import TracebackType
 import numpy as np
 from mcap.writer import CompressionType, IndexType, Writer
 
-from telemetry import schema
+from telemetry import events, schema
+from telemetry.events import Event
 
 TELEMETRY_TOPIC = "/telemetry"
 EVENTS_TOPIC = "/events"
@@ -26,30 +27,14 @@ EVENTS_CHANNEL_ID = 2
 # its rows only, so smaller chunks lose less; below this the files grow (0.6 % at 64 KiB
 # against 256 KiB on a 20 s paper-case2 log).
 CHUNK_SIZE = 64 * 1024
-LOG_START_EVENT = "log_start"
-# The wall-clock start: the metadata record's name, and the producer event that carries it
-# from the real-time loop to the recorder (never written as an /events message).
+# The wall-clock start: the metadata record's name (an events.Clock record carries it from the
+# real-time loop to the sink; it is never written as a message).
 CLOCK_METADATA = "clock"
-CLOCK_EVENT = "clock"
 TIME_BASE = ("t and log_time count from t = 0 at tick 0 (t = tick * dt, s; log_time = round(t * 1e9) ns); "
              "wall_start_ns is time.time_ns() (ns since the Unix epoch) at t = 0")
-
-
-def clock_detail(wall_start_ns: int) -> str:
-    """The detail of a `clock` event: 'wall_start_ns=<int>'."""
-    return f"wall_start_ns={int(wall_start_ns)}"
-
-
-def wall_start_from_detail(detail: str) -> int | None:
-    """wall_start_ns from a `clock` event's detail (None if absent or malformed)."""
-    for part in detail.split():
-        key, _, value = part.partition("=")
-        if key == "wall_start_ns":
-            try:
-                return int(value)
-            except ValueError:
-                return None
-    return None
+# The typed event topics, registered up front after /telemetry and /events, in events.RECORDS order
+# (channel ids 3, 4, ...): every schema and channel is in the first chunk.
+EVENT_TOPICS = tuple(events.topic(cls) for cls in events.RECORDS)
 
 _COMPRESSION = {
     "zstd": CompressionType.ZSTD,
@@ -70,7 +55,14 @@ def _package_version() -> str:
 
 
 class McapSink:
-    """Writes telemetry rows and events to an MCAP file.
+    """Writes telemetry rows and typed event records to an MCAP file.
+
+    Every event record is two messages, written one after the other with the same times: the
+    record on its own topic ``/event/<topic>`` (its own protobuf schema ``rtctrl.event.<Name>``,
+    telemetry.events) and a readable copy on ``/events`` (rtctrl.Event: t, kind, joint, detail,
+    tick). The channels of every record type are registered at the start, so every schema and
+    channel is in the first chunk. An events.Clock record is not a message: it sets the `clock`
+    metadata (set_wall_start_ns).
 
     Timestamps: a row's log_time = publish_time = round(t * 1e9) ns of the tick time
     t = tick * dt (simulated or controller time, not wall time); sequence = tick mod
@@ -115,7 +107,8 @@ class McapSink:
         self._lock = threading.Lock()
         self._pending_since: float | None = None
         self._last_log = 0  # latest log_time written, ns
-        self._held: deque[tuple[int, bytes, int]] = deque()  # events waiting for their rows: (stamp, data, seq)
+        # events waiting for their rows: (stamp, sequence, typed channel, typed data, /events data)
+        self._held: deque[tuple[int, int, int, bytes, bytes]] = deque()
         self.wall_start_ns: int | None = None
         self._need_sync = False
         self._closed = False
@@ -140,6 +133,11 @@ class McapSink:
             self._ev = self._writer.register_channel(EVENTS_TOPIC, schema.MESSAGE_ENCODING, ev_schema)
             if (self._tel, self._ev) != (TELEMETRY_CHANNEL_ID, EVENTS_CHANNEL_ID):  # the reader's fallback
                 raise RuntimeError(f"mcap Writer numbered the channels {self._tel}, {self._ev}")
+            self._typed: dict[type[Event], int] = {}
+            for cls in events.RECORDS:
+                sid = self._writer.register_schema(events.schema_name(cls), schema.SCHEMA_ENCODING,
+                                                   events.file_descriptor_set(cls))
+                self._typed[cls] = self._writer.register_channel(events.topic(cls), schema.MESSAGE_ENCODING, sid)
             self._writer.add_metadata("config", {"toml": config_toml})
             info = {
                 "version": _package_version(),
@@ -151,7 +149,7 @@ class McapSink:
             self._writer.add_metadata("rtctrl", info)
             # One message now, so schemas and channels reach the data section in the
             # first chunk (readable after a crash; no summary-only schemas).
-            self._write_event(0.0, LOG_START_EVENT, -1, f"rt-ctrl {info['version']}", 0)
+            self._write_event(events.LogStart(0.0, 0, info["version"]))
             self._flush_locked()
         except BaseException:
             self._file.close()
@@ -195,11 +193,19 @@ class McapSink:
             self.rows_written += len(stamps)
             self._after_write()
 
-    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
-        """Append one /events message (joint -1 = none)."""
+    def write_event(self, ev: Event) -> None:
+        """Append one event record: on /event/<topic>, and its readable copy on /events.
+
+        An events.Clock record sets the wall-clock start instead (set_wall_start_ns).
+        """
+        if not isinstance(ev, Event):
+            raise TypeError(f"write_event takes a telemetry.events record, not {type(ev).__name__}")
+        if isinstance(ev, events.Clock):
+            self.set_wall_start_ns(ev.wall_start_ns)
+            return
         with self._lock:
             self._check_open()
-            self._write_event(t, kind, joint, detail, tick)
+            self._write_event(ev)
             self._after_write()
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
@@ -222,30 +228,35 @@ class McapSink:
             self.wall_start_ns = ns
             self._writer.add_metadata(CLOCK_METADATA, {"wall_start_ns": str(ns), "time_base": TIME_BASE})
 
-    def _write_event(self, t: float, kind: str, joint: int, detail: str, tick: int) -> None:
-        t = float(t)
+    def _write_event(self, ev: Event) -> None:
+        t = float(ev.t)
         if not (math.isfinite(t) and t >= 0.0):
             raise ValueError("event t must be finite and >= 0")
-        if tick < 0:
+        if ev.tick < 0:
             raise ValueError("event tick must be >= 0")
         stamp = round(t * 1e9)
-        data = schema.encode_event(t, kind, joint, detail, tick)
+        item = (stamp, ev.tick & 0xFFFFFFFF, self._typed[type(ev)], events.encode(ev), schema.encode_event(ev))
         if self._held or stamp > self._last_log:  # ahead of the rows (or behind one that is): wait
-            self._held.append((stamp, data, tick & 0xFFFFFFFF))
+            self._held.append(item)
             return
         # late (older than rows already written): log_time is the latest so far, publish_time its own
-        self._writer.add_message(self._ev, self._last_log, data, stamp, tick & 0xFFFFFFFF)
+        self._add_event(self._last_log, item)
+
+    def _add_event(self, log: int, item: tuple[int, int, int, bytes, bytes]) -> None:
+        """Write one event's two messages at log_time `log`: the record, then its /events copy."""
+        stamp, seq, channel, typed, text = item
+        self._writer.add_message(channel, log, typed, stamp, seq)
+        self._writer.add_message(self._ev, log, text, stamp, seq)
         self.events_written += 1
 
     def _emit_held(self, upto: int) -> None:
         """Write the waiting events from the first, while their stamp <= upto (log_time never decreasing)."""
         held = self._held
         while held and held[0][0] <= upto:
-            stamp, data, seq = held.popleft()
-            log = max(stamp, self._last_log)
-            self._writer.add_message(self._ev, log, data, stamp, seq)
+            item = held.popleft()
+            log = max(item[0], self._last_log)
+            self._add_event(log, item)
             self._last_log = log
-            self.events_written += 1
 
     def _check_open(self) -> None:
         if self._closed:

@@ -5,6 +5,10 @@ element, so a ring of rows can also be viewed as a 2-D float64 or int64 array.
 On the wire (MCAP, topic ``/telemetry``) each row is one ``rtctrl.Telemetry``
 protobuf message. With a fixed joint count every message has the same byte
 layout, which lets a whole batch be encoded and decoded with numpy alone.
+
+An event's readable form is one ``rtctrl.Event`` (t, kind, joint, detail, tick: MCAP's
+``/events``); on the Zenoh event stream it also carries the typed record itself (`topic` and
+`record`: telemetry.events' topic and protobuf bytes).
 """
 
 from __future__ import annotations
@@ -15,6 +19,9 @@ from typing import NamedTuple
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from google.protobuf.message import DecodeError, Message
+
+from telemetry import events
+from telemetry.events import Event
 
 PACKAGE = "rtctrl"
 PROTO_FILE = "rtctrl/telemetry.proto"
@@ -67,6 +74,8 @@ EVENT_FIELDS: tuple[tuple[str, int, str], ...] = (
     ("joint", 3, "sint32"),
     ("detail", 4, "string"),
     ("tick", 5, "fixed64"),
+    ("topic", 6, "string"),  # the record's topic (telemetry.events: "shift", "fault", ...); empty on MCAP
+    ("record", 7, "bytes"),  # the record as its topic's protobuf message; empty on MCAP
 )
 
 
@@ -125,6 +134,7 @@ _PROTO_TYPES = {
     "uint32": _FDP.TYPE_UINT32,
     "string": _FDP.TYPE_STRING,
     "sint32": _FDP.TYPE_SINT32,
+    "bytes": _FDP.TYPE_BYTES,
 }
 
 
@@ -367,16 +377,25 @@ def _parse_one(data: bytes, n_joints: int) -> tuple:
     return tuple(out)
 
 
-def encode_event(t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> bytes:
-    """Serialize one rtctrl.Event."""
-    return event_class()(t=t, kind=kind, joint=joint, detail=detail, tick=tick).SerializeToString()
+def encode_event(ev: Event, typed: bool = False) -> bytes:
+    """Serialize one record as rtctrl.Event: its readable form, and with `typed` the record itself too."""
+    msg = event_class()(t=ev.t, kind=ev.kind, joint=ev.joint, detail=ev.detail, tick=ev.tick)
+    if typed:
+        msg.topic = ev.TOPIC
+        msg.record = events.encode(ev)
+    return msg.SerializeToString()
 
 
-def decode_event(data: bytes) -> dict:
-    """Parse one rtctrl.Event into a dict (t, kind, joint, detail, tick)."""
+def decode_event(data: bytes) -> Event:
+    """The record of one rtctrl.Event: its `record` field when it has one, else its text (events.from_text).
+
+    Raises ValueError for a message that does not parse or whose record does not decode.
+    """
     msg = event_class()()
     try:
-        msg.ParseFromString(data)
+        msg.ParseFromString(bytes(data))
     except DecodeError as exc:
         raise ValueError(f"undecodable rtctrl.Event message: {exc}") from None
-    return {"t": msg.t, "kind": msg.kind, "joint": msg.joint, "detail": msg.detail, "tick": msg.tick}
+    if msg.topic or msg.record:
+        return events.decode(msg.topic, msg.record)
+    return events.from_text(msg.t, msg.tick, msg.kind, msg.joint, msg.detail)

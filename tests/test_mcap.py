@@ -17,9 +17,9 @@ from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from telemetry import schema
+from telemetry import events, schema
 from telemetry.mcap_read import LogError, read_log
-from telemetry.mcap_sink import EVENTS_TOPIC, TELEMETRY_TOPIC, McapSink
+from telemetry.mcap_sink import EVENT_TOPICS, EVENTS_TOPIC, TELEMETRY_TOPIC, McapSink
 
 REPO = Path(__file__).resolve().parents[1]
 CONFIG = '[run]\nduration = 1.0\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\n'
@@ -131,16 +131,18 @@ def test_encoder_rejects_foreign_arrays() -> None:
 
 
 def test_event_round_trip() -> None:
-    data = schema.encode_event(1.25, "singularity", 1, "xi=1.02", 1250)
-    msg = schema.event_class().FromString(data)
-    assert (msg.t, msg.kind, msg.joint, msg.detail, msg.tick) == (1.25, "singularity", 1, "xi=1.02", 1250)
-    assert schema.decode_event(schema.encode_event(0.5, "overrun")) == {
-        "t": 0.5,
-        "kind": "overrun",
-        "joint": -1,
-        "detail": "",
-        "tick": 0,
-    }
+    ev = events.Singularity(1.25, 1250, joint=1, s=0.5, omega=0.25, psi=1.0)
+    msg = schema.event_class().FromString(schema.encode_event(ev))
+    assert (msg.t, msg.kind, msg.joint, msg.detail, msg.tick) == (1.25, "singularity", 1, "s=0.5 omega=0.25 psi=1",
+                                                                   1250)
+    assert (msg.topic, msg.record) == ("", b"")  # the readable form only (MCAP's /events)
+    assert schema.decode_event(schema.encode_event(ev)) == ev  # through the text
+    typed = schema.event_class().FromString(schema.encode_event(ev, typed=True))
+    assert typed.topic == "singularity" and events.decode(typed.topic, typed.record) == ev
+    odd = events.Fault(0.5, 500, events.CAUSE_OTHER, "x " * 3 + "1/3 = 0.333333333333")
+    assert schema.decode_event(schema.encode_event(odd, typed=True)) == odd  # the record, not the text
+    with pytest.raises(ValueError):
+        schema.decode_event(b"\xff\xff")
 
 
 def test_docs_carry_the_proto_text() -> None:
@@ -153,6 +155,11 @@ def test_docs_carry_the_proto_text() -> None:
 # -- writing files -------------------------------------------------------------
 
 
+def SHIFT(t: float, tick: int) -> events.Shift:  # noqa: N802 (a record maker)
+    """The shift window record write_log puts after each batch."""
+    return events.Shift(t, tick, joint=0, window=tick // 7, s=0.125 * tick, omega=2.5, start=True)
+
+
 def write_log(path: Path, rows: np.ndarray, batches: int = 4, events: bool = True) -> None:
     """A log with rows in several flushed chunks and a few events."""
     n = rows.dtype["q"].shape[0]
@@ -160,8 +167,8 @@ def write_log(path: Path, rows: np.ndarray, batches: int = 4, events: bool = Tru
         for part in np.array_split(rows, batches):
             sink.write_rows(part)
             if events and len(part):
-                t = float(part["t"][-1])
-                sink.write_event(t, "shift_start", 0, "window", int(part["tick"][-1]))
+                k = int(part["tick"][-1])
+                sink.write_event(SHIFT(float(part["t"][-1]), k))
             sink.flush()
 
 
@@ -180,34 +187,42 @@ def test_plain_mcap_reader_decodes_with_embedded_schema(tmp_path: Path) -> None:
     path = tmp_path / "run.mcap"
     write_log(path, rows)
     got_rows = []
-    events = []
+    evs = []
     with open(path, "rb") as fh:
         reader = make_reader(fh)
         summary = reader.get_summary()
         topics = {c.topic: c for c in summary.channels.values()}
-        assert set(topics) == {TELEMETRY_TOPIC, EVENTS_TOPIC}
+        assert set(topics) == {TELEMETRY_TOPIC, EVENTS_TOPIC, *EVENT_TOPICS}
         for ch in topics.values():
             assert ch.message_encoding == "protobuf"
             sch = summary.schemas[ch.schema_id]
             assert sch.encoding == "protobuf"
         assert summary.schemas[topics[TELEMETRY_TOPIC].schema_id].name == "rtctrl.Telemetry"
         assert summary.schemas[topics[EVENTS_TOPIC].schema_id].name == "rtctrl.Event"
+        assert summary.schemas[topics["/event/shift"].schema_id].name == "rtctrl.event.Shift"
+        shifts = []
         for sch, ch, msg in reader.iter_messages():
-            cls = classes_from_file_schema(sch.data, sch.name)
+            cls = classes_from_file_schema(sch.data, sch.name)  # by reflection, from the file's own schema
             decoded = cls.FromString(msg.data)
             if ch.topic == TELEMETRY_TOPIC:
                 got_rows.append(decoded)
                 assert msg.log_time == msg.publish_time == round(decoded.t * 1e9)
                 assert msg.sequence == decoded.tick
-            else:
-                events.append(decoded)
+            elif ch.topic == EVENTS_TOPIC:
+                evs.append(decoded)
+            elif ch.topic == "/event/shift":
+                shifts.append({f.name: getattr(decoded, f.name) for f in decoded.DESCRIPTOR.fields})
+                assert msg.sequence == decoded.tick
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
     assert len(got_rows) == len(rows)
     for msg, row in zip(got_rows, rows, strict=True):
         check_message(msg, row, n)
-    kinds = [e.kind for e in events]
+    kinds = [e.kind for e in evs]
     assert kinds[0] == "log_start"
     assert kinds[1:] == ["shift_start"] * 4
+    ticks = [int(p["tick"][-1]) for p in np.array_split(rows, 4)]
+    assert [(s["t"], s["tick"], s["joint"], s["window"], s["s"], s["omega"]) for s in shifts] == [
+        (k * 1e-3, k, 0, k // 7, 0.125 * k, 2.5) for k in ticks]
     assert meta["config"] == {"toml": CONFIG}
     assert meta["rtctrl"]["n_joints"] == "2"
     assert meta["rtctrl"]["controller"] == "nfppc"
@@ -225,9 +240,10 @@ def test_read_log_round_trip(tmp_path: Path, n: int) -> None:
     same_bits(log.rows, rows)
     assert log.config_toml == CONFIG
     assert log.metadata["rtctrl"]["preset"] == "test"
-    assert [e["kind"] for e in log.events] == ["shift_start"] * 4
-    assert log.events[-1]["tick"] == 299 and log.events[-1]["joint"] == 0
-    assert log.message_count == 300 + 4 + 1
+    ticks = [int(p["tick"][-1]) for p in np.array_split(rows, 4)]
+    assert log.events == [SHIFT(k * 1e-3, k) for k in ticks]
+    assert log.integrity["event_source"] == "typed" and log.undecodable == {}
+    assert log.message_count == 300 + 2 * (4 + 1)  # each event twice: its record and its /events copy
 
 
 def test_sink_validates_input(tmp_path: Path) -> None:
@@ -245,7 +261,12 @@ def test_sink_validates_input(tmp_path: Path) -> None:
     assert sink.closed
     sink.close()  # idempotent
     with pytest.raises(ValueError):
-        sink.write_event(0.0, "late")
+        sink.write_event(events.Note(0.0, 0, "late"))
+    with McapSink(tmp_path / "w.mcap", 2, CONFIG) as sink:
+        with pytest.raises(TypeError):
+            sink.write_event(0.0, "overrun", -1, "", 0)  # records only
+        with pytest.raises(ValueError):
+            sink.write_event(events.Overrun(-1.0, 0))
     assert read_log(tmp_path / "v.mcap").rows.shape == (0,)
 
 
@@ -512,11 +533,11 @@ def test_sink_keeps_log_times_monotonic_and_events_at_their_rows(tmp_path: Path)
     path = tmp_path / "order.mcap"
     rows = make_rows(300, 2)
     with McapSink(path, 2, CONFIG) as sink:
-        sink.write_event(0.050, "ahead", 1, "before its row is written", 50)  # as simulate() does
+        sink.write_event(events.Note(0.050, 50, "ahead", 1, "before its row is written"))  # as simulate() does
         sink.write_rows(rows[:100])  # ticks 0..99: the tick-50 event goes after row 50
-        sink.write_event(0.020, "late", -1, "older than the rows written", 20)  # as the recorder may
-        sink.write_event(0.150, "ahead", 0, "", 150)
-        sink.write_event(0.400, "past_the_end", -1, "", 400)  # no row this late: written at close
+        sink.write_event(events.Note(0.020, 20, "late", -1, "older than the rows written"))  # as the recorder may
+        sink.write_event(events.Note(0.150, 150, "ahead", 0))
+        sink.write_event(events.Note(0.400, 400, "past_the_end"))  # no row this late: written at close
         sink.write_rows(rows[100:])
     times = log_times_in_file_order(path)
     logs = [lt for _, lt, _ in times]
@@ -531,10 +552,10 @@ def test_sink_keeps_log_times_monotonic_and_events_at_their_rows(tmp_path: Path)
     # at the latest log time (row 99), its publish_time its own t
     assert evs == [(0, 0, 0), (50_000_000, 50_000_000, 50), (99_000_000, 20_000_000, 20),
                    (150_000_000, 150_000_000, 150), (400_000_000, 400_000_000, 400)]
-    assert order[order.index(50) + 1] == 50  # row 50 then its event
+    assert order[order.index(50) + 1: order.index(50) + 3] == [50, 50]  # row 50 then its event (record, copy)
     log = read_log(path)
     same_bits(log.rows, rows)
-    assert [(e["kind"], e["tick"], e["t"]) for e in log.events] == [
+    assert [(e.kind, e.tick, e.t) for e in log.events] == [
         ("ahead", 50, 0.050), ("late", 20, 0.020), ("ahead", 150, 0.150), ("past_the_end", 400, 0.400)]
     assert log.wall_start_ns is None  # no clock record: None, as for logs from before it existed
     findings, summary = doctor(path)
@@ -567,14 +588,15 @@ def test_sim_log_is_clean_under_doctor_and_carries_the_wall_start(tmp_path: Path
     assert "time.time_ns()" in meta["clock"]["time_base"]
     log = read_log(out)
     assert log.wall_start_ns == wall
-    assert {e["kind"] for e in log.events} >= {"shift_start", "shift_end"}
+    assert {e.kind for e in log.events} >= {"shift_start", "shift_end"}
+    assert all(isinstance(e, events.Event) for e in log.events) and log.integrity["event_source"] == "typed"
     assert np.array_equal(log.rows["t"], log.rows["tick"] * 1e-3)
 
 
 def test_wall_start_from_an_injected_clock_through_a_fan_sink(tmp_path: Path) -> None:
     from rt_ctrl.config import load_config
-    from rt_ctrl.launch import FanSink
     from rt_ctrl.sim import build, simulate
+    from telemetry.sinks import FanSink
 
     path = tmp_path / "fan.mcap"
     run = build(load_config("paper-case1", duration=0.2))
@@ -588,20 +610,19 @@ def test_wall_start_from_an_injected_clock_through_a_fan_sink(tmp_path: Path) ->
     assert summary["errors"] == 0 and summary["warnings"] == 0, findings
 
 
-def test_recorder_turns_the_clock_event_into_metadata(tmp_path: Path) -> None:
+def test_recorder_turns_the_clock_record_into_metadata(tmp_path: Path) -> None:
     import io
 
-    from telemetry.mcap_sink import CLOCK_EVENT, clock_detail
     from telemetry.recorder import Recorder
     from telemetry.ring import ShmRing
 
     path = tmp_path / "rec.mcap"
     rows = make_rows(40, 2)
     with ShmRing.create(2, 64) as ring:
-        ring.put_event(0.0, CLOCK_EVENT, -1, clock_detail(1_765_000_000_987_654_321), 0)
+        ring.put_event(events.Clock(0.0, 0, 1_765_000_000_987_654_321))
         for r in rows:
             ring.push(r)
-        ring.put_event(0.010, "overrun", -1, "skipped to tick 12", 10)
+        ring.put_event(events.Overrun(0.010, 10, skipped_to=12, skipped_total=1))
         ring.mark_closed()
         rec = Recorder(ShmRing.attach(ring.name), [McapSink(path, 2, CONFIG)], poll_s=0.001, log=io.StringIO())
         assert rec.run() == "closed"
@@ -609,6 +630,107 @@ def test_recorder_turns_the_clock_event_into_metadata(tmp_path: Path) -> None:
     assert rec.sink_errors == 0
     log = read_log(path)
     assert log.wall_start_ns == 1_765_000_000_987_654_321
-    assert [e["kind"] for e in log.events] == ["overrun", "telemetry_drop"]  # the clock event is not logged
+    assert log.events[0] == events.Overrun(0.010, 10, skipped_to=12, skipped_total=1)
+    assert [e.kind for e in log.events] == ["overrun", "telemetry_drop"]  # the clock record is not logged
     logs = [lt for _, lt, _ in log_times_in_file_order(path)]
     assert logs == sorted(logs)
+
+
+# -- typed events and logs written before them ----------------------------------------
+
+# Records whose text renders every field exactly (6 significant digits), so the text gives them back.
+RECORDS = [
+    events.Shift(0.05, 50, joint=1, window=2, s=0.125, omega=0.5, start=True),
+    events.Singularity(0.06, 60, joint=0, s=-0.25, omega=0.75, psi=1.5, start=True),
+    events.Shift(0.07, 70, joint=1, window=2, s=0.0625, omega=0.5, start=False),
+    events.Divergence(0.08, 80, joint=1, reason="ratio", value=3.5, limit=3.0, ticks=12, duration_ms=12.0),
+    events.Overrun(0.09, 90, skipped_to=93, skipped_total=3),
+    events.Fault(0.095, 95, events.CAUSE_BUS, "bus error: send failed (ENOBUFS)"),
+    events.BusCounters.of(0.099, 99, {"accepted": 99, "seq_gaps": 1, "corrupt": 2, "stale": 4}, bus_errors=1),
+    events.LoopSummary(0.099, 99, overruns=1, skipped=3, stalls=0, no_new_state=2, ticks=100),
+    events.TelemetryDrop(0.099, 99, dropped_rows=0, dropped_events=0),
+]
+
+
+def write_old_log(path: Path, rows: np.ndarray, evs: list[events.Event]) -> None:
+    """A log as rt-ctrl wrote it before typed events, with the mcap library alone: /telemetry and /events only,
+    the old rtctrl.Event schema (five fields), each event as (t, kind, joint, detail, tick) text."""
+    fdp = descriptor_pb2.FileDescriptorProto()
+    fdp.CopyFrom(schema.file_descriptor_proto())
+    old = next(m for m in fdp.message_type if m.name == "Event")
+    del old.field[5:]  # topic and record came with typed events
+    fds = descriptor_pb2.FileDescriptorSet(file=[fdp]).SerializeToString()
+    ev_cls = classes_from_file_schema(fds, "rtctrl.Event")
+    buf, size = schema.encode_telemetry(rows)
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(library="rt-ctrl/0.9")
+        tel = w.register_channel(TELEMETRY_TOPIC, "protobuf", w.register_schema("rtctrl.Telemetry", "protobuf", fds))
+        evc = w.register_channel(EVENTS_TOPIC, "protobuf", w.register_schema("rtctrl.Event", "protobuf", fds))
+        w.add_metadata("config", {"toml": CONFIG})
+        w.add_metadata("rtctrl", {"version": "0.9", "format_version": "1", "n_joints": "2", "time": "tick"})
+        w.add_message(evc, 0, ev_cls(t=0.0, kind="log_start", joint=-1, detail="rt-ctrl 0.9").SerializeToString(), 0)
+        pending = sorted(evs, key=lambda e: e.tick)
+        for k, row in enumerate(rows):
+            stamp = round(float(row["t"]) * 1e9)
+            w.add_message(tel, stamp, buf[k * size:(k + 1) * size], stamp, k)
+            while pending and pending[0].tick <= int(row["tick"]):
+                e = pending.pop(0)
+                msg = ev_cls(t=e.t, kind=e.kind, joint=e.joint, detail=e.detail, tick=e.tick)
+                w.add_message(evc, stamp, msg.SerializeToString(), round(e.t * 1e9), e.tick)
+        w.finish()
+
+
+def test_an_old_log_reads_back_to_the_records_of_its_text(tmp_path: Path) -> None:
+    rows = make_rows(100, 2, seed=9)
+    old, new = tmp_path / "old.mcap", tmp_path / "new.mcap"
+    write_old_log(old, rows, RECORDS)
+    with McapSink(new, 2, CONFIG) as sink:
+        for e in RECORDS:
+            sink.write_event(e)
+        sink.write_rows(rows)
+    a, b = read_log(old), read_log(new)
+    same_bits(a.rows, rows)
+    same_bits(b.rows, rows)
+    assert a.integrity["event_source"] == "text" and b.integrity["event_source"] == "typed"
+    assert a.events == [events.from_text(e.t, e.tick, e.kind, e.joint, e.detail) for e in RECORDS]
+    assert a.events == RECORDS == b.events  # these records' text holds every field
+    assert a.integrity["log_start_events"] == b.integrity["log_start_events"] == 1
+    assert a.undecodable == b.undecodable == {} and a.extra_topics == b.extra_topics == {}
+
+
+def test_event_messages_that_do_not_decode_are_counted(tmp_path: Path) -> None:
+    """A typed message that does not parse, one on a topic this version does not know, one under the wrong schema:
+    counted by topic and said in damage_detail; the others read."""
+    path = tmp_path / "bad_events.mcap"
+    good = events.Overrun(0.001, 1, skipped_to=3, skipped_total=2)
+    with open(path, "wb") as fh:
+        w = Writer(fh)
+        w.start(library="rt-ctrl/test")
+        tel = w.register_channel(TELEMETRY_TOPIC, "protobuf",
+                                 w.register_schema("rtctrl.Telemetry", "protobuf", schema.file_descriptor_set()))
+
+        def typed(topic: str, cls: type[events.Event]) -> int:
+            sid = w.register_schema(events.schema_name(cls), "protobuf", events.file_descriptor_set(cls))
+            return w.register_channel(topic, "protobuf", sid)
+
+        over, shift = typed("/event/overrun", events.Overrun), typed("/event/shift", events.Shift)
+        future, wrong = typed("/event/from_the_future", events.Note), typed("/event/fault", events.Shift)
+        buf, _ = schema.encode_telemetry(make_rows(1, 2))
+        w.add_message(tel, 0, buf, 0, 0)
+        w.add_message(shift, 0, b"\xff\xff\xff", 0, 0)
+        w.add_message(over, 0, events.encode(good), 0, 0)
+        w.add_message(future, 0, events.encode(events.Note(0.0, 0, "x")), 0, 0)
+        w.add_message(wrong, 0, events.encode(events.Shift(0.0, 0)), 0, 0)
+        w.finish()
+    log = read_log(path)
+    assert log.events == [good]
+    assert log.undecodable == {"/event/shift": 1, "/event/from_the_future": 1, "/event/fault": 1}
+    assert "3 event messages do not decode" in log.damage_detail and not log.damaged
+    assert log.integrity["undecodable_events"] == 3
+
+
+def test_docs_carry_every_event_schema() -> None:
+    doc = (REPO / "docs" / "telemetry-format.md").read_text()
+    for cls in events.RECORDS:
+        assert events.proto_source(cls) in doc, cls.__name__
