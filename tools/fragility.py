@@ -17,7 +17,6 @@ docs/, and docs/fragility.md with the breaking amplitudes.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import sys
@@ -28,6 +27,9 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _script  # noqa: E402
 
 from plant_emulator.disturbance import SHAPES  # noqa: E402
 from rt_ctrl.config import load_config  # noqa: E402
@@ -519,24 +521,14 @@ def write_md(res: dict, outdir: Path, cmd: str) -> Path:
         lines.append(f"| {label} | {'yes' if c['survived'] else '**no**'} | {rec * 1000:.1f} | "
                      f"{c['last_outside_ms_after_t0']:.0f} | {peak} | {c['max_abs_tau']:.0f} | {met} |")
     lines.append("")
-    for kind in kinds:
-        lines += [f"![{kind}](fragility_{kind}.png)", ""]
-    p = outdir / "fragility.md"
-    p.write_text("\n".join(lines))
-    return p
+    return _script.write_page(outdir / "fragility.md", lines, [(kind, f"fragility_{kind}.png") for kind in kinds])
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="coarse grid (for a smoke run)")
-    ap.add_argument("--json", action="store_true", help="print the results as JSON")
-    ap.add_argument("--out", default="docs", help="output folder for PNGs and fragility.md")
+    ap = _script.parser(__doc__, out="the PNGs and fragility.md", quick="coarse grid (for a smoke run)")
     ap.add_argument("--from-json", metavar="FILE", help="redraw the PNGs and fragility.md from the output of --json")
     a = ap.parse_args(argv)
-    try:  # before the long sweep, not after it
-        _plots.require("the fragility maps")
-    except _plots.PlotsUnavailableError as exc:
-        print(f"fragility.py: error: {exc}", file=sys.stderr)
+    if _script.plots_missing("fragility.py", "the fragility maps"):  # before the long sweep, not after it
         return 2
     widths = (0.05, 0.2, 0.5) if a.quick else WIDTHS
     amps = tuple(float(x) for x in range(100, 1001, 300)) if a.quick else AMPLITUDES

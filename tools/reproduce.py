@@ -12,7 +12,6 @@ line and exits 2 before running anything. Joints are numbered from 0, as everywh
 
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -23,6 +22,9 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _script  # noqa: E402
 
 from rt_ctrl.config import ConfigError, load_config  # noqa: E402
 from rt_ctrl.law import knee  # noqa: E402
@@ -277,25 +279,17 @@ def write_md(results: list[dict[str, Any]], literal_msg: str, out: Path, cmd: st
         "## Figures",
         "",
     ]
-    for name in ("fig1_tracking_case1", "fig2_envelope_case1", "fig2b_error_case1", "fig3_torque_case1",
-                 "fig4_eps_case1", "fig_literal_mechanism", "fig5_tracking_case2", "fig6_error_case2",
-                 "fig6b_envelope_case2_zoom", "fig7_torque_case2"):
-        lines += [f"![{name}]({name}.png)", ""]
-    p = out / "reproduction.md"
-    p.write_text("\n".join(lines))
-    return p
+    names = ("fig1_tracking_case1", "fig2_envelope_case1", "fig2b_error_case1", "fig3_torque_case1", "fig4_eps_case1",
+             "fig_literal_mechanism", "fig5_tracking_case2", "fig6_error_case2", "fig6b_envelope_case2_zoom",
+             "fig7_torque_case2")
+    return _script.write_page(out / "reproduction.md", lines, [(name, f"{name}.png") for name in names])
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", default="docs", help="folder for the PNGs and reproduction.md")
+    ap = _script.parser(__doc__, out="the PNGs and reproduction.md", json="print the results table as JSON")
     ap.add_argument("--logs", help="folder to keep the MCAP logs (default: a temporary folder)")
-    ap.add_argument("--json", action="store_true", help="print the results table as JSON")
     a = ap.parse_args(argv)
-    try:
-        plots.require("the reproduction figures")
-    except plots.PlotsUnavailableError as exc:
-        print(f"reproduce.py: error: {exc}", file=sys.stderr)
+    if _script.plots_missing("reproduce.py", "the reproduction figures"):
         return 2
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -12,7 +12,6 @@ gain scale 0.25–4, rate, torque limit, measurement noise and quantization, pay
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -24,6 +23,9 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import _script  # noqa: E402
 
 from rt_ctrl.config import ConfigError, load_config  # noqa: E402
 from rt_ctrl.sim import build, simulate  # noqa: E402
@@ -336,26 +338,16 @@ def write_md(res: dict[str, Any], outdir: Path, cmd: str, delays: list[str], sca
         if c:
             L.append(f"| {kind} | {_fmt(c['burst_peak_e'], '')} | {_fmt(c['tau_tv'], 'tau_tv')} | "
                      f"{_fmt(c['tau_rms'], 'tau_rms')} |")
-    L += ["", "![plane](robustness_pd_plane.png)", ""]
-    p = outdir / "robustness.md"
-    p.write_text("\n".join(L))
-    return p
+    return _script.write_page(outdir / "robustness.md", L + [""], [("plane", "robustness_pd_plane.png")])
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--quick", action="store_true", help="every other value of each axis (a smoke run)")
-    ap.add_argument("--json", action="store_true", help="print the results as JSON")
-    ap.add_argument("--out", default="docs", help="output folder for the PNGs and robustness.md")
+    ap = _script.parser(__doc__, out="the PNGs and robustness.md", quick="every other value of each axis (a smoke run)")
     ap.add_argument("--workers", type=int, default=2, help="processes (default 2)")
     ap.add_argument("--no-plots", action="store_true", help="write no PNGs and no robustness.md")
     a = ap.parse_args(argv)
-    if not a.no_plots:
-        try:
-            _plots.require("the robustness maps")
-        except _plots.PlotsUnavailableError as exc:
-            print(f"robustness.py: error: {exc}", file=sys.stderr)
-            return 2
+    if not a.no_plots and _script.plots_missing("robustness.py", "the robustness maps"):
+        return 2
     res = run_map(a.quick, a.workers, progress=not a.json and sys.stderr.isatty())
     delays = [f"{ph + d:g}" for ph, d in (DELAYS[::2] if a.quick else DELAYS)]
     scales = [f"{g:g}" for g in (GAIN_SCALES[::2] if a.quick else GAIN_SCALES)]
