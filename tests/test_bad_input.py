@@ -17,12 +17,12 @@ import shutil
 import signal
 import socket
 import subprocess
-import sys
 import threading
 from pathlib import Path
 
 import pytest
 from _hostnet import free_port
+from _procs import rt_ctrl, run_cli
 
 from rt_ctrl import cli
 from rt_ctrl.config import (
@@ -35,17 +35,6 @@ from rt_ctrl.config import (
     read_config_file,
 )
 from rt_link.base import BusError
-
-_BIN = Path(sys.executable).parent / "rt-ctrl"
-RT_CTRL = str(_BIN) if _BIN.exists() else shutil.which("rt-ctrl")
-
-
-def run_cli(args: list[str], cwd: Path, timeout: float = 120.0) -> subprocess.CompletedProcess:
-    """The real console script; the timeout only guards against a hang (it is no speed figure)."""
-    assert RT_CTRL, "the rt-ctrl console script is not installed"
-    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
-    return subprocess.run([RT_CTRL, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
-
 
 # Lines a command may print before it fails that are no part of the error: the controller's set-up report,
 # and the launcher's note when it cleaned up after a killed run (another test's, on a shared machine).
@@ -73,57 +62,57 @@ def verdict_of(text: str, label: str = "verdict:") -> str:
 
 # -- every bound, in process ---------------------------------------------------------------------
 
-# override -> words the one line must contain (past the bound)
+# override -> words the one line must contain past the bound, besides the key itself
 PAST: dict[str, list[str]] = {
-    "run.rate_hz=20001": ["run.rate_hz", "20000 Hz"],
-    "run.rate_hz=1e7": ["run.rate_hz", "out of bounds"],
-    "run.rate_hz=0.5": ["run.rate_hz", "1-20000"],
+    "run.rate_hz=20001": ["20000 Hz"],
+    "run.rate_hz=1e7": ["out of bounds"],
+    "run.rate_hz=0.5": ["1-20000"],
     "run.duration=10001": ["ticks", "cap of 1e+07"],
-    "run.startup_timeout_s=3601": ["run.startup_timeout_s", "3600"],
-    "rt.phase_us=1e9": ["rt.phase_us", "1e+06"],
-    "rt.spin_us=1e6": ["rt.spin_us", "1e+06"],
-    "rt.priority=100": ["rt.priority", "1-99"],
-    "rt.plant_priority=0": ["rt.plant_priority"],
-    "plant.substeps=1001": ["plant.substeps", "1-1000"],
-    "plant.substeps=1000000000": ["plant.substeps"],
-    "telemetry.ring_capacity=15": ["telemetry.ring_capacity", "16-1048576"],
-    "telemetry.ring_capacity=1000000000000": ["telemetry.ring_capacity"],
-    "plant.q0=1e300": ["plant.q0", "safety.max_abs_q"],
-    "plant.q0=[0.4, 1000.5]": ["plant.q0", "1000"],
-    "plant.dq0=-10001": ["plant.dq0", "safety.max_abs_dq"],
-    "reference.radius=1000.5": ["reference.radius", "max_abs_q"],
-    "reference.target=-2000": ["reference.target", "max_abs_q"],
+    "run.startup_timeout_s=3601": ["3600"],
+    "rt.phase_us=1e9": ["1e+06"],
+    "rt.spin_us=1e6": ["1e+06"],
+    "rt.priority=100": ["1-99"],
+    "rt.plant_priority=0": [],
+    "plant.substeps=1001": ["1-1000"],
+    "plant.substeps=1000000000": [],
+    "telemetry.ring_capacity=15": ["16-1048576"],
+    "telemetry.ring_capacity=1000000000000": [],
+    "plant.q0=1e300": ["safety.max_abs_q"],
+    "plant.q0=[0.4, 1000.5]": ["1000"],
+    "plant.dq0=-10001": ["safety.max_abs_dq"],
+    "reference.radius=1000.5": ["max_abs_q"],
+    "reference.target=-2000": ["max_abs_q"],
     'reference.offset=[999.0, 0.0]': ["offset + amplitude", "joint 0"],  # with amplitude 2 below
-    "reference.freq_hz=501": ["reference.freq_hz", "half the rate"],
-    "safety.torque_limit=2e6": ["safety.torque_limit", "max_abs_tau"],
-    "safety.safe_torque=[0.0, -2e6]": ["safety.safe_torque", "max_abs_tau"],
-    "safety.state_timeout_ms=60001": ["safety.state_timeout_ms", "60000"],
-    "safety.command_timeout_ms=1e9": ["safety.command_timeout_ms"],
-    "safety.orphan_hold_s=61": ["safety.orphan_hold_s", "60"],
-    "bus.can.secoc_window_ms=60001": ["bus.can.secoc_window_ms", "60000", "32 bits"],
-    "bus.resend_ms=1e300": ["bus.resend_ms"],
-    "bus.run_id=9223372036854775808": ["bus.run_id", "64 bits"],
-    "bus.max_seq_jump=4294967297": ["bus.max_seq_jump", "2^32"],
-    "controller.k=1e-300": ["controller.k", "1e-12"],
-    "controller.omega0=1e15": ["controller.omega0", "1e+12"],
-    "controller.lambda=1e300": ["controller.lambda"],
-    "controller.alpha=1e-13": ["controller.alpha"],
-    "plant.noise_seed=99999999999999999999": ["plant.noise_seed", "64 bits"],
-    "run.duration=1" + "0" * 400: ["run.duration", "..."],  # a TOML integer too large for a float, cut in the line
-    "plant.q0=[1" + "0" * 400 + ", 0.0]": ["plant.q0"],
-    "bus.robot=a/b": ["bus.robot", "key chunk"],
-    "bus.robot=*": ["bus.robot"],
-    'bus.robot=""': ["bus.robot"],
-    'bus.robot="a b"': ["bus.robot"],
-    "bus.robot=@arm": ["bus.robot"],
-    'bus.zenoh.listen=["garbage"]': ["bus.zenoh.listen", "garbage", "protocol"],
-    'bus.zenoh.listen=["tcp/127.0.0.1:99999"]': ["bus.zenoh.listen", "1-65535"],
-    'bus.zenoh.listen=["tcp/127.0.0.1:0"]': ["bus.zenoh.listen", "1-65535"],
-    'bus.zenoh.connect=["tcp/300.1.1.1:7447"]': ["bus.zenoh.connect", "IPv4"],
-    'bus.zenoh.connect=["tcp/::1:7447"]': ["bus.zenoh.connect", "brackets"],
-    'bus.zenoh.connect=["tcp/127.0.0.1"]': ["bus.zenoh.connect", "host:port"],
-    'bus.zenoh.connect=["carrier-pigeon/10.0.0.2:7447"]': ["bus.zenoh.connect", "protocol"],
-    'telemetry.publish_listen=["tcp/bad_host!:7448"]': ["telemetry.publish_listen", "host name"],
+    "reference.freq_hz=501": ["half the rate"],
+    "safety.torque_limit=2e6": ["max_abs_tau"],
+    "safety.safe_torque=[0.0, -2e6]": ["max_abs_tau"],
+    "safety.state_timeout_ms=60001": ["60000"],
+    "safety.command_timeout_ms=1e9": [],
+    "safety.orphan_hold_s=61": ["60"],
+    "bus.can.secoc_window_ms=60001": ["60000", "32 bits"],
+    "bus.resend_ms=1e300": [],
+    "bus.run_id=9223372036854775808": ["64 bits"],
+    "bus.max_seq_jump=4294967297": ["2^32"],
+    "controller.k=1e-300": ["1e-12"],
+    "controller.omega0=1e15": ["1e+12"],
+    "controller.lambda=1e300": [],
+    "controller.alpha=1e-13": [],
+    "plant.noise_seed=99999999999999999999": ["64 bits"],
+    "run.duration=1" + "0" * 400: ["..."],  # a TOML integer too large for a float, cut in the line
+    "plant.q0=[1" + "0" * 400 + ", 0.0]": [],
+    "bus.robot=a/b": ["key chunk"],
+    "bus.robot=*": [],
+    'bus.robot=""': [],
+    'bus.robot="a b"': [],
+    "bus.robot=@arm": [],
+    'bus.zenoh.listen=["garbage"]': ["garbage", "protocol"],
+    'bus.zenoh.listen=["tcp/127.0.0.1:99999"]': ["1-65535"],
+    'bus.zenoh.listen=["tcp/127.0.0.1:0"]': ["1-65535"],
+    'bus.zenoh.connect=["tcp/300.1.1.1:7447"]': ["IPv4"],
+    'bus.zenoh.connect=["tcp/::1:7447"]': ["brackets"],
+    'bus.zenoh.connect=["tcp/127.0.0.1"]': ["host:port"],
+    'bus.zenoh.connect=["carrier-pigeon/10.0.0.2:7447"]': ["protocol"],
+    'telemetry.publish_listen=["tcp/bad_host!:7448"]': ["host name"],
 }
 EXTRA = {'reference.offset=[999.0, 0.0]': ["reference.amplitude=2.0", 'reference.kind="sine"']}
 
@@ -143,7 +132,7 @@ def test_past_each_bound_is_one_configerror_line(item: str) -> None:
         load_config("paper-case1", [item, *EXTRA.get(item, [])], duration=1.0 if "duration" not in item else None)
     msg = str(ei.value)
     assert "\n" not in msg
-    for w in PAST[item]:
+    for w in [item.split("=", 1)[0], *PAST[item]]:
         assert w in msg, (w, msg)
 
 
@@ -385,7 +374,7 @@ def test_run_exit_status_agrees_with_the_audit_of_its_log(tmp_path: Path) -> Non
 
 
 def test_an_interrupted_run_exits_130(tmp_path: Path) -> None:
-    p = subprocess.Popen([RT_CTRL, "run", "--quiet", "--no-log", "--duration", "60",
+    p = subprocess.Popen([rt_ctrl(), "run", "--quiet", "--no-log", "--duration", "60",
                           "--set", f'bus.zenoh.listen=["tcp/127.0.0.1:{free_port()}"]',
                           "--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"],
                          cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -431,8 +420,8 @@ def test_sim_onto_a_full_disk_is_one_fault_line_and_the_log_reads(tmp_path: Path
     mnt = tmp_path / "full"
     mnt.mkdir()
     log = mnt / "a.mcap"
-    script = (f"mount -t tmpfs -o size=200k tmpfs {mnt} && {RT_CTRL} sim --quiet --duration 5 --out {log}; "
-              f"echo rc=$?; {RT_CTRL} audit {log} --json > {tmp_path}/audit.json; echo audit=$?")
+    script = (f"mount -t tmpfs -o size=200k tmpfs {mnt} && {rt_ctrl()} sim --quiet --duration 5 --out {log}; "
+              f"echo rc=$?; {rt_ctrl()} audit {log} --json > {tmp_path}/audit.json; echo audit=$?")
     r = subprocess.run(["unshare", "-m", "sh", "-c", script], capture_output=True, text=True, timeout=120)
     assert "Traceback" not in r.stderr and "rc=1" in r.stdout, (r.stdout, r.stderr)
     lines = [x for x in r.stderr.strip().splitlines() if x.startswith("rt-ctrl")]

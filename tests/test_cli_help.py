@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import os
-import shutil
 import subprocess
-import sys
 
 import pytest
+from _procs import rt_ctrl, run_cli
 
 from rt_ctrl.cli import build_parser
 
-RT_CTRL = shutil.which("rt-ctrl") or os.path.join(os.path.dirname(sys.executable), "rt-ctrl")
 COMMANDS = ("run", "sim", "plant", "ctrl", "router", "record", "replay", "audit", "presets", "certs")
 
 
@@ -42,7 +39,7 @@ def test_plant_help_lists_only_what_applies_to_the_plant() -> None:
 
 def test_a_closed_pipe_ends_quietly(tmp_path) -> None:
     # `rt-ctrl sim | head -1`: the reader goes away after one line
-    p = subprocess.Popen([RT_CTRL, "sim", "--duration", "0.2", "--no-log", "--quiet"], cwd=tmp_path,
+    p = subprocess.Popen([rt_ctrl(), "sim", "--duration", "0.2", "--no-log", "--quiet"], cwd=tmp_path,
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     assert p.stdout is not None and p.stderr is not None
     p.stdout.close()  # nobody reads: the first write fails with EPIPE
@@ -53,9 +50,8 @@ def test_a_closed_pipe_ends_quietly(tmp_path) -> None:
 
 
 def test_a_bus_that_cannot_open_is_one_line_and_exit_2(tmp_path) -> None:
-    r = subprocess.run([RT_CTRL, "run", "--no-log", "--duration", "1", "--bus", "can",
-                        "--set", "bus.can.interface=no_such_interface"], cwd=tmp_path, capture_output=True,
-                       text=True, timeout=120)
+    r = run_cli(["run", "--no-log", "--duration", "1", "--bus", "can", "--set", "bus.can.interface=no_such_interface"],
+                tmp_path)
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2, r.stderr
     assert len(lines) == 1 and lines[0].startswith("rt-ctrl: error: CAN: unknown interface 'no_such_interface'"), \

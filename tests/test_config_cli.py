@@ -4,13 +4,13 @@
 from __future__ import annotations
 
 import os
-import shutil
 import subprocess
 import sys
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import pytest
+from _procs import run_cli
 
 from rt_ctrl.config import PRESET_HELP, Config, ConfigError, load_config
 from rt_ctrl.kinds import KIND_HELP
@@ -21,44 +21,42 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-_BIN = Path(sys.executable).parent / "rt-ctrl"
-RT_CTRL = str(_BIN) if _BIN.exists() else shutil.which("rt-ctrl")
 
-BURST_OK = 'disturbance.burst=[{t0=1.0, width=0.1, shape="step", amplitude=50.0}]'
+def burst(**fields: object) -> str:
+    """A --set of one burst: t0 = 1 s, 0.1 s wide, a step of 50 N·m, with `fields` changed (None: left out)."""
+    b = {"t0": 1.0, "width": 0.1, "shape": "step", "amplitude": 50.0, **fields}
+    toml = {k: f'"{v}"' if isinstance(v, str) else str(v) for k, v in b.items() if v is not None}
+    return "disturbance.burst=[{" + ", ".join(f"{k}={v}" for k, v in toml.items()) + "}]"
 
-# name -> (argv after "rt-ctrl", words the one error line must contain)
-BAD: dict[str, tuple[list[str], list[str]]] = {
-    "unknown-key-top": (["--set", "bogus=1"], ["unknown key", "'bogus'"]),
-    "unknown-key-nested": (["--set", "bus.zenoh.bogus=1"], ["unknown key", "bus.zenoh.bogus"]),
-    "unknown-key-section": (["--set", "controller.gain=1"], ["unknown key", "controller.gain"]),
+
+def short(override: str) -> list[str]:
+    """--set override on a short run, so that a wrongly accepted case fails fast."""
+    return ["--set", override, "--duration", "0.05"]
+
+
+BURST_OK = burst()
+
+# name -> (a --set override or the argv after "rt-ctrl sim", words the one error line must contain)
+BAD: dict[str, tuple[str | list[str], list[str]]] = {
+    "unknown-key-top": ("bogus=1", ["unknown key", "'bogus'"]),
+    "unknown-key-nested": ("bus.zenoh.bogus=1", ["unknown key", "bus.zenoh.bogus"]),
+    "unknown-key-section": ("controller.gain=1", ["unknown key", "controller.gain"]),
     "unknown-key-file": (["--config", "{dir}/unknown.toml"], ["unknown key", "controller.foo"]),
-    "unknown-key-burst": (
-        ["--set", 'disturbance.burst=[{t0=1.0, width=0.1, shape="step", amplitude=5.0, foo=1}]'],
-        ["unknown key", "disturbance.burst[0].foo"],
-    ),
-    "burst-missing-key": (
-        ["--set", 'disturbance.burst=[{t0=1.0, width=0.1, shape="step"}]'],
-        ["disturbance.burst[0]", "amplitude"],
-    ),
-    "burst-bad-shape": (
-        ["--set", 'disturbance.burst=[{t0=1.0, width=0.1, shape="tri", amplitude=5.0}]'],
-        ["disturbance.burst[0].shape", "tri"],
-    ),
-    "wrong-type-k": (["--set", 'controller.k="abc"'], ["controller.k", "abc"]),
-    "wrong-type-rate": (["--set", 'run.rate_hz="fast"'], ["run.rate_hz", "fast"]),
-    "wrong-type-substeps": (["--set", "plant.substeps=2.5"], ["plant.substeps", "integer"]),
-    "wrong-type-latch": (["--set", "safety.latch=1"], ["safety.latch"]),
-    "wrong-type-table": (["--set", "run=3"], ["'run'", "table"]),
+    "unknown-key-burst": (burst(amplitude=5.0, foo=1), ["unknown key", "disturbance.burst[0].foo"]),
+    "burst-missing-key": (burst(amplitude=None), ["disturbance.burst[0]", "amplitude"]),
+    "burst-bad-shape": (burst(shape="tri", amplitude=5.0), ["disturbance.burst[0].shape", "tri"]),
+    "wrong-type-k": ('controller.k="abc"', ["controller.k", "abc"]),
+    "wrong-type-rate": ('run.rate_hz="fast"', ["run.rate_hz", "fast"]),
+    "wrong-type-substeps": ("plant.substeps=2.5", ["plant.substeps", "integer"]),
+    "wrong-type-latch": ("safety.latch=1", ["safety.latch"]),
+    "wrong-type-table": ("run=3", ["'run'", "table"]),
     "wrong-type-file": (["--config", "{dir}/wrongtype.toml"], ["run.duration", "long"]),
-    "wrong-length-q0": (["--set", "plant.q0=[0.1, 0.2, 0.3]"], ["plant.q0", "3"]),
-    "wrong-length-lambda": (["--set", "controller.lambda=[20.0, 20.0, 20.0]"], ["controller.lambda", "3"]),
-    "wrong-length-burst": (
-        ["--set", 'disturbance.burst=[{t0=1.0, width=0.1, shape="step", amplitude=[1.0, 2.0, 3.0]}]'],
-        ["disturbance.burst[0].amplitude", "3"],
-    ),
-    "rate-zero": (["--set", "run.rate_hz=0"], ["run.rate_hz", "positive"]),
-    "rate-negative": (["--set", "run.rate_hz=-1000.0"], ["run.rate_hz", "positive"]),
-    "duration-config-zero": (["--set", "run.duration=0"], ["run.duration", "positive"]),
+    "wrong-length-q0": ("plant.q0=[0.1, 0.2, 0.3]", ["plant.q0", "3"]),
+    "wrong-length-lambda": ("controller.lambda=[20.0, 20.0, 20.0]", ["controller.lambda", "3"]),
+    "wrong-length-burst": (burst(amplitude=[1.0, 2.0, 3.0]), ["disturbance.burst[0].amplitude", "3"]),
+    "rate-zero": ("run.rate_hz=0", ["run.rate_hz", "positive"]),
+    "rate-negative": ("run.rate_hz=-1000.0", ["run.rate_hz", "positive"]),
+    "duration-config-zero": ("run.duration=0", ["run.duration", "positive"]),
     "duration-config-negative": (["--config", "{dir}/negduration.toml"], ["run.duration", "positive"]),
     "duration-opt-zero": (["--duration", "0"], ["--duration"]),
     "duration-opt-negative": (["--duration", "-1"], ["--duration"]),
@@ -66,49 +64,42 @@ BAD: dict[str, tuple[list[str], list[str]]] = {
     "duration-opt-text": (["--duration", "abc"], ["--duration", "abc"]),
     "duration-below-one-tick": (["--duration", "1e-5"], ["run.duration"]),
     "kind-option": (["--controller", "bogus"], ["unknown controller kind", "bogus"]),
-    "kind-set": (["--set", 'controller.kind="ppc"'], ["unknown controller kind", "ppc"]),
+    "kind-set": ('controller.kind="ppc"', ["unknown controller kind", "ppc"]),
     "unknown-preset": (["--preset", "nope"], ["preset", "nope"]),
     "toml-syntax": (["--config", "{dir}/syntax.toml"], ["TOML syntax error", "syntax.toml"]),
     "missing-file": (["--config", "{dir}/missing.toml"], ["not found", "missing.toml"]),
     "directory-config": (["--config", "{dir}"], ["is a directory"]),
     "binary-config": (["--config", "{dir}/binary.toml"], ["binary.toml", "not a text file"]),
     "start-outside": (["--preset", "paper-case1-literal"], ["joint 0", "s(0) = -8", "omega(0) = 1"]),
-    "start-outside-joint2": (["--set", "controller.omega0=[9.0, 1.0]"], ["joint 1", "s(0) = 7.2", "omega(0) = 1"]),
-    "set-no-equals": (["--set", "controller.k"], ["--set", "key=value"]),
-    "set-empty-key": (["--set", "=3"], ["--set", "key"]),
-    "set-empty-part": (["--set", "controller..k=3"], ["--set", "key"]),
-    "tau-half": (["--set", "controller.tau=0.5"], ["controller.tau", "0.5"]),
-    "tau-above": (["--set", "controller.tau=0.7"], ["controller.tau", "0.7"]),
-    "tau-zero": (["--set", "controller.tau=0.0"], ["controller.tau"]),
-    "tau-negative": (["--set", "controller.tau=-0.1"], ["controller.tau"]),
-    "omega0-below-omega-tf": (["--set", "controller.omega0=0.01"], ["omega0", "omega_tf"]),
-    # physical parameters and limits whose sign matters (a negative limit inverts the clip);
-    # short runs, so that a wrongly accepted case fails fast
-    "torque-limit-negative-safety": (
-        ["--set", "safety.torque_limit=-5.0", "--duration", "0.05"],
-        ["safety.torque_limit"],
-    ),
-    "torque-limit-negative-plant": (
-        ["--set", "plant.torque_limit=[-1.0, 10.0]", "--duration", "0.05"],
-        ["plant.torque_limit"],
-    ),
-    "inertia-negative": (["--set", "plant.J=[-5.0, 5.0]", "--duration", "0.05"], ["plant.J"]),
-    "mass-negative": (["--set", "plant.m=[0.5, -1.5]", "--duration", "0.05"], ["plant.m"]),
-    "friction-negative": (["--set", "plant.friction=-1.0", "--duration", "0.05"], ["plant.friction"]),
+    "start-outside-joint2": ("controller.omega0=[9.0, 1.0]", ["joint 1", "s(0) = 7.2", "omega(0) = 1"]),
+    "set-no-equals": ("controller.k", ["--set", "key=value"]),
+    "set-empty-key": ("=3", ["--set", "key"]),
+    "set-empty-part": ("controller..k=3", ["--set", "key"]),
+    "tau-half": ("controller.tau=0.5", ["controller.tau", "0.5"]),
+    "tau-above": ("controller.tau=0.7", ["controller.tau", "0.7"]),
+    "tau-zero": ("controller.tau=0.0", ["controller.tau"]),
+    "tau-negative": ("controller.tau=-0.1", ["controller.tau"]),
+    "omega0-below-omega-tf": ("controller.omega0=0.01", ["omega0", "omega_tf"]),
+    # physical parameters and limits whose sign matters (a negative limit inverts the clip)
+    "torque-limit-negative-safety": (short("safety.torque_limit=-5.0"), ["safety.torque_limit"]),
+    "torque-limit-negative-plant": (short("plant.torque_limit=[-1.0, 10.0]"), ["plant.torque_limit"]),
+    "inertia-negative": (short("plant.J=[-5.0, 5.0]"), ["plant.J"]),
+    "mass-negative": (short("plant.m=[0.5, -1.5]"), ["plant.m"]),
+    "friction-negative": (short("plant.friction=-1.0"), ["plant.friction"]),
     "bus-can-unknown-interface": (["--bus", "can", "--set", "bus.can.interface=no_such_interface"],
                                   ["CAN", "no_such_interface"]),
     # hostile numbers (issue 9): each once hung, never finished or traced back
-    "rate-huge": (["--set", "run.rate_hz=1e7"], ["run.rate_hz", "1-20000 Hz"]),
-    "phase-huge": (["--set", "rt.phase_us=1e9"], ["rt.phase_us", "out of bounds"]),
-    "substeps-huge": (["--set", "plant.substeps=1000000000"], ["plant.substeps", "1-1000"]),
+    "rate-huge": ("run.rate_hz=1e7", ["run.rate_hz", "1-20000 Hz"]),
+    "phase-huge": ("rt.phase_us=1e9", ["rt.phase_us", "out of bounds"]),
+    "substeps-huge": ("plant.substeps=1000000000", ["plant.substeps", "1-1000"]),
     "duration-opt-huge": (["--duration", "1e12"], ["1e+15 ticks", "cap"]),
     "duration-opt-inf": (["--duration", "inf"], ["--duration"]),
-    "q0-huge": (["--set", "plant.q0=1e300"], ["plant.q0", "safety.max_abs_q"]),
-    "ring-huge": (["--set", "telemetry.ring_capacity=1000000000000"], ["telemetry.ring_capacity"]),
-    "robot-not-a-chunk": (["--set", "bus.robot=a/b"], ["bus.robot", "'a/b'", "key chunk"]),
-    "listen-garbage": (["--set", 'bus.zenoh.listen=["garbage"]'], ["bus.zenoh.listen", "'garbage'"]),
-    "listen-port-range": (["--set", 'bus.zenoh.listen=["tcp/127.0.0.1:99999"]'], ["bus.zenoh.listen", "1-65535"]),
-    "publish-listen-garbage": (["--set", 'telemetry.publish_listen=["tcp/:7448"]'], ["telemetry.publish_listen"]),
+    "q0-huge": ("plant.q0=1e300", ["plant.q0", "safety.max_abs_q"]),
+    "ring-huge": ("telemetry.ring_capacity=1000000000000", ["telemetry.ring_capacity"]),
+    "robot-not-a-chunk": ("bus.robot=a/b", ["bus.robot", "'a/b'", "key chunk"]),
+    "listen-garbage": ('bus.zenoh.listen=["garbage"]', ["bus.zenoh.listen", "'garbage'"]),
+    "listen-port-range": ('bus.zenoh.listen=["tcp/127.0.0.1:99999"]', ["bus.zenoh.listen", "1-65535"]),
+    "publish-listen-garbage": ('telemetry.publish_listen=["tcp/:7448"]', ["telemetry.publish_listen"]),
     "config-fifo": (["--config", "{dir}/fifo.toml"], ["fifo.toml", "is a FIFO"]),
     "config-dev-zero": (["--config", "/dev/zero"], ["/dev/zero", "character device"]),
     "config-too-big": (["--config", "{dir}/big.toml"], ["big.toml", "at most 1 MiB"]),
@@ -135,12 +126,6 @@ def _write_inputs(d: Path) -> None:
     (d / "exists.mcap").write_bytes(b"an earlier log\n")
 
 
-def cli(args: list[str], cwd: Path, timeout: float = 60.0) -> subprocess.CompletedProcess:
-    assert RT_CTRL, "the rt-ctrl console script is not installed"
-    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
-    return subprocess.run([RT_CTRL, *args], cwd=cwd, capture_output=True, text=True, timeout=timeout, env=env)
-
-
 @pytest.fixture(scope="module")
 def bad_results(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess, list[str]]]:
     """Run every bad case once, a few at a time (each is a fresh interpreter)."""
@@ -149,9 +134,9 @@ def bad_results(tmp_path_factory) -> dict[str, tuple[subprocess.CompletedProcess
 
     def one(name: str):
         argv, words = BAD[name]
-        argv = [a.replace("{dir}", str(d)) for a in argv]
+        argv = [a.replace("{dir}", str(d)) for a in (["--set", argv] if isinstance(argv, str) else argv)]
         extra = ["--no-log"] if name in NO_LOG else []
-        return name, cli(["sim", "--quiet", *extra, *argv], d), [w.replace("{dir}", str(d)) for w in words]
+        return name, run_cli(["sim", "--quiet", *extra, *argv], d), [w.replace("{dir}", str(d)) for w in words]
 
     with ThreadPoolExecutor(max_workers=4) as ex:
         out = {name: (proc, words) for name, proc, words in ex.map(one, BAD)}
@@ -188,7 +173,7 @@ def test_bad_input_changed_no_file(bad_results) -> None:
 
 
 def test_presets_lists_presets_and_kinds(tmp_path) -> None:
-    proc = cli(["presets"], tmp_path)
+    proc = run_cli(["presets"], tmp_path)
     assert proc.returncode == 0 and proc.stderr == ""
     for name in list(PRESET_HELP) + list(KIND_HELP):
         assert name in proc.stdout
@@ -196,20 +181,8 @@ def test_presets_lists_presets_and_kinds(tmp_path) -> None:
 
 
 def test_cli_set_k_and_burst_run(tmp_path) -> None:
-    proc = cli(
-        [
-            "sim",
-            "--quiet",
-            "--no-log",
-            "--duration",
-            "0.05",
-            "--set",
-            "controller.k=3",
-            "--set",
-            BURST_OK.replace("t0=1.0", "t0=0.01"),
-        ],
-        tmp_path,
-    )
+    proc = run_cli(["sim", "--quiet", "--no-log", "--duration", "0.05", "--set", "controller.k=3",
+                    "--set", burst(t0=0.01)], tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert "Traceback" not in proc.stderr
     assert "50 ticks" in proc.stdout and "singularities: none" in proc.stdout

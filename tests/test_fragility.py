@@ -2,18 +2,12 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
+import fragility
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import fragility  # noqa: E402
-
-from rt_ctrl.config import load_config  # noqa: E402
-from rt_ctrl.sim import build, simulate  # noqa: E402
+from rt_ctrl.config import load_config
+from rt_ctrl.sim import build, simulate
 
 TICKS = 300  # the burst and a little after it: enough to compare, short to run
 

@@ -13,14 +13,13 @@ from __future__ import annotations
 
 import io
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
+import damage_corpus as dc
 import numpy as np
 import pytest
+from _procs import REPO, run_cli
 
 from telemetry import audit, schema
 from telemetry.mcap_read import (
@@ -32,11 +31,6 @@ from telemetry.mcap_read import (
     read_log,
 )
 from telemetry.mcap_sink import McapSink
-
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "tools"))
-
-import damage_corpus as dc  # noqa: E402
 
 HANG_S = 20.0  # the hang guard of every child process (not a speed target)
 
@@ -129,7 +123,7 @@ def test_one_byte_in_the_config_is_caught_by_the_data_section_crc(corpus: dict[s
     assert code == 2 and rep["verdict"] == "damaged" and len(rows) == 2000
     assert rep["recovered_verdict"] == "violated" and any(p.startswith("tracking:") for p in rep["problems"])
     assert rep["verdict_detail"].startswith("data section CRC mismatch (covers the header, the config, rtctrl")
-    assert "all 10 chunks" in rep["verdict_detail"] or f"all {len(corpus['layout'].chunks)} chunks" in err
+    assert f"all {len(corpus['layout'].chunks)} chunks" in rep["verdict_detail"]
     note = rep["recovery"]["damage"][0]["note"]
     assert "every chunk passed its own CRC" in note and "the config" in note
     assert err == f"rt-ctrl audit: {corpus['cases']['f_config_t_f'].path}: damaged: {rep['verdict_detail']}\n"
@@ -206,8 +200,7 @@ def test_a_thousand_bomb_chunks_in_one_child(corpus: dict[str, Any]) -> None:
         assert "Traceback" not in r["stderr"] and r["stderr"].count("\n") == 1, (name, r["stderr"][:300])
     assert "decompression budget of this file spent" in got["results"][1]["stderr"]
     assert got["results"][4]["report"]["ticks"] == 2000  # m_mix: every row
-    if got["hwm_kib"] is not None:
-        assert got["hwm_kib"] <= 512 * 1024
+    assert got["hwm_kib"] is not None and got["hwm_kib"] <= 512 * 1024  # VmHWM: Linux has it
 
 
 @pytest.mark.parametrize("kind", ["paper-case1", "at-rest", "zeros-7"])
@@ -247,11 +240,6 @@ def test_foreign_and_special_files_are_refused_in_one_line(corpus: dict[str, Any
             read_log(corpus["cases"][name].path)
 
 
-def _cli() -> list[str]:
-    exe = shutil.which("rt-ctrl")
-    return [exe] if exe else [sys.executable, "-m", "rt_ctrl.cli"]
-
-
 def test_the_command_line_never_blocks_or_traces_back(corpus: dict[str, Any], tmp_path: Path) -> None:
     cases = corpus["cases"]
     runs = [
@@ -266,7 +254,7 @@ def test_the_command_line_never_blocks_or_traces_back(corpus: dict[str, Any], tm
         (["replay", cases["x_dev_zero"].path, "--rrd", tmp_path / "zero.rrd"], 2, "character device"),
     ]
     for args, code, words in runs:
-        r = subprocess.run([*_cli(), *map(str, args)], capture_output=True, text=True, timeout=HANG_S, cwd=REPO)
+        r = run_cli(args, REPO, timeout=HANG_S)
         assert r.returncode == code, (args, r.stdout[-500:], r.stderr)
         assert "Traceback" not in r.stderr, (args, r.stderr)
         if words:

@@ -2,12 +2,7 @@
 
 from __future__ import annotations
 
-import sys
-from pathlib import Path
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
-
-import robustness as rb  # noqa: E402
+import robustness as rb
 
 
 def test_every_controller_gets_every_axis() -> None:
