@@ -2,30 +2,18 @@
 
 from __future__ import annotations
 
+import gc
+import os
 import time
+
+from _sim_clock import SimTime, rate_clock
 
 from rt_link.rt import RateClock, restore_gc, setup_realtime
 
 
-class SimTime:
-    """A simulated CLOCK_MONOTONIC: sleeping moves it to the wake time, `work` moves it on."""
-
-    def __init__(self, t: int = 10**12) -> None:
-        self.t = t
-
-    def now(self) -> int:
-        return self.t
-
-    def sleep_abs(self, wake_ns: int) -> None:
-        self.t = max(self.t, wake_ns)
-
-    def work(self, ns: int) -> None:
-        self.t += ns
-
-
 def sim_clock(rate_hz: float = 1000.0, stall_periods: int = 5) -> tuple[RateClock, SimTime]:
     s = SimTime()
-    return RateClock(rate_hz, spin_ns=0, stall_periods=stall_periods, now=s.now, sleep_abs=s.sleep_abs), s
+    return rate_clock(rate_hz, s, stall_periods=stall_periods), s
 
 
 def test_deadlines_are_absolute_and_do_not_drift():
@@ -55,58 +43,67 @@ def test_overrun_skips_missed_ticks_without_catch_up():
 def test_a_late_wake_beyond_stall_periods_counts_as_a_stall_not_an_overrun():
     c, s = sim_clock(stall_periods=3)
     t0 = c.start()
-    s.t = t0 + 5 * c.period_ns  # the host "paused" us for 5 periods past the deadline
+    s.now = t0 + 5 * c.period_ns  # the host "paused" us for 5 periods past the deadline
     assert c.wait() == 5 * c.period_ns
     assert c.stalls == 1 and c.overruns == 0
     assert c.advance() == 5 and c.overruns == 1 and c.skipped == 5
     assert c.deadline_ns == t0 + 6 * c.period_ns
-    s.t = t0 + 6 * c.period_ns + 2 * c.period_ns  # 2 periods late: late, but not a stall (limit 3)
+    s.now = t0 + 6 * c.period_ns + 2 * c.period_ns  # 2 periods late: late, but not a stall (limit 3)
     assert c.wait() == 2 * c.period_ns and c.stalls == 1
 
 
 def test_spin_wakes_early_then_spins_to_the_deadline():
-    slept = []
-    s = SimTime()
+    s = SimTime(step=7_000)  # each reading of the clock 7 µs later
+    slept: list[int] = []
 
     def sleep_abs(wake: int) -> None:
         slept.append(wake)
         s.sleep_abs(wake)
 
-    ticks = iter(range(10**12, 10**13, 7_000))  # each reading of the clock 7 µs later
-
-    def now() -> int:
-        s.t = max(s.t, next(ticks))
-        return s.t
-
-    c = RateClock(1000.0, spin_ns=80_000, now=now, sleep_abs=sleep_abs)
-    t0 = c.start(10**12 + 5_000_000)
+    c = RateClock(1000.0, spin_ns=80_000, now=s.read, sleep_abs=sleep_abs)
+    t0 = c.start(s.now + 5_000_000)
     late = c.wait()
-    assert slept == [t0 - 80_000]  # the sleep ends spin_ns early ...
-    assert 0 <= late < 7_000  # ... and the spin reads the clock until the deadline
+    assert slept == [t0 - 80_000]  # one sleep, ending spin_ns early ...
+    # ... then the spin reads the clock until it is past the deadline: t0 - 80 µs + 12 × 7 µs = t0 + 4 µs
+    assert late == 4_000 and s.reads == 2 + 12
 
 
-def test_the_host_clock_wakes_after_the_deadline():
-    c = RateClock(500.0, spin_ns=300_000)
+def test_a_deadline_within_the_spin_is_spun_to_without_a_sleep():
+    s = SimTime(step=7_000)
+    slept: list[int] = []
+    c = RateClock(1000.0, spin_ns=80_000, now=s.read, sleep_abs=slept.append)
+    t0 = c.start(s.now + 50_000)
+    assert c.wait() == 6_000 and slept == []  # read at t0 - 50 µs, t0 - 43 µs, ..., t0 + 6 µs
+    assert s.now == t0 + 13_000  # one reading after the last
+
+
+def test_the_host_clock_and_sleep_never_wake_before_the_deadline():
+    c = RateClock(500.0, spin_ns=300_000)  # the defaults: CLOCK_MONOTONIC and clock_nanosleep(TIMER_ABSTIME)
     c.start()
     for _ in range(20):
         dl = c.deadline_ns
-        assert c.wait() >= 0 and time.monotonic_ns() >= dl
+        late = c.wait()
+        assert 0 <= late <= time.monotonic_ns() - dl  # the lateness is read on the clock of the deadlines
         c.advance()
 
 
 def test_setup_realtime_reports_each_step():
-    r = setup_realtime(priority=None, cpu=0, lock_memory=False, freeze_gc=True)
+    allowed = os.sched_getaffinity(0)
+    cpu = min(allowed)
     try:
-        assert any("CPU 0" in a for a in r.applied) or any("affinity" in x for x in r.refused)
-        assert "gc frozen and disabled" in r.applied
-        rep = r.report()
-        assert rep.startswith("rt setup:")
+        r = setup_realtime(priority=None, cpu=cpu, lock_memory=False, freeze_gc=True)
+        assert r.applied == [f"pinned to CPU {cpu}", "gc frozen and disabled"] and r.refused == []
+        assert os.sched_getaffinity(0) == {cpu}
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        assert r.report() == f"rt setup: pinned to CPU {cpu}, gc frozen and disabled"
     finally:
         restore_gc()
-        import os
-        os.sched_setaffinity(0, range(os.cpu_count() or 1))
+        os.sched_setaffinity(0, allowed)
 
 
 def test_setup_realtime_refusal_is_reported_not_raised():
+    before = os.sched_getaffinity(0)
     r = setup_realtime(cpu=10_000)
-    assert r.refused and "10000" in r.refused[0]
+    assert r.applied == [] and len(r.refused) == 1 and r.refused[0].startswith("CPU affinity 10000: ")
+    assert os.sched_getaffinity(0) == before
+    assert r.report().splitlines() == ["rt setup: nothing applied", f"  refused: {r.refused[0]}"]
