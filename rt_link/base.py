@@ -4,15 +4,23 @@ A port moves two messages: the joint state (plant -> controller) and the torque 
 (controller -> plant). Receiving never blocks the real-time loop (`poll_*` returns the newest
 valid message since the last call, or False); `wait_*` blocks, for lock-step runs. Every
 received frame is checked; a bad one is dropped and counted by kind in `counters`.
+
+`Port` holds what every backend shares (the receive loop, stamping, closing, `with`);
+`ControllerPort` and `PlantPort` name its methods for each side; a backend (rt_link.inproc,
+zenoh_bus, can_bus) implements only its raw receive and send.
 """
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
+import time
+from abc import ABC
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
+
+MAX_WAIT_S = 1e6  # a longer wait is this long (the deadline is an int of ns)
 
 
 class BusError(ConnectionError):
@@ -109,6 +117,8 @@ class CmdMsg:
         self.flags = 0  # controller flags (CTRL_* below)
 
 
+_P = TypeVar("_P", bound="Port")
+
 PLANT_WATCHDOG = 1  # the plant is holding the safe torque: commands stopped
 PLANT_LIMITED = 2  # the actuator limit clipped the last command
 PLANT_STOPPING = 4  # the plant is shutting down
@@ -116,43 +126,122 @@ CTRL_FAULT = 1  # the controller latched a fault; the command is the safe torque
 CTRL_STOPPING = 4  # the controller is shutting down (last command)
 
 
-class ControllerPort(ABC):
+class Port(ABC):
+    """What every port shares: the receive loop, stamping, the counters, closing and `with`.
+
+    A backend implements only its raw side: `_recv_nowait()` (a received frame, or None when nothing
+    is waiting), `_recv_wait(timeout_s)` (block up to timeout_s for one frame; None if none came),
+    `_take(frame, out)` (check, count and, if accepted, load the frame into `out`: True), and
+    `_send_frame(msg)` (encode and send), plus `_release()` for what close() frees. Receiving reads at
+    most len(`_drain`) frames per poll and loads each accepted one, so the newest wins; `counters`
+    counts every frame. `now` (CLOCK_MONOTONIC ns) gives the deadlines of wait and, with
+    `stamp_on_send`, the stamp written into each message sent.
+    """
+
+    counters: Counters
+    _rx: Any  # the receiving direction (its reset() forgets the peer's sequence)
+    role = ""  # "controller" or "plant"
+    stamp_on_send = False
+    now: Callable[[], int] = time.monotonic_ns
+    _drain = range(1)
+    _closed = False
+
+    # -- what a backend implements --------------------------------------------------------------
+
+    def _recv_nowait(self) -> Any:
+        raise NotImplementedError
+
+    def _recv_wait(self, timeout_s: float) -> Any:
+        raise NotImplementedError
+
+    def _take(self, frame: Any, out: Any) -> bool:
+        raise NotImplementedError
+
+    def _send_frame(self, msg: Any) -> None:
+        raise NotImplementedError
+
+    def _release(self) -> None:  # noqa: B027 - optional: a port may hold nothing
+        """Free what the port holds (once, from close())."""
+
+    # -- the shared behaviour -------------------------------------------------------------------
+
+    def _poll(self, out: Any) -> bool:
+        """Newest valid message since the last call into `out`; False if none (never blocks)."""
+        if self._closed:
+            return False
+        got = False
+        recv, take = self._recv_nowait, self._take
+        for _ in self._drain:  # bounded: a flood or a failing interface cannot hold the loop
+            frame = recv()
+            if frame is None:
+                break
+            if take(frame, out):
+                got = True
+        return got
+
+    def _wait(self, out: Any, timeout_s: float) -> bool:
+        """Block until a new valid message arrives (True) or timeout_s passes (False); False once closed."""
+        if self._poll(out):
+            return True
+        if not timeout_s > 0:  # NaN too
+            return False
+        now = self.now
+        deadline = now() + int(min(timeout_s, MAX_WAIT_S) * 1e9)
+        recv, take = self._recv_wait, self._take
+        while not self._closed:
+            left = deadline - now()
+            if left <= 0:
+                return False
+            frame = recv(left * 1e-9)
+            if frame is not None and take(frame, out):
+                self._poll(out)  # anything newer already queued
+                return True
+        return False
+
+    def _send(self, msg: Any) -> None:
+        """Send a message (with stamp_on_send, its stamp_ns is set to now() first)."""
+        if self.stamp_on_send:
+            msg.stamp_ns = self.now()
+        self._send_frame(msg)
+
+    def wait_matching(self, timeout_s: float = 0.0) -> bool:
+        """True once the other side can receive what this port sends (here at once; Zenoh waits for it)."""
+        return True
+
+    def reset(self) -> None:
+        """Forget the peer's sequence and clock pairing (it restarted); counters are kept."""
+        self._rx.reset()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def close(self) -> None:
+        """Release the port (a second call does nothing); a wait in another thread ends, polls return False."""
+        if not self._closed:
+            self._closed = True
+            self._release()
+
+    def __enter__(self: _P) -> _P:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class ControllerPort(Port):
     """The controller's side: receives states, sends commands."""
 
-    counters: Counters
-
-    @abstractmethod
-    def poll_state(self, out: StateMsg) -> bool:
-        """Newest valid state since the last call into `out`; False if none (never blocks)."""
-
-    @abstractmethod
-    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
-        """Block until a new valid state arrives (True) or the timeout passes (False)."""
-
-    @abstractmethod
-    def send_cmd(self, cmd: CmdMsg) -> None:
-        """Send a command."""
-
-    def close(self) -> None:  # noqa: B027 - optional
-        """Release the port."""
+    role = "controller"
+    poll_state = Port._poll  # (out: StateMsg) -> bool
+    wait_state = Port._wait  # (out: StateMsg, timeout_s) -> bool
+    send_cmd = Port._send  # (cmd: CmdMsg) -> None
 
 
-class PlantPort(ABC):
+class PlantPort(Port):
     """The plant's side: receives commands, sends states."""
 
-    counters: Counters
-
-    @abstractmethod
-    def poll_cmd(self, out: CmdMsg) -> bool:
-        """Newest valid command since the last call into `out`; False if none (never blocks)."""
-
-    @abstractmethod
-    def wait_cmd(self, out: CmdMsg, timeout_s: float) -> bool:
-        """Block until a new valid command arrives (True) or the timeout passes (False)."""
-
-    @abstractmethod
-    def send_state(self, state: StateMsg) -> None:
-        """Send a state."""
-
-    def close(self) -> None:  # noqa: B027 - optional
-        """Release the port."""
+    role = "plant"
+    poll_cmd = Port._poll  # (out: CmdMsg) -> bool
+    wait_cmd = Port._wait  # (out: CmdMsg, timeout_s) -> bool
+    send_state = Port._send  # (state: StateMsg) -> None

@@ -247,6 +247,17 @@ class FrameCodec:
                 return "nonfinite"
         return "implausible"
 
+    def load(self, out: Any) -> None:
+        """Copy the last checked frame into `out` (StateCodec: a StateMsg, CmdCodec: a CmdMsg)."""
+        raise NotImplementedError
+
+    def decode_into(self, buf: bytes | bytearray | memoryview, out: Any) -> str | None:
+        """Check `buf` and, if sound, load it into `out`; returns None or the rejection kind."""
+        why = self.check(buf)
+        if why is None:
+            self.load(out)
+        return why
+
     def _misfit(self, buf: bytes | bytearray | memoryview, size: int) -> str:
         """Classify a frame whose length is not ours (only its first bytes are read, nothing is copied)."""
         if size < 4 or bytes(buf[:4]) != self.magic:
@@ -283,21 +294,9 @@ class StateCodec(FrameCodec):
         return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.cmd_seq, msg.t)
 
     def load(self, out: StateMsg) -> None:
-        """Copy the last checked frame into `out`."""
         out.q[...] = self._rx_a
         out.dq[...] = self._rx_b
-        out.seq = self.seq
-        out.stamp_ns = self.stamp_ns
-        out.cmd_seq = self.ref_seq
-        out.t = self.t
-        out.flags = self.flags
-
-    def decode_into(self, buf: bytes | bytearray | memoryview, out: StateMsg) -> str | None:
-        """Check `buf` and, if sound, load it into `out`; returns None or the rejection kind."""
-        why = self.check(buf)
-        if why is None:
-            self.load(out)
-        return why
+        out.seq, out.stamp_ns, out.cmd_seq, out.t, out.flags = self.seq, self.stamp_ns, self.ref_seq, self.t, self.flags
 
 
 class CmdCodec(FrameCodec):
@@ -320,20 +319,9 @@ class CmdCodec(FrameCodec):
         return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.state_seq, msg.t)
 
     def load(self, out: CmdMsg) -> None:
-        """Copy the last checked frame into `out`."""
         out.tau[...] = self._rx_a
-        out.seq = self.seq
-        out.stamp_ns = self.stamp_ns
-        out.state_seq = self.ref_seq
-        out.t = self.t
-        out.flags = self.flags
-
-    def decode_into(self, buf: bytes | bytearray | memoryview, out: CmdMsg) -> str | None:
-        """Check `buf` and, if sound, load it into `out`; returns None or the rejection kind."""
-        why = self.check(buf)
-        if why is None:
-            self.load(out)
-        return why
+        out.seq, out.stamp_ns, out.state_seq = self.seq, self.stamp_ns, self.ref_seq
+        out.t, out.flags = self.t, self.flags
 
 
 class FrameChecker:
@@ -357,12 +345,12 @@ class FrameChecker:
     that agree within stale_ns; late frames never do (a backlog is never adopted). The first frame
     sets base. docs/wire-format.md has the rules and what they do not catch.
 
-    `clock` (CLOCK_MONOTONIC ns by default) is the receiver's now when check() is not given one.
+    `now` (CLOCK_MONOTONIC ns by default) gives the receiver's time when check() is not given one.
     """
 
     def __init__(self, n: int, stale_ns: int | None = None, counters: Counters | None = None,
                  policy: FramePolicy | None = None, resync_ns: int | None = None,
-                 clock: Callable[[], int] | None = None) -> None:
+                 now: Callable[[], int] | None = None) -> None:
         self.n = n
         self.policy = FramePolicy() if policy is None else policy
         self.max_jump = self.policy.max_seq_jump
@@ -371,7 +359,7 @@ class FrameChecker:
             resync_ns = max(RESYNC_NS, self.stale_ns or 0)
         self.resync_ns = int(resync_ns)
         self._step = 0 if self.stale_ns is None else self.stale_ns // BASE_STEP_DIV
-        self.clock: Callable[[], int] = time.monotonic_ns if clock is None else clock
+        self.now: Callable[[], int] = time.monotonic_ns if now is None else now
         self.counters = Counters() if counters is None else counters
         self._rejected = self.counters.rejected
         self.resyncs = 0  # re-anchorings after a silence (also in counters.resyncs)
@@ -386,7 +374,7 @@ class FrameChecker:
     def check(self, seq: int, stamp_ns: int, now_ns: int | None = None) -> str | None:
         """Apply the rules to a structurally sound frame; None = accepted (and counted)."""
         if now_ns is None:
-            now_ns = self.clock()
+            now_ns = self.now()
         d = now_ns - stamp_ns
         stale = self.stale_ns
         base = self.base_ns
@@ -483,3 +471,14 @@ class Receiver:
             return False
         self.checker.reject(why)
         return False
+
+    def reset(self) -> None:
+        """Forget the peer's sequence and clock pairing (FrameChecker.reset)."""
+        self.checker.reset()
+
+
+def link_codecs(role: str, n: int, policy: FramePolicy | None = None, stale_ns: int | None = None,
+                now: Callable[[], int] | None = None) -> tuple[StateCodec | CmdCodec, Receiver]:
+    """One side's (encoder, receiver): the controller sends commands and receives states, the plant the reverse."""
+    tx, rx = (CmdCodec, StateCodec) if role == "controller" else (StateCodec, CmdCodec)
+    return tx(n, policy), Receiver(rx(n, policy), FrameChecker(n, stale_ns, policy=policy, now=now))

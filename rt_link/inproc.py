@@ -8,10 +8,10 @@ in another thread and lets wait_* block; lock-step in one thread works too (send
 from __future__ import annotations
 
 import threading
-import time
+from collections.abc import Callable
 
-from rt_link.base import CmdMsg, ControllerPort, Counters, FramePolicy, PlantPort, StateMsg
-from rt_link.codec import CmdCodec, FrameChecker, Receiver, StateCodec
+from rt_link.base import CmdMsg, ControllerPort, FramePolicy, PlantPort, Port, StateMsg
+from rt_link.codec import CmdCodec, Receiver, StateCodec, link_codecs
 
 
 class _Slot:
@@ -28,9 +28,14 @@ class _Slot:
             self.version += 1
             self.cond.notify_all()
 
+    def wake(self) -> None:
+        """End a wait on this slot (it sees no new frame and looks again whether its port was closed)."""
+        with self.cond:
+            self.cond.notify_all()
+
 
 class _End:
-    """Receiving end of one slot: copies out the newest frame, then checks it."""
+    """Receiving end of one slot: copies out the newest frame for its receiver to check."""
 
     def __init__(self, slot: _Slot, rx: Receiver) -> None:
         self.slot = slot
@@ -38,7 +43,7 @@ class _End:
         self.copy = bytearray(len(slot.buf))
         self.seen = 0
 
-    def _take(self, out: StateMsg | CmdMsg) -> bool:
+    def _take(self) -> bool:
         """True when a new frame of our length was copied out; a frame of another length (injected) is
         checked and counted in place, from its first bytes only, and never copied."""
         # caller holds slot.cond
@@ -47,98 +52,76 @@ class _End:
             return False
         self.seen = slot.version
         if len(slot.buf) != len(self.copy):
-            self.rx.feed(slot.buf, out)  # never accepted: the length is not a frame's
+            self.rx.feed(slot.buf, None)  # type: ignore[arg-type]  # never accepted: the length is not a frame's
             return False
         self.copy[:] = slot.buf
         return True
 
-    def poll(self, out: StateMsg | CmdMsg) -> bool:
+    def recv_nowait(self) -> bytearray | None:
         with self.slot.cond:
-            fresh = self._take(out)
-        return fresh and self.rx.feed(self.copy, out)
+            return self.copy if self._take() else None
 
-    def wait(self, out: StateMsg | CmdMsg, timeout_s: float) -> bool:
-        deadline = time.monotonic() + timeout_s
+    def recv_wait(self, timeout_s: float) -> bytearray | None:
         cond = self.slot.cond
-        while True:
-            with cond:
-                while not self._take(out):
-                    left = deadline - time.monotonic()
-                    if left <= 0 or not cond.wait(left):
-                        if not self._take(out):
-                            return False
-                        break
-            if self.rx.feed(self.copy, out):
-                return True
+        with cond:
+            if not self._take():
+                cond.wait(timeout_s)
+                if not self._take():
+                    return None
+            return self.copy
 
 
-class InprocControllerPort(ControllerPort):
+class _InprocPort(Port):
+    """One end of an in-process link: sends into `tx`, receives from `rx`."""
+
+    def __init__(self, n: int, tx: _Slot, rx: _Slot, stale_ns: int | None, policy: FramePolicy | None = None,
+                 now: Callable[[], int] | None = None) -> None:
+        self.n = n
+        if now is not None:
+            self.now = now
+        self.codec, receiver = link_codecs(self.role, n, policy, stale_ns, self.now)
+        self._tx = tx
+        self._end = _End(rx, receiver)
+        self._rx = receiver
+        self.counters = receiver.counters
+        self.stamp_on_send = True  # write now() into the message's stamp_ns at send
+
+    def _recv_nowait(self) -> bytearray | None:
+        return self._end.recv_nowait()
+
+    def _recv_wait(self, timeout_s: float) -> bytearray | None:
+        return self._end.recv_wait(timeout_s)
+
+    def _take(self, frame: bytearray, out: StateMsg | CmdMsg) -> bool:
+        return self._rx.feed(frame, out)
+
+    def _send_frame(self, msg: StateMsg | CmdMsg) -> None:
+        self._tx.put(self.codec.encode(msg))  # type: ignore[arg-type]
+
+    def _release(self) -> None:
+        self._end.slot.wake()
+
+    def inject(self, frame: bytes | bytearray) -> None:
+        """Put raw bytes on the incoming slot, as if the other end sent them (tests)."""
+        self._end.slot.put(frame)
+
+
+class InprocControllerPort(_InprocPort, ControllerPort):
     """Controller side of an in-process link."""
 
-    def __init__(self, n: int, tx: _Slot, rx: _Slot, stale_ns: int | None, policy: FramePolicy | None = None) -> None:
-        self.n = n
-        self.codec = CmdCodec(n, policy)
-        self._tx = tx
-        self._end = _End(rx, Receiver(StateCodec(n, policy), FrameChecker(n, stale_ns, policy=policy)))
-        self.counters: Counters = self._end.rx.counters
-        self.stamp_on_send = True  # write CLOCK_MONOTONIC into cmd.stamp_ns at send
 
-    def poll_state(self, out: StateMsg) -> bool:
-        return self._end.poll(out)
-
-    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
-        return self._end.wait(out, timeout_s)
-
-    def send_cmd(self, cmd: CmdMsg) -> None:
-        if self.stamp_on_send:
-            cmd.stamp_ns = time.monotonic_ns()
-        self._tx.put(self.codec.encode(cmd))
-
-    def wait_matching(self, timeout_s: float = 0.0) -> bool:
-        """Always True: the other end exists from the start."""
-        return True
-
-    def inject(self, frame: bytes | bytearray) -> None:
-        """Put raw bytes on the incoming (state) slot, as if the plant sent them (tests)."""
-        self._end.slot.put(frame)
-
-
-class InprocPlantPort(PlantPort):
+class InprocPlantPort(_InprocPort, PlantPort):
     """Plant side of an in-process link."""
 
-    def __init__(self, n: int, tx: _Slot, rx: _Slot, stale_ns: int | None, policy: FramePolicy | None = None) -> None:
-        self.n = n
-        self.codec = StateCodec(n, policy)
-        self._tx = tx
-        self._end = _End(rx, Receiver(CmdCodec(n, policy), FrameChecker(n, stale_ns, policy=policy)))
-        self.counters: Counters = self._end.rx.counters
-        self.stamp_on_send = True  # write CLOCK_MONOTONIC into state.stamp_ns at send
 
-    def poll_cmd(self, out: CmdMsg) -> bool:
-        return self._end.poll(out)
+def inproc_pair(n: int, policy: FramePolicy | None = None, stale_ns: int | None = None,
+                now: Callable[[], int] | None = None) -> tuple[InprocControllerPort, InprocPlantPort]:
+    """A connected (controller port, plant port) pair for n joints; both ends use `policy` (None: the defaults).
 
-    def wait_cmd(self, out: CmdMsg, timeout_s: float) -> bool:
-        return self._end.wait(out, timeout_s)
-
-    def send_state(self, state: StateMsg) -> None:
-        if self.stamp_on_send:
-            state.stamp_ns = time.monotonic_ns()
-        self._tx.put(self.codec.encode(state))
-
-    def wait_matching(self, timeout_s: float = 0.0) -> bool:
-        """Always True: the other end exists from the start."""
-        return True
-
-    def inject(self, frame: bytes | bytearray) -> None:
-        """Put raw bytes on the incoming (command) slot, as if the controller sent them (tests)."""
-        self._end.slot.put(frame)
-
-
-def inproc_pair(n: int, policy: FramePolicy | None = None,
-                stale_ns: int | None = None) -> tuple[InprocControllerPort, InprocPlantPort]:
-    """A connected (controller port, plant port) pair for n joints; both ends use `policy` (None: the defaults)."""
+    `now` (CLOCK_MONOTONIC ns by default): both ends' clock, for the stamps they send and the ages they check.
+    """
     policy = FramePolicy() if policy is None else policy
     state = _Slot(StateCodec(n).size)
     cmd = _Slot(CmdCodec(n).size)
-    return (InprocControllerPort(n, cmd, state, stale_ns, policy),
-            InprocPlantPort(n, state, cmd, stale_ns, policy))
+    return (InprocControllerPort(n, cmd, state, stale_ns, policy, now),
+            InprocPlantPort(n, state, cmd, stale_ns, policy, now))

@@ -35,6 +35,7 @@ import _hostnet  # noqa: E402
 from _hostnet import NetnsUnavailableError, ip  # noqa: E402, F401 - for the tests
 
 from rt_link import can_bus as cb  # noqa: E402
+from rt_link import can_wire as cw  # noqa: E402
 from rt_link.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, FramePolicy, StateMsg
 
 # --- helpers for the tests that start these peers ---------------------------------------------------
@@ -219,11 +220,11 @@ def run_plant(a: argparse.Namespace) -> dict:
 
 def valid_frame(aid: int) -> bytes:
     """A frame with a correct CRC for `aid` (cycle counter 3)."""
-    if aid in (cb.ID_STATE_HEAD, cb.ID_CMD_HEAD):
-        return cb.pack_head(aid, 3, 0, 0, 0)
-    if cb.ID_STATE_J0 <= aid < cb.ID_STATE_J0 + cb.MAX_JOINTS:
-        return cb.pack_state_joint(aid, 3, aid - cb.ID_STATE_J0, 1, 2)
-    return cb.pack_cmd_joint(aid, 3, aid - cb.ID_CMD_J0, 1)
+    if aid in (cw.ID_STATE_HEAD, cw.ID_CMD_HEAD):
+        return cw.pack_head(aid, 3, 0, 0, 0)
+    if cw.ID_STATE_J0 <= aid < cw.ID_STATE_J0 + cw.MAX_JOINTS:
+        return cw.pack_state_joint(aid, 3, aid - cw.ID_STATE_J0, 1, 2)
+    return cw.pack_cmd_joint(aid, 3, aid - cw.ID_CMD_J0, 1)
 
 
 def run_garbage(a: argparse.Namespace) -> dict:
@@ -235,7 +236,7 @@ def run_garbage(a: argparse.Namespace) -> dict:
     emit({"ready": True})
     sys.stdin.readline()
     sent = {"corrupt": 0, "short": 0, "foreign": 0, "joints": 0, "undecodable": 0}
-    ids = (cb.ID_STATE_HEAD, cb.ID_STATE_J0, cb.ID_STATE_J0 + 1, cb.ID_CMD_HEAD, cb.ID_CMD_J0, cb.ID_CMD_J0 + 1)
+    ids = (cw.ID_STATE_HEAD, cw.ID_STATE_J0, cw.ID_STATE_J0 + 1, cw.ID_CMD_HEAD, cw.ID_CMD_J0, cw.ID_CMD_J0 + 1)
     end = time.monotonic() + a.seconds
     k = 0
     try:
@@ -247,10 +248,10 @@ def run_garbage(a: argparse.Namespace) -> dict:
                 ("corrupt", can.Message(arbitration_id=aid, data=bad, is_extended_id=False)),
                 ("short", can.Message(arbitration_id=aid, data=good[:5], is_extended_id=False)),
                 ("foreign", can.Message(arbitration_id=0x7E0 + k % 8, data=bytes(8), is_extended_id=False)),
-                ("joints", can.Message(arbitration_id=cb.ID_STATE_J0 + 6, is_extended_id=False,
-                                       data=cb.pack_state_joint(cb.ID_STATE_J0 + 6, 3, 6, 0, 0))),
-                ("joints", can.Message(arbitration_id=cb.ID_CMD_J0 + 6, is_extended_id=False,
-                                       data=cb.pack_cmd_joint(cb.ID_CMD_J0 + 6, 3, 6, 0))),
+                ("joints", can.Message(arbitration_id=cw.ID_STATE_J0 + 6, is_extended_id=False,
+                                       data=cw.pack_state_joint(cw.ID_STATE_J0 + 6, 3, 6, 0, 0))),
+                ("joints", can.Message(arbitration_id=cw.ID_CMD_J0 + 6, is_extended_id=False,
+                                       data=cw.pack_cmd_joint(cw.ID_CMD_J0 + 6, 3, 6, 0))),
             ]
             for kind, m in frames:
                 bus.send(m)
@@ -267,7 +268,7 @@ def run_garbage(a: argparse.Namespace) -> dict:
     return {"role": "garbage", "sent": sent}
 
 
-SEC_IDS = {cb.ID_STATE_SEC64: "state", cb.ID_CMD_SEC64: "cmd"}
+SEC_IDS = {cw.ID_STATE_SEC64: "state", cw.ID_CMD_SEC64: "cmd"}
 
 
 def forged_secured(kind: str, seq: int, flags: int = 0, values: float = 0.5, fv_shift_us: int = 0,
@@ -288,7 +289,7 @@ def run_attack(a: argparse.Namespace) -> dict:
     own: set[bytes] = set()  # what we sent ourselves (udp_multicast loops it back to us)
     latest: dict[str, bytes] = {}  # the newest authentic frame seen per direction
     old: dict[str, list[tuple[float, bytes]]] = {"state": [], "cmd": []}  # authentic frames to replay when stale
-    ids = {"state": cb.ID_STATE_SEC64, "cmd": cb.ID_CMD_SEC64}
+    ids = {"state": cw.ID_STATE_SEC64, "cmd": cw.ID_CMD_SEC64}
     stop_flag = {"state": PLANT_STOPPING, "cmd": CTRL_STOPPING}
 
     def send(kind: str, aid: int, data: bytes, counted_as: str | None) -> None:
@@ -304,7 +305,7 @@ def run_attack(a: argparse.Namespace) -> dict:
                 return
             kind = SEC_IDS.get(m.arbitration_id)
             data = bytes(m.data)
-            if kind is not None and data not in own and len(data) == cb.FD_LEN:
+            if kind is not None and data not in own and len(data) == cw.FD_LEN:
                 latest[kind] = data
                 if len(old[kind]) < 20:
                     old[kind].append((time.monotonic(), data))
@@ -327,8 +328,8 @@ def run_attack(a: argparse.Namespace) -> dict:
             plain = cb._Tx(kind, 2, fd=True, run_id=a.run_id).encode(k, 0.0, -1, stop_flag[kind], [0.1, 0.1],
                                                                       [0.0, 0.0] if kind == "state" else None, 0)[0]
             send(kind, plain.arbitration_id, bytes(plain.data), "auth")
-            head = cb.ID_STATE_HEAD if kind == "state" else cb.ID_CMD_HEAD
-            msg = can.Message(arbitration_id=head, data=cb.pack_head(head, k, 0, 0, stop_flag[kind], a.run_id),
+            head = cw.ID_STATE_HEAD if kind == "state" else cw.ID_CMD_HEAD
+            msg = can.Message(arbitration_id=head, data=cw.pack_head(head, k, 0, 0, stop_flag[kind], a.run_id),
                               is_extended_id=False)
             bus.send(msg)
             want[kind]["auth"] += 1
@@ -362,7 +363,7 @@ def run_leakcheck(a: argparse.Namespace) -> dict:
     rx = cb.open_bus(config(a))
     try:
         for i in range(a.rounds):
-            tx.send(can.Message(arbitration_id=cb.ID_STATE_HEAD, data=bytes(8), is_extended_id=False))
+            tx.send(can.Message(arbitration_id=cw.ID_STATE_HEAD, data=bytes(8), is_extended_id=False))
             if i % 50 == 0:
                 time.sleep(0.001)
         got = 0
@@ -391,7 +392,7 @@ def main() -> int:
     ap.add_argument("--dev", default="veth0")
     ap.add_argument("--run-id", type=int, default=0)
     ap.add_argument("--secoc-key", default="", help="key file: SecOC on (needs --fd)")
-    ap.add_argument("--secoc-window-ms", type=float, default=cb.SECOC_WINDOW_MS)
+    ap.add_argument("--secoc-window-ms", type=float, default=cw.SECOC_WINDOW_MS)
     ap.add_argument("--until-stdin", action="store_true", help="plant: go on past --rounds until a line on stdin")
     a = ap.parse_args()
     res = {"ctrl": run_ctrl, "plant": run_plant, "garbage": run_garbage, "attack": run_attack,

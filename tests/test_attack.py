@@ -25,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 import attack  # noqa: E402
 
 from rt_link import can_bus as cb  # noqa: E402
+from rt_link import can_wire as cw  # noqa: E402
 from rt_link.base import CmdMsg, FramePolicy, StateMsg  # noqa: E402
 from rt_link.codec import CmdCodec, FrameChecker, Receiver, StateCodec  # noqa: E402
 
@@ -114,7 +115,7 @@ def _can_counts(cls: str, kind: str, secoc: bool) -> tuple[dict[str, int], attac
     wall = [1_700_000_000 * 10**9]
     tx = cb._Tx(kind, N, fd=True, run_id=RUN_ID, key=key, clock=lambda: wall[0])
     back = cb._Tx("cmd" if kind == "state" else "state", N, fd=True, run_id=RUN_ID, key=key)
-    rx = cb._Rx(kind, N, 10**8, True, 10**9, back, POLICY, key)
+    rx = cw.Decoder(kind, N, 10**8, True, 10**9, back, POLICY, key)
     out: Any = StateMsg(N) if kind == "state" else CmdMsg(N)
     lay = attack._can_layout()
     sniff = attack.Sniff()
@@ -164,7 +165,7 @@ def test_a_forged_fd_crc_is_the_one_the_run_would_compute() -> None:
     forged = attack.CanForge(N, lay).make("state", base, seq=9, stamp=T0 + 5, vals=[1.5, 2.5, 3.5, 4.5])
     assert forged[4:] != bytes(m.data)[4:]
     body = forged[4:]
-    want = zlib.crc32(body, zlib.crc32(cb._id_prefix(cb.ID_STATE_FD64, RUN_ID)))  # what the receiver checks
+    want = zlib.crc32(body, zlib.crc32(cw._id_prefix(cw.ID_STATE_FD64, RUN_ID)))  # what the receiver checks
     assert struct.unpack_from("<I", forged)[0] == want
 
 

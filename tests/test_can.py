@@ -22,6 +22,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from rt_link import can_bus as cb
+from rt_link import can_wire as cw
 from rt_link.base import (
     PLANT_LIMITED,
     REJECT_KINDS,
@@ -62,99 +63,99 @@ def _crc8_bitwise(data: bytes) -> int:
 
 
 def test_crc8_is_sae_j1850():
-    assert cb.crc8_sae_j1850(b"123456789") == 0x4B == _crc8_bitwise(b"123456789")  # the catalogued check value
-    assert cb.crc8_sae_j1850(b"") == 0x00
+    assert cw.crc8_sae_j1850(b"123456789") == 0x4B == _crc8_bitwise(b"123456789")  # the catalogued check value
+    assert cw.crc8_sae_j1850(b"") == 0x00
 
 
 def test_classic_crc_covers_data_id_and_run_id():
     """Byte 0 = CRC-8 over the data ID (version 2 | CAN ID), the 64-bit run id, then bytes 1..7."""
     for run_id in (0, 1, 2**63 - 1, int(rng.integers(1, 2**63))):
-        for aid, frame in ((cb.ID_STATE_HEAD, cb.pack_head(cb.ID_STATE_HEAD, 77, 123456, 9, 3, run_id)),
-                           (cb.ID_STATE_J0 + 1, cb.pack_state_joint(cb.ID_STATE_J0 + 1, 5, 1, -3, 4, run_id)),
-                           (cb.ID_CMD_J0, cb.pack_cmd_joint(cb.ID_CMD_J0, 5, 0, 1000, run_id))):
+        for aid, frame in ((cw.ID_STATE_HEAD, cw.pack_head(cw.ID_STATE_HEAD, 77, 123456, 9, 3, run_id)),
+                           (cw.ID_STATE_J0 + 1, cw.pack_state_joint(cw.ID_STATE_J0 + 1, 5, 1, -3, 4, run_id)),
+                           (cw.ID_CMD_J0, cw.pack_cmd_joint(cw.ID_CMD_J0, 5, 0, 1000, run_id))):
             prefix = (0x1000 | aid).to_bytes(2, "little") + run_id.to_bytes(8, "little")
             assert frame[0] == _crc8_bitwise(prefix + frame[1:])
-    assert cb.data_id(0x181) == 0x1181 and cb.WIRE_VERSION == 2
+    assert cw.data_id(0x181) == 0x1181 and cw.WIRE_VERSION == 2
 
 
 def test_dbc_describes_every_frame_the_codec_uses(db):
     ids = {m.frame_id: m for m in db.messages}
-    for head in (cb.ID_CMD_HEAD, cb.ID_STATE_HEAD):
+    for head in (cw.ID_CMD_HEAD, cw.ID_STATE_HEAD):
         m = ids[head]
         assert (m.length, m.is_fd) == (8, False)
         lay = {s.name: (s.start, s.length, s.is_signed) for s in m.signals}
         assert lay == {"CRC": (0, 8, False), "Seq": (8, 12, False), "Flags": (20, 4, False),
                        "TimeUs": (24, 32, False), "Ack": (56, 8, False)}
-    for j in range(cb.MAX_JOINTS):
-        s = {x.name: x for x in ids[cb.ID_STATE_J0 + j].signals}
-        assert (s["Q"].start, s["Q"].length, s["Q"].is_signed, s["Q"].scale) == (16, 24, True, cb.Q_SCALE)
-        assert (s["DQ"].start, s["DQ"].length, s["DQ"].is_signed, s["DQ"].scale) == (40, 24, True, cb.DQ_SCALE)
-        assert s["Q"].choices[cb.Q_NAN] == "NotANumber"
-        c = {x.name: x for x in ids[cb.ID_CMD_J0 + j].signals}
-        assert (c["Tau"].start, c["Tau"].length, c["Tau"].is_signed, c["Tau"].scale) == (16, 32, True, cb.TAU_SCALE)
+    for j in range(cw.MAX_JOINTS):
+        s = {x.name: x for x in ids[cw.ID_STATE_J0 + j].signals}
+        assert (s["Q"].start, s["Q"].length, s["Q"].is_signed, s["Q"].scale) == (16, 24, True, cw.Q_SCALE)
+        assert (s["DQ"].start, s["DQ"].length, s["DQ"].is_signed, s["DQ"].scale) == (40, 24, True, cw.DQ_SCALE)
+        assert s["Q"].choices[cw.Q_NAN] == "NotANumber"
+        c = {x.name: x for x in ids[cw.ID_CMD_J0 + j].signals}
+        assert (c["Tau"].start, c["Tau"].length, c["Tau"].is_signed, c["Tau"].scale) == (16, 32, True, cw.TAU_SCALE)
         for sig in (s, c):
             assert (sig["CRC"].start, sig["Counter"].start, sig["Joint"].start) == (0, 8, 12)
-    for fid in (cb.ID_CMD_FD64, cb.ID_CMD_FD32, cb.ID_STATE_FD64, cb.ID_STATE_FD32):
+    for fid in (cw.ID_CMD_FD64, cw.ID_CMD_FD32, cw.ID_STATE_FD64, cw.ID_STATE_FD32):
         assert (ids[fid].length, ids[fid].is_fd) == (64, True)
         s = {x.name: (x.start, x.length) for x in ids[fid].signals}
         assert (s["CRC"], s["Version"], s["Joints"], s["Flags"], s["RunTag"], s["Seq"], s["StampNs"]) == (
             (0, 32), (32, 8), (40, 8), (48, 8), (56, 8), (64, 32), (128, 64))
-    for fid in (cb.ID_CMD_SEC64, cb.ID_CMD_SEC32, cb.ID_STATE_SEC64, cb.ID_STATE_SEC32):
+    for fid in (cw.ID_CMD_SEC64, cw.ID_CMD_SEC32, cw.ID_STATE_SEC64, cw.ID_STATE_SEC32):
         assert (ids[fid].length, ids[fid].is_fd) == (64, True)
         s = {x.name: (x.start, x.length) for x in ids[fid].signals}
         assert (s["Version"], s["Seq"], s["Ack"], s["Time"]) == ((0, 8), (32, 32), (64, 32), (96, 64))
-        assert s["FreshnessValue"] == (8 * cb.SEC_FV_OFF, cb.SEC_FV_BITS)
-        assert s["MAC"] == (8 * cb.SEC_MAC_OFF, 8 * cb.SEC_MAC_LEN)
-    assert len(ids) == 2 * (1 + cb.MAX_JOINTS + 2 + 2)
+        assert s["FreshnessValue"] == (8 * cw.SEC_FV_OFF, cw.SEC_FV_BITS)
+        assert s["MAC"] == (8 * cw.SEC_MAC_OFF, 8 * cw.SEC_MAC_LEN)
+    assert len(ids) == 2 * (1 + cw.MAX_JOINTS + 2 + 2)
 
 
 def test_classic_codec_matches_cantools_bit_for_bit(db):
-    mh = db.get_message_by_frame_id(cb.ID_STATE_HEAD)
-    ms = db.get_message_by_frame_id(cb.ID_STATE_J0 + 1)
-    mc = db.get_message_by_frame_id(cb.ID_CMD_J0 + 3)
+    mh = db.get_message_by_frame_id(cw.ID_STATE_HEAD)
+    ms = db.get_message_by_frame_id(cw.ID_STATE_J0 + 1)
+    mc = db.get_message_by_frame_id(cw.ID_CMD_J0 + 3)
     for _ in range(2000):
         seq, t_us, ack, flags = (int(rng.integers(0, 1 << 40)), int(rng.integers(0, 1 << 33)),
                                  int(rng.integers(0, 1 << 20)), int(rng.integers(0, 16)))
-        ours = cb.pack_head(cb.ID_STATE_HEAD, seq, t_us, ack, flags)
+        ours = cw.pack_head(cw.ID_STATE_HEAD, seq, t_us, ack, flags)
         theirs = mh.encode({"CRC": ours[0], "Seq": seq & 0xFFF, "Flags": flags, "TimeUs": t_us % 2**32,
                             "Ack": ack & 0xFF})
         assert ours == theirs
         assert mh.decode(ours) == {"CRC": ours[0], "Seq": seq & 0xFFF, "Flags": flags, "TimeUs": t_us % 2**32,
                                    "Ack": ack & 0xFF}
-        q, dq, tau = rng.uniform(-cb.Q_MAX, cb.Q_MAX), rng.uniform(-cb.DQ_MAX, cb.DQ_MAX), rng.uniform(-1e4, 1e4)
+        q, dq, tau = rng.uniform(-cw.Q_MAX, cw.Q_MAX), rng.uniform(-cw.DQ_MAX, cw.DQ_MAX), rng.uniform(-1e4, 1e4)
         ctr = seq & 0xF
-        qr, _ = cb._quantise(q, 1 / cb.Q_SCALE, cb.Q_RAW_MAX, cb.Q_NAN)
-        dr, _ = cb._quantise(dq, 1 / cb.DQ_SCALE, cb.DQ_RAW_MAX, cb.DQ_NAN)
-        tr, _ = cb._quantise(tau, 1 / cb.TAU_SCALE, cb.TAU_RAW_MAX, cb.TAU_NAN)
-        ours = cb.pack_state_joint(ms.frame_id, ctr, 1, qr, dr)
+        qr, _ = cw._quantise(q, 1 / cw.Q_SCALE, cw.Q_RAW_MAX, cw.Q_NAN)
+        dr, _ = cw._quantise(dq, 1 / cw.DQ_SCALE, cw.DQ_RAW_MAX, cw.DQ_NAN)
+        tr, _ = cw._quantise(tau, 1 / cw.TAU_SCALE, cw.TAU_RAW_MAX, cw.TAU_NAN)
+        ours = cw.pack_state_joint(ms.frame_id, ctr, 1, qr, dr)
         theirs = ms.encode({"CRC": ours[0], "Counter": ctr, "Joint": 1, "Q": q, "DQ": dq})  # physical, strict
         assert ours == theirs
         dec = ms.decode(ours, decode_choices=False)
-        _, c2, j2, qr2, dr2 = cb.unpack_state_joint(ours)
+        _, c2, j2, qr2, dr2 = cw.unpack_state_joint(ours)
         assert (c2, j2) == (dec["Counter"], dec["Joint"]) == (ctr, 1)
-        assert qr2 * cb.Q_SCALE == dec["Q"] and dr2 * cb.DQ_SCALE == dec["DQ"]
-        ours = cb.pack_cmd_joint(mc.frame_id, ctr, 3, tr)
+        assert qr2 * cw.Q_SCALE == dec["Q"] and dr2 * cw.DQ_SCALE == dec["DQ"]
+        ours = cw.pack_cmd_joint(mc.frame_id, ctr, 3, tr)
         assert ours == mc.encode({"CRC": ours[0], "Counter": ctr, "Joint": 3, "Tau": tau, "Reserved": 0})
-        assert cb.unpack_cmd_joint(ours)[3] * cb.TAU_SCALE == mc.decode(ours)["Tau"]
+        assert cw.unpack_cmd_joint(ours)[3] * cw.TAU_SCALE == mc.decode(ours)["Tau"]
     # and our decoder on arbitrary bytes agrees with cantools' raw decoding
     for _ in range(2000):
         data = rng.bytes(8)
         raw = ms.decode(data, scaling=False, decode_choices=False)
-        assert cb.unpack_state_joint(data) == (raw["CRC"], raw["Counter"], raw["Joint"], raw["Q"], raw["DQ"])
+        assert cw.unpack_state_joint(data) == (raw["CRC"], raw["Counter"], raw["Joint"], raw["Q"], raw["DQ"])
         raw = mc.decode(data, scaling=False, decode_choices=False)
-        assert cb.unpack_cmd_joint(data) == (raw["CRC"], raw["Counter"], raw["Joint"], raw["Tau"])
+        assert cw.unpack_cmd_joint(data) == (raw["CRC"], raw["Counter"], raw["Joint"], raw["Tau"])
         raw = mh.decode(data, scaling=False)
-        assert cb.unpack_head(data) == (raw["CRC"], raw["Seq"], raw["Flags"], raw["TimeUs"], raw["Ack"])
+        assert cw.unpack_head(data) == (raw["CRC"], raw["Seq"], raw["Flags"], raw["TimeUs"], raw["Ack"])
 
 
-@pytest.mark.parametrize(("kind", "n", "fid"), [("state", 2, cb.ID_STATE_FD64), ("state", 4, cb.ID_STATE_FD32),
-                                                ("cmd", 4, cb.ID_CMD_FD64), ("cmd", 8, cb.ID_CMD_FD32)])
+@pytest.mark.parametrize(("kind", "n", "fid"), [("state", 2, cw.ID_STATE_FD64), ("state", 4, cw.ID_STATE_FD32),
+                                                ("cmd", 4, cw.ID_CMD_FD64), ("cmd", 8, cw.ID_CMD_FD32)])
 def test_fd_codec_matches_cantools(db, kind, n, fid):
     m = db.get_message_by_frame_id(fid)
     run_id = int(rng.integers(1, 2**63))
     tx = cb._Tx(kind, n, fd=True, run_id=run_id)
     assert tx.fd_id == fid
-    f32 = fid in (cb.ID_STATE_FD32, cb.ID_CMD_FD32)
+    f32 = fid in (cw.ID_STATE_FD32, cw.ID_CMD_FD32)
     for _ in range(300):
         a, b = rng.normal(0, 10, n), rng.normal(0, 10, n)
         seq, ack = int(rng.integers(0, 2**32)), int(rng.integers(0, 2**32 - 1))
@@ -162,10 +163,10 @@ def test_fd_codec_matches_cantools(db, kind, n, fid):
         data = bytes(tx.encode(seq, t, ack, 5, a, b if kind == "state" else None, stamp)[0].data)
         dec = m.decode(data)
         assert (dec["Version"], dec["Joints"], dec["Flags"], dec["Seq"], dec["Ack"], dec["StampNs"], dec["Time"]) == (
-            cb.WIRE_VERSION, n, 5, seq, ack, stamp, t)
-        assert dec["RunTag"] == cb.run_tag(run_id)
+            cw.WIRE_VERSION, n, 5, seq, ack, stamp, t)
+        assert dec["RunTag"] == cw.run_tag(run_id)
         # the CRC covers the data ID and the run id, neither of which is sent
-        prefix = ((cb.WIRE_VERSION << 11) | fid).to_bytes(2, "little") + run_id.to_bytes(8, "little")
+        prefix = ((cw.WIRE_VERSION << 11) | fid).to_bytes(2, "little") + run_id.to_bytes(8, "little")
         assert dec["CRC"] == zlib.crc32(prefix + data[4:])
         slots = len([s for s in m.signals if s.name.startswith(("Q", "Tau"))])
         names = ([f"Q{k}" for k in range(n)] + [f"DQ{k}" for k in range(n)]) if kind == "state" else [
@@ -179,19 +180,19 @@ def test_fd_codec_matches_cantools(db, kind, n, fid):
 
 def test_resolution_and_saturation():
     """Quantisation error is at most half an LSB in range; out of range saturates and is counted."""
-    for scale, raw_max, nan in ((cb.Q_SCALE, cb.Q_RAW_MAX, cb.Q_NAN), (cb.DQ_SCALE, cb.DQ_RAW_MAX, cb.DQ_NAN),
-                                (cb.TAU_SCALE, cb.TAU_RAW_MAX, cb.TAU_NAN)):
+    for scale, raw_max, nan in ((cw.Q_SCALE, cw.Q_RAW_MAX, cw.Q_NAN), (cw.DQ_SCALE, cw.DQ_RAW_MAX, cw.DQ_NAN),
+                                (cw.TAU_SCALE, cw.TAU_RAW_MAX, cw.TAU_NAN)):
         x = rng.uniform(-raw_max * scale, raw_max * scale, 20000)
-        err = [abs(cb._quantise(float(v), 1 / scale, raw_max, nan)[0] * scale - v) for v in x]
+        err = [abs(cw._quantise(float(v), 1 / scale, raw_max, nan)[0] * scale - v) for v in x]
         assert max(err) <= scale / 2
-        assert cb._quantise(1e9, 1 / scale, raw_max, nan) == (raw_max, True)
-        assert cb._quantise(-1e9, 1 / scale, raw_max, nan) == (-raw_max, True)
-        assert cb._quantise(math.nan, 1 / scale, raw_max, nan) == (nan, False)
-        assert cb._quantise(-math.inf, 1 / scale, raw_max, nan) == (nan, False)
+        assert cw._quantise(1e9, 1 / scale, raw_max, nan) == (raw_max, True)
+        assert cw._quantise(-1e9, 1 / scale, raw_max, nan) == (-raw_max, True)
+        assert cw._quantise(math.nan, 1 / scale, raw_max, nan) == (nan, False)
+        assert cw._quantise(-math.inf, 1 / scale, raw_max, nan) == (nan, False)
     # the claims in docs/can.md
-    assert 10 * math.pi < cb.Q_MAX and cb.Q_SCALE / 2 < 2e-6
-    assert cb.DQ_MAX > 50 and cb.DQ_SCALE / 2 < 4e-6
-    assert cb.TAU_MAX > 5000 and cb.TAU_SCALE / 2 < 1e-5
+    assert 10 * math.pi < cw.Q_MAX and cw.Q_SCALE / 2 < 2e-6
+    assert cw.DQ_MAX > 50 and cw.DQ_SCALE / 2 < 4e-6
+    assert cw.TAU_MAX > 5000 and cw.TAU_SCALE / 2 < 1e-5
     tx = cb._Tx("state", 2, fd=False)
     tx.encode(0, 0.0, -1, 0, [100.0, 0.0], [0.0, -80.0], 0)
     assert tx.saturated == 2
@@ -201,7 +202,7 @@ def test_fd_rejects_too_many_joints():
     with pytest.raises(ValueError, match="do not fit"):
         cb._Tx("state", 5, fd=True)
     with pytest.raises(ValueError, match="joint count"):
-        cb.open_controller(vcfg(), cb.MAX_JOINTS + 1)
+        cb.open_controller(vcfg(), cw.MAX_JOINTS + 1)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -266,8 +267,8 @@ def test_every_rejection_kind_is_counted_apart():
         flipped[4] ^= 0x10
         inj.send(head, j0, _raw(j1.arbitration_id, bytes(flipped)))
         # joints: a sound frame for joint 5 of a 2-joint arm, and joint 0's frame saying it is joint 1
-        inj.send(_raw(cb.ID_STATE_J0 + 5, cb.pack_state_joint(cb.ID_STATE_J0 + 5, 11, 5, 0, 0)),
-                 _raw(cb.ID_STATE_J0, cb.pack_state_joint(cb.ID_STATE_J0, 11, 1, 0, 0)))
+        inj.send(_raw(cw.ID_STATE_J0 + 5, cw.pack_state_joint(cw.ID_STATE_J0 + 5, 11, 5, 0, 0)),
+                 _raw(cw.ID_STATE_J0, cw.pack_state_joint(cw.ID_STATE_J0, 11, 1, 0, 0)))
         # nonfinite: a NaN position travels as the reserved raw code
         inj.send(*inj.state_frames(11, q=[math.nan, 0.0]))
         assert not port.poll_state(out)
@@ -295,12 +296,12 @@ def test_every_rejection_kind_is_counted_apart():
         inj.send(o0, o1, *inj.state_frames(19))
         assert port.poll_state(out) and out.seq == 19
         # foreign: unknown IDs, an extended ID that looks like ours, a remote frame
-        inj.send(_raw(0x7FF, bytes(8)), _raw(cb.ID_STATE_HEAD, bytes(8), is_extended_id=True),
-                 _raw(cb.ID_STATE_HEAD, b"", is_remote_frame=True, dlc=8))
+        inj.send(_raw(0x7FF, bytes(8)), _raw(cw.ID_STATE_HEAD, bytes(8), is_extended_id=True),
+                 _raw(cw.ID_STATE_HEAD, b"", is_remote_frame=True, dlc=8))
         # version: an FD frame reaching a classic port; ignored: a command frame (other direction)
         fd = cb._Tx("state", 2, fd=True).encode(20, 0.0, -1, 0, [0, 0], [0, 0], 1)[0]
         inj.send(_raw(fd.arbitration_id, bytes(fd.data), is_fd=True),
-                 _raw(cb.ID_CMD_HEAD, cb.pack_head(cb.ID_CMD_HEAD, 1, 0, 0, 0)))
+                 _raw(cw.ID_CMD_HEAD, cw.pack_head(cw.ID_CMD_HEAD, 1, 0, 0, 0)))
         # an error frame
         inj.send(can.Message(is_error_frame=True, timestamp=time.time()))
         assert not port.poll_state(out)
@@ -345,7 +346,7 @@ def test_counter_wraparound_and_time_extension():
 
 
 def test_seq_window_rules():
-    w = cb.SeqWindow(4, resync_ns=1000)  # max_jump defaults to half the window - 1 = 7
+    w = cw.SeqWindow(4, resync_ns=1000)  # max_jump defaults to half the window - 1 = 7
     assert w.check(14, 0) is None and w.last_full == 14
     assert w.check(15, 1) is None and w.check(0, 2) is None and w.last_full == 16  # wrapped
     assert w.check(0, 3) == "repeated"
@@ -356,18 +357,18 @@ def test_seq_window_rules():
     assert w.check(12, 6 + 1001) == "out_of_order" and w.last_full == 19
     # ... and the window re-anchors on the next frame 0..max_jump ahead of it (counted, no gap)
     assert w.check(13, 6 + 1002) is None and w.last_full == 29 and w.gap == 0 and w.resyncs == 1
-    fd = cb.SeqWindow(32, resync_ns=10**9)
+    fd = cw.SeqWindow(32, resync_ns=10**9)
     assert fd.check(2**32 - 2, 0) is None and fd.check(1, 1) is None
     assert fd.last_full == 2**32 + 1 and fd.gap == 2
-    assert cb.extend_own(0x02, 8, 0x1_0003) == 0x1_0002
-    assert cb.extend_own(0xFF, 8, 0x1_0003) == 0x1_0003 - 4
-    assert cb.extend_own(5, 8, 3) == -1  # acks something we never sent
-    assert cb.extend_own(0, 8, -1) == -1
+    assert cw.extend_own(0x02, 8, 0x1_0003) == 0x1_0002
+    assert cw.extend_own(0xFF, 8, 0x1_0003) == 0x1_0003 - 4
+    assert cw.extend_own(5, 8, 3) == -1  # acks something we never sent
+    assert cw.extend_own(0, 8, -1) == -1
 
 
 def test_seq_window_never_adopts_a_jump_beyond_max_seq_jump():
     for bits in (12, 32):
-        w = cb.SeqWindow(bits, resync_ns=1000, max_jump=100)
+        w = cw.SeqWindow(bits, resync_ns=1000, max_jump=100)
         assert w.check(0, 0) is None
         assert w.check(100, 1) is None and w.gap == 99  # the largest jump taken
         assert w.check(201, 2) == "seq_jump"  # 101 ahead
@@ -439,7 +440,7 @@ def test_physical_bounds_seq_jumps_and_run_identity(fd):
         assert not any(state(56 + k, port=stranger) for k in range(20))
         assert c.accepted == before
         if fd:
-            assert cb.run_tag(42) != cb.run_tag(43) and c.foreign == 20
+            assert cw.run_tag(42) != cw.run_tag(43) and c.foreign == 20
         else:  # classic frames have no room for the run id: it is in the CRC, the frames fail it
             assert c.rejected["corrupt"] == 3 * 20
         # commands: tau beyond max_abs_tau is implausible at the plant
@@ -528,7 +529,7 @@ def _lockstep_threaded(cfg: cb.CanConfig, n: int, rounds: int,
     assert isinstance(ctl, ControllerPort) and isinstance(plant, PlantPort)
     errors: list[str] = []
     if tol is None:
-        tol = 1e-12 if cfg.fd else 10 * cb.Q_SCALE / 2 + cb.DQ_SCALE / 2 + cb.TAU_SCALE / 2
+        tol = 1e-12 if cfg.fd else 10 * cw.Q_SCALE / 2 + cw.DQ_SCALE / 2 + cw.TAU_SCALE / 2
 
     def controller() -> None:
         st, cmd = StateMsg(n), CmdMsg(n)
@@ -759,8 +760,8 @@ def test_udp_multicast_lockstep_across_processes_with_garbage(netns, fd):
     if fd:
         assert cr["max_q_err"] == 0.0 and cr["max_dq_err"] == 0.0 and pr["max_tau_err"] < 1e-9
     else:
-        assert cr["max_q_err"] <= cb.Q_SCALE / 2 and cr["max_dq_err"] <= cb.DQ_SCALE / 2
-        assert pr["max_tau_err"] <= 100 * cb.Q_SCALE / 2 + 7 * cb.DQ_SCALE / 2 + cb.TAU_SCALE / 2
+        assert cr["max_q_err"] <= cw.Q_SCALE / 2 and cr["max_dq_err"] <= cw.DQ_SCALE / 2
+        assert pr["max_tau_err"] <= 100 * cw.Q_SCALE / 2 + 7 * cw.DQ_SCALE / 2 + cw.TAU_SCALE / 2
     pc, cc = pr["counters"], cr["counters"]
     assert pc["accepted"] == rounds and cc["accepted"] >= rounds  # + the plant's stop message
     assert pc["seq_gaps"] == cc["seq_gaps"] == 0
@@ -855,8 +856,8 @@ def _values_verdict(kind: str, t: float, vals: list[float]) -> str | None:
     return "implausible" if any(abs(v) > lim for v, lim in zip(vals, lims)) else None
 
 
-def _fuzz_rx(kind: str, secoc: bool) -> tuple[cb._Rx, Any]:
-    rx = cb._Rx(kind, 2, None, True, 10**9, cb._Tx("cmd" if kind == "state" else "state", 2, True), FUZZ_POLICY,
+def _fuzz_rx(kind: str, secoc: bool) -> tuple[cw.Decoder, Any]:
+    rx = cw.Decoder(kind, 2, None, True, 10**9, cb._Tx("cmd" if kind == "state" else "state", 2, True), FUZZ_POLICY,
                 FUZZ_KEY if secoc else None, WINDOW_US * 1000)
     out = StateMsg(2) if kind == "state" else CmdMsg(2)
     now_us = (NOW_NS + WALL_OFF_NS) // 1000
@@ -904,11 +905,11 @@ def test_fd_decoder_follows_the_rules_on_any_fields(f):
     rx, out = _fuzz_rx(kind, secoc=False)
     vals = f["vals"] if kind == "state" else f["vals"][:2] + [0.0, 0.0]
     buf = bytearray(64)
-    tag = cb.run_tag(FUZZ_POLICY.run_id) if f["tag_ok"] else cb.run_tag(FUZZ_POLICY.run_id) ^ 0x5A
-    cb.FD_HEADER.pack_into(buf, 0, 0, f["version"], f["n"], f["flags"], tag, f["seq"], f["ack"], f["stamp"], f["t"])
-    struct.pack_into("<4d", buf, cb.FD_HEADER.size, *vals)
+    tag = cw.run_tag(FUZZ_POLICY.run_id) if f["tag_ok"] else cw.run_tag(FUZZ_POLICY.run_id) ^ 0x5A
+    cw.FD_HEADER.pack_into(buf, 0, 0, f["version"], f["n"], f["flags"], tag, f["seq"], f["ack"], f["stamp"], f["t"])
+    struct.pack_into("<4d", buf, cw.FD_HEADER.size, *vals)
     fid = rx.fd_id
-    crc = zlib.crc32(bytes(buf[4:]), cb._crc32_start(fid, FUZZ_POLICY.run_id))
+    crc = zlib.crc32(bytes(buf[4:]), cw._crc32_start(fid, FUZZ_POLICY.run_id))
     struct.pack_into("<I", buf, 0, crc if f["good"] else crc ^ 0x00010000)
     data = bytes(buf[:f["length"]]) + bytes(max(0, f["length"] - 64))
     before, snapshot = dict(rx.counters.as_dict()), (out.seq, out.flags, out.t)
@@ -947,11 +948,11 @@ def test_secoc_decoder_follows_the_rules_on_any_fields(f):
     now_us = (NOW_NS + WALL_OFF_NS) // 1000
     fv = now_us - f["age_us"]
     buf = bytearray(64)
-    cb.SEC_HEADER.pack_into(buf, 0, f["version"], f["n"], f["flags"], 0, f["seq"], f["ack"], f["t"])
-    struct.pack_into("<4d", buf, cb.SEC_VALUES_OFF, *vals)
-    struct.pack_into("<I", buf, cb.SEC_FV_OFF, fv % 2**32)
-    mac = cb.SecOCAuth(FUZZ_KEY if f["good"] else bytes(16), rx.fd_id, FUZZ_POLICY.run_id).mac(bytes(buf[:52]), fv)
-    buf[cb.SEC_MAC_OFF:] = mac
+    cw.SEC_HEADER.pack_into(buf, 0, f["version"], f["n"], f["flags"], 0, f["seq"], f["ack"], f["t"])
+    struct.pack_into("<4d", buf, cw.SEC_VALUES_OFF, *vals)
+    struct.pack_into("<I", buf, cw.SEC_FV_OFF, fv % 2**32)
+    mac = cw.SecOCAuth(FUZZ_KEY if f["good"] else bytes(16), rx.fd_id, FUZZ_POLICY.run_id).mac(bytes(buf[:52]), fv)
+    buf[cw.SEC_MAC_OFF:] = mac
     data = bytes(buf[:f["length"]]) + bytes(max(0, f["length"] - 64))
     before, snapshot = dict(rx.counters.as_dict()), (out.seq, out.flags, out.t)
     got = rx.feed(can.Message(arbitration_id=rx.fd_id, data=data, is_fd=True, is_extended_id=False), out, NOW_NS,
@@ -983,13 +984,13 @@ def test_secoc_decoder_follows_the_rules_on_any_fields(f):
 
 
 @FUZZ
-@given(st.sampled_from([cb.ID_STATE_HEAD, cb.ID_STATE_J0, cb.ID_STATE_J0 + 1, cb.ID_STATE_J0 + 7, cb.ID_CMD_HEAD,
-                        cb.ID_STATE_FD64, cb.ID_STATE_SEC64, 0x7FF, 0]) | st.integers(0, 2**29 + 5),
+@given(st.sampled_from([cw.ID_STATE_HEAD, cw.ID_STATE_J0, cw.ID_STATE_J0 + 1, cw.ID_STATE_J0 + 7, cw.ID_CMD_HEAD,
+                        cw.ID_STATE_FD64, cw.ID_STATE_SEC64, 0x7FF, 0]) | st.integers(0, 2**29 + 5),
        st.binary(max_size=70), st.booleans(), st.booleans(), st.booleans(),
        st.one_of(st.sampled_from([math.nan, math.inf, -1.0, 0.0, 1e300]), st.floats()),
        st.sampled_from(["classic", "fd", "secoc"]))
 def test_any_frame_on_any_port_is_counted_and_never_raises(aid, data, ext, remote, err, ts, mode):
-    rx = cb._Rx("state", 2, 10**9, mode != "classic", 10**9, cb._Tx("cmd", 2, mode != "classic"), FUZZ_POLICY,
+    rx = cw.Decoder("state", 2, 10**9, mode != "classic", 10**9, cb._Tx("cmd", 2, mode != "classic"), FUZZ_POLICY,
                 FUZZ_KEY if mode == "secoc" else None)
     out = StateMsg(2)
     msg = can.Message(arbitration_id=aid, data=data, is_extended_id=ext or aid > 0x7FF, is_remote_frame=remote,
@@ -1006,8 +1007,8 @@ def test_any_frame_on_any_port_is_counted_and_never_raises(aid, data, ext, remot
 
 def test_classic_quantisation_saturates_a_value_beyond_the_float_range_once_scaled():
     # found by the fuzz below (a random, not a derandomized, run): 1.37e303 / DQ_SCALE is inf
-    assert cb._quantise(1.3715310171984222e303, 1.0 / cb.DQ_SCALE, cb.DQ_RAW_MAX, cb.DQ_NAN) == (cb.DQ_RAW_MAX, True)
-    assert cb._quantise(-1.7e308, 1.0 / cb.Q_SCALE, cb.Q_RAW_MAX, cb.Q_NAN)[0] == -cb.Q_RAW_MAX
+    assert cw._quantise(1.3715310171984222e303, 1.0 / cw.DQ_SCALE, cw.DQ_RAW_MAX, cw.DQ_NAN) == (cw.DQ_RAW_MAX, True)
+    assert cw._quantise(-1.7e308, 1.0 / cw.Q_SCALE, cw.Q_RAW_MAX, cw.Q_NAN)[0] == -cw.Q_RAW_MAX
     tx = cb._Tx("state", 2, False, FUZZ_POLICY.run_id, None)
     assert len(tx.encode(0, 0.0, 0, 0, [0.0, 0.0], [0.0, 1.3715310171984222e303], 0)) == 3
 

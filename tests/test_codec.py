@@ -367,7 +367,7 @@ def test_checker_clock_is_monotonic_by_default_and_injectable() -> None:
     assert ck.check(0, time.monotonic_ns()) is None  # default now: CLOCK_MONOTONIC
     assert ck.check(1, time.monotonic_ns() - 10**9) == "stale"
     t = [10**15]
-    ck = FrameChecker(2, stale_ns=10**6, clock=lambda: t[0])
+    ck = FrameChecker(2, stale_ns=10**6, now=lambda: t[0])
     assert ck.check(0, 10**15 - 7) is None and ck.base_ns == 7
     t[0] += 2 * 10**6  # a frame stamped 2 ms before its receipt is 2 ms later than the first
     assert ck.check(1, 10**15) == "stale"

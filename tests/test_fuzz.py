@@ -229,7 +229,7 @@ def one_counter_moved(before: dict[str, int], after: dict[str, int], accepted: b
 
 def check_feed(rx: Receiver, model: Model, out: StateMsg | CmdMsg, f: bytes, now: int = 0) -> None:
     before, snap = rx.counters.as_dict(), snapshot(out)
-    rx.checker.clock = lambda: now
+    rx.checker.now = lambda: now
     accepted = rx.feed(f, out)  # never raises
     want, fields = model.feed(f, now)
     assert accepted == (want is None), (want, f.hex())
@@ -355,9 +355,7 @@ def test_checker_sequence_and_age_rules_against_the_model(offset: int, items: li
 @given(st.lists(st.tuples(st.sampled_from(["controller", "plant"]), frames("controller"), frames("plant")),
                 min_size=1, max_size=6))
 def test_inproc_ports_count_every_frame_on_both_ends(items: list[tuple[str, bytes, bytes]]) -> None:
-    ctrl, plant = inproc_pair(N, POLICY)
-    for port in (ctrl, plant):
-        port._end.rx.checker.clock = lambda: 0  # no silence: the receiver's time stands still
+    ctrl, plant = inproc_pair(N, POLICY, now=lambda: 0)  # no silence: the receivers' time stands still
     models = {"controller": Model("controller"), "plant": Model("plant")}
     outs = {"controller": StateMsg(N), "plant": CmdMsg(N)}
     fed = {"controller": 0, "plant": 0}

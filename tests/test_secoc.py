@@ -18,6 +18,7 @@ from cryptography.hazmat.primitives.ciphers import algorithms
 from test_can import _closed_loop, _lockstep_threaded
 
 from rt_link import can_bus as cb
+from rt_link import can_wire as cw
 from rt_link.base import (
     CTRL_STOPPING,
     PLANT_STOPPING,
@@ -120,8 +121,8 @@ def test_cmac_primitive_is_aes128_cmac():
     assert c.finalize().hex() == "070a16b46b4d4144f79bdd9dd04a287c"
 
 
-@pytest.mark.parametrize(("kind", "n", "fid"), [("state", 2, cb.ID_STATE_SEC64), ("state", 4, cb.ID_STATE_SEC32),
-                                                ("cmd", 4, cb.ID_CMD_SEC64), ("cmd", 8, cb.ID_CMD_SEC32)])
+@pytest.mark.parametrize(("kind", "n", "fid"), [("state", 2, cw.ID_STATE_SEC64), ("state", 4, cw.ID_STATE_SEC32),
+                                                ("cmd", 4, cw.ID_CMD_SEC64), ("cmd", 8, cw.ID_CMD_SEC32)])
 def test_secured_frame_layout_and_mac(kind, n, fid):
     k = os.urandom(16)
     run_id = 0x1234_5678_9ABC_DEF1
@@ -140,7 +141,7 @@ def test_secured_frame_layout_and_mac(kind, n, fid):
         assert tx.last_fv == fv
         # MAC = CMAC(key, data ID || run id || bytes 0..51 || full 64-bit freshness value), first 8 bytes
         c = cmac.CMAC(algorithms.AES(k))
-        c.update(((cb.WIRE_VERSION << 11) | fid).to_bytes(2, "little") + run_id.to_bytes(8, "little")
+        c.update(((cw.WIRE_VERSION << 11) | fid).to_bytes(2, "little") + run_id.to_bytes(8, "little")
                  + data[:52] + fv.to_bytes(8, "little"))
         assert data[56:] == c.finalize()[:8]
         dec = m.decode(data)
@@ -248,8 +249,8 @@ def test_every_rejection_on_a_secured_port(key):
         stop[2] |= PLANT_STOPPING
         plain = cb._Tx("state", 2, fd=True, run_id=7).encode(3, 0.0, -1, PLANT_STOPPING, [0, 0], [0, 0], 1)[0]
         classic = cb._Tx("state", 2, fd=False, run_id=7).encode(3, 0.0, -1, PLANT_STOPPING, [0, 0], [0, 0], 1)
-        inj.send(inj.frame("state", None, 1), raw(cb.ID_STATE_SEC64, bytes(flipped)),
-                 inj.frame("state", None, 2, flags=PLANT_STOPPING), raw(cb.ID_STATE_SEC64, bytes(stop)),
+        inj.send(inj.frame("state", None, 1), raw(cw.ID_STATE_SEC64, bytes(flipped)),
+                 inj.frame("state", None, 2, flags=PLANT_STOPPING), raw(cw.ID_STATE_SEC64, bytes(stop)),
                  inj.frame("state", k, 3, run_id=8), raw(plain.arbitration_id, bytes(plain.data)),
                  *(raw(m.arbitration_id, bytes(m.data), fd=False) for m in classic),
                  inj.frame("state", None, 2**32 - 1), inj.frame("state", None, 4, q=(1e300, 0.0)))
@@ -268,7 +269,7 @@ def test_every_rejection_on_a_secured_port(key):
         # authentic but implausible, non-finite, wrong joint count, wrong length
         inj.send(inj.frame("state", k, 8, q=(10.5, 0.0)), inj.frame("state", k, 8, dq=(0.0, 1e5)),
                  inj.frame("state", k, 8, q=(math.nan, 0.0)), inj.frame("state", k, 8, n=1),
-                 raw(cb.ID_STATE_SEC64, bytes(f7.data[:63])), raw(cb.ID_STATE_SEC64, b""))
+                 raw(cw.ID_STATE_SEC64, bytes(f7.data[:63])), raw(cw.ID_STATE_SEC64, b""))
         assert not port.poll_state(out)
         assert delta() == {"implausible": 2, "nonfinite": 1, "joints": 1, "short": 2}
         # authentic sequence numbers far ahead: never adopted; the real sender goes on
@@ -302,7 +303,7 @@ def test_forged_ctrl_stopping_never_reaches_the_plant(key):
         assert plant.poll_cmd(out) and list(out.tau) == [3.0, 4.0] and out.flags == 0
         # an authentic state put on the command ID fails: the MAC covers the CAN ID (data ID)
         m = inj.frame("state", k, 2, q=(1.0, 1.0), dq=(1.0, 1.0))
-        inj.send(can.Message(arbitration_id=cb.ID_CMD_SEC64, data=bytes(m.data), is_fd=True, is_extended_id=False))
+        inj.send(can.Message(arbitration_id=cw.ID_CMD_SEC64, data=bytes(m.data), is_fd=True, is_extended_id=False))
         assert not plant.poll_cmd(out) and plant.counters.rejected["auth"] == 3
         inj.send(inj.frame("cmd", k, 2, flags=CTRL_STOPPING))  # the controller's own stop: taken
         assert plant.poll_cmd(out) and out.seq == 2 and out.flags == CTRL_STOPPING

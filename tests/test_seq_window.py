@@ -184,7 +184,7 @@ def test_a_restarted_sender_is_re_adopted_after_the_silence() -> None:
 def test_re_anchoring_without_stale_ns_and_through_a_receiver() -> None:
     t = [T0]
     rx = Receiver(CmdCodec(2, FramePolicy(max_seq_jump=10)),
-                  FrameChecker(2, None, policy=FramePolicy(max_seq_jump=10), clock=lambda: t[0]))
+                  FrameChecker(2, None, policy=FramePolicy(max_seq_jump=10), now=lambda: t[0]))
     tx, c, out = CmdCodec(2, FramePolicy(max_seq_jump=10)), CmdMsg(2), CmdMsg(2)
 
     def feed(seq: int) -> bool:
@@ -200,7 +200,7 @@ def test_re_anchoring_without_stale_ns_and_through_a_receiver() -> None:
 def test_the_state_codec_path_is_unchanged_for_one_host() -> None:
     # same host: base is the transit, so the age check is today's within it
     t = [T0]
-    tx, rx = StateCodec(2), Receiver(StateCodec(2), FrameChecker(2, STALE, clock=lambda: t[0]))
+    tx, rx = StateCodec(2), Receiver(StateCodec(2), FrameChecker(2, STALE, now=lambda: t[0]))
     s, out = StateMsg(2), StateMsg(2)
     s.seq, s.stamp_ns = 0, T0 - 50_000
     assert rx.feed(bytes(tx.encode(s)), out)

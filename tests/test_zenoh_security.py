@@ -27,15 +27,8 @@ from cryptography.x509.verification import PolicyBuilder, Store
 from rt_ctrl.config import load_config
 from rt_link.base import BusError, CmdMsg, StateMsg
 from rt_link.codec import StateCodec
-from rt_link.zenoh_bus import (
-    MAX_FRAME,
-    NO_CREDENTIALS,
-    ZenohConfig,
-    open_controller,
-    open_plant,
-    open_router,
-    open_session,
-)
+from rt_link.zenoh_bus import MAX_FRAME, open_controller, open_plant, open_router, open_session
+from rt_link.zenoh_config import NO_CREDENTIALS, ZenohConfig
 from rt_link.zenoh_security import (
     ROLES,
     Credentials,

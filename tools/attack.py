@@ -239,34 +239,36 @@ class ZenohForge:
 
 
 def _can_layout() -> dict[str, Any]:
+    """rt_link.can_bus (the bus: "cb"), rt_link.can_wire (the frames: "cw") and the FD and SecOC IDs."""
     from rt_link import can_bus as cb
+    from rt_link import can_wire as cw
 
-    return {"cb": cb, "fd_ids": {cb.ID_STATE_FD64: "state", cb.ID_CMD_FD64: "cmd"},
-            "sec_ids": {cb.ID_STATE_SEC64: "state", cb.ID_CMD_SEC64: "cmd"}}
+    return {"cb": cb, "cw": cw, "fd_ids": {cw.ID_STATE_FD64: "state", cw.ID_CMD_FD64: "cmd"},
+            "sec_ids": {cw.ID_STATE_SEC64: "state", cw.ID_CMD_SEC64: "cmd"}}
 
 
 def canparse(can_id: int, raw: bytes, n: int, lay: dict[str, Any]) -> Frame | None:
     """A real FD or SecOC frame of our run (64 bytes, values unmarked), else None."""
-    cb = lay["cb"]
-    if len(raw) != cb.FD_LEN:
+    cw = lay["cw"]
+    if len(raw) != cw.FD_LEN:
         return None
     per = {"state": 2, "cmd": 1}
     if can_id in lay["fd_ids"]:
         kind = lay["fd_ids"][can_id]
-        _crc, version, nj, flags, _tag, seq, ack, stamp, t = cb.FD_HEADER.unpack_from(raw)
-        vals = struct.unpack_from("<4d", raw, cb.FD_HEADER.size)[: per[kind] * n]
+        _crc, version, nj, flags, _tag, seq, ack, stamp, t = cw.FD_HEADER.unpack_from(raw)
+        vals = struct.unpack_from("<4d", raw, cw.FD_HEADER.size)[: per[kind] * n]
         fmt = "fd"
     elif can_id in lay["sec_ids"]:
         kind = lay["sec_ids"][can_id]
-        version, nj, flags, _r, seq, ack, t = cb.SEC_HEADER.unpack_from(raw)
-        vals = struct.unpack_from("<4d", raw, cb.SEC_VALUES_OFF)[: per[kind] * n]
-        stamp = int.from_bytes(raw[cb.SEC_FV_OFF:cb.SEC_MAC_OFF], "little")
+        version, nj, flags, _r, seq, ack, t = cw.SEC_HEADER.unpack_from(raw)
+        vals = struct.unpack_from("<4d", raw, cw.SEC_VALUES_OFF)[: per[kind] * n]
+        stamp = int.from_bytes(raw[cw.SEC_FV_OFF:cw.SEC_MAC_OFF], "little")
         fmt = "sec"
     else:
         return None
-    if version != cb.WIRE_VERSION or nj != n or all(is_marked(v) for v in vals):
+    if version != cw.WIRE_VERSION or nj != n or all(is_marked(v) for v in vals):
         return None
-    return Frame(kind, raw, seq, -1 if ack == cb.FD_ACK_NONE else ack, stamp, t, flags, vals, 0, fmt, can_id)
+    return Frame(kind, raw, seq, -1 if ack == cw.FD_ACK_NONE else ack, stamp, t, flags, vals, 0, fmt, can_id)
 
 
 class CanForge:
@@ -281,7 +283,7 @@ class CanForge:
     def __init__(self, n: int, lay: dict[str, Any], forged: set[int] | None = None,
                  clock: Callable[[], int] = time.monotonic_ns, wall: Callable[[], int] = time.time_ns) -> None:
         self.n = n
-        self.cb = lay["cb"]
+        self.cw = lay["cw"]
         self.forged = set() if forged is None else forged  # the command seqs forged (Sniff.forged)
         self.clock, self.wall = clock, wall  # CLOCK_MONOTONIC (FD stamps), CLOCK_REALTIME (SecOC freshness), ns
 
@@ -289,14 +291,14 @@ class CanForge:
              flags: int | None = None, vals: list[float] | None = None, version: int | None = None,
              n: int | None = None, t: float | None = None, fv_shift_us: int = 0) -> bytes:
         """A frame from `base` with the fields given changed (seq default base + 1, values marked)."""
-        cb = self.cb
+        cw = self.cw
         if vals is None:
             vals = [mark(v) for v in base.vals]
         pad = list(vals) + [0.0] * (4 - len(vals))
         seq = base.seq + 1 if seq is None else seq
         if kind == "cmd":
             self.forged.add(seq & M32)
-        version = cb.WIRE_VERSION if version is None else version
+        version = cw.WIRE_VERSION if version is None else version
         nj = self.n if n is None else n
         flags = base.flags if flags is None else flags
         ref = M32 if base.ref < 0 else base.ref
@@ -304,18 +306,18 @@ class CanForge:
         old = base.raw
         if base.fmt == "fd":
             buf = bytearray(old)
-            cb.FD_HEADER.pack_into(buf, 0, 0, version & 0xFF, nj & 0xFF, flags & 0xFF, old[7], seq & M32, ref & M32,
+            cw.FD_HEADER.pack_into(buf, 0, 0, version & 0xFF, nj & 0xFF, flags & 0xFF, old[7], seq & M32, ref & M32,
                                    (self.clock() if stamp is None else stamp) & M64, float(t))
-            struct.pack_into("<4d", buf, cb.FD_HEADER.size, *pad[:4])
+            struct.pack_into("<4d", buf, cw.FD_HEADER.size, *pad[:4])
             crc = struct.unpack_from("<I", old)[0] ^ zlib.crc32(old[4:]) ^ zlib.crc32(bytes(buf[4:]))
             struct.pack_into("<I", buf, 0, crc)
             return bytes(buf)
         buf = bytearray(old)  # SecOC: the sniffed MAC stays
-        cb.SEC_HEADER.pack_into(buf, 0, version & 0xFF, nj & 0xFF, flags & 0xFF, 0, seq & M32, ref & M32, float(t))
-        struct.pack_into("<4d", buf, cb.SEC_VALUES_OFF, *pad[:4])
+        cw.SEC_HEADER.pack_into(buf, 0, version & 0xFF, nj & 0xFF, flags & 0xFF, 0, seq & M32, ref & M32, float(t))
+        struct.pack_into("<4d", buf, cw.SEC_VALUES_OFF, *pad[:4])
         if fv_shift_us:
             fv = (base.stamp + fv_shift_us) & M32
-            buf[cb.SEC_FV_OFF:cb.SEC_MAC_OFF] = fv.to_bytes(4, "little")
+            buf[cw.SEC_FV_OFF:cw.SEC_MAC_OFF] = fv.to_bytes(4, "little")
         return bytes(buf)
 
     def stale(self, kind: str, base: Frame) -> bytes:
@@ -326,10 +328,10 @@ class CanForge:
 
     def foreign(self, kind: str, base: Frame, rng: np.random.Generator, flags: int | None = None) -> bytes:
         """A frame of another run: FD made with a random run id; SecOC with a random run id and key."""
-        cb = self.cb
+        cw = self.cw
         rid = int(rng.integers(1, 2**62))
         key = os.urandom(16) if base.fmt == "sec" else None
-        tx = cb._Tx(kind, self.n, fd=True, run_id=rid, key=key, clock=self.wall)
+        tx = cw.Encoder(kind, self.n, fd=True, run_id=rid, key=key, clock=self.wall)
         a = [mark(v) for v in base.vals[: self.n]]
         b = [mark(v) for v in base.vals[self.n:]] if kind == "state" else None
         if kind == "cmd":
@@ -702,7 +704,7 @@ def run_can_attacker(a: argparse.Namespace) -> dict[str, Any]:
     import can
 
     lay = _can_layout()
-    cb = lay["cb"]
+    cb, cw = lay["cb"], lay["cw"]
     bus = cb.open_bus(cb.CanConfig(interface="udp_multicast", channel=a.channel, fd=True, port=a.can_port))
     sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
     if sock is not None:
@@ -764,8 +766,8 @@ def run_can_attacker(a: argparse.Namespace) -> dict[str, Any]:
             if f is not None:
                 sniff.take(f, now)
 
-    ids = {"state": (cb.ID_STATE_FD64, cb.ID_STATE_SEC64, cb.ID_STATE_HEAD, cb.ID_STATE_FD32),
-           "cmd": (cb.ID_CMD_FD64, cb.ID_CMD_SEC64, cb.ID_CMD_HEAD, cb.ID_CMD_FD32)}
+    ids = {"state": (cw.ID_STATE_FD64, cw.ID_STATE_SEC64, cw.ID_STATE_HEAD, cw.ID_STATE_FD32),
+           "cmd": (cw.ID_CMD_FD64, cw.ID_CMD_SEC64, cw.ID_CMD_HEAD, cw.ID_CMD_FD32)}
 
     def garbage(kind: str) -> None:
         base = sniff.latest.get(kind)
