@@ -1,8 +1,22 @@
-"""Controller kind names (no numba here, so the command line starts fast)."""
+"""Controller kinds: the `Law` of each kind name (no numba here, so the command line starts fast)."""
 
 from __future__ import annotations
 
-KINDS = {"tppc": 0, "nfppc": 1, "nfppc-ed": 2, "pd": 3, "ctc": 4}
+from enum import IntEnum
+
+
+class Law(IntEnum):
+    """The control law a Controller runs; `law.step_kernel` compares with these members (numba constants)."""
+
+    TPPC = 0  # traditional PPC [32]: ψ = 1
+    NFPPC = 1  # the paper's NF-PPC as printed: clock-driven shift (7), P = ψ (26)
+    NFPPC_ED = 2  # the project's error-driven NF-PPC (the recommended law)
+    PD = 3  # baseline: u = −K s
+    CTC = 4  # baseline: computed torque with the nominal model
+
+
+KINDS: dict[str, Law] = {"tppc": Law.TPPC, "nfppc": Law.NFPPC, "nfppc-ed": Law.NFPPC_ED, "pd": Law.PD,
+                         "ctc": Law.CTC}
 RECOMMENDED = "nfppc-ed"
 KIND_HELP = {
     "tppc": "traditional PPC [32]: the same transform with psi = 1",

@@ -8,28 +8,42 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from enum import IntEnum
 
 import numpy as np
 from numba import njit
 
-R_OFFSET, R_AMP, R_W, R_PHASE = range(4)
+
+class Ref(IntEnum):
+    """Rows of a reference's parameter block R[row, joint]: q_d = offset + A sin(w t + φ)."""
+
+    OFFSET = 0  # rad
+    AMP = 1  # A, rad
+    W = 2  # w, rad/s
+    PHASE = 3  # φ, rad
+
+
+@njit(cache=True, nogil=True)
+def angle(t: float, R: np.ndarray, i: int) -> float:
+    """w_i t + φ_i, the argument of joint i's sinusoid."""
+    return R[Ref.W, i] * t + R[Ref.PHASE, i]
 
 
 @njit(cache=True, nogil=True)
 def reference_kernel(t: float, R: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray) -> None:
     """Write q_d(t) and q̇_d(t) for every joint."""
     for i in range(q_d.shape[0]):
-        a = R[R_W, i] * t + R[R_PHASE, i]
-        q_d[i] = R[R_OFFSET, i] + R[R_AMP, i] * math.sin(a)
-        dq_d[i] = R[R_AMP, i] * R[R_W, i] * math.cos(a)
+        a = angle(t, R, i)
+        q_d[i] = R[Ref.OFFSET, i] + R[Ref.AMP, i] * math.sin(a)
+        dq_d[i] = R[Ref.AMP, i] * R[Ref.W, i] * math.cos(a)
 
 
 @njit(cache=True, nogil=True)
 def reference_accel(t: float, R: np.ndarray, ddq_d: np.ndarray) -> None:
     """Write q̈_d(t) = −A w² sin(w t + φ) for every joint (the derivative of reference_kernel's q̇_d)."""
     for i in range(ddq_d.shape[0]):
-        w = R[R_W, i]
-        ddq_d[i] = -R[R_AMP, i] * w * w * math.sin(w * t + R[R_PHASE, i])
+        w = R[Ref.W, i]
+        ddq_d[i] = -R[Ref.AMP, i] * w * w * math.sin(angle(t, R, i))
 
 
 class Reference:

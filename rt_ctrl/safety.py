@@ -3,26 +3,59 @@
 from __future__ import annotations
 
 import math
+from enum import IntEnum
 
 import numpy as np
 from numba import njit
 
-ON_SINGULAR = {"zero": 0, "hold": 1}
 
-# Bits of the flag word returned by one controller step (see law.Controller.step).
-EV_SINGULAR = 1  # a joint entered a singularity (|ξ| >= 1 or a non-finite value)
-EV_SHIFT_START = 2  # a shift window opened on some joint
-EV_SHIFT_END = 4  # a shift window closed on some joint
-EV_FAULT = 8  # the fault latched this tick (safe torque from now on)
-EV_LIMITED = 16  # the torque limit clipped some joint
-EV_SINGULAR_END = 32  # a joint left a singularity
-EV_DIVERGENCE = 64  # the divergence watchdog fired this tick (the fault latched with it)
+class OnSingular(IntEnum):
+    """What a singular tick commands (`safety.on_singular`)."""
 
-# Why the divergence watchdog fired (info[DIV_REASON]).
-DIV_RATIO, DIV_SATURATION, DIV_NONFINITE = 1, 2, 3
-DIV_NAMES = {DIV_RATIO: "ratio", DIV_SATURATION: "saturation", DIV_NONFINITE: "nonfinite"}
-# Layout of the watchdog's info block: reason, joint, the value that tripped it, for how many ticks.
-DIV_REASON, DIV_JOINT, DIV_VALUE, DIV_TICKS = range(4)
+    ZERO = 0  # the safe torque
+    HOLD = 1  # the previous command
+
+
+ON_SINGULAR = {"zero": OnSingular.ZERO, "hold": OnSingular.HOLD}
+
+
+class Event(IntEnum):
+    """Bits of the flag word one controller step returns (law.Controller.flags)."""
+
+    SINGULAR = 1  # a joint entered a singularity (|ξ| >= 1 or a non-finite value)
+    SHIFT_START = 2  # a shift window opened on some joint
+    SHIFT_END = 4  # a shift window closed on some joint
+    FAULT = 8  # the fault latched this tick (safe torque from now on)
+    LIMITED = 16  # the torque limit clipped some joint
+    SINGULAR_END = 32  # a joint left a singularity
+    DIVERGENCE = 64  # the divergence watchdog fired this tick (the fault latched with it)
+
+
+# The bits under the names the drivers and tests import.
+EV_SINGULAR, EV_SHIFT_START, EV_SHIFT_END, EV_FAULT = Event.SINGULAR, Event.SHIFT_START, Event.SHIFT_END, Event.FAULT
+EV_LIMITED, EV_SINGULAR_END, EV_DIVERGENCE = Event.LIMITED, Event.SINGULAR_END, Event.DIVERGENCE
+
+
+class Divergence(IntEnum):
+    """Why the divergence watchdog fired (trip[Trip.REASON]); NONE while it has not."""
+
+    NONE = 0
+    RATIO = 1  # |s| > ratio·ω for ratio_ticks ticks
+    SATURATION = 2  # the law's torque beyond the limit for sat_ticks ticks
+    NONFINITE = 3  # q or q̇ not finite
+
+
+class Trip(IntEnum):
+    """Layout of the divergence watchdog's trip record: what fired, on which joint, by how much, how long."""
+
+    REASON = 0  # a Divergence
+    JOINT = 1  # the joint
+    VALUE = 2  # |s|/ω (ratio), the law's torque in N·m (saturation), the non-finite q or q̇ (nonfinite)
+    LIMIT = 3  # the ratio limit, the torque limit in N·m, NaN (nonfinite)
+    TICKS = 4  # for how many consecutive ticks (1 for nonfinite)
+
+
+N_TRIP = len(Trip)
 
 
 @njit(cache=True, nogil=True)
@@ -39,11 +72,11 @@ def divergence_watchdog(
     n_ratio: np.ndarray,
     n_sat: np.ndarray,
     fault: np.ndarray,
-    info: np.ndarray,
+    trip: np.ndarray,
 ) -> int:
-    """Catch a control failure that is not a singularity; return event bits.
+    """Catch a control failure that is not a singularity; return Event bits.
 
-    Fires (latches `fault[0]`, fills `info`, returns EV_DIVERGENCE | EV_FAULT) on the tick when
+    Fires (latches `fault[0]`, fills `trip` (Trip layout), returns DIVERGENCE | FAULT) on the tick when
     (c) q or q̇ of a joint is not finite, at once; or (a) |s| > ratio·ω on a joint for `ratio_ticks`
     consecutive ticks (it fires on the ratio_ticks-th); or (b) the law's torque is beyond the
     torque limit on a joint for `sat_ticks` consecutive ticks. ratio <= 0 or sat_ticks <= 0 turns
@@ -53,13 +86,14 @@ def divergence_watchdog(
     if fault[0] != 0.0:
         return 0
     n = q.shape[0]
-    reason = 0
+    reason = Divergence.NONE
     joint = -1
     value = 0.0
+    bound = math.nan
     ticks = 0
     for i in range(n):
         if not math.isfinite(q[i]) or not math.isfinite(dq[i]):
-            reason = DIV_NONFINITE
+            reason = Divergence.NONFINITE
             joint = i
             value = q[i] if not math.isfinite(q[i]) else dq[i]
             ticks = 1
@@ -73,24 +107,27 @@ def divergence_watchdog(
             n_sat[i] += 1.0
         else:
             n_sat[i] = 0.0
-        if reason == 0 and n_ratio[i] >= ratio_ticks:
-            reason = DIV_RATIO
+        if reason == Divergence.NONE and n_ratio[i] >= ratio_ticks:
+            reason = Divergence.RATIO
             joint = i
             value = abs(s[i]) / w[i]
+            bound = ratio
             ticks = int(n_ratio[i])
-        if reason == 0 and sat_ticks > 0 and n_sat[i] >= sat_ticks:
-            reason = DIV_SATURATION
+        if reason == Divergence.NONE and sat_ticks > 0 and n_sat[i] >= sat_ticks:
+            reason = Divergence.SATURATION
             joint = i
             value = tau_raw[i]
+            bound = limit[i]
             ticks = int(n_sat[i])
-    if reason == 0:
+    if reason == Divergence.NONE:
         return 0
     fault[0] = 1.0
-    info[DIV_REASON] = reason
-    info[DIV_JOINT] = joint
-    info[DIV_VALUE] = value
-    info[DIV_TICKS] = ticks
-    return EV_DIVERGENCE | EV_FAULT
+    trip[Trip.REASON] = reason.value
+    trip[Trip.JOINT] = joint
+    trip[Trip.VALUE] = value
+    trip[Trip.LIMIT] = bound
+    trip[Trip.TICKS] = ticks
+    return Event.DIVERGENCE | Event.FAULT
 
 
 @njit(cache=True, nogil=True)
@@ -104,11 +141,11 @@ def apply_safety(
     fault: np.ndarray,
     out: np.ndarray,
 ) -> int:
-    """Decide the torque written to `out` from the law's `tau_raw`; return event bits.
+    """Decide the torque written to `out` from the law's `tau_raw`; return Event bits.
 
-    A singular or non-finite joint makes the whole command unsafe: `policy` 0 writes
-    the safe torque, 1 holds the previous command. With `latch`, the first such tick
-    latches `fault[0]` and every later tick writes the safe torque.
+    A singular (`singular[i]` != 0) or non-finite joint makes the whole command unsafe: `policy`
+    OnSingular.ZERO writes the safe torque, HOLD holds the previous command. With `latch`, the first
+    such tick latches `fault[0]` and every later tick writes the safe torque.
     """
     n = tau_raw.shape[0]
     bad = False
@@ -119,20 +156,20 @@ def apply_safety(
     latched = fault[0] != 0.0  # the latch applies from the tick after the fault
     if bad and latch and not latched:
         fault[0] = 1.0
-        ev |= EV_FAULT
-    if latched or (bad and policy == 0):
+        ev |= Event.FAULT
+    if latched or (bad and policy == OnSingular.ZERO):
         for i in range(n):
             out[i] = safe[i]
     elif not bad:
         for i in range(n):
             out[i] = tau_raw[i]
-    # policy 1 (hold) leaves out[] as the previous command
+    # OnSingular.HOLD leaves out[] as the previous command
     for i in range(n):
         lim = limit[i]
         if out[i] > lim:
             out[i] = lim
-            ev |= EV_LIMITED
+            ev |= Event.LIMITED
         elif out[i] < -lim:
             out[i] = -lim
-            ev |= EV_LIMITED
+            ev |= Event.LIMITED
     return ev

@@ -1,4 +1,4 @@
-"""The paper's shift function ψ(t), eq. (7), and its derivative, eq. (10)."""
+"""The paper's shift function ψ(t), eq. (7), its derivative, eq. (10), and the trigger of a shift window."""
 
 from __future__ import annotations
 
@@ -20,3 +20,9 @@ def psi(t: float, t1: float, t_s: float) -> tuple[float, float]:
     p = 0.5 * math.cos(phase) + 0.5  # (7)
     dp = math.pi / (t2 - t1) * math.sin(phase)  # (10)
     return p, dp
+
+
+@njit(cache=True, nogil=True)
+def shift_trigger(s: float, w: float, tau: float) -> bool:
+    """The literal NF-PPC opens a shift window when ω − |s| <= τω (Theorem 1, stated on s: it is what ω bounds)."""
+    return w - abs(s) <= tau * w

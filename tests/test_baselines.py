@@ -11,7 +11,7 @@ import pytest
 from plant_emulator.models import mass_matrix, paper_2dof, paper_2dof_terms
 from rt_ctrl.config import PRESET_HELP, load_config
 from rt_ctrl.launch import lockstep_over_bus
-from rt_ctrl.law import Controller, make_controller
+from rt_ctrl.law import Controller, Param, make_controller
 from rt_ctrl.reference import Reference, paper_circle, reference_accel, reference_kernel, sine
 from rt_ctrl.safety import EV_DIVERGENCE, EV_FAULT, EV_SINGULAR
 from rt_ctrl.sim import EventTracker, build, simulate
@@ -153,7 +153,7 @@ def test_make_controller_takes_the_plant_model_and_reference() -> None:
     c = make_controller(cfg.controller, 2, cfg.safety)
     np.testing.assert_array_equal(c.model, paper_2dof([0.7, 1.2], [1.0, 0.8], [5.0, 5.0], 9.8, [0.5, 0.5]).params)
     np.testing.assert_array_equal(c.R, paper_circle(2, 0.5).R)
-    assert list(c.P[11]) == [100.0, 100.0]  # P_KC: auto at 1 kHz
+    assert list(c.P[Param.CTC_BANDWIDTH]) == [100.0, 100.0]  # auto at 1 kHz
 
 
 # -- the divergence watchdog -------------------------------------------------------------------

@@ -444,4 +444,4 @@ def test_step_allocates_nothing(kind: str) -> None:
     # a fixed few hundred bytes is tracemalloc's own bookkeeping (the same for 10 steps);
     # one object per step would be >= 24 bytes x 9,800
     assert after - before < 1024, f"{after - before} bytes over {n - 200} steps"
-    assert c.F[3] == n  # the kernel ran every step
+    assert c.steps == n  # the kernel ran every step
