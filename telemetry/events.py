@@ -458,6 +458,27 @@ def encode(rec: Event) -> bytes:
     return msg.SerializeToString()
 
 
+ELLIPSIS = "…"
+
+
+def encode_within(rec: Event, limit: int) -> tuple[Event, bytes]:
+    """A record and its message in at most `limit` bytes: while too long, its longest text is cut at a UTF-8
+    boundary and ends in "…" (a Fault's message, a Note's text). ValueError if the numbers alone do not fit."""
+    data = encode(rec)
+    while len(data) > limit:
+        texts = [(len(getattr(rec, n).encode("utf-8")), n) for n, py in _fields(type(rec)) if py is str]
+        size, name = max(texts, default=(0, ""))
+        if not size:
+            raise ValueError(f"a {schema_name(rec)} message of {len(data)} bytes does not fit in {limit}")
+        raw = getattr(rec, name).encode("utf-8")
+        keep = size - (len(data) - limit) - len(ELLIPSIS.encode("utf-8"))
+        cut = raw[:max(keep, 0)].decode("utf-8", "ignore")
+        text = cut + ELLIPSIS if cut else ""
+        rec = dataclasses.replace(rec, **{name: text})
+        data = encode(rec)
+    return rec, data
+
+
 def decode(topic_name: str, data: bytes) -> Event:
     """Parse one message of ``/event/<topic>`` (or of a bare topic name) into its record; ValueError if it cannot."""
     key = topic_name[len(TOPIC_PREFIX):] if topic_name.startswith(TOPIC_PREFIX) else topic_name

@@ -1,17 +1,26 @@
 """Recorder: a separate process that drains a ShmRing into MCAP (and other sinks).
 
-The controller loop only writes rows into shared memory; all encoding and file I/O
-happen here, in another interpreter, so they never take the loop's GIL.
+The controller loop only writes rows and event records into shared memory; all encoding and
+file I/O happen here, in another interpreter, so they never take the loop's GIL.
 
 Run by `start_recorder(...)` (the controller node's API) or by hand:
 
     python -m telemetry.recorder --ring NAME --out FILE.mcap [--config FILE.toml] [--meta k=v ...]
+                                 [--sink '{"kind": "rerun", "options": {"mode": "save", "path": "x.rrd"}}']
+
+Its sinks are telemetry.sinks.SinkSpec (plain JSON: a kind in telemetry.sinks.REGISTRY and its
+options), built here with telemetry.sinks.make: the --out MCAP file, the specs of the JSON read on
+stdin (`--spec -`: {"n_joints", "config_toml", "metadata", "sinks": [spec.to_json(), ...]}) and
+each --sink. The child is `python -c` in the same interpreter (sys.executable), so its packages
+import as in the parent: no PYTHONPATH is set.
 
 The recorder drains the ring every `poll` seconds and ends when the producer marks
 the ring closed, on SIGTERM/SIGINT/SIGHUP, or when the producer is gone (its pid is
 dead or a zombie, or it stopped making progress for `stale` seconds after it had
-started; a producer stopped by SIGSTOP is not stale). At the end it drains what is left,
-writes a `telemetry_drop` event and a `telemetry` metadata record with the dropped counts,
+started; a producer stopped by SIGSTOP is not stale). Every event record of the ring goes to
+every sink's write_event, except events.Clock, which goes to set_wall_start_ns. At the end it
+drains what is left, writes an events.ProducerEnd record if the producer was lost or stale, an
+events.TelemetryDrop record and a `telemetry` metadata record with the dropped counts,
 closes every sink and exits 0 (1 if a sink failed, 2 if it could not start, 3 if the disk was
 full). A sink that hits a full disk (ENOSPC, EFBIG from RLIMIT_FSIZE, EDQUOT) is a fault: the
 recorder says so once on stderr, stops writing to that sink (its file ends at the last
@@ -26,8 +35,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import errno
-import importlib
 import json
 import os
 import select
@@ -38,16 +45,18 @@ import threading
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
-import numpy as np
-
-from telemetry.mcap_sink import CLOCK_EVENT, McapSink, wall_start_from_detail
+from telemetry import events
+from telemetry.events import Event
 from telemetry.ring import ShmRing, pid_alive, pid_state
+from telemetry.sinks import Sink, SinkSpec, disk_full_fault
+from telemetry.sinks import make as make_sink
 
 __all__ = ["Recorder", "RecorderHandle", "pid_alive", "start_recorder", "main"]
 
-DROP_EVENT = "telemetry_drop"
+# Why a recording ended when the producer went away (Recorder.end, the summary's "end"): the
+# kinds of the events.ProducerEnd record written then.
 LOST_EVENT = "producer_lost"
 STALE_EVENT = "producer_stale"
 STATS_METADATA = "telemetry"
@@ -56,8 +65,6 @@ EXIT_OK = 0
 EXIT_SINK_FAILED = 1
 EXIT_START_FAILED = 2
 EXIT_DISK_FULL = 3
-
-DISK_FULL_ERRNOS = {errno.ENOSPC: "ENOSPC", errno.EFBIG: "EFBIG", errno.EDQUOT: "EDQUOT"}
 
 # Runs first in the child: leave SCHED_FIFO before any import does real work, so a
 # recorder started from a real-time process never competes with the loop's class.
@@ -70,16 +77,6 @@ _BOOT = (
     "import runpy\n"
     "runpy.run_module('telemetry.recorder', run_name='__main__', alter_sys=True)\n"
 )
-
-
-class Sink(Protocol):
-    """What the recorder writes to (McapSink is one; a Rerun sink can be another)."""
-
-    def write_rows(self, rows: np.ndarray) -> None: ...
-
-    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None: ...
-
-    def close(self) -> None: ...
 
 
 class Recorder:
@@ -140,52 +137,35 @@ class Recorder:
             if rows.size < self.batch or (limit is not None and total >= limit):
                 break
         for ev in self.ring.read_events():
-            if ev["kind"] == CLOCK_EVENT:
-                self._clock(ev["detail"])
-                continue
-            self._event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+            if isinstance(ev, events.Clock):  # the producer's wall-clock start: not logged
+                self._fan("set_wall_start_ns", ev.wall_start_ns)
+            else:
+                self._event(ev)
         return total
 
-    def _clock(self, detail: str) -> None:
-        """The producer's wall-clock start (a `clock` event): to each sink with set_wall_start_ns, not logged."""
-        ns = wall_start_from_detail(detail)
-        if ns is None:
-            return
-        for i, sink in enumerate(self.sinks):
-            fn = getattr(sink, "set_wall_start_ns", None)
-            if fn is None:
-                continue
-            if i in self._dead:
-                continue
-            try:
-                fn(ns)
-            except Exception as exc:
-                self.sink_error(i, "set_wall_start_ns", exc)
-
-    def _event(self, t: float, kind: str, joint: int, detail: str, tick: int) -> None:
-        self._fan("write_event", t, kind, joint, detail, tick)
+    def _event(self, ev: Event) -> None:
+        self._fan("write_event", ev)
         self.events += 1
 
     def _fan(self, method: str, *args: Any) -> None:
+        """Call method on every live sink that has it; a failing sink never stops the others."""
         for i, sink in enumerate(self.sinks):
-            if i in self._dead:
+            fn = getattr(sink, method, None)
+            if i in self._dead or fn is None:
                 continue
             try:
-                getattr(sink, method)(*args)
-            except Exception as exc:  # a failing sink never stops the others
+                fn(*args)
+            except Exception as exc:
                 self.sink_error(i, method, exc)
 
     def sink_error(self, i: int, method: str, exc: BaseException) -> None:
         """Count a sink's failure; a full disk is a fault and ends that sink's writing (said once)."""
         self.sink_errors += 1
         sink = self.sinks[i]
-        code = DISK_FULL_ERRNOS.get(getattr(exc, "errno", None) or 0)
-        if code is not None and i not in self._dead:
+        fault = disk_full_fault(sink, exc, f" after about {self.rows} rows")
+        if fault is not None and i not in self._dead:
             self._dead.add(i)
             self._failed.add(i)
-            where = getattr(sink, "path", None) or type(sink).__name__
-            why = getattr(exc, "strerror", None) or exc
-            fault = f"disk full: writing {where}: {why} ({code}) after about {self.rows} rows; the log ends there"
             self.faults.append(fault)
             print(f"recorder: {fault}", file=self.log, flush=True)
         elif i not in self._failed:
@@ -254,11 +234,11 @@ class Recorder:
         self.dropped_rows = dropped = self.ring.dropped
         self.dropped_events = ev_dropped = self.ring.events_dropped
         if reason in (LOST_EVENT, STALE_EVENT):
-            how = "is gone" if reason == LOST_EVENT else f"made no progress for {self.stale_s:g} s"
-            self._event(self.last_t, reason, -1, f"producer pid {self.producer_pid} {how}; log ends here",
-                        self.last_tick)
-        self._event(self.last_t, DROP_EVENT, -1, f"dropped_rows={dropped} dropped_events={ev_dropped}",
-                    self.last_tick)
+            stale = reason == STALE_EVENT
+            self._event(events.ProducerEnd(self.last_t, self.last_tick, pid=self.producer_pid, stale=stale,
+                                           stale_s=float(self.stale_s or 0.0) if stale else 0.0))
+        self._event(events.TelemetryDrop(self.last_t, self.last_tick, dropped_rows=dropped,
+                                         dropped_events=ev_dropped))
         stats = self.stats()
         for i, sink in enumerate(self.sinks):
             add = getattr(sink, "add_metadata", None)
@@ -303,6 +283,7 @@ class Recorder:
             "end": self.end,
             "ring_capacity": self.ring.capacity,
             "sink_errors": self.sink_errors,
+            "bad_events": self.ring.bad_events,
             "faults": list(self.faults),
         }
 
@@ -433,7 +414,11 @@ class RecorderHandle:
         self._fd = -1
 
 
-SinkSpec = str | tuple[str, dict[str, Any]]
+def mcap_spec(out_path: str | os.PathLike, compression: str = "zstd", flush_period_s: float = 0.25,
+              fsync: bool = True) -> SinkSpec:
+    """The spec of the recorder's MCAP file."""
+    return SinkSpec("mcap", {"path": os.fspath(out_path), "compression": compression,
+                             "flush_period_s": float(flush_period_s), "fsync": bool(fsync)})
 
 
 def start_recorder(
@@ -455,31 +440,40 @@ def start_recorder(
 ) -> RecorderHandle:
     """Start a recorder process on the ring; returns once it records (unless wait_ready=False).
 
-    sinks: extra sinks built in the recorder, each "module:factory" or ("module:factory",
-    options); the factory is called as factory(n_joints=, config_toml=, metadata=, **options).
+    Parameters
+    ----------
+    ring_name : str or ShmRing
+        The ring to drain.
+    out_path : path
+        The MCAP file (written with compression, flush_period_s (s) and fsync).
+    n : int
+        Joints (the ring's).
+    config_toml, metadata
+        The run's resolved config and the `rtctrl` metadata of every sink.
+    sinks : sequence of SinkSpec
+        Further sinks, built in the recorder by telemetry.sinks.make (e.g. SinkSpec("rerun", {...}),
+        SinkSpec("zenoh", {"robot": "arm", "listen": [...]})).
+    poll_s, stale_s : float
+        The drain period (s) and the no-progress limit of the producer (s; None: never stale).
+
     Call it before the real-time setup if possible; the recorder leaves SCHED_FIFO and the
     loop's CPUs anyway.
     """
     name = ring_name.name if isinstance(ring_name, ShmRing) else str(ring_name)
     out = os.fspath(out_path)
+    every = [mcap_spec(out, compression, flush_period_s, fsync), *sinks]
     spec = {
         "n_joints": int(n),
         "config_toml": config_toml,
         "metadata": {str(k): str(v) for k, v in (metadata or {}).items()},
-        "sinks": [[s, {}] if isinstance(s, str) else [s[0], dict(s[1])] for s in sinks],
-        "compression": compression,
-        "flush_period_s": float(flush_period_s),
-        "fsync": bool(fsync),
+        "sinks": [s.to_json() for s in every],
     }
-    args = [sys.executable, "-c", _BOOT, "--ring", name, "--out", out, "--spec", "-",
+    args = [sys.executable, "-c", _BOOT, "--ring", name, "--spec", "-",
             "--poll-ms", repr(poll_s * 1e3), "--stale-s", repr(float(stale_s or 0.0))]
     if cpus is not None:
         args += ["--cpus", ",".join(str(int(c)) for c in cpus)]
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parents[1])
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     proc = subprocess.Popen(
-        args, stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env,
+        args, stdin=subprocess.PIPE, stdout=subprocess.PIPE,
         start_new_session=True,  # a terminal's Ctrl-C goes to the controller, which closes the ring
     )
     try:
@@ -515,25 +509,18 @@ def leave_cpus(cpus: Sequence[int] | None = None) -> set[int]:
         return set()
 
 
-def _make_sink(spec: str, options: dict[str, Any], n: int, config_toml: str, metadata: dict[str, str]) -> Sink:
-    mod_name, _, attr = spec.partition(":")
-    if not mod_name or not attr:
-        raise ValueError(f"sink {spec!r} is not 'module:factory'")
-    factory = getattr(importlib.import_module(mod_name), attr)
-    return factory(n_joints=n, config_toml=config_toml, metadata=metadata, **options)
-
-
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m telemetry.recorder", description=__doc__.splitlines()[0])
     p.add_argument("--ring", required=True, help="shared memory name of the ring")
-    p.add_argument("--out", required=True, help="MCAP file to write")
+    p.add_argument("--out", help="MCAP file to write")
     p.add_argument("--config", help="resolved config TOML file to embed")
     p.add_argument("--meta", action="append", default=[], metavar="KEY=VALUE", help="extra rtctrl metadata")
-    p.add_argument("--sink", action="append", default=[], metavar="MODULE:FACTORY", help="extra sink")
-    p.add_argument("--spec", help="'-': read a JSON spec (config_toml, metadata, sinks, ...) from stdin")
+    p.add_argument("--sink", action="append", default=[], metavar="JSON",
+                   help='extra sink: a SinkSpec as JSON, {"kind": "mcap|rerun|zenoh", "options": {...}}')
+    p.add_argument("--spec", help="'-': read a JSON spec (n_joints, config_toml, metadata, sinks) from stdin")
     p.add_argument("--poll-ms", type=float, default=20.0)
     p.add_argument("--stale-s", type=float, default=1.0, help="0 = never end on a stalled producer")
-    p.add_argument("--compression", default=None, choices=["zstd", "lz4", "none"])
+    p.add_argument("--compression", default=None, choices=["zstd", "lz4", "none"], help="of the --out file")
     p.add_argument("--cpus", help="comma-separated CPUs to run on")
     return p
 
@@ -585,7 +572,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not sep:
                 raise ValueError(f"--meta {kv!r} is not KEY=VALUE")
             metadata[key] = value
-        sink_specs = [(s, o) for s, o in spec.get("sinks", [])] + [(s, {}) for s in args.sink]
+        specs = [mcap_spec(args.out, args.compression or "zstd")] if args.out else []
+        specs += [SinkSpec.from_json(s) for s in spec.get("sinks", [])]
+        specs += [SinkSpec.from_json(json.loads(s)) for s in args.sink]
+        if not specs:
+            raise ValueError("no sink: give --out, --sink or a spec with sinks")
     except (OSError, ValueError, TypeError) as exc:
         print(f"recorder: bad input: {exc}", file=sys.stderr)
         return EXIT_START_FAILED
@@ -600,30 +591,25 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"recorder: ring {args.ring!r} has {n} joints, expected {spec['n_joints']}", file=sys.stderr)
         ring.close()
         return EXIT_START_FAILED
-    sinks: list[Sink] = []
+    made: list[Sink] = []
     try:
-        sinks.append(McapSink(
-            args.out, n, config_toml, metadata,
-            flush_period_s=float(spec.get("flush_period_s", 0.25)),
-            compression=args.compression or spec.get("compression", "zstd"),
-            fsync=bool(spec.get("fsync", True)),
-        ))
-        for s, opts in sink_specs:
-            sinks.append(_make_sink(s, opts, n, config_toml, metadata))
+        for s in specs:
+            made.append(make_sink(s, n, config_toml, metadata))
     except Exception as exc:
         print(f"recorder: cannot open sinks: {exc}", file=sys.stderr)
-        for s in sinks:
+        for m in made:
             with contextlib.suppress(Exception):
-                s.close()
+                m.close()
         ring.close()
         return EXIT_START_FAILED
 
-    rec = Recorder(ring, sinks, poll_s=args.poll_ms * 1e-3, stale_s=args.stale_s or None)
+    rec = Recorder(ring, made, poll_s=args.poll_ms * 1e-3, stale_s=args.stale_s or None)
     threading.excepthook = rec.thread_error  # a sink thread's failure: one line and a fault, no traceback
     for reason in pending:
         rec.request_stop(reason)
     ring.set_consumer(os.getpid())
-    _say({"ready": True, "pid": os.getpid(), "ring": ring.name, "out": args.out})
+    out = next((s.options.get("path") for s in specs if s.kind == "mcap"), None)
+    _say({"ready": True, "pid": os.getpid(), "ring": ring.name, "out": out})
     try:
         rec.run()
     finally:

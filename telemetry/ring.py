@@ -1,4 +1,4 @@
-"""Shared-memory single-producer single-consumer rings: telemetry rows and events.
+"""Shared-memory single-producer single-consumer rings: telemetry rows and typed event records.
 
 The controller loop (producer) writes rows into a block of shared memory and the
 recorder process (consumer) copies them out. The producer never waits, allocates,
@@ -12,7 +12,11 @@ Layout of the segment (all words int64, little-endian):
   two sides never write the same cache line;
 - `capacity` rows of `telemetry.schema.row_dtype(n)`, seen as 2-D float64 F and
   int64 I arrays for `rt_ctrl.tap.tap_row`;
-- `ev_capacity` event records of EVENT_DTYPE (160 bytes each).
+- `ev_capacity` event slots of EVENT_DTYPE (512 bytes each): `size` (uint32, bytes used in
+  `payload`), `topic` (28 bytes, the record's topic, telemetry.events: "shift", "fault", ..., NUL
+  padded) and `payload` (480 bytes: the record as its topic's protobuf message,
+  events.encode). A record whose message is longer (a long Fault message) has its longest text
+  cut at a UTF-8 boundary, ending in "…" (events.encode_within).
 
 head and tail count rows ever written and consumed; slot = index % capacity.
 
@@ -47,10 +51,12 @@ from numba import njit, types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from telemetry import events
+from telemetry.events import Event
 from telemetry.schema import _check_n, row_dtype
 
 MAGIC = int.from_bytes(b"RTCRING\x00", "little")
-VERSION = 1
+VERSION = 2  # 2: event slots carry typed records (1: kind and detail text)
 
 # Header words (index into the int64 header view H).
 W_MAGIC = 0
@@ -77,12 +83,11 @@ EV_TAIL = 33
 HEADER_WORDS = 64
 HEADER_BYTES = HEADER_WORDS * 8
 
-KIND_BYTES = 32
-DETAIL_BYTES = 104
-EVENT_DTYPE = np.dtype(
-    [("t", "<f8"), ("tick", "<i8"), ("joint", "<i8"), ("kind", f"S{KIND_BYTES}"), ("detail", f"S{DETAIL_BYTES}")]
-)
-assert EVENT_DTYPE.itemsize == 160
+TOPIC_BYTES = 28
+PAYLOAD_BYTES = 480
+EVENT_DTYPE = np.dtype([("size", "<u4"), ("topic", f"S{TOPIC_BYTES}"), ("payload", "u1", (PAYLOAD_BYTES,))])
+assert EVENT_DTYPE.itemsize == 512
+assert max(len(cls.TOPIC) for cls in events.RECORDS) <= TOPIC_BYTES
 
 NAME_PREFIX = "rtctrl-"
 SHM_DIR = "/dev/shm"
@@ -148,14 +153,6 @@ def ring_commit(H: np.ndarray) -> None:
 
 
 # ---------------------------------------------------------------------------
-
-
-def _clip(text: str, size: int) -> bytes:
-    """UTF-8 bytes of text cut to at most size bytes on a character boundary."""
-    raw = str(text).encode("utf-8", "replace")
-    if len(raw) <= size:
-        return raw
-    return raw[:size].decode("utf-8", "ignore").encode("utf-8")
 
 
 def _align(n: int, a: int = 64) -> int:
@@ -304,9 +301,9 @@ class ShmRing:
 
     Producer: `ShmRing.create(n, capacity)`; per tick `r = try_reserve()`, and if
     r >= 0 write row r (e.g. `tap_row(ring.F, ring.I, r, ...)`) then `commit()`.
-    `put_event(...)` for rare events, `beat()` while idle, `close()` at the end
-    (marks the ring closed, unmaps and unlinks). Consumer: `ShmRing.attach(name)`,
-    `read_available()`, `read_events()`, `close()` (unmaps only).
+    `put_event(record)` for rare events (telemetry.events records), `beat()` while idle,
+    `close()` at the end (marks the ring closed, unmaps and unlinks). Consumer:
+    `ShmRing.attach(name)`, `read_available()`, `read_events()` (the records), `close()` (unmaps only).
     One producer thread and one consumer thread; neither ever waits on the other.
     """
 
@@ -345,6 +342,7 @@ class ShmRing:
         self.I = self.rows.view(np.int64).reshape(self.capacity, width)
         self.events = np.ndarray((self.ev_capacity,), dtype=EVENT_DTYPE, buffer=buf, offset=ev_off)
         self._released = False
+        self.bad_events = 0  # consumer: slots whose record did not decode (skipped)
 
     # -- construction ------------------------------------------------------------
 
@@ -426,17 +424,22 @@ class ShmRing:
         """Heartbeat while no rows flow (rows and drops count as beats too)."""
         self._hv[HEARTBEAT] += 1
 
-    def put_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> bool:
-        """Queue one event (kind and detail cut to 32 and 104 UTF-8 bytes); False if dropped."""
+    def put_event(self, ev: Event) -> bool:
+        """Queue one event record (its longest text cut to fit the slot, see the module doc); False if dropped."""
+        if not isinstance(ev, Event):
+            raise TypeError(f"put_event takes a telemetry.events record, not {type(ev).__name__}")
         h = self._hv
         head = h[EV_HEAD]
         if head - h[EV_TAIL] >= self.ev_capacity:
             h[EV_DROPPED] += 1
             return False
-        self.events[head % self.ev_capacity] = (
-            float(t), int(tick), int(joint), _clip(kind, KIND_BYTES), _clip(detail, DETAIL_BYTES)
-        )
-        h[EV_HEAD] = head + 1
+        _, data = events.encode_within(ev, PAYLOAD_BYTES)
+        slot = head % self.ev_capacity
+        slots = self.events
+        slots["size"][slot] = len(data)
+        slots["topic"][slot] = ev.TOPIC.encode("ascii")
+        slots["payload"][slot, :len(data)] = np.frombuffer(data, dtype=np.uint8)
+        h[EV_HEAD] = head + 1  # after the slot's stores (see the module doc)
         return True
 
     def mark_closed(self) -> None:
@@ -445,16 +448,22 @@ class ShmRing:
 
     # -- consumer ----------------------------------------------------------------
 
+    def _pending(self, head_w: int, tail_w: int, capacity: int, most: int | None, what: str) -> tuple[int, int]:
+        """(tail, count) of what there is to take, at most `most` (head loaded first, see the module doc)."""
+        h = self._hv
+        head = h[head_w]
+        tail = h[tail_w]
+        k = head - tail
+        if not 0 <= k <= capacity:
+            raise RuntimeError(f"ring {self.name!r} {what} is corrupt: head {head}, tail {tail}")
+        if most is not None:
+            k = min(k, max(int(most), 0))
+        return tail, k
+
     def read_available(self, max_rows: int | None = None) -> np.ndarray:
         """Copy out up to max_rows committed rows, oldest first, and free their slots."""
         h = self._hv
-        head = h[HEAD]  # load head before the rows (see the module doc)
-        tail = h[TAIL]
-        k = head - tail
-        if not 0 <= k <= self.capacity:
-            raise RuntimeError(f"ring {self.name!r} is corrupt: head {head}, tail {tail}")
-        if max_rows is not None:
-            k = min(k, max(int(max_rows), 0))
+        tail, k = self._pending(HEAD, TAIL, self.capacity, max_rows, "row queue")
         out = np.empty(k, dtype=self.rows.dtype)
         if k:
             start = tail % self.capacity
@@ -464,29 +473,22 @@ class ShmRing:
             h[TAIL] = tail + k  # after the copy: the producer may now reuse the slots
         return out
 
-    def read_events(self, max_events: int | None = None) -> list[dict]:
-        """Take up to max_events queued events as dicts (t, tick, kind, joint, detail)."""
-        h = self._hv
-        head = h[EV_HEAD]
-        tail = h[EV_TAIL]
-        k = head - tail
-        if not 0 <= k <= self.ev_capacity:
-            raise RuntimeError(f"ring {self.name!r} event queue is corrupt: head {head}, tail {tail}")
-        if max_events is not None:
-            k = min(k, max(int(max_events), 0))
-        idx = (tail + np.arange(k)) % self.ev_capacity
-        recs = self.events[idx]  # fancy indexing copies
-        h[EV_TAIL] = tail + k
-        return [
-            {
-                "t": float(r["t"]),
-                "tick": int(r["tick"]),
-                "kind": r["kind"].decode("utf-8", "replace"),
-                "joint": int(r["joint"]),
-                "detail": r["detail"].decode("utf-8", "replace"),
-            }
-            for r in recs
-        ]
+    def read_events(self, max_events: int | None = None) -> list[Event]:
+        """Take up to max_events queued event records, oldest first; a slot that does not decode is skipped and
+        counted (bad_events)."""
+        tail, k = self._pending(EV_HEAD, EV_TAIL, self.ev_capacity, max_events, "event queue")
+        slots = self.events[(tail + np.arange(k)) % self.ev_capacity]  # fancy indexing copies
+        self._hv[EV_TAIL] = tail + k
+        out: list[Event] = []
+        for size, topic, payload in zip(slots["size"].tolist(), slots["topic"].tolist(), slots["payload"],
+                                        strict=True):
+            try:
+                if size > PAYLOAD_BYTES:
+                    raise ValueError(f"slot size {size}")
+                out.append(events.decode(topic.decode("ascii"), payload[:size].tobytes()))
+            except (ValueError, UnicodeDecodeError):
+                self.bad_events += 1
+        return out
 
     def set_consumer(self, pid: int) -> None:
         """Record the consumer's pid in the header (informational)."""

@@ -24,6 +24,19 @@ Log = Callable[[str], None]
 DISK_FULL_ERRNOS = {errno.ENOSPC: "ENOSPC", errno.EFBIG: "EFBIG", errno.EDQUOT: "EDQUOT"}
 
 
+def disk_full_fault(sink: Any, exc: BaseException, after: str = "") -> str | None:
+    """The one-line fault of a sink whose disk is full (exc's errno in DISK_FULL_ERRNOS), else None.
+
+    'disk full: writing <path>: <strerror> (<ENOSPC>)<after>; the log ends there'.
+    """
+    code = DISK_FULL_ERRNOS.get(getattr(exc, "errno", None) or 0)
+    if code is None:
+        return None
+    where = getattr(sink, "path", None) or type(sink).__name__
+    why = getattr(exc, "strerror", None) or exc
+    return f"disk full: writing {where}: {why} ({code}){after}; the log ends there"
+
+
 @runtime_checkable
 class Sink(Protocol):
     """Where telemetry goes. Optional methods: set_wall_start_ns(ns), add_metadata(name, data), finish()."""
@@ -90,7 +103,7 @@ REGISTRY: dict[str, Factory] = {"mcap": _mcap, "rerun": _rerun, "zenoh": _zenoh}
 
 
 def make(spec: SinkSpec, n_joints: int, config_toml: str = "", metadata: dict[str, str] | None = None) -> Sink:
-    """Build the sink a spec names; ValueError (one line) for an unknown kind."""
+    """Build the sink a spec names (its options as keyword arguments); ValueError (one line) for an unknown kind."""
     factory = REGISTRY.get(spec.kind)
     if factory is None:
         raise ValueError(f"unknown sink {spec.kind!r} (known: {', '.join(REGISTRY)})")
@@ -132,11 +145,7 @@ class FanSink:
         """Sink i failed: stop using it; record the fault once."""
         self._dead.add(i)
         sink = self.sinks[i]
-        where = getattr(sink, "path", None) or type(sink).__name__
-        code = DISK_FULL_ERRNOS.get(getattr(exc, "errno", None) or 0)
-        why = getattr(exc, "strerror", None) or exc
-        fault = (f"disk full: writing {where}: {why} ({code}); the log ends there" if code
-                 else f"{type(sink).__name__}.{method} failed: {exc}")
+        fault = disk_full_fault(sink, exc) or f"{type(sink).__name__}.{method} failed: {exc}"
         self.faults.append(fault)
         self.log(f"rt-ctrl: {fault}")
 

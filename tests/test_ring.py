@@ -21,9 +21,9 @@ from numba import njit
 
 from rt_ctrl.law import N_STATE, S_SHIFT, S_SING
 from rt_ctrl.tap import RowBlock, columns, tap_row
+from telemetry import events
 from telemetry.mcap_read import read_log
 from telemetry.recorder import (
-    DROP_EVENT,
     EXIT_DISK_FULL,
     LOST_EVENT,
     STALE_EVENT,
@@ -32,8 +32,9 @@ from telemetry.recorder import (
     start_recorder,
 )
 from telemetry.ring import (
-    DETAIL_BYTES,
+    EVENT_DTYPE,
     HEAD,
+    PAYLOAD_BYTES,
     TAIL,
     ShmRing,
     pid_state,
@@ -43,8 +44,11 @@ from telemetry.ring import (
     stale_rings,
 )
 from telemetry.schema import row_dtype
+from telemetry.sinks import SinkSpec
 
 REPO = Path(__file__).resolve().parents[1]
+DROP = events.TelemetryDrop.KIND
+SING = events.Singularity(0.5, 500, joint=1, s=0.25, omega=0.5, psi=1.0)  # the PRODUCER's event
 CONFIG = '[run]\nduration = 20.0\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\n'
 N = 2
 
@@ -79,6 +83,7 @@ import os, sys
 import numpy as np
 from rt_ctrl.law import N_STATE
 from rt_ctrl.tap import columns, tap_row
+from telemetry import events
 from telemetry.recorder import start_recorder
 from telemetry.ring import ShmRing
 count, out = int(sys.argv[1]), sys.argv[2]
@@ -98,7 +103,7 @@ for i in range(count):
         q[0] = i
         tap_row(ring.F, ring.I, r, cols, i * 1e-3, i, q, q, q, q, S, q, i, 0, 0)
         ring.commit()
-ring.put_event(0.5, "singularity", 1, "xi=1.0", 500)
+ring.put_event(events.Singularity(0.5, 500, joint=1, s=0.25, omega=0.5, psi=1.0))
 print("written", flush=True)
 if sys.stdin.readline().strip() == "close-and-exit":
     ring.mark_closed()
@@ -138,10 +143,17 @@ def same_bits(a: np.ndarray, b: np.ndarray) -> None:
 
 
 def spawn(code: str, *args: object) -> subprocess.Popen:
-    """A Python child running code, with pipes."""
-    env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    """A Python child running code in this interpreter (its packages import as here), with pipes."""
     return subprocess.Popen([sys.executable, "-c", code, *map(str, args)], stdin=subprocess.PIPE,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def push_ticks(ring: ShmRing, count: int) -> None:
+    """Push `count` zero rows with ticks 0, 1, ... (what a test's producer needs, not the hot path)."""
+    for k in range(count):
+        row = np.zeros((), dtype=row_dtype(ring.n_joints))
+        row["tick"] = k
+        ring.push(row)
 
 
 @pytest.fixture
@@ -233,21 +245,41 @@ def test_full_ring_drops_and_counts(ring: ShmRing) -> None:
     assert ring.try_reserve() == 64 % 64
 
 
-def test_events_queue_drops_and_clips() -> None:
+def test_events_carry_records_drop_when_full_and_cut_long_text() -> None:
+    assert EVENT_DTYPE.itemsize == 512
     r = ShmRing.create(N, 8, ev_capacity=4)
+    c = ShmRing.attach(r.name)
     try:
-        long = "é" * 200
-        for k in range(10):
-            r.put_event(0.1 * k, "singularity", k % 2, long if k == 0 else f"k={k}", 100 + k)
-        assert r.events_dropped == 6
-        evs = r.read_events()
-        assert [e["tick"] for e in evs] == [100, 101, 102, 103]
-        assert evs[1] == {"t": 0.1, "tick": 101, "kind": "singularity", "joint": 1, "detail": "k=1"}
-        assert evs[0]["detail"] == "é" * (DETAIL_BYTES // 2)  # cut on a character boundary
-        assert r.put_event(2.0, "shift_start", 0, "", 2000)
-        assert r.read_events(max_events=5)[0]["kind"] == "shift_start"
+        long = events.Fault(0.0, 100, events.CAUSE_PLANT, "é" * 400)  # 800 bytes of text
+        sent = [long, events.Shift(0.1, 101, joint=1, window=3, s=0.1, omega=0.2),
+                events.BusCounters.of(0.2, 102, {"accepted": 2**40, "corrupt": 7}, side="plant", bus_errors=1),
+                events.Note(0.3, 103, "free", 0, "text")]
+        assert [r.put_event(e) for e in sent] == [True] * 4
+        assert not r.put_event(events.Overrun(0.4, 104)) and r.events_dropped == 1
+        got = c.read_events()  # the consumer's side: records, oldest first
+        assert got[1:] == sent[1:]
+        assert type(got[0]) is events.Fault and (got[0].t, got[0].tick, got[0].cause) == (0.0, 100, "plant")
+        cut = got[0].message
+        assert cut.endswith("…") and set(cut[:-1]) == {"é"} and len(events.encode(got[0])) <= PAYLOAD_BYTES
+        assert len(cut[:-1]) > 200  # cut at the end, not emptied
+        assert r.put_event(events.Overrun(2.0, 2000, skipped_to=2003, skipped_total=3))
+        assert c.read_events(max_events=5) == [events.Overrun(2.0, 2000, skipped_to=2003, skipped_total=3)]
+        assert c.read_events() == [] and c.bad_events == 0
+        with pytest.raises(TypeError):
+            r.put_event(0.0, "overrun", -1, "", 0)  # records only
     finally:
+        c.close()
         r.close()
+
+
+def test_a_slot_that_does_not_decode_is_skipped_and_counted() -> None:
+    with ShmRing.create(N, 8, ev_capacity=4) as r:
+        r.put_event(events.Overrun(0.1, 1))
+        r.put_event(events.Overrun(0.2, 2))
+        r.events["topic"][0] = b"no_such_topic"
+        r.events["size"][1] = PAYLOAD_BYTES + 1
+        r.put_event(events.Overrun(0.3, 3))
+        assert r.read_events() == [events.Overrun(0.3, 3)] and r.bad_events == 2
 
 
 def test_producer_allocates_nothing() -> None:
@@ -313,6 +345,7 @@ def test_numba_kernels_match_python_path() -> None:
         b.close()
 
 
+@pytest.mark.perf
 def test_producer_cost_per_row() -> None:
     """reserve + commit costs well under 1 us (min over repeats; about 0.2 us here)."""
     r = ShmRing.create(N, 1 << 14)
@@ -404,7 +437,7 @@ def test_recorder_writes_every_row_or_counts_the_drops(tmp_path: Path, capacity:
                 src.tap(ring.F, ring.I, r, i)
                 ring.commit()
                 committed.append(i)
-        ring.put_event(12.0, "singularity", 1, "xi=1.0003", 12000)
+        ring.put_event(events.Singularity(12.0, 12000, joint=1, s=0.5, omega=0.5, psi=1.0))
         ring.mark_closed()
         assert h.wait(10) == 0  # ends by itself on `closed`
         assert not h.alive
@@ -422,11 +455,9 @@ def test_recorder_writes_every_row_or_counts_the_drops(tmp_path: Path, capacity:
     else:
         assert dropped > 0
     assert h.summary["rows"] == len(committed) and h.summary["dropped_rows"] == dropped
-    kinds = [e["kind"] for e in log.events]
-    assert kinds == ["singularity", DROP_EVENT]
-    drop = log.events[-1]
-    assert drop["detail"] == f"dropped_rows={dropped} dropped_events=0"
-    assert drop["tick"] == committed[-1]
+    last = committed[-1]
+    assert log.events == [events.Singularity(12.0, 12000, joint=1, s=0.5, omega=0.5, psi=1.0),
+                          events.TelemetryDrop(last * 1e-3, last, dropped_rows=dropped, dropped_events=0)]
     stats = log.metadata["telemetry"]
     assert stats["dropped_rows"] == str(dropped) and stats["end"] == "closed" and stats["rows"] == str(len(committed))
 
@@ -467,8 +498,11 @@ def test_recorder_finishes_the_file_when_the_producer_is_killed(tmp_path: Path, 
     assert not log.truncated
     assert log.rows["tick"].tolist() == list(range(5000))
     np.testing.assert_array_equal(log.rows["q"][:, 0], np.arange(5000.0))
-    assert [e["kind"] for e in log.events] == ["singularity", LOST_EVENT, DROP_EVENT]
-    assert log.events[-1]["detail"] == "dropped_rows=0 dropped_events=0"
+    assert [e.kind for e in log.events] == ["singularity", LOST_EVENT, DROP]
+    assert log.events[0] == SING
+    lost = log.events[1]
+    assert isinstance(lost, events.ProducerEnd) and lost.pid == prod.pid and not lost.stale and lost.tick == 4999
+    assert lost.t == 4999 * 1e-3 and log.events[-1] == events.TelemetryDrop(lost.t, 4999)
     assert log.metadata["telemetry"]["end"] == LOST_EVENT
 
 
@@ -496,10 +530,7 @@ def test_a_long_drain_is_not_a_stale_producer(tmp_path: Path) -> None:
     """Rows that arrive during a long drain count as progress; closing then ends as closed."""
     out = tmp_path / "long.mcap"
     with ShmRing.create(N, 1 << 15) as ring:
-        for k in range(30_000):
-            row = np.zeros((), dtype=row_dtype(N))
-            row["tick"] = k
-            ring.push(row)
+        push_ticks(ring, 30_000)
         h = start_recorder(ring, out, N, CONFIG, stale_s=0.05, poll_s=0.005)
         ring.mark_closed()
         assert h.wait(10) == 0
@@ -567,7 +598,8 @@ def test_recorder_ends_on_a_stale_heartbeat_only_after_the_producer_started(tmp_
     assert h.summary["end"] == STALE_EVENT
     log = read_log(out)
     assert len(log.rows) == 10 and not log.truncated
-    assert [e["kind"] for e in log.events] == [STALE_EVENT, DROP_EVENT]
+    assert [e.kind for e in log.events] == [STALE_EVENT, DROP]
+    assert log.events[0] == events.ProducerEnd(0.0, 0, pid=os.getpid(), stale=True, stale_s=0.3)
 
 
 FIFO_PARENT = """
@@ -607,37 +639,31 @@ def test_recorder_start_failure_is_reported(tmp_path: Path) -> None:
         start_recorder(ring, tmp_path / "missing_dir" / "x.mcap", N, CONFIG)
 
 
-def test_extra_sink_hook_in_the_recorder_process(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    (tmp_path / "count_sink.py").write_text(
-        "import json\n"
-        "class CountSink:\n"
-        "    def __init__(self, path, n_joints, config_toml, metadata):\n"
-        "        self.path, self.rows, self.kinds = path, 0, []\n"
-        "    def write_rows(self, rows):\n"
-        "        self.rows += len(rows)\n"
-        "    def write_event(self, t, kind, joint=-1, detail='', tick=0):\n"
-        "        self.kinds.append(kind)\n"
-        "    def close(self):\n"
-        "        json.dump({'rows': self.rows, 'kinds': self.kinds}, open(self.path, 'w'))\n"
-        "def make(path, **kw):\n"
-        "    return CountSink(path, **kw)\n"
-    )
-    monkeypatch.setenv("PYTHONPATH", str(tmp_path))
-    report = tmp_path / "count.json"
+def test_further_sinks_are_specs_built_in_the_recorder_process(tmp_path: Path) -> None:
+    """A second MCAP file from a SinkSpec (lz4): the same rows and records as the main one."""
+    second = tmp_path / "second.mcap"
     with ShmRing.create(N, 256) as ring:
-        h = start_recorder(ring, tmp_path / "x.mcap", N, CONFIG, sinks=[("count_sink:make", {"path": str(report)})])
-        for _ in range(100):
-            ring.push(np.zeros((), dtype=row_dtype(N)))
+        h = start_recorder(ring, tmp_path / "x.mcap", N, CONFIG, {"controller": "nfppc"},
+                           sinks=[SinkSpec("mcap", {"path": str(second), "compression": "lz4"})])
+        push_ticks(ring, 100)
+        ring.put_event(SING)
         ring.mark_closed()
         assert h.wait(10) == 0
-    assert json.loads(report.read_text()) == {"rows": 100, "kinds": [DROP_EVENT]}
-    assert len(read_log(tmp_path / "x.mcap").rows) == 100
+    a, b = read_log(tmp_path / "x.mcap"), read_log(second)
+    same_bits(a.rows, b.rows)
+    assert len(a.rows) == 100 and a.events == b.events and [e.kind for e in b.events] == ["singularity", DROP]
+    assert b.info["controller"] == "nfppc" and b.config_toml == CONFIG
+
+
+def test_an_unknown_sink_kind_fails_the_start(tmp_path: Path) -> None:
+    with ShmRing.create(N, 8) as ring, pytest.raises(RuntimeError, match="exited with code 2"):
+        start_recorder(ring, tmp_path / "x.mcap", N, CONFIG, sinks=[SinkSpec("count_sink:make", {})])
 
 
 class _ListSink:
     def __init__(self, fail: bool = False) -> None:
         self.rows: list[np.ndarray] = []
-        self.events: list[tuple] = []
+        self.events: list[events.Event] = []
         self.fail = fail
         self.closed = False
 
@@ -646,8 +672,8 @@ class _ListSink:
             raise OSError("disk full")
         self.rows.append(rows)
 
-    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
-        self.events.append((t, kind, joint, detail, tick))
+    def write_event(self, ev: events.Event) -> None:
+        self.events.append(ev)
 
     def close(self) -> None:
         self.closed = True
@@ -657,16 +683,13 @@ def test_a_failing_sink_does_not_stop_the_others() -> None:
     with ShmRing.create(N, 64) as ring:
         good, bad = _ListSink(), _ListSink(fail=True)
         rec = Recorder(ShmRing.attach(ring.name), [bad, good], poll_s=0.001, log=io.StringIO())
-        for k in range(50):
-            row = np.zeros((), dtype=row_dtype(N))
-            row["tick"] = k
-            ring.push(row)
+        push_ticks(ring, 50)
         ring.mark_closed()
         assert rec.run() == "closed"
         rec.ring.close()
     assert np.concatenate(good.rows)["tick"].tolist() == list(range(50))
     assert good.closed and bad.closed and rec.sink_errors >= 1
-    assert good.events[-1][1] == DROP_EVENT
+    assert good.events[-1] == events.TelemetryDrop(0.0, 49, dropped_rows=0, dropped_events=0)
 
 
 class _FullDisk(_ListSink):
@@ -694,10 +717,7 @@ def test_a_full_disk_is_a_fault_said_once_and_that_sink_is_left_alone(err: int, 
     with ShmRing.create(N, 64) as ring:
         full, good = _FullDisk(ok=1, err=err), _ListSink()
         rec = Recorder(ShmRing.attach(ring.name), [full, good], poll_s=0.001, batch=10, log=said)
-        for k in range(50):
-            row = np.zeros((), dtype=row_dtype(N))
-            row["tick"] = k
-            ring.push(row)
+        push_ticks(ring, 50)
         ring.mark_closed()
         assert rec.run() == "closed"
         rec.ring.close()
@@ -707,7 +727,7 @@ def test_a_full_disk_is_a_fault_said_once_and_that_sink_is_left_alone(err: int, 
                           "the log ends there"]
     assert said.getvalue().splitlines() == [f"recorder: {rec.faults[0]}"]  # the failing close is not said again
     assert rec.stats()["faults"] == rec.faults and rec.exit_code() == EXIT_DISK_FULL
-    assert good.events[-1][1] == DROP_EVENT and not any(e[1] == DROP_EVENT for e in full.events)
+    assert good.events[-1].kind == DROP and not any(e.kind == DROP for e in full.events)
 
 
 def test_a_sink_threads_failure_is_the_sinks_fault_not_a_traceback() -> None:
