@@ -18,6 +18,7 @@ import signal
 import socket
 import subprocess
 import threading
+import time
 from pathlib import Path
 
 import pytest
@@ -35,6 +36,7 @@ from rt_ctrl.config import (
     read_config_file,
 )
 from rt_link.base import BusError
+from telemetry.mcap_read import LogError, read_log
 
 # Lines a command may print before it fails that are no part of the error: the controller's set-up report,
 # and the launcher's note when it cleaned up after a killed run (another test's, on a shared machine).
@@ -373,18 +375,27 @@ def test_run_exit_status_agrees_with_the_audit_of_its_log(tmp_path: Path) -> Non
         assert a.returncode == r.returncode and verdict_of(a.stdout, "VERDICT") == v, (a.stdout, r.stdout)
 
 
+def rows_once_written(log: Path, proc: subprocess.Popen, guard_s: float = 60.0) -> int:
+    """The number of rows in the log a running command writes, once there are any (read as a cut file);
+    the guard only stops a hang."""
+    end = time.monotonic() + guard_s
+    while time.monotonic() < end and proc.poll() is None:
+        with contextlib.suppress(LogError, OSError):  # no file yet, or no whole chunk in it yet
+            n = len(read_log(log).rows)
+            if n:
+                return n
+        time.sleep(0.05)
+    raise AssertionError(f"no rows in {log} (exit {proc.poll()})")
+
+
 def test_an_interrupted_run_exits_130(tmp_path: Path) -> None:
-    p = subprocess.Popen([rt_ctrl(), "run", "--quiet", "--no-log", "--duration", "60",
+    log = tmp_path / "int.mcap"
+    p = subprocess.Popen([rt_ctrl(), "run", "--quiet", "--out", str(log), "--duration", "60",
                           "--set", f'bus.zenoh.listen=["tcp/127.0.0.1:{free_port()}"]',
                           "--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"],
                          cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
-        assert p.stderr is not None
-        for line in p.stderr:  # the controller's set-up line comes before its loop starts
-            if line.startswith("controller rt setup"):
-                break
-        with contextlib.suppress(subprocess.TimeoutExpired):
-            p.wait(1.0)  # let the loop tick a little (if it has not, the status is 130 all the same)
+        seen = rows_once_written(log, p)  # the loop has ticked (before it, SIGINT is a fault: nothing ran)
         p.send_signal(signal.SIGINT)
         out, err = p.communicate(timeout=60)
     finally:
@@ -393,8 +404,9 @@ def test_an_interrupted_run_exits_130(tmp_path: Path) -> None:
             p.wait()
     assert p.returncode == 130, (p.returncode, err)
     assert "Traceback" not in err
-    if "verdict:" in out:
-        assert verdict_of(out).startswith("INTERRUPTED (what ran: ") and verdict_of(out).endswith("(exit 130)")
+    v = verdict_of(out)
+    assert v.startswith("INTERRUPTED (what ran: ") and v.endswith("(exit 130)"), v
+    assert len(read_log(log).rows) >= seen  # the log is closed with every row it had
 
 
 def test_certs_command(tmp_path: Path) -> None:

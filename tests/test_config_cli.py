@@ -240,7 +240,7 @@ def test_omega0_auto_accepts_start_on_reference() -> None:
     envelope, and |s(0)| < ω(0) holds, so the run must not be refused."""
     cfg = load_config("paper-case1", ["plant.q0=[0.8, 0.0]", "plant.dq0=[0.0, 0.8]"])
     run = build(cfg)
-    assert cfg.controller.omega0[1] >= 0.03
+    assert cfg.controller.omega0 == pytest.approx([0.03, 0.03], abs=1e-15)  # omega_tf: s(0) = 0 on both joints
     res = simulate(run, stop=100)
     assert not res.fault
 

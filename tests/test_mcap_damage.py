@@ -5,7 +5,7 @@ chunks (alone and between the intact chunks), foreign files and special files. E
 traceback, exit 0/1/2 with one line on stderr for 2, and the rows it must give (a cut keeps a
 prefix, a flip in a chunk loses that chunk's rows and no other, a flip elsewhere loses none, good
 chunks between bombs are read). Most cases run in-process; the peak memory of the bombs is measured
-in a child process, and a handful go through the `rt-ctrl` command line with a 20 s timeout as the
+in a child process, and a handful go through the `rt-ctrl` command line with a 60 s timeout as the
 hang guard.
 """
 
@@ -32,7 +32,7 @@ from telemetry.mcap_read import (
 )
 from telemetry.mcap_sink import McapSink
 
-HANG_S = 20.0  # the hang guard of every child process (not a speed target)
+HANG_S = 60.0  # the hang guard of every child process: they take about a second, so only a hang reaches it
 
 
 @pytest.fixture(scope="module")
