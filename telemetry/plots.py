@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from telemetry import metrics
+from telemetry.events import Event, Fault
 
 # How to get matplotlib, for the one-line error when it is missing.
 INSTALL_HINT = "pip install 'rt-ctrl[plots]'"
@@ -31,7 +32,7 @@ class Series:
 
     label: str
     rows: np.ndarray
-    events: list[dict[str, Any]]
+    events: list[Event]  # telemetry.events records
 
     @property
     def color(self) -> str:
@@ -39,14 +40,11 @@ class Series:
 
     @property
     def fault(self) -> tuple[float, str] | None:
-        """(time, label) of the first failure: a singularity, else a fault event."""
+        """(time, label) of the first failure: a singularity, else a Fault record."""
         sing = metrics.singularities(self.rows)
         if sing:
             return sing[0]["t"], "singularity"
-        for e in self.events:
-            if e["kind"] == "fault":
-                return float(e["t"]), "fault"
-        return None
+        return next(((float(e.t), "fault") for e in self.events if isinstance(e, Fault)), None)
 
     @property
     def fault_t(self) -> float | None:

@@ -9,7 +9,8 @@ from pathlib import Path
 from typing import Any
 
 from telemetry.mcap_read import LogError, RunLog, read_log
-from telemetry.rerun_sink import MODES, RerunSink, ViewerError, _host, free_port, start_viewer, terminate
+from telemetry.rerun_sink import MODES, RerunSink
+from telemetry.viewer import ViewerError, _host, free_port, start_viewer, terminate
 
 __all__ = ["LogError", "ViewerError", "ViewerUnavailableError", "default_rrd_path", "render_png", "replay",
            "replay_log"]
@@ -83,7 +84,7 @@ def replay_log(
     sink = RerunSink(n, log.config_toml, metadata, mode=mode, bind=bind, min_batch=batch, max_chunk=batch,
                      **sink_options)
     try:
-        # Events first: their markers wait for the rows of their tick, which come next.
+        # Event records first: their markers wait for the rows of their tick, which come next.
         sink.write_events(log.events)
         rows = log.rows
         for k in range(0, len(rows), batch):

@@ -1,57 +1,58 @@
-"""Rerun sink: telemetry rows and events into a Rerun recording, with a ready blueprint.
+"""Rerun sink: telemetry rows and event records into a Rerun recording, with a ready blueprint.
 
-Entity paths, joints numbered from 0 as in the row arrays:
-
-    /joint/{i}/s  /joint/{i}/omega (+ω, −ω)  /joint/{i}/psi  /joint/{i}/eps
-    /joint/{i}/tau  /joint/{i}/q  /joint/{i}/q_ref
-    /joint/{i}/theta (θ = ψ s, eq. 19: what the envelope bounds)  /joint/{i}/events/{kind}
-    /loop/lateness_us  /loop/compute_us  /loop/state_age_us  /events  /config
-
-Timelines: `sim_time` (duration, s) and `tick` (sequence). Rows are buffered and each
-batch goes out as one Arrow record batch holding every row entity
-(`RecordingStream.send_record_batch`, which splits it into one chunk per entity);
-styles are static. Public rerun-sdk 0.46 API only. The sink uses its own
-RecordingStream, never the global one, and never turns analytics on. Every server it
-starts listens on `bind` (loopback by default).
+The entity paths, timelines and layout are telemetry.blueprint's; starting viewers and servers is
+telemetry.viewer's (both re-exported here). Rows are buffered and each batch goes out as one
+Arrow record batch holding every row entity (`RecordingStream.send_record_batch`, which splits
+it into one chunk per entity); styles are static. Event records (telemetry.events) become a
+text-log line on /events, with a level from the record's fields, and a marker on the joint's
+s plot at the s of their tick. Public rerun-sdk 0.46 API only. The sink uses its own
+RecordingStream, never the global one, and never turns analytics on. Every server it starts
+listens on `bind` (loopback by default).
 """
 
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
-import re
-import shutil
 import signal
-import socket
 import subprocess
 import sys
-import tempfile
 import time
 import uuid
 from collections import deque
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
-from urllib.parse import quote, urlsplit
+from urllib.parse import quote
 
 import numpy as np
 import pyarrow as pa
 import rerun as rr
-import rerun.blueprint as rrb
-from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
 
-from telemetry import schema
+from telemetry import events, schema
+from telemetry.blueprint import CONFIG_PATH, EVENTS_PATH, LOOP_PATHS, SIM_TIME, TICK, blueprint, config_t_f, joint_path
+from telemetry.events import Event
+from telemetry.viewer import (
+    DEFAULT_URL,
+    DEFAULT_VIEWER_PORT,
+    PortInUseError,
+    ViewerError,
+    _host,
+    _listens,
+    _wait_port,
+    check_display,
+    check_port_free,
+    check_server,
+    die_with_parent,
+    free_port,
+    rerun_executable,
+    start_viewer,
+    stderr_tail,
+    terminate,
+)
 
 MODES = ("save", "spawn", "connect", "web")
 APPLICATION_ID = "rt-ctrl"
-DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
-DEFAULT_VIEWER_PORT = 9876
-SIM_TIME = "sim_time"
-TICK = "tick"
-EVENTS_PATH = "/events"
-CONFIG_PATH = "/config"
-LOOP_PATHS = ("/loop/lateness_us", "/loop/compute_us", "/loop/state_age_us")
 
 # Colours (tab10) -----------------------------------------------------------------
 _BLUE = (31, 119, 180)
@@ -67,10 +68,9 @@ _CYAN = (23, 190, 207)
 _ENVELOPE = (90, 90, 90)
 _JOINT_COLORS = (_BLUE, _ORANGE, _GREEN, _RED, _PURPLE, _BROWN, _PINK, _OLIVE, _CYAN, _GREY)
 
-# Event kinds: text-log level, and the marker drawn on the joint's s plot.
-_ERROR_KINDS = {"singularity", "fault", "plant_nonfinite", "producer_lost"}
-_WARN_KINDS = {"overrun", "producer_stale", "watchdog", "watchdog_trip", "bus_error", "stale_state"}
-_DEBUG_KINDS = {"log_start", "stream_end", "bus_counters", "loop_summary"}
+# Text-log levels by record (event_level), and the marker drawn on the joint's s plot.
+_ERROR_RECORDS = (events.Fault, events.PlantNonfinite, events.Divergence)
+_DEBUG_RECORDS = (events.LogStart, events.StreamEnd, events.Clock)
 # kind -> (series name, colour, marker shape, size)
 _MARKS: dict[str, tuple[str, tuple[int, int, int], str, float]] = {
     "singularity": ("singularity", _RED, "Cross", 6.0),
@@ -79,32 +79,38 @@ _MARKS: dict[str, tuple[str, tuple[int, int, int], str, float]] = {
     "shift_end": ("shift end", _ORANGE, "Up", 5.0),
 }
 _OTHER_MARK = ("event", _GREY, "Circle", 4.0)
-_S_IN_DETAIL = re.compile(r"\bs=([-+0-9.eEinfa]+)")
 
 
-def joint_path(i: int, name: str) -> str:
-    """Entity path of a per-joint series, e.g. joint_path(0, "s") == "/joint/0/s"."""
-    return f"/joint/{i}/{name}"
-
-
-def event_level(kind: str, detail: str = "") -> str:
-    """Text-log level of an event kind (singularity and fault are errors)."""
-    k = kind.lower()
-    if k in _ERROR_KINDS or "fault" in k or "error" in k:
+def event_level(ev: Event) -> str:
+    """Text-log level of an event record: ERROR for a fault, a divergence, a lost producer or a singularity's
+    onset; WARN for an overrun, a stalled producer, drops, bus rejections or loop overruns; DEBUG for bookkeeping."""
+    if isinstance(ev, _ERROR_RECORDS) or (isinstance(ev, events.Singularity) and ev.start) \
+            or (isinstance(ev, events.ProducerEnd) and not ev.stale):
         return "ERROR"
-    if k == "telemetry_drop":
-        return "WARN" if re.search(r"=[1-9]", detail) else "INFO"
-    if k in _WARN_KINDS or "watchdog" in k or "stale" in k or "overrun" in k:
+    if isinstance(ev, (events.Overrun, events.ProducerEnd)):
         return "WARN"
-    if k in _DEBUG_KINDS:
+    if isinstance(ev, events.TelemetryDrop):
+        return "WARN" if ev.dropped_rows or ev.dropped_events else "INFO"
+    if isinstance(ev, events.BusCounters):
+        bad = ev.seq_gaps or ev.foreign or ev.bus_errors or any(ev.rejected.values())
+        return "WARN" if bad else "DEBUG"
+    if isinstance(ev, events.LoopSummary):
+        return "WARN" if ev.overruns or ev.stalls or ev.bus_errors else "DEBUG"
+    if isinstance(ev, events.Note):  # kinds of older logs, by name
+        k = ev.name.lower()
+        if "fault" in k or "error" in k:
+            return "ERROR"
+        return "WARN" if any(w in k for w in ("watchdog", "stale", "stall", "overrun")) else "INFO"
+    if isinstance(ev, _DEBUG_RECORDS):
         return "DEBUG"
     return "INFO"
 
 
-def event_text(kind: str, joint: int = -1, detail: str = "") -> str:
-    """One line for the events text log."""
-    where = f" (joint {joint})" if joint >= 0 else ""
-    return f"{kind}{where}: {detail}" if detail else f"{kind}{where}"
+def event_text(ev: Event) -> str:
+    """One line for the events text log: 'kind (joint j): detail'."""
+    where = f" (joint {ev.joint})" if ev.joint >= 0 else ""
+    detail = ev.detail
+    return f"{ev.kind}{where}: {detail}" if detail else f"{ev.kind}{where}"
 
 
 def mark_slug(kind: str) -> str:
@@ -112,313 +118,9 @@ def mark_slug(kind: str) -> str:
     return kind if kind in _MARKS else "other"
 
 
-# ---------------------------------------------------------------------------------
-# Blueprint
-
-
-def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_s: float | None = None,
-              collapse_panels: bool = True) -> rrb.Blueprint:
-    """The default layout: per joint s inside ±ω, ψ, ε and q vs q_ref; torques, loop timing, events.
-
-    t_f: the envelope's settling time (controller.t_f; scalar or per joint); when given,
-    each joint also gets a view of s inside ±ω from t_f on, whose y axis fits ω_tf.
-    window_s: show only the last window_s seconds of sim_time (a live view); None shows
-    the whole run. The time panel sits on sim_time; rerun-sdk 0.46 has no play state in
-    the blueprint (a viewer fed live data follows the newest data by itself).
-    """
-    n = schema._check_n(n_joints)
-    t_fs: list[float | None]
-    if t_f is None:
-        t_fs = [None] * n
-    elif isinstance(t_f, (int, float)):
-        t_fs = [float(t_f)] * n
-    else:
-        vals = [float(x) for x in t_f]
-        t_fs = [vals[i] if i < len(vals) else vals[-1] for i in range(n)] if vals else [None] * n
-    window = axis = None
-    if window_s is not None:
-        last = rrb.TimeRange(start=rrb.TimeRangeBoundary.cursor_relative(seconds=-float(window_s)),
-                             end=rrb.TimeRangeBoundary.cursor_relative())
-        window = rrb.VisibleTimeRange(SIM_TIME, range=last)  # the data queried
-        axis = rrb.TimeAxis(view_range=last)  # the x axis shown (since 0.27 a separate setting)
-
-    def series(name: str, contents: list[str], legend: bool = True, ranges: Any = None,
-               y: tuple[float, float] | None = None) -> rrb.TimeSeriesView:
-        return rrb.TimeSeriesView(
-            name=name,
-            origin="/",
-            contents=contents,
-            time_ranges=ranges if ranges is not None else window,
-            axis_x=axis if ranges is None else None,
-            plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.RightBottom, visible=legend),
-            axis_y=rrb.ScalarAxis(range=y) if y is not None else None,
-        )
-
-    def envelope(i: int) -> rrb.Container | rrb.TimeSeriesView:
-        contents = [joint_path(i, "s"), joint_path(i, "theta"), joint_path(i, "omega"),
-                    joint_path(i, "events") + "/**"]
-        full = series(f"joint {i}: s and θ = ψs inside ±ω", contents)
-        tf = t_fs[i]
-        if tf is None:
-            return full
-        after = rrb.VisibleTimeRange(SIM_TIME, start=rrb.TimeRangeBoundary.absolute(seconds=tf),
-                                     end=rrb.TimeRangeBoundary.infinite())
-        zoom = series(f"joint {i}: after t_f = {tf:g} s", contents, legend=False, ranges=after)
-        return rrb.Horizontal(full, zoom)
-
-    def joint_column(i: int) -> rrb.Vertical:
-        return rrb.Vertical(
-            envelope(i),
-            series(f"joint {i}: ψ (shift, eq. 7)", [joint_path(i, "psi")], legend=False, y=(-0.05, 1.1)),
-            series(f"joint {i}: ε (transformed error, eq. 22)", [joint_path(i, "eps")], legend=False),
-            series(f"joint {i}: q vs q_ref (rad)", [joint_path(i, "q"), joint_path(i, "q_ref")]),
-            row_shares=[2.6, 1.0, 1.0, 1.4],
-            name=f"joint {i}",
-        )
-
-    joints: rrb.Container
-    if n <= 2:
-        joints = rrb.Horizontal(*(joint_column(i) for i in range(n)), name="joints")
-    else:
-        joints = rrb.Tabs(*(joint_column(i) for i in range(n)), name="joints")
-    torques = series("torques τ (N m)", [joint_path(i, "tau") for i in range(n)])
-    timing = rrb.Tabs(
-        series("loop timing (µs)", [LOOP_PATHS[0], LOOP_PATHS[1]]),
-        series("state age (µs)", [LOOP_PATHS[2]], legend=False),
-        rrb.TextDocumentView(name="config", origin=CONFIG_PATH),
-        name="loop",
-    )
-    events = rrb.TextLogView(
-        name="events",
-        origin=EVENTS_PATH,
-        columns=rrb.TextLogColumns(
-            timeline_columns=[TimelineColumn(SIM_TIME), TimelineColumn(TICK, visible=False)],
-            text_log_columns=[TextLogColumn("LogLevel"), TextLogColumn("Body"),
-                              TextLogColumn("EntityPath", visible=False)],
-        ),
-    )
-    bottom = rrb.Horizontal(torques, timing, events, column_shares=[1.0, 1.0, 1.4])
-    root = rrb.Vertical(joints, bottom, row_shares=[3.2, 1.0])
-    panel = "collapsed" if collapse_panels else "expanded"
-    return rrb.Blueprint(
-        root,
-        rrb.TimePanel(timeline=SIM_TIME, state="collapsed"),
-        rrb.BlueprintPanel(state=panel),
-        rrb.SelectionPanel(state=panel),
-        auto_layout=False,
-        auto_views=False,
-    )
-
-
-def config_t_f(config_toml: str) -> list[float] | None:
-    """controller.t_f from a resolved config (per joint), or None."""
-    try:
-        import tomllib
-    except ImportError:  # Python 3.10
-        return None
-    try:
-        tf = tomllib.loads(config_toml).get("controller", {}).get("t_f")
-    except (tomllib.TOMLDecodeError, AttributeError):
-        return None
-    if isinstance(tf, (int, float)) and not isinstance(tf, bool):
-        return [float(tf)]
-    if isinstance(tf, list) and tf and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in tf):
-        return [float(x) for x in tf]
-    return None
-
-
-# ---------------------------------------------------------------------------------
-# Helpers
-
-
-class ViewerError(RuntimeError):
-    """A Rerun viewer or server cannot start here (no display, the viewer died, a port in use).
-
-    One line, naming what to use instead; the command line prints it as one line and exits 2.
-    """
-
-
-class PortInUseError(ViewerError):
-    """A port asked for (--grpc-port / --web-port) is already in use."""
-
-
-_NO_VIEWER_HINT = ("use --rerun save (a .rrd to open later) or --rerun web (a browser) instead "
-                   "(rt-ctrl replay: --rrd or --web)")
-
-
-def rerun_executable() -> str:
-    """Path of the rerun viewer binary itself (not the Python wrapper script on PATH)."""
-    try:
-        import rerun_cli
-
-        exe = Path(rerun_cli.__file__).with_name("rerun")
-        if exe.is_file() and os.access(exe, os.X_OK):
-            return str(exe)
-    except ImportError:
-        pass
-    found = shutil.which("rerun")
-    if not found:
-        raise ViewerError("the rerun viewer is not installed (pip install rerun-sdk)")
-    return found
-
-
-def terminate(proc: subprocess.Popen, timeout: float = 5.0) -> None:
-    """SIGTERM a child, SIGKILL it after `timeout`, and reap it."""
-    if proc.poll() is None:
-        proc.terminate()
-        try:
-            proc.wait(timeout)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            proc.wait()
-
-
-_PR_SET_PDEATHSIG = 1
-
-
-def _resolve_prctl() -> Any:
-    """libc's prctl, looked up once in this (the parent) process: the forked child must not dlopen."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        return ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-
-
-_PRCTL = _resolve_prctl()
-
-
-def die_with_parent(parent_pid: int) -> Callable[[], None]:
-    """A preexec_fn: the child gets SIGTERM when parent_pid dies, even by SIGKILL (Linux; elsewhere a no-op).
-
-    The child only calls the prctl resolved before the fork, and compares its parent with the pid
-    taken before the fork (a subreaper, not only init, may adopt it if the parent died first).
-    """
-
-    def preexec() -> None:
-        if _PRCTL is None:
-            return
-        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent_pid:  # the parent died before prctl took effect
-            os.kill(os.getpid(), signal.SIGTERM)
-
-    return preexec
-
-
-def free_port(bind: str = "127.0.0.1") -> int:
-    """A TCP port that is free on bind right now."""
-    with socket.socket(socket.AF_INET6 if ":" in bind else socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind((bind, 0))
-        return int(s.getsockname()[1])
-
-
-def check_port_free(bind: str, port: int, what: str = "port") -> int:
-    """Raise PortInUseError unless a TCP server could listen on bind:port now; returns port."""
-    port = int(port)
-    if not 0 < port < 65536:
-        raise PortInUseError(f"{what} {port} is not a TCP port (1-65535)")
-    fam = socket.AF_INET6 if ":" in bind else socket.AF_INET
-    with socket.socket(fam, socket.SOCK_STREAM) as s:
-        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)  # what the servers do: TIME_WAIT is fine
-        try:
-            s.bind((bind, port))
-        except OSError as exc:
-            raise PortInUseError(f"{what} {port} on {bind} is in use ({exc.strerror or exc}); "
-                                 "pick another or leave it out for a free one") from None
-    return port
-
-
-def check_display() -> None:
-    """Raise ViewerError when a native viewer window cannot open here (Linux without DISPLAY/WAYLAND_DISPLAY)."""
-    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
-                                                 or os.environ.get("WAYLAND_SOCKET")):
-        raise ViewerError(f"cannot spawn the Rerun viewer: no display (DISPLAY and WAYLAND_DISPLAY are unset); "
-                          f"{_NO_VIEWER_HINT}")
-
-
-def _host(bind: str) -> str:
-    """Address a local client uses to reach a server bound to bind."""
-    if bind in ("0.0.0.0", ""):
-        return "127.0.0.1"
-    if bind == "::":
-        return "[::1]"
-    return f"[{bind}]" if ":" in bind else bind
-
-
-def check_server(url: str, timeout: float = 1.0) -> None:
-    """Raise ConnectionError unless something listens at a rerun+http(s):// URL's host and port."""
-    parts = urlsplit(url)
-    if not parts.scheme.startswith("rerun") or not parts.hostname:
-        raise ValueError(f"not a Rerun gRPC URL: {url!r} (rerun+http://HOST:PORT/proxy)")
-    port = parts.port or (443 if parts.scheme.endswith("https") else 9876 if parts.scheme == "rerun" else 80)
-    try:
-        with socket.create_connection((parts.hostname, port), timeout=timeout):
-            pass
-    except OSError as exc:
-        raise ConnectionError(f"no Rerun viewer or server at {url} ({exc.strerror or exc}); "
-                              "start a viewer with `rerun`, or use the spawn mode") from None
-
-
-def _listens(host: str, port: int) -> bool:
-    with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), port), timeout=0.2):
-        return True
-    return False
-
-
-def _wait_port(host: str, port: int, timeout: float, proc: subprocess.Popen | None = None) -> bool:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if proc is not None and proc.poll() is not None:
-            return False
-        if _listens(host, port):
-            return True
-        time.sleep(0.05)
-    return False
-
-
-def stderr_tail(proc: subprocess.Popen, log: Any) -> str:
-    """The telling stderr line of an exited child whose stderr went to the file `log` (empty if it runs)."""
-    if proc.poll() is None:
-        return ""
-    log.seek(0)
-    text = re.sub(r"\x1b\[[0-9;]*m", "", log.read().decode(errors="replace"))
-    lines = [ln.strip() for ln in text.splitlines() if ln.strip() and "XDG_RUNTIME_DIR" not in ln]
-    for ln in lines:
-        if "panicked" in ln or "No graphics adapter" in ln or ln.startswith("Error") or "ERROR" in ln:
-            return ln[-300:]
-    return lines[-1][-300:] if lines else f"exit code {proc.returncode}"
-
-
-def start_viewer(args: Sequence[str], host: str, port: int, *, timeout: float = 15.0, settle_s: float = 0.5,
-                 detach: bool = False, what: str = "the Rerun viewer", hint: str = _NO_VIEWER_HINT) -> subprocess.Popen:
-    """Run the rerun binary with args and wait until it listens on host:port and stays up settle_s.
-
-    The viewer opens its gRPC port before its window, and dies a few ms later when no
-    window can open, hence the settle time. detach=False: the child gets SIGTERM when
-    this process dies (even by SIGKILL); detach=True: it outlives this process (a native
-    viewer to look at after the run). Raises ViewerError with the child's own error line.
-    """
-    log = tempfile.TemporaryFile()  # noqa: SIM115 (closed below; a pipe could fill and stall the child)
-    env = dict(os.environ, RERUN_APP_ONLY="true")  # an app: no analytics opt-in prompt
-    proc = subprocess.Popen([rerun_executable(), *args], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
-                            stderr=log, env=env, start_new_session=True,
-                            preexec_fn=None if detach else die_with_parent(os.getpid()))
-    try:
-        up = _wait_port(host, port, timeout, proc)
-        if up:
-            end = time.monotonic() + settle_s
-            while up and time.monotonic() < end:
-                time.sleep(0.05)
-                up = proc.poll() is None
-        if not up:
-            if proc.poll() is None:
-                terminate(proc)
-                raise ViewerError(f"{what} did not listen on {host}:{port} within {timeout:g} s; {hint}")
-            raise ViewerError(f"{what} exited at start ({stderr_tail(proc, log)}); {hint}")
-    finally:
-        log.close()
-    return proc
+def _s_of(ev: Event) -> float | None:
+    """The s a record carries (Shift, Singularity), else None."""
+    return float(ev.s) if isinstance(ev, (events.Shift, events.Singularity)) else None
 
 
 _PLAIN = ("psi", "eps", "tau", "q", "q_ref")
@@ -533,7 +235,7 @@ class RerunSink:
         self._viewer_proc: subprocess.Popen | None = None
         self._viewer_pid: int | None = None
         self._styled: set[str] = set()
-        self._pending: list[tuple[int, float, str, int, str]] = []  # tick, t, kind, joint, detail
+        self._pending: list[tuple[int, float, str, int, float | None]] = []  # tick, t, kind, joint, the record's s
         self._history: deque[tuple[np.ndarray, np.ndarray]] = deque()  # (ticks, s) of recent batches
         self._history_rows = 0
         self._history_cap = max(int(history_rows), 1)
@@ -723,38 +425,37 @@ class RerunSink:
             off = self._offset_cache[key] = pa.array(np.arange(0, count * width + 1, width, dtype=np.int32))
         return off
 
-    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
-        """Append one event: a text-log line on /events and a marker on the joint's s plot."""
-        self.write_events([{"t": t, "kind": kind, "joint": joint, "detail": detail, "tick": tick}])
+    def write_event(self, ev: Event) -> None:
+        """Append one event record: a text-log line on /events and a marker on the joint's s plot."""
+        self.write_events([ev])
 
-    def write_events(self, events: Iterable[dict[str, Any]]) -> None:
-        """Append many events (dicts with t, kind, joint, detail, tick) in one text-log batch."""
+    def write_events(self, evs: Iterable[Event]) -> None:
+        """Append many event records (telemetry.events) in one text-log batch."""
         self._check_open()
-        evs = list(events)
+        evs = list(evs)
         if not evs:
             return
-        t = np.array([float(e["t"]) for e in evs])
-        tick = np.array([int(e.get("tick", 0)) for e in evs], dtype=np.int64)
-        kinds = [str(e["kind"]) for e in evs]
-        joints = [int(e.get("joint", -1)) for e in evs]
-        details = [str(e.get("detail", "")) for e in evs]
-        self.rec.send_columns(
-            EVENTS_PATH, _time_columns(t, tick),
-            rr.TextLog.columns(text=[event_text(k, j, d) for k, j, d in zip(kinds, joints, details, strict=True)],
-                               level=[event_level(k, d) for k, d in zip(kinds, details, strict=True)]),
-            strict=True,
-        )
+        bad = next((e for e in evs if not isinstance(e, Event)), None)
+        if bad is not None:
+            raise TypeError(f"write_events takes telemetry.events records, not {type(bad).__name__}")
+        t = np.array([float(e.t) for e in evs])
+        tick = np.array([int(e.tick) for e in evs], dtype=np.int64)
+        levels = [event_level(e) for e in evs]
+        self.rec.send_columns(EVENTS_PATH, _time_columns(t, tick),
+                              rr.TextLog.columns(text=[event_text(e) for e in evs], level=levels), strict=True)
         self.events_written += len(evs)
-        for tk, tt, k, j, d in zip(tick.tolist(), t.tolist(), kinds, joints, details, strict=True):
+        for e, level in zip(evs, levels, strict=True):
+            j = int(e.joint)
             if 0 <= j < self.n_joints:
-                self._pending.append((tk, tt, k, j, d))
-            elif j < 0 and event_level(k, d) == "ERROR":
-                self._pending.extend((tk, tt, k, jj, "") for jj in range(self.n_joints))
+                self._pending.append((int(e.tick), float(e.t), e.kind, j, _s_of(e)))
+            elif j < 0 and level == "ERROR":  # a fault of the whole run: a marker on every joint
+                self._pending.extend((int(e.tick), float(e.t), e.kind, jj, None) for jj in range(self.n_joints))
         self._resolve_marks(final=False)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         """Record a named string map as a recording property (shown in the viewer)."""
-        clean = {re.sub(r"\W", "_", str(k)) or "_": str(v) for k, v in data.items()}
+        clean = {"".join(c if c.isalnum() or c == "_" else "_" for c in str(k)) or "_": str(v)
+                 for k, v in data.items()}
         if clean:
             self.rec.send_property(name, rr.AnyValues(**clean))
 
@@ -767,8 +468,9 @@ class RerunSink:
             self._history_rows -= len(self._history.popleft()[0])
         self._last_s = self._history[-1][1][-1].copy()
 
-    def _s_at(self, tick: int, joint: int, detail: str) -> float | None:
-        """s of joint at tick from the recent rows; None if that tick has not been written yet."""
+    def _s_at(self, tick: int, joint: int, s_ev: float | None) -> float | None:
+        """s of joint at tick from the recent rows; None if that tick has not been written yet. A tick
+        older than the rows kept: the s the record carries (Shift, Singularity), else 0."""
         if not self._history or tick > int(self._history[-1][0][-1]):
             return None
         for ticks, s in reversed(self._history):
@@ -776,23 +478,19 @@ class RerunSink:
                 k = int(np.searchsorted(ticks, tick))
                 k = min(k, len(ticks) - 1)
                 return float(s[k, joint])
-        m = _S_IN_DETAIL.search(detail)
-        if m:
-            with contextlib.suppress(ValueError):
-                return float(m.group(1))
-        return 0.0
+        return 0.0 if s_ev is None else s_ev
 
     def _resolve_marks(self, final: bool) -> None:
-        """Send the markers whose tick has been written (all of them when final)."""
+        """Send the markers whose tick has been written (all of them when final: at the record's s, else the
+        last row's)."""
         ready: dict[str, list[tuple[int, float, float]]] = {}
-        keep: list[tuple[int, float, str, int, str]] = []
-        for tk, tt, kind, j, detail in self._pending:
-            v = self._s_at(tk, j, detail)
+        keep: list[tuple[int, float, str, int, float | None]] = []
+        for tk, tt, kind, j, s_ev in self._pending:
+            v = self._s_at(tk, j, s_ev)
             if v is None and final:
-                m = _S_IN_DETAIL.search(detail)
-                v = float(m.group(1)) if m else float(self._last_s[j])
+                v = float(self._last_s[j]) if s_ev is None else s_ev
             if v is None:
-                keep.append((tk, tt, kind, j, detail))
+                keep.append((tk, tt, kind, j, s_ev))
                 continue
             ready.setdefault(joint_path(j, "events/" + mark_slug(kind)), []).append((tk, tt, v))
         self._pending = keep
@@ -921,7 +619,8 @@ def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | Non
 
 
 __all__: Sequence[str] = (
-    "APPLICATION_ID", "DEFAULT_URL", "MODES", "PortInUseError", "RerunSink", "SIM_TIME", "TICK", "ViewerError",
-    "blueprint", "check_display", "check_port_free", "event_level", "event_text", "joint_path", "make_sink",
-    "sink_options",
+    "APPLICATION_ID", "CONFIG_PATH", "DEFAULT_URL", "DEFAULT_VIEWER_PORT", "EVENTS_PATH", "LOOP_PATHS", "MODES",
+    "PortInUseError", "RerunSink", "SIM_TIME", "TICK", "ViewerError", "blueprint", "check_display", "check_port_free",
+    "check_server", "config_t_f", "die_with_parent", "event_level", "event_text", "free_port", "joint_path",
+    "make_sink", "mark_slug", "rerun_executable", "sink_options", "start_viewer", "stderr_tail", "terminate",
 )
