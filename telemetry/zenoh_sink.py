@@ -1,38 +1,49 @@
 """Telemetry over Zenoh: a recorder sink that publishes rows and events, and `rt-ctrl record`'s side.
 
 The publishing side runs in the recorder process (never in the control loop): each row goes out
-as one rtctrl.Telemetry protobuf message on `rt/{robot}/telemetry`, each event as an rtctrl.Event
-on `rt/{robot}/event`; the run's resolved config answers queries on `rt/{robot}/config`. The
+as one rtctrl.Telemetry protobuf message on `rt/{robot}/telemetry`, each event record as one
+rtctrl.Event on `rt/{robot}/event` with the record itself in it (fields `topic` and `record`: the
+record's topic and its protobuf message, telemetry.events; `t`, `kind`, `joint`, `detail` and
+`tick` as on MCAP's /events, for readers that do not know records); the run's resolved config
+answers queries on `rt/{robot}/config`. The stream ends with an events.StreamEnd record. The
 publisher listens on its own endpoints (`telemetry.publish_listen`), since Zenoh peers do not
 forward for each other: `rt-ctrl record` dials them.
+
+The receiving side decodes every event back to its record (`schema.decode_event`: the record
+when the message carries one, else its text through events.from_text, for an older publisher);
+a frame that does not decode (row or event) is counted, never raised.
 """
 
 from __future__ import annotations
 
 import threading
 import time
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 
 from rt_link import zenoh_bus
-from telemetry import schema
-
-END_EVENT = "stream_end"
+from telemetry import events, schema
+from telemetry.events import Event
+from telemetry.sinks import FanSink, Sink, SinkSpec
+from telemetry.sinks import make as make_sink
 
 
 class ZenohTelemetrySink:
-    """Publishes telemetry rows and events (a recorder sink)."""
+    """Publishes telemetry rows and event records (a recorder sink: SinkSpec("zenoh", {"robot", "listen",
+    "wait_s"}))."""
 
     def __init__(self, n_joints: int, config_toml: str = "", metadata: dict[str, str] | None = None,
                  robot: str = "arm", listen: list[str] | None = None, wait_s: float = 5.0) -> None:
         self.n = n_joints
-        # Until a subscriber matches (or wait_s passes) rows are held back, so that a recorder
-        # that dials in after the start still gets the run from its first row.
+        # Until a subscriber matches (or wait_s passes) rows and events are held back, so that a
+        # recorder that dials in after the start still gets the run from its first row.
         self.wait_s = wait_s
         self.opened = time.monotonic()
         self.live = False
         self._held: list[np.ndarray] = []
+        self._held_events: list[Event] = []
         self.keys = zenoh_bus.Keys(robot)
         cfg = zenoh_bus.ZenohConfig(listen=list(listen or ["tcp/127.0.0.1:7448"]), robot=robot)
         self.session = zenoh_bus.open_session(cfg, "controller")
@@ -43,33 +54,63 @@ class ZenohTelemetrySink:
             f"rt/{robot}/config", lambda q: q.reply(q.key_expr, toml.encode()))
         self.rows = 0
         self.events = 0
+        self._last = (0.0, 0)  # t, tick of the last row published
 
-    def write_rows(self, rows: np.ndarray) -> None:
-        if len(rows) == 0:
-            return
-        if not self.live:
-            self._held.append(rows.copy())
-            if not (self.tel.matching() or time.monotonic() - self.opened > self.wait_s):
-                return
-            self.live = True
-            rows = np.concatenate(self._held)
-            self._held = []
+    def _ready(self, force: bool = False) -> bool:
+        """Go live once a subscriber matches (or wait_s has passed, or force): publish what was held, rows first."""
+        if self.live:
+            return True
+        if not (force or self.tel.matching() or time.monotonic() - self.opened > self.wait_s):
+            return False
+        self.live = True
+        rows, evs = self._held, self._held_events
+        self._held, self._held_events = [], []
+        if rows:
+            self._publish_rows(np.concatenate(rows))
+        for ev in evs:
+            self._publish_event(ev)
+        return True
+
+    def _publish_rows(self, rows: np.ndarray) -> None:
         buf, size = schema.encode_telemetry(rows)
         for k in range(len(rows)):
             self.tel.put(buf[k * size:(k + 1) * size])
         self.rows += len(rows)
+        self._last = (float(rows["t"][-1]), int(rows["tick"][-1]))
 
-    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
-        self.ev.put(schema.encode_event(t, kind, joint, detail, tick))
+    def _publish_event(self, ev: Event) -> None:
+        self.ev.put(schema.encode_event(ev, typed=True))
         self.events += 1
 
+    def write_rows(self, rows: np.ndarray) -> None:
+        """Publish a batch of rows (held until a subscriber matches, see __init__)."""
+        if len(rows) == 0:
+            return
+        if self.live:
+            self._publish_rows(rows)
+            return
+        self._held.append(rows.copy())
+        self._ready()
+
+    def write_event(self, ev: Event) -> None:
+        """Publish one event record (held, in order, until the rows go live)."""
+        if not isinstance(ev, Event):
+            raise TypeError(f"write_event takes a telemetry.events record, not {type(ev).__name__}")
+        if self._ready():
+            self._publish_event(ev)
+        else:
+            self._held_events.append(ev)
+
+    def set_wall_start_ns(self, ns: int) -> None:
+        """Publish the wall-clock start as an events.Clock record (the receiver's set_wall_start_ns)."""
+        self.write_event(events.Clock(0.0, 0, int(ns)))
+
     def close(self) -> None:
-        if self._held and self.tel.matching():
-            rows = np.concatenate(self._held)
-            self._held = []
-            self.live = True
-            self.write_rows(rows)
-        self.write_event(0.0, END_EVENT, -1, f"rows={self.rows}")
+        """Publish what is held if a subscriber matches, then the StreamEnd record; close the session."""
+        if self._held or self._held_events:
+            self._ready(force=self.tel.matching())
+        t, tick = self._last
+        self.ev.put(schema.encode_event(events.StreamEnd(t, tick, rows=self.rows), typed=True))
         time.sleep(0.05)
         for p in (self.tel, self.ev):
             p.close()
@@ -77,14 +118,8 @@ class ZenohTelemetrySink:
         self.session.close()
 
 
-def make_sink(n_joints: int, config_toml: str, metadata: dict[str, str], robot: str = "arm",
-              listen: list[str] | None = None, wait_s: float = 5.0) -> ZenohTelemetrySink:
-    """Factory for the recorder's `sinks` hook."""
-    return ZenohTelemetrySink(n_joints, config_toml, metadata, robot, listen, wait_s)
-
-
 class TelemetrySubscriber:
-    """`rt-ctrl record`'s side: subscribes to a run's telemetry and events."""
+    """`rt-ctrl record`'s side: subscribes to a run's telemetry and event records."""
 
     def __init__(self, robot: str, connect: list[str]) -> None:
         self.keys = zenoh_bus.Keys(robot)
@@ -92,8 +127,10 @@ class TelemetrySubscriber:
         self.session = zenoh_bus.open_session(cfg, "observer")
         self._lock = threading.Lock()
         self._msgs: list[bytes] = []
-        self._events: list[dict[str, Any]] = []
+        self._events: list[Event] = []
+        self.undecodable = 0  # event frames that did not decode (rows: see record())
         self.ended = threading.Event()
+        self.end: events.StreamEnd | None = None
         self._subs = [self.session.declare_subscriber(self.keys.telemetry, self._on_row),
                       self.session.declare_subscriber(self.keys.event, self._on_event)]
 
@@ -102,8 +139,14 @@ class TelemetrySubscriber:
             self._msgs.append(sample.payload.to_bytes())
 
     def _on_event(self, sample: Any) -> None:
-        ev = schema.decode_event(sample.payload.to_bytes())
-        if ev["kind"] == END_EVENT:
+        try:
+            ev = schema.decode_event(sample.payload.to_bytes())
+        except ValueError:
+            with self._lock:
+                self.undecodable += 1
+            return
+        if isinstance(ev, events.StreamEnd):
+            self.end = ev
             self.ended.set()
             return
         with self._lock:
@@ -119,8 +162,8 @@ class TelemetrySubscriber:
             time.sleep(0.2)
         return None
 
-    def take(self) -> tuple[list[bytes], list[dict[str, Any]]]:
-        """Everything received since the last call."""
+    def take(self) -> tuple[list[bytes], list[Event]]:
+        """Everything received since the last call: row messages and event records."""
         with self._lock:
             msgs, evs = self._msgs, self._events
             self._msgs, self._events = [], []
@@ -132,43 +175,80 @@ class TelemetrySubscriber:
         self.session.close()
 
 
-def record(connect: list[str], robot: str, out: str | None, duration: float | None = None,
-           extra_sinks: list[Any] | None = None, wait_s: float = 30.0, log=print) -> dict[str, Any]:
-    """Subscribe to a run's telemetry and write it to MCAP (and extra sinks) until it ends.
+def decode_rows(msgs: list[bytes], n: int) -> tuple[np.ndarray, int]:
+    """Rows of rtctrl.Telemetry messages and how many did not decode (skipped)."""
+    try:
+        return schema.decode_telemetry(msgs, n), 0
+    except ValueError:
+        pass
+    good, bad = [], 0
+    for m in msgs:
+        try:
+            good.append(schema.decode_telemetry([m], n))
+        except ValueError:
+            bad += 1
+    return (np.concatenate(good) if good else schema.empty_rows(0, n)), bad
 
-    extra_sinks: factories called as f(n_joints, config_toml) once the first row shows n.
+
+def _joints(msg: bytes) -> int:
+    """The joint count of a row message (0 if it does not say)."""
+    try:
+        return int(schema.telemetry_class().FromString(msg).n_joints)
+    except Exception:
+        return 0
+
+
+def record(connect: list[str], robot: str, out: str | None, duration: float | None = None,
+           extra_sinks: list[Callable[[int, str], Sink]] | None = None, wait_s: float = 30.0, log=print,
+           sinks: Sequence[SinkSpec] = ()) -> dict[str, Any]:
+    """Subscribe to a run's telemetry and write it to MCAP (and further sinks) until it ends.
+
+    sinks: SinkSpecs built (telemetry.sinks.make) once the first row shows n; extra_sinks:
+    factories f(n_joints, config_toml), likewise. An events.Clock record goes to the sinks'
+    set_wall_start_ns, every other record to write_event. Returns rows, n_joints, ended, and the
+    frames that did not decode (undecodable_rows, undecodable_events).
     """
     from rt_link.rt import StopFlag
-    from telemetry.mcap_sink import McapSink
 
     stop = StopFlag.install()
     sub = TelemetrySubscriber(robot, connect)
-    sinks: list[Any] = []
+    fan = FanSink([])
     n = 0
-    rows_total = 0
+    rows_total = bad_rows = 0
     started = time.monotonic()
     first_row = None
+    early: list[Event] = []  # records received before the first row (the sinks need n)
     try:
         toml = sub.config(timeout_s=min(wait_s, 5.0)) or ""
+        meta = {"mode": "record", "robot": robot}
         while not stop.flag:
             time.sleep(0.05)
             msgs, evs = sub.take()
-            if msgs and not sinks:
-                n = int(schema.telemetry_class().FromString(msgs[0]).n_joints)
-                if out:
-                    sinks.append(McapSink(out, n, toml, metadata={"mode": "record", "robot": robot}))
-                sinks += [f(n, toml) for f in (extra_sinks or [])]  # factories (n_joints, config_toml)
-                first_row = time.monotonic()
-                log(f"rt-ctrl record: receiving {n}-joint telemetry from rt/{robot}/telemetry")
-            if sinks:
+            if msgs and not n:
+                n = next((k for k in map(_joints, msgs) if k > 0), 0)
+                if n:
+                    specs = ([SinkSpec("mcap", {"path": out})] if out else []) + list(sinks)
+                    fan.sinks += [make_sink(s, n, toml, meta) for s in specs]
+                    fan.sinks += [f(n, toml) for f in (extra_sinks or [])]
+                    first_row = time.monotonic()
+                    log(f"rt-ctrl record: receiving {n}-joint telemetry from rt/{robot}/telemetry")
+                else:
+                    bad_rows += len(msgs)
+                    msgs = []
+            if not n:
+                early += evs
+            else:
                 if msgs:
-                    rows = schema.decode_telemetry(msgs, n)
-                    for s in sinks:
-                        s.write_rows(rows)
+                    rows, bad = decode_rows(msgs, n)
+                    bad_rows += bad
+                    fan.write_rows(rows)
                     rows_total += len(rows)
-                for ev in evs:
-                    for s in sinks:
-                        s.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+                for ev in [*early, *evs]:
+                    if isinstance(ev, events.Clock):
+                        fan.set_wall_start_ns(ev.wall_start_ns)
+                    else:
+                        fan.write_event(ev)
+                early = []
             if sub.ended.is_set() and not msgs:
                 break
             now = time.monotonic()
@@ -178,7 +258,7 @@ def record(connect: list[str], robot: str, out: str | None, duration: float | No
             if duration is not None and first_row is not None and now - first_row > duration:
                 break
     finally:
-        for s in sinks:
-            s.close()
+        fan.close()
         sub.close()
-    return {"rows": rows_total, "n_joints": n, "ended": sub.ended.is_set()}
+    return {"rows": rows_total, "n_joints": n, "ended": sub.ended.is_set(), "undecodable_rows": bad_rows,
+            "undecodable_events": sub.undecodable}
