@@ -38,7 +38,7 @@ import _bench as bench  # noqa: E402
 
 from rt_ctrl import law  # noqa: E402
 from rt_ctrl.envelope import omega  # noqa: E402
-from rt_ctrl.law import S_SHIFT, S_SING, Controller, step_kernel  # noqa: E402
+from rt_ctrl.law import Controller, Sig, step_kernel  # noqa: E402
 from rt_ctrl.reference import paper_circle  # noqa: E402
 
 KINDS = ("tppc", "nfppc", "nfppc-ed")
@@ -185,8 +185,8 @@ def coverage(kind: str, n: int, inp: dict[str, np.ndarray], steps: int) -> dict[
     for i in range(steps):
         a = feed(i)
         ctrl.step(*a)
-        shifting += int(np.count_nonzero(ctrl.S[S_SHIFT]))
-        sing += int(np.count_nonzero(ctrl.S[S_SING]))
+        shifting += int(np.count_nonzero(ctrl.S[Sig.SHIFTING]))
+        sing += int(np.count_nonzero(ctrl.S[Sig.SINGULAR]))
         if i % RUN_TICKS == RUN_TICKS - 1 or i == steps - 1:
             windows += float(ctrl.windows.sum())
             faults += int(ctrl.fault)
@@ -207,11 +207,10 @@ def coverage(kind: str, n: int, inp: dict[str, np.ndarray], steps: int) -> dict[
 
 
 @njit(cache=True, nogil=True)
-def _kernel_loop(kind: int, policy: int, latch: bool, T: np.ndarray, Q: np.ndarray, DQ: np.ndarray,
-                 QD: np.ndarray, DQD: np.ndarray, out: np.ndarray, P: np.ndarray, S: np.ndarray,
-                 F: np.ndarray) -> None:
+def _kernel_loop(T: np.ndarray, Q: np.ndarray, DQ: np.ndarray, QD: np.ndarray, DQD: np.ndarray, out: np.ndarray,
+                 P: np.ndarray, S: np.ndarray, F: np.ndarray) -> None:
     for i in range(T.shape[0]):
-        step_kernel(kind, policy, latch, T[i], Q[i], DQ[i], QD[i], DQD[i], out, P, S, F)
+        step_kernel(T[i], Q[i], DQ[i], QD[i], DQD[i], out, P, S, F)
 
 
 def dispatch_probe(n: int, inp: dict[str, np.ndarray], steps: int, alloc_steps: int, warmup: int) -> dict[str, Any]:
@@ -248,7 +247,7 @@ def kernel_body_us(kind: str, n: int, inp: dict[str, np.ndarray], reps: int = 5)
     for r in range(reps + 1):
         ctrl.reset()
         t0 = time.perf_counter_ns()
-        _kernel_loop(ctrl._kind_id, ctrl._policy, ctrl._latch, *args, out, ctrl.P, ctrl.S, ctrl.F)
+        _kernel_loop(*args, out, ctrl.P, ctrl.S, ctrl.F)
         dt = time.perf_counter_ns() - t0
         if r > 0:
             best = min(best, dt / m / 1e3)
