@@ -12,6 +12,9 @@ zenoh_bus, can_bus) implements only its raw receive and send.
 
 from __future__ import annotations
 
+import errno
+import os
+import stat
 import time
 from abc import ABC
 from collections.abc import Callable
@@ -25,6 +28,19 @@ MAX_WAIT_S = 1e6  # a longer wait is this long (the deadline is an int of ns)
 
 class BusError(ConnectionError):
     """A bus could not be opened or used; the message says why and what to do (one line)."""
+
+
+def read_regular_file(path: str, limit: int) -> tuple[os.stat_result, bytes]:
+    """(its stat, at most `limit` bytes) of a key or certificate file, opened without blocking: a FIFO or a
+    device is refused (OSError "not a regular file"), never waited on; OSError if it cannot be read."""
+    fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise OSError(errno.EINVAL, "not a regular file")
+        return st, os.read(fd, limit)
+    finally:
+        os.close(fd)
 
 
 # Rejection kinds, in the order they are checked. "auth": a MAC that does not verify (CAN SecOC);

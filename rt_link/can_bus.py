@@ -38,7 +38,7 @@ from typing import Any
 
 import can
 
-from rt_link.base import BusError, CmdMsg, ControllerPort, FramePolicy, PlantPort, Port, StateMsg
+from rt_link.base import BusError, CmdMsg, ControllerPort, FramePolicy, PlantPort, Port, StateMsg, read_regular_file
 from rt_link.can_wire import (
     KIND_CMD,
     KIND_STATE,
@@ -94,22 +94,17 @@ def load_secoc_key(path: str | Path) -> bytes:
         raise CanBusError("CAN: bus.can.secoc = true needs a key: bus.can.secoc_key is empty (rt-ctrl run makes "
                           "a per-run key; separate nodes share a key file, docs/can.md)")
     try:
-        fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK)  # a FIFO must not block: fstat refuses it below
+        st, raw = read_regular_file(p, SECOC_KEY_MAX_FILE + 1)
     except OSError as e:
+        if e.errno == errno.EINVAL:
+            raise CanBusError(f"CAN: the SecOC key file {p} is not a regular file") from None
         raise CanBusError(f"CAN: cannot read the SecOC key file {p}: {e.strerror or e}") from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise CanBusError(f"CAN: the SecOC key file {p} is not a regular file")
-        if st.st_mode & 0o077:
-            raise CanBusError(f"CAN: the SecOC key file {p} has mode {stat.S_IMODE(st.st_mode):04o}; it must not "
-                              f"be readable by group or others (chmod 600 {p})")
-        if st.st_uid != os.geteuid():
-            raise CanBusError(f"CAN: the SecOC key file {p} belongs to uid {st.st_uid}, not to this user "
-                              f"(uid {os.geteuid()})")
-        raw = os.read(fd, SECOC_KEY_MAX_FILE + 1)
-    finally:
-        os.close(fd)
+    if st.st_mode & 0o077:
+        raise CanBusError(f"CAN: the SecOC key file {p} has mode {stat.S_IMODE(st.st_mode):04o}; it must not "
+                          f"be readable by group or others (chmod 600 {p})")
+    if st.st_uid != os.geteuid():
+        raise CanBusError(f"CAN: the SecOC key file {p} belongs to uid {st.st_uid}, not to this user "
+                          f"(uid {os.geteuid()})")
     text = raw.decode("ascii", "replace").strip() if len(raw) <= SECOC_KEY_MAX_FILE else ""
     try:
         key = bytes.fromhex(text)

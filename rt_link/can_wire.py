@@ -716,6 +716,15 @@ class Decoder:
                 bad = "implausible"
         return bad
 
+    def _passes(self, vals: tuple[float, ...], t: float, stale: bool, seq32: int, now_ns: int) -> bool:
+        """The last checks of an FD or SecOC frame, in order: its values, its age, the sequence window; a refusal
+        is counted (the window sees only a frame that passed the others)."""
+        why = self._bad_values(vals, t) or ("stale" if stale else None) or self.win.check(seq32, now_ns)
+        if why is not None:
+            self._rej[why] += 1
+            return False
+        return True
+
     def _feed_fd(self, data: bytes | bytearray | None, out: Any, now_ns: int) -> bool:
         rej = self._rej
         if data is None or len(data) != FD_LEN:
@@ -740,20 +749,12 @@ class Decoder:
             rej["joints"] += 1
             return False
         vals = self._fd_values.unpack_from(data, FD_HEADER.size)
-        why = self._bad_values(vals, t)
-        if why is not None:
-            rej[why] += 1
-            return False
         # The age is relative to the best transit seen (the sender's monotonic clock is another host's
         # on a real bus, as in codec.FrameChecker): late or ahead by more than stale_ns is stale.
         d = now_ns - stamp
         base = self._fd_base
-        if self.stale_ns is not None and base is not None and not -self.stale_ns <= d - base <= self.stale_ns:
-            rej["stale"] += 1
-            return False
-        why = self.win.check(seq32, now_ns)
-        if why is not None:
-            rej[why] += 1
+        stale = self.stale_ns is not None and base is not None and not -self.stale_ns <= d - base <= self.stale_ns
+        if not self._passes(vals, t, stale, seq32, now_ns):
             return False
         if base is None:
             self._fd_base = d
@@ -792,16 +793,7 @@ class Decoder:
             rej["repeated" if fv == self.last_fv else "out_of_order"] += 1
             return False
         vals = self._fd_values.unpack_from(data, SEC_VALUES_OFF)
-        why = self._bad_values(vals, t)
-        if why is not None:
-            rej[why] += 1
-            return False
-        if self.stale_ns is not None and age_us * 1000 > self.stale_ns:
-            rej["stale"] += 1
-            return False
-        why = self.win.check(seq32, now_ns)
-        if why is not None:
-            rej[why] += 1
+        if not self._passes(vals, t, self.stale_ns is not None and age_us * 1000 > self.stale_ns, seq32, now_ns):
             return False
         self.last_fv = fv
         self._load_fd(out, flags, ack32, now_ns - age_us * 1000, t, vals)

@@ -121,6 +121,7 @@ class FrameCodec:
     kind: int = 0
     magic: bytes = b""
     per_joint: int = 0
+    bounds: tuple[str, ...] = ()  # the FramePolicy bound of each value group (q, dq or tau)
 
     def __init__(self, n: int, policy: FramePolicy | None = None) -> None:
         if not 1 <= n <= MAX_JOINTS:
@@ -145,8 +146,9 @@ class FrameCodec:
         self._tx_a, self._tx_b = self._tx_pay[:n], self._tx_pay[n:]  # q, dq (state) or tau, empty (cmd)
         self._rx_a, self._rx_b = self._rx_pay[:n], self._rx_pay[n:]
         # (lo, hi) of the first value group (q or tau) and the second (dq; None for a command)
-        self._lim_a: tuple[float, float] = (_NDBL_MAX, _DBL_MAX)
-        self._lim_b: tuple[float, float] | None = None
+        lims = [_bounds(getattr(policy, b)) for b in self.bounds]
+        self._lim_a: tuple[float, float] = lims[0] if lims else (_NDBL_MAX, _DBL_MAX)
+        self._lim_b: tuple[float, float] | None = lims[1] if len(lims) > 1 else None
         # fields of the last frame that passed check()
         self.seq = -1
         self.stamp_ns = 0
@@ -159,7 +161,14 @@ class FrameCodec:
 
     # -- encode -------------------------------------------------------------------------------
 
-    def _pack(self, flags: Any, seq: Any, stamp_ns: Any, ref_seq: Any, t: Any) -> bytearray:
+    def _pack(self, flags: Any, seq: Any, stamp_ns: Any, ref_seq: Any, t: Any, a: Any, b: Any = None) -> bytearray:
+        """The frame of one message into the preallocated buffer (a = q or tau, b = dq); never raises."""
+        try:
+            self._tx_a[...] = a
+            if self.per_joint == 2:
+                self._tx_b[...] = b
+        except Exception:  # noqa: BLE001 - not n float64 values: refuse the payload
+            self._poison()
         try:
             if ref_seq >= 0:
                 f, ref = flags & FLAGS_MASK, ref_seq
@@ -275,48 +284,27 @@ class FrameCodec:
 class StateCodec(FrameCodec):
     """State frames (plant -> controller): payload q[n], dq[n]; ref_seq = the last applied cmd seq."""
 
-    kind = KIND_STATE
-    magic = MAGIC_STATE
-    per_joint = 2
-
-    def __init__(self, n: int, policy: FramePolicy | None = None) -> None:
-        super().__init__(n, policy)
-        self._lim_a = _bounds(self.policy.max_abs_q)
-        self._lim_b = _bounds(self.policy.max_abs_dq)
+    kind, magic, per_joint = KIND_STATE, MAGIC_STATE, 2
+    bounds = ("max_abs_q", "max_abs_dq")
 
     def encode(self, msg: StateMsg) -> bytearray:
         """Encode into the preallocated buffer and return it (valid until the next encode). Never raises."""
-        try:
-            self._tx_a[...] = msg.q
-            self._tx_b[...] = msg.dq
-        except Exception:  # noqa: BLE001 - not n float64 values: refuse the payload
-            self._poison()
-        return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.cmd_seq, msg.t)
+        return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.cmd_seq, msg.t, msg.q, msg.dq)
 
     def load(self, out: StateMsg) -> None:
-        out.q[...] = self._rx_a
-        out.dq[...] = self._rx_b
+        out.q[...], out.dq[...] = self._rx_a, self._rx_b
         out.seq, out.stamp_ns, out.cmd_seq, out.t, out.flags = self.seq, self.stamp_ns, self.ref_seq, self.t, self.flags
 
 
 class CmdCodec(FrameCodec):
     """Command frames (controller -> plant): payload tau[n]; ref_seq = the state seq answered."""
 
-    kind = KIND_CMD
-    magic = MAGIC_CMD
-    per_joint = 1
-
-    def __init__(self, n: int, policy: FramePolicy | None = None) -> None:
-        super().__init__(n, policy)
-        self._lim_a = _bounds(self.policy.max_abs_tau)
+    kind, magic, per_joint = KIND_CMD, MAGIC_CMD, 1
+    bounds = ("max_abs_tau",)
 
     def encode(self, msg: CmdMsg) -> bytearray:
         """Encode into the preallocated buffer and return it (valid until the next encode). Never raises."""
-        try:
-            self._tx_a[...] = msg.tau
-        except Exception:  # noqa: BLE001 - not n float64 values: refuse the payload
-            self._poison()
-        return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.state_seq, msg.t)
+        return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.state_seq, msg.t, msg.tau)
 
     def load(self, out: CmdMsg) -> None:
         out.tau[...] = self._rx_a

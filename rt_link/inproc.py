@@ -85,15 +85,10 @@ class _InprocPort(Port):
         self._rx = receiver
         self.counters = receiver.counters
         self.stamp_on_send = True  # write now() into the message's stamp_ns at send
-
-    def _recv_nowait(self) -> bytearray | None:
-        return self._end.recv_nowait()
-
-    def _recv_wait(self, timeout_s: float) -> bytearray | None:
-        return self._end.recv_wait(timeout_s)
-
-    def _take(self, frame: bytearray, out: StateMsg | CmdMsg) -> bool:
-        return self._rx.feed(frame, out)
+        # the raw receive, bound straight to the slot's end and the receiver (no extra call per poll)
+        self._recv_nowait = self._end.recv_nowait
+        self._recv_wait = self._end.recv_wait
+        self._take = receiver.feed  # type: ignore[assignment]
 
     def _send_frame(self, msg: StateMsg | CmdMsg) -> None:
         self._tx.put(self.codec.encode(msg))  # type: ignore[arg-type]

@@ -37,7 +37,7 @@ from typing import Any
 
 import zenoh
 
-from rt_link.base import BusError, CmdMsg, ControllerPort, FramePolicy, PlantPort, Port, StateMsg
+from rt_link.base import BusError, CmdMsg, ControllerPort, FramePolicy, PlantPort, Port, StateMsg, read_regular_file
 from rt_link.codec import FOREIGN, KIND_STATE, MAX_JOINTS, frame_size, link_codecs
 from rt_link.zenoh_config import Keys, ZenohConfig, _short  # Keys, ZenohConfig: also for the importers of this module
 
@@ -65,22 +65,14 @@ def _check_credential_file(name: str, path: str) -> None:
     """A readable, non-empty regular file (opened without blocking: a FIFO is refused, never waited on);
     the private key also private: owned by this user, no access for group or others."""
     try:
-        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
+        st, data = read_regular_file(path, 1 << 20)
     except OSError as exc:
         raise BusError(f"bus.zenoh.{name}: cannot read {path}: {exc.strerror or exc}") from None
-    try:
-        st = os.fstat(fd)
-        if not stat.S_ISREG(st.st_mode):
-            raise BusError(f"bus.zenoh.{name}: cannot read {path}: not a regular file")
-        if not os.read(fd, 1 << 20):
-            raise BusError(f"bus.zenoh.{name}: cannot read {path}: empty file")
-        if name == "tls_key" and (st.st_mode & 0o077 or st.st_uid != os.geteuid()):
-            raise BusError(f"bus.zenoh.tls_key: {path} is readable by others (mode "
-                           f"{stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid}); make it private: chmod 600 {path}")
-    except OSError as exc:
-        raise BusError(f"bus.zenoh.{name}: cannot read {path}: {exc.strerror or exc}") from None
-    finally:
-        os.close(fd)
+    if not data:
+        raise BusError(f"bus.zenoh.{name}: cannot read {path}: empty file")
+    if name == "tls_key" and (st.st_mode & 0o077 or st.st_uid != os.geteuid()):
+        raise BusError(f"bus.zenoh.tls_key: {path} is readable by others (mode "
+                       f"{stat.S_IMODE(st.st_mode):04o}, owner uid {st.st_uid}); make it private: chmod 600 {path}")
 
 
 def open_router(listen: list[str], connect: list[str] | None = None, base: ZenohConfig | None = None) -> zenoh.Session:
@@ -211,11 +203,9 @@ class ZenohPort(Port):
         except BaseException:
             self.session.close()
             raise
+        self._recv_nowait = self._sub.try_recv  # a sample or None, straight from the ring (no extra call per poll)
 
     # -- receive ------------------------------------------------------------------------------
-
-    def _recv_nowait(self) -> zenoh.Sample | None:
-        return self._sub.try_recv()
 
     def _recv_wait(self, timeout_s: float) -> zenoh.Sample | None:
         """One sample, or the waker's empty one at the deadline; None once the session is closed under us."""
@@ -276,7 +266,7 @@ class ZenohPort(Port):
         if not what or any(c in what for c in "*$?#"):
             raise ValueError(f"bad key suffix {what!r}")
         prio = zenoh.Priority.DATA_LOW if what == "telemetry" else zenoh.Priority.DATA
-        pub = BytesPublisher(self.session, f"rt/{self.keys.robot}/{what}", prio)
+        pub = BytesPublisher(self.session, self.keys.key(what), prio)
         self._extra.append(pub)
         return pub
 

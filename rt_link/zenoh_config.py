@@ -27,25 +27,17 @@ NO_CREDENTIALS = ("bus.zenoh.auth = \"auto\" needs certificates: run `rt-ctrl ce
 
 @dataclass
 class Keys:
-    """The key expressions of one robot."""
+    """The key expressions of one robot: rt/{robot}/{what}."""
 
     robot: str
 
-    @property
-    def state(self) -> str:
-        return f"rt/{self.robot}/state"
+    def key(self, what: str) -> str:
+        return f"rt/{self.robot}/{what}"
 
-    @property
-    def cmd(self) -> str:
-        return f"rt/{self.robot}/cmd"
-
-    @property
-    def telemetry(self) -> str:
-        return f"rt/{self.robot}/telemetry"
-
-    @property
-    def event(self) -> str:
-        return f"rt/{self.robot}/event"
+    state = property(lambda self: self.key("state"))  # plant -> controller
+    cmd = property(lambda self: self.key("cmd"))  # controller -> plant
+    telemetry = property(lambda self: self.key("telemetry"))
+    event = property(lambda self: self.key("event"))
 
 
 @dataclass

@@ -20,25 +20,9 @@ import numpy as np
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from rt_link import codec as wire
 from rt_link.base import CmdMsg, Counters, FramePolicy, StateMsg
-from rt_link.codec import (
-    CRC_RESIDUE,
-    FIRST_SEQ_LIMIT,
-    FLAG_NO_REF,
-    FOREIGN,
-    HEADER,
-    KIND_CMD,
-    KIND_STATE,
-    MAGIC_CMD,
-    MAGIC_STATE,
-    U64_MAX,
-    VERSION,
-    CmdCodec,
-    FrameChecker,
-    Receiver,
-    StateCodec,
-    frame_size,
-)
+from rt_link.codec import CmdCodec, FrameChecker, Receiver, StateCodec
 from rt_link.inproc import inproc_pair
 
 FUZZ = settings(derandomize=True, database=None, deadline=None, max_examples=120,
@@ -49,11 +33,11 @@ RUN_ID = 0x5EED_0000_0000_0009
 POLICY = FramePolicy(run_id=RUN_ID, max_seq_jump=50, max_abs_q=4.0, max_abs_dq=40.0, max_abs_tau=300.0)
 DBL_MAX = 1.7976931348623157e308
 SIDES = {  # receiving side -> (kind, magic, codec class, message class, payload bounds per group)
-    "controller": (KIND_STATE, MAGIC_STATE, StateCodec, StateMsg, (POLICY.max_abs_q, POLICY.max_abs_dq)),
-    "plant": (KIND_CMD, MAGIC_CMD, CmdCodec, CmdMsg, (POLICY.max_abs_tau,)),
+    "controller": (wire.KIND_STATE, wire.MAGIC_STATE, StateCodec, StateMsg, (POLICY.max_abs_q, POLICY.max_abs_dq)),
+    "plant": (wire.KIND_CMD, wire.MAGIC_CMD, CmdCodec, CmdMsg, (POLICY.max_abs_tau,)),
 }
 
-U64_EDGES = [0, 1, 2, 49, 50, 51, 1000, 2**32, 2**53 + 1, 2**63 - 1, 2**63, 2**63 + 1, U64_MAX - 1, U64_MAX]
+U64_EDGES = [0, 1, 2, 49, 50, 51, 1000, 2**32, 2**53 + 1, 2**63 - 1, 2**63, 2**63 + 1, wire.U64_MAX - 1, wire.U64_MAX]
 FLOAT_EDGES = [0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1.0, -1.0, 4.0, -4.0, 40.0, 300.0,
                math.nextafter(4.0, math.inf), math.nextafter(40.0, math.inf), math.nextafter(300.0, math.inf),
                -math.nextafter(300.0, math.inf), 1e300, -1e300, DBL_MAX, -DBL_MAX, math.inf, -math.inf, math.nan]
@@ -63,15 +47,15 @@ def _f64(bits: int) -> float:
     return struct.unpack("<d", bits.to_bytes(8, "little"))[0]
 
 
-u64 = st.one_of(st.sampled_from(U64_EDGES), st.integers(0, 120), st.integers(0, U64_MAX))
+u64 = st.one_of(st.sampled_from(U64_EDGES), st.integers(0, 120), st.integers(0, wire.U64_MAX))
 RESYNC = 1_000_000  # the fuzzed receivers' resync_ns
 gap_ns = st.sampled_from([0, 0, 0, 1_000, 100_000, RESYNC, RESYNC + 1, 3 * RESYNC, 10**12])  # receiver time steps
 f64 = st.one_of(st.sampled_from(FLOAT_EDGES), st.floats(-5.0, 5.0),
-                st.integers(0, U64_MAX).map(_f64))  # every bit pattern: signalling NaNs, denormals, ...
+                st.integers(0, wire.U64_MAX).map(_f64))  # every bit pattern: signalling NaNs, denormals, ...
 
 
 def crc_ok(frame: bytes) -> bool:
-    return zlib.crc32(frame) == CRC_RESIDUE
+    return zlib.crc32(frame) == wire.CRC_RESIDUE
 
 
 def with_crc(body: bytes) -> bytes:
@@ -82,22 +66,23 @@ def with_crc(body: bytes) -> bytes:
 def frames(draw: Any, side: str) -> bytes:
     """A frame for `side` built field by field, mostly close to valid so the deep checks are reached."""
     kind, magic, _, _, _ = SIDES[side]
-    other_kind, other_magic = (KIND_CMD, MAGIC_CMD) if kind == KIND_STATE else (KIND_STATE, MAGIC_STATE)
+    other = "plant" if side == "controller" else "controller"
+    other_kind, other_magic = SIDES[other][:2]
     shape = draw(st.sampled_from(["valid"] * 10 + ["random", "prefixed", "other_kind"]))
     if shape == "random":
         return draw(st.binary(max_size=200))
     if shape == "prefixed":  # our magic and version, then anything
-        return magic + bytes([VERSION]) + draw(st.binary(max_size=120))
+        return magic + bytes([wire.VERSION]) + draw(st.binary(max_size=120))
     n = draw(st.sampled_from([N] * 12 + [0, 1, 3, 255]))
-    m = (2 if (kind if shape == "valid" else other_kind) == KIND_STATE else 1) * n
+    m = (2 if (kind if shape == "valid" else other_kind) == wire.KIND_STATE else 1) * n
     payload = draw(st.lists(f64, min_size=m, max_size=m)) if m <= 16 else [0.0] * m
-    body = HEADER.pack(
+    body = wire.HEADER.pack(
         magic if shape == "valid" else other_magic,
-        draw(st.sampled_from([VERSION] * 12 + [0, 1, 3, 255])),
+        draw(st.sampled_from([wire.VERSION] * 12 + [0, 1, 3, 255])),
         kind if shape == "valid" else other_kind,
         n,
         draw(st.integers(0, 255)),
-        draw(st.sampled_from([RUN_ID] * 12 + [0, RUN_ID + 1, RUN_ID ^ (1 << 63), U64_MAX])),
+        draw(st.sampled_from([RUN_ID] * 12 + [0, RUN_ID + 1, RUN_ID ^ (1 << 63), wire.U64_MAX])),
         draw(u64), draw(u64), draw(u64), draw(f64),
     ) + struct.pack(f"<{m}d", *payload)
     frame = with_crc(body)
@@ -122,30 +107,30 @@ class Model:
     def __init__(self, side: str, n: int = N, policy: FramePolicy = POLICY) -> None:
         self.kind, self.magic, _, _, self.bounds = SIDES[side]
         self.n, self.policy = n, policy
-        self.size = frame_size(self.kind, n)
+        self.size = wire.frame_size(self.kind, n)
         self.rules = RulesModel(policy.max_seq_jump, None, RESYNC)
 
     def structural(self, f: bytes) -> tuple[str | None, dict[str, Any]]:
         if len(f) != self.size:
             if len(f) < 4 or f[:4] != self.magic:
-                return FOREIGN, {}
+                return wire.FOREIGN, {}
             if len(f) < 8:
                 return "short", {}
-            if f[4] != VERSION:
+            if f[4] != wire.VERSION:
                 return "version", {}
             nb = f[6]
-            if nb != self.n and f[5] == self.kind and len(f) == frame_size(self.kind, nb) and crc_ok(f):
-                return (FOREIGN if int.from_bytes(f[8:16], "little") != self.policy.run_id else "joints"), {}
+            if nb != self.n and f[5] == self.kind and len(f) == wire.frame_size(self.kind, nb) and crc_ok(f):
+                return (wire.FOREIGN if int.from_bytes(f[8:16], "little") != self.policy.run_id else "joints"), {}
             return "short", {}
         if not crc_ok(f):
             return "corrupt", {}
-        magic, version, kind, n, flags, run_id, seq, stamp, ref, t = HEADER.unpack_from(f)
+        magic, version, kind, n, flags, run_id, seq, stamp, ref, t = wire.HEADER.unpack_from(f)
         if magic != self.magic or kind != self.kind:
             return "corrupt", {}
-        if version != VERSION:
+        if version != wire.VERSION:
             return "version", {}
         if run_id != self.policy.run_id:
-            return FOREIGN, {}
+            return wire.FOREIGN, {}
         if n != self.n:
             return "joints", {}
         vals = struct.unpack_from(f"<{(self.size - 52) // 8}d", f, 48)
@@ -154,7 +139,7 @@ class Model:
         groups = [vals[i * self.n:(i + 1) * self.n] for i in range(len(self.bounds))]
         if any(abs(v) > b for g, b in zip(groups, self.bounds) for v in g):
             return "implausible", {}
-        return None, dict(seq=seq, stamp_ns=stamp, ref=-1 if flags & FLAG_NO_REF else ref, t=t,
+        return None, dict(seq=seq, stamp_ns=stamp, ref=-1 if flags & wire.FLAG_NO_REF else ref, t=t,
                           flags=flags & 0x7F, groups=groups)
 
     def feed(self, f: bytes, now: int = 0) -> tuple[str | None, dict[str, Any]]:
@@ -188,7 +173,7 @@ class RulesModel:
                 return "stale"
             ahead = d < self.base - self.stale
         if not ahead:
-            fits = seq < FIRST_SEQ_LIMIT if self.last is None else 1 <= seq - self.last <= self.max_jump
+            fits = seq < wire.FIRST_SEQ_LIMIT if self.last is None else 1 <= seq - self.last <= self.max_jump
             if fits:
                 if self.stale is not None:
                     self.base = d if self.base is None else self.lowered(d)
@@ -197,7 +182,7 @@ class RulesModel:
             if seq == self.last:
                 return "repeated"
         why = "stale" if ahead else "out_of_order" if self.last is not None and seq < self.last else "seq_jump"
-        if self.last is not None and now - self.last_t > self.resync and seq < FIRST_SEQ_LIMIT:
+        if self.last is not None and now - self.last_t > self.resync and seq < wire.FIRST_SEQ_LIMIT:
             c = self.cand
             if (c is not None and now - c[2] <= self.resync and 1 <= seq - c[0] <= self.max_jump
                     and (self.stale is None or abs(d - c[1]) <= self.stale)):
@@ -303,13 +288,13 @@ def test_sequence_window_on_valid_frames(side: str, seqs: list[int], gaps: list[
 
 
 @FUZZ
-@given(seq=u64, stamp=u64, stamp2=u64, now=st.sampled_from([0, 10**12, 2**63 - 1, U64_MAX]),
+@given(seq=u64, stamp=u64, stamp2=u64, now=st.sampled_from([0, 10**12, 2**63 - 1, wire.U64_MAX]),
        stale=st.sampled_from([None, 0, 5_000_000]))
 def test_checker_stale_window_at_the_extremes(seq: int, stamp: int, stamp2: int, now: int,
                                               stale: int | None) -> None:
     ck = FrameChecker(N, stale, policy=POLICY)
     why = ck.check(seq, stamp, now)
-    if seq >= FIRST_SEQ_LIMIT:  # the first frame is not age-checked: it sets the clock pairing
+    if seq >= wire.FIRST_SEQ_LIMIT:  # the first frame is not age-checked: it sets the clock pairing
         assert why == "seq_jump" and ck.last_seq == -1 and ck.base_ns is None
         return
     assert why is None and ck.last_seq == seq
@@ -329,7 +314,7 @@ DELTAS = [0, 1, 40_000, STALE // 8, STALE // 8 + 1, STALE, STALE + 1, -STALE, -S
 
 @FUZZ
 @given(offset=st.sampled_from(OFFSETS),
-       items=st.lists(st.tuples(st.one_of(st.sampled_from([0, 1, 2, 49, 50, 51, 120, 2**63, U64_MAX]),
+       items=st.lists(st.tuples(st.one_of(st.sampled_from([0, 1, 2, 49, 50, 51, 120, 2**63, wire.U64_MAX]),
                                           st.integers(0, 200)),
                                 st.one_of(st.sampled_from(DELTAS), st.integers(-2 * STALE, 2 * STALE)),
                                 gap_ns), min_size=1, max_size=40))
@@ -348,7 +333,7 @@ def test_checker_sequence_and_age_rules_against_the_model(offset: int, items: li
         assert moved == ("accepted" if why is None else why)
         assert ck.base_ns == model.base and ck.resyncs == model.resyncs
         assert ck.last_seq == (-1 if model.last is None else model.last)
-        assert ck.last_seq < FIRST_SEQ_LIMIT
+        assert ck.last_seq < wire.FIRST_SEQ_LIMIT
 
 
 @FUZZ_SMALL
@@ -395,7 +380,7 @@ def test_encoders_never_raise_and_clamp_as_documented(side: str, seq: Any, stamp
                                                        t: Any, payload: Any) -> None:
     kind, _, codec_cls, msg_cls, bounds = SIDES[side]
     msg = msg_cls(N)
-    arrays = ("q", "dq") if kind == KIND_STATE else ("tau",)
+    arrays = ("q", "dq") if kind == wire.KIND_STATE else ("tau",)
     for i, name in enumerate(arrays):
         if payload == "short":
             setattr(msg, name, np.zeros(N + 1))
@@ -404,7 +389,7 @@ def test_encoders_never_raise_and_clamp_as_documented(side: str, seq: Any, stamp
         else:
             getattr(msg, name)[:] = payload[i * N:(i + 1) * N]
     msg.seq, msg.stamp_ns, msg.flags, msg.t = seq, stamp, flags, t
-    setattr(msg, "cmd_seq" if kind == KIND_STATE else "state_seq", ref)
+    setattr(msg, "cmd_seq" if kind == wire.KIND_STATE else "state_seq", ref)
     tx = codec_cls(N, POLICY)
     frame = bytes(tx.encode(msg))  # never raises
     assert len(frame) == tx.size and crc_ok(frame)
@@ -421,8 +406,8 @@ def test_encoders_never_raise_and_clamp_as_documented(side: str, seq: Any, stamp
         assert why == "implausible"
         return
     assert why is None
-    assert fields["seq"] == clamp(seq, 0, U64_MAX) and fields["stamp_ns"] == clamp(stamp, 0, U64_MAX)
-    assert fields["ref"] == clamp(ref, -1, U64_MAX)
+    assert fields["seq"] == clamp(seq, 0, wire.U64_MAX) and fields["stamp_ns"] == clamp(stamp, 0, wire.U64_MAX)
+    assert fields["ref"] == clamp(ref, -1, wire.U64_MAX)
     fl = int(flags) if isinstance(flags, int) or (isinstance(flags, float) and math.isfinite(flags)) else 0
     assert fields["flags"] == fl & 0x7F
 
