@@ -321,6 +321,16 @@ def _channel(b: bytes) -> _Channel:
     return _Channel(cid, sid, topic, enc)
 
 
+def _table(op: int, b: bytes, schemas: dict[int, _Schema], channels: dict[int, _Channel]) -> None:
+    """A schema or channel record into its table (by id)."""
+    if op == _OP_SCHEMA:
+        s = _schema(b)
+        schemas[s.id] = s
+    else:
+        c = _channel(b)
+        channels[c.id] = c
+
+
 def _inflate(compression: str, data: bytes, size: int) -> memoryview:
     """Decompress at most `size` bytes (size <= MAX_CHUNK_BYTES) into one buffer of size + 1 bytes;
     _RecordError unless exactly `size` come out."""
@@ -632,12 +642,8 @@ class _Reader:
         elif op == _OP_METADATA:
             name, data = _metadata(b)
             self.metadata[name] = data
-        elif op == _OP_SCHEMA:
-            s = _schema(b)
-            self.schemas[s.id] = s
-        elif op == _OP_CHANNEL:
-            c = _channel(b)
-            self.channels[c.id] = c
+        elif op in (_OP_SCHEMA, _OP_CHANNEL):
+            _table(op, b, self.schemas, self.channels)
         else:  # a message outside chunks
             if length < 22:
                 raise _bad("message record too short")
@@ -805,12 +811,8 @@ class _Reader:
                     raise _RecordError("summary", f"a {_NAMES.get(op, 'record')} at offset {pos} runs past the summary")
                 if op in (_OP_SCHEMA, _OP_CHANNEL, _OP_STATISTICS, _OP_CHUNK_INDEX):
                     b = self.read(pos + 9, length)
-                    if op == _OP_SCHEMA:
-                        s = _schema(b)
-                        self.sum_schemas[s.id] = s
-                    elif op == _OP_CHANNEL:
-                        c = _channel(b)
-                        self.sum_channels[c.id] = c
+                    if op in (_OP_SCHEMA, _OP_CHANNEL):
+                        _table(op, b, self.sum_schemas, self.sum_channels)
                     elif op == _OP_STATISTICS:
                         (m,) = struct.unpack_from("<I", b, 42)
                         counts = {}

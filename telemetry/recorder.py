@@ -50,7 +50,7 @@ from typing import Any
 from telemetry import events
 from telemetry.events import Event
 from telemetry.ring import ShmRing, pid_alive, pid_state
-from telemetry.sinks import Sink, SinkSpec, disk_full_fault
+from telemetry.sinks import FanSink, Sink, SinkSpec, disk_full_fault
 from telemetry.sinks import make as make_sink
 
 __all__ = ["Recorder", "RecorderHandle", "pid_alive", "start_recorder", "main"]
@@ -96,6 +96,8 @@ class Recorder:
             raise ValueError("poll_s must be > 0")
         self.ring = ring
         self.sinks = list(sinks)
+        # a failing sink never stops the others; one on a full disk is not written any more (fan.dead)
+        self.fan = FanSink(self.sinks, on_failure=self.sink_error)
         self.poll_s = float(poll_s)
         self.stale_s = float(stale_s) if stale_s else None
         self.batch = max(int(batch), 1)
@@ -110,7 +112,6 @@ class Recorder:
         self.dropped_events = 0
         self.sink_errors = 0
         self._failed: set[int] = set()
-        self._dead: set[int] = set()  # sinks on a full disk: not written any more
         self.faults: list[str] = []
         self._stop = ""
         self.serving: list[Any] = []  # sinks finish() left serving (keep_serving web viewers)
@@ -129,7 +130,7 @@ class Recorder:
         while True:
             rows = self.ring.read_available(self.batch)
             if rows.size:
-                self._fan("write_rows", rows)
+                self.fan.write_rows(rows)
                 total += rows.size
                 self.rows += rows.size
                 last = rows[-1]
@@ -138,33 +139,22 @@ class Recorder:
                 break
         for ev in self.ring.read_events():
             if isinstance(ev, events.Clock):  # the producer's wall-clock start: not logged
-                self._fan("set_wall_start_ns", ev.wall_start_ns)
+                self.fan.set_wall_start_ns(ev.wall_start_ns)
             else:
                 self._event(ev)
         return total
 
     def _event(self, ev: Event) -> None:
-        self._fan("write_event", ev)
+        self.fan.write_event(ev)
         self.events += 1
-
-    def _fan(self, method: str, *args: Any) -> None:
-        """Call method on every live sink that has it; a failing sink never stops the others."""
-        for i, sink in enumerate(self.sinks):
-            fn = getattr(sink, method, None)
-            if i in self._dead or fn is None:
-                continue
-            try:
-                fn(*args)
-            except Exception as exc:
-                self.sink_error(i, method, exc)
 
     def sink_error(self, i: int, method: str, exc: BaseException) -> None:
         """Count a sink's failure; a full disk is a fault and ends that sink's writing (said once)."""
         self.sink_errors += 1
         sink = self.sinks[i]
         fault = disk_full_fault(sink, exc, f" after about {self.rows} rows")
-        if fault is not None and i not in self._dead:
-            self._dead.add(i)
+        if fault is not None and i not in self.fan.dead:
+            self.fan.dead.add(i)
             self._failed.add(i)
             self.faults.append(fault)
             print(f"recorder: {fault}", file=self.log, flush=True)
@@ -242,7 +232,7 @@ class Recorder:
         stats = self.stats()
         for i, sink in enumerate(self.sinks):
             add = getattr(sink, "add_metadata", None)
-            if add is not None and i not in self._dead:
+            if add is not None and i not in self.fan.dead:
                 try:
                     add(STATS_METADATA, {k: str(v) for k, v in stats.items() if k != "faults"})
                 except Exception as exc:
@@ -254,7 +244,7 @@ class Recorder:
                 else:
                     sink.close()
             except Exception as exc:
-                if i in self._dead:  # its disk is full: closing fails again, already said
+                if i in self.fan.dead:  # its disk is full: closing fails again, already said
                     continue
                 self.sink_error(i, "close", exc)
 

@@ -296,6 +296,11 @@ def _attach_untracked(name: str) -> SharedMemory | _Mapping:
     return _Mapping(name)
 
 
+def _word(index: int, doc: str) -> property:
+    """A read-only property: header word `index` (an int)."""
+    return property(lambda self: self._hv[index], doc=doc)
+
+
 class ShmRing:
     """SPSC ring of telemetry rows (and a small ring of events) in shared memory.
 
@@ -496,30 +501,17 @@ class ShmRing:
 
     # -- state -------------------------------------------------------------------
 
-    @property
-    def head(self) -> int:
-        """Rows committed so far."""
-        return self._hv[HEAD]
-
-    @property
-    def tail(self) -> int:
-        """Rows consumed so far."""
-        return self._hv[TAIL]
+    head = _word(HEAD, "Rows committed so far.")
+    tail = _word(TAIL, "Rows consumed so far.")
+    dropped = _word(DROPPED, "Rows dropped because the ring was full.")
+    events_dropped = _word(EV_DROPPED, "Events dropped because the event ring was full.")
+    producer_pid = _word(W_PRODUCER_PID, "Pid of the process that created the ring.")
+    consumer_pid = _word(W_CONSUMER_PID, "Pid the consumer recorded with set_consumer (0 if none).")
 
     @property
     def available(self) -> int:
         """Rows committed and not yet consumed."""
         return self._hv[HEAD] - self._hv[TAIL]
-
-    @property
-    def dropped(self) -> int:
-        """Rows dropped because the ring was full."""
-        return self._hv[DROPPED]
-
-    @property
-    def events_dropped(self) -> int:
-        """Events dropped because the event ring was full."""
-        return self._hv[EV_DROPPED]
 
     @property
     def progress(self) -> int:
@@ -531,16 +523,6 @@ class ShmRing:
     def closed(self) -> bool:
         """True once the producer has marked the ring closed."""
         return bool(self._hv[W_CLOSED])
-
-    @property
-    def producer_pid(self) -> int:
-        """Pid of the process that created the ring."""
-        return self._hv[W_PRODUCER_PID]
-
-    @property
-    def consumer_pid(self) -> int:
-        """Pid the consumer recorded with set_consumer (0 if none)."""
-        return self._hv[W_CONSUMER_PID]
 
     # -- teardown ------------------------------------------------------------------
 

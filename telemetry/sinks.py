@@ -118,32 +118,37 @@ class FanSink:
     """Several sinks as one (MCAP and Rerun in the same run).
 
     With guard, a sink that fails is not called again and the others go on: a full disk (ENOSPC,
-    EFBIG, EDQUOT) or any other failure is a fault (`faults`), said once on stderr. Without
-    guard, a sink's exception reaches the caller.
+    EFBIG, EDQUOT) or any other failure is a fault (`faults`), said once on stderr; with
+    on_failure, on_failure(i, method, exc) is called instead, which decides (`dead`: the sinks not
+    called any more). Without either, a sink's exception reaches the caller. A sink without a
+    method is not called for it.
     """
 
-    def __init__(self, sinks: list[Any], log: Log | None = None, guard: bool = False) -> None:
+    def __init__(self, sinks: list[Any], log: Log | None = None, guard: bool = False,
+                 on_failure: Callable[[int, str, BaseException], None] | None = None) -> None:
         self.sinks = sinks
         self.faults: list[str] = []
         self.log = log or _stderr
-        self.guard = guard
-        self._dead: set[int] = set()
+        self.guard = guard or on_failure is not None
+        self.on_failure = on_failure or self.failed
+        self.dead: set[int] = set()
 
-    def _each(self, method: str, *args: Any) -> None:
+    def each(self, method: str, *args: Any) -> None:
+        """Call method(*args) on every sink that has it and is not dead."""
         for i, s in enumerate(self.sinks):
             fn = getattr(s, method, None)
-            if i in self._dead or fn is None:
+            if i in self.dead or fn is None:
                 continue
             try:
                 fn(*args)
             except Exception as exc:
                 if not self.guard:
                     raise
-                self.failed(i, method, exc)
+                self.on_failure(i, method, exc)
 
     def failed(self, i: int, method: str, exc: BaseException) -> None:
         """Sink i failed: stop using it; record the fault once."""
-        self._dead.add(i)
+        self.dead.add(i)
         sink = self.sinks[i]
         fault = disk_full_fault(sink, exc) or f"{type(sink).__name__}.{method} failed: {exc}"
         self.faults.append(fault)
@@ -153,22 +158,22 @@ class FanSink:
         """A sink's own thread (McapSink's flusher) raised: handled as that sink's failure; False if not ours."""
         for i, s in enumerate(self.sinks):
             if args.thread is not None and getattr(s, "_thread", None) is args.thread:
-                if i not in self._dead:
+                if i not in self.dead:
                     self.failed(i, "flush", args.exc_value)
                 return True
         return False
 
     def write_rows(self, rows: np.ndarray) -> None:
-        self._each("write_rows", rows)
+        self.each("write_rows", rows)
 
     def write_event(self, ev: Event) -> None:
-        self._each("write_event", ev)
+        self.each("write_event", ev)
 
     def set_wall_start_ns(self, ns: int) -> None:
-        self._each("set_wall_start_ns", ns)
+        self.each("set_wall_start_ns", ns)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
-        self._each("add_metadata", name, data)
+        self.each("add_metadata", name, data)
 
     def close(self, keep: Any = None) -> None:
         """Close every sink (`keep`: finish() it instead, a web viewer that goes on serving)."""
@@ -181,5 +186,5 @@ class FanSink:
             except Exception as exc:
                 if not self.guard:
                     raise
-                if i not in self._dead:
+                if i not in self.dead:
                     self.failed(i, "close", exc)

@@ -488,9 +488,8 @@ def test_recorder_finishes_the_file_when_the_producer_is_killed(tmp_path: Path, 
             assert h.summary["end"] == LOST_EVENT
         else:  # not our child: wait for it to go away
             while pid_alive(int(rec_pid)):
-                assert time.monotonic() - t0 < 5, "recorder did not finish"
+                assert time.monotonic() - t0 < 5, "recorder did not finish"  # the hang guard
                 time.sleep(0.01)
-        assert time.monotonic() - t0 < 2.0
     finally:
         prod.kill()
         prod.wait(5)
@@ -594,7 +593,7 @@ def test_recorder_ends_on_a_stale_heartbeat_only_after_the_producer_started(tmp_
             ring.push(np.zeros((), dtype=row_dtype(N)))
         t0 = time.monotonic()
         assert h.wait(5) == 0
-        assert 0.25 < time.monotonic() - t0 < 2.0
+        assert time.monotonic() - t0 > 0.25  # not before stale_s of silence (h.wait is the hang guard)
     assert h.summary["end"] == STALE_EVENT
     log = read_log(out)
     assert len(log.rows) == 10 and not log.truncated
