@@ -173,6 +173,7 @@ def test_ratio_fires_on_the_nth_consecutive_tick(joint: int) -> None:
         assert not c.fault and not c.flags
     step_s(c, T_POST + n * 1e-3, (0.001, 0.001), out=out)
     assert not c.fault
+    assert c.divergence_info() == {} and c.divergence_detail() == ""
     for k in range(1, n + 1):
         t = T_POST + (n + k) * 1e-3
         out = step_s(c, t, tuple(bad), out=out)
@@ -182,15 +183,21 @@ def test_ratio_fires_on_the_nth_consecutive_tick(joint: int) -> None:
     assert c.flags & EV_DIVERGENCE and c.flags & EV_FAULT and c.fault
     assert list(out) == [1.5, -2.5]  # the safe torque on the firing tick already
     assert c.divergence == "ratio" and c.divergence_joint == joint
+    info = c.divergence_info()
+    assert info == {"reason": "ratio", "joint": joint, "value": pytest.approx(11.0), "limit": 10.0, "ticks": n,
+                    "duration_ms": 7.0}
+    assert isinstance(info["joint"], int) and isinstance(info["ticks"], int) and isinstance(info["value"], float)
     evs = tracker.events(t, 2 * n + 1, c.flags)
-    assert [e["kind"] for e in evs] == ["divergence", "fault"]
-    assert evs[0]["joint"] == joint
-    assert evs[0]["detail"] == "reason=ratio |s|/omega=11 > 10 for 7 ms (7 ticks)"
-    assert evs[1]["detail"].startswith("divergence:")
+    assert [e.kind for e in evs] == ["divergence", "fault"]
+    assert evs[0].joint == joint
+    assert evs[0].detail == "reason=ratio |s|/omega=11 > 10 for 7 ms (7 ticks)"
+    assert evs[1].detail.startswith("divergence:")
     # latched: safe torque from now on, and the watchdog stays quiet
     for k in range(3):
         out = step_s(c, t + (k + 1) * 1e-3, (0.001, 0.001), out=out)
         assert list(out) == [1.5, -2.5] and not c.flags
+    c.reset()
+    assert c.divergence_info() == {} and c.divergence == "" and c.divergence_joint == -1
 
 
 def test_saturation_fires_after_its_ticks_only_with_a_limit() -> None:
@@ -204,8 +211,10 @@ def test_saturation_fires_after_its_ticks_only_with_a_limit() -> None:
             assert list(out) == [0.0, -10.0] and not c.fault, k
     assert c.flags & EV_DIVERGENCE and c.fault and list(out) == [0.0, 0.0]
     ev = tracker.events(0.0, n, c.flags)[0]
-    assert ev["kind"] == "divergence" and ev["joint"] == 1
-    assert ev["detail"] == "reason=saturation tau_raw=-2500 beyond the limit 10 N·m for 12 ms (12 ticks)"
+    assert ev.kind == "divergence" and ev.joint == 1
+    assert ev.detail == "reason=saturation tau_raw=-2500 beyond the limit 10 N·m for 12 ms (12 ticks)"
+    assert c.divergence_info() == {"reason": "saturation", "joint": 1, "value": pytest.approx(-2500.0), "limit": 10.0,
+                                   "ticks": n, "duration_ms": 12.0}
     # no limit: the same torque never counts as saturated
     c2 = ctrl_of("pd", saturation_ticks=n, divergence_ticks=1000)
     for _ in range(3 * n):
@@ -230,8 +239,11 @@ def test_nonfinite_state_fires_at_once_even_without_latch(kind: str, where: str,
     out = step(c, 1.001, args["q"], args["dq"])
     assert c.flags & EV_DIVERGENCE and c.fault and list(out) == [0.5, 0.5]
     assert c.divergence == "nonfinite" and c.divergence_joint == joint
-    ev = [e for e in tracker.events(1.001, 1, c.flags) if e["kind"] == "divergence"][0]
-    assert ev["detail"].startswith("reason=nonfinite") and f"joint {joint}" in ev["detail"]
+    info = c.divergence_info()
+    assert (info["reason"], info["joint"], info["ticks"], info["duration_ms"]) == ("nonfinite", joint, 1, 1.0)
+    assert math.isnan(info["limit"]) and (math.isnan(info["value"]) if math.isnan(value) else info["value"] == value)
+    ev = [e for e in tracker.events(1.001, 1, c.flags) if e.kind == "divergence"][0]
+    assert ev.detail.startswith("reason=nonfinite") and f"joint {joint}" in ev.detail
     out = step(c, 1.002, (0.01, 0.01), out=out)
     assert list(out) == [0.5, 0.5]  # latched (the divergence watchdog latches whatever safety.latch says)
 
@@ -264,8 +276,8 @@ def test_the_limits_leave_the_paper_runs_unchanged(preset: str, kind: str) -> No
     b = simulate(build(load_config(preset, NO_LIMITS, controller=kind)))
     for f in ("q", "dq", "s", "xi", "tau"):
         assert np.array_equal(a.rows[f], b.rows[f], equal_nan=True), f
-    assert [(e["tick"], e["kind"]) for e in a.events] == [(e["tick"], e["kind"]) for e in b.events]
-    assert not any(e["kind"] == "divergence" for e in a.events)
+    assert [(e.tick, e.kind) for e in a.events] == [(e.tick, e.kind) for e in b.events]
+    assert not any(e.kind == "divergence" for e in a.events)
     assert np.nanmax(np.abs(a.rows["tau"])) < 1000.0
 
 
@@ -290,13 +302,13 @@ def test_unstable_pd_is_caught_by_the_ratio_criterion() -> None:
     assert not off.fault and ratio_off[-200:].min() > 100.0  # far outside, for good
     assert (np.abs(off.rows["tau"][-200:]) > 1000.0).all()
     res = simulate(build(load_config("paper-case1", sets, controller="pd")))
-    div = [e for e in res.events if e["kind"] == "divergence"]
+    div = [e for e in res.events if e.kind == "divergence"]
     assert len(div) == 1 and res.fault
-    tick = div[0]["tick"]
+    tick = div[0].tick
     assert tick == _first_run((ratio_off > 10.0).any(axis=1), 50)  # the 50th tick beyond 10·ω, not before
-    assert div[0]["detail"].startswith("reason=ratio |s|/omega=") and div[0]["detail"].endswith("> 10 for 50 ms "
+    assert div[0].detail.startswith("reason=ratio |s|/omega=") and div[0].detail.endswith("> 10 for 50 ms "
                                                                                                  "(50 ticks)")
-    assert [e["kind"] for e in res.events if e["tick"] == tick] == ["divergence", "fault"]
+    assert [e.kind for e in res.events if e.tick == tick] == ["divergence", "fault"]
     assert np.array_equal(res.rows["tau"][:tick], off.rows["tau"][:tick])
     assert (res.rows["tau"][tick:] == 0.0).all() and np.isfinite(res.rows["q"]).all()
 
@@ -307,19 +319,19 @@ def test_a_pd_that_blows_up_within_ms_is_caught_on_the_first_nonfinite_state() -
     bad = int(np.argmax(~np.isfinite(off.rows["q"]).all(axis=1)))
     assert 0 < bad < 50  # faster than the ratio criterion's 50 ms
     res = simulate(build(load_config("paper-case1", sets, controller="pd")))
-    div = [e for e in res.events if e["kind"] == "divergence"]
-    assert len(div) == 1 and div[0]["tick"] == bad and div[0]["detail"].startswith("reason=nonfinite")
+    div = [e for e in res.events if e.kind == "divergence"]
+    assert len(div) == 1 and div[0].tick == bad and div[0].detail.startswith("reason=nonfinite")
     assert np.isfinite(res.rows["tau"]).all() and (res.rows["tau"][bad:] == 0.0).all()
 
 
 def test_saturated_pd_is_caught_by_the_saturation_criterion_with_the_presets_limits() -> None:
     res = simulate(build(load_config("paper-case1", ["controller.pd_gain=100000", "run.duration=1.5"],
                                      controller="pd")))
-    div = [e for e in res.events if e["kind"] == "divergence"]
+    div = [e for e in res.events if e.kind == "divergence"]
     assert len(div) == 1 and res.fault and np.isfinite(res.rows["q"]).all()
-    assert div[0]["detail"].startswith("reason=saturation") and "for 500 ms (500 ticks)" in div[0]["detail"]
+    assert div[0].detail.startswith("reason=saturation") and "for 500 ms (500 ticks)" in div[0].detail
     sat = np.abs(res.rows["s"] * 100000.0) > 1000.0  # the law's torque beyond the limit
-    assert div[0]["tick"] == _first_run(sat[:, div[0]["joint"]], 500)
+    assert div[0].tick == _first_run(sat[:, div[0].joint], 500)
 
 
 def test_the_node_lockstep_path_emits_the_divergence_event() -> None:
@@ -328,6 +340,6 @@ def test_the_node_lockstep_path_emits_the_divergence_event() -> None:
     ref = simulate(build(load_config("paper-case1", sets, controller="pd", duration=0.2)))
     br = lockstep_over_bus(load_config("paper-case1", sets, controller="pd", duration=0.2), "inproc", None)
     kinds = ("divergence", "fault")
-    want = [(e["tick"], e["kind"], e["joint"], e["detail"]) for e in ref.events if e["kind"] in kinds]
-    got = [(e["tick"], e["kind"], e["joint"], e["detail"]) for e in br.report.events if e["kind"] in kinds]
+    want = [(e.tick, e.kind, e.joint, e.detail) for e in ref.events if e.kind in kinds]
+    got = [(e.tick, e.kind, e.joint, e.detail) for e in br.report.events if e.kind in kinds]
     assert want and got == want

@@ -277,11 +277,11 @@ def test_event_tracker_logs_reopened_window() -> None:
         drive(c, t, (0.45, 0.1))
         if c.flags:
             events += tr.events(t, k, c.flags)
-    starts = [e for e in events if e["kind"] == "shift_start" and e["joint"] == 0]
-    ends = [e for e in events if e["kind"] == "shift_end" and e["joint"] == 0]
+    starts = [e for e in events if e.kind == "shift_start" and e.joint == 0]
+    ends = [e for e in events if e.kind == "shift_end" and e.joint == 0]
     assert c.windows[0] == 2.0
     assert len(starts) == int(c.windows[0])
-    assert len(ends) == 1 and ends[0]["t"] == T_START + WIN
+    assert len(ends) == 1 and ends[0].t == T_START + WIN
 
 
 def test_window_does_not_prevent_singularity_literal() -> None:
