@@ -33,7 +33,7 @@ def replay(
     *,
     bind: str = "127.0.0.1",
     batch: int = 8192,
-    wait: bool | float | None = None,
+    wait: bool | float | Callable[[], bool] | None = None,
     on_ready: Callable[[dict[str, Any]], None] | None = None,
     **sink_options: Any,
 ) -> dict[str, Any]:
@@ -41,9 +41,10 @@ def replay(
 
     mode "save" writes rrd (default FILE.rrd), "spawn" opens a viewer, "connect" streams
     to url, "web" serves a web viewer on bind; the servers live in this process, so
-    wait (default: True for web) blocks until Ctrl-C or SIGTERM, or for wait seconds
-    when it is a number. sink_options go to RerunSink (e.g. grpc_port, web_port for
-    "web"; port for "spawn"). Raises LogError for an unreadable, empty or foreign file;
+    wait (default: True for web) blocks until Ctrl-C or SIGTERM, for wait seconds when it
+    is a number, or while wait() returns True when it is a callable (checked a few times a
+    second). sink_options go to RerunSink (e.g. grpc_port, web_port for "web"; port for
+    "spawn"). Raises LogError for an unreadable, empty or foreign file;
     ConnectionError when nothing listens at url; ViewerError (one line) when the viewer
     or a server cannot start, PortInUseError (a ViewerError) for a port in use. Only regular files are
     read: a FIFO, a device or a directory is a LogError before anything is read or started.
@@ -65,7 +66,7 @@ def replay_log(
     on_ready: Callable[[dict[str, Any]], None] | None = None,
     bind: str = "127.0.0.1",
     batch: int = 8192,
-    wait: bool | float | None = None,
+    wait: bool | float | Callable[[], bool] | None = None,
     **sink_options: Any,
 ) -> dict[str, Any]:
     """Send an already read RunLog to Rerun; see replay()."""
@@ -93,8 +94,10 @@ def replay_log(
         if mode == "web" and wait is not False:
             if on_ready is not None:
                 on_ready(summary(log, sink))
-            forever = wait is None or wait is True
-            sink.serve(None if forever else float(wait))
+            if callable(wait):
+                sink.serve(alive=wait)
+            else:
+                sink.serve(None if wait is None or wait is True else float(wait))
     finally:
         sink.close()
     return summary(log, sink)

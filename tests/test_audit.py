@@ -13,13 +13,26 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _procs import run_cli
 from mcap.writer import Writer
 
-from telemetry import audit
+from telemetry import audit, checks, events, report
+from telemetry.events import (
+    BusCounters,
+    Divergence,
+    Event,
+    Fault,
+    LoopSummary,
+    Note,
+    Overrun,
+    ProducerEnd,
+    TelemetryDrop,
+)
 from telemetry.mcap_read import RunLog, read_log
 from telemetry.mcap_sink import McapSink
 
 REPO = Path(__file__).resolve().parents[1]
+DATA = Path(__file__).resolve().parent / "data"
 
 
 def _audit_cmd() -> list[str]:
@@ -59,27 +72,25 @@ def logs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     }
 
 
-def rewrite(log: RunLog, path: Path, rows: np.ndarray | None = None, extra_events: list[dict] | None = None,
+def rewrite(log: RunLog, path: Path, rows: np.ndarray | None = None, extra_events: list[Event] | None = None,
             chunk_size: int = 4 * 1024 * 1024, batch: int = 500) -> Path:
-    """Write a log's rows and events again with McapSink (small chunks: many recovery points)."""
+    """Write a log's rows and event records again with McapSink (small chunks: many recovery points)."""
     rows = log.rows if rows is None else rows
     info = {k: v for k, v in log.info.items() if k not in ("version", "format_version", "n_joints", "time")}
-    evs = sorted([*log.events, *(extra_events or [])], key=lambda e: e["tick"])
+    evs = sorted([*log.events, *(extra_events or [])], key=lambda e: e.tick)
     with McapSink(path, log.n_joints, log.config_toml, info, chunk_size=chunk_size, fsync=False) as sink:
         k = 0
         for a in range(0, len(rows), batch):
-            while k < len(evs) and evs[k]["tick"] < a + batch:
-                e = evs[k]
-                sink.write_event(e["t"], e["kind"], e["joint"], e["detail"], e["tick"])
+            while k < len(evs) and evs[k].tick < a + batch:
+                sink.write_event(evs[k])
                 k += 1
             sink.write_rows(rows[a:a + batch])
         for e in evs[k:]:
-            sink.write_event(e["t"], e["kind"], e["joint"], e["detail"], e["tick"])
+            sink.write_event(e)
     return path
 
 
-def ev(kind: str, detail: str, t: float = 3.999, tick: int = 3999) -> dict:
-    return {"t": t, "kind": kind, "joint": -1, "detail": detail, "tick": tick}
+END = (3.999, 3999)  # t (s) and tick of the closing records of the 4 s logs
 
 
 def get(rep: dict, dotted: str):
@@ -113,7 +124,7 @@ def test_held_run_exits_0_with_the_contract_keys(logs: dict[str, Path]) -> None:
     assert all(x < 1 for x in env["max_ratio_s"])
     assert all(m <= x for m, x in zip(env["max_ratio"], env["max_ratio_s"]))  # |xi| = psi|s|/omega <= |s|/omega
     assert rep["singularities"] == [] and rep["faults"] == []
-    assert rep["shift_windows_source"] == "events"
+    assert rep["shift_windows_source"] == "events" and rep["shift_windows"]
     for w in rep["shift_windows"]:  # a window still open when the log ends has no end
         assert w["joint"] in (0, 1) and w["t_start"] < (rep["duration_s"] if w["t_end"] is None else w["t_end"])
     trk = rep["tracking"]
@@ -166,15 +177,120 @@ def test_main_is_usable_in_process(logs: dict[str, Path], capsys: pytest.Capture
     assert "VERDICT     VIOLATED" in capsys.readouterr().out
 
 
+# -- logs written before typed events: the same verdict as before -----------------------
+
+OLD_LOGS = ("old_sim_case1", "old_sim_nfppc_250hz", "old_run")
+# What this change adds to the report of an old log: keys under these paths (zero-valued counters
+# that the old text left out; what the reader says of the file's events).
+ADDED = {"recovery.integrity": {"event_source", "undecodable_events"},
+         "bus.counters": set(checks.BUS_REJECT_KINDS) | {"resyncs", "seq_gaps", "accepted"},
+         "bus.plant.counters": set(checks.BUS_REJECT_KINDS) | {"resyncs", "seq_gaps", "accepted"}}
+
+
+def same_but_added(old: object, new: object, where: str = "") -> list[str]:
+    """Where new differs from old, other than the keys ADDED allows."""
+    if isinstance(old, dict) and isinstance(new, dict):
+        out = [f"{where}.{k}: gone" for k in old if k not in new]
+        out += [f"{where}.{k}: added" for k in new if k not in old and k not in ADDED.get(where.lstrip("."), ())]
+        for k in old.keys() & new.keys():
+            out += same_but_added(old[k], new[k], f"{where}.{k}")
+        return out
+    if isinstance(old, list) and isinstance(new, list) and len(old) == len(new):
+        return [d for i, (a, b) in enumerate(zip(old, new)) for d in same_but_added(a, b, f"{where}[{i}]")]
+    return [] if old == new else [f"{where}: {old!r} -> {new!r}"]
+
+
+@pytest.mark.parametrize("name", OLD_LOGS)
+def test_old_logs_audit_as_before(name: str) -> None:
+    """The report of a log written before typed events (its events only the text of /events) equals what the
+    audit said of it before this change (tests/data/<name>.audit.json and .txt, saved then)."""
+    path = DATA / f"{name}.mcap"
+    want = json.loads((DATA / f"{name}.audit.json").read_text())
+    rep = audit.audit(path)
+    assert rep["recovery"]["integrity"]["event_source"] == "text"  # an old log: events read through from_text
+    assert rep["verdict"] == want["verdict"] and rep["exit_code"] == want["exit_code"]
+    assert same_but_added(want, {k: v for k, v in rep.items() if k != "file"}) == []
+    text = audit.format_report(rep)
+    assert text.split("\n", 1)[1] == (DATA / f"{name}.audit.txt").read_text()
+
+
+def test_old_logs_key_numbers() -> None:
+    """The numbers each old log is there for, said once more by hand (not from the saved reports)."""
+    case1, nfppc, run = (audit.audit(DATA / f"{n}.mcap") for n in OLD_LOGS)
+    assert case1["verdict"] == "held" and case1["ticks"] == 400 and case1["event_counts"] == {
+        "shift_end": 1, "shift_start": 1}
+    assert case1["shift_windows"] == [{"joint": 0, "t_start": 0.307, "t_end": 0.37, "open": False, "window": 1}]
+    assert nfppc["verdict_detail"] == "control: 2 intervals; 2 other problems"
+    assert [(s["t"], s["joint"]) for s in nfppc["singularities"]] == [(0.356, 0), (0.648, 1)]
+    assert [(w["joint"], w["window"], w["open"]) for w in nfppc["shift_windows"]] == [(0, 1, True), (1, 1, True)]
+    assert nfppc["faults"] == [{"t": 0.356, "tick": 89, "kind": "fault", "joint": -1,
+                                "detail": "singularity: safe torque latched for the rest of the run"}]
+    lp, bus = run["loop"], run["bus"]
+    assert (lp["source"], lp["overruns"], lp["skipped"], lp["no_new_state"], lp["loop_ticks"]) == (
+        "loop_summary", 1, 1, 72, 299)
+    assert (bus["kind"], bus["accepted"], bus["seq_gaps"], bus["rejected"]) == ("zenoh", 296, 2, 0)
+    assert (bus["plant"]["accepted"], bus["plant"]["seq_gaps"]) == (298, 2)
+    assert run["telemetry"] == {"recorder": True, "dropped_rows": 0, "dropped_events": 0, "end": "closed"}
+    assert run["problems"] == ["loop: 1 overrun(s), 1 tick(s) skipped, first at t = 0.0020 s"]
+    assert run["verdict_detail"] == "envelope held; 1 other problem"
+
+
+# -- the checks on records in memory, and the run summary -----------------------------------
+
+
+def test_checks_in_memory_are_the_audits(logs: dict[str, Path]) -> None:
+    """check_run on a run's rows and records (what sim/run hold in memory) gives the audit's verdict and problems."""
+    for which in ("held", "fail"):
+        log = read_log(logs[which])
+        res = checks.check_run(log.rows, log.events, log.config_toml, info=log.info)
+        rep = audit.audit_log(log)
+        assert (res["verdict"], res["exit_code"]) == (rep["verdict"], rep["exit_code"]) == (
+            ("held", 0) if which == "held" else ("violated", 1))
+        assert res["problems"] == rep["problems"] and res["envelope"] == rep["envelope"]
+        assert report.run_summary(res) == report.run_summary(rep)
+
+
+def test_run_summary_of_a_sim_run(logs: dict[str, Path]) -> None:
+    log = read_log(logs["held"])
+    res = checks.check_run(log.rows, log.events, log.config_toml, info=log.info)
+    env, trk = res["envelope"], res["tracking"]
+    lines = report.run_summary(res).split("\n")
+    assert lines[0] == ("  envelope |s| < omega: held; max |s|/omega per joint: "
+                        f"{env['max_ratio_s'][0]:.5f} {env['max_ratio_s'][1]:.5f}; "
+                        f"max |xi|: {env['max_ratio'][0]:.5f} {env['max_ratio'][1]:.5f}")
+    assert lines[1:3] == ["  singularities: none", f"  shift windows: {len(res['shift_windows'])}"]
+    assert res["shift_windows"] and lines[3] == (
+        f"  tracking after t_f: max |e| = {trk['max_abs_e_after_tf'][0]:.5g} {trk['max_abs_e_after_tf'][1]:.5g} rad "
+        "(bound omega_tf/lambda = 0.0015 0.0015)")
+    tau = res["torque"]["max_abs"]
+    assert lines[4:] == [f"  max |tau|: {tau[0]:.1f} {tau[1]:.1f} N·m"]
+    failed = report.run_summary(audit.audit(DATA / "old_sim_nfppc_250hz.mcap")).split("\n")
+    assert failed[1] == "  singularities: 2 (first at t = 0.356 s on joint 0); control FAILED"
+    assert failed[3] == "  tracking after t_f: max |e| = n/a n/a rad (bound omega_tf/lambda = 0.0015 0.0015)"
+    rt = report.run_summary(audit.audit(DATA / "old_run.mcap")).split("\n")
+    assert rt[-1] == "  telemetry: dropped_rows=0 dropped_events=0"
+    div = Divergence(1.165, 1165, joint=0, reason="ratio", value=13.94, limit=10.0, ticks=50, duration_ms=50.0)
+    res = checks.check_run(log.rows, [*log.events, div], log.config_toml)
+    assert ("  divergence at t = 1.165 s on joint 0: reason=ratio |s|/omega=13.94 > 10 for 50 ms (50 ticks); "
+            "control FAILED") in report.run_summary(res).split("\n")
+
+
+def test_every_fault_kind_is_a_fault_record() -> None:
+    kinds = {Fault(0, 0).kind, events.PlantNonfinite(0, 0).kind, Divergence(0, 0).kind,
+             ProducerEnd(0, 0).kind, ProducerEnd(0, 0, stale=True).kind}
+    assert kinds == set(audit.FAULT_KINDS) == set(checks.FAULT_KINDS)
+    assert all(isinstance(events.from_text(0, 0, k, -1, "x"), checks.FAULT_RECORDS) for k in audit.FAULT_KINDS)
+
+
 # -- the rules, on real rows with events added ---------------------------------------
 
 
-def test_bus_and_loop_counters_are_parsed(logs: dict[str, Path], tmp_path: Path) -> None:
+def test_bus_and_loop_counters_come_from_their_records(logs: dict[str, Path], tmp_path: Path) -> None:
     log = read_log(logs["held"])
-    bus = "acc=4000 gaps=3 corrupt=2 short=0 version=0 joints=0 nonfinite=0 stale=1 repeated=0 out_of_order=0 foreign=5"
+    bus = BusCounters(*END, accepted=4000, seq_gaps=3, corrupt=2, stale=1, foreign=5, resyncs=1)
     ok = rewrite(log, tmp_path / "ok.mcap", extra_events=[
-        ev("bus_counters", bus), ev("loop_summary", "overruns=0 skipped=0 stalls=0 no_new_state=4 ticks=4000"),
-        ev("telemetry_drop", "dropped_rows=0 dropped_events=0")])
+        bus, LoopSummary(*END, overruns=0, skipped=0, stalls=0, no_new_state=4, ticks=4000),
+        TelemetryDrop(*END, dropped_rows=0, dropped_events=0)])
     rep = audit.audit(ok)
     assert rep["verdict"] == "held", rep["problems"]
     b = rep["bus"]
@@ -182,27 +298,27 @@ def test_bus_and_loop_counters_are_parsed(logs: dict[str, Path], tmp_path: Path)
     assert b["rejected"] == 8 and b["counters"]["foreign"] == 5  # every rejection counts, foreign traffic too
     assert b["rejected_by_kind"] == {k: {"corrupt": 2, "stale": 1, "foreign": 5}.get(k, 0)
                                      for k in audit.BUS_REJECT_KINDS}
+    assert b["counters"] == bus.counters() and b["counters"]["resyncs"] == 1  # a resync is an accepted frame
     assert b["plant"]["present"] is False and b["plant"]["rejected"] is None
     assert rep["loop"]["source"] == "loop_summary" and rep["loop"]["no_new_state"] == 4
     assert rep["telemetry"]["recorder"] and rep["telemetry"]["dropped_rows"] == 0
-    assert any(w.startswith("bus:") for w in rep["warnings"])  # informational only
+    assert "bus: seq_gaps=3, foreign=5, corrupt=2, stale=1 (dropped and counted, never applied)" in rep["warnings"]
 
     late = rewrite(log, tmp_path / "late.mcap", extra_events=[
-        ev("overrun", "skipped to tick 1002; 2 skipped so far", 1.0, 1000),
-        ev("loop_summary", "overruns=1 skipped=2 stalls=1 no_new_state=0 ticks=3998")])
+        Overrun(1.0, 1000, skipped_to=1002, skipped_total=2),
+        LoopSummary(*END, overruns=1, skipped=2, stalls=1, no_new_state=0, ticks=3998)])
     rep = audit.audit(late)
     assert rep["verdict"] == "violated" and rep["loop"]["overruns"] == 1 and rep["loop"]["skipped"] == 2
     assert rep["problems"] == ["loop: 1 overrun(s), 2 tick(s) skipped, first at t = 1.0000 s"]
     # without the summary (a cut run) the overrun events count
-    cut = rewrite(log, tmp_path / "cut.mcap", extra_events=[ev("overrun", "skipped to tick 1002; 2 skipped so far",
-                                                               1.0, 1000)])
+    cut = rewrite(log, tmp_path / "cut.mcap", extra_events=[Overrun(1.0, 1000, skipped_to=1002, skipped_total=2)])
     rep = audit.audit(cut)
     assert rep["loop"]["overruns"] == 1 and rep["loop"]["source"] == "overrun events" and rep["exit_code"] == 1
+    assert rep["loop"]["skipped"] == 2  # Overrun.skipped_total of the last one
 
 
 def test_rejections_by_kind_from_both_ends(logs: dict[str, Path], tmp_path: Path) -> None:
-    """bus_counters (the controller's port) and plant_bus_counters (the plant's), as counters_detail writes them."""
-    from rt_ctrl.node import counters_detail
+    """BusCounters of the controller's port and of the plant's, from the link layer's counters."""
     from rt_link.base import REJECT_KINDS, Counters
 
     assert set(audit.BUS_REJECT_KINDS) == {*REJECT_KINDS, "foreign"}  # the audit knows every kind the ports count
@@ -212,8 +328,8 @@ def test_rejections_by_kind_from_both_ends(logs: dict[str, Path], tmp_path: Path
     plant.accepted = 3995
     plant.rejected.update(auth=40, corrupt=1, seq_jump=5, stale=2)
     log = read_log(logs["held"])
-    p = rewrite(log, tmp_path / "both.mcap", extra_events=[ev("bus_counters", counters_detail(ctrl.as_dict())),
-                                                           ev("plant_bus_counters", counters_detail(plant.as_dict()))])
+    p = rewrite(log, tmp_path / "both.mcap", extra_events=[BusCounters.of(*END, ctrl.as_dict(), "controller"),
+                                                           BusCounters.of(*END, plant.as_dict(), "plant")])
     rep = audit.audit(p)
     assert rep["verdict"] == "held"  # rejections are informational: they were dropped, never applied
     b = rep["bus"]
@@ -245,7 +361,7 @@ def test_a_log_shorter_than_run_duration_is_said(logs: dict[str, Path], tmp_path
             "(the run ended early or its recorder stopped)") in rep["warnings"]
     assert "  short       1.500 s shorter than run.duration = 4 s" in audit.format_report(rep)
     lost = rewrite(log, tmp_path / "lost.mcap", rows=log.rows[:2500],
-                   extra_events=[ev("producer_lost", "producer pid 1 is gone; log ends here", 2.499, 2499)])
+                   extra_events=[ProducerEnd(2.499, 2499, pid=1)])
     rep = audit.audit(lost)
     assert rep["verdict"] == "violated" and any("(the run stopped at a producer_lost event)" in w
                                                 for w in rep["warnings"])
@@ -283,12 +399,11 @@ def test_drops_warn_and_faults_fail(logs: dict[str, Path], tmp_path: Path) -> No
     log = read_log(logs["held"])
     rows = np.delete(log.rows, np.s_[1000:1100])
     p = rewrite(log, tmp_path / "drop.mcap", rows=rows,
-                extra_events=[ev("telemetry_drop", "dropped_rows=100 dropped_events=0")])
+                extra_events=[TelemetryDrop(*END, dropped_rows=100, dropped_events=0)])
     rep = audit.audit(p)
     assert rep["verdict"] == "held" and rep["tick_gaps"] == 100 and rep["telemetry"]["dropped_rows"] == 100
     assert any("dropped" in w for w in rep["warnings"])
-    p = rewrite(log, tmp_path / "lost.mcap", extra_events=[
-        ev("producer_lost", "producer pid 1 is gone; log ends here")])
+    p = rewrite(log, tmp_path / "lost.mcap", extra_events=[ProducerEnd(*END, pid=1)])
     rep = audit.audit(p)
     assert rep["verdict"] == "violated" and rep["faults"][0]["kind"] == "producer_lost"
 
@@ -297,7 +412,7 @@ def test_singularity_events_cover_dropped_rows(logs: dict[str, Path], tmp_path: 
     log = read_log(logs["fail"])
     rows = log.rows[(log.rows["t"] < 12.0) | (log.rows["t"] > 12.1)]  # the ring dropped the burst's rows
     rep = audit.audit(rewrite(log, tmp_path / "gap.mcap", rows=rows,
-                              extra_events=[ev("telemetry_drop", "dropped_rows=100 dropped_events=0", 13.0, 13000)]))
+                              extra_events=[TelemetryDrop(13.0, 13000, dropped_rows=100)]))
     first = rep["singularities"][0]
     assert first["source"] == "event" and first["t"] == pytest.approx(12.015)
     assert rep["verdict"] == "violated" and rep["tick_gaps"] == len(log.rows) - len(rows)
@@ -536,17 +651,14 @@ def test_docs_list_every_violation_rule() -> None:
 
 @pytest.mark.slow
 def test_real_time_run_has_loop_timing_and_bus_counters(tmp_path: Path) -> None:
-    exe = shutil.which("rt-ctrl")
-    if exe is None:
-        pytest.skip("rt-ctrl is not on PATH")
     out = tmp_path / "rt.mcap"
-    subprocess.run([exe, "run", "--preset", "paper-case1", "--duration", "0.5", "--out", str(out), "--quiet"],
-                   capture_output=True, text=True, timeout=120)
-    if not out.exists():
-        pytest.skip("the real-time run wrote no log on this host")
+    run = run_cli(["run", "--preset", "paper-case1", "--duration", "0.5", "--out", out, "--quiet"], cwd=tmp_path)
+    # 0 held, 1 violated (host stalls can cause overruns); a crash (70, a signal, no log) fails the test
+    assert run.returncode in (0, 1) and "  verdict: " in run.stdout, run.stdout + run.stderr
+    assert out.exists() and "Traceback" not in run.stderr, run.stderr
     r = run_audit(out, "--json")
-    assert r.returncode in (0, 1), r.stderr  # by content: host stalls can make it 1
     rep = json.loads(r.stdout)
+    assert r.returncode == rep["exit_code"] == run.returncode, r.stderr  # the run's verdict is the audit's
     assert rep["run"]["mode"] == "run" and rep["loop"]["measured"] is True
     assert rep["loop"]["source"] == "loop_summary" and rep["loop"]["lateness_us"]["max"] > 0
     assert rep["bus"]["present"] is True and rep["bus"]["accepted"] > 0 and rep["bus"]["seq_gaps"] is not None
@@ -632,7 +744,7 @@ def test_a_violation_after_skipped_ticks_and_a_stall_is_the_loops(burst: Path, t
     rows = log.rows.copy()
     rows["lateness_ns"][a - 2] = 6_000_000
     rows = np.delete(rows, np.s_[a - 5:a - 2])
-    overrun = ev("overrun", f"skipped to tick {a - 2}; 3 skipped so far", (a - 6) / 1000, a - 6)
+    overrun = Overrun((a - 6) / 1000, a - 6, skipped_to=a - 2, skipped_total=3)
     p = rewrite(log, tmp_path / "skip.mcap", rows=rows, extra_events=[overrun])
     r = run_audit(p, "--json")
     assert r.returncode == 1
@@ -653,15 +765,41 @@ def test_a_violation_after_skipped_ticks_and_a_stall_is_the_loops(burst: Path, t
     assert "loop (host stalls, skipped ticks; 3 tick(s) skipped" in r.stdout
 
 
-@pytest.mark.parametrize("kind, detail", [("overrun", "skipped to tick 9; 1 skipped so far"),
-                                          ("stale_state", "state 120 ms old"),
-                                          ("fault", "plant state timeout: no new state for 101.0 ms")])
-def test_loop_events_in_the_window_make_it_the_loops(burst: Path, tmp_path: Path, kind: str, detail: str) -> None:
+LOOP_RECORDS = [  # (record at t, tick; the reason the evidence gives)
+    (lambda t, k: Overrun(t, k, skipped_to=k + 2, skipped_total=1), "overruns"),
+    (lambda t, k: ProducerEnd(t, k, pid=7, stale=True, stale_s=2.0), "a stalled controller"),
+    (lambda t, k: Fault(t, k, events.CAUSE_STATE_TIMEOUT, "plant state timeout: no new state for 101.0 ms"),
+     "a state timeout"),
+    # kinds only older logs have: Note records, handled as before
+    (lambda t, k: Note(t, k, "stale_state", -1, "state 120 ms old"), "stale states"),
+    (lambda t, k: Note(t, k, "host_stall", -1, "woke 7 ms late"), "host stalls"),
+    (lambda t, k: Note(t, k, "watchdog", -1, "no new state for 50 ms"), "a state timeout"),
+]
+
+
+@pytest.mark.parametrize("make, reason", LOOP_RECORDS)
+def test_loop_events_in_the_window_make_it_the_loops(burst: Path, tmp_path: Path, make, reason: str) -> None:
     log = read_log(burst)
     a = _first_onset(log)
-    rep = audit.audit(rewrite(log, tmp_path / "ev.mcap", extra_events=[ev(kind, detail, (a - 1) / 1000, a - 1)]))
+    rec = make((a - 1) / 1000, a - 1)
+    rep = audit.audit(rewrite(log, tmp_path / "ev.mcap", extra_events=[rec]))
     v = rep["envelope"]["violations"][0]
-    assert v["cause"] == "loop" and v["loop_evidence"]["events"] == [kind]
+    assert v["cause"] == "loop" and v["loop_evidence"]["events"] == [rec.kind]
+    assert v["loop_evidence"]["reasons"] == [reason]
+
+
+@pytest.mark.parametrize("rec", [Fault(0.0, 0, events.CAUSE_DIVERGENCE, "divergence: safe torque latched"),
+                                 Fault(0.0, 0, events.CAUSE_BUS, "bus error in recv_state: gone"),
+                                 Note(0.0, 0, "watchdog_trip", -1, "command timeout")])
+def test_faults_that_are_not_a_stopped_state_leave_it_the_controls(burst: Path, rec: Event) -> None:
+    """Only a state timeout (Fault.cause, or an older log's watchdog text) is loop evidence."""
+    log = read_log(burst)
+    a = _first_onset(log)
+    import dataclasses
+
+    rec = dataclasses.replace(rec, t=(a - 1) / 1000, tick=a - 1)
+    res = checks.check_run(log.rows, [*log.events, rec], log.config_toml, info=log.info)
+    assert res["envelope"]["violations"][0]["cause"] == "control"
 
 
 def test_loop_problems_before_the_window_leave_it_the_controls(burst: Path, tmp_path: Path) -> None:
@@ -672,7 +810,7 @@ def test_loop_problems_before_the_window_leave_it_the_controls(burst: Path, tmp_
     rows["state_age_ns"][a - K - 1] = 100_000_000  # one tick before the window
     rows["lateness_ns"][a - K - 1] = 100_000_000
     rows = np.delete(rows, np.s_[a - K - 4:a - K - 1])  # the first row after the gap is outside the window too
-    ovr = ev("overrun", "skipped", (a - K - 5) / 1000, a - K - 5)
+    ovr = Overrun((a - K - 5) / 1000, a - K - 5, skipped_to=a - K - 1, skipped_total=3)
     rep = audit.audit(rewrite(log, tmp_path / "early.mcap", rows=rows, extra_events=[ovr]))
     assert {v["cause"] for v in rep["envelope"]["violations"]} == {"control"}
     assert rep["envelope"]["held_by_control"] is False
@@ -699,12 +837,14 @@ def test_a_state_age_offset_is_not_staleness(burst: Path, tmp_path: Path) -> Non
 
 def test_divergence_events_are_faults(logs: dict[str, Path], tmp_path: Path) -> None:
     log = read_log(logs["held"])
-    detail = "joint 1: |s|/omega grew for 50 ticks; safe torque"
-    p = rewrite(log, tmp_path / "div.mcap", extra_events=[ev("divergence", detail, 2.0, 2000)])
+    div = Divergence(2.0, 2000, joint=1, reason="ratio", value=13.94, limit=10.0, ticks=50, duration_ms=50.0)
+    detail = "reason=ratio |s|/omega=13.94 > 10 for 50 ms (50 ticks)"
+    assert div.detail == detail
+    p = rewrite(log, tmp_path / "div.mcap", extra_events=[div])
     r = run_audit(p, "--json")
     assert r.returncode == 1
     rep = json.loads(r.stdout)
-    assert rep["faults"] == [{"t": 2.0, "tick": 2000, "kind": "divergence", "joint": -1, "detail": detail}]
+    assert rep["faults"] == [{"t": 2.0, "tick": 2000, "kind": "divergence", "joint": 1, "detail": detail}]
     assert rep["problems"] == [f"divergence at t = 2.0000 s: {detail}"]
     assert rep["envelope"]["held_by_control"] is True and rep["verdict_detail"] == "envelope held; 1 other problem"
     assert f"divergence: {detail}" in run_audit(p).stdout
