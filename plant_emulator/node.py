@@ -139,18 +139,23 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
               safe_torque: np.ndarray, clock_factory: Callable, max_periods: int | None = None,
               log: Callable[[str], None] = print, stop: StopFlag | None = None,
               orphan_hold_s: float | None = None, startup_timeout_s: float | None = None,
-              mono: Callable[[], int] = time.monotonic_ns) -> PlantReport:
-    """The paced plant loop; returns when the controller says stop, on SIGTERM/SIGINT, after max_periods,
+              mono: Callable[[], int] | None = None) -> PlantReport:
+    """The paced plant loop; returns when the controller says stop, when `stop` is set, after max_periods,
     after the watchdog held the safe torque for orphan_hold_s, or with no first command within
-    startup_timeout_s (None: no limit). `mono` is the clock of the timeouts (CLOCK_MONOTONIC ns).
+    startup_timeout_s (None: no limit).
 
+    `clock_factory(rate_hz)` makes the loop's clock (a rt_link.rt.RateClock); `mono` is the clock of
+    the command watchdog and the orphan and startup timeouts (ns), by default the loop clock's own
+    `now`, so that a simulated clock runs them on simulated time. `stop` is the caller's (the
+    command line installs it as the SIGTERM/SIGINT handler); default: a new flag, no handler.
     `apply_phase` is the latch point (`rt.apply_phase`); the plant's own lock-step timing
     (`plant.apply_phase`, `plant.delay_periods`) is not used here: the bus gives the real one.
     """
     n = plant.n
     rep = PlantReport()
-    stop = stop or StopFlag.install()
+    stop = StopFlag() if stop is None else stop
     clock = clock_factory(rate_hz)
+    mono = clock.now if mono is None else mono
     dt = clock.period_ns * 1e-9
     latch_ns = int(apply_phase * clock.period_ns)
     timeout_ns = int(command_timeout_ms * 1e6)
@@ -268,23 +273,28 @@ def run_paced(plant: Plant, port: PlantPort, rate_hz: float, apply_phase: float,
 
 
 def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float, idle_timeout_s: float,
-                 log: Callable[[str], None] = print, stop: StopFlag | None = None) -> PlantReport:
-    """The lock-step plant loop: state k out, command k in, integrate, repeat."""
+                 log: Callable[[str], None] = print, stop: StopFlag | None = None,
+                 now: Callable[[], int] = time.monotonic_ns) -> PlantReport:
+    """The lock-step plant loop: state k out, command k in, integrate, repeat.
+
+    `now` is the clock of the idle timeout and the state stamps (ns); `stop` as in `run_paced`.
+    """
     n = plant.n
     rep = PlantReport()
-    stop = stop or StopFlag.install()
+    stop = StopFlag() if stop is None else stop
     dt = 1.0 / rate_hz
+    idle_ns = idle_timeout_s * 1e9
     st = StateMsg(n)
     cmd = CmdMsg(n)
     k = 0
-    last_heard = time.monotonic()
+    last_heard = now()
     applied_seq = -1
 
     def publish() -> None:
         st.q[:] = plant.q_meas
         st.dq[:] = plant.dq_meas
         st.seq = k
-        st.stamp_ns = time.monotonic_ns()
+        st.stamp_ns = now()
         st.cmd_seq = applied_seq
         st.t = k * dt
         port.send_state(st)
@@ -302,7 +312,7 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
             _bus_error(rep, "wait_cmd", exc, k * dt)
             break
         if not got:
-            if time.monotonic() - last_heard > idle_timeout_s:
+            if now() - last_heard > idle_ns:
                 if rep.commands:
                     rep.status = ORPHANED
                     rep.exit_reason = f"controller gone: no command for {idle_timeout_s:g} s"
@@ -319,7 +329,7 @@ def run_lockstep(plant: Plant, port: PlantPort, rate_hz: float, resend_ms: float
                 _bus_error(rep, "send_state", exc, k * dt)
                 break
             continue
-        last_heard = time.monotonic()
+        last_heard = now()
         if cmd.flags & CTRL_STOPPING:
             rep.exit_reason, rep.status = "controller stopped", STOPPED
             break

@@ -18,6 +18,7 @@ import stat
 import sys
 import time
 import traceback
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NoReturn
 
@@ -200,8 +201,8 @@ class _Progress:
         sys.stderr.flush()
 
 
-def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: float, out: Path | None,
-             mode: str) -> str:
+def _summary(cfg: Config, rows: np.ndarray, events: list[Any], wall: float, out: Path | None, mode: str) -> str:
+    """The run's summary lines from its rows and event records (telemetry.events)."""
     from telemetry import metrics
 
     env = metrics.envelope(rows)
@@ -225,12 +226,12 @@ def _summary(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], wall: 
                  f"max |xi|: {js(env['max_ratio'], '{:.5f}')}")
     if sing:
         lines.append(f"  singularities: {len(sing)} (first at t = {sing[0]['t']:.3f} s on joint "
-                     f"{sing[0]['joint']}); control FAILED" if any(e["kind"] == "fault" for e in events)
+                     f"{sing[0]['joint']}); control FAILED" if any(e.kind == "fault" for e in events)
                      else f"  singularities: {len(sing)}")
     else:
         lines.append("  singularities: none")
-    for d in (e for e in events if e["kind"] == "divergence"):  # the watchdog: a failure without a singularity
-        lines.append(f"  divergence at t = {d['t']:.3f} s on joint {d['joint']}: {d['detail']}; control FAILED")
+    for d in (e for e in events if e.kind == "divergence"):  # the watchdog: a failure without a singularity
+        lines.append(f"  divergence at t = {d.t:.3f} s on joint {d.joint}: {d.detail}; control FAILED")
     lines.append(f"  shift windows: {len(windows)}")
     bound = [w / lam for w, lam in zip(cfg.controller.omega_tf, cfg.controller.lam)]
     lines.append(f"  tracking after t_f: max |e| = {js(trk['max_abs_e_after_tf'])} rad "
@@ -348,7 +349,7 @@ def _has_data(path: Path | None) -> bool:
         return path.stat().st_size > 65536  # unreadable but more than a start's header: keep it to look at
     except Exception:  # noqa: BLE001 - a reader bug must not lose a log
         return True
-    return bool(len(log.rows)) or any(e["kind"] not in _BOOKKEEPING for e in log.events)
+    return bool(len(log.rows)) or any(e.kind not in _BOOKKEEPING for e in log.events)
 
 
 def _fresh(path: Path) -> Path:
@@ -438,8 +439,8 @@ def _audit_of(log: Any) -> dict[str, Any] | None:
         return None
 
 
-def _memory_log(cfg: Config, rows: np.ndarray, events: list[dict[str, Any]], mode: str, bus: str = "") -> Any:
-    """The run's rows and events as a RunLog, for the audit's rules when no log was written (--no-log)."""
+def _memory_log(cfg: Config, rows: np.ndarray, events: list[Any], mode: str, bus: str = "") -> Any:
+    """The run's rows and event records as a RunLog, for the audit's rules when no log was written (--no-log)."""
     from telemetry.mcap_read import RunLog
 
     info = {"mode": mode, "controller": cfg.controller.kind, "source": cfg.source, "bus": bus}
@@ -464,7 +465,7 @@ def _loop_problems(rep: Any) -> list[str]:
     """Without rows (run --no-log): the audit's rules that the loop's own report can still apply."""
     from telemetry.audit import FAULT_KINDS
 
-    probs = [f"{e['kind']} at t = {e['t']:.4f} s" for e in rep.events if e["kind"] in (*FAULT_KINDS, "singularity")]
+    probs = [f"{e.kind} at t = {e.t:.4f} s" for e in rep.events if e.kind in (*FAULT_KINDS, "singularity")]
     if rep.overruns:
         probs.append(f"loop: {rep.overruns} overrun(s)")
     return probs
@@ -573,28 +574,26 @@ def _rerun_options(a: argparse.Namespace, out: Path | None) -> dict[str, Any] | 
     return sink_options(a.rerun, rrd=rrd, url=a.rerun_url, **extra)
 
 
+def _rerun_specs(a: argparse.Namespace, out: Path | None) -> list[Any]:
+    """The Rerun sink's spec from --rerun/--rrd/--connect (none for off)."""
+    ro = _rerun_options(a, out)
+    if ro is None:
+        return []
+    from telemetry.sinks import SinkSpec
+
+    return [SinkSpec("rerun", ro)]
+
+
 def _open_sinks(a: argparse.Namespace, cfg: Config, out: Path | None, mode: str) -> Any:
-    from rt_ctrl.launch import FanSink
+    """The in-process run's sinks (the MCAP log, Rerun) as one FanSink, or None."""
+    from rt_ctrl.launch import mcap_spec, open_sinks
 
-    sinks: list[Any] = []
-    if out is not None:
-        from telemetry.mcap_sink import McapSink
-
-        sinks.append(McapSink(out, cfg.n, cfg.to_toml(), metadata={"controller": cfg.controller.kind,
-                                                                    "source": cfg.source, "mode": mode}))
-    try:
-        ro = _rerun_options(a, out)
-        if ro is not None:
-            from telemetry.rerun_sink import make_sink
-
-            rs = make_sink(cfg.n, cfg.to_toml(), {"controller": cfg.controller.kind, "mode": mode}, **ro)
-            print(f"rt-ctrl: {rs.describe()}", file=sys.stderr)
-            sinks.append(rs)
-    except BaseException:  # the log opened already: close it (LogTarget then removes it, empty)
-        for x in sinks:
-            x.close()
-        raise
-    return FanSink(sinks) if sinks else None
+    sink = open_sinks(mcap_spec(out) + _rerun_specs(a, out), cfg.n, cfg.to_toml(),
+                      {"controller": cfg.controller.kind, "source": cfg.source, "mode": mode})
+    for s_ in sink.sinks if sink is not None else []:
+        if hasattr(s_, "describe"):
+            print(f"rt-ctrl: {s_.describe()}", file=sys.stderr)
+    return sink
 
 
 def cmd_sim(a: argparse.Namespace, mode: str) -> int:
@@ -676,7 +675,9 @@ def _serve(br: Any) -> None:
     if br.serving:
         sys.stdout.flush()
         print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr, flush=True)
-        br.serve_until_stopped()
+        from rt_link.rt import StopFlag
+
+        br.serve_until_stopped(StopFlag.install())
 
 
 def _run_faults(br: Any) -> tuple[list[str], list[str], list[str]]:
@@ -688,9 +689,25 @@ def _run_faults(br: Any) -> tuple[list[str], list[str], list[str]]:
     rep = br.report
     launcher = [f for f in getattr(br, "faults", []) if f]
     said = ([rep.fault] if rep.fault else []) + [f for f in launcher if f != rep.fault]
-    logged = any(e["kind"] == "fault" and e["detail"] == rep.fault for e in rep.events)
+    logged = any(e.kind == "fault" and e.detail == rep.fault for e in rep.events)
     unlogged = ([rep.fault] if rep.fault and not logged else []) + [f for f in launcher if f != rep.fault]
     return said, unlogged, list(getattr(br, "warnings", []))
+
+
+def _in_run_scope(run: Callable[[Any], Any]) -> Any:
+    """run(scope) in a RunScope with the command line's signal handling (SIGTERM before the loop ends the run as
+    Ctrl-C does; during it SIGINT/SIGTERM stop the loop): a stop while the controller waits for the plant
+    is an interruption (exit 130), not a fault."""
+    from rt_ctrl.launch import RunScope
+    from rt_ctrl.node import NodeError
+
+    with RunScope(signals=True) as scope:
+        try:
+            return run(scope)
+        except NodeError:
+            if scope.stop.signum:
+                raise KeyboardInterrupt from None
+            raise
 
 
 def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True) -> int:
@@ -700,8 +717,9 @@ def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True
     target = _out_target(a, cfg)
     out = target.path
     with target:
-        br = lockstep_over_bus(cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn,
-                               rerun=_rerun_options(a, out))
+        specs = _rerun_specs(a, out)
+        br = _in_run_scope(lambda scope: lockstep_over_bus(
+            cfg, bus, out, progress=_Progress(not a.quiet, 1.0 / cfg.rate_hz), spawn=spawn, sinks=specs, scope=scope))
         rep = br.report
         said, faults, warnings = _run_faults(br)
         if br.rows is not None:
@@ -732,10 +750,9 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
     _preflight(cfg, bus, "controller", publish=True)
     target = _out_target(a, cfg)
     out = target.path
-    ro = _rerun_options(a, out)
+    specs = _rerun_specs(a, out)
     with target:
-        br = realtime_run(cfg, bus, out, spawn=spawn,
-                          sinks=[("telemetry.rerun_sink:make_sink", ro)] if ro is not None else None)
+        br = _in_run_scope(lambda scope: realtime_run(cfg, bus, out, spawn=spawn, sinks=specs, scope=scope))
         rep = br.report
         said, faults, warnings = _run_faults(br)
         log = _read_back(out, faults)
@@ -747,9 +764,9 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
         mode = "run" if spawn else "ctrl"
         if rows is not None and len(rows):
             print(_summary(cfg, rows, events, br.wall_s, out, mode))
-            drops = [e for e in events if e["kind"] == "telemetry_drop"]
+            drops = [e for e in events if e.kind == "telemetry_drop"]
             if drops:
-                print(f"  telemetry: {drops[-1]['detail']}")
+                print(f"  telemetry: {drops[-1].detail}")
         else:
             print(f"rt-ctrl {mode}: {rep.ticks} ticks in {br.wall_s:.2f} s" + ("" if out is not None else " (no log)"))
         print(f"  loop: wake-up lateness {_pct(rep.lateness_ns)}")
@@ -765,13 +782,14 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
 def cmd_plant(a: argparse.Namespace) -> int:
     from plant_emulator.node import main_exit
     from rt_ctrl.launch import plant_node, plant_port
+    from rt_link.rt import StopFlag
 
     cfg = _load(a, realtime=a.mode == "paced")
     bus = a.bus or cfg.section("bus")["kind"]
     _preflight(cfg, bus, "plant")
     port = plant_port(cfg, bus)
     try:
-        rep = plant_node(cfg, port, a.mode)
+        rep = plant_node(cfg, port, a.mode, stop=StopFlag.install())
     finally:
         port.close()
     return main_exit(rep)
@@ -797,16 +815,11 @@ def cmd_record(a: argparse.Namespace) -> int:
                        _fresh(Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap"), a.force)
     target.check()
     out = target.path
-    ro = _rerun_options(a, out)
-    extra = []
-    if ro is not None:
-        from telemetry.rerun_sink import RerunSink
-
-        extra.append(lambda n, toml: RerunSink(n, toml, {"mode": "record"}, **ro))
+    specs = _rerun_specs(a, out)
     with target:
         try:
             res = record(endpoints, a.robot, str(out) if out else None, a.duration,
-                         extra_sinks=extra, wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
+                         sinks=specs, wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
         except (TimeoutError, ConnectionError) as exc:
             raise ConfigError(str(exc)) from None
         target.keep = bool(res["rows"]) or None
@@ -957,15 +970,6 @@ def main(argv: list[str] | None = None) -> int:
         return code
 
 
-def _stopped_by_signal() -> bool:
-    """True when a loop's StopFlag (rt_link.rt) is the SIGINT or SIGTERM handler and a signal has set it."""
-    rt = sys.modules.get("rt_link.rt")
-    if rt is None:
-        return False
-    handlers = (signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM))
-    return any(isinstance(h, rt.StopFlag) and h.flag for h in handlers)
-
-
 def _is_viewer_error(exc: BaseException) -> bool:
     """A Rerun viewer that cannot start here: bad input (the sink module is loaded when one was tried)."""
     rs = sys.modules.get("telemetry.rerun_sink")
@@ -976,8 +980,6 @@ def failure(exc: BaseException) -> tuple[int, str]:
     """(exit status, the one line on stderr) of a command that raised exc."""
     node = sys.modules.get("rt_ctrl.node")
     if node is not None and isinstance(exc, node.NodeError):  # the controller node stopped on a fault (no plant)
-        if _stopped_by_signal():  # ... or Ctrl-C / SIGTERM while it waited for the plant
-            return EXIT_INTERRUPTED, "rt-ctrl: interrupted"
         return EXIT_FAULT, f"rt-ctrl: fault: {_one_line(exc)}"
     if isinstance(exc, (ConfigError, BusError)) or _is_viewer_error(exc):
         return EXIT_BAD_INPUT, f"rt-ctrl: error: {_one_line(exc)}"

@@ -3,8 +3,10 @@
 A run over a bus (`realtime_run`, `lockstep_over_bus`) first removes what killed runs left
 behind (shared-memory rings and temp dirs whose pid is dead), then makes one private temp dir
 (mode 0700, `rtctrl-<pid>-*`) for the plant's config file and the run's credentials, and removes
-it at the end on every path (normal end, exception, SIGINT/SIGTERM). SIGTERM before the loop
-starts ends the run like Ctrl-C. When it launches the plant it draws a per-run `bus.run_id`
+it at the end on every path (normal end, exception, SIGINT/SIGTERM). The signal handling is the
+caller's choice (`RunScope(signals=True)`, the command line's): then SIGTERM before the loop starts
+ends the run like Ctrl-C, and during the loop SIGINT/SIGTERM stop it at its next tick; without it
+no handler is touched. When it launches the plant it draws a per-run `bus.run_id`
 (when the config's is 0), makes per-run Zenoh certificates (`bus.zenoh.auth = "auto"`, no
 `tls_cert`) or a CAN SecOC key (`bus.can.secoc`, no `secoc_key`), and gives each node its own
 role's files. Every port gets `FramePolicy.from_config` of its config.
@@ -14,6 +16,7 @@ line on a pipe: status, counters); the launcher logs the plant's bus counters
 (`plant_bus_counters`) and its summary before the telemetry ring closes. What went wrong outside
 the controller's own loop (the plant's or the recorder's end, a full disk) is in
 `BusRun.faults` (non-empty: the run failed) and `BusRun.warnings` (e.g. dropped telemetry rows).
+Every sink is built from a `telemetry.sinks.SinkSpec`, here (`open_sinks`) or in the recorder process.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import sys
 import tempfile
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -39,9 +42,12 @@ from typing import Any
 import numpy as np
 
 from rt_ctrl.config import Config, ConfigError
-from rt_ctrl.sim import Run, build, build_plant
+from rt_ctrl.run import Run, build, build_plant
 from rt_link.base import ControllerPort, FramePolicy, PlantPort
 from rt_link.rt import RateClock, RtSetup, StopFlag, die_with_parent, leave_realtime, setup_realtime
+from telemetry import events
+from telemetry.events import Event
+from telemetry.sinks import FanSink, Sink, SinkSpec, make
 
 PARENT_ENV = "RTCTRL_LAUNCHER_PID"  # set for a plant the launcher started: the launcher's pid
 RUN_DIR_PREFIX = "rtctrl-"
@@ -53,87 +59,6 @@ Log = Callable[[str], None]
 
 def _stderr(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
-
-
-class FanSink:
-    """Several telemetry sinks as one (MCAP and Rerun in the same run).
-
-    With guard, a sink that fails is not called again and the others go on: a full disk (ENOSPC,
-    EFBIG, EDQUOT) or any other failure is a fault (`faults`), said once on stderr. Without
-    guard, a sink's exception reaches the caller.
-    """
-
-    def __init__(self, sinks: list[Any], log: Log | None = None, guard: bool = False) -> None:
-        self.sinks = sinks
-        self.faults: list[str] = []
-        self.log = log or _stderr
-        self.guard = guard
-        self._dead: set[int] = set()
-
-    def _each(self, method: str, *args: Any) -> None:
-        for i, s in enumerate(self.sinks):
-            if i in self._dead:
-                continue
-            try:
-                getattr(s, method)(*args)
-            except Exception as exc:
-                if not self.guard:
-                    raise
-                self.failed(i, method, exc)
-
-    def failed(self, i: int, method: str, exc: BaseException) -> None:
-        """Sink i failed: stop using it; record the fault once."""
-        from telemetry.recorder import DISK_FULL_ERRNOS
-
-        self._dead.add(i)
-        sink = self.sinks[i]
-        where = getattr(sink, "path", None) or type(sink).__name__
-        code = DISK_FULL_ERRNOS.get(getattr(exc, "errno", None) or 0)
-        why = getattr(exc, "strerror", None) or exc
-        fault = (f"disk full: writing {where}: {why} ({code}); the log ends there" if code
-                 else f"{type(sink).__name__}.{method} failed: {exc}")
-        self.faults.append(fault)
-        self.log(f"rt-ctrl: {fault}")
-
-    def thread_failed(self, args: Any) -> bool:
-        """A sink's own thread (McapSink's flusher) raised: handled as that sink's failure; False if not ours."""
-        for i, s in enumerate(self.sinks):
-            if args.thread is not None and getattr(s, "_thread", None) is args.thread:
-                if i not in self._dead:
-                    self.failed(i, "flush", args.exc_value)
-                return True
-        return False
-
-    def write_rows(self, rows: np.ndarray) -> None:
-        self._each("write_rows", rows)
-
-    def write_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> None:
-        self._each("write_event", t, kind, joint, detail, tick)
-
-    def set_wall_start_ns(self, ns: int) -> None:
-        for i, s in enumerate(self.sinks):
-            fn = getattr(s, "set_wall_start_ns", None)
-            if fn is not None and i not in self._dead:
-                try:
-                    fn(ns)
-                except Exception as exc:
-                    if not self.guard:
-                        raise
-                    self.failed(i, "set_wall_start_ns", exc)
-
-    def close(self, keep: Any = None) -> None:
-        """Close every sink (`keep`: finish() it instead, a web viewer that goes on serving)."""
-        for i, s in enumerate(self.sinks):
-            try:
-                if s is keep:
-                    s.finish()
-                else:
-                    s.close()
-            except Exception as exc:
-                if not self.guard:
-                    raise
-                if i not in self._dead:
-                    self.failed(i, "close", exc)
 
 
 def _stale_ns(ms: float) -> int:
@@ -332,17 +257,23 @@ class _Interrupt(KeyboardInterrupt):
 
 
 class RunScope:
-    """One run's private temp dir and signal handling (a context manager).
+    """One run's private temp dir, its stop flag and, when the caller asks, its signal handling (a context manager).
 
-    On entry: leftovers of dead runs are removed, the dir `rtctrl-<pid>-*` (0700) is made,
-    SIGTERM raises KeyboardInterrupt (until a loop installs its own flag) and SIGXFSZ is ignored. `shield()` makes
-    SIGINT/SIGTERM only set `signalled`, so the teardown runs to its end. On exit the dir is
-    removed and the previous handlers come back.
+    On entry: leftovers of dead runs are removed and the dir `rtctrl-<pid>-*` (0700) is made; on
+    exit the dir is removed. `stop` is the flag the run's loops poll.
+
+    With signals=True (the command line's runs; library callers leave it off and no handler is
+    touched): on entry SIGTERM raises KeyboardInterrupt and SIGXFSZ is ignored; `arm()`, just
+    before a loop, makes SIGINT/SIGTERM set `stop` (the loop ends at its next tick); `shield()`
+    makes them only set `signalled`, so the teardown runs to its end; on exit the previous handlers
+    come back.
     """
 
-    def __init__(self, log: Log = _stderr) -> None:
+    def __init__(self, log: Log = _stderr, signals: bool = False) -> None:
         self.log = log
+        self.signals = signals
         self.dir: Path = Path()
+        self.stop = StopFlag()
         self.signalled = 0
         self._saved: dict[int, Any] = {}
 
@@ -350,14 +281,14 @@ class RunScope:
         clean_stale(self.log)
         self.dir = Path(tempfile.mkdtemp(prefix=f"{RUN_DIR_PREFIX}{os.getpid()}-"))
         os.chmod(self.dir, 0o700)
-        with contextlib.suppress(ValueError):  # the loops install their own flags: put both back at the end
-            self._saved.setdefault(signal.SIGINT, signal.getsignal(signal.SIGINT))
         self._set({signal.SIGTERM: self._raise})
         if hasattr(signal, "SIGXFSZ"):  # a file beyond RLIMIT_FSIZE: EFBIG (a disk-full fault), not death
             self._set({signal.SIGXFSZ: signal.SIG_IGN})
         return self
 
     def _set(self, handlers: dict[int, Any]) -> None:
+        if not self.signals:
+            return
         for sig, h in handlers.items():
             with contextlib.suppress(ValueError):  # not the main thread: leave signals alone
                 old = signal.signal(sig, h)
@@ -371,6 +302,11 @@ class RunScope:
     def _note(self, signum: int, _frame: Any) -> None:
         self.signalled = self.signalled or signum
 
+    def arm(self) -> StopFlag:
+        """From now on SIGINT/SIGTERM set `stop` (the loop about to start ends at its next tick); returns `stop`."""
+        self._set({signal.SIGTERM: self.stop, signal.SIGINT: self.stop})
+        return self.stop
+
     def shield(self) -> None:
         """From now on SIGINT/SIGTERM only note themselves (the teardown must finish)."""
         self._set({signal.SIGTERM: self._note, signal.SIGINT: self._note})
@@ -383,6 +319,11 @@ class RunScope:
                 with contextlib.suppress(ValueError, TypeError):
                     signal.signal(sig, h)
             self._saved = {}
+
+
+def _scope(scope: RunScope | None, log: Log) -> Any:
+    """The caller's RunScope (entered by the caller), or a new one without signal handling."""
+    return contextlib.nullcontext(scope) if scope is not None else RunScope(log)
 
 
 def _write_private(path: Path, text: str) -> Path:
@@ -716,32 +657,25 @@ class BusRun:
     plant_counters: dict[str, int] = field(default_factory=dict)  # the plant port's bus counters
     run_id: int = 0  # bus.run_id of the run (drawn per run when the config's is 0 and the plant was launched)
 
-    def serve_until_stopped(self, poll_s: float = 0.1) -> None:
-        """Keep the web viewer up until Ctrl-C / SIGTERM (or the recorder ends), then stop it."""
+    def serve_until_stopped(self, stop: StopFlag | None = None, poll_s: float = 0.1) -> None:
+        """Keep the web viewer up until `stop` is set (the command line installs it for SIGINT/SIGTERM), Ctrl-C,
+        or the recorder ends; then stop it."""
+        stop = StopFlag() if stop is None else stop
         rec, viewer, self.recorder, self.viewer, self.serving = self.recorder, self.viewer, None, None, ""
         if viewer is not None:  # in this process: the sink's own serve loop, then close
             try:
-                viewer.serve()
+                viewer.serve(alive=lambda: not stop.flag)
             finally:
                 viewer.close()
         if rec is None:
             return
-        stop = StopFlag()  # the handlers only set a flag; the loop sleeps in short steps
-        saved = {}
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            with contextlib.suppress(ValueError):  # not the main thread: ends with the recorder
-                saved[sig] = signal.signal(sig, stop)
         try:
             while not stop.flag and rec.alive:
                 time.sleep(poll_s)
         except KeyboardInterrupt:
             pass
         finally:
-            try:
-                rec.stop(10.0, grace=0.0)
-            finally:
-                for sig, handler in saved.items():
-                    signal.signal(sig, handler)
+            rec.stop(10.0, grace=0.0)
 
 
 class _Nodes:
@@ -807,27 +741,32 @@ class _Nodes:
         return counters
 
 
-def _plant_events(t: float, tick: int, report: dict[str, Any] | None, counters: dict[str, int],
-                  faults: list[str]) -> list[tuple[float, str, int, str, int]]:
-    """The closing plant events: its bus counters, its summary, a `fault` per plant fault."""
-    from rt_ctrl.node import counters_detail
+def _count(report: dict[str, Any], key: str) -> int:
+    try:
+        return int(report.get(key) or 0)
+    except (TypeError, ValueError):
+        return 0
 
-    evs: list[tuple[float, str, int, str, int]] = []
+
+def _plant_events(t: float, tick: int, report: dict[str, Any] | None, counters: dict[str, int],
+                  faults: list[str]) -> list[Event]:
+    """The closing plant records: its bus counters, its summary (from its JSON report), a Fault per plant fault."""
+    evs: list[Event] = []
     if counters:
-        evs.append((t, "plant_bus_counters", -1, counters_detail(counters), tick))
+        evs.append(events.BusCounters.of(t, tick, counters, "plant"))
     if report is not None:
-        evs.append((t, "plant_summary", -1,
-                    f"status={report.get('status', '')} exit={report.get('exit_code', '')} "
-                    f"periods={report.get('periods', 0)} commands={report.get('commands', 0)} "
-                    f"late={report.get('late_commands', 0)} watchdog_trips={report.get('watchdog_trips', 0)}", tick))
-    evs += [(t, "fault", -1, f, tick) for f in faults]
+        evs.append(events.PlantSummary(t, tick, str(report.get("status", "")), _count(report, "exit_code"),
+                                       _count(report, "periods"), _count(report, "commands"),
+                                       _count(report, "late_commands"), _count(report, "watchdog_trips")))
+    evs += [events.Fault(t, tick, events.CAUSE_PLANT, f) for f in faults]
     return evs
 
 
 def _last_tick(rep: Any) -> tuple[float, int]:
+    """(t, tick) of the controller's LoopSummary, the run's last record; (0, 0) without one."""
     for ev in reversed(getattr(rep, "events", None) or []):
-        if ev["kind"] == "loop_summary":
-            return float(ev["t"]), int(ev["tick"])
+        if isinstance(ev, events.LoopSummary):
+            return ev.t, ev.tick
     return 0.0, 0
 
 
@@ -841,20 +780,49 @@ def _merge_plant_faults(rep: Any, faults: list[str], into: list[str]) -> None:
         into.extend(faults)
 
 
+def open_sinks(specs: Sequence[SinkSpec], n: int, config_toml: str, metadata: dict[str, str],
+               log: Log | None = None, guard: bool = False) -> FanSink | None:
+    """The sinks the specs name, as one FanSink (None for no spec); those opened are closed when one fails."""
+    parts: list[Sink] = []
+    try:
+        for spec in specs:
+            parts.append(make(spec, n, config_toml, metadata))
+    except BaseException:
+        for p in parts:
+            with contextlib.suppress(Exception):
+                p.close()
+        raise
+    return FanSink(parts, log, guard=guard) if parts else None
+
+
+def mcap_spec(out: Path | None) -> list[SinkSpec]:
+    """The MCAP log's sink spec (none without a path)."""
+    return [] if out is None else [SinkSpec("mcap", {"path": str(out)})]
+
+
+def _is_web(spec: SinkSpec) -> bool:
+    return spec.kind == "rerun" and spec.options.get("mode") == "web"
+
+
 def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, spawn: bool = True,
-                      rerun: dict[str, Any] | None = None, log: Log | None = None) -> BusRun:
-    """`rt-ctrl sim --bus`: the plant in its own process (or a thread for inproc / CAN virtual), lock-step."""
+                      sinks: Sequence[SinkSpec] = (), log: Log | None = None,
+                      scope: RunScope | None = None) -> BusRun:
+    """`rt-ctrl sim --bus`: the plant in its own process (or a thread for inproc / CAN virtual), lock-step.
+
+    The rows and records go to the MCAP log `out` (when given) and to `sinks`; a Rerun web sink
+    keeps serving after the run (BusRun.serve_until_stopped). `scope`: the caller's RunScope
+    (the command line's handles signals), else one without signal handling.
+    """
     from rt_ctrl.node import NodeError, run_lockstep
-    from telemetry.mcap_sink import McapSink
 
     log = log or _stderr
     t0 = time.perf_counter()
-    with RunScope(log) as scope:
+    with _scope(scope, log) as scope:
         cfgs = run_configs(cfg, bus, scope.dir, spawn or plant_in_process(cfg, bus), log)
         run = build(cfgs.log)
         meta = {"controller": cfg.controller.kind, "source": cfg.source, "mode": f"sim --bus {bus}",
                 "run_id": str(cfgs.log.section("bus")["run_id"])}
-        parts: list[Any] = []
+        specs = [*mcap_spec(out), *sinks]
         viewer = None
         sink: FanSink | None = None
         nodes: _Nodes | None = None
@@ -864,21 +832,15 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
         warnings: list[str] = []
         hook = threading.excepthook
         try:
-            if out:
-                parts.append(McapSink(out, cfg.n, cfgs.log.to_toml(), metadata=meta))
-            if rerun is not None:
-                from telemetry.rerun_sink import make_sink
-
-                parts.append(make_sink(cfg.n, cfgs.log.to_toml(), meta, **rerun))
-                if parts[-1].mode == "web":
-                    viewer = parts[-1]  # kept serving after the run (BusRun.serve_until_stopped), like `sim`
-            sink = FanSink(parts, log, guard=True) if parts else None
+            sink = open_sinks(specs, cfg.n, cfgs.log.to_toml(), meta, log, guard=True)
             if sink is not None:
                 fan = sink
                 threading.excepthook = lambda a: fan.thread_failed(a) or hook(a)
+                # a web viewer is kept serving after the run (BusRun.serve_until_stopped), like `sim`
+                viewer = next((s for s, spec in zip(sink.sinks, specs) if _is_web(spec)), None)
             nodes = _Nodes()
             nodes.start(cfgs, bus, "lockstep", spawn, scope)
-            stop = StopFlag.install()
+            stop = scope.arm()
             started = _StartWatch(nodes, stop)
             try:
                 rep, rows = run_lockstep(run, nodes.cport, sink, float(cfg.section("bus")["resend_ms"]),
@@ -900,7 +862,7 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
                 if sink is not None:
                     t, tick = _last_tick(rep)
                     for ev in _plant_events(t, tick, report, plant_counters, p_faults):
-                        sink.write_event(*ev)
+                        sink.write_event(ev)
                 _merge_plant_faults(rep, p_faults, faults)
                 counters = nodes.close()
             if sink is not None:
@@ -915,18 +877,17 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
     return br
 
 
-def recorder_sinks(cfg: Config, extra: list[Any] | None = None) -> list[Any]:
+def recorder_sinks(cfg: Config, extra: Sequence[SinkSpec] = ()) -> list[SinkSpec]:
     """The recorder's extra sinks from the config: Zenoh publishing (telemetry.publish), then `extra`."""
-    sinks: list[Any] = []
+    specs: list[SinkSpec] = []
     t = cfg.section("telemetry")
     if t["publish"]:
-        sinks.append(("telemetry.zenoh_sink:make_sink",
-                      {"robot": cfg.section("bus")["robot"], "listen": list(t["publish_listen"])}))
-    return sinks + list(extra or [])
+        specs.append(SinkSpec("zenoh", {"robot": cfg.section("bus")["robot"], "listen": list(t["publish_listen"])}))
+    return specs + list(extra)
 
 
 def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, log=None,
-                 sinks: list[Any] | None = None) -> BusRun:
+                 sinks: Sequence[SinkSpec] = (), scope: RunScope | None = None) -> BusRun:
     """`rt-ctrl run` / `rt-ctrl ctrl`: the real-time loop; with spawn, the plant in its own process (paced).
 
     The end, in order: the loop stops (and sends its stop frame), the plant ends (the ring's
@@ -937,7 +898,8 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
 
     With a Rerun web sink among sinks, the recorder closes its files when the run ends and
     keeps the web viewer up: the BusRun then has `serving` (its URL) and `recorder`; call
-    `serve_until_stopped()` (until Ctrl-C / SIGTERM) or `recorder.stop()`.
+    `serve_until_stopped()` or `recorder.stop()`. `scope`: the caller's RunScope (the command
+    line's handles signals), else one without signal handling.
     """
     from rt_ctrl.node import NodeError, run_realtime
     from telemetry.recorder import start_recorder
@@ -947,7 +909,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     t0 = time.perf_counter()
     faults: list[str] = []
     warnings: list[str] = []
-    with RunScope(log) as scope:
+    with _scope(scope, log) as scope:
         cfgs = run_configs(cfg, bus, scope.dir, spawn, log)
         run = build(cfgs.log)
         rec = watch = nodes = rep = None
@@ -959,7 +921,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
         ring = ShmRing.create(cfg.n, capacity=int(cfg.section("telemetry")["ring_capacity"]))
         try:
             extra = _serving_specs(recorder_sinks(cfg, sinks))
-            serves = any(isinstance(x, (tuple, list)) and x[1].get("keep_serving") for x in extra)
+            serves = any(x.options.get("keep_serving") for x in extra)
             if out is not None or extra:  # the recorder always writes MCAP; keep it only when asked
                 meta = {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus,
                         "run_id": str(cfgs.log.section("bus")["run_id"])}
@@ -971,7 +933,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
                 watch = _RecorderWatch(rec, ring, log)
             nodes = _Nodes()
             nodes.start(cfgs, bus, "paced", spawn, scope)
-            stop = StopFlag.install()
+            stop = scope.arm()
             started = _StartWatch(nodes, stop)
             setup = rt_setup_for(cfg, "ctrl")
             log("controller " + setup.report())
@@ -997,7 +959,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
                     plant_counters = dict((report or {}).get("counters") or {})
                     t, tick = _last_tick(rep)
                     for ev in _plant_events(t, tick, report, plant_counters, p_faults):
-                        ring.put_event(*ev)
+                        ring.put_event(ev)
                     _merge_plant_faults(rep, p_faults, faults)
                     counters = nodes.close()
             finally:
@@ -1015,12 +977,6 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
                   plant_report=report, plant_counters=plant_counters, run_id=int(cfgs.log.section("bus")["run_id"]))
 
 
-def _serving_specs(specs: list[Any]) -> list[Any]:
+def _serving_specs(specs: list[SinkSpec]) -> list[SinkSpec]:
     """The recorder's Rerun web sinks keep serving after the run (BusRun.serve_until_stopped ends them)."""
-    out: list[Any] = []
-    for spec in specs:
-        if (isinstance(spec, (tuple, list)) and spec[0] == "telemetry.rerun_sink:make_sink"
-                and spec[1].get("mode") == "web"):
-            spec = (spec[0], {**spec[1], "keep_serving": True})
-        out.append(spec)
-    return out
+    return [SinkSpec(x.kind, {**x.options, "keep_serving": True}) if _is_web(x) else x for x in specs]

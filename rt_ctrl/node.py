@@ -1,5 +1,8 @@
 """The controller node: the law on a fixed-rate loop (real time) or in lock-step, over a port.
 
+Both loops run the run's one tick (rt_ctrl.tick: reference, law, tap, events) and send the command
+between the law and the tap.
+
 Real time: absolute deadlines (rt_link.rt.RateClock), aligned once to the arrival of the
 plant's first state; each tick takes the newest state, runs the law, sends the command and
 taps one telemetry row into a ring that another process drains (the loop never waits on it).
@@ -7,27 +10,29 @@ Tick k runs at the controller's time t = k·dt (dt = 1/rate_hz, from tick 0's de
 command's t and the row's t are that. The reference and the law run at the time of the state
 used: t, or t − n·dt when the state lags n plant periods behind the tick (none new for n ticks,
 or a plant that fell behind); the state's stamp gives its age (`state_age_ns`). The wall-clock
-time of tick 0's deadline goes to the recorder once, as a `clock` event
-(telemetry.mcap_sink.CLOCK_EVENT), before the first tick.
-A state older than `safety.state_timeout_ms` is a fault: the safe torque is commanded, a
-`fault` event logged, and the node stops with a non-zero exit.
+time of tick 0's deadline goes to the recorder once, as a `Clock` record (telemetry.events),
+before the first tick. A state older than `safety.state_timeout_ms` is a fault: the safe torque
+is commanded, a `Fault` logged, and the node stops with a non-zero exit. The timeouts read the
+loop clock's time (`RateClock.now`), so they run on a simulated clock as they do on the host's.
 
 Lock-step: waits for state k, answers it, and repeats; deterministic (bit-identical to the
 in-process simulation over a lossless float64 transport).
+
+Neither loop installs signal handlers: the caller gives the StopFlag (the command line installs it).
 """
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
-from rt_ctrl.reference import reference_kernel
-from rt_ctrl.sim import EventTracker, Run, set_wall_start
-from rt_ctrl.tap import columns, tap_ring, tap_row
+from rt_ctrl.run import Run
+from rt_ctrl.tap import RowBlock
+from rt_ctrl.tick import RowOut, Tick, set_wall_start
 from rt_link.base import (
     CTRL_FAULT,
     CTRL_STOPPING,
@@ -37,19 +42,12 @@ from rt_link.base import (
     StateMsg,
 )
 from rt_link.rt import RateClock, StopFlag
-from telemetry.mcap_sink import CLOCK_EVENT, clock_detail
+from telemetry import events
+from telemetry.events import Event
+from telemetry.sinks import Sink
 
-
-class RowOut(Protocol):
-    """Where the loop puts telemetry (telemetry.ring.ShmRing): header H and the row block F/I."""
-
-    H: np.ndarray
-    F: np.ndarray
-    I: np.ndarray
-
-    def try_reserve(self) -> int: ...  # row index, or -1 when full (the row is dropped and counted)
-    def commit(self) -> None: ...
-    def put_event(self, t: float, kind: str, joint: int = -1, detail: str = "", tick: int = 0) -> bool: ...
+Now = Callable[[], int]  # a CLOCK_MONOTONIC reading, ns
+Put = Callable[[Event], Any]  # where a node's event records go besides its report (the ring, the sink)
 
 
 class NodeError(Exception):
@@ -84,40 +82,35 @@ class CtrlReport:
     lateness_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     compute_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     state_age_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    events: list[dict[str, Any]] = field(default_factory=list)
+    events: list[Event] = field(default_factory=list)
 
 
-def _emit(rep: CtrlReport, out: RowOut | None, evs: list[dict[str, Any]]) -> None:
+def _emit(rep: CtrlReport, put: Put | None, evs: Sequence[Event]) -> None:
     for ev in evs:
         rep.events.append(ev)
-        if out is not None:
-            out.put_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+        if put is not None:
+            put(ev)
 
 
-_SHORT = {"accepted": "acc", "seq_gaps": "gaps"}
+def _fault(rep: CtrlReport, put: Put | None, t: float, tick: int, cause: str) -> None:
+    """Log rep.fault as a Fault record of this cause."""
+    _emit(rep, put, [events.Fault(t, tick, cause, rep.fault)])
 
 
-def counters_detail(counters: dict[str, int]) -> str:
-    """Bus counters as one short event detail: 'acc=20000 gaps=0 corrupt=0 ...' (other zeros left out)."""
-    keep = ("accepted", "seq_gaps", "corrupt")
-    return " ".join(f"{_SHORT.get(k, k)}={v}" for k, v in counters.items() if v or k in keep)
+def summary_events(rep: CtrlReport, port: ControllerPort, t: float, tick: int) -> list[Event]:
+    """The closing BusCounters and LoopSummary records of a run (the audit reads them)."""
+    return [events.BusCounters.of(t, tick, port.counters.as_dict(), "controller", rep.bus_errors),
+            events.LoopSummary(t, tick, rep.overruns, rep.skipped, rep.stalls, rep.no_new_state, rep.ticks,
+                               rep.bus_errors)]
 
 
-def summary_events(rep: CtrlReport, port: ControllerPort, t: float, tick: int) -> list[dict[str, Any]]:
-    """The closing `bus_counters` and `loop_summary` events of a run (the audit reads them)."""
-    errs = f" bus_errors={rep.bus_errors}" if rep.bus_errors else ""
-    return [dict(t=t, tick=tick, kind="bus_counters", joint=-1, detail=counters_detail(port.counters.as_dict())),
-            dict(t=t, tick=tick, kind="loop_summary", joint=-1,
-                 detail=f"overruns={rep.overruns} skipped={rep.skipped} stalls={rep.stalls} "
-                        f"no_new_state={rep.no_new_state} ticks={rep.ticks}{errs}")]
-
-
-def send_safe_stop(port: ControllerPort, cmd: CmdMsg, safe: np.ndarray, seq: int, rep: CtrlReport) -> bool:
+def send_safe_stop(port: ControllerPort, cmd: CmdMsg, safe: np.ndarray, seq: int, rep: CtrlReport,
+                   now: Now = time.monotonic_ns) -> bool:
     """Command the safe torque with CTRL_FAULT | CTRL_STOPPING; False (counted) if the port raised."""
     cmd.tau[:] = safe
     cmd.flags = CTRL_FAULT | CTRL_STOPPING
     cmd.seq = seq
-    cmd.stamp_ns = time.monotonic_ns()
+    cmd.stamp_ns = now()
     try:
         port.send_cmd(cmd)
     except Exception:  # noqa: BLE001 - the bus is gone: nothing more to do than say so
@@ -136,32 +129,30 @@ def rejected_note(port: ControllerPort) -> str:
 
 
 def bus_fault(rep: CtrlReport, port: ControllerPort, cmd: CmdMsg, safe: np.ndarray, seq: int, what: str,
-              exc: BaseException, t: float) -> str:
+              exc: BaseException, t: float, now: Now = time.monotonic_ns) -> str:
     """A port call raised: count it, set rep.fault (one line) and try to command the safe torque."""
     rep.bus_errors += 1
-    sent = send_safe_stop(port, cmd, safe, seq, rep)
+    sent = send_safe_stop(port, cmd, safe, seq, rep, now)
     rep.fault = (f"bus error in {what} at t = {t:.3f} s: {one_line(exc)}; "
                  + ("safe torque commanded" if sent else "the safe-torque command could not be sent"))
     return rep.fault
 
 
-def warm_up(run: Run, n: int, out: RowOut | None = None) -> None:
-    """Call every numba function of the tick once (cache load or compile), then reset the controller."""
-    from rt_ctrl.tap import RowBlock
-
-    q = np.zeros(n)
-    tau = np.zeros(n)
-    reference_kernel(0.0, run.ref.R, run.ref.q_d, run.ref.dq_d)
-    run.ctrl.step(0.0, run.ref.q_d, run.ref.dq_d, run.ref.q_d, run.ref.dq_d, tau)
-    rb = RowBlock(n, 1)
-    tap_row(rb.F, rb.I, 0, rb.cols, 0.0, 0, q, q, q, q, run.ctrl.S, tau, 0, 0, 0)
-    if out is not None:  # the fused ring tap on a scratch copy of the header: the row is never published
-        H = out.H.copy()
-        tap_ring(H, out.F, out.I, rb.cols, 0.0, 0, q, q, q, q, run.ctrl.S, tau, 0, 0, 0)
-    run.ctrl.reset()
+def _send_stop(port: ControllerPort, cmd: CmdMsg, seq: int, rep: CtrlReport, now: Now) -> str:
+    """Send the run's last command (CTRL_STOPPING, a new seq: the plant drops a repeat); '' when it went out,
+    else the error in one line (counted in rep.bus_errors)."""
+    cmd.flags = CTRL_STOPPING
+    cmd.seq = seq
+    cmd.stamp_ns = now()
+    try:
+        port.send_cmd(cmd)
+    except Exception as exc:  # noqa: BLE001 - the last command could not go out: a fault
+        rep.bus_errors += 1
+        return one_line(exc)
+    return ""
 
 
-def wall_offset_ns(wall: Callable[[], int] = time.time_ns, mono: Callable[[], int] = time.monotonic_ns,
+def wall_offset_ns(wall: Callable[[], int] = time.time_ns, mono: Now = time.monotonic_ns,
                    tries: int = 5) -> tuple[int, int]:
     """wall − CLOCK_MONOTONIC now, ns, and its uncertainty (half the tightest bracket), ns.
 
@@ -185,70 +176,105 @@ def state_time(tick: int, seq: int, seq0: int, dt: float) -> float:
     return (tick - lag) * dt if lag > 0 else tick * dt
 
 
-def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop: StopFlag) -> int:
-    """Block until the plant's first state; return its arrival time (CLOCK_MONOTONIC ns).
+def wait_first_state(port: ControllerPort, st: StateMsg, timeout_s: float, stop: StopFlag,
+                     now: Now = time.monotonic_ns) -> int:
+    """Block until the plant's first state; return its arrival time (`now`, CLOCK_MONOTONIC ns).
 
-    Raises NodeError (one line) when none comes in time or the port raises.
+    Raises NodeError (one line) when none comes within timeout_s (s, on `now`) or the port raises.
     """
-    end = time.monotonic() + timeout_s
+    end = now() + int(timeout_s * 1e9)
     while not stop.flag:
         try:
             got = port.wait_state(st, 0.05)
         except Exception as exc:  # noqa: BLE001 - any port failure is one line, not a traceback
             raise NodeError(f"bus error while waiting for the plant's first state: {one_line(exc)}") from None
         if got:
-            return time.monotonic_ns()
-        if time.monotonic() > end:
+            return now()
+        if now() > end:
             raise NodeError(f"no state from the plant within {timeout_s:g} s (is the plant running on this bus?)")
     raise NodeError("stopped before the plant answered")
 
 
 def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: int = 30_000,
                  stall_periods: int = 5, phase_ns: int = 250_000, align: str = "stamp",
-                 startup_timeout_s: float = 15.0, stop: StopFlag | None = None) -> CtrlReport:
-    """The real-time loop for run.ticks ticks (run.cfg.duration of tick time), a stop signal, or a fault.
+                 startup_timeout_s: float = 15.0, stop: StopFlag | None = None,
+                 clock: RateClock | None = None) -> CtrlReport:
+    """The real-time loop, for run.ticks ticks (run.cfg.duration of tick time), until a stop, or a fault.
 
-    Tick k logs t = k·dt and evaluates the reference and the law at the state's time (t less the
-    periods the state is stale); skipped ticks (overruns) leave gaps in t, never repeats.
+    Parameters
+    ----------
+    run : Run
+        The run (`rt_ctrl.run.build`); its tick period dt = 1 / rate_hz, s.
+    port : ControllerPort
+        The controller's end of the bus.
+    out : RowOut or None
+        The telemetry ring the rows and event records go to (another process drains it), or none.
+    spin_ns : int
+        The clock's busy-spin before each deadline, ns (with `stall_periods`: the default clock's).
+    stall_periods : int
+        A wake-up later than this many periods counts as a host stall.
+    phase_ns : int
+        Tick k's deadline is phase_ns after the plant publishes state k, ns.
+    align : str
+        "stamp": align on the plant's send stamp (one host); "arrival": on the first state's arrival.
+    startup_timeout_s : float
+        How long to wait for the plant's first state, s.
+    stop : StopFlag, optional
+        Ends the loop when set (the caller installs it as a signal handler, or not); default: a new one.
+    clock : RateClock, optional
+        The loop's clock; its `now` (ns) is also the clock of the state timeout and the stamps.
+        Default: RateClock(rate_hz, spin_ns, stall_periods) on CLOCK_MONOTONIC.
+
+    Returns
+    -------
+    CtrlReport
+        Tick k logs t = k·dt and evaluates the reference and the law at the state's time (t less the
+        periods the state is stale); skipped ticks (overruns) leave gaps in t, never repeats.
+
+    Raises
+    ------
+    NodeError
+        No first state within startup_timeout_s, a port error before the loop, or a stop before the plant answered.
     """
-    cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
+    cfg, ctrl = run.cfg, run.ctrl
     dt = run.dt
     n = cfg.n
-    stop = stop or StopFlag.install()
+    stop = StopFlag() if stop is None else stop
+    clock = RateClock(cfg.rate_hz, spin_ns, stall_periods) if clock is None else clock
+    mono = clock.now
     rep = CtrlReport()
     st = StateMsg(n)
     cmd = CmdMsg(n)
-    tracker = EventTracker(ctrl)
+    tick = Tick(run, cmd.tau, ring=out)
+    put = out.put_event if out is not None else None
     timeout_ns = int(cfg.safety.state_timeout_ms * 1e6)
     safe = np.array(cfg.safety.safe_torque)
-    warm_up(run, n, out)
-    wait_first_state(port, st, startup_timeout_s, stop)
+    tick.warm_up()
+    wait_first_state(port, st, startup_timeout_s, stop, mono)
     # Align on a fresh state (the first may have waited in the receive buffer): tick k runs phase_ns
     # after the plant publishes state k ("stamp": the plant's send stamp, one host) or after its
     # arrival ("arrival": any hosts, but the arrival carries the bus latency of that one frame).
-    first = wait_first_state(port, st, 1.0, stop)
-    clock = RateClock(cfg.rate_hz, spin_ns, stall_periods)
+    first = wait_first_state(port, st, 1.0, stop, mono)
     # The stamp is used only when it reads as this host's clock a moment ago (not another host's
     # clock, nor a value that would put tick 0 years away); otherwise the arrival.
     stamp_ok = align == "stamp" and 0 <= first - st.stamp_ns <= STAMP_ALIGN_WINDOW_NS
     t0 = (st.stamp_ns if stamp_ok else first) + phase_ns
     seq0 = st.seq  # the plant's state seq that tick 0 answers (one state per plant period)
-    behind = time.monotonic_ns() + clock.period_ns // 4 - t0
+    behind = mono() + clock.period_ns // 4 - t0
     if behind > 0:  # whole periods up to the first deadline not yet passed
         m = -(-behind // clock.period_ns)
         t0 += m * clock.period_ns
         seq0 += m
     clock.start(t0)
-    off, _ = wall_offset_ns()
+    off, _ = wall_offset_ns(mono=mono)
     rep.wall_start_ns = t0 + off  # the wall time of tick 0's deadline, t = 0
-    if out is not None:
-        out.put_event(0.0, CLOCK_EVENT, -1, clock_detail(rep.wall_start_ns), 0)
+    if put is not None:
+        put(events.Clock(0.0, 0, rep.wall_start_ns))
     cap = run.ticks + 16
     lat = np.zeros(cap, np.int64)
     comp = np.zeros(cap, np.int64)
     age = np.zeros(cap, np.int64)
-    cols = columns(n) if out is not None else None
-    q_d, dq_d, R, S = ref.q_d, ref.dq_d, ref.R, ctrl.S
+    law, tap = tick.law, tick.tap
     tau = cmd.tau
     last_seq = st.seq
     # A fault needs both: the state is older than the timeout, and this loop has run that many
@@ -260,13 +286,13 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     sent = 0  # commands sent: their seq (one per frame, whatever ticks were skipped: the plant's window)
     while not stop.flag:
         late = clock.wait()
-        wake = time.monotonic_ns()
+        wake = mono()
+        t = clock.tick * dt  # the controller's time of this tick
         try:
             port.poll_state(st)
         except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
-            t = clock.tick * dt
-            bus_fault(rep, port, cmd, safe, sent, "poll_state", exc, t)
-            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            bus_fault(rep, port, cmd, safe, sent, "poll_state", exc, t, mono)
+            _fault(rep, put, t, clock.tick, events.CAUSE_BUS)
             break
         if st.seq == last_seq:
             rep.no_new_state += 1
@@ -278,118 +304,133 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         a = wake - st.stamp_ns  # state age (sender's stamp: meaningful on one host)
         if not -AGE_LIMIT_NS <= a <= AGE_LIMIT_NS:  # a stamp near 2**64 must not overflow the int64 columns
             a = AGE_LIMIT_NS if a > 0 else -AGE_LIMIT_NS
-        t = clock.tick * dt  # the controller's time of this tick
         if st.flags & PLANT_STOPPING:  # an accepted frame of this run: the plant ended before the run did
             rep.exit_reason = "plant stopped"
             rep.fault = (f"the plant stopped (its stopping frame, state seq {st.seq}) at t = {t:.3f} s, before "
                          f"the run's end")
-            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            _fault(rep, put, t, clock.tick, events.CAUSE_PLANT_STOPPED)
             break
         if wake - last_rx > timeout_ns and quiet >= quiet_ticks:
             rep.fault = (f"plant state timeout: no new state for {(wake - last_rx) / 1e6:.1f} ms (limit "
                          f"{cfg.safety.state_timeout_ms:g} ms) at t = {t:.3f} s, last state seq {st.seq} "
                          f"(state t = {st.t:.3f} s){rejected_note(port)}")
-            if not send_safe_stop(port, cmd, safe, sent, rep):
+            if not send_safe_stop(port, cmd, safe, sent, rep, mono):
                 rep.fault += "; the safe-torque command could not be sent"
-            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            _fault(rep, put, t, clock.tick, events.CAUSE_STATE_TIMEOUT)
             break
         if clock.tick >= run.ticks:
             rep.exit_reason = "duration reached"
             break
         # The law runs at the time of the state it has (an error against this tick's reference
         # would be off by about Λ·q̇_d·dt per period of staleness: half of ω_Tf on the paper's circle).
-        t_state = state_time(clock.tick, st.seq, seq0, dt)
-        reference_kernel(t_state, R, q_d, dq_d)
-        ctrl.step(t_state, st.q, st.dq, q_d, dq_d, tau)
+        law(state_time(clock.tick, st.seq, seq0, dt), st.q, st.dq)
         cmd.seq = sent
         cmd.state_seq = st.seq  # any seq the codec decoded: the wire's ref_seq carries it (u64)
         cmd.t = t
         cmd.flags = CTRL_FAULT if ctrl.fault else 0
-        cmd.stamp_ns = time.monotonic_ns()
+        cmd.stamp_ns = mono()
         try:
             port.send_cmd(cmd)
         except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
-            bus_fault(rep, port, cmd, safe, sent + 1, "send_cmd", exc, t)
-            _emit(rep, out, [dict(t=t, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+            bus_fault(rep, port, cmd, safe, sent + 1, "send_cmd", exc, t, mono)
+            _fault(rep, put, t, clock.tick, events.CAUSE_BUS)
             break
         sent += 1
-        c = time.monotonic_ns() - wake
-        if out is not None:
-            tap_ring(out.H, out.F, out.I, cols, t, clock.tick, st.q, st.dq, q_d, dq_d, S, tau, late, c, a)
-        if ctrl.flags:
-            _emit(rep, out, tracker.events(t, clock.tick, ctrl.flags))
+        c = mono() - wake
+        evs = tap(t, clock.tick, st.q, st.dq, late, c, a)
+        if evs:
+            _emit(rep, put, evs)
         if k < cap:
             lat[k] = late
             comp[k] = c
             age[k] = a
         k += 1
         missed = clock.advance()
-        if missed:  # the event is the overrunning tick's (t, tick); the detail says where the clock went
-            _emit(rep, out, [dict(t=t, tick=clock.tick - 1 - missed, kind="overrun", joint=-1,
-                                  detail=f"skipped to tick {clock.tick}; {clock.skipped} skipped so far")])
+        if missed:  # the record is the overrunning tick's (t, tick); skipped_to says where the clock went
+            _emit(rep, put, [events.Overrun(t, clock.tick - 1 - missed, clock.tick, clock.skipped)])
     if not rep.exit_reason and not rep.fault:
         rep.exit_reason = "stopped by signal"
     if not rep.fault:
-        cmd.flags = CTRL_STOPPING
-        cmd.seq = sent
         tau[:] = safe
-        cmd.stamp_ns = time.monotonic_ns()
-        try:
-            port.send_cmd(cmd)
-        except Exception as exc:  # noqa: BLE001 - the last command could not go out: a fault
-            rep.bus_errors += 1
-            rep.fault = f"bus error in send_cmd (the stop command) at t = {clock.tick * dt:.3f} s: {one_line(exc)}"
-            _emit(rep, out, [dict(t=clock.tick * dt, tick=clock.tick, kind="fault", joint=-1, detail=rep.fault)])
+        err = _send_stop(port, cmd, sent, rep, mono)
+        if err:
+            rep.fault = f"bus error in send_cmd (the stop command) at t = {clock.tick * dt:.3f} s: {err}"
+            _fault(rep, put, clock.tick * dt, clock.tick, events.CAUSE_BUS)
     rep.ticks = k
     rep.overruns, rep.skipped, rep.stalls = clock.overruns, clock.skipped, clock.stalls
-    _emit(rep, out, summary_events(rep, port, clock.tick * dt, clock.tick))
+    _emit(rep, put, summary_events(rep, port, clock.tick * dt, clock.tick))
     m = min(k, cap)
     rep.lateness_ns, rep.compute_ns, rep.state_age_ns = lat[:m], comp[:m], age[:m]
     return rep
 
 
-def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: float = 20.0,
+def run_lockstep(run: Run, port: ControllerPort, sink: Sink | None, resend_ms: float = 20.0,
                  startup_timeout_s: float = 15.0, idle_timeout_s: float = 5.0, stop: StopFlag | None = None,
-                 progress: Callable[[int, int], None] | None = None) -> tuple[CtrlReport, np.ndarray]:
-    """Lock-step over a port: state k in, command k out, for run.ticks ticks. Returns (report, rows)."""
-    from rt_ctrl.tap import RowBlock
+                 progress: Callable[[int, int], None] | None = None,
+                 now: Now = time.monotonic_ns) -> tuple[CtrlReport, np.ndarray]:
+    """Lock-step over a port: state k in, command k out, for run.ticks ticks.
 
-    cfg, ctrl, ref = run.cfg, run.ctrl, run.ref
+    Parameters
+    ----------
+    run : Run
+        The run (`rt_ctrl.run.build`).
+    port : ControllerPort
+        The controller's end of the bus.
+    sink : Sink or None
+        Takes the event records as they happen and the rows at the end (and the wall-clock start).
+    resend_ms : float
+        Re-send the last command when no state came for this long, ms (a lost frame does not stall the run).
+    startup_timeout_s : float
+        How long to wait for the plant's first state, s.
+    idle_timeout_s : float
+        No new state for this long ends the run with a fault, s.
+    stop : StopFlag, optional
+        Ends the loop when set (the caller installs it as a signal handler, or not); default: a new one.
+    progress : callable, optional
+        progress(ticks done, run.ticks), every 1000 ticks and at the end.
+    now : callable
+        The clock of the timeouts and the command stamps (CLOCK_MONOTONIC ns).
+
+    Returns
+    -------
+    (CtrlReport, ndarray)
+        The report, and one row per tick answered (bit-identical to `rt_ctrl.sim.simulate`'s over a
+        lossless float64 transport).
+
+    Raises
+    ------
+    NodeError
+        No first state within startup_timeout_s, a port error before the loop, or a stop before the plant answered.
+    """
+    cfg = run.cfg
     n = cfg.n
-    stop = stop or StopFlag.install()
+    stop = StopFlag() if stop is None else stop
     rep = CtrlReport()
     st = StateMsg(n)
     cmd = CmdMsg(n)
-    tracker = EventTracker(ctrl)
-    warm_up(run, n)
-    wait_first_state(port, st, startup_timeout_s, stop)
+    tick = Tick(run, cmd.tau, block=RowBlock(n, max(run.ticks, 1)))
+    put = sink.write_event if sink is not None else None
+    tick.warm_up()
+    wait_first_state(port, st, startup_timeout_s, stop, now)
     rep.wall_start_ns = time.time_ns()  # the simulation starts: state 0 is here
     if sink is not None:
         set_wall_start(sink, rep.wall_start_ns)
-    rb = RowBlock(n, max(run.ticks, 1))
-    q_d, dq_d, R, S = ref.q_d, ref.dq_d, ref.R, ctrl.S
-    tau = cmd.tau
     k = 0
     have = True  # st holds state 0 already
-    last_heard = time.monotonic()
+    idle_ns = idle_timeout_s * 1e9
+    last_heard = now()
     safe = np.array(cfg.safety.safe_torque)
     bus_failed = False
 
-    def emit(evs: list[dict[str, Any]]) -> None:
-        rep.events.extend(evs)
-        if sink is not None:
-            for ev in evs:
-                sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
-
     def failed(what: str, exc: Exception) -> None:
-        bus_fault(rep, port, cmd, safe, k + 1, what, exc, st.t)
-        emit([dict(t=st.t, tick=k, kind="fault", joint=-1, detail=rep.fault)])
+        bus_fault(rep, port, cmd, safe, k + 1, what, exc, st.t, now)
+        _fault(rep, put, st.t, k, events.CAUSE_BUS)
 
     while k < run.ticks and not stop.flag:
         if not have:
             try:
                 got = port.wait_state(st, resend_ms * 1e-3)
-                if not got and k > 0 and time.monotonic() - last_heard <= idle_timeout_s:
+                if not got and k > 0 and now() - last_heard <= idle_ns:
                     rep.resends += 1
                     port.send_cmd(cmd)
             except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
@@ -397,14 +438,14 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
                 bus_failed = True
                 break
             if not got:
-                if time.monotonic() - last_heard > idle_timeout_s:
+                if now() - last_heard > idle_ns:
                     rep.fault = (f"no new state from the plant for {idle_timeout_s:g} s at tick {k} (lock-step)"
                                  f"{rejected_note(port)}")
                     if port.counters.rejected["repeated"]:
                         rep.fault += " (a plant that re-sends its state has not accepted our command: see its counters)"
                     break
                 continue
-            last_heard = time.monotonic()
+            last_heard = now()
         have = False
         if st.flags & PLANT_STOPPING:
             rep.fault = f"plant stopped at tick {k}"
@@ -412,39 +453,33 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Any | None, resend_ms: fl
         if st.seq != k:
             continue
         t = st.t
-        reference_kernel(t, R, q_d, dq_d)
-        ctrl.step(t, st.q, st.dq, q_d, dq_d, tau)
+        tick.law(t, st.q, st.dq)
         cmd.seq = k
         cmd.state_seq = st.seq
         cmd.t = t
         cmd.flags = 0
-        cmd.stamp_ns = time.monotonic_ns()
+        cmd.stamp_ns = now()
         try:
             port.send_cmd(cmd)
         except Exception as exc:  # noqa: BLE001 - a bus error is a fault, never a traceback
             failed("send_cmd", exc)
             bus_failed = True
             break
-        tap_row(rb.F, rb.I, k, rb.cols, t, k, st.q, st.dq, q_d, dq_d, S, tau, 0, 0, 0)
-        if ctrl.flags:
-            emit(tracker.events(t, k, ctrl.flags))
+        evs = tick.tap(t, k, st.q, st.dq)
+        if evs:
+            _emit(rep, put, evs)
         k += 1
         if progress is not None and (k % 1000 == 0 or k == run.ticks):
             progress(k, run.ticks)
     if not bus_failed:  # (after a bus error the fault path already sent the safe stop, if it could)
-        cmd.flags = CTRL_STOPPING
-        cmd.seq = k  # a new seq, or the plant would drop it as a repeat
-        cmd.stamp_ns = time.monotonic_ns()
-        try:
-            port.send_cmd(cmd)
-        except Exception as exc:  # noqa: BLE001 - the last command could not go out: a fault
-            rep.bus_errors += 1
-            rep.fault = rep.fault or f"bus error in send_cmd (the stop command) at tick {k}: {one_line(exc)}"
-            emit([dict(t=st.t, tick=k, kind="fault", joint=-1, detail=rep.fault)])
+        err = _send_stop(port, cmd, k, rep, now)
+        if err:
+            rep.fault = rep.fault or f"bus error in send_cmd (the stop command) at tick {k}: {err}"
+            _fault(rep, put, st.t, k, events.CAUSE_BUS)
     rep.ticks = k
     rep.exit_reason = "done" if k == run.ticks and not rep.fault else (rep.fault or "stopped by signal")
-    emit(summary_events(rep, port, st.t, k))
-    rows = rb.rows[:k]
+    _emit(rep, put, summary_events(rep, port, st.t, k))
+    rows = tick.take()
     if sink is not None and k:
         sink.write_rows(rows)
     return rep, rows

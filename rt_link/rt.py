@@ -154,7 +154,8 @@ class RateClock:
 
     `now` (CLOCK_MONOTONIC ns) and `sleep_abs` (sleep until an absolute time of that clock) are
     injectable, so the deadline logic is tested on a simulated clock; the defaults are the host's
-    clock and libc clock_nanosleep(TIMER_ABSTIME).
+    clock and libc clock_nanosleep(TIMER_ABSTIME). The loops read their watchdogs' time from the
+    same clock (`now()`), so their timeouts run on simulated time in the tests too.
     """
 
     def __init__(self, rate_hz: float, spin_ns: int = 30_000, stall_periods: int = 5,
@@ -173,6 +174,10 @@ class RateClock:
         self._ts = _Timespec()
         self._now = now
         self._sleep_abs = self._nanosleep_abs if sleep_abs is None else sleep_abs
+
+    def now(self) -> int:
+        """This clock's time now, ns (CLOCK_MONOTONIC by default): the clock of the loop's own timeouts too."""
+        return self._now()
 
     def _nanosleep_abs(self, wake_ns: int) -> None:
         ts = self._ts
@@ -242,6 +247,11 @@ class StopFlag:
 
     @classmethod
     def install(cls) -> StopFlag:
+        """A new flag as the process's SIGTERM and SIGINT handler (from the main thread; elsewhere not installed).
+
+        For entry points only (the command line's commands, the plant's main): the loops take a
+        StopFlag and never install one themselves.
+        """
         stop = cls()
         for sig in (signal.SIGTERM, signal.SIGINT):
             with contextlib.suppress(ValueError):  # not the main thread

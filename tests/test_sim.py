@@ -12,14 +12,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 from mcap.reader import make_reader
+from test_mcap import classes_from_file_schema
 
 from plant_emulator.plant import Plant
 from rt_ctrl.config import load_config
 from rt_ctrl.envelope import omega
 from rt_ctrl.sim import SimResult, build, simulate
-from telemetry import metrics
+from telemetry import events, metrics
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -65,7 +65,7 @@ def test_tppc_holds_envelope_case1(sims) -> None:
     assert np.all(np.abs(rows["s"]) < rows["omega"])
     assert not metrics.singularities(rows) and not rows["singular"].any()
     assert not res.fault and res.singular_ticks == 0
-    assert not [e for e in res.events if e["kind"] in ("singularity", "fault")]
+    assert not [e for e in res.events if e.kind in ("singularity", "fault")]
     assert not rows["shifting"].any() and np.all(rows["psi"] == 1.0)
     no_nan_torque(res)
 
@@ -75,23 +75,26 @@ def test_literal_nfppc_fails_case1_visibly(sims) -> None:
     rows = res.rows
     sing = metrics.singularities(rows)
     assert sing, "the literal law is expected to lose the envelope in case 1"
-    ev_sing = [e for e in res.events if e["kind"] == "singularity"]
-    assert ev_sing and all(e["joint"] in (0, 1) and math.isfinite(e["t"]) for e in ev_sing)
-    assert [(e["t"], e["joint"]) for e in ev_sing] == [(d["t"], d["joint"]) for d in sing]
+    ev_sing = [e for e in res.events if e.kind == "singularity"]
+    assert ev_sing and all(e.joint in (0, 1) and math.isfinite(e.t) for e in ev_sing)
+    assert [(e.t, e.joint) for e in ev_sing] == [(d["t"], d["joint"]) for d in sing]
+    assert all(rows["s"][e.tick, e.joint] == e.s and rows["omega"][e.tick, e.joint] == e.omega for e in ev_sing)
     assert rows["singular"].any()
     # fault latched: one fault event, by the divergence watchdog (|s| > 10 ω for 50 ms: s has left
     # while θ = ψs is still inside) before the first singularity; safe torque (0) from there on
-    faults = [e for e in res.events if e["kind"] == "fault"]
-    div = [e for e in res.events if e["kind"] == "divergence"]
-    assert len(faults) == 1 and len(div) == 1 and faults[0]["tick"] == div[0]["tick"]
-    assert div[0]["detail"].startswith("reason=ratio") and faults[0]["t"] < sing[0]["t"]
+    faults = [e for e in res.events if isinstance(e, events.Fault)]
+    div = [e for e in res.events if isinstance(e, events.Divergence)]
+    assert len(faults) == 1 and len(div) == 1 and faults[0].tick == div[0].tick
+    assert faults[0].cause == events.CAUSE_DIVERGENCE and faults[0].t < sing[0]["t"]
+    assert div[0].reason == "ratio" and div[0].value > div[0].limit == run.cfg.safety.divergence_ratio
+    assert div[0].ticks == run.cfg.safety.divergence_ticks and div[0].duration_ms == pytest.approx(div[0].ticks)
     assert res.fault and run.ctrl.fault
-    i0 = faults[0]["tick"]
+    i0 = faults[0].tick
     assert np.all(rows["tau"][i0:] == 0.0)
     assert np.any(rows["tau"][:i0] != 0.0)
     no_nan_torque(res)
     # the mechanism: a shift window opened first and ψ went (nearly) to zero before the failure
-    first_shift = min(e["t"] for e in res.events if e["kind"] == "shift_start")
+    first_shift = min(e.t for e in res.events if e.kind == "shift_start")
     assert first_shift < sing[0]["t"] < 2.0  # early, before t_f
     assert rows["psi"][:i0].min() < 0.05
     assert not metrics.envelope(rows)["held"]
@@ -117,8 +120,11 @@ def test_nfppc_windows_logged_as_events(sims) -> None:
     windows included)."""
     run, res = sims("paper-case1", "nfppc")
     for i in range(2):
-        starts = [e for e in res.events if e["kind"] == "shift_start" and e["joint"] == i]
+        starts = [e for e in res.events if isinstance(e, events.Shift) and e.start and e.joint == i]
         assert len(starts) == int(run.ctrl.windows[i]), (i, len(starts), run.ctrl.windows[i])
+        assert [e.window for e in starts] == list(range(1, len(starts) + 1))  # each window numbered in turn
+        ends = [e for e in res.events if isinstance(e, events.Shift) and not e.start and e.joint == i]
+        assert all(e.window >= 1 for e in ends)
 
 
 # -- case 2 ----------------------------------------------------------------------------------
@@ -133,7 +139,7 @@ def test_tppc_breaks_on_case2_burst(sims) -> None:
     assert sing[0]["t"] < T_BURST + W_BURST + 0.5
     assert not rows["singular"][rows["t"] < T_BURST].any()
     assert res.fault
-    assert [e["kind"] for e in res.events].count("fault") == 1
+    assert [e.kind for e in res.events].count("fault") == 1
     no_nan_torque(res)
     ok, _, singular = metrics.survives(rows, T_BURST, T_BURST + W_BURST, 0.5)
     assert singular and not ok
@@ -209,14 +215,6 @@ def _rt_ctrl() -> str:
     return path
 
 
-def _classes(schema_data: bytes, name: str):
-    fds = descriptor_pb2.FileDescriptorSet.FromString(schema_data)
-    pool = descriptor_pool.DescriptorPool()
-    for fd in fds.file:
-        pool.Add(fd)
-    return message_factory.GetMessageClass(pool.FindMessageTypeByName(name))
-
-
 def test_cli_sim_writes_mcap_readable_by_plain_reader(tmp_path) -> None:
     out = tmp_path / "X.mcap"
     proc = subprocess.run(
@@ -240,14 +238,20 @@ def test_cli_sim_writes_mcap_readable_by_plain_reader(tmp_path) -> None:
         assert counts[topics["/telemetry"].id] == 2000
         assert counts.get(topics["/events"].id, 0) >= 1
         meta = {m.name: m.metadata for m in reader.iter_metadata()}
-        tel, events = [], []
+        tel, text, typed = [], [], []
         classes: dict = {}
         for schema, channel, message in reader.iter_messages():
             assert schema.encoding == "protobuf" and channel.message_encoding == "protobuf"
             if schema.name not in classes:
-                classes[schema.name] = _classes(schema.data, schema.name)
+                classes[schema.name] = classes_from_file_schema(schema.data, schema.name)
             msg = classes[schema.name].FromString(message.data)
-            (tel if channel.topic == "/telemetry" else events).append((message, msg))
+            if channel.topic == "/telemetry":
+                tel.append((message, msg))
+            elif channel.topic == "/events":
+                text.append((message, msg))
+            else:
+                assert channel.topic.startswith("/event/"), channel.topic
+                typed.append((channel.topic, msg))
 
     # the resolved config, as TOML
     assert "config" in meta and "toml" in meta["config"]
@@ -274,9 +278,12 @@ def test_cli_sim_writes_mcap_readable_by_plain_reader(tmp_path) -> None:
         assert list(m.singular) == [False, False]
     assert list(tel[0][1].omega) == pytest.approx([16.03, 14.43])
 
-    # /events: decodable, with the run's shift windows
-    kinds = [m.kind for _, m in events]
+    # /events: decodable, with the run's shift windows; /event/<topic>: the same records, field by field
+    kinds = [m.kind for _, m in text]
     assert kinds
-    starts = [(m.t, m.joint) for _, m in events if m.kind == "shift_start"]
-    assert starts == [(e["t"], e["joint"]) for e in res.events if e["kind"] == "shift_start"]
-    assert all(m.joint in (-1, 0, 1) for _, m in events)
+    starts = [(m.t, m.joint) for _, m in text if m.kind == "shift_start"]
+    assert starts == [(e.t, e.joint) for e in res.events if e.kind == "shift_start"]
+    assert all(m.joint in (-1, 0, 1) for _, m in text)
+    shifts = [(m.t, m.tick, m.joint, m.window, m.s, m.omega, m.start) for topic, m in typed if topic == "/event/shift"]
+    assert shifts == [(e.t, e.tick, e.joint, e.window, e.s, e.omega, e.start) for e in res.events
+                      if isinstance(e, events.Shift)]

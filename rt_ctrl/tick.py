@@ -1,0 +1,164 @@
+"""One control tick, the same for every driver: reference → law (and its safety layer) → tap → events.
+
+`Tick.law(t, q, q̇)` evaluates the reference q_d(t), q̇_d(t) and runs the controller at t (the
+time of the state it is given), writing the command τ into `Tick.tau`; `Tick.tap(t, tick, q, q̇, ...)`
+writes the tick's telemetry row (into a RowBlock, or a shared-memory ring, or nowhere) and
+returns the tick's event records (an empty tuple on a tick without event bits: an ordinary tick
+allocates nothing). The drivers put what is theirs around it: the in-process simulation
+(rt_ctrl.sim) integrates the plant between ticks, the nodes (rt_ctrl.node) send the command
+between `law` and `tap` (the row then carries the tick's compute time).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from rt_ctrl.law import Controller
+from rt_ctrl.reference import reference_kernel
+from rt_ctrl.run import Run
+from rt_ctrl.safety import EV_DIVERGENCE, EV_FAULT, EV_SHIFT_END, EV_SHIFT_START, EV_SINGULAR, EV_SINGULAR_END
+from rt_ctrl.tap import RowBlock, columns, tap_ring, tap_row
+from telemetry import events
+from telemetry.events import Event
+
+NO_EVENTS: tuple[Event, ...] = ()
+
+
+class RowOut(Protocol):
+    """A telemetry ring (telemetry.ring.ShmRing): its header H and row block F/I, and its event queue."""
+
+    H: np.ndarray
+    F: np.ndarray
+    I: np.ndarray
+
+    def put_event(self, ev: Event) -> bool: ...  # False when the queue is full (the event is counted as dropped)
+
+
+def set_wall_start(sink: Any, ns: int) -> None:
+    """Give the wall-clock time of t = 0 (ns since the Unix epoch) to a sink that takes it (`set_wall_start_ns`)."""
+    fn = getattr(sink, "set_wall_start_ns", None)
+    if fn is not None:
+        fn(ns)
+
+
+class EventTracker:
+    """Turns the controller's event bits into event records (only on ticks with bits set)."""
+
+    def __init__(self, ctrl: Controller) -> None:
+        self.ctrl = ctrl
+        self.prev_sing = np.zeros(ctrl.n)
+        self.prev_shift = np.zeros(ctrl.n)
+        self.prev_windows = np.zeros(ctrl.n)
+
+    def events(self, t: float, tick: int, flags: int) -> list[Event]:
+        """The records of one tick at controller time t (s) whose event bits are `flags` (safety.EV_*)."""
+        c = self.ctrl
+        out: list[Event] = []
+        if flags & (EV_SINGULAR | EV_SINGULAR_END):
+            for i in range(c.n):
+                if c.singular[i] != self.prev_sing[i]:
+                    out.append(events.Singularity(t, tick, i, float(c.s[i]), float(c.omega[i]), float(c.psi[i]),
+                                                  start=bool(c.singular[i])))
+            self.prev_sing[:] = c.singular
+        if flags & (EV_SHIFT_START | EV_SHIFT_END):
+            for i in range(c.n):
+                reopened = c.windows[i] != self.prev_windows[i]
+                if self.prev_shift[i] and (not c.shifting[i] or reopened):  # the window that was open ends
+                    out.append(events.Shift(t, tick, i, int(self.prev_windows[i]), float(c.s[i]), float(c.omega[i]),
+                                            start=False))
+                if reopened:
+                    out.append(events.Shift(t, tick, i, int(c.windows[i]), float(c.s[i]), float(c.omega[i]),
+                                            start=True))
+            self.prev_shift[:] = c.shifting
+            self.prev_windows[:] = c.windows
+        if flags & EV_DIVERGENCE:
+            out.append(events.Divergence(t, tick, **c.divergence_info()))
+        if flags & EV_FAULT:
+            why, cause = ("divergence", events.CAUSE_DIVERGENCE) if c.divergence else \
+                ("singularity", events.CAUSE_SINGULARITY)
+            out.append(events.Fault(t, tick, cause, f"{why}: safe torque latched for the rest of the run"))
+        return out
+
+
+class Tick:
+    """One control tick of a run: the reference, the law with its safety layer, the telemetry tap, the events.
+
+    Parameters
+    ----------
+    run : Run
+        The run whose reference and controller the tick drives (its buffers q_d, q̇_d are the reference's).
+    tau : ndarray, optional
+        Where the command goes, N·m (length n; a node passes its command message's τ). Default: a new array.
+    block : RowBlock, optional
+        Rows go into this block, one per `tap`, from row `count` on (see `take`).
+    ring : RowOut, optional
+        Rows go into this shared-memory ring instead (a full ring drops and counts the row).
+    """
+
+    def __init__(self, run: Run, tau: np.ndarray | None = None, block: RowBlock | None = None,
+                 ring: RowOut | None = None) -> None:
+        n = run.cfg.n
+        self.run = run
+        self.ctrl = run.ctrl
+        self.R, self.q_d, self.dq_d = run.ref.R, run.ref.q_d, run.ref.dq_d
+        self.S = run.ctrl.S
+        self.tau = np.zeros(n) if tau is None else tau
+        self.tracker = EventTracker(run.ctrl)
+        self.cols = columns(n)
+        self.block, self.ring = block, ring
+        self.count = 0  # rows in the block since the last take()
+        self._step = run.ctrl.step
+
+    def law(self, t: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
+        """Reference and law at time t (s) for the state q (rad), q̇ (rad/s): the command τ (N·m) into `tau`.
+
+        The controller's event bits of this tick are left in `ctrl.flags`.
+        """
+        reference_kernel(t, self.R, self.q_d, self.dq_d)
+        return self._step(t, q, dq, self.q_d, self.dq_d, self.tau)
+
+    def tap(self, t: float, tick: int, q: np.ndarray, dq: np.ndarray, lateness_ns: int = 0, compute_ns: int = 0,
+            state_age_ns: int = 0) -> Sequence[Event]:
+        """The row of this tick (controller time t, s; the state used) and the event records of the tick.
+
+        Returns NO_EVENTS (the same empty tuple) on a tick without event bits.
+        """
+        b = self.block
+        if b is not None:
+            tap_row(b.F, b.I, self.count, self.cols, t, tick, q, dq, self.q_d, self.dq_d, self.S, self.tau,
+                    lateness_ns, compute_ns, state_age_ns)
+            self.count += 1
+        elif self.ring is not None:
+            r = self.ring
+            tap_ring(r.H, r.F, r.I, self.cols, t, tick, q, dq, self.q_d, self.dq_d, self.S, self.tau,
+                     lateness_ns, compute_ns, state_age_ns)
+        flags = self.ctrl.flags
+        return self.tracker.events(t, tick, flags) if flags else NO_EVENTS
+
+    def take(self) -> np.ndarray:
+        """The rows tapped into the block since the last take (a view of the block); the next tap writes row 0."""
+        assert self.block is not None
+        rows = self.block.rows[:self.count]
+        self.count = 0
+        return rows
+
+    def warm_up(self) -> None:
+        """Call every numba function of the tick once (cache load or compile), then reset the controller.
+
+        The reference buffers and `tau` are scratch meanwhile; no row is published (the ring's tap
+        runs on a copy of its header).
+        """
+        n = self.run.cfg.n
+        q = np.zeros(n)
+        reference_kernel(0.0, self.R, self.q_d, self.dq_d)
+        self._step(0.0, self.q_d, self.dq_d, self.q_d, self.dq_d, self.tau)
+        rb = RowBlock(n, 1)
+        tap_row(rb.F, rb.I, 0, rb.cols, 0.0, 0, q, q, q, q, self.S, self.tau, 0, 0, 0)
+        if self.ring is not None:
+            H = self.ring.H.copy()
+            tap_ring(H, self.ring.F, self.ring.I, rb.cols, 0.0, 0, q, q, q, q, self.S, self.tau, 0, 0, 0)
+        self.tau[:] = 0.0
+        self.ctrl.reset()
