@@ -532,6 +532,14 @@ def _after(tokens: list[str], word: str, default: float = 0.0) -> float:
         return default
 
 
+def _int_after(tokens: list[str], word: str, default: int = 0) -> int:
+    """The integer that follows `word` among tokens (exact, whatever its size)."""
+    try:
+        return int(tokens[tokens.index(word) + 1].strip("();,"))
+    except (ValueError, IndexError):
+        return default
+
+
 def fault_cause(message: str) -> str:
     """The cause of a fault from its text (logs written before typed events)."""
     low = message.lower()
@@ -562,7 +570,7 @@ def from_text(t: float, tick: int, kind: str, joint: int, detail: str) -> Event:
     if kind == "divergence":
         reason = w.get("reason", "")
         ms = _after(tokens, "for")
-        ticks = int(_after(tokens, "ms"))
+        ticks = _int_after(tokens, "ms")
         if reason == "ratio":
             return Divergence(t, tick, joint, reason, _num(w, "|s|/omega"), _after(tokens, ">"), ticks, ms)
         if reason == "saturation":
@@ -574,8 +582,8 @@ def from_text(t: float, tick: int, kind: str, joint: int, detail: str) -> Event:
         return PlantNonfinite(t, tick)
     if kind == "overrun":
         total = next((int(tokens[i - 1]) for i in range(1, len(tokens))
-                      if tokens[i] == "skipped" and tokens[i - 1].isdigit()), 0)
-        return Overrun(t, tick, int(_after(tokens, "tick")), total)
+                      if tokens[i] == "skipped" and tokens[i - 1].isdecimal()), 0)
+        return Overrun(t, tick, _int_after(tokens, "tick"), total)
     if kind in ("bus_counters", "plant_bus_counters"):
         counters = {_LONG.get(k, k): _int(w, k) for k in w}
         return BusCounters.of(t, tick, counters, "plant" if kind == "plant_bus_counters" else "controller",
@@ -593,7 +601,7 @@ def from_text(t: float, tick: int, kind: str, joint: int, detail: str) -> Event:
     if kind == "log_start":
         return LogStart(t, tick, tokens[1] if len(tokens) > 1 else "")
     if kind in ("producer_lost", "producer_stale"):
-        return ProducerEnd(t, tick, int(_after(tokens, "pid")), kind == "producer_stale", _after(tokens, "for"))
+        return ProducerEnd(t, tick, _int_after(tokens, "pid"), kind == "producer_stale", _after(tokens, "for"))
     if kind == "stream_end":
         return StreamEnd(t, tick, _int(w, "rows"))
     return Note(t, tick, kind, joint, detail)
