@@ -22,6 +22,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
 
+import _bus_helpers  # noqa: E402
 import attack  # noqa: E402
 
 from rt_link import can_bus as cb  # noqa: E402
@@ -257,17 +258,7 @@ def test_without_authentication_every_rejected_class_is_counted_and_the_forger_g
     assert forger["marked_rows"] > 0 or forger["hijacked_cmds"] > 0, forger
 
 
-@pytest.fixture
-def netns() -> Any:
-    cm = attack.private_netns()
-    try:
-        ns = cm.__enter__()
-    except RuntimeError as exc:  # not root, no iproute2
-        pytest.skip(str(exc))
-    try:
-        yield ns
-    finally:
-        cm.__exit__(None, None, None)
+netns = _bus_helpers.netns  # the fixture
 
 
 def test_a_third_node_on_a_secoc_bus_gets_nothing_in(env: attack.Env, netns: str) -> None:

@@ -14,10 +14,12 @@ import zlib
 from pathlib import Path
 from typing import Any
 
+import _bus_helpers
 import _can_peer
 import can
 import numpy as np
 import pytest
+from _sim_clock import SimTime
 from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
@@ -35,6 +37,7 @@ from rt_link.base import (
 )
 
 rng = np.random.default_rng(20240607)
+MS = 1_000_000
 
 
 @pytest.fixture(scope="module")
@@ -388,21 +391,27 @@ def test_seq_window_never_adopts_a_jump_beyond_max_seq_jump():
 
 
 def test_peer_restart_resyncs_after_silence():
+    """A restarted plant is taken only after more than resync_ms without an accepted cycle (on the port's clock)."""
     cfg = vcfg(resync_ms=50.0)
-    port = cb.open_controller(cfg, 2)
+    clock = SimTime()
+    port = cb.open_controller(cfg, 2, now=clock.read)
     inj = Injector(cfg.channel)
     out = StateMsg(2)
+    c = port.counters
     try:
         inj.send(*inj.state_frames(1000))
         assert port.poll_state(out) and out.seq == 1000
         inj.send(*inj.state_frames(0))  # the plant restarted: looks old
-        assert not port.poll_state(out) and port.counters.rejected["out_of_order"] == 1
-        time.sleep(0.06)
-        inj.send(*inj.state_frames(1))  # after the silence: a candidate, not yet taken
-        assert not port.poll_state(out) and port.counters.rejected["out_of_order"] == 2
-        inj.send(*inj.state_frames(2))  # it agrees with the candidate: re-anchored; the reported seq stays monotonic
-        assert port.poll_state(out) and port.counters.accepted == 2 and out.seq == 1000 + (2 - 1000) % 4096
-        assert port.counters.resyncs == 1 and port.counters.seq_gaps == 0
+        assert not port.poll_state(out) and c.rejected["out_of_order"] == 1
+        clock.work(50 * MS)  # exactly resync_ms of silence: no candidate yet, so no pair agrees
+        inj.send(*inj.state_frames(1), *inj.state_frames(2))
+        assert not port.poll_state(out) and c.rejected["out_of_order"] == 3
+        clock.work(1)  # longer than resync_ms: a candidate, not yet taken
+        inj.send(*inj.state_frames(3))
+        assert not port.poll_state(out) and c.rejected["out_of_order"] == 4
+        inj.send(*inj.state_frames(4))  # it agrees with the candidate: re-anchored; the reported seq stays monotonic
+        assert port.poll_state(out) and c.accepted == 2 and out.seq == 1000 + (4 - 1000) % 4096
+        assert c.resyncs == 1 and c.seq_gaps == 0
         port.reset()
         inj.send(*inj.state_frames(0))
         assert port.poll_state(out) and out.seq == 0
@@ -457,23 +466,27 @@ def test_physical_bounds_seq_jumps_and_run_identity(fd):
 
 def test_fd_age_is_relative_to_the_best_transit_across_hosts():
     """Another host's monotonic clock (5 h ahead here) is no reason to reject; a frame late by more than
-    stale_ns against the best transit seen is stale."""
+    stale_ns against the best transit seen is stale (the controller's clock is simulated: the transit is 0)."""
     cfg = vcfg(fd=True)
-    ctl = cb.open_controller(cfg, 2, stale_ns=50_000_000)
+    clock = SimTime()
+    ctl = cb.open_controller(cfg, 2, stale_ns=50 * MS, now=clock.read)
     plant = cb.open_plant(cfg, 2)
     try:
         st, got = StateMsg(2), StateMsg(2)
         offset = 5 * 3600 * 10**9
-        for k in range(5):
-            st.seq, st.stamp_ns = k, time.monotonic_ns() + offset
+
+        def send(seq: int, ago_ns: int = 0) -> bool:
+            st.seq, st.stamp_ns = seq, clock.now + offset - ago_ns
             plant.send_state(st)
-            assert ctl.wait_state(got, 1.0) and got.seq == k
-        st.seq, st.stamp_ns = 5, time.monotonic_ns() + offset - 200_000_000  # sent 200 ms "ago"
-        plant.send_state(st)
-        assert not ctl.wait_state(got, 0.2) and ctl.counters.rejected["stale"] == 1
-        st.seq, st.stamp_ns = 6, time.monotonic_ns() + offset
-        plant.send_state(st)
-        assert ctl.wait_state(got, 1.0) and got.seq == 6
+            return ctl.poll_state(got)  # the virtual bus delivers within send
+
+        for k in range(5):
+            assert send(k) and got.seq == k and got.stamp_ns == clock.now + offset
+            clock.work(MS)
+        assert not send(5, 50 * MS + 1) and ctl.counters.rejected["stale"] == 1  # sent 50 ms + 1 ns "ago"
+        assert send(6, 50 * MS) and got.seq == 6  # exactly stale_ns late: fresh
+        assert not send(7, -50 * MS - 1) and ctl.counters.rejected["stale"] == 2  # ahead of the pairing
+        assert send(8) and got.seq == 8 and ctl.counters.accepted == 7
     finally:
         ctl.close()
         plant.close()
@@ -504,11 +517,13 @@ def test_poll_is_bounded_on_a_flooded_or_failing_bus():
             raise can.CanOperationError("bus-off")
 
     bus = Broken()
-    port = cb.open_plant(cb.CanConfig(), 2, bus=bus)
-    t0 = time.monotonic()
+    clock = SimTime(step=MS)  # each read of the port's clock moves it on by 1 ms
+    port = cb.open_plant(cb.CanConfig(), 2, bus=bus, now=clock.read)
     assert not port.poll_cmd(CmdMsg(2))
+    assert port.counters.bus_errors == cb.MAX_DRAIN  # one poll reads at most MAX_DRAIN times
     assert not port.wait_cmd(CmdMsg(2), 0.05)
-    assert time.monotonic() - t0 < 1.0 and port.counters.bus_errors >= cb.MAX_DRAIN
+    # the wait: one poll, then one read per reading of the clock before the 50 ms deadline (49)
+    assert port.counters.bus_errors == 2 * cb.MAX_DRAIN + 49 and clock.reads == 51
     st = StateMsg(2)
     st.seq = 0
     port.send_state(st)  # counted, not raised: the peer's watchdog sees the silence
@@ -656,7 +671,7 @@ def test_config_from_project_config_and_mappings():
         st.seq = 0
         plant.send_state(st)
         assert ctl.wait_state(StateMsg(2), 1.0)
-    assert ctl._closed and plant._closed
+    assert ctl.closed and plant.closed
 
 
 def _one_line_error(cfg: cb.CanConfig) -> str:
@@ -722,14 +737,7 @@ _ip = _can_peer.ip
 Peers = _can_peer.Peers
 
 
-@pytest.fixture
-def netns():
-    """A private network namespace with multicast on its loopback only; deleted afterwards."""
-    try:
-        with _can_peer.private_netns() as name:
-            yield name
-    except _can_peer.NetnsUnavailableError as e:
-        pytest.skip(str(e))
+netns = _bus_helpers.netns  # the fixture
 
 
 def _need_msgpack() -> None:
@@ -897,24 +905,43 @@ def _apply_defect(f: dict) -> dict:
             "length": f["length"] if d == "length" else 64, "good": d != "good", "tag_ok": d != "tag"}
 
 
+def _fuzz_start(f: dict, secoc: bool) -> tuple[dict, cw.Decoder, Any, list[float], bytearray]:
+    """The example's fields with its defect applied, a receiver that has accepted one sound frame, its message,
+    the four payload values to send and an empty 64-byte frame."""
+    f = _apply_defect(f)
+    rx, out = _fuzz_rx(f["kind"], secoc)
+    vals = f["vals"] if f["kind"] == "state" else f["vals"][:2] + [0.0, 0.0]
+    return f, rx, out, vals, bytearray(64)
+
+
+def _fuzz_feed(f: dict, rx: cw.Decoder, out: Any, buf: bytearray, wall_off_ns: int, want: str | None) -> None:
+    """Feed `buf` cut or padded to f["length"]: exactly one counter moves, `want`'s (None: accepted), and a refused
+    frame leaves the message as it was."""
+    data = bytes(buf[:f["length"]]) + bytes(max(0, f["length"] - 64))
+    before, snapshot = dict(rx.counters.as_dict()), (out.seq, out.flags, out.t)
+    got = rx.feed(can.Message(arbitration_id=rx.fd_id, data=data, is_fd=True, is_extended_id=False), out, NOW_NS,
+                  wall_off_ns)
+    event(f"verdict {want}")
+    after = rx.counters.as_dict()
+    assert sum(after[k] - before[k] for k in ("accepted", "foreign", "ignored", "bus_errors", *REJECT_KINDS)) == 1
+    moved = want or "accepted"
+    assert got == (want is None) and after[moved] == before[moved] + 1, (want, {k: after[k] - before[k] for k in after})
+    if want is not None:
+        assert (out.seq, out.flags, out.t) == snapshot
+    else:
+        assert out.flags == f["flags"]
+
+
 @FUZZ
 @given(_frame_fields())
 def test_fd_decoder_follows_the_rules_on_any_fields(f):
-    f = _apply_defect(f)
-    kind = f["kind"]
-    rx, out = _fuzz_rx(kind, secoc=False)
-    vals = f["vals"] if kind == "state" else f["vals"][:2] + [0.0, 0.0]
-    buf = bytearray(64)
+    f, rx, out, vals, buf = _fuzz_start(f, secoc=False)
     tag = cw.run_tag(FUZZ_POLICY.run_id) if f["tag_ok"] else cw.run_tag(FUZZ_POLICY.run_id) ^ 0x5A
     cw.FD_HEADER.pack_into(buf, 0, 0, f["version"], f["n"], f["flags"], tag, f["seq"], f["ack"], f["stamp"], f["t"])
     struct.pack_into("<4d", buf, cw.FD_HEADER.size, *vals)
-    fid = rx.fd_id
-    crc = zlib.crc32(bytes(buf[4:]), cw._crc32_start(fid, FUZZ_POLICY.run_id))
+    crc = zlib.crc32(bytes(buf[4:]), cw._crc32_start(rx.fd_id, FUZZ_POLICY.run_id))
     struct.pack_into("<I", buf, 0, crc if f["good"] else crc ^ 0x00010000)
-    data = bytes(buf[:f["length"]]) + bytes(max(0, f["length"] - 64))
-    before, snapshot = dict(rx.counters.as_dict()), (out.seq, out.flags, out.t)
-    got = rx.feed(can.Message(arbitration_id=fid, data=data, is_fd=True, is_extended_id=False), out, NOW_NS, 0)
-    if len(data) != 64:
+    if f["length"] != 64:
         want = "short"
     elif not f["good"]:
         want = "version" if f["version"] != 2 else ("foreign" if not f["tag_ok"] else "corrupt")
@@ -925,40 +952,26 @@ def test_fd_decoder_follows_the_rules_on_any_fields(f):
     elif f["n"] != 2:
         want = "joints"
     else:
-        want = _values_verdict(kind, f["t"], vals[:4 if kind == "state" else 2]) or _window_verdict(f["seq"])
-    event(f"verdict {want}")
-    after = rx.counters.as_dict()
-    assert sum(after[k] - before[k] for k in ("accepted", "foreign", "ignored", "bus_errors", *REJECT_KINDS)) == 1
+        want = _values_verdict(f["kind"], f["t"], vals[:4 if f["kind"] == "state" else 2]) or _window_verdict(f["seq"])
+    _fuzz_feed(f, rx, out, buf, 0, want)
     if want is None:
-        assert got and after["accepted"] == before["accepted"] + 1 and out.flags == f["flags"]
         assert out.seq == S0 + (f["seq"] - S0) % 2**32
-    else:
-        assert not got and after[want] == before[want] + 1, (want, {k: after[k] - before[k] for k in after})
-        assert (out.seq, out.flags, out.t) == snapshot
 
 
 @settings(FUZZ, max_examples=300)
 @given(_frame_fields())
 def test_secoc_decoder_follows_the_rules_on_any_fields(f):
     """Frames authentic (under the right key and run id) or not, with hostile fields and freshness values."""
-    f = _apply_defect(f)
-    kind = f["kind"]
-    rx, out = _fuzz_rx(kind, secoc=True)
-    vals = f["vals"] if kind == "state" else f["vals"][:2] + [0.0, 0.0]
+    f, rx, out, vals, buf = _fuzz_start(f, secoc=True)
     now_us = (NOW_NS + WALL_OFF_NS) // 1000
     fv = now_us - f["age_us"]
-    buf = bytearray(64)
     cw.SEC_HEADER.pack_into(buf, 0, f["version"], f["n"], f["flags"], 0, f["seq"], f["ack"], f["t"])
     struct.pack_into("<4d", buf, cw.SEC_VALUES_OFF, *vals)
     struct.pack_into("<I", buf, cw.SEC_FV_OFF, fv % 2**32)
     mac = cw.SecOCAuth(FUZZ_KEY if f["good"] else bytes(16), rx.fd_id, FUZZ_POLICY.run_id).mac(bytes(buf[:52]), fv)
     buf[cw.SEC_MAC_OFF:] = mac
-    data = bytes(buf[:f["length"]]) + bytes(max(0, f["length"] - 64))
-    before, snapshot = dict(rx.counters.as_dict()), (out.seq, out.flags, out.t)
-    got = rx.feed(can.Message(arbitration_id=rx.fd_id, data=data, is_fd=True, is_extended_id=False), out, NOW_NS,
-                  WALL_OFF_NS)
     seen_age = (f["age_us"] + 2**31) % 2**32 - 2**31  # what the receiver rebuilds from the 32 bits sent
-    if len(data) != 64:
+    if f["length"] != 64:
         want = "short"
     elif abs(seen_age) > WINDOW_US:
         want = "stale"
@@ -971,16 +984,10 @@ def test_secoc_decoder_follows_the_rules_on_any_fields(f):
     elif f["age_us"] >= 100:  # not newer than the sound frame accepted first
         want = "repeated" if f["age_us"] == 100 else "out_of_order"
     else:
-        want = _values_verdict(kind, f["t"], vals[:4 if kind == "state" else 2]) or _window_verdict(f["seq"])
-    event(f"verdict {want}")
-    after = rx.counters.as_dict()
-    assert sum(after[k] - before[k] for k in ("accepted", "foreign", "ignored", "bus_errors", *REJECT_KINDS)) == 1
+        want = _values_verdict(f["kind"], f["t"], vals[:4 if f["kind"] == "state" else 2]) or _window_verdict(f["seq"])
+    _fuzz_feed(f, rx, out, buf, WALL_OFF_NS, want)
     if want is None:
-        assert got and out.flags == f["flags"] and out.stamp_ns == NOW_NS - f["age_us"] * 1000
-        assert rx.last_fv == fv
-    else:
-        assert not got and after[want] == before[want] + 1, (want, {k: after[k] - before[k] for k in after})
-        assert (out.seq, out.flags, out.t) == snapshot
+        assert out.stamp_ns == NOW_NS - f["age_us"] * 1000 and rx.last_fv == fv
 
 
 @FUZZ

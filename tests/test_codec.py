@@ -10,6 +10,7 @@ import zlib
 
 import numpy as np
 import pytest
+from _sim_clock import SimTime
 
 from rt_link.base import REJECT_KINDS, CmdMsg, FramePolicy, StateMsg
 from rt_link.codec import (
@@ -33,6 +34,7 @@ from rt_link.codec import (
 from rt_link.inproc import inproc_pair
 
 DBL_MAX = 1.7976931348623157e308
+MS = 1_000_000
 # Bounds at DBL_MAX: only finiteness is checked (to test the codec over the whole float64 range).
 ANY = FramePolicy(max_abs_q=float("inf"), max_abs_dq=float("inf"), max_abs_tau=float("inf"))
 
@@ -387,28 +389,6 @@ def test_receiver_loads_only_accepted_frames() -> None:
     assert rx.counters.foreign == 1
 
 
-def test_decode_and_check_are_fast() -> None:
-    codec, m = StateCodec(2), state_msg(2)
-    rx = Receiver(StateCodec(2), FrameChecker(2, 10**9))
-    out = StateMsg(2)
-    k = 20000
-    frames = []
-    for i in range(k):
-        m.seq = i
-        frames.append(bytes(codec.encode(m)))
-    t0 = time.perf_counter_ns()
-    for f in frames:
-        rx.feed(f, out)
-    per = (time.perf_counter_ns() - t0) / k / 1e3
-    t0 = time.perf_counter_ns()
-    for _ in range(k):
-        codec.encode(m)
-    enc = (time.perf_counter_ns() - t0) / k / 1e3
-    print(f"decode+check+load {per:.2f} us, encode {enc:.2f} us (n=2)")
-    assert rx.counters.accepted == k
-    assert per < 50  # generous: only catches a pathological slowdown
-
-
 def test_encode_allocates_nothing() -> None:
     sc, cc = StateCodec(2), CmdCodec(2)
     sm, cm = state_msg(2, seq=2**40), cmd_msg(2)
@@ -508,30 +488,61 @@ def test_inproc_plant_in_a_thread() -> None:
     th.start()
     state, cmd = StateMsg(3), CmdMsg(3)
     assert ctrl.wait_state(state, 2.0) and state.seq == 0
-    t0 = time.perf_counter()
     for i in range(1, rounds + 1):
         cmd.seq = i
         cmd.tau[:] = [i, i + 0.25, -i]
         ctrl.send_cmd(cmd)
         assert ctrl.wait_state(state, 2.0)
         assert state.seq == i and state.cmd_seq == i and state.q.tolist() == [i, i + 0.25, -i]
-    per = (time.perf_counter() - t0) / rounds * 1e6
     th.join(2.0)
     assert not th.is_alive()
-    print(f"inproc thread round trip {per:.1f} us")
     assert ctrl.counters.accepted == rounds + 1 and plant.counters.accepted == rounds
     assert ctrl.counters.total_rejected() == 0 and plant.counters.total_rejected() == 0
 
 
-def test_inproc_wait_times_out() -> None:
-    ctrl, plant = inproc_pair(2)
-    t0 = time.monotonic()
+def test_inproc_wait_times_out_on_the_ports_clock() -> None:
+    clock = SimTime(step=10 * MS)  # each read moves the ports' clock on by 10 ms
+    ctrl, plant = inproc_pair(2, now=clock.read)
+    start = clock.now
     assert not plant.wait_cmd(CmdMsg(2), 0.05)
-    assert 0.05 <= time.monotonic() - t0 < 1.0
+    assert clock.now - start == 60 * MS and clock.reads == 6  # the deadline, then 5 readings up to it
     # a rejected frame does not end the wait early as a success
     plant.inject(b"\0" * CmdCodec(2).size)
     assert not plant.wait_cmd(CmdMsg(2), 0.02)
     assert plant.counters.rejected["corrupt"] == 1
+    assert not plant.wait_cmd(CmdMsg(2), 0.0) and not plant.wait_cmd(CmdMsg(2), float("nan"))
+
+
+def test_close_ends_a_wait_in_another_thread_and_every_later_receive() -> None:
+    ctrl, plant = inproc_pair(2)
+    got: list[bool] = []
+    waiting = threading.Thread(target=lambda: got.append(plant.wait_cmd(CmdMsg(2), 60.0)))
+    with plant:
+        waiting.start()
+        while not waiting.is_alive():
+            pass
+    waiting.join(10.0)  # far less than the wait's 60 s: close() ended it
+    assert not waiting.is_alive() and got == [False] and plant.closed
+    ctrl.send_cmd(cmd_msg(2, seq=0))
+    assert not plant.poll_cmd(CmdMsg(2)) and not plant.wait_cmd(CmdMsg(2), 1.0)
+    plant.close()  # twice is fine
+    assert plant.counters.frames() == 0
+
+
+def test_stamps_and_ages_on_the_ports_clock() -> None:
+    clock = SimTime()
+    ctrl, plant = inproc_pair(2, stale_ns=5 * MS, now=clock.read)
+    st, got = state_msg(2, seq=0), StateMsg(2)
+    plant.send_state(st)
+    assert st.stamp_ns == clock.now and ctrl.poll_state(got) and got.stamp_ns == clock.now
+    plant.send_state(state_msg(2, seq=1))  # stamped now, read 5 ms + 1 ns later: stale
+    clock.work(5 * MS + 1)
+    assert not ctrl.poll_state(got) and ctrl.counters.rejected["stale"] == 1
+    plant.stamp_on_send = False
+    late = state_msg(2, seq=2)
+    late.stamp_ns = clock.now - 5 * MS  # exactly stale_ns late: fresh
+    plant.send_state(late)
+    assert ctrl.poll_state(got) and got.seq == 2 and got.stamp_ns == late.stamp_ns
 
 
 def test_inproc_pair_gives_both_ends_the_policy() -> None:

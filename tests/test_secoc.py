@@ -9,10 +9,12 @@ import time
 import uuid
 from pathlib import Path
 
+import _bus_helpers
 import _can_peer
 import can
 import numpy as np
 import pytest
+from _sim_clock import SimTime
 from cryptography.hazmat.primitives import cmac
 from cryptography.hazmat.primitives.ciphers import algorithms
 from test_can import _closed_loop, _lockstep_threaded
@@ -218,7 +220,8 @@ def test_every_rejection_on_a_secured_port(key):
     k = cb.load_secoc_key(key)
     cfg = scfg(key)
     pol = FramePolicy(run_id=7, max_seq_jump=100, max_abs_q=10.0)
-    port = cb.open_controller(cfg, 2, stale_ns=300_000_000, policy=pol)
+    clock = SimTime()
+    port = cb.open_controller(cfg, 2, stale_ns=300_000_000, policy=pol, now=clock.read)
     inj = Sender(cfg.channel)
     out = StateMsg(2)
     c = port.counters
@@ -281,8 +284,8 @@ def test_every_rejection_on_a_secured_port(key):
         inj.send(inj.frame("state", k, 9, flags=PLANT_STOPPING))
         assert port.poll_state(out) and out.flags == PLANT_STOPPING and out.seq == 9
         assert c.accepted == 4 and c.resyncs == 0
-        # the stamp is the sender's send time (the freshness value) on this host's monotonic clock
-        assert abs(out.stamp_ns - time.monotonic_ns()) < 200_000_000
+        # the stamp is the sender's send time (its freshness value) on the port's monotonic clock, within stale_ns
+        assert clock.now - 300_000_000 <= out.stamp_ns <= clock.now
     finally:
         inj.close()
         port.close()
@@ -316,13 +319,17 @@ def test_secured_peer_restart_is_taken_after_the_silence(key):
     """A sender restarted with the same key: new freshness values, seq from 0; re-anchored on two agreeing frames."""
     k = cb.load_secoc_key(key)
     cfg = scfg(key, resync_ms=50.0)
-    port = cb.open_controller(cfg, 2, policy=FramePolicy(run_id=7))
+    clock = SimTime()  # the port's monotonic clock (the freshness values stay on the real wall clock)
+    port = cb.open_controller(cfg, 2, policy=FramePolicy(run_id=7), now=clock.read)
     inj = Sender(cfg.channel)
     out = StateMsg(2)
     try:
         inj.send(inj.frame("state", k, 5000))
         assert port.poll_state(out) and out.seq == 5000
-        time.sleep(0.06)
+        clock.work(50 * 10**6)  # exactly resync_ms: not yet a silence
+        inj.send(inj.frame("state", k, 0), inj.frame("state", k, 1))
+        assert not port.poll_state(out) and port.counters.rejected["out_of_order"] == 2
+        clock.work(1)
         inj.send(inj.frame("state", k, 0))
         assert not port.poll_state(out)
         inj.send(inj.frame("state", k, 1))
@@ -338,13 +345,7 @@ def test_secured_peer_restart_is_taken_after_the_silence(key):
 # ---------------------------------------------------------------------------------------------
 
 
-@pytest.fixture
-def netns():
-    try:
-        with _can_peer.private_netns() as name:
-            yield name
-    except _can_peer.NetnsUnavailableError as e:
-        pytest.skip(str(e))
+netns = _bus_helpers.netns  # the fixture
 
 
 def test_secured_run_across_processes_with_a_third_party(netns, key):

@@ -17,7 +17,8 @@ from _hostnet import free_port
 
 from rt_ctrl.config import load_config
 from rt_link.base import CTRL_STOPPING, PLANT_STOPPING, CmdMsg, StateMsg
-from rt_link.zenoh_bus import ZenohConfig, open_controller, open_plant, open_router, open_session
+from rt_link.zenoh_bus import ZenohPlantPort, open_controller, open_plant, open_router, open_session
+from rt_link.zenoh_config import ZenohConfig
 
 PEER = str(Path(__file__).with_name("_zenoh_peer.py"))
 N = 2
@@ -146,7 +147,31 @@ def test_garbage_from_a_third_process_is_counted_and_ignored(endpoint: str) -> N
         assert got["seq_gaps"] == 0 and got["repeated"] == 0
 
 
-def test_poll_cost_and_wait_timeout(endpoint: str) -> None:
+def test_poll_wait_timeout_and_stamps(endpoint: str) -> None:
+    cfg = ZenohConfig(listen=[endpoint])
+    with open_controller(cfg, N) as ctrl, ZenohPlantPort(cfg, N, now=lambda: 123_456_789) as plant:
+        assert plant.wait_matching(5.0)
+        state, out = StateMsg(N), StateMsg(N)
+        assert not ctrl.poll_state(out)
+        for i in range(300):  # one at a time (a ring of 16 would drop a burst)
+            state.seq = i
+            plant.send_state(state)
+            assert not ctrl.wait_state(out, 5.0) or out.seq == i
+        # every frame arrived or is counted as lost (DROP congestion control may lose a few under load)
+        c = ctrl.counters
+        assert c.accepted + c.seq_gaps == 300 and c.accepted > 250 and c.total_rejected() == 0
+        assert state.stamp_ns == out.stamp_ns == 123_456_789  # stamped at send with the port's clock
+        for timeout in (0.02, 0.0, -1.0, float("nan")):
+            assert not ctrl.wait_state(out, timeout)
+        plant.stamp_on_send = False
+        state.seq, state.stamp_ns = 300, 12345
+        plant.send_state(state)
+        assert ctrl.wait_state(out, 5.0) and out.seq == 300 and out.stamp_ns == 12345
+
+
+@pytest.mark.perf
+def test_poll_cost_and_wait_timeout_timing(endpoint: str) -> None:
+    """Host timing (python -m pytest -m perf): the cost of a poll and how long a wait that times out takes."""
     cfg = ZenohConfig(listen=[endpoint])
     with open_controller(cfg, N) as ctrl, open_plant(cfg, N) as plant:
         assert plant.wait_matching(5.0)
@@ -172,32 +197,17 @@ def test_poll_cost_and_wait_timeout(endpoint: str) -> None:
         assert len(one) > 250
         one_us = np.median(one) / 1e3
         print(f"poll_state: empty {empty_us:.2f} us; one frame waiting, after 2 ms idle: {one_us:.2f} us (median)")
-        assert ctrl.wait_state(out, 1.0) or out.seq == 299
-        # every frame arrived or is counted as lost (DROP congestion control may lose a few under load)
-        c = ctrl.counters
-        assert out.seq == 299 and c.accepted + c.seq_gaps == 300 and c.accepted > 250
         for timeout in (0.02, 0.1):
             t0 = time.monotonic()
             assert not ctrl.wait_state(out, timeout)
             took = time.monotonic() - t0
             assert timeout <= took < timeout + 0.5
-        assert not ctrl.wait_state(out, 0.0)
-        state.seq = 300
-        plant.send_state(state)
-        assert ctrl.wait_state(out, 2.0) and out.seq == 300
-        assert abs(out.stamp_ns - time.monotonic_ns()) < 10**9  # stamped at send
-        plant.stamp_on_send = False
-        state.seq, state.stamp_ns = 301, 12345
-        plant.send_state(state)
-        assert ctrl.wait_state(out, 2.0) and out.seq == 301 and out.stamp_ns == 12345
 
 
 def test_matching_waits_for_the_other_side(endpoint: str) -> None:
     cfg = ZenohConfig(listen=[endpoint])
     with open_controller(cfg, N) as ctrl:
-        t0 = time.monotonic()
         assert not ctrl.wait_matching(0.1)
-        assert time.monotonic() - t0 >= 0.1
         with open_plant(cfg, N) as plant:
             assert plant.wait_matching(5.0)
             assert ctrl.wait_matching(5.0)
@@ -210,11 +220,9 @@ def test_close_while_another_thread_waits(endpoint: str) -> None:
     th = threading.Thread(target=lambda: result.append(ctrl.wait_state(StateMsg(N), 10.0)))
     th.start()
     time.sleep(0.1)
-    t0 = time.monotonic()
     ctrl.close()
-    th.join(5.0)
-    assert not th.is_alive() and result == [False]
-    assert time.monotonic() - t0 < 2.0
+    th.join(5.0)  # far less than the wait's 10 s: close() ended it
+    assert not th.is_alive() and result == [False] and ctrl.closed
     ctrl.close()  # twice is fine
     assert not ctrl.poll_state(StateMsg(N)) and not ctrl.wait_state(StateMsg(N), 0.1)
 

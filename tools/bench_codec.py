@@ -2,8 +2,9 @@
 
 For n = 2 and n = 7 joints: state and command frames, encoded into the codec's buffer and fed
 through `Receiver.feed` (the path every port takes), each timed as the mean over --frames
-frames, best of --repeat rounds (gc off). Also a rejected frame (one flipped bit: "corrupt")
-and, with the policy API, an implausible one (a value beyond the default bounds).
+frames, best of --repeat rounds (gc off): without and with the age rule (`feed_aged`: stale_ns
+set, the receiver reads CLOCK_MONOTONIC per frame). Also a rejected frame (one flipped bit:
+"corrupt") and, with the policy API, an implausible one (a value beyond the default bounds).
 
     python tools/bench_codec.py [--frames N] [--repeat R] [--json]
 """
@@ -64,10 +65,13 @@ def bench(n: int, k: int, repeat: int) -> dict[str, float]:
             for _ in range(m):
                 tx.encode(msg)
 
-        def feed(m: int, frames: list[bytes] = frames, out: Any = out, codec_cls: Any = codec_cls) -> None:
-            rx = Receiver(codec_cls(n), FrameChecker(n, None))
+        def feed(m: int, frames: list[bytes] = frames, out: Any = out, codec_cls: Any = codec_cls,
+                 stale_ns: int | None = None) -> None:
+            rx = Receiver(codec_cls(n), FrameChecker(n, stale_ns))
             for i in range(m):
                 rx.feed(frames[i], out)
+            if rx.counters.accepted != m:
+                raise RuntimeError(f"bench_codec: {m - rx.counters.accepted} of {m} sound frames refused")
 
         def reject(m: int, out: Any = out, codec_cls: Any = codec_cls, bad_b: bytes = bad_b) -> None:
             rx = Receiver(codec_cls(n), FrameChecker(n, None))
@@ -76,6 +80,7 @@ def bench(n: int, k: int, repeat: int) -> dict[str, float]:
 
         res[f"{name}_encode_us"] = _best(enc, k, repeat)
         res[f"{name}_feed_us"] = _best(feed, k, repeat)
+        res[f"{name}_feed_aged_us"] = _best(partial(feed, stale_ns=10**10), k, repeat)  # + the age rule
         res[f"{name}_reject_corrupt_us"] = _best(reject, k, repeat)
         if _has_policy():
             res[f"{name}_reject_implausible_us"] = _best(partial(reject, bad_b=huge), k, repeat)
