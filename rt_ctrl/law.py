@@ -4,8 +4,8 @@ PD on s (`pd`) and computed torque with the nominal model (`ctc`).
 Each equation of the paper is one function named after its symbol, its number in a comment
 (docs/controllers.md has the table and says where the paper needs care): `sliding_error` (16),
 `envelope.omega` (18), `shift.psi` (7)/(10), `xi_of` (19)/(12), `eps_of_xi` (22), `L_of` (25),
-`u_of` (26)/(28). Each law is one function of one joint (`nfppc_window`, `nfppc_ed`, `pd_u`,
-`ctc_u`); `step_kernel` runs the `Law` of the controller (rt_ctrl.kinds) on every joint, then the
+`u_of` (26)/(28). Each law is one function of one joint (`ppc_u` with `nfppc_window`, `nfppc_ed`,
+`pd_u`, `ctc_u`); `step_kernel` runs the `Law` of the controller (rt_ctrl.kinds) on every joint, then the
 safety layer. The step allocates nothing.
 
 A controller's numbers live in three float64 blocks, their rows named by the IntEnums below:
@@ -223,6 +223,19 @@ def knee(gamma: float, guess: float) -> float:
 
 
 @njit(cache=True, nogil=True)
+def ppc_u(k: float, p: float, s: float, w: float) -> tuple[float, float, float, bool]:
+    """The barrier law of tppc (ψ = 1) and of the literal nfppc on one joint: return (ξ, ε, u, singular).
+
+    Singular when |ξ| >= 1 (or ξ is NaN): ε and u are then NaN, and the safety layer takes over.
+    """
+    xi = xi_of(p, s, w)  # (19), (12)
+    if not (abs(xi) < 1.0):
+        return xi, math.nan, math.nan, True
+    eps = eps_of_xi(xi)  # (22)
+    return xi, eps, u_of(k, p, L_of(xi, w), eps), False  # (25), (28)
+
+
+@njit(cache=True, nogil=True)
 def nfppc_window(t: float, s: float, w: float, tau: float, t_s: float, S: np.ndarray, i: int) -> int:
     """The literal NF-PPC's shift window on joint i; return Event bits.
 
@@ -331,15 +344,13 @@ def step_kernel(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: 
         e, de, s = sliding_error(q[i], dq[i], q_d[i], dq_d[i], P[Param.LAMBDA, i])  # (16)
         w, dw = omega(t, P[Param.OMEGA0, i], P[Param.OMEGA_TF, i], P[Param.T_F, i])  # (18)
         p, dp = 1.0, 0.0
-        if law == Law.TPPC or law == Law.NFPPC:
-            if law == Law.NFPPC:
-                ev |= nfppc_window(t, s, w, P[Param.TAU, i], P[Param.T_S, i], S, i)
-                if S[Mem.T1, i] != -math.inf:
-                    p, dp = psi(t, S[Mem.T1, i], P[Param.T_S, i])  # (7), (10)
-            xi = xi_of(p, s, w)  # (19), (12)
-            sing = not (abs(xi) < 1.0)  # |ξ| >= 1, or NaN
-            eps = math.nan if sing else eps_of_xi(xi)  # (22)
-            u = math.nan if sing else u_of(k, p, L_of(xi, w), eps)  # (25), (28)
+        if law == Law.TPPC:
+            xi, eps, u, sing = ppc_u(k, p, s, w)
+        elif law == Law.NFPPC:
+            ev |= nfppc_window(t, s, w, P[Param.TAU, i], P[Param.T_S, i], S, i)
+            if S[Mem.T1, i] != -math.inf:
+                p, dp = psi(t, S[Mem.T1, i], P[Param.T_S, i])  # (7), (10)
+            xi, eps, u, sing = ppc_u(k, p, s, w)
         elif law == Law.NFPPC_ED:
             p, xi, eps, u, beyond = nfppc_ed(k, s, w, P[Param.MARGIN, i], P[Param.GAIN_MAX, i], S, i)
             shift = flag_edge(S[Sig.SHIFTING, i], beyond, Event.SHIFT_START, Event.SHIFT_END)
