@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pytest
 from _hostnet import free_port
 
 from rt_ctrl.config import load_config
@@ -53,9 +54,8 @@ def test_lockstep_over_zenoh_is_bit_identical_to_in_process(tmp_path: Path):
     def bus_only(kind: str) -> bool:
         return kind in ("bus_counters", "loop_summary") or kind.startswith("plant_")
 
-    assert [(e["tick"], e["kind"], e["joint"]) for e in la.events] == \
-           [(e["tick"], e["kind"], e["joint"]) for e in lb.events if not bus_only(e["kind"])]
-    assert {"bus_counters", "loop_summary"} <= {e["kind"] for e in lb.events}
+    assert la.events == [e for e in lb.events if not bus_only(e.kind)]  # the same records, field by field
+    assert {"bus_counters", "loop_summary"} <= {e.kind for e in lb.events}
     assert la.wall_start_ns is not None and lb.wall_start_ns is not None  # both record when they started
 
 
@@ -116,12 +116,13 @@ def test_short_realtime_run_end_to_end(tmp_path: Path):
     assert tick[-1] < 2000  # ends at run.ticks (the last ticks may have been skipped)
     # the wall-clock time of tick 0 (the loop started inside the command's run)
     assert log.wall_start_ns is not None and before < log.wall_start_ns < after
-    assert "clock" not in {e["kind"] for e in log.events}
-    assert all(e["t"] == e["tick"] * (1 / 1000.0) for e in log.events), log.events
+    assert "clock" not in {e.kind for e in log.events}
+    assert all(e.t == e.tick * (1 / 1000.0) for e in log.events), log.events
 
 
-def test_plant_killed_controller_faults_with_one_line(tmp_path: Path):
-    out = tmp_path / "kill.mcap"
+def _kill_the_plant_mid_run(out: Path) -> tuple[int, str, float]:
+    """`rt-ctrl run` whose plant is killed (SIGKILL) 2 s into the run: (exit status, stderr, s from the kill to
+    the controller's exit)."""
     p = subprocess.Popen(rtctrl("run", "--duration", "60", "--out", str(out), *bus_args(free_port()),
                                 "--set", "safety.state_timeout_ms=50"),
                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
@@ -136,18 +137,28 @@ def test_plant_killed_controller_faults_with_one_line(tmp_path: Path):
         time.sleep(2.0)  # running
         t_kill = time.monotonic()
         os.kill(plant, signal.SIGKILL)
-        rc = p.wait(timeout=20)
-        took = time.monotonic() - t_kill
-        err = p.stderr.read()
+        rc = p.wait(timeout=60)
+        return rc, p.stderr.read(), time.monotonic() - t_kill
     finally:
         if p.poll() is None:
             p.kill()
+            p.wait()
+
+
+def test_plant_killed_controller_faults_with_one_line(tmp_path: Path):
+    rc, err, _ = _kill_the_plant_mid_run(tmp_path / "kill.mcap")
     assert rc == 1, err
     lines = [ln for ln in err.splitlines() if ln.startswith("rt-ctrl: fault:")]
     assert len(lines) == 1 and "plant state timeout" in lines[0], err
-    assert took < 10
-    log = read_log(out)
-    assert any(e["kind"] == "fault" for e in log.events)
+    faults = [e for e in read_log(tmp_path / "kill.mcap").events if e.kind == "fault"]
+    assert any(f.cause == "state_timeout" for f in faults), faults
+
+
+@pytest.mark.perf
+def test_plant_killed_the_controller_ends_within_seconds(tmp_path: Path):
+    rc, err, took = _kill_the_plant_mid_run(tmp_path / "kill.mcap")
+    assert rc == 1, err
+    assert took < 10  # a 50 ms state timeout, then the teardown (the plant's end, the recorder, the audit)
 
 
 def test_controller_killed_plant_holds_safe_torque():
@@ -200,11 +211,9 @@ def test_a_stale_or_lagging_state_is_used_at_its_own_time() -> None:
     assert state_time(0, 100, 100, dt) == 0.0
 
 
-# -- one frame cannot stop or crash the controller; a bus error is a fault --------------------------------
+# -- one frame cannot stop or crash the controller; a bus error is a fault (all on simulated time) -------
 
-import threading  # noqa: E402
-
-import pytest  # noqa: E402
+from _sim_clock import SimTime, rate_clock  # noqa: E402
 
 from rt_ctrl.node import NodeError, one_line, run_lockstep, run_realtime, wait_first_state  # noqa: E402
 from rt_link.base import (  # noqa: E402
@@ -220,42 +229,51 @@ from rt_link.base import (  # noqa: E402
 from rt_link.codec import U64_MAX, CmdCodec, StateCodec  # noqa: E402
 from rt_link.inproc import InprocControllerPort, inproc_pair  # noqa: E402
 from rt_link.rt import StopFlag  # noqa: E402
+from telemetry import events  # noqa: E402
 
 N = 2
-RT_SETS = ["safety.state_timeout_ms=1000", "safety.command_timeout_ms=1000"]  # outcomes, not timing
+RT_SETS = ["safety.state_timeout_ms=1000", "safety.command_timeout_ms=1000"]
 
 
-def _run(duration: float = 0.3):
-    return build(load_config("paper-case1", RT_SETS, duration=duration))
+def _run(duration: float = 0.3, sets: tuple[str, ...] = ()):
+    return build(load_config("paper-case1", [*RT_SETS, *sets], duration=duration))
 
 
-class ScriptedPlant(threading.Thread):
-    """A plant on a real in-process port that follows the reference exactly, one state per period (1 kHz)."""
+def _realtime(run, port, sim: SimTime):
+    """run_realtime with no ring, on the real RateClock over simulated time (every wait returns at once)."""
+    return run_realtime(run, port, None, stop=StopFlag(), clock=rate_clock(run.cfg.rate_hz, sim))
+
+
+class SyncPlant:
+    """A plant on a real in-process port that follows the reference exactly: state k on the k-th call."""
 
     def __init__(self, port, ref) -> None:
-        super().__init__(daemon=True)
-        self.port, self.ref, self.halt = port, ref, threading.Event()
+        self.port, self.ref, self.st, self.k = port, ref, StateMsg(N), 0
 
-    def run(self) -> None:
-        st, k, t0 = StateMsg(N), 0, time.monotonic()
-        while not self.halt.is_set():
-            st.q[:], st.dq[:] = self.ref.at(k * 1e-3)
-            st.seq, st.t = k, k * 1e-3
-            self.port.send_state(st)
-            k += 1
-            time.sleep(max(0.0, t0 + k * 1e-3 - time.monotonic()))
+    def send(self) -> None:
+        st = self.st
+        st.q[:], st.dq[:] = self.ref.at(self.k * 1e-3)
+        st.seq, st.t = self.k, self.k * 1e-3
+        self.port.send_state(st)
+        self.k += 1
 
 
 class HostilePort(InprocControllerPort):
-    """The real in-process controller port; at chosen polls a forged frame goes through its receiver
-    (the codec and the sequence rules) before the slot is polled, as if a third process had sent it
-    just then (deterministic: the plant's next state cannot overwrite it first)."""
+    """The real in-process controller port, its plant answering each wait and poll with its next state; at
+    chosen polls a forged frame goes through the port's receiver (the codec and the sequence rules) before
+    the slot is polled, as if a third process had sent it just then."""
 
-    def __init__(self, pair_args, forge) -> None:
-        super().__init__(*pair_args)
-        self.forge, self.polls = forge, 0
+    def __init__(self, forge, stale_ns: int | None, pol: FramePolicy, sim: SimTime, ref) -> None:
+        real, pport = inproc_pair(N, pol, stale_ns, now=lambda: sim.now)
+        super().__init__(N, real._tx, real._end.slot, stale_ns, pol, lambda: sim.now)
+        self.forge, self.polls, self.plant = forge, 0, SyncPlant(pport, ref)
+
+    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+        self.plant.send()
+        return super().wait_state(out, timeout_s)
 
     def poll_state(self, out: StateMsg) -> bool:
+        self.plant.send()
         self.polls += 1
         frame = self.forge(self.polls, self._end.rx.checker.last_seq)
         if frame is not None and self._end.rx.feed(frame, out):
@@ -265,14 +283,13 @@ class HostilePort(InprocControllerPort):
 
 def test_forged_and_hostile_states_neither_stop_nor_crash_the_real_time_loop():
     pol = FramePolicy(run_id=77)
-    run, plant_run = _run(0.4), _run(0.4)
-    ctrl_real, pport = inproc_pair(N, pol, stale_ns=10**9)
+    sim = SimTime()
     theirs = StateCodec(N, FramePolicy(run_id=78))
     ours = StateCodec(N, pol)
 
     def frame(codec, seq, flags=PLANT_STOPPING, q=0.0, stamp=None):
         s = StateMsg(N)
-        s.seq, s.flags, s.q[:], s.stamp_ns = seq, flags, q, time.monotonic_ns() if stamp is None else stamp
+        s.seq, s.flags, s.q[:], s.stamp_ns = seq, flags, q, sim.now if stamp is None else stamp
         return bytes(codec.encode(s))
 
     plan = {  # poll -> forged frame (given the controller's last accepted seq)
@@ -286,58 +303,51 @@ def test_forged_and_hostile_states_neither_stop_nor_crash_the_real_time_loop():
         120: lambda last: frame(ours, last + 1)[:-1] + bytes(16 * 2**20),  # 16 MB: short
         130: lambda last: b"\xff" * 64,  # garbage: foreign
     }
-    port = HostilePort((N, ctrl_real._tx, ctrl_real._end.slot, 10**9, pol),
-                       lambda k, last: plan[k](last) if k in plan else None)
-    plant = ScriptedPlant(pport, plant_run.ref)
-    plant.start()
-    try:
-        rep = run_realtime(run, port, None, stop=StopFlag())
-    finally:
-        plant.halt.set()
-        plant.join(5.0)
+    run = _run(0.4)
+    port = HostilePort(lambda k, last: plan[k](last) if k in plan else None, 10**9, pol, sim, _run(0.4).ref)
+    rep = _realtime(run, port, sim)
     assert rep.exit_reason == "duration reached" and not rep.fault, (rep.exit_reason, rep.fault)
+    assert rep.ticks == 400 and rep.no_new_state == 0 and rep.overruns == 0  # one fresh state per tick
     c = port.counters
     assert c.foreign == 3 and c.accepted > 100
     for kind in ("seq_jump", "out_of_order", "implausible", "stale", "short"):
         want = 2 if kind == "seq_jump" else 1
         assert c.rejected[kind] == want, (kind, c.as_dict())
-    counted = [e["detail"] for e in rep.events if e["kind"] == "bus_counters"][0]
-    assert "seq_jump=2" in counted and "implausible=1" in counted and "foreign=3" in counted
+    counted = [e for e in rep.events if isinstance(e, events.BusCounters)][0]
+    assert counted.seq_jump == 2 and counted.implausible == 1 and counted.foreign == 3 and counted.side == "controller"
+    assert counted.counters() == {k: v for k, v in c.as_dict().items() if k in counted.counters()}
     assert np.isfinite(rep.state_age_ns).all() and rep.state_age_ns.max() < 10**9
 
 
 def test_only_a_stopping_state_that_passes_every_check_stops_the_loop():
     pol = FramePolicy(run_id=77)
-    run, plant_run = _run(1.0), _run(1.0)
-    ctrl_real, pport = inproc_pair(N, pol)
+    sim = SimTime()
     ours = StateCodec(N, pol)
 
     def forge(k: int, last: int) -> bytes | None:
         if k != 50:
             return None
         s = StateMsg(N)
-        s.seq, s.flags, s.stamp_ns = last + 1, PLANT_STOPPING, time.monotonic_ns()
+        s.seq, s.flags, s.stamp_ns = last + 1, PLANT_STOPPING, sim.now
         return bytes(ours.encode(s))
 
-    port = HostilePort((N, ctrl_real._tx, ctrl_real._end.slot, None, pol), forge)
-    plant = ScriptedPlant(pport, plant_run.ref)
-    plant.start()
-    try:
-        rep = run_realtime(run, port, None, stop=StopFlag())
-    finally:
-        plant.halt.set()
-        plant.join(5.0)
+    port = HostilePort(forge, None, pol, sim, _run(1.0).ref)
+    rep = _realtime(_run(1.0), port, sim)
     assert rep.exit_reason == "plant stopped" and "the plant stopped" in rep.fault  # early: a fault (exit 1)
     assert port.polls == 50 and port.counters.total_rejected() == 0
+    fault = [e for e in rep.events if isinstance(e, events.Fault)]
+    assert len(fault) == 1 and fault[0].cause == events.CAUSE_PLANT_STOPPED and fault[0].message == rep.fault
+    assert fault[0].tick == 49 and fault[0].t == 49 * 1e-3
 
 
 class ScriptPort(ControllerPort):
     """A controller port that decodes each state with the real codec alone, without the sequence rules:
     whatever the codec can decode reaches the loop (seq and stamp up to 2**64 - 1). Each command is
-    encoded by the real command codec and decoded back. `fail` = (method, call number) raises there."""
+    encoded by the real command codec and decoded back. `fail` = (method, call number) raises there;
+    from poll `dead_at` on no new state comes. States are stamped on `sim`'s time."""
 
-    def __init__(self, ref, hostile=None, fail=None) -> None:
-        self.ref, self.hostile, self.fail = ref, hostile or {}, fail
+    def __init__(self, ref, sim: SimTime, hostile=None, fail=None, dead_at: int | None = None) -> None:
+        self.ref, self.sim, self.hostile, self.fail, self.dead_at = ref, sim, hostile or {}, fail, dead_at
         self.tx, self.rx, self.cmd_tx, self.cmd_rx = StateCodec(N), StateCodec(N), CmdCodec(N), CmdCodec(N)
         self.counters = Counters()
         self.calls = {"poll_state": 0, "send_cmd": 0, "wait_state": 0}
@@ -352,10 +362,11 @@ class ScriptPort(ControllerPort):
     def _state(self, out: StateMsg) -> bool:
         s = StateMsg(N)
         s.q[:], s.dq[:] = self.ref.at(self.k * 1e-3)
-        s.seq, s.t, s.stamp_ns = self.k, self.k * 1e-3, time.monotonic_ns()
+        s.seq, s.t, s.stamp_ns = self.k, self.k * 1e-3, self.sim.now
         for name, value in self.hostile.get(self.calls["poll_state"], {}).items():
             setattr(s, name, value)
         self.k += 1
+        self.counters.accepted += 1
         assert self.rx.decode_into(bytes(self.tx.encode(s)), out) is None
         return True
 
@@ -365,6 +376,8 @@ class ScriptPort(ControllerPort):
 
     def poll_state(self, out: StateMsg) -> bool:
         self._maybe_fail("poll_state")
+        if self.dead_at is not None and self.calls["poll_state"] >= self.dead_at:
+            return False
         return self._state(out)
 
     def send_cmd(self, cmd: CmdMsg) -> None:
@@ -377,10 +390,11 @@ class ScriptPort(ControllerPort):
 def test_any_decoded_state_is_answered_and_the_loop_runs_on():
     hostile = {40: {"seq": U64_MAX}, 41: {"stamp_ns": U64_MAX}, 42: {"stamp_ns": 0}, 43: {"seq": 2**63},
                44: {"cmd_seq": U64_MAX, "t": 1e300}}
+    sim = SimTime()
     run = _run(0.2)
-    port = ScriptPort(_run(0.2).ref, hostile)
-    t_start = time.monotonic_ns()
-    rep = run_realtime(run, port, None, stop=StopFlag())
+    port = ScriptPort(_run(0.2).ref, sim, hostile)
+    t_start = sim.now
+    rep = _realtime(run, port, sim)
     assert rep.exit_reason == "duration reached" and not rep.fault and rep.bus_errors == 0
     answered = [c.state_seq for c in port.sent]
     assert U64_MAX in answered and 2**63 in answered  # cmd.state_seq = st.seq went out unchanged
@@ -395,27 +409,70 @@ def test_any_decoded_state_is_answered_and_the_loop_runs_on():
 
 @pytest.mark.parametrize("what", ["poll_state", "send_cmd"])
 def test_a_bus_error_in_the_loop_is_a_fault_with_one_line_and_the_safe_torque(what: str):
+    sim = SimTime()
     run = _run(0.3)
-    port = ScriptPort(_run(0.3).ref, fail=(what, 60))
-    rep = run_realtime(run, port, None, stop=StopFlag())
+    port = ScriptPort(_run(0.3).ref, sim, fail=(what, 60))
+    rep = _realtime(run, port, sim)
     assert rep.fault.startswith(f"bus error in {what} at t = ") and "\n" not in rep.fault
     assert "OSError: link down: the adapter went away" in rep.fault
-    faults = [e for e in rep.events if e["kind"] == "fault"]
-    assert len(faults) == 1 and faults[0]["detail"] == rep.fault
-    summary = [e["detail"] for e in rep.events if e["kind"] == "loop_summary"][0]
+    faults = [e for e in rep.events if e.kind == "fault"]
+    assert len(faults) == 1 and faults[0].message == rep.fault and faults[0].cause == events.CAUSE_BUS
+    summary = [e for e in rep.events if isinstance(e, events.LoopSummary)][0]
+    assert summary.ticks == rep.ticks and summary.bus_errors == rep.bus_errors
     if what == "poll_state":  # the safe stop still went out
         assert rep.bus_errors == 1 and "safe torque commanded" in rep.fault
         last = port.sent[-1]
         assert last.flags == CTRL_FAULT | CTRL_STOPPING
         assert np.array_equal(last.tau, np.array(run.cfg.safety.safe_torque, float) * np.ones(N))
-        assert "bus_errors=1" in summary
     else:  # the send that failed and the safe stop after it
-        assert rep.bus_errors == 2 and "could not be sent" in rep.fault and "bus_errors=2" in summary
+        assert rep.bus_errors == 2 and "could not be sent" in rep.fault
         assert all(not c.flags & CTRL_STOPPING for c in port.sent)
 
 
+def test_the_state_timeout_trips_after_the_timeout_and_as_many_quiet_ticks_on_simulated_time():
+    sim = SimTime()
+    run = _run(1.0, ("safety.state_timeout_ms=50",))
+    port = ScriptPort(_run(1.0).ref, sim, dead_at=101)  # polls 1..100 bring states, then none
+    rep = _realtime(run, port, sim)
+    # the last new state at tick 99; 51 quiet ticks later (51 ms > 50 ms, and >= 50 ticks) the fault, at tick 150
+    assert rep.fault.startswith("plant state timeout: no new state for 51.0 ms (limit 50 ms) at t = 0.150 s"), \
+        rep.fault
+    assert rep.ticks == 150 and rep.no_new_state == 51
+    fault = [e for e in rep.events if isinstance(e, events.Fault)]
+    assert len(fault) == 1 and fault[0].cause == events.CAUSE_STATE_TIMEOUT and fault[0].tick == 150
+    last = port.sent[-1]  # the safe torque went out, with the stop flag
+    assert last.flags == CTRL_FAULT | CTRL_STOPPING
+    assert np.array_equal(last.tau, np.array(run.cfg.safety.safe_torque, float) * np.ones(N))
+
+
+class PausingPort(ScriptPort):
+    """At poll `at` the whole host pauses for `pause_ns` (the simulated clock jumps; the state is the last one)."""
+
+    def __init__(self, ref, sim: SimTime, at: int, pause_ns: int) -> None:
+        super().__init__(ref, sim)
+        self.at, self.pause_ns = at, pause_ns
+
+    def poll_state(self, out: StateMsg) -> bool:
+        if self.calls["poll_state"] + 1 == self.at:
+            self.calls["poll_state"] += 1
+            self.sim.now += self.pause_ns
+            return False
+        return super().poll_state(out)
+
+
+def test_a_pause_of_the_whole_host_is_an_overrun_not_a_state_timeout():
+    sim = SimTime()
+    run = _run(2.0, ("safety.state_timeout_ms=50",))
+    port = PausingPort(_run(2.0).ref, sim, at=100, pause_ns=500_000_000)  # 0.5 s: ten timeouts of wall time
+    rep = _realtime(run, port, sim)
+    assert not rep.fault and rep.exit_reason == "duration reached"
+    assert rep.overruns == 1 and rep.skipped == 500 and rep.no_new_state == 1
+    over = [e for e in rep.events if isinstance(e, events.Overrun)]
+    assert len(over) == 1 and over[0].skipped_total == 500 and over[0].skipped_to == over[0].tick + 501
+
+
 def test_a_bus_error_while_waiting_for_the_first_state_is_one_line():
-    port = ScriptPort(_run(0.1).ref, fail=("wait_state", 1))
+    port = ScriptPort(_run(0.1).ref, SimTime(), fail=("wait_state", 1))
     with pytest.raises(NodeError) as ei:
         wait_first_state(port, StateMsg(N), 1.0, StopFlag())
     assert "\n" not in str(ei.value)
@@ -423,19 +480,31 @@ def test_a_bus_error_while_waiting_for_the_first_state_is_one_line():
     assert one_line(ValueError("a\n  b"), 5) == "Valu…"
 
 
-def test_a_bus_error_in_lock_step_is_a_fault():
-    class LockStepPort(ScriptPort):
-        def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
-            self._maybe_fail("wait_state")
-            self.k = len(self.sent)  # state k answers command k - 1
-            return self._state(out)
+class LockStepPort(ScriptPort):
+    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+        self._maybe_fail("wait_state")
+        self.k = len(self.sent)  # state k answers command k - 1
+        return self._state(out)
 
+
+def test_a_bus_error_in_lock_step_is_a_fault():
     run = _run(0.1)
-    port = LockStepPort(_run(0.1).ref, fail=("send_cmd", 30))
+    port = LockStepPort(_run(0.1).ref, SimTime(), fail=("send_cmd", 30))
     rep, rows = run_lockstep(run, port, None, stop=StopFlag())
     assert rep.fault.startswith("bus error in send_cmd") and rep.exit_reason == rep.fault
     assert rep.ticks == 29 and len(rows) == 29 and rep.bus_errors == 2
-    assert [e["kind"] for e in rep.events].count("fault") == 1
+    faults = [e for e in rep.events if isinstance(e, events.Fault)]
+    assert len(faults) == 1 and faults[0].cause == events.CAUSE_BUS and faults[0].tick == 29
+
+
+def test_lock_step_answers_every_state_and_ends_with_its_summary_records():
+    run = _run(0.1)
+    port = LockStepPort(_run(0.1).ref, SimTime())
+    rep, rows = run_lockstep(run, port, None, stop=StopFlag())
+    assert rep.exit_reason == "done" and rep.ticks == 100 and port.sent[-1].flags == CTRL_STOPPING
+    assert np.array_equal(rows["tick"], np.arange(100)) and [c.seq for c in port.sent] == list(range(101))
+    kinds = [e.kind for e in rep.events]
+    assert kinds[-2:] == ["bus_counters", "loop_summary"] and rep.events[-1].ticks == 100
 
 
 def test_lock_step_says_when_the_plant_only_repeats_its_state():
@@ -445,12 +514,13 @@ def test_lock_step_says_when_the_plant_only_repeats_its_state():
                 self.calls["wait_state"] += 1
                 return self._state(out)
             self.counters.rejected["repeated"] += 1  # what the checker counts when the plant re-sends state k
-            time.sleep(timeout_s)
+            self.sim.now += int(timeout_s * 1e9)  # the wait's whole timeout passes
             return False
 
-    run = _run(0.1)
-    port = RepeatingPort(_run(0.1).ref)
-    rep, _ = run_lockstep(run, port, None, resend_ms=10.0, idle_timeout_s=0.2, stop=StopFlag())
+    sim = SimTime()
+    port = RepeatingPort(_run(0.1).ref, sim)
+    rep, _ = run_lockstep(_run(0.1), port, None, resend_ms=10.0, idle_timeout_s=0.2, stop=StopFlag(),
+                          now=lambda: sim.now)
     assert rep.fault.startswith("no new state from the plant for 0.2 s at tick 1 (lock-step)")
     assert "frames rejected so far: repeated=" in rep.fault and "has not accepted our command" in rep.fault
-    assert rep.resends > 0 and rep.ticks == 1
+    assert rep.resends == 20 and rep.ticks == 1  # a re-send per 10 ms of silence up to 0.2 s, then the fault
