@@ -70,7 +70,7 @@ sink = McapSink(sys.argv[1], cfg.n, cfg.to_toml(), metadata={"controller": cfg.c
                                                            "source": cfg.source, "mode": "sim"})
 mark("MCAP open")
 for ev in res.events:
-    sink.write_event(ev["t"], ev["kind"], ev["joint"], ev["detail"], ev["tick"])
+    sink.write_event(ev)
 rows = res.rows
 for i in range(0, len(rows), int(sys.argv[3])):
     sink.write_rows(rows[i:i + int(sys.argv[3])])

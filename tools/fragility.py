@@ -128,9 +128,9 @@ class Brancher:
             p._k = 0
         self.snap = snapshot(self.run)
         self.nominal_fault = self.run.ctrl.fault
-        faults = [e for e in res.events + last.events if e["kind"] in ("singularity", "divergence")]
-        self.nominal_fault_t = faults[0]["t"] if faults else None
-        self.nominal_why = (faults[0]["kind"] if faults else "")
+        faults = [e for e in res.events + last.events if e.kind in ("singularity", "divergence")]
+        self.nominal_fault_t = faults[0].t if faults else None
+        self.nominal_why = (faults[0].kind if faults else "")
 
     def branch(self, shape: str, width: float, amplitude: float, ticks: int | None = None,
                early_stop: bool = True) -> tuple[np.ndarray, bool, str]:

@@ -54,17 +54,17 @@ def run_case(case: str, kind: str, logdir: Path) -> tuple[plots.Series, dict[str
         "case": case, "controller": kind, "log": path.name, "ticks": len(log.rows), "wall_s": round(wall, 3),
         "omega0": cfg.controller.omega0, "envelope_held": env["held"], "max_s_over_omega": env["max_ratio_s"],
         "max_abs_xi": env["max_ratio"], "first_singularity_t": sing[0]["t"] if sing else None,
-        "fault": any(e["kind"] == "fault" for e in log.events),
-        "shift_windows": sum(e["kind"] == "shift_start" for e in log.events),  # events: rows merge re-opened ones
+        "fault": any(e.kind == "fault" for e in log.events),
+        "shift_windows": sum(e.kind == "shift_start" for e in log.events),  # events: rows merge re-opened ones
         "max_abs_e_after_tf": trk["max_abs_e_after_tf"], "rms_e_after_tf": trk["rms_e_after_tf"],
         "max_abs_tau": [float(np.nanmax(np.abs(log.rows["tau"][:, i]))) for i in range(cfg.n)],
         "nan_torques": int((~np.isfinite(log.rows["tau"])).sum()),
     }
-    faults = [e for e in log.events if e["kind"] == "fault"]
-    res["fault_t"] = faults[0]["t"] if faults else None
-    res["fault_reason"] = faults[0]["detail"].split(":")[0] if faults else None
-    div = [e for e in log.events if e["kind"] == "divergence"]
-    res["divergence_detail"] = div[0]["detail"] if div else None
+    faults = [e for e in log.events if e.kind == "fault"]
+    res["fault_t"] = faults[0].t if faults else None
+    res["fault_reason"] = faults[0].cause if faults else None
+    div = [e for e in log.events if e.kind == "divergence"]
+    res["divergence_detail"] = div[0].detail if div else None
     res["gain_max"] = cfg.controller.gain_max
     res["margin"] = getattr(cfg.controller, "margin", None)
     res["k"], res["omega_tf"] = cfg.controller.k[0], cfg.controller.omega_tf[0]
@@ -101,9 +101,9 @@ def figures(case: str, series: list[plots.Series], out: Path) -> list[Path]:
         figs.append(plots.grid(series, n, f"Fig. 4 — transformed error ε, {tag}", "ε", plots.draw_eps,
                                out / "fig4_eps_case1.png"))
         lit = [s for s in series if s.label == "nfppc"]
-        div = [e for e in lit[0].events if e["kind"] == "divergence"]
-        wd = (f" (the divergence watchdog had latched\nthe safe torque at t = {div[0]['t']:.3f} s, "
-              f"joint {div[0]['joint']}: {div[0]['detail'].split(' for ')[0].replace('reason=', '')})"
+        div = [e for e in lit[0].events if e.kind == "divergence"]
+        wd = (f" (the divergence watchdog had latched\nthe safe torque at t = {div[0].t:.3f} s, "
+              f"joint {div[0].joint}: {div[0].detail.split(' for ')[0].replace('reason=', '')})"
               if div else "")
         figs.append(plots.mechanism(lit[0], 0, (0.0, 2.0), "Literal NF-PPC, case 1, joint 0: the window "
                                     "opens and ψ → 0 takes the torque with it;\n|s| leaves ω and keeps growing "

@@ -81,7 +81,7 @@ def evaluate(kind: str, sets: list[str]) -> dict[str, Any]:
         res = simulate(run)
         rows = res.rows
         assert rows is not None
-        kinds = {e["kind"] for e in res.events}
+        kinds = {e.kind for e in res.events}
         env = metrics.envelope(rows)
         sing = bool(metrics.singularities(rows))
         div = "divergence" in kinds or "plant_nonfinite" in kinds
