@@ -77,6 +77,7 @@ for _p in (str(ROOT), str(ROOT / "tools")):
 from _hostnet import NetnsUnavailableError, free_port, private_netns  # noqa: E402, F401 - NetnsUnavailableError for callers
 
 from rt_link.base import REJECT_KINDS  # noqa: E402
+from rt_link.rt import RateClock  # noqa: E402
 
 M32, M64 = 2**32 - 1, 2**64 - 1
 MARK = 0xA77C  # the low 16 mantissa bits of every value a forged state or command carries
@@ -564,6 +565,26 @@ def _on_term(signum: int, _frame: Any) -> None:
     _Stop.flag = True
 
 
+def _start(paced: bool) -> RateClock | None:
+    """SIGTERM ends the attack; a paced class's clock: one round per millisecond on absolute deadlines (a late
+    round skips the deadlines it missed, no burst)."""
+    signal.signal(signal.SIGTERM, _on_term)
+    if not paced:
+        return None
+    clock = RateClock(1000.0, spin_ns=0)
+    clock.start()
+    return clock
+
+
+def _next_round(pace: RateClock | None, idle: bool) -> None:
+    """Until the next round: a paced class to its next deadline; another one pauses 1 ms when it has nothing to send."""
+    if pace is not None:
+        pace.wait()
+        pace.advance()
+    elif idle:
+        time.sleep(0.001)
+
+
 def run_zenoh_attacker(a: argparse.Namespace) -> dict[str, Any]:
     """Dial the controller's listener (peer, client or both) and send the class's frames until SIGTERM."""
     import zenoh
@@ -617,10 +638,9 @@ def run_zenoh_attacker(a: argparse.Namespace) -> dict[str, Any]:
                     if f is not None:
                         sniff.take(f, now)
 
-    signal.signal(signal.SIGTERM, _on_term)
     t_first = None
     rounds = 0
-    tick = time.monotonic()
+    pace = _start(attack.paced)
     while not _Stop.flag:
         connect()
         if rounds % 50 == 0:
@@ -650,15 +670,7 @@ def run_zenoh_attacker(a: argparse.Namespace) -> dict[str, Any]:
                     if t_first is None:
                         t_first = time.time()
             rounds += 1
-        if attack.paced:
-            tick += 0.001
-            delay = tick - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                tick = time.monotonic()
-        elif not pubs or (attack.sniff and not sniff.going()):
-            time.sleep(0.001)
+        _next_round(pace, not pubs or (attack.sniff and not sniff.going()))
     for s in sessions.values():
         with contextlib.suppress(Exception):
             s.close()
@@ -786,10 +798,9 @@ def run_can_attacker(a: argparse.Namespace) -> dict[str, Any]:
         else:
             datagram(b"\xc1" * int(rng.integers(1, 64)))  # not a python-can frame (0xc1 is never msgpack)
 
-    signal.signal(signal.SIGTERM, _on_term)
     t_first = None
     rounds = 0
-    tick = time.monotonic()
+    pace = _start(attack.paced)
     while not _Stop.flag:
         drain()
         now = time.monotonic_ns()
@@ -812,15 +823,7 @@ def run_can_attacker(a: argparse.Namespace) -> dict[str, Any]:
             if t_first is None and (sum(sent.values())):
                 t_first = time.time()
             rounds += 1
-        if attack.paced:
-            tick += 0.001
-            delay = tick - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
-            else:
-                tick = time.monotonic()
-        elif attack.sniff and not sniff.going():
-            time.sleep(0.001)
+        _next_round(pace, attack.sniff and not sniff.going())
     with contextlib.suppress(Exception):
         bus.shutdown()
     raw_sock.close()

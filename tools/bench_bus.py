@@ -40,6 +40,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -105,57 +106,89 @@ def echo(pport: Any, stop: threading.Event | None = None, idle_s: float = 10.0) 
     return answered
 
 
-def round_trips(cport: Any, count: int, rate: float, warm: int, first_timeout_s: float = 15.0) -> dict[str, Any]:
-    """count timed round trips (after warm untimed ones), one per 1/rate s; lost = no answer in 100 ms."""
-    from rt_link.base import CTRL_STOPPING, CmdMsg, StateMsg
+class RoundTrip:
+    """One command and the state answering it (state.cmd_seq = its seq), timed at the controller with
+    CLOCK_MONOTONIC; one sequence of commands for every port it is used on."""
 
-    cmd, st = CmdMsg(N), StateMsg(N)
-    seq = 0
+    def __init__(self) -> None:
+        from rt_link.base import CmdMsg, StateMsg
 
-    def one(timeout_s: float) -> int:
-        nonlocal seq
-        seq += 1
+        self.cmd, self.st = CmdMsg(N), StateMsg(N)
+        self.seq = 0
+
+    def __call__(self, port: Any, timeout_s: float) -> int:
+        """ns from send_cmd to the answering state; -1 if none came within timeout_s."""
+        cmd, st = self.cmd, self.st
+        self.seq = seq = self.seq + 1
         cmd.seq, cmd.state_seq, cmd.t, cmd.flags = seq, seq, seq * 1e-3, 0
         cmd.tau[:] = (seq % 1000) * 0.01
         t0 = time.monotonic_ns()
-        cport.send_cmd(cmd)
+        port.send_cmd(cmd)
         end = time.monotonic() + timeout_s
         while True:
             left = end - time.monotonic()
-            if left <= 0 or not cport.wait_state(st, left):
+            if left <= 0 or not port.wait_state(st, left):
                 return -1
             if st.cmd_seq == seq:
                 return time.monotonic_ns() - t0
 
-    # until the other side answers (subscriptions and routes take a moment)
-    end = time.monotonic() + first_timeout_s
-    while one(0.1) < 0:
-        if time.monotonic() > end:
-            raise RuntimeError(f"no answer from the plant echo within {first_timeout_s:g} s")
+    def first(self, port: Any, what: str, timeout_s: float = 15.0) -> None:
+        """Until the other side answers (subscriptions and routes take a moment); RuntimeError after timeout_s."""
+        end = time.monotonic() + timeout_s
+        while self(port, 0.1) < 0:
+            if time.monotonic() > end:
+                raise RuntimeError(f"no answer from the {what} within {timeout_s:g} s")
+
+    def stop(self, ports: list[Any]) -> None:
+        """CTRL_STOPPING to each port, three times 10 ms apart (the echoes end)."""
+        from rt_link.base import CTRL_STOPPING
+
+        self.cmd.flags = CTRL_STOPPING
+        for _ in range(3):
+            for port in ports:
+                self.seq += 1
+                self.cmd.seq = self.seq
+                port.send_cmd(self.cmd)
+            time.sleep(0.01)
+
+
+def paced(rounds: int, rate: float) -> Iterator[int]:
+    """range(rounds), one item per 1/rate s on absolute deadlines (rt_link.rt.RateClock, no spin: a late
+    round skips the deadlines it missed, no burst)."""
+    from rt_link.rt import RateClock
+
+    clock = RateClock(rate, spin_ns=0)
+    clock.start()
+    for i in range(rounds):
+        yield i
+        clock.wait()
+        clock.advance()
+
+
+def serve_echo(pport: Any) -> int:
+    """A child's echo: say it is ready, answer until CTRL_STOPPING (or 10 s idle), close the port; exit status 0."""
+    print(json.dumps({"ready": True}), flush=True)
+    with pport:
+        echo(pport)
+    return 0
+
+
+def round_trips(cport: Any, count: int, rate: float, warm: int, first_timeout_s: float = 15.0) -> dict[str, Any]:
+    """count timed round trips (after warm untimed ones), one per 1/rate s; lost = no answer in 100 ms."""
+    one = RoundTrip()
+    one.first(cport, "plant echo", first_timeout_s)
     lat = np.zeros(count, np.int64)
     lost = bad = 0
-    period = 1.0 / rate
-    nxt = time.perf_counter()
     j = 0
-    for i in range(warm + count):
-        nxt += period
-        r = one(0.1)
+    for i in paced(warm + count, rate):
+        r = one(cport, 0.1)
         if i >= warm:
             if r < 0:
                 lost += 1
             else:
                 lat[j] = r
                 j += 1
-        left = nxt - time.perf_counter()
-        if left > 0:
-            time.sleep(left)
-        else:
-            nxt = time.perf_counter()
-    cmd.flags = CTRL_STOPPING
-    cmd.seq = seq = seq + 1
-    for _ in range(3):
-        cport.send_cmd(cmd)
-        time.sleep(0.01)
+    one.stop([cport])
     lat = lat[:j]
     if np.any(lat <= 0):
         bad = int(np.count_nonzero(lat <= 0))
@@ -217,23 +250,35 @@ def _rtt_zenoh(cfg: Any, spec: str, count: int, rate: float, warm: int) -> dict[
     from rt_link import zenoh_bus as zb
 
     cport = zb.open_controller(cfg, N)
-    p = subprocess.Popen([sys.executable, __file__, "--child", "echo-zenoh", spec],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with echo_child(cport, "zenoh", "echo-zenoh", spec):
+        cport.wait_matching(10.0)
+        r = round_trips(cport, count, rate, warm)
+    r["endpoint"] = cfg.link_endpoints("controller")[0][0]
+    return r
+
+
+def _reap(p: subprocess.Popen) -> None:
+    try:
+        p.wait(5)
+    except subprocess.TimeoutExpired:
+        p.kill()
+        p.wait()
+
+
+@contextlib.contextmanager
+def echo_child(cport: Any, what: str, *child: str) -> Iterator[None]:
+    """The plant echo in a child process (this file with --child CHILD) while the block runs against cport;
+    afterwards cport is closed and the child waited for (killed after 5 s)."""
+    p = subprocess.Popen([sys.executable, __file__, "--child", *child], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
     try:
         assert p.stdout is not None
         if not p.stdout.readline():
-            raise RuntimeError(f"zenoh echo died: {p.stderr.read() if p.stderr else ''}")
-        cport.wait_matching(10.0)
-        r = round_trips(cport, count, rate, warm)
-        r["endpoint"] = cfg.link_endpoints("controller")[0][0]
-        return r
+            raise RuntimeError(f"{what} echo died: {p.stderr.read() if p.stderr else ''}")
+        yield
     finally:
         cport.close()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
+        _reap(p)
 
 
 def child_echo_zenoh(spec: str) -> int:
@@ -242,13 +287,7 @@ def child_echo_zenoh(spec: str) -> int:
 
     ep, creds, acl = json.loads(spec)
     files = load_credentials(Path(creds)).for_role("plant") if creds else {}
-    pport = zb.open_plant(zb.ZenohConfig(listen=[ep], **files, overrides={} if acl else dict(NO_ACL)), N)
-    print(json.dumps({"ready": True}), flush=True)
-    try:
-        echo(pport)
-    finally:
-        pport.close()
-    return 0
+    return serve_echo(zb.open_plant(zb.ZenohConfig(listen=[ep], **files, overrides={} if acl else dict(NO_ACL)), N))
 
 
 def _udp_cfg(fd: bool) -> Any:
@@ -260,13 +299,7 @@ def _udp_cfg(fd: bool) -> Any:
 def child_echo_can_udp(fd: str) -> int:
     from rt_link import can_bus as cb
 
-    pport = cb.open_plant(_udp_cfg(fd == "1"), N)
-    print(json.dumps({"ready": True}), flush=True)
-    try:
-        echo(pport)
-    finally:
-        pport.close()
-    return 0
+    return serve_echo(cb.open_plant(_udp_cfg(fd == "1"), N))
 
 
 def child_rtt_can_udp(spec: str) -> int:
@@ -275,20 +308,8 @@ def child_rtt_can_udp(spec: str) -> int:
 
     s = json.loads(spec)
     cport = cb.open_controller(_udp_cfg(s["fd"]), N)
-    p = subprocess.Popen([sys.executable, __file__, "--child", "echo-can-udp", "1" if s["fd"] else "0"],
-                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        assert p.stdout is not None
-        if not p.stdout.readline():
-            raise RuntimeError(f"CAN echo died: {p.stderr.read() if p.stderr else ''}")
+    with echo_child(cport, "CAN", "echo-can-udp", "1" if s["fd"] else "0"):
         r = round_trips(cport, s["count"], s["rate"], s["warm"])
-    finally:
-        cport.close()
-        try:
-            p.wait(5)
-        except subprocess.TimeoutExpired:
-            p.kill()
-            p.wait()
     print(json.dumps(bench._plain(r)), flush=True)
     return 0
 
@@ -470,7 +491,6 @@ def tls_vs_tcp(count: int, rate: float, warm: int) -> dict[str, Any]:
     (the plants in their own processes) alive at once, one round trip on each in turn, the order rotated
     every round, so that the shared host's noise falls on all three alike."""
     from rt_link import zenoh_bus as zb
-    from rt_link.base import CTRL_STOPPING, CmdMsg, StateMsg
     from rt_link.zenoh_security import make_credentials
 
     links = list(LINKS)
@@ -492,35 +512,14 @@ def tls_vs_tcp(count: int, rate: float, warm: int) -> dict[str, Any]:
                 assert k.stdout is not None
                 if not k.stdout.readline():
                     raise RuntimeError(f"zenoh echo died: {k.stderr.read() if k.stderr else ''}")
-            cmd, st = CmdMsg(N), StateMsg(N)
-            seq = 0
-
-            def one(port: Any, timeout_s: float) -> int:
-                nonlocal seq
-                seq += 1
-                cmd.seq, cmd.state_seq, cmd.t, cmd.flags = seq, seq, seq * 1e-3, 0
-                cmd.tau[:] = (seq % 1000) * 0.01
-                t0 = time.monotonic_ns()
-                port.send_cmd(cmd)
-                end = time.monotonic() + timeout_s
-                while True:
-                    left = end - time.monotonic()
-                    if left <= 0 or not port.wait_state(st, left):
-                        return -1
-                    if st.cmd_seq == seq:
-                        return time.monotonic_ns() - t0
-
+            one = RoundTrip()
             for link in links:  # until each plant answers
-                end = time.monotonic() + 15.0
-                while one(ports[link], 0.1) < 0:
-                    if time.monotonic() > end:
-                        raise RuntimeError(f"no answer from the {link} echo within 15 s")
+                one.first(ports[link], f"{link} echo")
             lat = {link: np.zeros(count, np.int64) for link in links}
             got = dict.fromkeys(links, 0)
             lost = dict.fromkeys(links, 0)
-            period = len(links) / rate  # one round trip per 1/rate s on the whole: each link at rate / 3
-            nxt = time.perf_counter()
-            for i in range(warm + count):
+            # one round trip per 1/rate s on the whole: each link at rate / 3
+            for i in paced(warm + count, rate / len(links)):
                 k = i % len(links)
                 for link in links[k:] + links[:k]:
                     r = one(ports[link], 0.1)
@@ -530,28 +529,12 @@ def tls_vs_tcp(count: int, rate: float, warm: int) -> dict[str, Any]:
                         else:
                             lat[link][got[link]] = r
                             got[link] += 1
-                nxt += period
-                left = nxt - time.perf_counter()
-                if left > 0:
-                    time.sleep(left)
-                else:
-                    nxt = time.perf_counter()
-            cmd.flags = CTRL_STOPPING
-            for _ in range(3):
-                for port in ports.values():
-                    seq += 1
-                    cmd.seq = seq
-                    port.send_cmd(cmd)
-                time.sleep(0.01)
+            one.stop(list(ports.values()))
         finally:
             for port in ports.values():
                 port.close()
             for kid in kids:
-                try:
-                    kid.wait(5)
-                except subprocess.TimeoutExpired:
-                    kid.kill()
-                    kid.wait()
+                _reap(kid)
     out: dict[str, Any] = {"method": "interleaved", "count": count, "rate_hz": rate, "warm": warm, "links": {}}
     for link in links:
         out["links"][link] = {"name": LINKS[link], "rtt_us": pct_us(lat[link][:got[link]]), "lost": lost[link]}
