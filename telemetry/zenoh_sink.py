@@ -26,7 +26,7 @@ import numpy as np
 from rt_link import zenoh_bus
 from telemetry import events, schema
 from telemetry.events import Event
-from telemetry.sinks import FanSink, Sink, SinkSpec
+from telemetry.sinks import FanSink, SinkSpec
 from telemetry.sinks import make as make_sink
 
 
@@ -198,15 +198,13 @@ def _joints(msg: bytes) -> int:
         return 0
 
 
-def record(connect: list[str], robot: str, out: str | None, duration: float | None = None,
-           extra_sinks: list[Callable[[int, str], Sink]] | None = None, wait_s: float = 30.0, log=print,
-           sinks: Sequence[SinkSpec] = ()) -> dict[str, Any]:
+def record(connect: list[str], robot: str, out: str | None, duration: float | None = None, *,
+           sinks: Sequence[SinkSpec] = (), wait_s: float = 30.0, log: Callable[[str], None] = print) -> dict[str, Any]:
     """Subscribe to a run's telemetry and write it to MCAP (and further sinks) until it ends.
 
-    sinks: SinkSpecs built (telemetry.sinks.make) once the first row shows n; extra_sinks:
-    factories f(n_joints, config_toml), likewise. An events.Clock record goes to the sinks'
-    set_wall_start_ns, every other record to write_event. Returns rows, n_joints, ended, and the
-    frames that did not decode (undecodable_rows, undecodable_events).
+    sinks: SinkSpecs built (telemetry.sinks.make) once the first row shows n. An events.Clock
+    record goes to the sinks' set_wall_start_ns, every other record to write_event. Returns rows,
+    n_joints, ended, and the frames that did not decode (undecodable_rows, undecodable_events).
     """
     from rt_link.rt import StopFlag
 
@@ -229,7 +227,6 @@ def record(connect: list[str], robot: str, out: str | None, duration: float | No
                 if n:
                     specs = ([SinkSpec("mcap", {"path": out})] if out else []) + list(sinks)
                     fan.sinks += [make_sink(s, n, toml, meta) for s in specs]
-                    fan.sinks += [f(n, toml) for f in (extra_sinks or [])]
                     first_row = time.monotonic()
                     log(f"rt-ctrl record: receiving {n}-joint telemetry from rt/{robot}/telemetry")
                 else:
