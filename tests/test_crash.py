@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -11,6 +12,7 @@ from pathlib import Path
 
 from _hostnet import free_port
 
+from telemetry.events import ProducerEnd
 from telemetry.mcap_read import read_log
 
 LOOSE = ["--set", "safety.state_timeout_ms=1000", "--set", "safety.command_timeout_ms=1000"]
@@ -54,8 +56,9 @@ def test_sigkill_of_every_process_loses_only_the_tail(tmp_path: Path):
     assert log.truncated
     assert len(log.rows) > 500 and log.rows["t"][-1] > 0.5
     a = cli("audit", str(out), "--json")
-    assert a.returncode in (0, 1), a.stderr
-    assert '"truncated": true' in a.stdout
+    rep = json.loads(a.stdout)
+    assert a.returncode == rep["exit_code"] in (0, 1), a.stderr  # audited (not 2, unreadable), by its verdict
+    assert rep["truncated"] is True and rep["ticks"] == len(log.rows)
     r = cli("replay", str(out), "--rrd", str(tmp_path / "killed.rrd"))
     assert r.returncode == 0, r.stderr
     assert "truncated" in r.stdout and (tmp_path / "killed.rrd").stat().st_size > 0
@@ -79,7 +82,8 @@ def test_sigkill_of_the_controller_the_recorder_closes_the_log(tmp_path: Path):
         subprocess.run(["pkill", "-KILL", "-s", str(p.pid)], capture_output=True)
     log = read_log(out)
     assert not log.truncated
-    kinds = {e["kind"] for e in log.events}
-    assert kinds & {"producer_lost", "producer_stale"}, kinds
-    a = cli("audit", str(out))
+    ends = [e for e in log.events if isinstance(e, ProducerEnd)]  # the recorder's record: producer_lost or _stale
+    assert ends, [e.kind for e in log.events]
+    a = cli("audit", str(out), "--json")
     assert a.returncode == 1, a.stdout + a.stderr  # a lost producer is a fault
+    assert ends[0].kind in {f["kind"] for f in json.loads(a.stdout)["faults"]}

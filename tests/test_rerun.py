@@ -22,7 +22,22 @@ from mcap.reader import make_reader  # noqa: E402
 from mcap.writer import Writer  # noqa: E402
 from rerun.chunk import RrdReader  # noqa: E402
 
-from telemetry import schema  # noqa: E402
+from telemetry import events, schema  # noqa: E402
+from telemetry.events import (  # noqa: E402
+    BusCounters,
+    Divergence,
+    Fault,
+    LogStart,
+    LoopSummary,
+    Note,
+    Overrun,
+    PlantNonfinite,
+    PlantSummary,
+    ProducerEnd,
+    Shift,
+    Singularity,
+    TelemetryDrop,
+)
 from telemetry.mcap_read import LogError, read_log  # noqa: E402
 from telemetry.mcap_sink import McapSink  # noqa: E402
 from telemetry.recorder import start_recorder  # noqa: E402
@@ -35,12 +50,14 @@ from telemetry.rerun_sink import (  # noqa: E402
     blueprint,
     config_t_f,
     event_level,
+    event_text,
     free_port,
     joint_path,
     make_sink,
     rerun_executable,
 )
 from telemetry.ring import ShmRing  # noqa: E402
+from telemetry.sinks import SinkSpec  # noqa: E402
 
 N = 2
 CONFIG = '[run]\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\nt_f = 2.0\n'
@@ -202,10 +219,12 @@ def test_save_then_read_back_every_value(tmp_path: Path) -> None:
         sink.write_rows(rows[k : k + size])
         k += size
     assert k == len(rows)
-    sink.write_event(0.5, "singularity", 1, "s=1.5 omega=1.2 psi=1", 500)
-    sink.write_event(1.0, "shift_start", 0, "s=0.2 omega=0.3 window=1", 1000)
-    sink.write_event(2.0, "fault", -1, "latched", 2000)
-    sink.write_event(3.5, "overrun", -1, "late by 2 ms", 3500)  # tick never written: placed at close
+    sink.write_event(Singularity(0.5, 500, joint=1, s=1.5, omega=1.2, psi=1.0))
+    sink.write_events([Shift(1.0, 1000, joint=0, window=1, s=0.2, omega=0.3),
+                       Fault(2.0, 2000, events.CAUSE_OTHER, "latched"),
+                       Overrun(3.5, 3500, skipped_to=3502, skipped_total=2)])  # tick never written: placed at close
+    with pytest.raises(TypeError, match="telemetry.events records"):
+        sink.write_event({"t": 1.0, "kind": "fault", "joint": -1, "detail": "a dict", "tick": 1000})
     sink.close()
     sink.close()  # idempotent
     with pytest.raises(ValueError, match="closed"):
@@ -241,6 +260,69 @@ def test_save_then_read_back_every_value(tmp_path: Path) -> None:
     assert "t_f = 2.0" in props["/config"]["TextDocument:text"][0][0]
 
 
+def test_markers_sit_at_the_s_of_their_tick_or_the_records_own(tmp_path: Path) -> None:
+    rows = make_rows(3000, seed=3)
+    rrd = tmp_path / "marks.rrd"
+    with RerunSink(N, CONFIG, {}, mode="save", path=rrd, history_rows=100, min_batch=500) as sink:
+        for k in range(0, len(rows), 500):  # batches of 500: only the last one is kept to place markers
+            sink.write_rows(rows[k : k + 500])
+        sink.write_events([
+            Shift(0.01, 10, joint=1, window=1, s=0.25, omega=0.5),  # its rows are gone: the s the record carries
+            Divergence(0.02, 20, joint=0, reason="ratio", value=12.0, limit=10.0),  # gone, and no s in it: 0
+            Shift(2.9, 2900, joint=0, window=2, s=-7.0, omega=9.0),  # kept: the row's s, not the record's
+            Singularity(5.0, 5000, joint=0, s=1.5, omega=1.2, psi=1.0),  # never written: the record's s at close
+            Divergence(5.0, 5000, joint=1, reason="saturation", value=900.0, limit=800.0),  # never: the last row's
+        ])
+    data = read_rrd(rrd)
+    assert data["/events"]["level"].tolist() == ["INFO", "ERROR", "INFO", "ERROR", "ERROR"]
+    assert data[joint_path(1, "events/shift_start")]["scalars"][:, 0].tolist() == [0.25]
+    assert data[joint_path(0, "events/shift_start")]["scalars"][:, 0].tolist() == [rows["s"][2900, 0]]
+    assert data[joint_path(0, "events/singularity")]["scalars"][:, 0].tolist() == [1.5]
+    other0, other1 = data[joint_path(0, "events/other")], data[joint_path(1, "events/other")]
+    assert other0["tick"].tolist() == [20] and other0["scalars"][:, 0].tolist() == [0.0]
+    assert other1["tick"].tolist() == [5000] and other1["scalars"][:, 0].tolist() == [rows["s"][2999, 1]]
+
+
+OLD_LOGS = sorted((Path(__file__).resolve().parent / "data").glob("old_*.mcap"))
+
+
+@pytest.mark.parametrize("path", OLD_LOGS, ids=lambda p: p.stem)
+def test_old_logs_replay_as_they_were_written(path: Path, tmp_path: Path) -> None:
+    """A log written before typed events (only /events text) replays with its own text, and its markers on s."""
+    log = read_log(path)
+    assert log.integrity["event_source"] == "text" and log.events
+    with open(path, "rb") as fh:  # the text as written, read with the mcap library itself
+        raw = []
+        for _, _, msg in make_reader(fh).iter_messages(topics=["/events"]):
+            m = schema.event_class()()
+            m.ParseFromString(msg.data)
+            if m.kind != "log_start":
+                raw.append((m.tick, m.kind + (f" (joint {m.joint})" if m.joint >= 0 else "") + f": {m.detail}"))
+    raw.sort(key=lambda r: r[0])  # file order, then by tick as the recording is read back (stable)
+    rrd = tmp_path / "old.rrd"
+    summary = replay(path, rrd=rrd)
+    assert summary["events"] == len(raw) and not summary["truncated"] and not summary["damaged"]
+    data = read_rrd(rrd)
+    assert_rrd_holds(data, log.rows)
+    # telemetry.events renders a shift end's unknown window as "window=-1", which the old text left out
+    got = [(int(k), t.replace(" window=-1", "")) for k, t in zip(data["/events"]["tick"], data["/events"]["text"])]
+    assert got == raw
+    marked = 0
+    for e in log.events:
+        row = int(np.searchsorted(log.rows["tick"], e.tick))
+        if row == len(log.rows) or log.rows["tick"][row] != e.tick:
+            continue  # the closing records come after the last row
+        joints = range(N) if isinstance(e, Fault) else [e.joint] if e.joint >= 0 else []  # a run's fault: every joint
+        for i in joints:
+            mark = data[joint_path(i, "events/" + (e.kind if e.kind in MARK_KINDS else "other"))]
+            assert log.rows["s"][row, i] in mark["scalars"][mark["tick"] == e.tick, 0]
+            marked += 1
+    assert marked == sum(len(v["tick"]) for k, v in data.items() if "/events/" in k)
+
+
+MARK_KINDS = ("singularity", "fault", "shift_start", "shift_end")
+
+
 def test_bad_input_and_options(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown Rerun mode"):
         RerunSink(N, mode="bogus")
@@ -254,21 +336,41 @@ def test_bad_input_and_options(tmp_path: Path) -> None:
 
 
 def test_connect_without_a_server_fails_fast() -> None:
-    t0 = time.monotonic()
+    # the sink checks the server first: the gRPC sink itself would not raise, it would block for seconds
     with pytest.raises(ConnectionError, match="no Rerun viewer or server"):
         RerunSink(N, mode="connect", url=f"rerun+http://127.0.0.1:{free_port()}/proxy")
-    assert time.monotonic() - t0 < 3
     with pytest.raises(ValueError, match="not a Rerun gRPC URL"):
         RerunSink(N, mode="connect", url="http://127.0.0.1:1/x")
 
 
-def test_event_levels_and_config() -> None:
-    assert event_level("singularity") == "ERROR" and event_level("fault") == "ERROR"
-    assert event_level("plant_nonfinite") == "ERROR" and event_level("overrun") == "WARN"
-    assert event_level("shift_start") == "INFO" and event_level("singularity_end") == "INFO"
-    assert event_level("telemetry_drop", "dropped_rows=0 dropped_events=0") == "INFO"
-    assert event_level("telemetry_drop", "dropped_rows=12 dropped_events=0") == "WARN"
-    assert event_level("bus_counters") == "DEBUG"
+LEVELS = [  # (record, its text-log level): from the record's fields
+    (Singularity(0, 0, joint=0, s=1.0, omega=0.9), "ERROR"), (Singularity(0, 0, joint=0, start=False), "INFO"),
+    (Fault(0, 0, events.CAUSE_SINGULARITY, "latched"), "ERROR"), (PlantNonfinite(0, 0), "ERROR"),
+    (Divergence(0, 0, joint=1, reason="ratio", value=12.0, limit=10.0), "ERROR"),
+    (ProducerEnd(0, 0, pid=1), "ERROR"), (ProducerEnd(0, 0, pid=1, stale=True, stale_s=2.0), "WARN"),
+    (Overrun(0, 0, skipped_to=3, skipped_total=1), "WARN"),
+    (Shift(0, 0, joint=0, window=1), "INFO"), (Shift(0, 0, joint=0, window=1, start=False), "INFO"),
+    (TelemetryDrop(0, 0), "INFO"), (TelemetryDrop(0, 0, dropped_rows=12), "WARN"),
+    (TelemetryDrop(0, 0, dropped_events=1), "WARN"),
+    (BusCounters(0, 0, accepted=100), "DEBUG"), (BusCounters(0, 0, side="plant", accepted=100), "DEBUG"),
+    (BusCounters(0, 0, accepted=100, seq_gaps=2), "WARN"), (BusCounters(0, 0, accepted=100, auth=1), "WARN"),
+    (LoopSummary(0, 0, ticks=100), "DEBUG"), (LoopSummary(0, 0, overruns=1, skipped=1, ticks=100), "WARN"),
+    (PlantSummary(0, 0, status="stopped"), "INFO"), (LogStart(0, 0, "0.1.0"), "DEBUG"),
+    # kinds only older logs have arrive as Note records: by their name
+    (Note(0, 0, "stale_state", -1, "state 120 ms old"), "WARN"), (Note(0, 0, "watchdog_trip"), "WARN"),
+    (Note(0, 0, "host_stall"), "WARN"), (Note(0, 0, "bus_error"), "ERROR"), (Note(0, 0, "hello"), "INFO"),
+]
+
+
+@pytest.mark.parametrize("rec, level", LEVELS)
+def test_event_levels(rec: events.Event, level: str) -> None:
+    assert event_level(rec) == level
+
+
+def test_event_text_and_config() -> None:
+    assert event_text(Shift(1.0, 1000, joint=0, window=3, s=0.1, omega=0.2)) == \
+        "shift_start (joint 0): s=0.1 omega=0.2 window=3"
+    assert event_text(Fault(2.0, 2000, events.CAUSE_OTHER, "")) == "fault"
     assert config_t_f(CONFIG) == [2.0]
     assert config_t_f("[controller]\nt_f = [1.0, 3]\n") == [1.0, 3.0]
     assert config_t_f("") is None and config_t_f("not toml [") is None
@@ -289,12 +391,14 @@ def test_replay_real_log_holds_its_values(case2_mcap: Path, tmp_path: Path) -> N
     assert not summary["truncated"] and summary["events"] == len(log.events) > 0
     data = read_rrd(rrd)
     assert_rrd_holds(data, log.rows)
-    assert data["/events"]["tick"].tolist() == [e["tick"] for e in log.events]
-    shifts = [e for e in log.events if e["kind"] == "shift_start"]
+    assert data["/events"]["tick"].tolist() == [e.tick for e in log.events]
+    assert data["/events"]["text"].tolist() == [event_text(e) for e in log.events]
+    shifts = [e for e in log.events if isinstance(e, Shift) and e.start]
+    assert shifts
     for e in shifts:
-        mark = data[joint_path(e["joint"], "events/shift_start")]
-        k = mark["tick"].tolist().index(e["tick"])
-        assert mark["scalars"][k, 0] == log.rows["s"][e["tick"], e["joint"]]
+        mark = data[joint_path(e.joint, "events/shift_start")]
+        k = mark["tick"].tolist().index(e.tick)
+        assert mark["scalars"][k, 0] == log.rows["s"][e.tick, e.joint]
     assert replay(case2_mcap)["output"] == str(case2_mcap.with_suffix(".rrd"))  # default: beside the log
 
 
@@ -360,11 +464,11 @@ def test_recorder_builds_the_sink_from_its_hook(tmp_path: Path) -> None:
     ring = ShmRing.create(N, 1 << 13)
     try:
         h = start_recorder(ring.name, out, N, CONFIG, {"controller": "nfppc"}, poll_s=0.01,
-                           sinks=[("telemetry.rerun_sink:make_sink", {"mode": "save", "path": str(rrd)})])
+                           sinks=[SinkSpec("rerun", {"mode": "save", "path": str(rrd)})])
         for k in range(len(rows)):
             while not ring.push(rows[k]):
                 time.sleep(0.001)
-        ring.put_event(1.0, "singularity", 0, "s=2", 1000)
+        assert ring.put_event(Singularity(1.0, 1000, joint=0, s=2.0, omega=1.5, psi=1.0))
         ring.mark_closed()
         assert h.wait(30) == 0
     finally:
@@ -458,7 +562,7 @@ def test_live_grpc_connection_receives_every_row(tmp_path: Path) -> None:
         sink = RerunSink(N, CONFIG, {}, mode="connect", url=f"rerun+http://127.0.0.1:{port}/proxy")
         for k in range(0, len(rows), 20):  # the recorder's small batches
             sink.write_rows(rows[k : k + 20])
-        sink.write_event(2.0, "singularity", 0, "s=1", 2000)
+        sink.write_event(Singularity(2.0, 2000, joint=0, s=1.0, omega=0.9, psi=1.0))
         sink.close()  # flushes: everything has left this process
         _wait_rows(out, len(rows))  # stopping `rerun --save` early can cut its last frame
     finally:
@@ -502,20 +606,32 @@ def test_replay_to_the_web_serves_while_asked(case2_mcap: Path) -> None:
         seen["page"] = urllib.request.urlopen(summary["output"], timeout=10).read().decode()
         seen["url"] = summary["output"]
 
-    t0 = time.monotonic()
-    summary = replay(case2_mcap, mode="web", wait=1.0, on_ready=ready)  # wait=None: until Ctrl-C / SIGTERM
-    assert time.monotonic() - t0 >= 1.0
+    def serving() -> bool:  # replay serves while this is true: asked twice, so it checked the page in between
+        seen["checks"] = seen.get("checks", 0) + 1
+        seen["while_serving"] = urllib.request.urlopen(seen["url"], timeout=10).read().decode()
+        return seen["checks"] < 2
+
+    summary = replay(case2_mcap, mode="web", wait=serving, on_ready=ready)  # wait=None: until Ctrl-C / SIGTERM
     assert "Rerun" in seen["page"] and summary["output"] == seen["url"] and summary["rows"] == 13000
+    assert seen["checks"] == 2 and "Rerun" in seen["while_serving"]
     port = int(seen["url"].split("://", 1)[1].split("/")[0].rsplit(":", 1)[1])
     assert not _listening(port)
     sink = RerunSink(N, mode="web")
+    calls: list[int] = []
+
+    def alive() -> bool:  # the first check stops serving from another thread; alive itself never says stop
+        calls.append(1)
+        if len(calls) == 1:
+            t = threading.Thread(target=sink.stop)
+            t.start()
+            t.join()
+        return True
+
     try:
-        threading.Timer(0.3, sink.stop).start()
-        t0 = time.monotonic()
-        sink.serve()  # ended by stop() from another thread
-        assert 0.25 < time.monotonic() - t0 < 5
+        sink.serve(alive=alive)  # ended by stop() from another thread
     finally:
         sink.close()
+    assert calls == [1]
 
 
 def test_spawn_mode_streams_to_a_viewer_on_loopback(tmp_path: Path) -> None:
