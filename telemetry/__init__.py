@@ -1,5 +1,7 @@
-"""Telemetry: record layout, MCAP sink and reader (see docs/telemetry-format.md)."""
+"""Telemetry: row layout, typed event records, the sinks (MCAP, Rerun, Zenoh) and the MCAP reader
+(see docs/telemetry-format.md)."""
 
+from telemetry.events import Event
 from telemetry.mcap_read import LogError, RunLog, read_log
 from telemetry.mcap_sink import EVENTS_TOPIC, TELEMETRY_TOPIC, McapSink
 from telemetry.schema import (
@@ -13,9 +15,11 @@ from telemetry.schema import (
     encode_telemetry,
     row_dtype,
 )
+from telemetry.sinks import Sink, SinkSpec
 
 __all__ = [
     "EVENTS_TOPIC",
+    "Event",
     "FIELDS",
     "FIELD_NAMES",
     "TELEMETRY_TOPIC",
@@ -23,6 +27,8 @@ __all__ = [
     "LogError",
     "McapSink",
     "RunLog",
+    "Sink",
+    "SinkSpec",
     "decode_event",
     "decode_telemetry",
     "empty_rows",
