@@ -5,7 +5,7 @@
 Every event is read from its record's fields (telemetry.events): shift windows from Shift.window,
 overruns from Overrun and LoopSummary, state-timeout faults from Fault.cause, bus counters from
 BusCounters, drops from TelemetryDrop. Kinds that only older logs have ("stall", "host_stall",
-"stale_state", "watchdog", "watchdog_trip") arrive as events.Note records and count as before.
+"stale_state", "watchdog", "watchdog_trip") arrive as Note records and count as before.
 The rules that decide between held and violated are VIOLATION_RULES; the rest is informational.
 The result is JSON-safe (no NaN or inf; joints are 0-based). `telemetry.audit` adds what comes
 from the file (recovery, damage, truncation) and `telemetry.report` renders it as text.
@@ -22,20 +22,7 @@ from typing import Any
 import numpy as np
 
 from telemetry import events, metrics
-from telemetry.events import (
-    BusCounters,
-    Divergence,
-    Event,
-    Fault,
-    LoopSummary,
-    Note,
-    Overrun,
-    PlantNonfinite,
-    ProducerEnd,
-    Shift,
-    Singularity,
-    TelemetryDrop,
-)
+from telemetry.events import Event
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -45,7 +32,7 @@ else:  # pragma: no cover
 # Event kinds that are faults of the run (each one is a violation). `divergence` is the safety
 # watchdog's: the control diverged.
 FAULT_KINDS = events.FAULT_KINDS
-FAULT_RECORDS = (Fault, PlantNonfinite, ProducerEnd, Divergence)
+FAULT_RECORDS = (events.Fault, events.PlantNonfinite, events.ProducerEnd, events.Divergence)
 
 # -- why an envelope violation happened (docs/audit.md, "Loop or control") ------------------
 # A violation interval is the loop's when a loop problem shows within the K periods before its
@@ -337,13 +324,13 @@ _REASONS = {"stall": "host stalls", "late": "missed deadlines", "skipped": "skip
 
 def loop_problem(e: Event) -> str | None:
     """The loop problem an event record says (overrun, producer_stale, state_timeout, stall, stale), or None."""
-    if isinstance(e, Overrun):
+    if isinstance(e, events.Overrun):
         return "overrun"
-    if isinstance(e, ProducerEnd):
+    if isinstance(e, events.ProducerEnd):
         return "producer_stale" if e.stale else None
-    if isinstance(e, Fault):
+    if isinstance(e, events.Fault):
         return "state_timeout" if e.cause == events.CAUSE_STATE_TIMEOUT else None
-    if isinstance(e, Note):  # kinds of older logs
+    if isinstance(e, events.Note):  # kinds of older logs
         if e.name in ("stall", "host_stall"):
             return "stall"
         if e.name == "stale_state":
@@ -448,14 +435,14 @@ def _envelope(rows: np.ndarray, n: int, problems: list[str], evs: Sequence[Event
 
 
 def _singularities(rows: np.ndarray, evs: Sequence[Event], dt: float) -> tuple[list[dict[str, Any]], int]:
-    """Onsets from the rows' singular flag, plus Singularity records at times the rows do not cover."""
+    """Onsets from the rows' singular flag, plus events.Singularity records at times the rows do not cover."""
     out = metrics.singularities(rows) if len(rows) else []
     for d in out:
         d["source"] = "rows"
     t = rows["t"] if len(rows) else np.zeros(0)
     tol = 1.5 * dt if dt > 0 else 1e-9
     for e in evs:
-        if not (isinstance(e, Singularity) and e.start):
+        if not (isinstance(e, events.Singularity) and e.start):
             continue
         k = int(np.searchsorted(t, e.t))
         if not any(0 <= j < len(t) and abs(t[j] - e.t) <= tol for j in (k - 1, k)):
@@ -478,7 +465,7 @@ def _torque(rows: np.ndarray, n: int, problems: list[str]) -> dict[str, Any]:
 def _shift_windows(rows: np.ndarray, evs: Sequence[Event]) -> tuple[list[dict[str, Any]], str]:
     """Windows from Shift records when the log has any (rows cannot separate back-to-back windows), else
     from the rows' `shifting` flag. t_end None: still open at the end."""
-    shifts = [e for e in evs if isinstance(e, Shift)]
+    shifts = [e for e in evs if isinstance(e, events.Shift)]
     if not shifts:
         if len(rows) == 0:
             return [], "none"
@@ -558,8 +545,8 @@ def _loop(rows: np.ndarray, evs: Sequence[Event], info: Mapping[str, str], probl
         "compute_us": _pct(rows["compute_ns"] if measured else none),
         "state_age_us": _pct(rows["state_age_ns"] if measured else none),
     }
-    summ: LoopSummary | None = _last(evs, LoopSummary)
-    overruns = [e for e in evs if isinstance(e, Overrun)]
+    summ: events.LoopSummary | None = _last(evs, events.LoopSummary)
+    overruns = [e for e in evs if isinstance(e, events.Overrun)]
     if summ is not None:
         out.update(source="loop_summary", overruns=summ.overruns, skipped=summ.skipped, stalls=summ.stalls,
                    no_new_state=summ.no_new_state, loop_ticks=summ.ticks)
@@ -581,7 +568,7 @@ def _loop(rows: np.ndarray, evs: Sequence[Event], info: Mapping[str, str], probl
     return out
 
 
-def _counters(c: BusCounters | None) -> dict[str, Any]:
+def _counters(c: events.BusCounters | None) -> dict[str, Any]:
     """One side's counters: totals and every rejection by kind (foreign traffic counted as one)."""
     if c is None:
         return {"present": False, "seq_gaps": None, "crc_errors": None, "accepted": None, "rejected": None,
@@ -594,7 +581,7 @@ def _counters(c: BusCounters | None) -> dict[str, Any]:
 
 def _bus(evs: Sequence[Event], info: Mapping[str, str], warnings: list[str], notes: list[str]) -> dict[str, Any]:
     """The controller's bus counters (BusCounters, side controller) and, under `plant`, the plant's own."""
-    last = {side: next((e for e in reversed(evs) if isinstance(e, BusCounters) and e.side == side), None)
+    last = {side: next((e for e in reversed(evs) if isinstance(e, events.BusCounters) and e.side == side), None)
             for side in BUS_SIDES}
     out: dict[str, Any] = {"kind": info.get("bus", "") or ("" if last["controller"] else "in-process")}
     out.update(_counters(last["controller"]))
@@ -613,7 +600,7 @@ def _bus(evs: Sequence[Event], info: Mapping[str, str], warnings: list[str], not
 
 def _telemetry(meta: Mapping[str, str], evs: Sequence[Event], res: Mapping[str, Any],
                warnings: list[str]) -> dict[str, Any]:
-    drop: TelemetryDrop | None = _last(evs, TelemetryDrop)
+    drop: events.TelemetryDrop | None = _last(evs, events.TelemetryDrop)
 
     def num(key: str) -> int | None:
         if key in meta:
