@@ -1129,9 +1129,9 @@ def read_run(out: Path, stdout: str, stderr: str) -> dict[str, Any]:
         r["read_error"] = str(exc)
         return r
     evs: dict[str, dict[str, Any]] = {}
-    for ev in log.events:
-        if ev["kind"] in ("bus_counters", "plant_bus_counters", "plant_summary", "loop_summary"):
-            evs[ev["kind"]] = parse_detail(ev["detail"])
+    for ev in log.events:  # typed records (telemetry.events): their kind and their /events text
+        if ev.kind in ("bus_counters", "plant_bus_counters", "plant_summary", "loop_summary"):
+            evs[ev.kind] = parse_detail(ev.detail)
     r["ctrl_counters"] = evs.get("bus_counters", {})
     r["plant_counters"] = evs.get("plant_bus_counters", {})
     r["plant_summary"] = evs.get("plant_summary", {})
