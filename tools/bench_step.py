@@ -21,7 +21,6 @@ Targets: p50 <= 2 µs at n = 2, <= 4 µs at n = 7; 0 bytes per step.
 
 from __future__ import annotations
 
-import argparse
 import math
 import sys
 import time
@@ -348,20 +347,12 @@ def report(doc: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+COUNTS = bench.Counts("steps", timed=(100_000, 10_000), alloc=(10_000, 2_000), naive=(20_000, 5_000),
+                      warmup=(5000, 1000), naive_what="law")
+
+
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    bench.add_common_args(ap)
-    ap.add_argument("--steps", type=int, help="timed calls per case (default 100000; --quick 10000)")
-    ap.add_argument("--alloc-steps", type=int, default=10_000, help="calls under tracemalloc (default 10000)")
-    ap.add_argument("--naive-steps", type=int, default=20_000, help="calls of the naive law (default 20000)")
-    a = ap.parse_args(argv)
-    bench.setup(a)
-    steps = a.steps or (10_000 if a.quick else 100_000)
-    alloc = min(a.alloc_steps, 2_000) if a.quick else a.alloc_steps
-    naive = min(a.naive_steps, 5_000) if a.quick else a.naive_steps
-    doc = run(steps, alloc, naive, warmup=1000 if a.quick else 5000)
-    bench.emit(doc, a.json, report(doc))
-    return 0
+    return bench.counted_main(argv, __doc__, run, report, COUNTS)
 
 
 if __name__ == "__main__":
