@@ -433,15 +433,10 @@ def test_missing_file_raises_log_error(tmp_path: Path) -> None:
 
 
 def test_foreign_mcap_raises_log_error(tmp_path: Path) -> None:
+    import damage_corpus  # tools/: its foreign file (JSON poses), here on our topic name
+
     path = tmp_path / "foreign.mcap"
-    with open(path, "wb") as fh:
-        w = Writer(fh)
-        w.start()
-        sid = w.register_schema("pose", "jsonschema", b'{"type": "object"}')
-        cid = w.register_channel("/telemetry", "json", sid)
-        for i in range(10):
-            w.add_message(cid, i, json.dumps({"x": i}).encode(), i, i)
-        w.finish()
+    path.write_bytes(damage_corpus._foreign_mcap("/telemetry"))
     with pytest.raises(LogError, match="not an rt-ctrl log") as err:
         read_log(path)
     assert "/telemetry" in str(err.value)

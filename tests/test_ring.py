@@ -17,10 +17,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from numba import njit
 
 from rt_ctrl.law import N_STATE, S_SHIFT, S_SING
-from rt_ctrl.tap import RowBlock, columns, tap_row
+from rt_ctrl.tap import RowBlock, columns, tap_ring, tap_row  # tap_ring: the fused ring_reserve + tap + ring_commit
 from telemetry import events
 from telemetry.mcap_read import read_log
 from telemetry.recorder import (
@@ -38,9 +37,7 @@ from telemetry.ring import (
     TAIL,
     ShmRing,
     pid_state,
-    ring_commit,
     ring_pid,
-    ring_reserve,
     stale_rings,
 )
 from telemetry.schema import row_dtype
@@ -314,23 +311,12 @@ def test_producer_allocates_nothing() -> None:
         r.close()
 
 
-@njit(cache=True, nogil=True)
-def _tap_ring(H, F, I, cols, t, tick, q, dq, q_d, dq_d, S, tau, lat, comp, age):  # noqa: ANN001, ANN202
-    """A fused reserve + tap + commit kernel, as a numba loop would write it."""
-    r = ring_reserve(H)
-    if r < 0:
-        return False
-    tap_row(F, I, r, cols, t, tick, q, dq, q_d, dq_d, S, tau, lat, comp, age)
-    ring_commit(H)
-    return True
-
-
 def test_numba_kernels_match_python_path() -> None:
     src = Inputs(40)
     a, b = ShmRing.create(N, 32), ShmRing.create(N, 32)
     try:
         for i in range(src.count):
-            ok = _tap_ring(b.H, b.F, b.I, src.cols, src.t[i], i, src.q[i], src.dq[i], src.qd[i], src.dqd[i],
+            ok = tap_ring(b.H, b.F, b.I, src.cols, src.t[i], i, src.q[i], src.dq[i], src.qd[i], src.dqd[i],
                            src.S[i], src.tau[i], int(src.lat[i]), 2 * i, 3 * i)
             assert ok == (i < 32)
             r = a.try_reserve()
