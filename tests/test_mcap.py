@@ -338,7 +338,7 @@ def test_truncated_file_recovers_a_prefix(tmp_path: Path) -> None:
     data = path.read_bytes()
     full = read_log(path)
     assert not full.truncated
-    counts = []
+    counts, n_events = [], []
     cuts = sorted({int(len(data) * f) for f in np.linspace(0.15, 0.98, 23)} | {len(data) - 1})
     for cut in cuts:
         part = tmp_path / f"cut{cut}.mcap"
@@ -348,10 +348,13 @@ def test_truncated_file_recovers_a_prefix(tmp_path: Path) -> None:
         assert log.truncation_detail
         assert log.config_toml == CONFIG
         same_bits(log.rows, rows[: len(log.rows)])
+        assert log.events == full.events[:len(log.events)] and log.undecodable == {}  # typed records, a prefix
         counts.append(len(log.rows))
+        n_events.append(len(log.events))
     assert counts == sorted(counts)
     assert 0 < counts[len(counts) // 2] < len(rows)
     assert counts[-1] == len(rows)  # only the final magic byte missing
+    assert 0 < n_events[len(cuts) // 2] < len(full.events) == 8 and n_events[-1] == 8
 
 
 def test_cut_before_first_chunk_is_an_empty_truncated_log(tmp_path: Path) -> None:
