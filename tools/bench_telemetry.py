@@ -195,6 +195,7 @@ def _synthetic_rows(count: int) -> np.ndarray:
 def recorder_throughput(quick: bool, tmp: Path) -> dict[str, Any]:
     from telemetry.recorder import start_recorder
     from telemetry.ring import HEAD, ShmRing
+    from telemetry.sinks import SinkSpec
 
     count = 50_000 if quick else 200_000
     data = _synthetic_rows(count)
@@ -203,7 +204,7 @@ def recorder_throughput(quick: bool, tmp: Path) -> dict[str, Any]:
         ring = ShmRing.create(N, capacity=count)
         mcap = tmp / f"tp_{label}.mcap"
         rrd = tmp / f"tp_{label}.rrd"
-        sinks = [("telemetry.rerun_sink:make_sink", {"mode": "save", "path": str(rrd)})] if rerun else []
+        sinks = [SinkSpec("rerun", {"mode": "save", "path": str(rrd)})] if rerun else []
         try:
             h = start_recorder(ring.name, mcap, N, "", {"source": "bench_telemetry"}, sinks=sinks, stale_s=None)
             ring.rows[:] = data
