@@ -1029,3 +1029,36 @@ def test_encoders_never_raise_on_any_message_field(mode, kind, seq, t, ack, flag
         tx = cb._Tx(kind, n, mode != "classic", FUZZ_POLICY.run_id, FUZZ_KEY if mode == "secoc" else None)
         msgs = tx.encode(seq, t, ack, flags, vals[:n], vals[n:2 * n] if kind == "state" else None, stamp)
         assert msgs and all(len(m.data) == (8 if mode == "classic" else 64) for m in msgs)
+
+
+def test_the_wire_module_has_no_bus_and_no_io():
+    """rt_link.can_wire (and rt_link.zenoh_config) import neither python-can, zenoh nor socket."""
+    code = ("import sys, rt_link.can_wire, rt_link.zenoh_config; "
+            "print(sorted(m for m in ('can', 'cantools', 'zenoh', 'socket') if m in sys.modules))")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == "[]", (r.stdout, r.stderr)
+
+
+@pytest.mark.parametrize("mode", ["classic", "fd", "secoc"])
+def test_encoder_frames_decode_without_a_bus(mode):
+    """The pure encoder's frames (WireFrame) through the pure decoder: the message, acks and stamps come back."""
+    fd, key = mode != "classic", FUZZ_KEY if mode == "secoc" else None
+    now = [NOW_NS]  # the receiver's CLOCK_MONOTONIC; the sender's CLOCK_REALTIME is WALL_OFF_NS ahead of it
+    tx = cw.Encoder("state", 2, fd, FUZZ_POLICY.run_id, key, clock=lambda: now[0] + WALL_OFF_NS, now=lambda: 7)
+    back = cw.Encoder("cmd", 2, fd, FUZZ_POLICY.run_id, key)
+    rx = cw.Decoder("state", 2, None, fd, 10**9, back, FUZZ_POLICY, key)
+    back.last_seq = 40  # the commands this side sent (the acks below are in their space)
+    st, out = StateMsg(2), StateMsg(2)
+    for seq in range(5):
+        st.seq, st.t, st.cmd_seq, st.flags = 100 + seq, 0.25 * seq, 36 + seq, PLANT_LIMITED
+        st.q[:], st.dq[:] = [0.5, -1.25], [3.0, 0.125 * seq]
+        frames = tx.encode_msg(st)
+        assert all(isinstance(f, cw.WireFrame) and f.is_fd == fd for f in frames) and len(frames) == (1 if fd else 3)
+        got = [rx.feed(f, out, now[0], WALL_OFF_NS) for f in frames]
+        assert got == [False] * (len(frames) - 1) + [True]
+        assert (out.seq, out.t, out.cmd_seq, out.flags) == (st.seq, st.t, st.cmd_seq, st.flags)
+        assert list(out.q) == list(st.q) and list(out.dq) == list(st.dq)  # all exact in every layout
+        # classic: the receive time (no interface timestamp: now); FD: the sender's stamp; SecOC: its freshness
+        assert out.stamp_ns == (7 if mode == "fd" else now[0])
+        now[0] += 1000
+    assert rx.counters.accepted == 5 and rx.counters.total_rejected() == 0
