@@ -30,10 +30,21 @@ import pytest
 from _hostnet import free_port
 from _sim_clock import SimClock
 
-from plant_emulator.node import NO_CONTROLLER, ORPHANED, SIGNALLED, STOPPED, PlantReport, run_paced, write_report
+from plant_emulator.node import (
+    BUS_ERROR,
+    NO_CONTROLLER,
+    ORPHANED,
+    PERIOD_LIMIT,
+    REPORT_FD_ENV,
+    SIGNALLED,
+    STOPPED,
+    PlantReport,
+    main_exit,
+    run_paced,
+    write_report,
+)
 from rt_ctrl.config import load_config
 from rt_ctrl.launch import (
-    FanSink,
     RunScope,
     clean_stale,
     lockstep_over_bus,
@@ -42,12 +53,13 @@ from rt_ctrl.launch import (
     run_configs,
     stale_run_dirs,
 )
-from rt_ctrl.node import counters_detail
-from rt_ctrl.sim import build_plant
+from rt_ctrl.run import build_plant
 from rt_link.base import CTRL_STOPPING, CmdMsg, FramePolicy
 from rt_link.rt import StopFlag
+from telemetry import events
 from telemetry.mcap_read import read_log
-from telemetry.ring import MAGIC, SHM_DIR, W_PRODUCER_PID, ring_name, stale_rings
+from telemetry.ring import MAGIC, SHM_DIR, W_PRODUCER_PID, ShmRing, ring_name, stale_rings
+from telemetry.sinks import FanSink
 
 REPO = Path(__file__).resolve().parents[1]
 DUR = "2"
@@ -118,10 +130,12 @@ def group_members(pgids: set[int]) -> list[int]:
 class Run:
     """One `rt-ctrl run` in its own session (process group = its pid), with its children found by pid."""
 
-    def __init__(self, out: Path, *sets: str, env: dict[str, str] | None = None, preexec=None) -> None:
+    def __init__(self, out: Path, *sets: str, env: dict[str, str] | None = None, preexec=None,
+                 duration: str = DUR) -> None:
         self.out = out
-        self.p = subprocess.Popen(run_args(out, *sets), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                                  start_new_session=True, env=env, preexec_fn=preexec)
+        self.p = subprocess.Popen(run_args(out, *sets, duration=duration), stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True, start_new_session=True, env=env,
+                                  preexec_fn=preexec)
         self.plant = self.recorder = 0
         self.pids: set[int] = {self.p.pid}
         self.output = ""
@@ -201,7 +215,7 @@ def test_kill9_controller_the_plant_follows_and_the_recorder_closes_the_log(tmp_
     assert "plant: controller gone: its process died (parent-death signal)" in r.output, r.output
     log = read_log(r.out)
     assert not log.truncated and len(log.rows) > 100
-    assert "producer_lost" in {e["kind"] for e in log.events}
+    assert "producer_lost" in {e.kind for e in log.events}
 
 
 def test_kill9_plant_is_a_fault_named_in_one_line(tmp_path: Path, runs) -> None:
@@ -214,8 +228,9 @@ def test_kill9_plant_is_a_fault_named_in_one_line(tmp_path: Path, runs) -> None:
     assert "plant state timeout" in lines[0] and "plant process killed by SIGKILL" in lines[0], lines
     log = read_log(r.out)
     assert not log.truncated
-    faults = [e["detail"] for e in log.events if e["kind"] == "fault"]
-    assert any("state timeout" in f for f in faults) and any("SIGKILL" in f for f in faults), faults
+    faults = [e for e in log.events if isinstance(e, events.Fault)]
+    assert any(f.cause == events.CAUSE_STATE_TIMEOUT for f in faults), faults
+    assert any(f.cause == events.CAUSE_PLANT and "SIGKILL" in f.message for f in faults), faults
 
 
 def test_kill9_recorder_the_control_goes_on_and_the_run_fails(tmp_path: Path, runs) -> None:
@@ -244,7 +259,7 @@ def test_kill9_process_group_leaves_what_the_next_start_removes(tmp_path: Path, 
     r.assert_nothing_left()
     assert len(rings) == 1 and len(dirs) == 1, (rings, dirs)  # SIGKILL runs no cleanup
     log = read_log(r.out)  # the recorder saw its producer go and finished the file
-    assert not log.truncated and "producer_lost" in {e["kind"] for e in log.events}
+    assert not log.truncated and "producer_lost" in {e.kind for e in log.events}
     nxt = subprocess.run([sys.executable, "-m", "rt_ctrl.cli", "sim", "--bus", "can", "--duration", "0.05",
                           "--no-log"], capture_output=True, text=True, timeout=HANG_S, env=env)
     assert "Traceback" not in nxt.stderr, nxt.stderr
@@ -274,11 +289,11 @@ def test_sigstop_controller_trips_the_plants_watchdog_a_fault(tmp_path: Path, ru
     assert "seq_jump" not in r.output and "state timeout" not in r.output, r.output
     log = read_log(r.out)
     assert not log.truncated
-    kinds = [e["kind"] for e in log.events]
-    assert "plant_summary" in kinds and any(e["kind"] == "fault" and "plant watchdog" in e["detail"]
-                                            for e in log.events), kinds
-    counters = [e["detail"] for e in log.events if e["kind"] in ("bus_counters", "plant_bus_counters")]
-    assert len(counters) == 2 and not any("seq_jump=" in d for d in counters), counters  # zero kinds left out
+    kinds = [e.kind for e in log.events]
+    assert "plant_summary" in kinds and any(isinstance(e, events.Fault) and e.cause == events.CAUSE_PLANT
+                                            and "plant watchdog" in e.message for e in log.events), kinds
+    counters = [e for e in log.events if isinstance(e, events.BusCounters)]
+    assert sorted(c.side for c in counters) == ["controller", "plant"] and not any(c.seq_jump for c in counters)
 
 
 def test_sigstop_controller_beyond_the_hold_the_plant_leaves_by_itself(tmp_path: Path, runs) -> None:
@@ -306,7 +321,7 @@ def test_sigstop_plant_the_controller_faults_on_the_state_timeout(tmp_path: Path
     r.assert_nothing_left()
     assert "plant state timeout" in r.output, r.output
     log = read_log(r.out)
-    assert not log.truncated and any(e["kind"] == "fault" for e in log.events)
+    assert not log.truncated and any(e.kind == "fault" for e in log.events)
 
 
 def test_sigstop_recorder_loses_nothing(tmp_path: Path, runs) -> None:
@@ -318,10 +333,11 @@ def test_sigstop_recorder_loses_nothing(tmp_path: Path, runs) -> None:
     log = read_log(r.out)
     assert not log.truncated
     ticks = log.rows["tick"]
-    summary = [e for e in log.events if e["kind"] == "loop_summary"][-1]
-    assert len(ticks) == int(summary["detail"].split("ticks=")[1].split()[0])  # every tick the loop ran
-    assert [e["detail"] for e in log.events if e["kind"] == "telemetry_drop"] == ["dropped_rows=0 dropped_events=0"]
-    kinds = {e["kind"] for e in log.events}
+    summary = [e for e in log.events if isinstance(e, events.LoopSummary)][-1]
+    assert len(ticks) == summary.ticks  # every tick the loop ran
+    drops = [e for e in log.events if isinstance(e, events.TelemetryDrop)]
+    assert [(d.dropped_rows, d.dropped_events) for d in drops] == [(0, 0)]
+    kinds = {e.kind for e in log.events}
     assert {"plant_bus_counters", "plant_summary"} <= kinds
 
 
@@ -348,14 +364,18 @@ def test_disk_full_on_a_tiny_tmpfs_is_a_fault_and_the_log_reads_back(tmp_path: P
 
 
 def test_disk_full_by_rlimit_fsize_is_a_fault_and_the_log_reads_back(tmp_path: Path, runs) -> None:
-    # above the ring's shared memory (64 rows and the event queue: 179 kB), well below a 2 s log (about
-    # 350 kB): about 1.1 s of rows, so a busy host that skips ticks still fills it
-    limit = 200_000
+    # 128 kB above the ring's shared memory (64 rows and the event queue), well below an 8 s log (about
+    # 175 kB a second): the log hits it after about 4 s of rows, so a busy host that skips ticks still fills it
+    ring = ShmRing.create(2, capacity=64)
+    try:
+        limit = os.stat(f"{SHM_DIR}/{ring.name}").st_size + 128_000
+    finally:
+        ring.close()
 
     def small_files() -> None:
         resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
 
-    r = Run(tmp_path / "f.mcap", "telemetry.ring_capacity=64", preexec=small_files)
+    r = Run(tmp_path / "f.mcap", "telemetry.ring_capacity=64", preexec=small_files, duration="8")
     runs.append(r)
     assert r.finish() == 1, r.output
     r.assert_nothing_left()
@@ -389,9 +409,6 @@ class _Sim:
         self.states = 0
         self.counters = None
 
-    def mono(self) -> int:
-        return self.now
-
     def send_state(self, st) -> None:
         self.states += 1
         self.k = st.seq
@@ -412,33 +429,34 @@ class _Sim:
 
 def paced(sim: _Sim, **kw) -> PlantReport:
     cfg = load_config("paper-case1", [], duration=1.0)
+    # the real RateClock on simulated time: its now() is also the clock of the watchdog and the timeouts
     return run_paced(build_plant(cfg), sim, 1000.0, 0.7, 50.0, np.zeros(2), lambda rate: SimClock(rate, sim),
-                     max_periods=kw.pop("max_periods", 100_000), log=lambda m: None, stop=StopFlag(),
-                     mono=sim.mono, **kw)
+                     max_periods=kw.pop("max_periods", 100_000), log=lambda m: None, stop=StopFlag(), **kw)
 
 
 def test_plant_leaves_after_the_orphan_hold() -> None:
     rep = paced(_Sim(answer=100), orphan_hold_s=0.2, startup_timeout_s=5.0)
     assert rep.status == ORPHANED and rep.exit_code() == 1
-    assert rep.watchdog_trips == 1 and 200 <= rep.watchdog_periods <= 202
-    assert 340 <= rep.periods <= 360  # 100 answered, the 50 ms timeout, then 0.2 s on the safe torque
+    # exact on simulated time: 100 answered (periods 0-99), the watchdog trips at period 150 (51 ms and 50 quiet
+    # periods after the last command), holds the safe torque for 0.2 s and leaves at period 350
+    assert rep.watchdog_trips == 1 and rep.watchdog_periods == 201 and rep.periods == 350
     assert "held the safe torque for 0.2 s" in rep.exit_reason
 
 
 def test_plant_leaves_when_no_first_command_comes() -> None:
     rep = paced(_Sim(answer=0), orphan_hold_s=0.2, startup_timeout_s=0.5)
     assert rep.status == NO_CONTROLLER and rep.exit_code() == 1 and rep.commands == 0
-    assert 500 <= rep.periods <= 502 and "no command within 0.5 s" in rep.exit_reason
+    assert rep.periods == 500 and "no command within 0.5 s" in rep.exit_reason  # 0.5 s and 500 periods
 
 
 def test_a_host_pause_alone_is_not_a_missing_controller() -> None:
     # 10 s of wall time pass in one period: the timeouts also need as many periods of the loop
     rep = paced(_Sim(answer=0, jump_at=5), startup_timeout_s=0.5)
-    assert rep.status == NO_CONTROLLER and 500 <= rep.periods <= 502
+    assert rep.status == NO_CONTROLLER and rep.periods == 500
     rep = paced(_Sim(answer=100, jump_at=110), orphan_hold_s=0.2)
     assert rep.status == ORPHANED and rep.watchdog_trips == 1
-    assert 148 <= rep.periods - rep.watchdog_periods <= 150  # tripped after 50 quiet periods, not at the jump
-    assert 200 <= rep.watchdog_periods <= 202
+    assert rep.periods - rep.watchdog_periods == 148  # tripped after 50 quiet periods (at 149), not at the jump
+    assert rep.watchdog_periods == 201
 
 
 def test_plant_exit_status_and_its_report_line() -> None:
@@ -454,6 +472,43 @@ def test_plant_exit_status_and_its_report_line() -> None:
     sig = PlantReport(status=SIGNALLED, signum=int(signal.SIGTERM))
     assert sig.exit_code() == 143
     assert PlantReport(status="period_limit").exit_code() == 1
+
+
+@pytest.mark.parametrize("status,signum,code", [
+    (STOPPED, 0, 0), (ORPHANED, 0, 1), (NO_CONTROLLER, 0, 1), (BUS_ERROR, 0, 1), (PERIOD_LIMIT, 0, 1),
+    (SIGNALLED, int(signal.SIGTERM), 143), (SIGNALLED, int(signal.SIGINT), 130), (SIGNALLED, 0, 1), ("", 0, 1),
+])
+def test_main_exit_returns_the_reports_exit_status_and_sends_it_to_the_launcher(
+        status: str, signum: int, code: int, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> None:
+    r, w = os.pipe()
+    monkeypatch.setenv(REPORT_FD_ENV, str(w))
+    rep = PlantReport(status=status, signum=signum, exit_reason="why", periods=7)
+    assert main_exit(rep) == code
+    with os.fdopen(r) as fh:
+        got = json.loads(fh.read())["plant"]
+    assert got["exit_code"] == code and got["status"] == status
+    line = capsys.readouterr().err.strip()
+    assert line.startswith("plant: why; 7 periods") and line.endswith("re-sends" if code == 0 else f"; exit {code}")
+
+
+def test_the_plant_command_exits_128_plus_the_signal() -> None:
+    p = subprocess.Popen([sys.executable, "-m", "rt_ctrl.cli", "plant", "--set", "rt.enabled=false",
+                          "--set", "bus.zenoh.auth=none", "--set", "run.startup_timeout_s=60",
+                          "--set", f'bus.zenoh.listen=["tcp/127.0.0.1:{free_port()}"]'],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stderr is not None
+        for line in p.stderr:  # the command installed its handlers before the node says its set-up
+            if line.startswith("plant rt setup"):
+                break
+        p.send_signal(signal.SIGTERM)
+        err = p.communicate(timeout=HANG_S)[1]
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    assert p.returncode == 143, err
+    assert "plant: stopped by SIGTERM" in err and "; exit 143" in err and "Traceback" not in err
 
 
 # -- how faults are judged ----------------------------------------------------------------------------
@@ -505,7 +560,8 @@ class _Sink:
         if self.err is not None:
             raise OSError(self.err, os.strerror(self.err))
 
-    def write_event(self, *a) -> None:
+    def write_event(self, ev) -> None:
+        assert isinstance(ev, events.Event)
         self.calls += 1
 
     def close(self) -> None:
@@ -521,7 +577,7 @@ def test_fan_sink_a_full_disk_is_a_fault_and_that_sink_is_left_alone() -> None:
     rows = np.zeros(3)
     for _ in range(3):
         fan.write_rows(rows)
-    fan.write_event(0.0, "x")
+    fan.write_event(events.Note(0.0, 0, "x"))
     fan.close()
     assert full.calls == 1 and good.calls == 4 and full.closed and good.closed
     assert len(fan.faults) == 1 and "disk full" in fan.faults[0] and "ENOSPC" in fan.faults[0]
@@ -582,7 +638,7 @@ import os, signal, sys
 from rt_ctrl.launch import RunScope
 made = []
 try:
-    with RunScope(lambda m: None) as s:
+    with RunScope(lambda m: None, signals=True) as s:
         made.append(s.dir)
         print(s.dir, oct(os.stat(s.dir).st_mode & 0o777), os.getpid(), flush=True)
         os.kill(os.getpid(), signal.SIGTERM)  # before any loop: ends like Ctrl-C
@@ -661,8 +717,14 @@ def test_lockstep_over_bus_logs_the_plants_counters_before_the_log_closes(tmp_pa
     # 50 commands and the stop frame (the in-process slot keeps the newest: the stop may overwrite the last)
     assert br.plant_counters["accepted"] in (50, 51) and br.run_id % 2 == 1
     log = read_log(out)
-    ev = {e["kind"]: e["detail"] for e in log.events}
-    assert ev["plant_bus_counters"] == counters_detail(br.plant_counters) and "status=stopped" in ev["plant_summary"]
+    plant = [e for e in log.events if isinstance(e, events.BusCounters) and e.side == "plant"]
+    assert len(plant) == 1 and plant[0].kind == "plant_bus_counters"
+    assert {k: v for k, v in plant[0].counters().items() if k in br.plant_counters} == br.plant_counters
+    summary = [e for e in log.events if isinstance(e, events.PlantSummary)]
+    assert len(summary) == 1 and summary[0].status == "stopped" and summary[0].exit_code == 0
+    assert summary[0].commands == summary[0].periods in (49, 50)  # (as the counters: the stop may overwrite one)
+    loop = [e for e in log.events if isinstance(e, events.LoopSummary)]
+    assert (summary[0].t, summary[0].tick) == (plant[0].t, plant[0].tick) == (loop[0].t, loop[0].tick)  # the end
     assert f"run_id = {br.run_id}" in log.config_toml
     made = {n for n in set(os.listdir(tempfile.gettempdir())) - before if n.startswith(f"rtctrl-{os.getpid()}-")}
     assert made == set()

@@ -14,6 +14,7 @@ import tracemalloc
 
 import numpy as np
 import pytest
+from _sim_clock import SimTime, rate_clock
 
 from plant_emulator.disturbance import Disturbance
 from plant_emulator.node import run_paced
@@ -278,26 +279,6 @@ def test_lockstep_plant_node_has_the_same_timing_and_sensor_as_simulate() -> Non
         assert np.array_equal(br.rows[f], ref[f]), f
 
 
-class _Clock:
-    """A clock that never sleeps: the paced loop's periods back to back."""
-
-    def __init__(self, rate_hz: float) -> None:
-        self.period_ns = int(round(1e9 / rate_hz))
-        self.deadline_ns = 0
-
-    def start(self) -> None:
-        self.deadline_ns = 0
-
-    def wait(self) -> int:
-        return 0
-
-    def sleep_until(self, ns: int) -> int:
-        return 0
-
-    def advance(self) -> None:
-        self.deadline_ns += self.period_ns
-
-
 class _ControllerInTime:
     """A plant port whose controller answers every state before the latch (a perfect bus)."""
 
@@ -336,8 +317,10 @@ def test_sim_with_the_runs_latch_predicts_the_paced_plant_exactly(extra: list[st
     assert cfg.section("plant")["apply_phase"] == 0.0 and cfg.section("rt")["apply_phase"] == 0.7
     run = build(cfg)
     port = _ControllerInTime(run)
+    sim = SimTime()  # the paced loop's periods back to back, on simulated time
     rep = run_paced(build_plant(cfg), port, cfg.rate_hz, float(cfg.section("rt")["apply_phase"]), 1000.0,
-                    np.zeros(2), _Clock, max_periods=1000, log=lambda m: None, stop=StopFlag())
+                    np.zeros(2), lambda rate: rate_clock(rate, sim), max_periods=1000, log=lambda m: None,
+                    stop=StopFlag())
     assert rep.commands == 1000 and rep.late_commands == 0 and rep.watchdog_trips == 0
     sim = simulate(build(load_config("paper-case1", [*extra, "plant.apply_phase=0.7"], duration=1.0))).rows
     q, dq, tau = (np.array([r[j] for r in port.rows]) for j in range(3))
