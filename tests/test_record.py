@@ -54,7 +54,7 @@ def test_record_without_a_run_gives_one_line_and_exit_2():
 
 RECORD = """
 import json, sys
-from telemetry.zenoh_sink import record
+from telemetry.zenoh_record import record
 print(json.dumps(record([sys.argv[1]], "arm", sys.argv[2], wait_s=30, log=lambda m: None)), flush=True)
 """
 
