@@ -117,7 +117,8 @@ class Shift(Event):
 
     @property
     def detail(self) -> str:
-        return f"s={_g(self.s)} omega={_g(self.omega)} window={self.window}"
+        text = f"s={_g(self.s)} omega={_g(self.omega)}"
+        return f"{text} window={self.window}" if self.window >= 0 else text  # an older log's end has none
 
 
 @dataclass(frozen=True, slots=True)
