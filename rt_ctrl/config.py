@@ -22,6 +22,7 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from rt_ctrl import joints
 from rt_ctrl.kinds import KIND_HELP, canonical_kind
 
 PRESET_HELP = {
@@ -252,13 +253,8 @@ def baseline_gains_rule(c: dict[str, Any], n: int, rate_hz: float, gain_max: lis
 
 
 def broadcast(value: Any, n: int, name: str) -> list[float]:
-    """A scalar or list -> a list of n floats (scalars broadcast to all joints)."""
-    vals = value if isinstance(value, list) else [value]
-    if len(vals) == 1:
-        vals = vals * n
-    if len(vals) != n:
-        raise ConfigError(f"config: {name} needs 1 or {n} values (one per joint), got {len(value)}")
-    return [float(v) for v in vals]
+    """A scalar or list -> a list of n floats (scalars broadcast to all joints); ConfigError otherwise."""
+    return joints.broadcast(value, n, f"config: {name}", ConfigError)
 
 
 def _is_num(v: Any) -> bool:
