@@ -25,6 +25,8 @@ from telemetry import events
 from telemetry.events import Event
 
 NO_EVENTS: tuple[Event, ...] = ()
+# the event bits that make records (EV_LIMITED, a torque at its limit, is counted by the law, not logged)
+RECORD_BITS = EV_SINGULAR | EV_SINGULAR_END | EV_SHIFT_START | EV_SHIFT_END | EV_DIVERGENCE | EV_FAULT
 
 
 class RowOut(Protocol):
@@ -124,7 +126,7 @@ class Tick:
             state_age_ns: int = 0) -> Sequence[Event]:
         """The row of this tick (controller time t, s; the state used) and the event records of the tick.
 
-        Returns NO_EVENTS (the same empty tuple) on a tick without event bits.
+        Returns NO_EVENTS (the same empty tuple) on a tick without the event bits of a record.
         """
         b = self.block
         if b is not None:
@@ -136,7 +138,7 @@ class Tick:
             tap_ring(r.H, r.F, r.I, self.cols, t, tick, q, dq, self.q_d, self.dq_d, self.S, self.tau,
                      lateness_ns, compute_ns, state_age_ns)
         flags = self.ctrl.flags
-        return self.tracker.events(t, tick, flags) if flags else NO_EVENTS
+        return self.tracker.events(t, tick, flags) if flags & RECORD_BITS else NO_EVENTS
 
     def take(self) -> np.ndarray:
         """The rows tapped into the block since the last take (a view of the block); the next tap writes row 0."""

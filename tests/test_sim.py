@@ -3,11 +3,13 @@ written by `rt-ctrl sim`, read back with the plain mcap reader."""
 
 from __future__ import annotations
 
+import gc
 import math
 import os
 import shutil
 import subprocess
 import sys
+import tracemalloc
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +21,10 @@ from plant_emulator.plant import Plant
 from rt_ctrl.config import load_config
 from rt_ctrl.envelope import omega
 from rt_ctrl.sim import SimResult, build, simulate
+from rt_ctrl.tap import RowBlock
+from rt_ctrl.tick import NO_EVENTS, Tick
 from telemetry import events, metrics
+from telemetry.ring import ShmRing
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -203,6 +208,41 @@ def test_simulate_is_deterministic() -> None:
     b = simulate(run, stop=2000)
     assert a.rows.tobytes() == b.rows.tobytes()
     assert a.events == b.events
+
+
+@pytest.mark.parametrize("into", ["block", "ring"])
+def test_an_ordinary_tick_allocates_nothing(into: str) -> None:
+    """The one tick of every driver (rt_ctrl.tick.Tick: reference, law, tap, events) on ticks without events."""
+    run = build(load_config("paper-case1", controller="tppc", duration=3.0))
+    rows = simulate(run).rows  # the states of a run without events, replayed into a fresh tick
+    run.ctrl.reset()
+    ring = ShmRing.create(run.cfg.n, capacity=64) if into == "ring" else None
+    try:
+        tick = Tick(run, block=RowBlock(run.cfg.n, 64) if into == "block" else None, ring=ring)
+        Q, DQ = rows["q"], rows["dq"]
+        ts = rows["t"].tolist()
+
+        def ticks(k0: int, k1: int) -> None:
+            for k in range(k0, k1):
+                q, dq = Q[k], DQ[k]
+                tick.law(ts[k], q, dq)
+                assert tick.tap(ts[k], k, q, dq, 1, 2, 3) is NO_EVENTS
+                tick.count = 0  # the block's cursor back to row 0 (a full ring drops and counts the row)
+
+        ticks(0, 200)
+        gc.collect()
+        tracemalloc.start()
+        try:
+            before = tracemalloc.get_traced_memory()[0]
+            ticks(200, 3000)
+            after = tracemalloc.get_traced_memory()[0]
+        finally:
+            tracemalloc.stop()
+    finally:
+        if ring is not None:
+            ring.close()
+    assert after - before < 1024, f"{after - before} bytes over 2800 ticks"
+    assert np.array_equal(tick.tau, rows["tau"][2999])  # the replayed tick computed what the run did
 
 
 # -- the MCAP log written by the CLI ----------------------------------------------------------
