@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import functools
 import ipaddress
 import logging
 import os
@@ -341,6 +342,7 @@ class CanPort(Port):
         self.tx_errors = 0
         self.last_tx_error = ""
         self._drain = range(MAX_DRAIN)
+        self._recv_nowait = functools.partial(self._recv_wait, 0.0)  # type: ignore[method-assign]
         self.bus = open_bus(self.cfg) if bus is None else bus
         self._own_bus = bus is None
 
@@ -365,9 +367,6 @@ class CanPort(Port):
         except can.CanOperationError:  # e.g. udp_multicast: a datagram that is not a python-can frame
             self.counters.bus_errors += 1
             return _BAD
-
-    def _recv_nowait(self) -> can.Message | None | object:
-        return self._recv_wait(0.0)
 
     def _take(self, msg: can.Message | object, out: StateMsg | CmdMsg) -> bool:
         if msg is _BAD:

@@ -58,6 +58,7 @@ RESYNC_NS = 1_000_000_000
 # One accepted frame moves the age baseline down by at most stale_ns // BASE_STEP_DIV.
 BASE_STEP_DIV = 8
 _DBL_MAX = sys.float_info.max
+_NO_GROUP = object()  # a command frame has no second value group
 _NDBL_MAX = -_DBL_MAX
 
 
@@ -161,11 +162,11 @@ class FrameCodec:
 
     # -- encode -------------------------------------------------------------------------------
 
-    def _pack(self, flags: Any, seq: Any, stamp_ns: Any, ref_seq: Any, t: Any, a: Any, b: Any = None) -> bytearray:
+    def _pack(self, flags: Any, seq: Any, stamp_ns: Any, ref_seq: Any, t: Any, a: Any, b: Any = _NO_GROUP) -> bytearray:
         """The frame of one message into the preallocated buffer (a = q or tau, b = dq); never raises."""
         try:
             self._tx_a[...] = a
-            if self.per_joint == 2:
+            if b is not _NO_GROUP:
                 self._tx_b[...] = b
         except Exception:  # noqa: BLE001 - not n float64 values: refuse the payload
             self._poison()
@@ -292,8 +293,10 @@ class StateCodec(FrameCodec):
         return self._pack(msg.flags, msg.seq, msg.stamp_ns, msg.cmd_seq, msg.t, msg.q, msg.dq)
 
     def load(self, out: StateMsg) -> None:
-        out.q[...], out.dq[...] = self._rx_a, self._rx_b
-        out.seq, out.stamp_ns, out.cmd_seq, out.t, out.flags = self.seq, self.stamp_ns, self.ref_seq, self.t, self.flags
+        out.q[...] = self._rx_a
+        out.dq[...] = self._rx_b
+        out.seq, out.stamp_ns = self.seq, self.stamp_ns  # (groups of 2 and 3: no tuple is built)
+        out.cmd_seq, out.t, out.flags = self.ref_seq, self.t, self.flags
 
 
 class CmdCodec(FrameCodec):
