@@ -201,42 +201,25 @@ class _Progress:
         sys.stderr.flush()
 
 
-def _summary(cfg: Config, rows: np.ndarray, events: list[Any], wall: float, out: Path | None, mode: str) -> str:
-    """The run's summary lines from its rows and event records (telemetry.events)."""
-    from telemetry import metrics
+def _summary(cfg: Config, rows: np.ndarray, events: list[Any], wall: float, out: Path | None, mode: str,
+             checked: dict[str, Any] | None = None) -> str:
+    """The run's summary: what ran, the config's notes, the checks' lines (telemetry.report.run_summary), the log.
 
-    env = metrics.envelope(rows)
-    sing = metrics.singularities(rows)
-    windows = metrics.shift_windows(rows)
-    trk = metrics.tracking(rows, cfg.controller.t_f)
-    n = cfg.n
+    `checked`: the audit's report of the run (the checks of its rows and event records); made here when not given.
+    """
+    from telemetry.checks import check_run
+    from telemetry.report import run_summary
+
+    if checked is None:
+        checked = check_run(rows, events, cfg.to_toml())
     sim_t = len(rows) / cfg.rate_hz
-
-    def js(vals: list[float], fmt: str = "{:.5g}") -> str:
-        return " ".join(fmt.format(v) for v in vals)
-
     lines = [
-        f"rt-ctrl {mode}: {cfg.source}, controller {cfg.controller.kind}, {n} joints, "
+        f"rt-ctrl {mode}: {cfg.source}, controller {cfg.controller.kind}, {cfg.n} joints, "
         f"{cfg.rate_hz:g} Hz, {len(rows)} ticks ({sim_t:g} s simulated) in {wall:.2f} s wall "
         f"({sim_t / wall if wall > 0 else float('inf'):.0f}x real time)",
     ]
     lines += [f"  note: {x}" for x in cfg.notes]
-    held = "held" if env["held"] else "VIOLATED"
-    lines.append(f"  envelope |s| < omega: {held}; max |s|/omega per joint: {js(env['max_ratio_s'], '{:.5f}')}; "
-                 f"max |xi|: {js(env['max_ratio'], '{:.5f}')}")
-    if sing:
-        lines.append(f"  singularities: {len(sing)} (first at t = {sing[0]['t']:.3f} s on joint "
-                     f"{sing[0]['joint']}); control FAILED" if any(e.kind == "fault" for e in events)
-                     else f"  singularities: {len(sing)}")
-    else:
-        lines.append("  singularities: none")
-    for d in (e for e in events if e.kind == "divergence"):  # the watchdog: a failure without a singularity
-        lines.append(f"  divergence at t = {d.t:.3f} s on joint {d.joint}: {d.detail}; control FAILED")
-    lines.append(f"  shift windows: {len(windows)}")
-    bound = [w / lam for w, lam in zip(cfg.controller.omega_tf, cfg.controller.lam)]
-    lines.append(f"  tracking after t_f: max |e| = {js(trk['max_abs_e_after_tf'])} rad "
-                 f"(bound omega_tf/lambda = {js(bound)})")
-    lines.append(f"  max |tau|: {js([float(np.nanmax(np.abs(rows['tau'][:, i]))) for i in range(n)], '{:.1f}')} N·m")
+    lines.append(run_summary(checked))
     if out is not None:
         lines.append(f"  log: {out}")
     return "\n".join(lines)
@@ -625,9 +608,9 @@ def cmd_sim(a: argparse.Namespace, mode: str) -> int:
                 s_.close()
             faults: list[str] = []
             log = _read_back(out, faults)
-            code, line = verdict(_audit_of(log if log is not None else _memory_log(cfg, res.rows, res.events, mode)),
-                                 faults)
-            print(_summary(cfg, res.rows, res.events, wall, out, mode) + "\n" + line, flush=True)
+            audit = _audit_of(log if log is not None else _memory_log(cfg, res.rows, res.events, mode))
+            code, line = verdict(audit, faults)
+            print(_summary(cfg, res.rows, res.events, wall, out, mode, audit) + "\n" + line, flush=True)
             _say_faults(faults)
             if serving:  # keep the web viewer up after the run
                 print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr,
@@ -733,7 +716,7 @@ def cmd_sim_bus(a: argparse.Namespace, cfg: Config, bus: str, spawn: bool = True
         target.keep = True
         code, line = verdict(audit, faults, interrupted="signal" in rep.exit_reason)
         if len(rows):
-            print(_summary(cfg, rows, rep.events, br.wall_s, out, f"sim --bus {bus}"))
+            print(_summary(cfg, rows, rep.events, br.wall_s, out, f"sim --bus {bus}", audit))
         print("\n".join(_bus_lines(br) + [f"  lock-step re-sends: {rep.resends}; plant exit: {br.plant_exit}", line]),
               flush=True)
         _say_faults(said + [f for f in faults if f not in said], warnings)
@@ -763,10 +746,7 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
                              loop_only=_loop_problems(rep) if out is None else None)
         mode = "run" if spawn else "ctrl"
         if rows is not None and len(rows):
-            print(_summary(cfg, rows, events, br.wall_s, out, mode))
-            drops = [e for e in events if e.kind == "telemetry_drop"]
-            if drops:
-                print(f"  telemetry: {drops[-1].detail}")
+            print(_summary(cfg, rows, events, br.wall_s, out, mode, audit))  # with what the telemetry dropped
         else:
             print(f"rt-ctrl {mode}: {rep.ticks} ticks in {br.wall_s:.2f} s" + ("" if out is not None else " (no log)"))
         print(f"  loop: wake-up lateness {_pct(rep.lateness_ns)}")
