@@ -781,7 +781,8 @@ def _positive_s(value: float | None, flag: str) -> None:
 
 
 def cmd_record(a: argparse.Namespace) -> int:
-    from telemetry.zenoh_sink import record
+    from rt_link.rt import StopFlag
+    from telemetry.zenoh_record import record
 
     _check_rerun(a)
     _positive_s(a.duration, "--duration")
@@ -798,8 +799,8 @@ def cmd_record(a: argparse.Namespace) -> int:
     specs = _rerun_specs(a, out)
     with target:
         try:
-            res = record(endpoints, a.robot, str(out) if out else None, a.duration,
-                         sinks=specs, wait_s=a.wait, log=lambda m: print(m, file=sys.stderr, flush=True))
+            res = record(endpoints, a.robot, str(out) if out else None, a.duration, sinks=specs, wait_s=a.wait,
+                         log=lambda m: print(m, file=sys.stderr, flush=True), stop=StopFlag.install())
         except (TimeoutError, ConnectionError) as exc:
             raise ConfigError(str(exc)) from None
         target.keep = bool(res["rows"]) or None
