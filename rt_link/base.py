@@ -151,7 +151,8 @@ class Port(ABC):
     `_send_frame(msg)` (encode and send), plus `_release()` for what close() frees. Receiving reads at
     most len(`_drain`) frames per poll and loads each accepted one, so the newest wins; `counters`
     counts every frame. `now` (CLOCK_MONOTONIC ns) gives the deadlines of wait and, with
-    `stamp_on_send`, the stamp written into each message sent.
+    `stamp_on_send`, the stamp written into each message sent (on a simulated clock, a wait ends
+    when that clock passes its deadline: the backend still blocks in real time for each try).
     """
 
     counters: Counters

@@ -543,6 +543,13 @@ def test_stamps_and_ages_on_the_ports_clock() -> None:
     late.stamp_ns = clock.now - 5 * MS  # exactly stale_ns late: fresh
     plant.send_state(late)
     assert ctrl.poll_state(got) and got.seq == 2 and got.stamp_ns == late.stamp_ns
+    plant.stamp_on_send = True
+    plant.send_state(state_msg(2, seq=0))  # the plant restarted: old until the port forgets the peer
+    clock.work(50 * MS)
+    assert not ctrl.poll_state(got) and ctrl.counters.rejected["stale"] == 2  # the old clock pairing, too
+    ctrl.reset()
+    plant.send_state(state_msg(2, seq=0))
+    assert ctrl.poll_state(got) and got.seq == 0 and ctrl.counters.accepted == 3
 
 
 def test_inproc_pair_gives_both_ends_the_policy() -> None:
