@@ -35,6 +35,7 @@ from rt_ctrl.config import (
     parse_endpoint,
 )
 from rt_link.base import BusError
+from rt_link.rt import StopFlag
 
 EXIT_HELD, EXIT_FAULT, EXIT_BAD_INPUT = 0, 1, 2
 EXIT_INTERNAL = 70  # EX_SOFTWARE: a bug; RTCTRL_TRACEBACK=1 prints the traceback
@@ -615,8 +616,9 @@ def cmd_sim(a: argparse.Namespace, mode: str) -> int:
             if serving:  # keep the web viewer up after the run
                 print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr,
                       flush=True)
+                stop = StopFlag.install()
                 for s_ in serving:
-                    s_.serve()
+                    s_.serve(alive=lambda: not stop.flag)
         finally:
             lost = None
             for s_ in open_sinks:
@@ -658,7 +660,6 @@ def _serve(br: Any) -> None:
     if br.serving:
         sys.stdout.flush()
         print("rt-ctrl: serving the web viewer (URL above) until Ctrl-C or SIGTERM", file=sys.stderr, flush=True)
-        from rt_link.rt import StopFlag
 
         br.serve_until_stopped(StopFlag.install())
 
@@ -762,7 +763,6 @@ def cmd_realtime(a: argparse.Namespace, spawn: bool) -> int:
 def cmd_plant(a: argparse.Namespace) -> int:
     from plant_emulator.node import main_exit
     from rt_ctrl.launch import plant_node, plant_port
-    from rt_link.rt import StopFlag
 
     cfg = _load(a, realtime=a.mode == "paced")
     bus = a.bus or cfg.section("bus")["kind"]
@@ -781,7 +781,6 @@ def _positive_s(value: float | None, flag: str) -> None:
 
 
 def cmd_record(a: argparse.Namespace) -> int:
-    from rt_link.rt import StopFlag
     from telemetry.zenoh_record import record
 
     _check_rerun(a)
@@ -833,6 +832,9 @@ def cmd_replay(a: argparse.Namespace) -> int:
         print(f"rt-ctrl replay: {summary.get('message') or summary.get('output', '')}; serving until Ctrl-C",
               flush=True)
 
+    if mode == "web":  # serve until Ctrl-C or SIGTERM
+        stop = StopFlag.install()
+        opts["wait"] = lambda: not stop.flag
     try:
         res = replay(a.file, mode, rrd=a.rrd, url=a.rerun_url, on_ready=ready, **opts)
     except LogError as exc:
@@ -876,7 +878,6 @@ def cmd_router(a: argparse.Namespace) -> int:
     router = zenoh_bus.open_router(listen, list(base.connect), base=base)
     kind = "authenticated (TLS, access control)" if base.authenticated else "plain"
     print(f"rt-ctrl router: {kind} Zenoh router listening on {', '.join(listen)} (Ctrl-C to stop)", file=sys.stderr)
-    from rt_link.rt import StopFlag
 
     stop = StopFlag.install()
     try:

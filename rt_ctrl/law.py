@@ -27,6 +27,7 @@ from numba import njit
 
 from plant_emulator.models import PAPER_2DOF_DEFAULTS, paper_2dof, paper_2dof_terms
 from rt_ctrl.envelope import omega
+from rt_ctrl.joints import broadcast
 from rt_ctrl.kinds import KINDS, Law, canonical_kind
 from rt_ctrl.reference import reference_accel, reference_block
 from rt_ctrl.safety import (
@@ -396,12 +397,7 @@ def step_kernel(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: 
 
 
 def _per_joint(value: Any, n: int, name: str) -> np.ndarray:
-    arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    if arr.size == 1:
-        arr = np.full(n, float(arr[0]))
-    if arr.size != n:
-        raise ValueError(f"{name}: expected 1 or {n} values, got {arr.size}")
-    return arr
+    return np.asarray(broadcast(value, n, name))
 
 
 class Controller:

@@ -13,6 +13,8 @@ from enum import IntEnum
 import numpy as np
 from numba import njit
 
+from rt_ctrl.joints import broadcast
+
 
 class Ref(IntEnum):
     """Rows of a reference's parameter block R[row, joint]: q_d = offset + A sin(w t + φ)."""
@@ -69,9 +71,7 @@ class Reference:
 def reference_block(section: dict, n: int) -> np.ndarray:
     """The 4×n parameter block R of a `[reference]` config section (what rt_ctrl.sim.build_reference builds)."""
     def joints(key: str) -> list[float]:
-        v = section[key]
-        vals = [float(x) for x in (v if isinstance(v, list) else [v])]
-        return vals * n if len(vals) == 1 else vals
+        return broadcast(section[key], n, f"reference.{key}")
 
     kind = section["kind"]
     if kind == "paper-circle":

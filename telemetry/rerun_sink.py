@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import contextlib
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -522,23 +521,15 @@ class RerunSink:
         self.rec.flush(timeout_sec=self.flush_timeout_s)
 
     def serve(self, timeout: float | None = None, alive: Callable[[], bool] | None = None) -> None:
-        """Web mode: keep the servers up until Ctrl-C, SIGTERM, stop(), timeout seconds (None: forever),
-        the web viewer server exiting, or alive() turning False (checked a few times a second).
+        """Web mode: keep the servers up until stop(), timeout seconds (None: forever), the web viewer
+        server exiting, alive() turning False (checked a few times a second), or KeyboardInterrupt.
 
-        The signal handlers only set a flag, and the loop sleeps in short steps, so a signal
-        ends it within about 0.1 s; the caller's handlers are put back afterwards.
+        Installs no signal handlers: a command that should end on SIGTERM passes
+        alive=lambda: not stop.flag with its own rt_link.rt.StopFlag.
         """
         if self.mode != "web":
             return
         self._stop_serving = False
-
-        def on_signal(_signum: int, _frame: object) -> None:
-            self._stop_serving = True
-
-        saved: dict[int, Any] = {}
-        for sig in (signal.SIGINT, signal.SIGTERM):  # whatever handlers the caller has, these end serving
-            with contextlib.suppress(ValueError):  # not the main thread: no handlers, stop() still works
-                saved[sig] = signal.signal(sig, on_signal)
         deadline = None if timeout is None else time.monotonic() + float(timeout)
         try:
             self.finish()
@@ -552,10 +543,6 @@ class RerunSink:
                 time.sleep(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic())))
         except KeyboardInterrupt:
             pass
-        finally:
-            for sig, handler in saved.items():
-                with contextlib.suppress(ValueError, TypeError):
-                    signal.signal(sig, handler)
 
     def stop(self) -> None:
         """End serve() (from another thread or a signal handler: it only sets a flag)."""

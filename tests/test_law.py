@@ -405,7 +405,7 @@ def test_kinds_and_make_controller() -> None:
     assert list(c.omega) == [1.0, 2.0]
     with pytest.raises(ValueError, match="on_singular"):
         ctrl_of("tppc", on_singular="explode")
-    with pytest.raises(ValueError, match="expected 1 or 2"):
+    with pytest.raises(ValueError, match="needs 1 or 2 values"):
         ctrl_of("tppc", k=[1.0, 2.0, 3.0])
 
 
