@@ -537,7 +537,7 @@ def _check_ports(mode: str, grpc_port: int | None, web_port: int | None, flag: s
 
 
 def _rerun_options(a: argparse.Namespace, out: Path | None) -> dict[str, Any] | None:
-    """Options for telemetry.rerun_sink.make_sink from --rerun/--rrd/--connect, or None for off."""
+    """The options of a SinkSpec("rerun", ...) from --rerun/--rrd/--connect, or None for off."""
     if a.rerun == "off":
         return None
     from telemetry.rerun_sink import sink_options

@@ -1,39 +1,30 @@
 """Telemetry: row layout, typed event records, the sinks (MCAP, Rerun, Zenoh) and the MCAP reader
-(see docs/telemetry-format.md)."""
+(see docs/telemetry-format.md).
 
-from telemetry.events import Event
-from telemetry.mcap_read import LogError, RunLog, read_log
-from telemetry.mcap_sink import EVENTS_TOPIC, TELEMETRY_TOPIC, McapSink
-from telemetry.schema import (
-    FIELD_NAMES,
-    FIELDS,
-    Field,
-    decode_event,
-    decode_telemetry,
-    empty_rows,
-    encode_event,
-    encode_telemetry,
-    row_dtype,
-)
-from telemetry.sinks import Sink, SinkSpec
+The names below load their module on first use, so that importing one part (the event records,
+the ring) does not load the MCAP or protobuf libraries.
+"""
 
-__all__ = [
-    "EVENTS_TOPIC",
-    "Event",
-    "FIELDS",
-    "FIELD_NAMES",
-    "TELEMETRY_TOPIC",
-    "Field",
-    "LogError",
-    "McapSink",
-    "RunLog",
-    "Sink",
-    "SinkSpec",
-    "decode_event",
-    "decode_telemetry",
-    "empty_rows",
-    "encode_event",
-    "encode_telemetry",
-    "read_log",
-    "row_dtype",
-]
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_WHERE = {
+    "Event": "events",
+    "LogError": "mcap_read", "RunLog": "mcap_read", "read_log": "mcap_read",
+    "EVENTS_TOPIC": "mcap_sink", "TELEMETRY_TOPIC": "mcap_sink", "McapSink": "mcap_sink",
+    "FIELD_NAMES": "schema", "FIELDS": "schema", "Field": "schema", "decode_event": "schema",
+    "decode_telemetry": "schema", "empty_rows": "schema", "encode_event": "schema", "encode_telemetry": "schema",
+    "row_dtype": "schema",
+    "Sink": "sinks", "SinkSpec": "sinks",
+}
+
+__all__ = sorted(_WHERE)
+
+
+def __getattr__(name: str) -> Any:
+    module = _WHERE.get(name)
+    if module is None:
+        raise AttributeError(f"module 'telemetry' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"telemetry.{module}"), name)

@@ -16,10 +16,12 @@ import dataclasses
 import functools
 import math
 from dataclasses import dataclass, fields
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from google.protobuf.message import DecodeError, Message
+if TYPE_CHECKING:  # protobuf loads on first use: importing the records stays light (the tick imports them)
+    from google.protobuf import descriptor_pb2
+    from google.protobuf.message import Message
+
 
 PACKAGE = "rtctrl.event"
 TOPIC_PREFIX = "/event/"
@@ -396,10 +398,9 @@ def schema_name(rec: Event | type[Event]) -> str:
 # ---------------------------------------------------------------------------
 # Protobuf: one message per record type, its fields the record's, in its own .proto file
 
-_FDP = descriptor_pb2.FieldDescriptorProto
-_PROTO = {float: _FDP.TYPE_DOUBLE, int: _FDP.TYPE_SINT64, bool: _FDP.TYPE_BOOL, str: _FDP.TYPE_STRING}
-_PROTO_NAME = {_FDP.TYPE_DOUBLE: "double", _FDP.TYPE_SINT64: "sint64", _FDP.TYPE_BOOL: "bool",
-               _FDP.TYPE_STRING: "string"}
+# field types: Python -> protobuf (FieldDescriptorProto.Type numbers) and their .proto names
+_PROTO = {float: 1, int: 18, bool: 8, str: 9}  # TYPE_DOUBLE, TYPE_SINT64, TYPE_BOOL, TYPE_STRING
+_PROTO_NAME = {1: "double", 18: "sint64", 8: "bool", 9: "string"}
 _PY = {"float": float, "int": int, "bool": bool, "str": str}
 
 
@@ -411,6 +412,8 @@ def _fields(cls: type[Event]) -> tuple[tuple[str, type], ...]:
 @functools.cache
 def file_descriptor_proto(cls: type[Event]) -> descriptor_pb2.FileDescriptorProto:
     """The FileDescriptorProto of one record type's schema (rtctrl/event/<topic>.proto)."""
+    from google.protobuf import descriptor_pb2
+
     fdp = descriptor_pb2.FileDescriptorProto()
     fdp.name = f"rtctrl/event/{cls.TOPIC}.proto"
     fdp.package = PACKAGE
@@ -422,20 +425,31 @@ def file_descriptor_proto(cls: type[Event]) -> descriptor_pb2.FileDescriptorProt
         fd.name = name
         fd.number = number
         fd.type = _PROTO[py]
-        fd.label = _FDP.LABEL_OPTIONAL
+        fd.label = descriptor_pb2.FieldDescriptorProto.LABEL_OPTIONAL
     return fdp
 
 
 @functools.cache
 def file_descriptor_set(cls: type[Event]) -> bytes:
     """Serialized FileDescriptorSet: the data of a record type's MCAP schema record."""
+    from google.protobuf import descriptor_pb2
+
     fds = descriptor_pb2.FileDescriptorSet()
     fds.file.append(file_descriptor_proto(cls))
     return fds.SerializeToString()
 
 
 @functools.cache
+def _decode_error() -> type[Exception]:
+    from google.protobuf.message import DecodeError
+
+    return DecodeError
+
+
+@functools.cache
 def _message_class(cls: type[Event]) -> type[Message]:
+    from google.protobuf import descriptor_pool, message_factory
+
     pool = descriptor_pool.DescriptorPool()  # private pool per record type: no clash with other code
     pool.Add(file_descriptor_proto(cls))
     return message_factory.GetMessageClass(pool.FindMessageTypeByName(schema_name(cls)))
@@ -489,7 +503,7 @@ def decode(topic_name: str, data: bytes) -> Event:
     msg = _message_class(cls)()
     try:
         msg.ParseFromString(bytes(data))
-    except DecodeError as exc:
+    except _decode_error() as exc:
         raise ValueError(f"undecodable {schema_name(cls)} message: {exc}") from None
     values = {name: getattr(msg, name) for name, _ in _fields(cls)}
     if not math.isfinite(values["t"]) or values["t"] < 0.0 or values["tick"] < 0:

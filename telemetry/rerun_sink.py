@@ -585,18 +585,9 @@ class RerunSink:
         }[self.mode]
 
 
-def make_sink(n_joints: int, config_toml: str = "", metadata: dict[str, str] | None = None,
-              **options: Any) -> RerunSink:
-    """Factory for the recorder's `sinks` hook ("telemetry.rerun_sink:make_sink", options).
-
-    options are RerunSink's; announce=True prints the web viewer's URL on stderr once it serves.
-    """
-    return RerunSink(n_joints, config_toml, metadata, **options)
-
-
 def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | None = None,
                  **extra: Any) -> dict[str, Any]:
-    """JSON-ready options for make_sink from the CLI's --rerun MODE, --rrd FILE, --connect URL."""
+    """JSON-ready options of a SinkSpec("rerun", ...) from the CLI's --rerun MODE, --rrd FILE, --connect URL."""
     opts: dict[str, Any] = {"mode": mode, **extra}
     if rrd is not None:
         opts["path"] = os.fspath(rrd)
@@ -609,5 +600,5 @@ __all__: Sequence[str] = (
     "APPLICATION_ID", "CONFIG_PATH", "DEFAULT_URL", "DEFAULT_VIEWER_PORT", "EVENTS_PATH", "LOOP_PATHS", "MODES",
     "PortInUseError", "RerunSink", "SIM_TIME", "TICK", "ViewerError", "blueprint", "check_display", "check_port_free",
     "check_server", "config_t_f", "die_with_parent", "event_level", "event_text", "free_port", "joint_path",
-    "make_sink", "mark_slug", "rerun_executable", "sink_options", "start_viewer", "stderr_tail", "terminate",
+    "mark_slug", "rerun_executable", "sink_options", "start_viewer", "stderr_tail", "terminate",
 )

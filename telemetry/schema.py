@@ -14,11 +14,13 @@ An event's readable form is one ``rtctrl.Event`` (t, kind, joint, detail, tick: 
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import TYPE_CHECKING, NamedTuple
+
+if TYPE_CHECKING:  # protobuf loads on first use: the row layout alone (the tap, the ring) does not need it
+    from google.protobuf import descriptor_pb2, descriptor_pool
+    from google.protobuf.message import Message
 
 import numpy as np
-from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
-from google.protobuf.message import DecodeError, Message
 
 from telemetry import events
 from telemetry.events import Event
@@ -125,17 +127,10 @@ def _check_n(n_joints: int) -> int:
 # ---------------------------------------------------------------------------
 # Protobuf schema (built programmatically; no protoc)
 
-_FDP = descriptor_pb2.FieldDescriptorProto
-_PROTO_TYPES = {
-    "double": _FDP.TYPE_DOUBLE,
-    "fixed64": _FDP.TYPE_FIXED64,
-    "sfixed64": _FDP.TYPE_SFIXED64,
-    "bool": _FDP.TYPE_BOOL,
-    "uint32": _FDP.TYPE_UINT32,
-    "string": _FDP.TYPE_STRING,
-    "sint32": _FDP.TYPE_SINT32,
-    "bytes": _FDP.TYPE_BYTES,
-}
+# protobuf field types (FieldDescriptorProto.Type numbers) and labels
+_PROTO_TYPES = {"double": 1, "fixed64": 6, "sfixed64": 16, "bool": 8, "uint32": 13, "string": 9, "sint32": 17,
+                "bytes": 12}
+_LABEL_OPTIONAL, _LABEL_REPEATED = 1, 3
 
 
 def _telemetry_fields() -> list[tuple[str, int, str, bool]]:
@@ -153,7 +148,7 @@ def _add_message(fdp: descriptor_pb2.FileDescriptorProto, name: str, fields) -> 
         fd.name = fname
         fd.number = number
         fd.type = _PROTO_TYPES[ptype]
-        fd.label = _FDP.LABEL_REPEATED if repeated else _FDP.LABEL_OPTIONAL
+        fd.label = _LABEL_REPEATED if repeated else _LABEL_OPTIONAL
         if repeated:
             fd.options.packed = True
 
@@ -161,6 +156,8 @@ def _add_message(fdp: descriptor_pb2.FileDescriptorProto, name: str, fields) -> 
 @functools.lru_cache(maxsize=1)
 def file_descriptor_proto() -> descriptor_pb2.FileDescriptorProto:
     """The FileDescriptorProto of rtctrl/telemetry.proto."""
+    from google.protobuf import descriptor_pb2
+
     fdp = descriptor_pb2.FileDescriptorProto()
     fdp.name = PROTO_FILE
     fdp.package = PACKAGE
@@ -173,6 +170,8 @@ def file_descriptor_proto() -> descriptor_pb2.FileDescriptorProto:
 @functools.lru_cache(maxsize=1)
 def file_descriptor_set() -> bytes:
     """Serialized FileDescriptorSet: the data of both MCAP schema records."""
+    from google.protobuf import descriptor_pb2
+
     fds = descriptor_pb2.FileDescriptorSet()
     fds.file.append(file_descriptor_proto())
     return fds.SerializeToString()
@@ -180,13 +179,23 @@ def file_descriptor_set() -> bytes:
 
 @functools.lru_cache(maxsize=1)
 def _pool() -> descriptor_pool.DescriptorPool:
+    from google.protobuf import descriptor_pool
+
     pool = descriptor_pool.DescriptorPool()  # private pool: no clash with other code
     pool.Add(file_descriptor_proto())
     return pool
 
 
+def _decode_error() -> type[Exception]:
+    from google.protobuf.message import DecodeError
+
+    return DecodeError
+
+
 def message_class(full_name: str) -> type[Message]:
     """Generated message class for "rtctrl.Telemetry" or "rtctrl.Event"."""
+    from google.protobuf import message_factory
+
     return message_factory.GetMessageClass(_pool().FindMessageTypeByName(full_name))
 
 
@@ -359,7 +368,7 @@ def _parse_one(data: bytes, n_joints: int) -> tuple:
     msg = telemetry_class()()
     try:
         msg.ParseFromString(data)
-    except DecodeError as exc:
+    except _decode_error() as exc:
         raise ValueError(f"undecodable rtctrl.Telemetry message: {exc}") from None
     if msg.n_joints not in (0, n_joints):
         raise ValueError(f"message has n_joints={msg.n_joints}, expected {n_joints}")
@@ -394,7 +403,7 @@ def decode_event(data: bytes) -> Event:
     msg = event_class()()
     try:
         msg.ParseFromString(bytes(data))
-    except DecodeError as exc:
+    except _decode_error() as exc:
         raise ValueError(f"undecodable rtctrl.Event message: {exc}") from None
     if msg.topic or msg.record:
         return events.decode(msg.topic, msg.record)

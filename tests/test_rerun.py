@@ -53,11 +53,10 @@ from telemetry.rerun_sink import (  # noqa: E402
     event_text,
     free_port,
     joint_path,
-    make_sink,
     rerun_executable,
 )
 from telemetry.ring import ShmRing  # noqa: E402
-from telemetry.sinks import SinkSpec  # noqa: E402
+from telemetry.sinks import SinkSpec, make  # noqa: E402
 
 N = 2
 CONFIG = '[run]\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\nt_f = 2.0\n'
@@ -478,7 +477,7 @@ def test_recorder_builds_the_sink_from_its_hook(tmp_path: Path) -> None:
     assert_rrd_holds(data, rows)
     kinds = [t.split(" ")[0].rstrip(":") for t in data["/events"]["text"]]
     assert kinds == ["singularity", "telemetry_drop"]
-    sink = make_sink(N, CONFIG, {}, mode="save", path=str(tmp_path / "direct.rrd"))
+    sink = make(SinkSpec("rerun", {"mode": "save", "path": str(tmp_path / "direct.rrd")}), N, CONFIG, {})
     assert isinstance(sink, RerunSink)
     sink.close()
 
