@@ -119,6 +119,12 @@ def _undeclare(entity: Any) -> None:
         entity.undeclare()
 
 
+def close_session(session: zenoh.Session) -> None:
+    """Close a session; a close that times out (a peer stopped mid-handshake, SIGSTOP) is not an error at the end."""
+    with contextlib.suppress(zenoh.ZError):
+        session.close()
+
+
 class _Waker:
     """Ends a blocked Handler.recv() at a deadline by a session-local delete on the watched key."""
 
@@ -276,14 +282,14 @@ class ZenohPort(Port):
 
     def _release(self) -> None:
         if self._waiting:  # a recv() in another thread: closing the session ends it
-            self.session.close()
+            close_session(self.session)
         self._waker.close()
         for pub in self._extra:
             pub.close()
         _undeclare(self._sub)
         _undeclare(self._pub)
         if not self.session.is_closed():
-            self.session.close()
+            close_session(self.session)
 
 
 class ZenohControllerPort(ZenohPort, ControllerPort):

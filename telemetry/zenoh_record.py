@@ -76,7 +76,7 @@ class TelemetrySubscriber:
     def close(self) -> None:
         for s in self._subs:
             s.undeclare()
-        self.session.close()
+        zenoh_bus.close_session(self.session)
 
 
 def decode_rows(msgs: list[bytes], n: int) -> tuple[np.ndarray, int]:

@@ -106,4 +106,4 @@ class ZenohTelemetrySink:
         for p in (self.tel, self.ev):
             p.close()
         self._queryable.undeclare()
-        self.session.close()
+        zenoh_bus.close_session(self.session)
