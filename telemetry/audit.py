@@ -48,6 +48,7 @@ from telemetry.checks import (
 from telemetry.checks import fmt as _g
 from telemetry.events import CAUSE_SINGULARITY, Event, Fault
 from telemetry.mcap_read import LogError, RunLog, read_log
+from telemetry.mcap_sink import EVENTS_TOPIC
 from telemetry.report import format_report, markdown
 
 __all__ = ["AuditError", "BUS_REJECT_KINDS", "EXIT_HELD", "EXIT_UNREADABLE", "EXIT_VIOLATED", "FAULT_KINDS",
@@ -99,6 +100,7 @@ def audit_log(log: RunLog) -> dict[str, Any]:
                         f"events from the first {log.bytes_read} of {log.file_size} bytes; the checks cover "
                         "what was recovered")
     _damage_warnings(log, warnings)
+    _event_warnings(log, warnings)
     rate = res["run"]["rate_hz"]
     expected, short = _short(log, res["duration_s"], 1.0 / rate if rate else 0.0, res["faults"], warnings)
     if log.extra_topics:
@@ -152,6 +154,17 @@ def _damage_warnings(log: RunLog, warnings: list[str]) -> None:
                 lost += f", {plural(d.events_lost, 'event')} (a fault among them is not seen)"
         warnings.append(f"damaged ({d.kind}){span}: {d.detail}{lost}{'; ' + d.note if d.note else ''}")
 
+
+
+def _event_warnings(log: RunLog, warnings: list[str]) -> None:
+    """One warning per event topic whose messages did not all decode: read from their /events copy, or lost."""
+    for topic, n in log.undecodable.items():
+        copied = log.from_copy.get(topic, 0)
+        if copied:
+            warnings.append(f"{copied} {topic} message(s) did not decode: read from their /events copy")
+        if n > copied:
+            warnings.append(f"{n - copied} {topic} message(s) did not decode"
+                            f"{'' if topic == EVENTS_TOPIC else ' and have no /events copy'}: their records are lost")
 
 
 def _short(log: RunLog, span: float, dt: float, faults: list[dict[str, Any]],

@@ -17,8 +17,10 @@ truncated or damaged file"):
 
 Events come back as typed records (telemetry.events), in file order: from the ``/event/<topic>``
 topics when the log has any, else (a log written before typed events) from the text of
-``/events`` through `events.from_text`, the one fallback. A message that does not decode is
-counted (`RunLog.undecodable`), never raised.
+``/events`` through `events.from_text`, the one fallback. A typed message that does not decode is
+counted (`RunLog.undecodable`), never raised, and its record is read from its ``/events`` copy (the
+message right after it with its log_time and sequence, as McapSink writes them; `RunLog.from_copy`);
+one without that copy is data damage (a Damage of kind "event record": the record is lost).
 
 Only regular files are read: a directory, FIFO, device or socket is refused before any read.
 """
@@ -80,6 +82,9 @@ DAMAGE_KINDS = {
     "summary CRC": "the footer's CRC-32 of the summary section does not match",
     "summary": "the summary section's records do not parse",
     "footer": "the footer or the closing magic is damaged",
+    "event record": "an /event/<topic> message that does not decode and has no /events copy (the message after it "
+                    "with its log_time and sequence), or an /events message that does not decode in a log without "
+                    "/event/* topics: its record is lost",
 }
 _NAMES = {1: "header", 2: "footer", 3: "schema", 4: "channel", 5: "message", 6: "chunk", 7: "message index",
           8: "chunk index", 9: "attachment", 10: "attachment index", 11: "statistics", 12: "metadata",
@@ -156,6 +161,7 @@ class RunLog:
     rows_expected: int | None = None  # /telemetry messages the summary's statistics count (None: no summary)
     bytes_lost: int = 0  # bytes of records skipped in the data section
     undecodable: dict[str, int] = field(default_factory=dict)  # event messages that do not decode, by topic
+    from_copy: dict[str, int] = field(default_factory=dict)  # of those, typed ones read from their /events copy
 
     @property
     def info(self) -> dict[str, str]:
@@ -200,6 +206,12 @@ class RunLog:
             n = sum(self.undecodable.values())
             bad = (f"{n} event message{'s' if n != 1 else ''} do{'es' if n == 1 else ''} not decode ("
                    + ", ".join(f"{k} {v}" for k, v in self.undecodable.items()) + ")")
+            k = sum(self.from_copy.values())
+            if k:
+                bad += f": {k} read from {'their' if k != 1 else 'its'} /events cop{'ies' if k != 1 else 'y'}"
+            lost = sum(1 for d in self.damage if d.kind == "event record")
+            if lost:
+                bad += f"{', ' if k else ': '}{lost} lost (no /events copy)"
             text = f"{text}; {bad}" if text else bad
         return text
 
@@ -222,7 +234,8 @@ def describe_damage(damage: list[Damage]) -> str:
         k = sum(d.chunks_lost for d in spent)
         parts.append(f"decompression budget of this file spent at offset {spent[0].offset} ({k} chunk"
                      f"{'s' if k != 1 else ''} from there not decompressed)")
-    other = [d for d in damage if not d.chunks_lost and d.section == "data" and d.kind != "data section CRC"]
+    other = [d for d in damage if not d.chunks_lost and d.section == "data"
+             and d.kind not in ("data section CRC", "event record")]  # an event record: RunLog.damage_detail
     if other:
         parts.append(f"{len(other)} damaged record{'s' if len(other) != 1 else ''} skipped")
     parts += [d.detail for d in damage if d.kind == "data section CRC"]
@@ -376,8 +389,9 @@ def _inflate(compression: str, data: bytes, size: int) -> memoryview:
     return view[:size]
 
 
-def _inner(raw: bytes | memoryview) -> tuple[list[_Schema], list[_Channel], list[tuple[int, bytes]]]:
-    """A chunk's records: schemas, channels and (channel id, data) of its messages."""
+def _inner(raw: bytes | memoryview) -> tuple[list[_Schema], list[_Channel], list[tuple[int, bytes, tuple]]]:
+    """A chunk's records: schemas, channels and (channel id, data, (sequence, log_time) or () for /telemetry's
+    channel) of its messages."""
     schemas, channels, msgs = [], [], []
     p, n = 0, len(raw)
     unpack = struct.unpack_from
@@ -392,7 +406,9 @@ def _inner(raw: bytes | memoryview) -> tuple[list[_Schema], list[_Channel], list
         if op == _OP_MESSAGE:
             if length < 22:
                 raise _RecordError("chunk records", "a message record too short", trust=True)
-            msgs.append((unpack("<H", raw, s)[0], bytes(raw[s + 22:e])))
+            cid = unpack("<H", raw, s)[0]
+            key = unpack("<IQ", raw, s + 2) if cid != TELEMETRY_CHANNEL_ID else ()  # sequence, log_time
+            msgs.append((cid, bytes(raw[s + 22:e]), key))
         elif op in (_OP_SCHEMA, _OP_CHANNEL):
             try:
                 body = bytes(raw[s:e])
@@ -417,7 +433,9 @@ class _Reader:
         self.channels: dict[int, _Channel] = {}
         self.metadata: dict[str, dict[str, str]] = {}
         self.msgs: dict[int, list[bytes]] = {}
-        self.order: dict[int, list[int]] = {}  # file-order index of each message, channels other than /telemetry's
+        # channels other than /telemetry's: each message's file-order index, log_time (ns), sequence and the offsets
+        # of the record that holds it (a chunk or the message)
+        self.order: dict[int, list[tuple[int, int, int, tuple[int, int]]]] = {}
         self.count = 0
         self.library = ""
         self.header = False
@@ -600,14 +618,14 @@ class _Reader:
                 self.schemas[s.id] = s
             for c in channels:
                 self.channels[c.id] = c
-            store, order, at = self.msgs, self.order, self.count
-            for k, (cid, data) in enumerate(msgs):
+            store, order, at, where = self.msgs, self.order, self.count, (pos, pos + 9 + length)
+            for k, (cid, data, key) in enumerate(msgs):
                 lst = store.get(cid)
                 if lst is None:
                     lst = store[cid] = []
                 lst.append(data)
-                if cid != TELEMETRY_CHANNEL_ID:
-                    order.setdefault(cid, []).append(at + k)
+                if key:
+                    order.setdefault(cid, []).append((at + k, key[1], key[0], where))
             self.count += len(msgs)
             if crc:
                 self.chunks_ok += 1
@@ -647,10 +665,10 @@ class _Reader:
         else:  # a message outside chunks
             if length < 22:
                 raise _bad("message record too short")
-            cid = struct.unpack_from("<H", b, 0)[0]
+            cid, seq, log_time = struct.unpack_from("<HIQ", b, 0)
             self.msgs.setdefault(cid, []).append(b[22:])
             if cid != TELEMETRY_CHANNEL_ID:
-                self.order.setdefault(cid, []).append(self.count)
+                self.order.setdefault(cid, []).append((self.count, log_time, seq, (pos, pos + 9 + length)))
             self.count += 1
 
     def chunk(self, pos: int, length: int) -> tuple:
@@ -952,10 +970,12 @@ def _finish(r: _Reader) -> RunLog:
     except ValueError as exc:
         raise LogError(f"{p}: bad telemetry message: {exc}") from None
     undecodable: dict[str, int] = {}
-    evs = _events(r, channels, schemas, typed_ids or ev_ids, undecodable)
+    from_copy: dict[str, int] = {}
+    evs, lost = _events(r, channels, schemas, typed_ids, ev_ids, undecodable, from_copy)
     log_start = sum(1 for e in evs if isinstance(e, events.LogStart))
     evs = [e for e in evs if not isinstance(e, events.LogStart)]
     _count_lost(r.damage, rows, tel_ids, ev_ids)
+    r.damage += lost  # after the counts: an event record lost holds no rows
     expected = None
     if r.summary_ok and r.sum_counts is not None and not r.truncation:
         expected = sum(r.sum_counts.get(c, 0) for c in tel_ids) if tel_ids else r.sum_counts.get(TELEMETRY_CHANNEL_ID)
@@ -984,35 +1004,75 @@ def _finish(r: _Reader) -> RunLog:
         rows_expected=expected,
         bytes_lost=r.bytes_lost,
         undecodable=undecodable,
+        from_copy=from_copy,
     )
 
 
-def _events(r: _Reader, channels: dict[int, _Channel], schemas: dict[int, _Schema], ids: list[int],
-            bad: dict[str, int]) -> list[Event]:
-    """The event records of channels `ids` (the /event/* topics, or /events), in file order; messages that do not
-    decode (or whose schema is not their topic's) are counted in `bad` by topic."""
-    msgs: list[tuple[int, int, bytes]] = []
+_Msg = tuple[int, int, int, tuple[int, int], int, bytes]  # file index, log_time, sequence, offsets, channel, data
+
+
+def _in_order(r: _Reader, ids: list[int]) -> list[_Msg]:
+    """The messages of channels `ids`, in file order."""
+    msgs: list[_Msg] = []
     for cid in ids:
         lst = r.msgs[cid]
         at = r.order.get(cid, [])
         if len(at) != len(lst):  # no file order kept for it (channel 1 of a foreign writer): after the others
-            at = list(range(r.count, r.count + len(lst)))
-        msgs += zip(at, [cid] * len(lst), lst, strict=True)
+            at = [(r.count + k, -1, -1, (0, 0)) for k in range(len(lst))]
+        msgs += [(i, t, seq, where, cid, data) for (i, t, seq, where), data in zip(at, lst, strict=True)]
     msgs.sort(key=lambda m: m[0])
+    return msgs
+
+
+def _decode(ch: _Channel, schemas: dict[int, _Schema], data: bytes) -> Event | None:
+    """The record of one message on /events or an /event/* topic; None if it does not decode (or its schema is not
+    its topic's)."""
+    try:
+        if ch.topic == EVENTS_TOPIC:
+            return schema.decode_event(data)
+        cls = events.BY_TOPIC.get(ch.topic[len(events.TOPIC_PREFIX):])
+        if cls is None or schemas[ch.schema_id].name != events.schema_name(cls):
+            return None  # not a topic of this version, or not its schema
+        return events.decode(ch.topic, data)
+    except ValueError:
+        return None
+
+
+def _events(r: _Reader, channels: dict[int, _Channel], schemas: dict[int, _Schema], typed_ids: list[int],
+            ev_ids: list[int], bad: dict[str, int], from_copy: dict[str, int]) -> tuple[list[Event], list[Damage]]:
+    """The event records in file order: of the /event/* topics, else (no typed channel) of /events.
+
+    A typed message that does not decode is read from its /events copy (McapSink writes it right after the typed
+    message, with its log_time and sequence; schema.decode_event reads it through events.from_text) and counted in
+    `from_copy`. One without that copy, or an /events message that does not decode in a log without typed channels,
+    is lost: a Damage ("event record"). All that do not decode are counted in `bad` by topic."""
+    msgs = _in_order(r, typed_ids + ev_ids)
     out: list[Event] = []
-    for _, cid, data in msgs:
-        ch = channels[cid]
-        try:
-            if ch.topic == EVENTS_TOPIC:
-                out.append(schema.decode_event(data))
-                continue
+    lost: list[Damage] = []
+    for k, m in enumerate(msgs):
+        ch = channels[m[4]]
+        text = ch.topic == EVENTS_TOPIC
+        if text and typed_ids:
+            continue  # a copy: read only for a typed message that does not decode
+        ev = _decode(ch, schemas, m[5])
+        if ev is not None:
+            out.append(ev)
+            continue
+        bad[ch.topic] = bad.get(ch.topic, 0) + 1
+        if not text:
+            nxt = msgs[k + 1] if k + 1 < len(msgs) else None
+            copy = (_decode(channels[nxt[4]], schemas, nxt[5]) if nxt is not None and nxt[4] in ev_ids
+                    and nxt[0] == m[0] + 1 and nxt[1:3] == m[1:3] else None)
             cls = events.BY_TOPIC.get(ch.topic[len(events.TOPIC_PREFIX):])
-            if cls is None or schemas[ch.schema_id].name != events.schema_name(cls):
-                raise ValueError(f"{ch.topic}: not a topic of this version, or not its schema")
-            out.append(events.decode(ch.topic, data))
-        except ValueError:
-            bad[ch.topic] = bad.get(ch.topic, 0) + 1
-    return out
+            if copy is not None and (cls is None or isinstance(copy, cls)):
+                out.append(copy)
+                from_copy[ch.topic] = from_copy.get(ch.topic, 0) + 1
+                continue
+        t = m[1] / 1e9 if m[1] >= 0 else None
+        lost.append(Damage("event record", m[3][0], m[3][1], f"a {ch.topic} message (log_time {m[1]} ns, sequence "
+                           f"{m[2]}) does not decode{'' if text else ' and has no /events copy'}: its record is lost",
+                           events_lost=1, t_start=t, t_end=t))
+    return out, lost
 
 
 def _truncation(r: _Reader) -> str:

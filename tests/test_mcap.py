@@ -698,8 +698,9 @@ def test_an_old_log_reads_back_to_the_records_of_its_text(tmp_path: Path) -> Non
 
 
 def test_event_messages_that_do_not_decode_are_counted(tmp_path: Path) -> None:
-    """A typed message that does not parse, one on a topic this version does not know, one under the wrong schema:
-    counted by topic and said in damage_detail; the others read."""
+    """A typed message that does not parse, one on a topic this version does not know, one under the wrong schema,
+    none with an /events copy: counted by topic and said in damage_detail, each a lost record (the log is damaged);
+    the others read. (With their copies: tests/test_mcap_damage.py.)"""
     path = tmp_path / "bad_events.mcap"
     good = events.Overrun(0.001, 1, skipped_to=3, skipped_total=2)
     with open(path, "wb") as fh:
@@ -724,7 +725,8 @@ def test_event_messages_that_do_not_decode_are_counted(tmp_path: Path) -> None:
     log = read_log(path)
     assert log.events == [good]
     assert log.undecodable == {"/event/shift": 1, "/event/from_the_future": 1, "/event/fault": 1}
-    assert "3 event messages do not decode" in log.damage_detail and not log.damaged
+    assert "3 event messages do not decode" in log.damage_detail and "3 lost (no /events copy)" in log.damage_detail
+    assert log.damaged and [d.kind for d in log.damage] == ["event record"] * 3 and log.from_copy == {}
     assert log.integrity["undecodable_events"] == 3
 
 

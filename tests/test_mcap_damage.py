@@ -21,7 +21,7 @@ import numpy as np
 import pytest
 from _procs import REPO, run_cli
 
-from telemetry import audit, schema
+from telemetry import audit, events, schema
 from telemetry.mcap_read import (
     BUDGET_FLOOR,
     BUDGET_RATIO,
@@ -30,7 +30,7 @@ from telemetry.mcap_read import (
     decompression_budget,
     read_log,
 )
-from telemetry.mcap_sink import McapSink
+from telemetry.mcap_sink import EVENTS_TOPIC, McapSink
 
 HANG_S = 60.0  # the hang guard of every child process: they take about a second, so only a hang reaches it
 
@@ -314,3 +314,137 @@ def test_other_compressions_read_back_and_lose_only_the_damaged_chunk(corpus: di
     log = read_log(p)
     np.testing.assert_array_equal(log.rows["tick"], np.concatenate([rows["tick"][:500], rows["tick"][1000:]]))
     assert [d.kind for d in log.damage][-1] == "data section CRC" and log.damage[0].rows_lost == 500
+
+
+# -- typed event messages that do not decode ---------------------------------------------
+
+
+def rewrite(src: Path, dst: Path, data_of: Any) -> None:
+    """Write src again, record by record in file order, with the mcap Writer (McapSink's CRCs); each message's data is
+    data_of(topic, index on its topic, data): bytes, or None to leave the message out."""
+    from mcap.records import Channel, Header, Message, Metadata, Schema
+    from mcap.stream_reader import StreamReader
+    from mcap.writer import Writer
+
+    schema_ids: dict[int, int] = {}
+    channels: dict[int, tuple[int, str]] = {}
+    seen: dict[str, int] = {}
+    with open(src, "rb") as fh, open(dst, "wb") as out:
+        w = Writer(out, chunk_size=64 * 1024, enable_data_crcs=True)
+        for rec in StreamReader(fh).records:
+            if isinstance(rec, Header):
+                w.start(rec.profile, rec.library)
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, rec.metadata)
+            elif isinstance(rec, Schema):
+                schema_ids[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel):
+                cid = w.register_channel(rec.topic, rec.message_encoding, schema_ids[rec.schema_id], rec.metadata)
+                channels[rec.id] = (cid, rec.topic)
+            elif isinstance(rec, Message):
+                cid, topic = channels[rec.channel_id]
+                k = seen[topic] = seen.get(topic, -1) + 1
+                data = data_of(topic, k, rec.data)
+                if data is not None:
+                    w.add_message(cid, rec.log_time, data, rec.publish_time, rec.sequence)
+        w.finish()
+
+
+@pytest.fixture(scope="module")
+def faulted(corpus: dict[str, Any], tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, events.Fault]:
+    """A McapSink log of the base run's rows with a Fault record at t = 1 s (and a shift record on either side)."""
+    log, d = corpus["log"], tmp_path_factory.mktemp("faulted")
+    rows, n = log.rows, log.n_joints
+    fault = events.Fault(1.0, 1000, events.CAUSE_STATE_TIMEOUT, "state timeout: no new state for 5 ms")
+    path = d / "faulted.mcap"
+    with McapSink(path, n, log.config_toml, {k: log.info[k] for k in ("controller", "source", "mode")},
+                  fsync=False) as sink:
+        sink.write_rows(rows[:1000])
+        sink.write_event(events.Shift(0.999, 999, joint=0, window=0, s=0.1, omega=0.2, start=True))
+        sink.write_event(fault)
+        sink.write_event(events.Shift(1.0, 1000, joint=0, window=0, s=0.1, omega=0.2, start=False))
+        sink.write_rows(rows[1000:])
+    return path, fault
+
+
+def garbage_fault(topic: str, k: int, data: bytes) -> bytes:
+    """The /event/fault message as bytes that do not parse as rtctrl.event.Fault."""
+    return b"\xff\xff\xff" if topic == events.topic(events.Fault) else data
+
+
+def test_an_undecodable_typed_event_is_read_from_its_events_copy(faulted: tuple[Path, events.Fault],
+                                                                 tmp_path: Path) -> None:
+    """The /event/fault message does not decode: the Fault comes from its /events copy, in its place among the
+    records; the verdict is the intact log's (violated, exit 1), and the audit says so in a warning."""
+    path, fault = faulted
+    whole = read_log(path)
+    assert fault in whole.events and not whole.damaged and whole.undecodable == {}
+    p = tmp_path / "bad_fault.mcap"
+    rewrite(path, p, garbage_fault)
+    log = read_log(p)
+    assert log.undecodable == {"/event/fault": 1} and log.from_copy == {"/event/fault": 1} and not log.damaged
+    copy = events.from_text(fault.t, fault.tick, fault.kind, fault.joint, fault.detail)
+    assert log.events == [copy if e == fault else e for e in whole.events] and copy == fault  # this text holds it all
+    assert "read from its /events copy" in log.damage_detail
+    code, err, rep, _ = in_process(p)
+    want = audit.audit(path)
+    assert want["verdict"] == "violated" and code == want["exit_code"] == audit.EXIT_VIOLATED and not err
+    assert rep is not None and rep["verdict"] == "violated" and rep["faults"] == want["faults"]
+    assert "1 /event/fault message(s) did not decode: read from their /events copy" in rep["warnings"]
+    assert [w for w in rep["warnings"] if w not in want["warnings"]] == [
+        "1 /event/fault message(s) did not decode: read from their /events copy"]
+
+
+@pytest.mark.parametrize("copy", ["left out", "another record's"])
+def test_an_undecodable_typed_event_without_its_copy_is_damage(faulted: tuple[Path, events.Fault], tmp_path: Path,
+                                                               copy: str) -> None:
+    """The /event/fault message does not decode and has no /events copy (left out, or the one after it is another
+    record's): the record is lost, so the log is damaged (exit 2) whatever the rest says."""
+    path, fault = faulted
+    whole = read_log(path)
+    copy_k = whole.events.index(fault) + 1  # its /events message: the log's LogStart first, then the records
+    other = schema.encode_event(events.Note(fault.t, fault.tick, "note", -1, "not the fault"))
+
+    def data_of(topic: str, k: int, data: bytes) -> bytes | None:
+        if topic == EVENTS_TOPIC and k == copy_k:
+            return None if copy == "left out" else other
+        return garbage_fault(topic, k, data)
+
+    p = tmp_path / "no_copy.mcap"
+    rewrite(path, p, data_of)
+    log = read_log(p)
+    assert log.undecodable == {"/event/fault": 1} and log.from_copy == {} and log.damaged
+    assert log.events == [e for e in whole.events if e != fault]
+    lost = [d for d in log.damage if d.kind == "event record"]
+    assert len(lost) == 1 == len(log.damage) and lost[0].events_lost == 1 and lost[0].t_start == fault.t
+    assert "1 lost (no /events copy)" in log.damage_detail
+    code, err, rep, _ = in_process(p)
+    assert code == audit.EXIT_UNREADABLE and rep is not None and rep["verdict"] == "damaged"
+    assert rep["recovered_verdict"] == "held" and rep["faults"] == []  # what the rest says: the fault is not seen
+    assert "damaged:" in err and "/event/fault" in err
+    assert "1 /event/fault message(s) did not decode and have no /events copy: their records are lost" \
+        in rep["warnings"]
+
+
+def test_an_events_message_that_does_not_decode_in_a_text_log_is_a_lost_record(faulted: tuple[Path, events.Fault],
+                                                                             tmp_path: Path) -> None:
+    """A log without /event/* messages (events from /events' text) whose fault message does not decode: the record is
+    lost (damage, exit 2), not skipped."""
+    path, fault = faulted
+    whole = read_log(path)
+    fault_k = whole.events.index(fault) + 1
+
+    def data_of(topic: str, k: int, data: bytes) -> bytes | None:
+        if topic.startswith(events.TOPIC_PREFIX):
+            return None
+        return b"\xff\xff\xff" if topic == EVENTS_TOPIC and k == fault_k else data
+
+    p = tmp_path / "text_only.mcap"
+    rewrite(path, p, data_of)
+    log = read_log(p)
+    assert log.integrity["event_source"] == "text" and log.events == [e for e in whole.events if e != fault]
+    assert log.undecodable == {EVENTS_TOPIC: 1} and log.damaged
+    assert [(d.kind, d.events_lost, d.t_start) for d in log.damage] == [("event record", 1, fault.t)]
+    code, _, rep, _ = in_process(p)
+    assert code == audit.EXIT_UNREADABLE and rep is not None and rep["verdict"] == "damaged"
+    assert "1 /events message(s) did not decode: their records are lost" in rep["warnings"]
