@@ -803,9 +803,11 @@ def cmd_record(a: argparse.Namespace) -> int:
         except (TimeoutError, ConnectionError) as exc:
             raise ConfigError(str(exc)) from None
         target.keep = bool(res["rows"]) or None
+    bad = res["undecodable_rows"] + res["undecodable_events"]
     print(f"rt-ctrl record: {res['rows']} rows, {res['n_joints']} joints"
-          + (f", log {out}" if out else "") + ("" if res["ended"] else " (the run had not ended)"))
-    return 0
+          + (f", log {out}" if out else "") + ("" if res["ended"] else " (the run had not ended)")
+          + (f"; {bad} frame(s) did not decode (dropped and counted)" if bad else ""))
+    return EXIT_FAULT if res["sink_faults"] else 0
 
 
 def cmd_replay(a: argparse.Namespace) -> int:

@@ -33,8 +33,8 @@ from rt_ctrl.reference import reference_accel, reference_block
 from rt_ctrl.safety import (
     N_TRIP,
     ON_SINGULAR,
-    Divergence,
-    Event,
+    DivReason,
+    EventBit,
     Trip,
     apply_safety,
     divergence_watchdog,
@@ -238,7 +238,7 @@ def ppc_u(k: float, p: float, s: float, w: float) -> tuple[float, float, float, 
 
 @njit(cache=True, nogil=True)
 def nfppc_window(t: float, s: float, w: float, tau: float, t_s: float, S: np.ndarray, i: int) -> int:
-    """The literal NF-PPC's shift window on joint i; return Event bits.
+    """The literal NF-PPC's shift window on joint i; return event bits (EventBit).
 
     A window opens at t1 when the trigger holds (shift.shift_trigger) and lasts T_s; it cannot
     re-open inside itself, and re-opens at once after it while the trigger still holds.
@@ -247,11 +247,11 @@ def nfppc_window(t: float, s: float, w: float, tau: float, t_s: float, S: np.nda
     t1 = S[Mem.T1, i]
     if t1 != -math.inf and not t < t1 + t_s:  # the window [t1, t1 + T_s) is over
         t1 = -math.inf
-        ev |= Event.SHIFT_END
+        ev |= EventBit.SHIFT_END
     if t1 == -math.inf and shift_trigger(s, w, tau):
         t1 = t
         S[Sig.WINDOWS, i] += 1.0
-        ev |= Event.SHIFT_START
+        ev |= EventBit.SHIFT_START
     S[Mem.T1, i] = t1
     S[Sig.SHIFTING, i] = 0.0 if t1 == -math.inf else 1.0
     return ev
@@ -335,7 +335,7 @@ def flag_edge(was: float, now: bool, on: int, off: int) -> int:
 @njit(cache=True, nogil=True)
 def step_kernel(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: np.ndarray, out: np.ndarray,
                 P: np.ndarray, S: np.ndarray, F: np.ndarray) -> int:
-    """One control step of the law F[Cfg.LAW] for every joint; write the command into `out`, return Event bits."""
+    """One control step of the law F[Cfg.LAW] for every joint; write the command into `out`, return EventBit bits."""
     law = int(F[Cfg.LAW])
     ev = 0
     if law == Law.CTC:
@@ -354,8 +354,8 @@ def step_kernel(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: 
             xi, eps, u, sing = ppc_u(k, p, s, w)
         elif law == Law.NFPPC_ED:
             p, xi, eps, u, beyond = nfppc_ed(k, s, w, P[Param.MARGIN, i], P[Param.GAIN_MAX, i], S, i)
-            shift = flag_edge(S[Sig.SHIFTING, i], beyond, Event.SHIFT_START, Event.SHIFT_END)
-            if shift == Event.SHIFT_START:
+            shift = flag_edge(S[Sig.SHIFTING, i], beyond, EventBit.SHIFT_START, EventBit.SHIFT_END)
+            if shift == EventBit.SHIFT_START:
                 S[Sig.WINDOWS, i] += 1.0
             ev |= shift
             S[Sig.SHIFTING, i] = 1.0 if beyond else 0.0
@@ -365,7 +365,7 @@ def step_kernel(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: 
             u = pd_u(P[Param.PD_GAIN, i], s) if law == Law.PD else ctc_u(S, i)
             eps = eps_clipped(xi)
             sing = not math.isfinite(u)  # only a non-finite input: there is no |ξ| < 1 to lose
-        ev |= flag_edge(S[Sig.SINGULAR, i], sing, Event.SINGULAR, Event.SINGULAR_END)
+        ev |= flag_edge(S[Sig.SINGULAR, i], sing, EventBit.SINGULAR, EventBit.SINGULAR_END)
         S[Sig.E, i] = e
         S[Sig.DE, i] = de
         S[Sig.S, i] = s
@@ -387,7 +387,7 @@ def step_kernel(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: 
         if S[Sig.SINGULAR, i] != 0.0:
             F[Run.SINGULAR_TICKS] += 1.0
             break
-    if ev & Event.LIMITED:
+    if ev & EventBit.LIMITED:
         F[Run.LIMITED_TICKS] += 1.0
     F[Run.STEPS] += 1.0
     return ev
@@ -472,7 +472,7 @@ class Controller:
     windows : ndarray, shape (n,)
         Shift windows opened since the reset.
     flags : int
-        The last step's safety.Event bits.
+        The last step's safety.EventBit bits.
     P, S, F : ndarray
         The parameter, per-joint state and scalar blocks (rows: Param; Sig, Mem, Work; Run, Cfg).
         The arrays above are views of S: read them, never reassign them.
@@ -553,8 +553,8 @@ class Controller:
     @property
     def divergence(self) -> str:
         """Why the divergence watchdog latched the fault ("ratio", "saturation", "nonfinite"), or ""."""
-        reason = Divergence(int(self.F[Run.TRIP + Trip.REASON]))
-        return "" if reason == Divergence.NONE else reason.name.lower()
+        reason = DivReason(int(self.F[Run.TRIP + Trip.REASON]))
+        return "" if reason == DivReason.NONE else reason.name.lower()
 
     @property
     def divergence_joint(self) -> int:
@@ -579,18 +579,6 @@ class Controller:
         ticks = int(trip[Trip.TICKS])
         return {"reason": reason, "joint": int(trip[Trip.JOINT]), "value": float(trip[Trip.VALUE]),
                 "limit": float(trip[Trip.LIMIT]), "ticks": ticks, "duration_ms": ticks * self.period_ms}
-
-    def divergence_detail(self) -> str:
-        """The divergence event's detail text (from divergence_info), or ""."""
-        d = self.divergence_info()
-        if not d:
-            return ""
-        span = f"for {d['duration_ms']:.4g} ms ({d['ticks']} ticks)"
-        if d["reason"] == "ratio":
-            return f"reason=ratio |s|/omega={d['value']:.4g} > {d['limit']:g} {span}"
-        if d["reason"] == "saturation":
-            return f"reason=saturation tau_raw={d['value']:.4g} beyond the limit {d['limit']:g} N·m {span}"
-        return f"reason=nonfinite state (q or dq = {d['value']}) on joint {d['joint']}"
 
     @property
     def singular_ticks(self) -> int:
@@ -626,7 +614,7 @@ class Controller:
         Returns
         -------
         ndarray
-            `out`. The tick's safety.Event bits are left in `flags`, its internals in the arrays.
+            `out`. The tick's safety.EventBit bits are left in `flags`, its internals in the arrays.
         """
         self.flags = step_kernel(t, q, dq, q_ref, dq_ref, out, self.P, self.S, self.F)
         return out

@@ -83,13 +83,17 @@ class CtrlReport:
     compute_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     state_age_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     events: list[Event] = field(default_factory=list)
+    events_lost: int = 0  # records the ring could not take (an encoding failure; a full ring counts its own drops)
 
 
 def _emit(rep: CtrlReport, put: Put | None, evs: Sequence[Event]) -> None:
     for ev in evs:
         rep.events.append(ev)
         if put is not None:
-            put(ev)
+            try:
+                put(ev)
+            except Exception:  # noqa: BLE001 - telemetry never stops the loop: the record is dropped and counted
+                rep.events_lost += 1
 
 
 def _fault(rep: CtrlReport, put: Put | None, t: float, tick: int, cause: str) -> None:
@@ -99,7 +103,7 @@ def _fault(rep: CtrlReport, put: Put | None, t: float, tick: int, cause: str) ->
 
 def summary_events(rep: CtrlReport, port: ControllerPort, t: float, tick: int) -> list[Event]:
     """The closing BusCounters and LoopSummary records of a run (the audit reads them)."""
-    return [events.BusCounters.of(t, tick, port.counters.as_dict(), "controller", rep.bus_errors),
+    return [events.BusCounters.of(t, tick, port.counters.as_dict(), "controller"),
             events.LoopSummary(t, tick, rep.overruns, rep.skipped, rep.stalls, rep.no_new_state, rep.ticks,
                                rep.bus_errors)]
 

@@ -19,7 +19,7 @@ class OnSingular(IntEnum):
 ON_SINGULAR = {"zero": OnSingular.ZERO, "hold": OnSingular.HOLD}
 
 
-class Event(IntEnum):
+class EventBit(IntEnum):
     """Bits of the flag word one controller step returns (law.Controller.flags)."""
 
     SINGULAR = 1  # a joint entered a singularity (|ξ| >= 1 or a non-finite value)
@@ -32,11 +32,12 @@ class Event(IntEnum):
 
 
 # The bits under the names the drivers and tests import.
-EV_SINGULAR, EV_SHIFT_START, EV_SHIFT_END, EV_FAULT = Event.SINGULAR, Event.SHIFT_START, Event.SHIFT_END, Event.FAULT
-EV_LIMITED, EV_SINGULAR_END, EV_DIVERGENCE = Event.LIMITED, Event.SINGULAR_END, Event.DIVERGENCE
+EV_SINGULAR, EV_SHIFT_START, EV_SHIFT_END = EventBit.SINGULAR, EventBit.SHIFT_START, EventBit.SHIFT_END
+EV_FAULT = EventBit.FAULT
+EV_LIMITED, EV_SINGULAR_END, EV_DIVERGENCE = EventBit.LIMITED, EventBit.SINGULAR_END, EventBit.DIVERGENCE
 
 
-class Divergence(IntEnum):
+class DivReason(IntEnum):
     """Why the divergence watchdog fired (trip[Trip.REASON]); NONE while it has not."""
 
     NONE = 0
@@ -48,7 +49,7 @@ class Divergence(IntEnum):
 class Trip(IntEnum):
     """Layout of the divergence watchdog's trip record: what fired, on which joint, by how much, how long."""
 
-    REASON = 0  # a Divergence
+    REASON = 0  # a DivReason
     JOINT = 1  # the joint
     VALUE = 2  # |s|/ω (ratio), the law's torque in N·m (saturation), the non-finite q or q̇ (nonfinite)
     LIMIT = 3  # the ratio limit, the torque limit in N·m, NaN (nonfinite)
@@ -74,7 +75,7 @@ def divergence_watchdog(
     fault: np.ndarray,
     trip: np.ndarray,
 ) -> int:
-    """Catch a control failure that is not a singularity; return Event bits.
+    """Catch a control failure that is not a singularity; return event bits (EventBit).
 
     Fires (latches `fault[0]`, fills `trip` (Trip layout), returns DIVERGENCE | FAULT) on the tick when
     (c) q or q̇ of a joint is not finite, at once; or (a) |s| > ratio·ω on a joint for `ratio_ticks`
@@ -86,14 +87,14 @@ def divergence_watchdog(
     if fault[0] != 0.0:
         return 0
     n = q.shape[0]
-    reason = Divergence.NONE
+    reason = DivReason.NONE
     joint = -1
     value = 0.0
     bound = math.nan
     ticks = 0
     for i in range(n):
         if not math.isfinite(q[i]) or not math.isfinite(dq[i]):
-            reason = Divergence.NONFINITE
+            reason = DivReason.NONFINITE
             joint = i
             value = q[i] if not math.isfinite(q[i]) else dq[i]
             ticks = 1
@@ -107,19 +108,19 @@ def divergence_watchdog(
             n_sat[i] += 1.0
         else:
             n_sat[i] = 0.0
-        if reason == Divergence.NONE and n_ratio[i] >= ratio_ticks:
-            reason = Divergence.RATIO
+        if reason == DivReason.NONE and n_ratio[i] >= ratio_ticks:
+            reason = DivReason.RATIO
             joint = i
             value = abs(s[i]) / w[i]
             bound = ratio
             ticks = int(n_ratio[i])
-        if reason == Divergence.NONE and sat_ticks > 0 and n_sat[i] >= sat_ticks:
-            reason = Divergence.SATURATION
+        if reason == DivReason.NONE and sat_ticks > 0 and n_sat[i] >= sat_ticks:
+            reason = DivReason.SATURATION
             joint = i
             value = tau_raw[i]
             bound = limit[i]
             ticks = int(n_sat[i])
-    if reason == Divergence.NONE:
+    if reason == DivReason.NONE:
         return 0
     fault[0] = 1.0
     trip[Trip.REASON] = reason.value
@@ -127,7 +128,7 @@ def divergence_watchdog(
     trip[Trip.VALUE] = value
     trip[Trip.LIMIT] = bound
     trip[Trip.TICKS] = ticks
-    return Event.DIVERGENCE | Event.FAULT
+    return EventBit.DIVERGENCE | EventBit.FAULT
 
 
 @njit(cache=True, nogil=True)
@@ -141,7 +142,7 @@ def apply_safety(
     fault: np.ndarray,
     out: np.ndarray,
 ) -> int:
-    """Decide the torque written to `out` from the law's `tau_raw`; return Event bits.
+    """Decide the torque written to `out` from the law's `tau_raw`; return event bits (EventBit).
 
     A singular (`singular[i]` != 0) or non-finite joint makes the whole command unsafe: `policy`
     OnSingular.ZERO writes the safe torque, HOLD holds the previous command. With `latch`, the first
@@ -156,7 +157,7 @@ def apply_safety(
     latched = fault[0] != 0.0  # the latch applies from the tick after the fault
     if bad and latch and not latched:
         fault[0] = 1.0
-        ev |= Event.FAULT
+        ev |= EventBit.FAULT
     if latched or (bad and policy == OnSingular.ZERO):
         for i in range(n):
             out[i] = safe[i]
@@ -168,8 +169,8 @@ def apply_safety(
         lim = limit[i]
         if out[i] > lim:
             out[i] = lim
-            ev |= Event.LIMITED
+            ev |= EventBit.LIMITED
         elif out[i] < -lim:
             out[i] = -lim
-            ev |= Event.LIMITED
+            ev |= EventBit.LIMITED
     return ev

@@ -160,6 +160,7 @@ class Tick:
         rb = RowBlock(n, 1)
         tap_row(rb.F, rb.I, 0, rb.cols, 0.0, 0, q, q, q, q, self.S, self.tau, 0, 0, 0)
         if self.ring is not None:
+            events.prepare()  # every record's protobuf class, so that the run's first event costs no more than any
             H = self.ring.H.copy()
             tap_ring(H, self.ring.F, self.ring.I, rb.cols, 0.0, 0, q, q, q, q, self.S, self.tau, 0, 0, 0)
         self.tau[:] = 0.0

@@ -547,9 +547,14 @@ def _loop(rows: np.ndarray, evs: Sequence[Event], info: Mapping[str, str], probl
     }
     summ: events.LoopSummary | None = _last(evs, events.LoopSummary)
     overruns = [e for e in evs if isinstance(e, events.Overrun)]
-    if summ is not None:
-        out.update(source="loop_summary", overruns=summ.overruns, skipped=summ.skipped, stalls=summ.stalls,
-                   no_new_state=summ.no_new_state, loop_ticks=summ.ticks)
+    if summ is not None:  # a count an older log's summary does not give is unknown (overruns: the Overrun records)
+
+        def known(v: int) -> int | None:
+            return None if v == events.UNKNOWN else v
+
+        out.update(source="loop_summary", overruns=len(overruns) if summ.overruns == events.UNKNOWN else summ.overruns,
+                   skipped=known(summ.skipped), stalls=known(summ.stalls), no_new_state=known(summ.no_new_state),
+                   loop_ticks=known(summ.ticks))
     else:
         out.update(source="overrun events" if overruns else "none", overruns=len(overruns),
                    skipped=overruns[-1].skipped_total if overruns else None, stalls=None, no_new_state=None,
@@ -575,6 +580,10 @@ def _counters(c: events.BusCounters | None) -> dict[str, Any]:
                 "rejected_by_kind": {}, "counters": {}}
     counters = c.counters()
     by_kind = {k: counters[k] for k in BUS_REJECT_KINDS}
+    # every other counter (CAN's incomplete, orphan, ignored, bus_errors, ts_fallback; unknown ones) is a frame
+    # dropped and counted too; resyncs are accepted frames
+    by_kind.update({k: v for k, v in counters.items() if k not in by_kind and k not in ("accepted", "seq_gaps",
+                                                                                         "resyncs")})
     return {"present": True, "seq_gaps": c.seq_gaps, "crc_errors": c.corrupt, "accepted": c.accepted,
             "rejected": sum(by_kind.values()), "rejected_by_kind": by_kind, "counters": counters}
 

@@ -186,13 +186,21 @@ class Overrun(Event):
         return f"skipped to tick {self.skipped_to}; {self.skipped_total} skipped so far"
 
 
+# The CAN ports' own counters (the link layer's CanCounters, beside the common ones).
+CAN_COUNTERS = ("incomplete", "orphan", "ignored", "bus_errors", "ts_fallback")
+
+
 def _counter_fields() -> tuple[str, ...]:
-    return ("accepted", "seq_gaps", "foreign", "resyncs", *REJECT_KINDS)
+    return ("accepted", "seq_gaps", "foreign", "resyncs", *REJECT_KINDS, *CAN_COUNTERS)
 
 
 @dataclass(frozen=True, slots=True)
 class BusCounters(Event):
-    """One receiving side's frame counters at the end of a run (`side`: controller or plant)."""
+    """One receiving side's frame counters at the end of a run (`side`: controller or plant).
+
+    `extra` keeps counters this version has no field for, as `name=value` words (a newer port's, or an
+    older log's), so that none is lost.
+    """
 
     side: str = "controller"
     accepted: int = 0
@@ -210,7 +218,12 @@ class BusCounters(Event):
     repeated: int = 0
     out_of_order: int = 0
     seq_jump: int = 0
-    bus_errors: int = 0  # exceptions the port raised (controller side)
+    incomplete: int = 0  # CAN: cycles dropped because a joint frame never came
+    orphan: int = 0  # CAN: joint frames with no open cycle
+    ignored: int = 0  # CAN: frames of the other direction (our own, looped back)
+    bus_errors: int = 0  # CAN: error frames and datagrams the interface could not unpack
+    ts_fallback: int = 0  # CAN: frames without a wall-clock interface timestamp
+    extra: str = ""
     TOPIC: ClassVar[str] = "bus_counters"
 
     @property
@@ -223,26 +236,37 @@ class BusCounters(Event):
         return {k: getattr(self, k) for k in REJECT_KINDS}
 
     def counters(self) -> dict[str, int]:
-        """accepted, seq_gaps, foreign, resyncs and every rejection kind."""
-        return {k: getattr(self, k) for k in _counter_fields()}
+        """accepted, seq_gaps, foreign, resyncs, each rejection kind, and the CAN and extra counters that are not 0."""
+        out = {k: getattr(self, k) for k in _counter_fields() if k not in CAN_COUNTERS or getattr(self, k)}
+        for word in self.extra.split():
+            key, _, value = word.partition("=")
+            if key and key not in out:
+                out[key] = _bounded_int(value, 0)
+        return out
 
     @classmethod
     def of(cls, t: float, tick: int, counters: dict[str, int], side: str = "controller",
-           bus_errors: int = 0) -> BusCounters:
-        """From a counters dict (the link layer's Counters.as_dict()); unknown keys are ignored."""
-        known = {k: int(v) for k, v in counters.items() if k in _counter_fields()}
-        return cls(t, tick, side=side, bus_errors=int(bus_errors), **known)
+           bus_errors: int | None = None) -> BusCounters:
+        """From a counters dict (the link layer's Counters.as_dict()); keys without a field go to `extra`.
+
+        bus_errors, when given, is the interface's error count (a CAN port's; it overrides the dict's).
+        """
+        fields_ = _counter_fields()
+        known = {k: _clamp(int(v)) for k, v in counters.items() if k in fields_}
+        if bus_errors is not None:
+            known["bus_errors"] = _clamp(int(bus_errors))
+        extra = " ".join(f"{k}={_clamp(int(v))}" for k, v in counters.items() if k not in fields_ and k != "side")
+        return cls(t, tick, side=side, extra=extra, **known)
 
     @property
     def detail(self) -> str:
         keep = ("accepted", "seq_gaps", "corrupt")
-        text = " ".join(f"{_SHORT.get(k, k)}={v}" for k, v in self.counters().items() if v or k in keep)
-        return f"{text} bus_errors={self.bus_errors}" if self.bus_errors else text
+        return " ".join(f"{_SHORT.get(k, k)}={v}" for k, v in self.counters().items() if v or k in keep)
 
 
 @dataclass(frozen=True, slots=True)
 class LoopSummary(Event):
-    """The controller loop's own counters at the end of a run."""
+    """The controller loop's own counters at the end of a run (UNKNOWN, -1: a count an older log does not give)."""
 
     overruns: int = 0
     skipped: int = 0
@@ -255,9 +279,12 @@ class LoopSummary(Event):
 
     @property
     def detail(self) -> str:
-        errs = f" bus_errors={self.bus_errors}" if self.bus_errors else ""
-        return (f"overruns={self.overruns} skipped={self.skipped} stalls={self.stalls} "
-                f"no_new_state={self.no_new_state} ticks={self.ticks}{errs}")
+        words = [f"{k}={v}" for k, v in (("overruns", self.overruns), ("skipped", self.skipped),
+                                          ("stalls", self.stalls), ("no_new_state", self.no_new_state),
+                                          ("ticks", self.ticks)) if v != UNKNOWN]
+        if self.bus_errors:
+            words.append(f"bus_errors={self.bus_errors}")
+        return " ".join(words)
 
 
 @dataclass(frozen=True, slots=True)
@@ -465,12 +492,23 @@ def proto_source(cls: type[Event]) -> str:
 
 
 def encode(rec: Event) -> bytes:
-    """Serialize a record as its topic's protobuf message."""
+    """Serialize a record as its topic's protobuf message (text that is not valid UTF-8 is replaced, never raised)."""
     cls = type(rec)
     msg = _message_class(cls)()
-    for name, _ in _fields(cls):
-        setattr(msg, name, getattr(rec, name))
+    for name, py in _fields(cls):
+        v = getattr(rec, name)
+        if py is str:
+            v = str(v).encode("utf-8", "replace").decode("utf-8")  # e.g. a lone surrogate from an OS error text
+        elif py is int:
+            v = _clamp(int(v))
+        setattr(msg, name, v)
     return msg.SerializeToString()
+
+
+def prepare() -> None:
+    """Build every record type's protobuf message class now (the first encode of a type costs tens of µs)."""
+    for cls in RECORDS:
+        _message_class(cls)
 
 
 ELLIPSIS = "…"
@@ -532,11 +570,24 @@ def _num(words: dict[str, str], key: str, default: float = 0.0) -> float:
         return default
 
 
-def _int(words: dict[str, str], key: str, default: int = 0) -> int:
-    try:
-        return int(words.get(key, default))
-    except ValueError:
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1  # the range of the records' integers (sint64 on the wire)
+UNKNOWN = -1  # a count an older log's text does not give
+
+
+def _clamp(v: int) -> int:
+    return min(max(v, INT_MIN), INT_MAX)
+
+
+def _bounded_int(text: str, default: int) -> int:
+    """An integer from text, clamped to sint64; `default` for anything else (or an absurdly long number)."""
+    text = text.strip("();,")
+    if not 0 < len(text) <= 24 or not (text.isascii() and text.lstrip("+-").isdigit()):
         return default
+    return _clamp(int(text))
+
+
+def _int(words: dict[str, str], key: str, default: int = 0) -> int:
+    return _bounded_int(words[key], default) if key in words else default
 
 
 def _after(tokens: list[str], word: str, default: float = 0.0) -> float:
@@ -548,9 +599,9 @@ def _after(tokens: list[str], word: str, default: float = 0.0) -> float:
 
 
 def _int_after(tokens: list[str], word: str, default: int = 0) -> int:
-    """The integer that follows `word` among tokens (exact, whatever its size)."""
+    """The integer that follows `word` among tokens (exact, clamped to sint64)."""
     try:
-        return int(tokens[tokens.index(word) + 1].strip("();,"))
+        return _bounded_int(tokens[tokens.index(word) + 1], default)
     except (ValueError, IndexError):
         return default
 
@@ -574,8 +625,13 @@ def fault_cause(message: str) -> str:
 
 
 def from_text(t: float, tick: int, kind: str, joint: int, detail: str) -> Event:
-    """The record of one ``/events`` message (the fallback for logs without ``/event/*`` topics)."""
-    t, tick, joint = float(t), int(tick), int(joint)
+    """The record of one ``/events`` message (the fallback for logs without ``/event/*`` topics).
+
+    Raises ValueError when t is not finite and >= 0 or tick is not in 0..2**63-1 (what every record holds).
+    """
+    t, tick, joint = float(t), int(tick), _clamp(int(joint))
+    if not (math.isfinite(t) and t >= 0.0 and 0 <= tick <= INT_MAX):
+        raise ValueError(f"event {kind!r}: t must be finite and >= 0 and tick in 0..2**63-1")
     w = _words(detail)
     tokens = detail.split()
     if kind in ("singularity", "singularity_end"):
@@ -596,16 +652,16 @@ def from_text(t: float, tick: int, kind: str, joint: int, detail: str) -> Event:
     if kind == "plant_nonfinite":
         return PlantNonfinite(t, tick)
     if kind == "overrun":
-        total = next((int(tokens[i - 1]) for i in range(1, len(tokens))
+        total = next((_bounded_int(tokens[i - 1], 0) for i in range(1, len(tokens))
                       if tokens[i] == "skipped" and tokens[i - 1].isdecimal()), 0)
         return Overrun(t, tick, _int_after(tokens, "tick"), total)
     if kind in ("bus_counters", "plant_bus_counters"):
         counters = {_LONG.get(k, k): _int(w, k) for k in w}
-        return BusCounters.of(t, tick, counters, "plant" if kind == "plant_bus_counters" else "controller",
-                              _int(w, "bus_errors"))
+        return BusCounters.of(t, tick, counters, "plant" if kind == "plant_bus_counters" else "controller")
     if kind == "loop_summary":
-        return LoopSummary(t, tick, _int(w, "overruns"), _int(w, "skipped"), _int(w, "stalls"),
-                           _int(w, "no_new_state"), _int(w, "ticks"), _int(w, "bus_errors"))
+        return LoopSummary(t, tick, _int(w, "overruns", UNKNOWN), _int(w, "skipped", UNKNOWN),
+                           _int(w, "stalls", UNKNOWN), _int(w, "no_new_state", UNKNOWN), _int(w, "ticks", UNKNOWN),
+                           _int(w, "bus_errors"))
     if kind == "plant_summary":
         return PlantSummary(t, tick, w.get("status", ""), _int(w, "exit"), _int(w, "periods"), _int(w, "commands"),
                             _int(w, "late"), _int(w, "watchdog_trips"))

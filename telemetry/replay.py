@@ -41,7 +41,8 @@ def replay(
 
     mode "save" writes rrd (default FILE.rrd), "spawn" opens a viewer, "connect" streams
     to url, "web" serves a web viewer on bind; the servers live in this process, so
-    wait (default: True for web) blocks until Ctrl-C or SIGTERM, for wait seconds when it
+    wait (default: True for web) blocks until Ctrl-C (KeyboardInterrupt; no signal handler is
+    installed: a caller that should end on SIGTERM passes a callable), for wait seconds when it
     is a number, or while wait() returns True when it is a callable (checked a few times a
     second). sink_options go to RerunSink (e.g. grpc_port, web_port for "web"; port for
     "spawn"). Raises LogError for an unreadable, empty or foreign file;

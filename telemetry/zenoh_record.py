@@ -110,11 +110,12 @@ def record(connect: list[str], robot: str, out: str | None, duration: float | No
     sinks: SinkSpecs built (telemetry.sinks.make) once the first row shows n. An events.Clock
     record goes to the sinks' set_wall_start_ns, every other record to write_event; `stop` ends it
     early (a StopFlag the caller's signal handlers set). Returns rows,
-    n_joints, ended, and the frames that did not decode (undecodable_rows, undecodable_events).
+    n_joints, ended, the frames that did not decode (undecodable_rows, undecodable_events) and the
+    sinks that failed (sink_faults: one line each; the others went on).
     """
     stop = stop or StopFlag()  # the caller installs the signal handlers (the command line does)
     sub = TelemetrySubscriber(robot, connect)
-    fan = FanSink([])
+    fan = FanSink([], log=log, guard=True)  # a sink that fails is said once and left; the others go on
     n = 0
     rows_total = bad_rows = 0
     started = time.monotonic()
@@ -162,4 +163,4 @@ def record(connect: list[str], robot: str, out: str | None, duration: float | No
         fan.close()
         sub.close()
     return {"rows": rows_total, "n_joints": n, "ended": sub.ended.is_set(), "undecodable_rows": bad_rows,
-            "undecodable_events": sub.undecodable}
+            "undecodable_events": sub.undecodable, "sink_faults": list(fan.faults)}

@@ -173,7 +173,7 @@ def test_ratio_fires_on_the_nth_consecutive_tick(joint: int) -> None:
         assert not c.fault and not c.flags
     step_s(c, T_POST + n * 1e-3, (0.001, 0.001), out=out)
     assert not c.fault
-    assert c.divergence_info() == {} and c.divergence_detail() == ""
+    assert c.divergence_info() == {}
     for k in range(1, n + 1):
         t = T_POST + (n + k) * 1e-3
         out = step_s(c, t, tuple(bad), out=out)

@@ -62,6 +62,10 @@ def _texts_hold(cls: type[Event]) -> st.SearchStrategy:
         return base.map(lambda e: e if e.stale else dataclasses.replace(e, stale_s=0.0))
     if cls is events.Note:
         return base.filter(lambda e: e.name not in events.KIND_RECORD)
+    if cls is events.BusCounters:  # extra: counters without a field of their own, as name=value words
+        word = st.tuples(st.sampled_from(["weird", "later_counter", "x1"]), COUNT).map(lambda kv: f"{kv[0]}={kv[1]}")
+        extra = st.lists(word, max_size=3, unique_by=lambda w: w.split("=")[0]).map(" ".join)
+        return st.builds(lambda e, x: dataclasses.replace(e, extra=x), base, extra)
     if cls is events.Clock:
         return _record(cls, short_float(), SINT64, WORD)  # a wall clock before 1970 is negative
     return base
@@ -138,6 +142,11 @@ def test_the_older_logs_texts() -> None:
         ("overrun", -1, "skipped to tick 1003; 2 skipped so far"): events.Overrun(1.0, 1000, 1003, 2),
         ("bus_counters", -1, "acc=999 gaps=1 corrupt=0 stale=3 bus_errors=2"):
             events.BusCounters(1.0, 1000, "controller", accepted=999, seq_gaps=1, stale=3, bus_errors=2),
+        ("bus_counters", -1, "acc=10 gaps=0 corrupt=0 incomplete=3 orphan=2 ts_fallback=1 weird=4"):  # CAN's, and one
+            events.BusCounters(1.0, 1000, "controller", accepted=10, incomplete=3, orphan=2, ts_fallback=1,  # unknown
+                               extra="weird=4"),
+        ("loop_summary", -1, "ticks=290"):  # an older summary without the other counts: unknown, not 0
+            events.LoopSummary(1.0, 1000, -1, -1, -1, -1, 290, 0),
         ("producer_stale", -1, "producer pid 42 made no progress for 1.5 s; log ends here"):
             events.ProducerEnd(1.0, 1000, 42, True, 1.5),
         ("fault", -1, "state timeout: no new state for 21 ms"):
@@ -177,3 +186,27 @@ def test_encode_within_cuts_the_longest_text_at_a_character(message: str, limit:
 def test_encode_within_refuses_numbers_that_cannot_fit() -> None:
     with pytest.raises(ValueError, match="does not fit"):
         events.encode_within(events.BusCounters.of(1.0, 1000, {"accepted": 2**62}), 8)
+
+
+def test_a_hostile_text_frame_is_refused_or_bounded_never_raised_otherwise() -> None:
+    """A text-only event frame (an older publisher's) with a time no record holds is a ValueError (counted by the
+    receiver); numbers beyond sint64 are clamped or dropped, so the record always encodes again."""
+    for t, tick in ((math.nan, 0), (-1.0, 0), (math.inf, 0), (0.0, 2**63), (0.0, 2**64 - 1)):  # tick: fixed64
+        with pytest.raises(ValueError, match="t must be finite"):
+            schema.decode_event(_text_frame(t, tick, "fault", "x"))
+    huge = "9" * 25
+    for kind, detail in (("loop_summary", f"ticks={huge} overruns=-{huge}"), ("overrun", f"skipped to tick {huge}; "
+                         f"{huge} skipped so far"), ("bus_counters", f"acc={huge} weird={huge}"),
+                         ("divergence", f"reason=ratio |s|/omega=1 > 2 for 3 ms ({huge} ticks)")):
+        ev = events.from_text(1.0, 1, kind, -1, detail)
+        assert events.decode(events.topic(ev), events.encode(ev)) == ev, detail
+    surrogate = events.Fault(1.0, 1, events.CAUSE_BUS, "OSError: bad name \udcff")
+    assert events.decode("/event/fault", events.encode(surrogate)).message == "OSError: bad name ?"
+
+
+def _text_frame(t: float, tick: int, kind: str, detail: str) -> bytes:
+    """An rtctrl.Event with text only (what a publisher wrote before typed events), built field by field."""
+    msg = schema.event_class()()
+    msg.t, msg.kind, msg.detail, msg.joint = t, kind, detail, -1
+    msg.tick = tick
+    return msg.SerializeToString()

@@ -95,7 +95,8 @@ def test_the_stream_carries_records_and_counts_frames_that_do_not_decode(tmp_pat
     res, err = child.communicate(timeout=60)
     assert child.returncode == 0, err
     got = json.loads(res.splitlines()[-1])
-    assert got == {"rows": 500, "n_joints": 2, "ended": True, "undecodable_rows": 0, "undecodable_events": 2}
+    assert got == {"rows": 500, "n_joints": 2, "ended": True, "undecodable_rows": 0, "undecodable_events": 2,
+                   "sink_faults": []}
     log = read_log(out)
     assert np.array_equal(log.rows["q"], rows["q"]) and log.config_toml == "x = 1\n"
     assert log.events == [sent[0], sent[1], old, sent[2]]

@@ -29,13 +29,22 @@ import _script  # noqa: E402
 from rt_ctrl.config import ConfigError, load_config  # noqa: E402
 from rt_ctrl.law import knee  # noqa: E402
 from rt_ctrl.sim import build, simulate  # noqa: E402
-from telemetry import metrics, plots  # noqa: E402
+from telemetry import events, metrics, plots  # noqa: E402
 from telemetry.mcap_read import read_log  # noqa: E402
 from telemetry.mcap_sink import McapSink  # noqa: E402
 
 KINDS = ("tppc", "nfppc", "nfppc-ed")
 CASES = ("paper-case1", "paper-case2")
 
+
+
+def _why(d: events.Divergence) -> str:
+    """A divergence's criterion in a few words, from the record's fields."""
+    if d.reason == "ratio":
+        return f"ratio |s|/omega={d.value:.4g} > {d.limit:g}"
+    if d.reason == "saturation":
+        return f"saturation tau_raw={d.value:.4g} beyond the limit {d.limit:g} N·m"
+    return f"{d.reason} state"
 
 def run_case(case: str, kind: str, logdir: Path) -> tuple[plots.Series, dict[str, Any]]:
     cfg = load_config(case, controller=kind)
@@ -103,7 +112,7 @@ def figures(case: str, series: list[plots.Series], out: Path) -> list[Path]:
         lit = [s for s in series if s.label == "nfppc"]
         div = [e for e in lit[0].events if e.kind == "divergence"]
         wd = (f" (the divergence watchdog had latched\nthe safe torque at t = {div[0].t:.3f} s, "
-              f"joint {div[0].joint}: {div[0].detail.split(' for ')[0].replace('reason=', '')})"
+              f"joint {div[0].joint}: {_why(div[0])})"
               if div else "")
         figs.append(plots.mechanism(lit[0], 0, (0.0, 2.0), "Literal NF-PPC, case 1, joint 0: the window "
                                     "opens and ψ → 0 takes the torque with it;\n|s| leaves ω and keeps growing "
