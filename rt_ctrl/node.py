@@ -447,12 +447,14 @@ def run_lockstep(run: Run, port: ControllerPort, sink: Sink | None, resend_ms: f
                                  f"{rejected_note(port)}")
                     if port.counters.rejected["repeated"]:
                         rep.fault += " (a plant that re-sends its state has not accepted our command: see its counters)"
+                    _fault(rep, put, st.t, k, events.CAUSE_STATE_TIMEOUT)
                     break
                 continue
             last_heard = now()
         have = False
         if st.flags & PLANT_STOPPING:
             rep.fault = f"plant stopped at tick {k}"
+            _fault(rep, put, st.t, k, events.CAUSE_PLANT_STOPPED)
             break
         if st.seq != k:
             continue

@@ -524,3 +524,5 @@ def test_lock_step_says_when_the_plant_only_repeats_its_state():
     assert rep.fault.startswith("no new state from the plant for 0.2 s at tick 1 (lock-step)")
     assert "frames rejected so far: repeated=" in rep.fault and "has not accepted our command" in rep.fault
     assert rep.resends == 20 and rep.ticks == 1  # a re-send per 10 ms of silence up to 0.2 s, then the fault
+    faults = [e for e in rep.events if isinstance(e, events.Fault)]  # ... logged as a record with its cause
+    assert [(f.cause, f.message) for f in faults] == [(events.CAUSE_STATE_TIMEOUT, rep.fault)]
