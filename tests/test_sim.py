@@ -3,14 +3,18 @@ written by `rt-ctrl sim`, read back with the plain mcap reader."""
 
 from __future__ import annotations
 
+import contextlib
 import gc
+import itertools
 import math
 import os
 import shutil
 import subprocess
 import sys
 import tracemalloc
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -20,8 +24,10 @@ from test_mcap import classes_from_file_schema
 from plant_emulator.plant import Plant
 from rt_ctrl.config import load_config
 from rt_ctrl.envelope import omega
+from rt_ctrl.law import step_kernel
+from rt_ctrl.reference import reference_kernel
 from rt_ctrl.sim import SimResult, build, simulate
-from rt_ctrl.tap import RowBlock
+from rt_ctrl.tap import RowBlock, tap_ring, tap_row
 from rt_ctrl.tick import NO_EVENTS, Tick
 from telemetry import events, metrics
 from telemetry.ring import ShmRing
@@ -210,38 +216,87 @@ def test_simulate_is_deterministic() -> None:
     assert a.events == b.events
 
 
+# The most memory above its level before that ordinary ticks may hold at any moment (bytes; the peak over 2800 of
+# them, not their net growth). It is numba's, not the tick's: a call of a compiled kernel unboxes each array argument
+# into a record (an NRT meminfo, ~48 B) that lives for the call, so the peak is the largest call's: 576 B measured
+# (block) and 624 B (ring: tap_ring has 10 arrays), the same every tick and gone when the call returns. Anything the
+# tick keeps fails this (one 16-byte block a tick: 45 kB), and so does an object it makes and frees of about 1 kB or
+# more; a smaller one made outside the kernels (a copy of q: ~130 B; np.empty(64): 624 B) passes, hidden under the
+# kernels' records. What the kernels allocate (an array, even one freed in the same tick) is counted exactly
+# instead, by nrt_allocations: nothing but those records.
+TICK_PEAK_BYTES = 1024
+
+
+@contextlib.contextmanager
+def nrt_allocations() -> Iterator[list[int]]:
+    """The allocations numba's runtime makes inside the block (its statistics switched on for it): [count]."""
+    from numba.core.runtime import _nrt_python, rtsys  # the switch is what NUMBA_NRT_STATS=1 turns on at start
+
+    was = _nrt_python.memsys_stats_enabled()
+    _nrt_python.memsys_enable_stats()
+    got = [0]
+    try:
+        before = rtsys.get_allocation_stats().alloc
+        yield got
+        got[0] = rtsys.get_allocation_stats().alloc - before
+    finally:
+        if not was:
+            _nrt_python.memsys_disable_stats()
+
+
+def array_arguments(*kernels: Any) -> int:
+    """The array arguments of one call of each compiled kernel: the NRT records a call unboxes, and all it may
+    allocate."""
+    from numba.core import types
+
+    counts = set()
+    for sigs in itertools.product(*(k.nopython_signatures for k in kernels)):
+        counts.add(sum(isinstance(a, types.Array) for sig in sigs for a in sig.args))
+    (n,) = counts  # the same for every signature compiled
+    return n
+
+
 @pytest.mark.parametrize("into", ["block", "ring"])
 def test_an_ordinary_tick_allocates_nothing(into: str) -> None:
-    """The one tick of every driver (rt_ctrl.tick.Tick: reference, law, tap, events) on ticks without events."""
+    """The one tick of every driver (rt_ctrl.tick.Tick: reference, law, tap, events) on ticks without events: at
+    no moment does it hold more than numba's argument records (TICK_PEAK_BYTES), and its kernels allocate no more
+    than those records: no array of their own, not even one freed within the tick."""
     run = build(load_config("paper-case1", controller="tppc", duration=3.0))
     rows = simulate(run).rows  # the states of a run without events, replayed into a fresh tick
     run.ctrl.reset()
     ring = ShmRing.create(run.cfg.n, capacity=64) if into == "ring" else None
     try:
         tick = Tick(run, block=RowBlock(run.cfg.n, 64) if into == "block" else None, ring=ring)
-        Q, DQ = rows["q"], rows["dq"]
-        ts = rows["t"].tolist()
+        # every argument made before the measurement: the loop itself allocates nothing
+        states = [(t, k, q, dq) for t, k, q, dq in zip(rows["t"].tolist(), range(len(rows)), rows["q"], rows["dq"])]
+        warm, measured = states[:200], states[200:3000]
 
-        def ticks(k0: int, k1: int) -> None:
-            for k in range(k0, k1):
-                q, dq = Q[k], DQ[k]
-                tick.law(ts[k], q, dq)
-                assert tick.tap(ts[k], k, q, dq, 1, 2, 3) is NO_EVENTS
+        def ticks(part: list[tuple[float, int, np.ndarray, np.ndarray]]) -> None:
+            for t, k, q, dq in part:
+                tick.law(t, q, dq)
+                assert tick.tap(t, k, q, dq, 1, 2, 3) is NO_EVENTS
                 tick.count = 0  # the block's cursor back to row 0 (a full ring drops and counts the row)
 
-        ticks(0, 200)
+        ticks(warm)
         gc.collect()
-        tracemalloc.start()
-        try:
-            before = tracemalloc.get_traced_memory()[0]
-            ticks(200, 3000)
-            after = tracemalloc.get_traced_memory()[0]
-        finally:
-            tracemalloc.stop()
+        with nrt_allocations() as kernel:
+            tracemalloc.start()
+            try:
+                ticks(warm)  # traced once before the peak is taken
+                tracemalloc.reset_peak()
+                before = tracemalloc.get_traced_memory()[0]
+                ticks(measured)
+                after, peak = tracemalloc.get_traced_memory()
+            finally:
+                tracemalloc.stop()
     finally:
         if ring is not None:
             ring.close()
-    assert after - before < 1024, f"{after - before} bytes over 2800 ticks"
+    assert peak - before <= TICK_PEAK_BYTES, f"{peak - before} bytes held at once over 2800 ticks"
+    assert after - before < 1024, f"{after - before} bytes kept over 2800 ticks"  # one byte a tick would be 2800
+    per_tick = array_arguments(reference_kernel, step_kernel, tap_row if into == "block" else tap_ring)
+    n = len(warm) + len(measured)
+    assert kernel[0] == per_tick * n, f"{kernel[0] / n} NRT allocations a tick, {per_tick} array arguments"
     assert np.array_equal(tick.tau, rows["tau"][2999])  # the replayed tick computed what the run did
 
 
