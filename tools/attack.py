@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import dataclasses
 import fnmatch
 import glob
 import json
@@ -78,6 +79,7 @@ from _hostnet import NetnsUnavailableError, free_port, private_netns  # noqa: E4
 
 from rt_link.base import REJECT_KINDS  # noqa: E402
 from rt_link.rt import RateClock  # noqa: E402
+from telemetry import events  # noqa: E402
 
 M32, M64 = 2**32 - 1, 2**64 - 1
 MARK = 0xA77C  # the low 16 mantissa bits of every value a forged state or command carries
@@ -1064,25 +1066,11 @@ def _stop_attacker(atk: subprocess.Popen) -> dict[str, Any]:
     return {"error": f"the attacker exited {atk.returncode} without a report", "stderr": err[-2000:]}
 
 
-_SHORT = {"acc": "accepted", "gaps": "seq_gaps"}
-
-
-def parse_detail(detail: str) -> dict[str, Any]:
-    """'acc=2002 gaps=0 foreign=5' -> {'accepted': 2002, 'seq_gaps': 0, 'foreign': 5} (numbers as int/float)."""
-    out: dict[str, Any] = {}
-    for part in detail.split():
-        if "=" not in part:
-            continue
-        k, v = part.split("=", 1)
-        k = _SHORT.get(k, k)
-        try:
-            out[k] = int(v)
-        except ValueError:
-            try:
-                out[k] = float(v)
-            except ValueError:
-                out[k] = v
-    return out
+def record_fields(ev: Any) -> dict[str, Any]:
+    """A summary record's numbers by name (bus counters: every counter; others: their fields but t and tick)."""
+    if isinstance(ev, events.BusCounters):
+        return ev.counters()
+    return {k: v for k, v in dataclasses.asdict(ev).items() if k not in ("t", "tick")}
 
 
 REJECTIONS = (*REJECT_KINDS, "foreign", "bus_errors", "incomplete", "orphan")
@@ -1129,9 +1117,9 @@ def read_run(out: Path, stdout: str, stderr: str) -> dict[str, Any]:
         r["read_error"] = str(exc)
         return r
     evs: dict[str, dict[str, Any]] = {}
-    for ev in log.events:  # typed records (telemetry.events): their kind and their /events text
+    for ev in log.events:  # typed records (telemetry.events): their fields
         if ev.kind in ("bus_counters", "plant_bus_counters", "plant_summary", "loop_summary"):
-            evs[ev.kind] = parse_detail(ev.detail)
+            evs[ev.kind] = record_fields(ev)
     r["ctrl_counters"] = evs.get("bus_counters", {})
     r["plant_counters"] = evs.get("plant_bus_counters", {})
     r["plant_summary"] = evs.get("plant_summary", {})
@@ -1173,8 +1161,8 @@ def judge(scn: Scenario, duration: float, base: dict[str, Any], att: dict[str, A
         why += [f"fault: {f}" for f in (r.get("audit") or {}).get("faults", [])]
         why += [ln for ln in r.get("fault_lines", []) if ln not in why]
         ps = r.get("plant_summary") or {}
-        if ps and (ps.get("status") != "stopped" or ps.get("exit") not in (0, None)):
-            why.append(f"plant {ps.get('status')} (exit {ps.get('exit')})")
+        if ps and (ps.get("status") != "stopped" or ps.get("exit_code") not in (0, None)):
+            why.append(f"plant {ps.get('status')} (exit {ps.get('exit_code')})")
         if r.get("plant_exit") not in ("0", ""):
             why.append(f"plant exit {r.get('plant_exit')}")
         if "error" in (r.get("audit") or {}):

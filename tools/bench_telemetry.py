@@ -239,17 +239,16 @@ def _mcap_summary(path: Path) -> dict[str, Any]:
 
     log = read_log(path)
     rows = log.rows
-    drops = [e.detail for e in log.events if e.kind == "telemetry_drop"]
+    drops = [e for e in log.events if e.kind == "telemetry_drop"]
     d: dict[str, Any] = {"rows": int(len(rows)), "truncated": bool(log.truncated),
-                         "truncation_detail": log.truncation_detail, "drop_event": drops[-1] if drops else None,
+                         "truncation_detail": log.truncation_detail, "drop_event": drops[-1].detail if drops else None,
                          "events": sorted({e.kind for e in log.events})}
     if len(rows):
         d.update(first_t=float(rows["t"][0]), last_t=float(rows["t"][-1]),
                  ticks_skipped=int(rows["tick"][-1] - rows["tick"][0] + 1 - len(rows)))
     dropped = None
     if drops:
-        with contextlib.suppress(ValueError, IndexError):
-            dropped = int(drops[-1].split("dropped_rows=")[1].split()[0])
+        dropped = drops[-1].dropped_rows
     d["dropped_rows"] = dropped
     return d
 
