@@ -514,14 +514,25 @@ def test_inproc_wait_times_out_on_the_ports_clock() -> None:
 
 
 def test_close_ends_a_wait_in_another_thread_and_every_later_receive() -> None:
+    """close() while another thread is blocked in the port's wait ends that wait (False) and every later receive."""
     ctrl, plant = inproc_pair(2)
+    cond = plant._end.slot.cond  # the incoming slot's condition: what the port's raw wait blocks on
+    entered = threading.Event()
+    real_wait = cond.wait
+
+    def wait(timeout: float | None = None) -> bool:
+        # set while the waiter still holds the slot's lock: close() (its wake-up takes that lock) can run only
+        # once this wait has released it, i.e. once the waiter is blocked and will be notified
+        entered.set()
+        return real_wait(timeout)
+
+    cond.wait = wait  # type: ignore[method-assign]
     got: list[bool] = []
-    waiting = threading.Thread(target=lambda: got.append(plant.wait_cmd(CmdMsg(2), 60.0)))
+    waiting = threading.Thread(target=lambda: got.append(plant.wait_cmd(CmdMsg(2), 600.0)))
     with plant:
         waiting.start()
-        while not waiting.is_alive():
-            pass
-    waiting.join(10.0)  # far less than the wait's 60 s: close() ended it
+        assert entered.wait(60.0)  # hang guard only: the thread is blocked in the port's wait
+    waiting.join(60.0)  # hang guard only: far less than the wait's 600 s, which close() ended
     assert not waiting.is_alive() and got == [False] and plant.closed
     ctrl.send_cmd(cmd_msg(2, seq=0))
     assert not plant.poll_cmd(CmdMsg(2)) and not plant.wait_cmd(CmdMsg(2), 1.0)
