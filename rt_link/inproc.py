@@ -28,11 +28,6 @@ class _Slot:
             self.version += 1
             self.cond.notify_all()
 
-    def wake(self) -> None:
-        """End a wait on this slot (it sees no new frame and looks again whether its port was closed)."""
-        with self.cond:
-            self.cond.notify_all()
-
 
 class _End:
     """Receiving end of one slot: copies out the newest frame for its receiver to check."""
@@ -42,6 +37,7 @@ class _End:
         self.rx = rx
         self.copy = bytearray(len(slot.buf))
         self.seen = 0
+        self.closed = False  # set under the slot's lock: a wait that has not blocked yet does not block
 
     def _take(self) -> bool:
         """True when a new frame of our length was copied out; a frame of another length (injected) is
@@ -65,10 +61,18 @@ class _End:
         cond = self.slot.cond
         with cond:
             if not self._take():
+                if self.closed:
+                    return None
                 cond.wait(timeout_s)
                 if not self._take():
                     return None
             return self.copy
+
+    def close(self) -> None:
+        """End a wait on this end now or later (the flag is set under the lock the wait holds until it blocks)."""
+        with self.slot.cond:
+            self.closed = True
+            self.slot.cond.notify_all()
 
 
 class _InprocPort(Port):
@@ -94,7 +98,7 @@ class _InprocPort(Port):
         self._tx.put(self.codec.encode(msg))  # type: ignore[arg-type]
 
     def _release(self) -> None:
-        self._end.slot.wake()
+        self._end.close()
 
     def inject(self, frame: bytes | bytearray) -> None:
         """Put raw bytes on the incoming slot, as if the other end sent them (tests)."""
