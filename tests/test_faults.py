@@ -285,15 +285,17 @@ def test_sigstop_controller_trips_the_plants_watchdog_a_fault(tmp_path: Path, ru
     assert r.finish() == 1, r.output
     r.assert_nothing_left()
     assert "holding the safe torque" in r.output and "plant watchdog: 1 trip(s)" in r.output, r.output
-    # the watchdog, not a sequence lockout: after the stall both receivers re-anchor on the senders' new seqs
-    assert "seq_jump" not in r.output and "state timeout" not in r.output, r.output
+    # the watchdog, not a sequence lockout: after the stall both receivers take the senders' new seqs (within
+    # the window, or by re-anchoring, whose first frame is counted as a seq_jump: one per re-anchoring at most)
+    assert "commands are back" in r.output and "state timeout" not in r.output, r.output
     log = read_log(r.out)
     assert not log.truncated
     kinds = [e.kind for e in log.events]
     assert "plant_summary" in kinds and any(isinstance(e, events.Fault) and e.cause == events.CAUSE_PLANT
                                             and "plant watchdog" in e.message for e in log.events), kinds
     counters = [e for e in log.events if isinstance(e, events.BusCounters)]
-    assert sorted(c.side for c in counters) == ["controller", "plant"] and not any(c.seq_jump for c in counters)
+    assert sorted(c.side for c in counters) == ["controller", "plant"], counters
+    assert all(c.seq_jump <= c.resyncs for c in counters), counters
 
 
 def test_sigstop_controller_beyond_the_hold_the_plant_leaves_by_itself(tmp_path: Path, runs) -> None:
