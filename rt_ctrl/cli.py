@@ -652,7 +652,7 @@ def _bus_lines(br: Any) -> list[str]:
     c = br.counters
     rej = {k: v for k, v in c.items() if k in REJECT_KINDS and v}
     return [f"  bus: {c.get('accepted', 0)} frames accepted, seq gaps {c.get('seq_gaps', 0)}, "
-            f"rejected {sum(rej.values())} {rej if rej else ''}, foreign {c.get('foreign', 0)}"]
+            f"rejected {sum(rej.values())}{f' {rej}' if rej else ''}, foreign {c.get('foreign', 0)}"]
 
 
 def _serve(br: Any) -> None:
