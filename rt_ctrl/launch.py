@@ -796,8 +796,10 @@ def open_sinks(specs: Sequence[SinkSpec], n: int, config_toml: str, metadata: di
 
 
 def mcap_spec(out: Path | None) -> list[SinkSpec]:
-    """The MCAP log's sink spec (none without a path)."""
-    return [] if out is None else [SinkSpec("mcap", {"path": str(out)})]
+    """The MCAP log's sink spec, the recorder's (none without a path)."""
+    from telemetry.recorder import mcap_spec as recorder_mcap_spec
+
+    return [] if out is None else [recorder_mcap_spec(out)]
 
 
 def _is_web(spec: SinkSpec) -> bool:

@@ -53,12 +53,11 @@ class Event:
     tick: int
 
     TOPIC: ClassVar[str] = ""
-    KIND: ClassVar[str] = ""
 
     @property
     def kind(self) -> str:
-        """The event's kind name on ``/events``."""
-        return self.KIND
+        """The event's kind name on ``/events``: its topic's name, unless the record says otherwise."""
+        return self.TOPIC
 
     @property
     def joint(self) -> int:
@@ -134,7 +133,6 @@ class Divergence(Event):
     ticks: int = 0  # how long the criterion held, ticks
     duration_ms: float = 0.0  # ... and in ms
     TOPIC: ClassVar[str] = "divergence"
-    KIND: ClassVar[str] = "divergence"
 
     @property
     def detail(self) -> str:
@@ -153,7 +151,6 @@ class Fault(Event):
     cause: str = CAUSE_OTHER
     message: str = ""
     TOPIC: ClassVar[str] = "fault"
-    KIND: ClassVar[str] = "fault"
 
     @property
     def detail(self) -> str:
@@ -165,7 +162,6 @@ class PlantNonfinite(Event):
     """The plant's state became non-finite (the in-process simulation's end check)."""
 
     TOPIC: ClassVar[str] = "plant_nonfinite"
-    KIND: ClassVar[str] = "plant_nonfinite"
 
     @property
     def detail(self) -> str:
@@ -179,7 +175,6 @@ class Overrun(Event):
     skipped_to: int = 0  # the next tick run
     skipped_total: int = 0  # ticks skipped in the run so far
     TOPIC: ClassVar[str] = "overrun"
-    KIND: ClassVar[str] = "overrun"
 
     @property
     def detail(self) -> str:
@@ -275,7 +270,6 @@ class LoopSummary(Event):
     ticks: int = 0
     bus_errors: int = 0
     TOPIC: ClassVar[str] = "loop_summary"
-    KIND: ClassVar[str] = "loop_summary"
 
     @property
     def detail(self) -> str:
@@ -298,7 +292,6 @@ class PlantSummary(Event):
     late_commands: int = 0
     watchdog_trips: int = 0
     TOPIC: ClassVar[str] = "plant_summary"
-    KIND: ClassVar[str] = "plant_summary"
 
     @property
     def detail(self) -> str:
@@ -312,7 +305,6 @@ class Clock(Event):
 
     wall_start_ns: int = 0
     TOPIC: ClassVar[str] = "clock"
-    KIND: ClassVar[str] = "clock"
 
     @property
     def detail(self) -> str:
@@ -326,7 +318,6 @@ class TelemetryDrop(Event):
     dropped_rows: int = 0
     dropped_events: int = 0
     TOPIC: ClassVar[str] = "telemetry_drop"
-    KIND: ClassVar[str] = "telemetry_drop"
 
     @property
     def detail(self) -> str:
@@ -339,7 +330,6 @@ class LogStart(Event):
 
     version: str = ""
     TOPIC: ClassVar[str] = "log_start"
-    KIND: ClassVar[str] = "log_start"
 
     @property
     def detail(self) -> str:
@@ -372,7 +362,6 @@ class StreamEnd(Event):
 
     rows: int = 0
     TOPIC: ClassVar[str] = "stream_end"
-    KIND: ClassVar[str] = "stream_end"
 
     @property
     def detail(self) -> str:
@@ -406,7 +395,7 @@ KIND_RECORD: dict[str, type[Event]] = {
     "singularity": Singularity, "singularity_end": Singularity, "shift_start": Shift, "shift_end": Shift,
     "plant_bus_counters": BusCounters, "bus_counters": BusCounters, "producer_lost": ProducerEnd,
     "producer_stale": ProducerEnd,
-    **{r.KIND: r for r in RECORDS if r.KIND},
+    **{r.TOPIC: r for r in RECORDS if r.kind is Event.kind},  # the records whose kind is their topic
 }
 FAULT_KINDS = ("fault", "plant_nonfinite", "producer_lost", "producer_stale", "divergence")
 
@@ -467,7 +456,8 @@ def file_descriptor_set(cls: type[Event]) -> bytes:
 
 
 @functools.cache
-def _decode_error() -> type[Exception]:
+def decode_error() -> type[Exception]:
+    """protobuf's DecodeError (imported on first use)."""
     from google.protobuf.message import DecodeError
 
     return DecodeError
@@ -541,7 +531,7 @@ def decode(topic_name: str, data: bytes) -> Event:
     msg = _message_class(cls)()
     try:
         msg.ParseFromString(bytes(data))
-    except _decode_error() as exc:
+    except decode_error() as exc:
         raise ValueError(f"undecodable {schema_name(cls)} message: {exc}") from None
     values = {name: getattr(msg, name) for name, _ in _fields(cls)}
     if not math.isfinite(values["t"]) or values["t"] < 0.0 or values["tick"] < 0:

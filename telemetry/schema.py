@@ -186,12 +186,6 @@ def _pool() -> descriptor_pool.DescriptorPool:
     return pool
 
 
-def _decode_error() -> type[Exception]:
-    from google.protobuf.message import DecodeError
-
-    return DecodeError
-
-
 def message_class(full_name: str) -> type[Message]:
     """Generated message class for "rtctrl.Telemetry" or "rtctrl.Event"."""
     from google.protobuf import message_factory
@@ -368,7 +362,7 @@ def _parse_one(data: bytes, n_joints: int) -> tuple:
     msg = telemetry_class()()
     try:
         msg.ParseFromString(data)
-    except _decode_error() as exc:
+    except events.decode_error() as exc:
         raise ValueError(f"undecodable rtctrl.Telemetry message: {exc}") from None
     if msg.n_joints not in (0, n_joints):
         raise ValueError(f"message has n_joints={msg.n_joints}, expected {n_joints}")
@@ -403,7 +397,7 @@ def decode_event(data: bytes) -> Event:
     msg = event_class()()
     try:
         msg.ParseFromString(bytes(data))
-    except _decode_error() as exc:
+    except events.decode_error() as exc:
         raise ValueError(f"undecodable rtctrl.Event message: {exc}") from None
     if msg.topic or msg.record:
         return events.decode(msg.topic, msg.record)

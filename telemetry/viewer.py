@@ -8,20 +8,20 @@ listens on the `bind` asked for (loopback by default).
 from __future__ import annotations
 
 import contextlib
-import ctypes
 import os
 import re
 import shutil
-import signal
 import socket
 import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
+
+from rt_link.rt import die_with_parent
 
 DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
 DEFAULT_VIEWER_PORT = 9876
@@ -67,39 +67,6 @@ def terminate(proc: subprocess.Popen, timeout: float = 5.0) -> None:
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()
-
-
-_PR_SET_PDEATHSIG = 1
-
-
-def _resolve_prctl() -> Any:
-    """libc's prctl, looked up once in this (the parent) process: the forked child must not dlopen."""
-    if not sys.platform.startswith("linux"):
-        return None
-    try:
-        return ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-
-
-_PRCTL = _resolve_prctl()
-
-
-def die_with_parent(parent_pid: int) -> Callable[[], None]:
-    """A preexec_fn: the child gets SIGTERM when parent_pid dies, even by SIGKILL (Linux; elsewhere a no-op).
-
-    The child only calls the prctl resolved before the fork, and compares its parent with the pid
-    taken before the fork (a subreaper, not only init, may adopt it if the parent died first).
-    """
-
-    def preexec() -> None:
-        if _PRCTL is None:
-            return
-        _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
-        if os.getppid() != parent_pid:  # the parent died before prctl took effect
-            os.kill(os.getpid(), signal.SIGTERM)
-
-    return preexec
 
 
 def free_port(bind: str = "127.0.0.1") -> int:

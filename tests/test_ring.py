@@ -44,7 +44,7 @@ from telemetry.schema import row_dtype
 from telemetry.sinks import SinkSpec
 
 REPO = Path(__file__).resolve().parents[1]
-DROP = events.TelemetryDrop.KIND
+DROP = events.TelemetryDrop.TOPIC
 SING = events.Singularity(0.5, 500, joint=1, s=0.25, omega=0.5, psi=1.0)  # the PRODUCER's event
 CONFIG = '[run]\nduration = 20.0\nrate_hz = 1000.0\n\n[controller]\nkind = "nfppc"\n'
 N = 2
