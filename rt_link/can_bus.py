@@ -6,9 +6,11 @@ tau as a 32-bit integer). Every frame carries a CRC-8 (SAE J1850) over a per-fra
 run id and the payload, and a 4-bit alive counter that ties the joint frames to their HEAD. A
 message is delivered only when the HEAD and every joint frame of the same cycle arrived and passed
 their checks. CAN FD (fd = true): one 64-byte frame per message, float64 values where they fit
-(else float32), a CRC-32, a run tag and the sender's 64-bit stamp. SecOC (fd and secoc = true):
-one 64-byte secured frame per message, authenticated by a truncated AES-128-CMAC over the data ID,
-the run id, the frame and a time-based freshness value; nothing else is accepted on a secured port.
+(else float32), a CRC-32, a run tag and the sender's 64-bit stamp; a state of 5..8 joints is two
+frames (q, then dq). SecOC (fd and secoc = true): the same frames secured, each authenticated by a
+truncated AES-128-CMAC over the data ID, the run id, the frame and a time-based freshness value;
+nothing else is accepted on a secured port. Every format carries 1..8 joints; `load_notes` checks
+that a bus with a physical bit rate can carry them at the control rate.
 
 Every mode checks plausibility as well as integrity: physical bounds (FramePolicy), a bounded
 sequence window that never adopts a forward jump beyond FramePolicy.max_seq_jump, lengths before
@@ -26,11 +28,14 @@ import contextlib
 import errno
 import functools
 import ipaddress
+import json
 import logging
 import os
 import secrets
+import shutil
 import socket
 import stat
+import subprocess
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
@@ -43,12 +48,13 @@ from rt_link.base import BusError, CmdMsg, ControllerPort, FramePolicy, PlantPor
 from rt_link.can_wire import (
     KIND_CMD,
     KIND_STATE,
-    MAX_JOINTS,
     SECOC_KEY_BYTES,
     SECOC_WINDOW_MS,
     CanCounters,
     Decoder,
     Encoder,
+    check_bus_load,
+    check_joints,
 )
 
 DBC_PATH = Path(__file__).with_name("rtctrl.dbc")
@@ -56,6 +62,8 @@ SECOC_KEY_MAX_FILE = 4096  # bytes read from a key file at most
 MAX_DRAIN = 64  # frames read by one poll at most (the rest wait for the next poll): a flood costs a tick at most
 # about 64 checks (≤ 0.5 ms), and a legitimate tick needs n + 1 classic frames or one FD frame
 UDP_DEFAULT_GROUP = "239.74.163.2"  # python-can's IPv4 group; its IPv6 default needs an IPv6 mcast route
+NO_BITRATE_INTERFACES = ("virtual", "udp_multicast")  # python-can interfaces without a physical bit rate
+FD_MAX_DATA_BITRATE = 8_000_000  # the fastest usual CAN FD data phase (bit/s): what no bit rate can beat
 
 
 class CanBusError(BusError):
@@ -131,6 +139,8 @@ class CanConfig:
     channel: str = "rtctrl"
     fd: bool = False
     bitrate: int = 1_000_000
+    data_bitrate: int = 0  # CAN FD data phase, bit/s (python-can's name); 0 = not known
+    rate_hz: float = 0.0  # the control rate (run.rate_hz of a Config), for the bus-load check; 0 = no check
     port: int = 43113  # udp_multicast only
     loopback_only: bool = True  # udp_multicast: send through lo only, never out of a real interface
     resync_ms: float = 1000.0  # silence after which the receiver may re-anchor its sequence window
@@ -146,9 +156,13 @@ class CanConfig:
             return cfg
         if cfg is None:
             return cls()
+        rate = None
         if hasattr(cfg, "section"):
+            rate = cfg.section("run").get("rate_hz")
             cfg = cfg.section("bus.can")
         d = dict(cfg)
+        if rate is not None:
+            d.setdefault("rate_hz", rate)
         known = {k: d.pop(k) for k in list(d) if k in cls.__dataclass_fields__ and k != "options"}
         opts = dict(d.pop("options", {}) or {})
         opts.update(d)  # unknown keys: interface-specific can.Bus() arguments
@@ -157,6 +171,8 @@ class CanConfig:
         c.secoc = bool(c.secoc)
         c.secoc_key = str(c.secoc_key)
         c.bitrate = int(c.bitrate)
+        c.data_bitrate = int(c.data_bitrate)
+        c.rate_hz = float(c.rate_hz)
         c.secoc_window_ms = float(c.secoc_window_ms)
         return c
 
@@ -252,6 +268,8 @@ def open_bus(cfg: CanConfig) -> can.BusABC:
         kw.setdefault("bitrate", cfg.bitrate)
         if cfg.fd:
             kw.setdefault("fd", True)
+            if cfg.data_bitrate:
+                kw.setdefault("data_bitrate", cfg.data_bitrate)
     try:
         with _quiet_can_logging() as held:
             bus = can.Bus(interface=iface, channel=channel, **kw)
@@ -295,6 +313,87 @@ def _udp_loopback_only(bus: can.BusABC, channel: str) -> None:
 
 
 # =============================================================================================
+# Bus load (the frames' worst-case bits: rt_link.can_wire.bus_load)
+# =============================================================================================
+
+
+def parse_link_bitrates(ip_json: str) -> tuple[int, int] | None:
+    """(bitrate, data bitrate or 0) of a SocketCAN link from `ip -details -json link show dev X`; (0, 0) for a
+    link without bit timing (vcan, vxcan: no physical bus); None if the text says neither."""
+    try:
+        info = json.loads(ip_json)[0]["linkinfo"]
+    except (ValueError, LookupError, TypeError):
+        return None
+    if not isinstance(info, dict):
+        return None
+    data = info.get("info_data")
+    bt = data.get("bittiming") if isinstance(data, dict) else None
+    if not isinstance(bt, dict):
+        return (0, 0) if info.get("info_kind") in ("vcan", "vxcan") else None
+    dbt = data.get("data_bittiming") if isinstance(data, dict) else None
+    try:
+        return int(bt["bitrate"]), int(dbt["bitrate"]) if isinstance(dbt, dict) else 0
+    except (KeyError, TypeError, ValueError):
+        return None
+
+
+def link_bitrates(channel: str) -> tuple[int, int] | None:
+    """What `parse_link_bitrates` finds for a SocketCAN link of this host (None: no `ip`, no such link, unknown)."""
+    ip = shutil.which("ip")
+    if ip is None:
+        return None
+    try:
+        r = subprocess.run([ip, "-details", "-json", "link", "show", "dev", channel], capture_output=True,
+                           text=True, timeout=5, check=False)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return parse_link_bitrates(r.stdout) if r.returncode == 0 else None
+
+
+def physical_bitrates(cfg: CanConfig) -> tuple[int, int] | None:
+    """(bitrate, data bitrate; 0 = not known) of the bus `cfg` opens, or None for a bus without a physical bit
+    rate (python-can `virtual` and `udp_multicast`, a vcan link). SocketCAN: what the kernel says of the link
+    (set with `ip link`), else bus.can.bitrate and bus.can.data_bitrate."""
+    if cfg.interface in NO_BITRATE_INTERFACES:
+        return None
+    if cfg.interface == "socketcan":
+        got = link_bitrates(cfg.channel)
+        if got == (0, 0):
+            return None
+        if got is not None:
+            return got
+    return cfg.bitrate, cfg.data_bitrate
+
+
+def load_notes(cfg: Any, n: int, rate_hz: float | None = None) -> list[str]:
+    """Warning lines about the bus load of n joints at rate_hz (default: `cfg.rate_hz`, the config's run.rate_hz);
+    CanBusError (one line) when the bus cannot carry them. Nothing for a bus without a physical bit rate or an
+    unknown rate (0).
+
+    Classic frames, and FD with a known data bit rate, are refused above 100 % of the worst-case bus time and
+    warned about above 80 % (can_wire.check_bus_load). FD with an unknown data bit rate is refused only if no
+    data bit rate up to FD_MAX_DATA_BITRATE fits, and warned about as unchecked.
+    """
+    cfg = CanConfig.coerce(cfg)
+    rate = cfg.rate_hz if rate_hz is None else float(rate_hz)
+    rates = physical_bitrates(cfg)
+    if rates is None or not rate > 0:
+        return []
+    bitrate, data_bitrate = rates
+    fmt = "secoc" if cfg.secoc else "fd" if cfg.fd else "classic"
+    try:
+        if fmt == "classic" or data_bitrate:
+            note = check_bus_load(n, rate, bitrate, fmt, data_bitrate)
+            return [note] if note else []
+        check_bus_load(n, rate, bitrate, fmt, FD_MAX_DATA_BITRATE)
+    except ValueError as exc:
+        raise CanBusError(str(exc)) from None
+    return [f"CAN: warning: the CAN FD data bit rate of {cfg.interface} {cfg.channel!r} is not known, so the bus "
+            f"load of {n} joints at {rate:g} Hz is not checked; set bus.can.data_bitrate (docs/can.md)"]
+
+
+
+# =============================================================================================
 # Ports
 # =============================================================================================
 
@@ -319,8 +418,7 @@ class CanPort(Port):
     def __init__(self, cfg: Any, n: int, stale_ns: int | None = None, policy: FramePolicy | None = None,
                  bus: can.BusABC | None = None, now: Callable[[], int] | None = None) -> None:
         self.cfg = CanConfig.coerce(cfg)
-        if not 1 <= n <= MAX_JOINTS:
-            raise ValueError(f"CAN: joint count must be 1..{MAX_JOINTS}, got {n}")
+        check_joints(n)
         self.policy = FramePolicy() if policy is None else policy
         if now is not None:
             self.now = now
@@ -333,6 +431,7 @@ class CanPort(Port):
                 raise CanBusError("CAN: bus.can.secoc = true needs bus.can.fd = true (the freshness value and the "
                                   "MAC travel in 64-byte CAN FD frames; classic 8-byte frames have no room)")
             key = load_secoc_key(self.cfg.secoc_key)
+        self.load_notes = load_notes(self.cfg, n) if bus is None else []  # CanBusError when the bus is too slow
         tx_kind, rx_kind = (KIND_CMD, KIND_STATE) if self.role == "controller" else (KIND_STATE, KIND_CMD)
         self.n = n
         self._tx = _Tx(tx_kind, n, self.cfg.fd, self.policy.run_id, key, now=self.now)

@@ -3,8 +3,9 @@
 The layouts of rtctrl.dbc precompiled into integer and struct code: the CRC-8 (SAE J1850) of classic
 frames and the CRC-32 of FD frames over a per-frame data ID and the run id, the classic scales and
 their quantisation, the HEAD and joint frames with their 4-bit alive counter, the FD and SecOC
-64-byte frames, the SecOC MAC (a truncated AES-128-CMAC over bytes), the bounded sequence window
-and the acknowledgement rebuilt in the sender's own sequence space.
+64-byte frames (one per message; two for a state of 5..8 joints), the SecOC MAC (a truncated
+AES-128-CMAC over bytes), the bounded sequence window, the acknowledgement rebuilt in the sender's
+own sequence space, and the worst-case bus load of a control period (`bus_load`).
 
 `Encoder` turns one message into frames and `Decoder` checks and assembles received frames into
 messages; neither raises on any input. A frame is anything with the attributes of a can.Message
@@ -25,7 +26,7 @@ from typing import Any
 
 from rt_link.base import Counters, FramePolicy
 
-MAX_JOINTS = 8  # frame IDs are reserved for joints 0..7 in each direction
+MAX_JOINTS = 8  # every format carries 1..8 joints: classic IDs for joints 0..7, 8 float32 slots in an FD frame
 WIRE_VERSION = 2  # goes into every data ID (classic, FD, SecOC) and the FD / SecOC version byte
 
 # --- frame IDs (11-bit). Lower ID = higher arbitration priority: commands before states. ------
@@ -39,8 +40,12 @@ ID_STATE_HEAD = 0x180
 ID_STATE_J0 = 0x181  # .. 0x188
 ID_STATE_FD64 = 0x190
 ID_STATE_FD32 = 0x191
+ID_STATE_FD32_Q = 0x192  # n = 5..8: a state is two FD frames, q (this ID) then dq (the next)
+ID_STATE_FD32_DQ = 0x193
 ID_STATE_SEC64 = 0x1A0
 ID_STATE_SEC32 = 0x1A1
+ID_STATE_SEC32_Q = 0x1A2  # n = 5..8, SecOC: two secured frames, q then dq
+ID_STATE_SEC32_DQ = 0x1A3
 
 KIND_STATE = "state"
 KIND_CMD = "cmd"
@@ -199,19 +204,158 @@ def unpack_cmd_joint(data: bytes | bytearray) -> tuple[int, int, int, int]:
     return v & 0xFF, (v >> 8) & 0xF, (v >> 12) & 0xF, _sext((v >> 16) & 0xFFFFFFFF, 32)
 
 
-def fd_layout(kind: str, n: int, secoc: bool = False) -> tuple[int, str]:
-    """(CAN ID, struct code of one value) of the FD (or SecOC) frame for n joints: float64 if it fits, else float32."""
+def check_joints(n: int) -> None:
+    """ValueError (one line) unless 1 <= n <= MAX_JOINTS: the joint counts that every CAN format carries."""
+    if not 1 <= n <= MAX_JOINTS:
+        raise ValueError(f"CAN: joint count must be 1..{MAX_JOINTS} (classic, FD and SecOC frames carry at most "
+                         f"{MAX_JOINTS} joints), got {n}")
+
+
+def fd_frames(kind: str, n: int, secoc: bool = False) -> tuple[tuple[int, ...], str]:
+    """(CAN IDs of the frames of one message, struct code of one value) in CAN FD (or SecOC) for n joints.
+
+    One 64-byte frame, float64 values if they fit, else float32; a state of 5..8 joints is two float32
+    frames, q then dq (8 slots each). ValueError (one line) for n outside 1..MAX_JOINTS.
+    """
+    check_joints(n)
     per_joint = 2 if kind == KIND_STATE else 1
-    if secoc:
-        ids = (ID_STATE_SEC64, ID_STATE_SEC32) if kind == KIND_STATE else (ID_CMD_SEC64, ID_CMD_SEC32)
+    if kind == KIND_STATE:
+        ids = ((ID_STATE_SEC64, ID_STATE_SEC32, ID_STATE_SEC32_Q, ID_STATE_SEC32_DQ) if secoc else
+               (ID_STATE_FD64, ID_STATE_FD32, ID_STATE_FD32_Q, ID_STATE_FD32_DQ))
     else:
-        ids = (ID_STATE_FD64, ID_STATE_FD32) if kind == KIND_STATE else (ID_CMD_FD64, ID_CMD_FD32)
+        ids = (ID_CMD_SEC64, ID_CMD_SEC32) if secoc else (ID_CMD_FD64, ID_CMD_FD32)
     if 8 * per_joint * n <= FD_VALUES_BYTES:
-        return ids[0], "d"
+        return (ids[0],), "d"
     if 4 * per_joint * n <= FD_VALUES_BYTES:
-        return ids[1], "f"
-    raise ValueError(f"CAN FD: {n} joints do not fit one 64-byte {kind} frame (at most "
-                     f"{FD_VALUES_BYTES // (4 * per_joint)}); use classic frames")
+        return (ids[1],), "f"
+    return (ids[2], ids[3]), "f"  # a state of more than 4 joints: n float32 of q, then n of dq
+
+
+# =============================================================================================
+# Bus load: the worst-case bits of one control period (docs/can.md, "Bus load")
+# =============================================================================================
+
+FORMATS = ("classic", "fd", "secoc")
+LOAD_WARN = 0.8  # a load above this (of a bus with a physical bitrate) is worth a warning; above 1.0 it is refused
+CLASSIC_LEN = 8
+
+
+def classic_frame_bits(data_bytes: int = CLASSIC_LEN) -> int:
+    """Worst-case length of a classic frame with an 11-bit ID, bits (135 for 8 bytes).
+
+    8 L + 47 + floor((34 + 8 L - 1) / 4): 47 bits of frame overhead and interframe space, and one stuff bit
+    every 4 bits of the 34 + 8 L bits from SOF to the end of the CRC at worst (Davis et al., Real-Time
+    Systems 35, 2007, eq. 1).
+    """
+    return 8 * data_bytes + 47 + (34 + 8 * data_bytes - 1) // 4
+
+
+def fd_frame_bits(data_bytes: int = FD_LEN) -> tuple[int, int]:
+    """Worst-case (arbitration-rate bits, data-rate bits) of a CAN FD frame with an 11-bit ID and bit-rate switch.
+
+    Arbitration rate: SOF, 11-bit ID, RRS, IDE, FDF, res, BRS (17) and their stuff bits (4), then the CRC
+    delimiter, ACK slot and delimiter, EOF and the interframe space (13). Data rate: ESI, DLC (5), the data,
+    the stuff count (4), the CRC (17 bits up to 16 bytes, else 21) with its fixed stuff bits (6 or 7), and one
+    dynamic stuff bit every 4 bits of SOF .. data at worst, less the 4 counted at the arbitration rate
+    (ISO 11898-1:2015). A 64-byte frame: 34 + 678 bits.
+    """
+    crc, fixed = (17, 6) if data_bytes <= 16 else (21, 7)
+    arbitration = 17
+    stuff = (arbitration + 5 + 8 * data_bytes - 1) // 4
+    stuff_arb = (arbitration - 1) // 4
+    return arbitration + stuff_arb + 13, 5 + 8 * data_bytes + 4 + crc + fixed + stuff - stuff_arb
+
+
+def frames_per_period(n: int, fmt: str = "classic") -> tuple[int, int]:
+    """(state frames, command frames) of one control period for n joints in a format of FORMATS."""
+    check_joints(n)
+    if fmt == "classic":
+        return 1 + n, 1 + n
+    if fmt not in FORMATS:
+        raise ValueError(f"CAN: frame format must be one of {', '.join(FORMATS)}, got {fmt!r}")
+    secoc = fmt == "secoc"
+    return len(fd_frames(KIND_STATE, n, secoc)[0]), len(fd_frames(KIND_CMD, n, secoc)[0])
+
+
+@dataclass(frozen=True)
+class BusLoad:
+    """The worst-case bus time of one control period: a state and a command, both ways (`bus_load`)."""
+
+    n: int
+    rate_hz: float
+    fmt: str  # "classic", "fd" or "secoc"
+    bitrate: int  # bit/s (FD: the arbitration rate)
+    data_bitrate: int  # bit/s of the FD data phase (classic: = bitrate)
+    frames: int  # frames per period, both directions
+    bits: int  # worst-case bits per period (FD: arbitration + data phase)
+    busy_s: float  # worst-case bus time per period, s
+    load: float  # busy_s * rate_hz: 1.0 = the whole bus
+
+    @property
+    def max_rate_hz(self) -> float:
+        """The highest control rate at which the bus could carry these frames at all (load 1.0), Hz."""
+        return 1.0 / self.busy_s
+
+    def bus_text(self) -> str:
+        """The bus in words, e.g. 'CAN FD at 1/5 Mbit/s'."""
+        name = {"classic": "classic CAN", "fd": "CAN FD", "secoc": "CAN FD SecOC"}[self.fmt]
+        if self.fmt == "classic":
+            return f"{name} at {_mbit(self.bitrate)} Mbit/s"
+        return f"{name} at {_mbit(self.bitrate)}/{_mbit(self.data_bitrate)} Mbit/s"
+
+    def text(self) -> str:
+        """One line: joints, rate, bus, load, frames and the highest rate."""
+        return (f"{self.n} joints at {self.rate_hz:g} Hz over {self.bus_text()} need {100 * self.load:.0f} % "
+                f"of the bus ({self.frames} frames, {self.busy_s * 1e6:.0f} us a period at worst; at most "
+                f"{self.max_rate_hz:.0f} Hz)")
+
+
+def _mbit(bps: int) -> str:
+    return f"{bps / 1e6:g}"
+
+
+def bus_load(n: int, rate_hz: float, bitrate: int, fmt: str = "classic", data_bitrate: int = 0) -> BusLoad:
+    """Worst-case bits, bus time and load of one control period for n joints.
+
+    Parameters
+    ----------
+    n : joints, 1..MAX_JOINTS.
+    rate_hz : control rate, Hz (one state and one command per period).
+    bitrate : bit rate, bit/s (FD: the arbitration rate).
+    fmt : "classic", "fd" or "secoc" (SecOC frames are FD frames of the same length).
+    data_bitrate : FD data-phase bit rate, bit/s; 0 = no bit-rate switch (the data phase at `bitrate`).
+    """
+    if not (bitrate > 0 and data_bitrate >= 0 and rate_hz > 0):  # NaN fails too
+        raise ValueError(f"CAN: bit rates and the rate must be positive (got {bitrate!r}, {data_bitrate!r}, "
+                         f"{rate_hz!r})")
+    state, cmd = frames_per_period(n, fmt)
+    frames = state + cmd
+    if fmt == "classic":
+        data_bitrate = bitrate
+        bits = frames * classic_frame_bits()
+        busy = bits / bitrate
+    else:
+        data_bitrate = data_bitrate or bitrate
+        arb, data = fd_frame_bits()
+        bits = frames * (arb + data)
+        busy = frames * (arb / bitrate + data / data_bitrate)
+    return BusLoad(n, float(rate_hz), fmt, int(bitrate), int(data_bitrate), frames, bits, busy, busy * rate_hz)
+
+
+def check_bus_load(n: int, rate_hz: float, bitrate: int, fmt: str = "classic", data_bitrate: int = 0) -> str:
+    """'' when n joints at rate_hz fit the bus well, a warning line above LOAD_WARN; ValueError (one line) above 1.
+
+    For a bus with a physical bit rate (rt_link.can_bus.physical_bitrate says which).
+    """
+    ld = bus_load(n, rate_hz, bitrate, fmt, data_bitrate)
+    if ld.load > 1.0:
+        hint = "CAN FD (bus.can.fd = true)" if fmt == "classic" else "a faster CAN FD data phase (bus.can.data_bitrate)"
+        raise ValueError(f"CAN: {ld.text()}: more than the bus carries; use {hint}, fewer joints or a lower "
+                         "run.rate_hz")
+    if ld.load > LOAD_WARN:
+        return (f"CAN: warning: {ld.text()}, above {100 * LOAD_WARN:.0f} %: little room for retransmissions and "
+                "other traffic")
+    return ""
 
 
 # =============================================================================================
@@ -383,21 +527,25 @@ class Encoder:
         self.last_fv = 0  # SecOC: the last freshness value sent (us of `clock`)
         self._clock = clock
         self._now = now
-        self._auth: SecOCAuth | None = None
+        self._auths: list[SecOCAuth] = []
         if self.secoc and not fd:
             raise ValueError("SecOC needs CAN FD frames")
         if fd:
-            self.fd_id, code = fd_layout(kind, n, self.secoc)
-            per = 2 if kind == KIND_STATE else 1
-            self._fd_values = struct.Struct(f"<{FD_VALUES_BYTES // struct.calcsize(code)}{code}")
-            self._fd_pad = [0.0] * (self._fd_values.size // struct.calcsize(code) - per * n)
-            self._crc32 = _crc32_start(self.fd_id, run_id)
+            self.fd_ids, code = fd_frames(kind, n, self.secoc)
+            self.fd_id = self.fd_ids[0]
+            slots = FD_VALUES_BYTES // struct.calcsize(code)
+            self._fd_values = struct.Struct(f"<{slots}{code}")
+            per_frame = (2 if kind == KIND_STATE else 1) * n // len(self.fd_ids)  # values in each frame
+            self._fd_pad = [0.0] * (slots - per_frame)
+            self._fd_cut = per_frame if len(self.fd_ids) > 1 else 0  # the values of frame 0 (q), then frame 1 (dq)
+            self._crc32s = [_crc32_start(i, run_id) for i in self.fd_ids]
             self._tag = run_tag(run_id)
             self._buf = bytearray(FD_LEN)
             self._f32 = code == "f"
             if key is not None:
-                self._auth = SecOCAuth(key, self.fd_id, run_id)
+                self._auths = [SecOCAuth(key, i, run_id) for i in self.fd_ids]
         else:
+            check_joints(n)
             head = ID_STATE_HEAD if kind == KIND_STATE else ID_CMD_HEAD
             j0 = ID_STATE_J0 if kind == KIND_STATE else ID_CMD_J0
             self.ids = [head] + [j0 + j for j in range(n)]
@@ -406,11 +554,16 @@ class Encoder:
         """Fill the frames of one message (a = q or tau, b = dq or None) and return them."""
         make = self.make_frame
         if self.fd:
-            if self._auth is not None:
-                data = self._encode_sec(seq, t, ack, flags, a, b)
+            vals = self._values(a, b)
+            if not self.secoc and stamp_ns <= 0:
+                stamp_ns = self._now()
+            enc = self._encode_sec if self.secoc else self._encode_fd
+            cut = self._fd_cut
+            if cut:  # two frames: q, then dq
+                self.msgs = [make(self.fd_ids[0], enc(seq, t, ack, flags, vals[:cut], stamp_ns, 0), True),
+                             make(self.fd_ids[1], enc(seq, t, ack, flags, vals[cut:], stamp_ns, 1), True)]
             else:
-                data = self._encode_fd(seq, t, ack, flags, a, b, stamp_ns if stamp_ns > 0 else self._now())
-            self.msgs = [make(self.fd_id, data, True)]
+                self.msgs = [make(self.fd_id, enc(seq, t, ack, flags, vals, stamp_ns, 0), True)]
         else:
             self.msgs = [make(i, d, False) for i, d in zip(self.ids, self._encode_classic(seq, t, ack, flags, a, b))]
         self.last_seq = seq
@@ -463,26 +616,29 @@ class Encoder:
                     self.saturated += not math.isinf(v)
         return vals
 
-    def _encode_fd(self, seq: int, t: float, ack: int, flags: int, a: Any, b: Any, stamp_ns: int) -> bytes:
+    def _encode_fd(self, seq: int, t: float, ack: int, flags: int, vals: list[float], stamp_ns: int,
+                   k: int) -> bytes:
+        """Frame k of an FD message (its values `vals`)."""
         buf = self._buf
-        self._fd_values.pack_into(buf, FD_HEADER.size, *self._values(a, b), *self._fd_pad)
+        self._fd_values.pack_into(buf, FD_HEADER.size, *vals, *self._fd_pad)
         FD_HEADER.pack_into(buf, 0, 0, WIRE_VERSION, self.n, flags & 0xFF, self._tag, seq & M32,
                             FD_ACK_NONE if ack < 0 else ack & M32, stamp_ns & M64, float(t))
-        struct.pack_into("<I", buf, 0, zlib.crc32(memoryview(buf)[4:], self._crc32))
+        struct.pack_into("<I", buf, 0, zlib.crc32(memoryview(buf)[4:], self._crc32s[k]))
         return bytes(buf)
 
-    def _encode_sec(self, seq: int, t: float, ack: int, flags: int, a: Any, b: Any) -> bytes:
+    def _encode_sec(self, seq: int, t: float, ack: int, flags: int, vals: list[float], stamp_ns: int,
+                    k: int) -> bytes:
+        """Frame k of a SecOC message (its values `vals`), with its own freshness value (no stamp is sent)."""
         buf = self._buf
         SEC_HEADER.pack_into(buf, 0, WIRE_VERSION, self.n, flags & 0xFF, 0, seq & M32,
                              FD_ACK_NONE if ack < 0 else ack & M32, float(t))
-        self._fd_values.pack_into(buf, SEC_VALUES_OFF, *self._values(a, b), *self._fd_pad)
+        self._fd_values.pack_into(buf, SEC_VALUES_OFF, *vals, *self._fd_pad)
         fv = self._clock() // 1000
         if fv <= self.last_fv:  # strictly increasing, even if the clock stood still or stepped back
             fv = self.last_fv + 1
         self.last_fv = fv
         struct.pack_into("<I", buf, SEC_FV_OFF, fv & M32)
-        assert self._auth is not None
-        buf[SEC_MAC_OFF:] = self._auth.mac(memoryview(buf)[:SEC_FV_OFF], fv)
+        buf[SEC_MAC_OFF:] = self._auths[k].mac(memoryview(buf)[:SEC_FV_OFF], fv)
         return bytes(buf)
 
 
@@ -497,8 +653,9 @@ _FV_MOD, _FV_HALF = 1 << SEC_FV_BITS, 1 << (SEC_FV_BITS - 1)
 def _own_ids(kind: str) -> tuple[list[int], list[int], list[int]]:
     """(classic IDs, FD IDs, SecOC IDs) of one direction."""
     if kind == KIND_STATE:
-        return ([ID_STATE_HEAD, *range(ID_STATE_J0, ID_STATE_J0 + MAX_JOINTS)], [ID_STATE_FD64, ID_STATE_FD32],
-                [ID_STATE_SEC64, ID_STATE_SEC32])
+        return ([ID_STATE_HEAD, *range(ID_STATE_J0, ID_STATE_J0 + MAX_JOINTS)],
+                [ID_STATE_FD64, ID_STATE_FD32, ID_STATE_FD32_Q, ID_STATE_FD32_DQ],
+                [ID_STATE_SEC64, ID_STATE_SEC32, ID_STATE_SEC32_Q, ID_STATE_SEC32_DQ])
     return ([ID_CMD_HEAD, *range(ID_CMD_J0, ID_CMD_J0 + MAX_JOINTS)], [ID_CMD_FD64, ID_CMD_FD32],
             [ID_CMD_SEC64, ID_CMD_SEC32])
 
@@ -537,21 +694,29 @@ class Decoder:
         route: dict[int, tuple[int, int]] = {}
         for i in (x for group in _own_ids(KIND_CMD if kind == KIND_STATE else KIND_STATE) for x in group):
             route[i] = (_R_OTHER_DIR, 0)
-        self._auth: SecOCAuth | None = None
+        self._auths: list[SecOCAuth] = []
+        self._split = False  # FD: a message of two frames (a state of more than 4 joints: q, then dq)
         if fd:
-            self.fd_id, code = fd_layout(kind, n, self.secoc)
+            self.fd_ids, code = fd_frames(kind, n, self.secoc)
+            self.fd_id = self.fd_ids[0]
+            self._split = len(self.fd_ids) > 1
             other = _R_UNAUTH if self.secoc else _R_WRONG_FORMAT  # a secured port takes nothing unauthenticated
             for i in (*classic, *fds, *secs):
                 route[i] = (other, 0)
-            route[self.fd_id] = (_R_SEC if self.secoc else _R_FD, 0)
-            per = 2 if kind == KIND_STATE else 1
+            for k, i in enumerate(self.fd_ids):
+                route[i] = (_R_SEC if self.secoc else _R_FD, k)
             self._fd_values = struct.Struct(f"<{FD_VALUES_BYTES // struct.calcsize(code)}{code}")
-            self._fd_m = per * n
-            self._crc32 = _crc32_start(self.fd_id, self.run_id)
+            # the bound of each value a frame carries (frame k's list; the slots beyond it are padding)
+            if self._split:
+                self._fd_lims = [(self._lim_a,) * n, (self._lim_b,) * n]
+            else:
+                self._fd_lims = [(self._lim_a,) * n + ((self._lim_b,) * n if kind == KIND_STATE else ())]
+            self._crc32s = [_crc32_start(i, self.run_id) for i in self.fd_ids]
             self._tag = run_tag(self.run_id)
             if key is not None:
-                self._auth = SecOCAuth(key, self.fd_id, self.run_id)
+                self._auths = [SecOCAuth(key, i, self.run_id) for i in self.fd_ids]
         else:
+            check_joints(n)
             for i in (*fds, *secs):
                 route[i] = (_R_WRONG_FORMAT, 0)
             route[classic[0]] = (_R_HEAD, 0)
@@ -559,10 +724,13 @@ class Decoder:
                 route[classic[1 + j]] = (_R_JOINT, j)
             self._crc_start = {i: _crc8_start(i, self.run_id) for i in classic}
         self.route = route
-        # the open classic cycle
+        # the open cycle: classic (HEAD and n joint frames) or a split FD state (two frames with one header)
         self._open_ctr = -1
+        self._open_key: bytes | None = None  # split FD: the header bytes of the open cycle's frames
+        self._parts: list[tuple[float, ...]] = [(), ()]
+        self._part_stamp = 0
         self._mask = 0
-        self._full = (1 << n) - 1
+        self._full = (1 << (len(self.fd_ids) if fd else n)) - 1
         self._head: tuple[int, int, int, int] = (0, 0, 0, 0)  # seq12, flags, t_us, ack8
         self._head_ns = 0
         self._a = [0] * n  # raw q or tau
@@ -588,7 +756,7 @@ class Decoder:
             c.ignored += 1
             return False
         if role == _R_SEC:
-            return self._feed_sec(msg.data, out, now_ns, wall_off_ns)
+            return self._feed_sec(msg.data, out, now_ns, wall_off_ns, r[1])
         if role == _R_UNAUTH:
             self._rej["auth"] += 1
             return False
@@ -596,7 +764,7 @@ class Decoder:
             self._rej["version"] += 1
             return False
         if role == _R_FD:
-            return self._feed_fd(msg.data, out, now_ns)
+            return self._feed_fd(msg.data, out, now_ns, r[1])
         data = msg.data
         if data is None or len(data) != 8:
             self._rej["short"] += 1
@@ -634,17 +802,24 @@ class Decoder:
         if ctr != self._open_ctr:
             c.orphan += 1
             return False
-        bit = 1 << j
-        if self._mask & bit:
-            self._rej["repeated"] += 1
+        if not self._mark(j):
             return False
-        self._mask |= bit
         self._a[j] = a
         self._b[j] = b
         if self._mask != self._full:
             return False
         self._open_ctr = -1
         return self._accept_classic(out, now_ns)
+
+    def _mark(self, k: int) -> bool:
+        """Frame k (a joint, or a split FD state's part) of the open cycle is in; False if it was already
+        (counted `repeated`)."""
+        bit = 1 << k
+        if self._mask & bit:
+            self._rej["repeated"] += 1
+            return False
+        self._mask |= bit
+        return True
 
     def _rx_ns(self, msg: Any, now_ns: int, wall_off_ns: int) -> int:
         """The frame's receive time on CLOCK_MONOTONIC, from the interface's wall-clock timestamp."""
@@ -701,37 +876,65 @@ class Decoder:
 
     # -- FD and SecOC -----------------------------------------------------------------------------
 
-    def _bad_values(self, vals: tuple[float, ...], t: float) -> str | None:
-        """'nonfinite' or 'implausible' for the first m values of an FD frame and its time, else None."""
-        m, n = self._fd_m, self.n
+    def _bad_values(self, vals: tuple[float, ...], t: float, k: int) -> str | None:
+        """'nonfinite' or 'implausible' for the values of FD frame k (its slots beyond them are padding) and its
+        time, else None."""
         if not math.isfinite(t):
             return "nonfinite"
-        la, lb = self._lim_a, self._lim_b
         bad = None
-        for i in range(m):
-            v = vals[i]
+        for v, lim in zip(vals, self._fd_lims[k]):
             if not math.isfinite(v):
                 return "nonfinite"
-            if v > (la if i < n else lb) or v < -(la if i < n else lb):
+            if v > lim or v < -lim:
                 bad = "implausible"
         return bad
 
-    def _passes(self, vals: tuple[float, ...], t: float, stale: bool, seq32: int, now_ns: int) -> bool:
-        """The last checks of an FD or SecOC frame, in order: its values, its age, the sequence window; a refusal
-        is counted (the window sees only a frame that passed the others)."""
-        why = self._bad_values(vals, t) or ("stale" if stale else None) or self.win.check(seq32, now_ns)
+    def _passes(self, vals: tuple[float, ...], t: float, stale: bool, seq32: int, now_ns: int, k: int) -> bool:
+        """The last checks of an FD or SecOC frame k, in order: its values, its age, the sequence window (a split
+        state's: when both frames are in, `_complete`); a refusal is counted (the window sees only a frame that
+        passed the others)."""
+        why = (self._bad_values(vals, t, k) or ("stale" if stale else None)
+               or (None if self._split else self.win.check(seq32, now_ns)))
         if why is not None:
             self._rej[why] += 1
             return False
         return True
 
-    def _feed_fd(self, data: bytes | bytearray | None, out: Any, now_ns: int) -> bool:
+    def _complete(self, k: int, head: bytes, vals: tuple[float, ...], stamp: int, seq32: int,
+                  now_ns: int) -> tuple[float, ...] | None:
+        """A split state's frame k (0: q, 1: dq) that passed its own checks: the message's values (q, then dq) once
+        both frames of one header `head` are in and the sequence window takes it, else None (counted).
+
+        As in a classic cycle: a frame of another header drops an open cycle (`incomplete`), a frame twice is
+        `repeated`, and the window sees each message once. The stamp is frame 0's.
+        """
+        if head != self._open_key:
+            if self._open_key is not None:
+                self.counters.incomplete += 1
+            self._open_key = head
+            self._mask = 0
+        if not self._mark(k):
+            return None
+        self._parts[k] = vals
+        if k == 0:
+            self._part_stamp = stamp
+        if self._mask != self._full:
+            return None
+        self._open_key = None
+        why = self.win.check(seq32, now_ns)
+        if why is not None:
+            self._rej[why] += 1
+            return None
+        n = self.n
+        return self._parts[0][:n] + self._parts[1][:n]
+
+    def _feed_fd(self, data: bytes | bytearray | None, out: Any, now_ns: int, k: int) -> bool:
         rej = self._rej
         if data is None or len(data) != FD_LEN:
             rej["short"] += 1
             return False
         crc, version, n, flags, tag, seq32, ack32, stamp, t = FD_HEADER.unpack_from(data)
-        if zlib.crc32(memoryview(data)[4:], self._crc32) != crc:
+        if zlib.crc32(memoryview(data)[4:], self._crc32s[k]) != crc:
             if version != WIRE_VERSION:
                 rej["version"] += 1
             elif tag != self._tag:
@@ -754,17 +957,22 @@ class Decoder:
         d = now_ns - stamp
         base = self._fd_base
         stale = self.stale_ns is not None and base is not None and not -self.stale_ns <= d - base <= self.stale_ns
-        if not self._passes(vals, t, stale, seq32, now_ns):
+        if not self._passes(vals, t, stale, seq32, now_ns, k):
             return False
         if base is None:
             self._fd_base = d
         elif d < base:  # one frame moves the base by at most 1/8 of the window (it cannot lock the sender out)
             step = (self.stale_ns or 0) // 8
             self._fd_base = d if d >= base - step else base - step
+        if self._split:
+            got = self._complete(k, bytes(data[4:FD_HEADER.size]), vals, stamp, seq32, now_ns)
+            if got is None:
+                return False
+            vals = got
         self._load_fd(out, flags, ack32, stamp, t, vals)
         return True
 
-    def _feed_sec(self, data: bytes | bytearray | None, out: Any, now_ns: int, wall_off_ns: int) -> bool:
+    def _feed_sec(self, data: bytes | bytearray | None, out: Any, now_ns: int, wall_off_ns: int, k: int) -> bool:
         rej = self._rej
         if data is None or len(data) != FD_LEN:
             rej["short"] += 1
@@ -778,8 +986,7 @@ class Decoder:
             rej["stale"] += 1
             return False
         fv = now_us - age_us
-        assert self._auth is not None
-        if not hmac.compare_digest(self._auth.mac(memoryview(data)[:SEC_FV_OFF], fv), bytes(data[SEC_MAC_OFF:])):
+        if not hmac.compare_digest(self._auths[k].mac(memoryview(data)[:SEC_FV_OFF], fv), bytes(data[SEC_MAC_OFF:])):
             rej["auth"] += 1
             return False
         version, n, flags, _, seq32, ack32, t = SEC_HEADER.unpack_from(data)
@@ -793,10 +1000,16 @@ class Decoder:
             rej["repeated" if fv == self.last_fv else "out_of_order"] += 1
             return False
         vals = self._fd_values.unpack_from(data, SEC_VALUES_OFF)
-        if not self._passes(vals, t, self.stale_ns is not None and age_us * 1000 > self.stale_ns, seq32, now_ns):
+        if not self._passes(vals, t, self.stale_ns is not None and age_us * 1000 > self.stale_ns, seq32, now_ns, k):
             return False
         self.last_fv = fv
-        self._load_fd(out, flags, ack32, now_ns - age_us * 1000, t, vals)
+        stamp = now_ns - age_us * 1000
+        if self._split:
+            got = self._complete(k, bytes(data[:SEC_VALUES_OFF]), vals, stamp, seq32, now_ns)
+            if got is None:
+                return False
+            vals, stamp = got, self._part_stamp
+        self._load_fd(out, flags, ack32, stamp, t, vals)
         return True
 
     def _load_fd(self, out: Any, flags: int, ack32: int, stamp: int, t: float, vals: tuple[float, ...]) -> None:
@@ -824,3 +1037,4 @@ class Decoder:
         self._fd_base = None
         self._last_t_us = -1
         self._open_ctr = -1
+        self._open_key = None

@@ -109,7 +109,7 @@ def test_dbc_describes_every_frame_the_codec_uses(db):
         assert (s["Version"], s["Seq"], s["Ack"], s["Time"]) == ((0, 8), (32, 32), (64, 32), (96, 64))
         assert s["FreshnessValue"] == (8 * cw.SEC_FV_OFF, cw.SEC_FV_BITS)
         assert s["MAC"] == (8 * cw.SEC_MAC_OFF, 8 * cw.SEC_MAC_LEN)
-    assert len(ids) == 2 * (1 + cw.MAX_JOINTS + 2 + 2)
+    assert len(ids) == 2 * (1 + cw.MAX_JOINTS + 2 + 2) + 4  # + the two frames of a 5..8-joint state, FD and SecOC
 
 
 def test_classic_codec_matches_cantools_bit_for_bit(db):
@@ -201,9 +201,11 @@ def test_resolution_and_saturation():
     assert tx.saturated == 2
 
 
-def test_fd_rejects_too_many_joints():
-    with pytest.raises(ValueError, match="do not fit"):
-        cb._Tx("state", 5, fd=True)
+def test_every_format_refuses_more_joints_than_it_carries():
+    for fd, key in ((False, None), (True, None), (True, bytes(16))):
+        for bad in (0, cw.MAX_JOINTS + 1):
+            with pytest.raises(ValueError, match=r"joint count must be 1\.\.8 .* got"):
+                cb._Tx("state", bad, fd=fd, key=key)
     with pytest.raises(ValueError, match="joint count"):
         cb.open_controller(vcfg(), cw.MAX_JOINTS + 1)
 
