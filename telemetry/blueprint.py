@@ -6,6 +6,7 @@ Entity paths, joints numbered from 0 as in the row arrays:
     /joint/{i}/tau  /joint/{i}/q  /joint/{i}/q_ref
     /joint/{i}/theta (θ = ψ s, eq. 19: what the envelope bounds)  /joint/{i}/events/{kind}
     /loop/lateness_us  /loop/compute_us  /loop/state_age_us  /events  /config
+    /arm/measured/...  /arm/reference/...   (a URDF robot: telemetry.arm3d)
 
 Timelines: `sim_time` (duration, s) and `tick` (sequence). telemetry.rerun_sink writes these
 paths; `blueprint()` lays them out (public rerun-sdk 0.46 blueprint API only).
@@ -16,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
+import rerun as rr
 import rerun.blueprint as rrb
 from rerun.blueprint.encodings import TextLogColumn, TimelineColumn
 
@@ -26,6 +29,9 @@ TICK = "tick"
 EVENTS_PATH = "/events"
 CONFIG_PATH = "/config"
 LOOP_PATHS = ("/loop/lateness_us", "/loop/compute_us", "/loop/state_age_us")
+ARM_PATH = "/arm"
+ARM_FRAME = "world"  # the 3D view's frame: both copies of the robot hang from it
+ARM_COPIES = ("measured", "reference")  # q (solid) and q_ref (ghost)
 
 
 def joint_path(i: int, name: str) -> str:
@@ -33,9 +39,39 @@ def joint_path(i: int, name: str) -> str:
     return f"/joint/{i}/{name}"
 
 
+def arm_path(copy: str, *parts: str) -> str:
+    """Entity path under one copy of the robot ("measured" or "reference"), e.g. arm_path("measured", "joints")."""
+    return "/".join((ARM_PATH, copy, *parts))
+
+
+def time_columns(t: np.ndarray, tick: np.ndarray) -> list[rr.TimeColumn]:
+    """sim_time (ns, rounded like the MCAP log times) and tick columns.
+
+    rr.TimeColumn(duration=float seconds) truncates t * 1e9 (tick 1025 at 1 kHz lands on
+    1024999999 ns); rounding here keeps sim_time equal to the MCAP log_time.
+    """
+    ns = np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+    return [rr.TimeColumn(SIM_TIME, duration=ns), rr.TimeColumn(TICK, sequence=np.asarray(tick, dtype=np.int64))]
+
+
+def arm_view(reach_m: float) -> rrb.Spatial3DView:
+    """The 3D view of the robot: the measured arm solid, the reference pose as a ghost, seen from the front right.
+
+    reach_m: the robot's size (m; telemetry.arm3d.Arm3D.reach_m), to place the eye.
+    """
+    r = max(float(reach_m), 0.1)
+    return rrb.Spatial3DView(
+        name="arm: q (solid), q_ref (ghost)",
+        origin=ARM_PATH,
+        contents=[ARM_PATH + "/**"],
+        spatial_information=rrb.SpatialInformation(target_frame=ARM_FRAME, axes=rr.ViewCoordinates.RIGHT_HAND_Z_UP),
+        eye_controls=rrb.EyeControls3D(position=(0.75 * r, -0.75 * r, 0.5 * r), look_target=(0.0, 0.0, 0.3 * r),
+                                       eye_up=(0.0, 0.0, 1.0)),
+    )
+
 
 def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_s: float | None = None,
-              collapse_panels: bool = True) -> rrb.Blueprint:
+              collapse_panels: bool = True, arm_reach_m: float | None = None) -> rrb.Blueprint:
     """The default layout: per joint s inside ±ω, ψ, ε and q vs q_ref; torques, loop timing, events.
 
     t_f: the envelope's settling time (controller.t_f; scalar or per joint); when given,
@@ -43,6 +79,9 @@ def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_
     window_s: show only the last window_s seconds of sim_time (a live view); None shows
     the whole run. The time panel sits on sim_time; rerun-sdk 0.46 has no play state in
     the blueprint (a viewer fed live data follows the newest data by itself).
+    arm_reach_m: a URDF robot's size (m); when given, the 3D view of the arm (arm_view)
+    sits left of the joints. Three or more joints are tabs, the first an overview of every
+    joint's s and θ inside ±ω.
     """
     n = schema._check_n(n_joints)
     t_fs: list[float | None]
@@ -72,9 +111,11 @@ def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_
             axis_y=rrb.ScalarAxis(range=y) if y is not None else None,
         )
 
+    def inside(i: int) -> list[str]:  # s and θ inside ±ω, with the event markers
+        return [joint_path(i, "s"), joint_path(i, "theta"), joint_path(i, "omega"), joint_path(i, "events") + "/**"]
+
     def envelope(i: int) -> rrb.Container | rrb.TimeSeriesView:
-        contents = [joint_path(i, "s"), joint_path(i, "theta"), joint_path(i, "omega"),
-                    joint_path(i, "events") + "/**"]
+        contents = inside(i)
         full = series(f"joint {i}: s and θ = ψs inside ±ω", contents)
         tf = t_fs[i]
         if tf is None:
@@ -98,7 +139,12 @@ def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_
     if n <= 2:
         joints = rrb.Horizontal(*(joint_column(i) for i in range(n)), name="joints")
     else:
-        joints = rrb.Tabs(*(joint_column(i) for i in range(n)), name="joints")
+        overview = rrb.Grid(*(series(f"joint {i}", inside(i), legend=False) for i in range(n)),
+                            grid_columns=int(np.ceil(np.sqrt(n))), name="all joints: s, θ inside ±ω")
+        joints = rrb.Tabs(overview, *(joint_column(i) for i in range(n)), name="joints")
+    top: rrb.Container | rrb.View = joints
+    if arm_reach_m is not None:
+        top = rrb.Horizontal(arm_view(arm_reach_m), joints, column_shares=[1.0, 1.5])
     torques = series("torques τ (N m)", [joint_path(i, "tau") for i in range(n)])
     timing = rrb.Tabs(
         series("loop timing (µs)", [LOOP_PATHS[0], LOOP_PATHS[1]]),
@@ -116,7 +162,7 @@ def blueprint(n_joints: int, t_f: float | Sequence[float] | None = None, window_
         ),
     )
     bottom = rrb.Horizontal(torques, timing, events, column_shares=[1.0, 1.0, 1.4])
-    root = rrb.Vertical(joints, bottom, row_shares=[3.2, 1.0])
+    root = rrb.Vertical(top, bottom, row_shares=[3.2, 1.0])
     panel = "collapsed" if collapse_panels else "expanded"
     return rrb.Blueprint(
         root,

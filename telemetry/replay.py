@@ -1,4 +1,9 @@
-"""Replay an rt-ctrl MCAP log into Rerun (same entity paths, timelines and blueprint as the live sink)."""
+"""Replay an rt-ctrl MCAP log into Rerun (same entity paths, timelines and blueprint as the live sink).
+
+A log of a URDF robot (its `robot*` metadata) replays with the arm in 3D, the URDF looked for in
+this machine's example-robot-data when the log's path is not here (telemetry.arm3d); the summary
+says which file was used, or why there is no 3D view.
+"""
 
 from __future__ import annotations
 
@@ -132,6 +137,11 @@ def summary(log: RunLog, sink: RerunSink) -> dict[str, Any]:
     else:
         out["message"] = f"{log.path}: {len(rows)} rows ({duration:.3f} s), {len(log.events)} events"
     out["message"] += f" -> {sink.describe()}"
+    # A URDF robot: the file its 3D view was built from, or why there is none (the plots are there either way)
+    out["arm3d"] = str(sink.arm.urdf) if sink.arm is not None else ""
+    out["arm3d_note"] = sink.arm_note
+    if sink.arm_note:
+        out["message"] += f" ({'3D view: ' if sink.arm is not None else 'no 3D view: '}{sink.arm_note})"
     return out
 
 

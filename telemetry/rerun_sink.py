@@ -5,7 +5,10 @@ telemetry.viewer's (both re-exported here). Rows are buffered and each batch goe
 Arrow record batch holding every row entity (`RecordingStream.send_record_batch`, which splits
 it into one chunk per entity); styles are static. Event records (telemetry.events) become a
 text-log line on /events, with a level from the record's fields, and a marker on the joint's
-s plot at the s of their tick. Public rerun-sdk 0.46 API only. The sink uses its own
+s plot at the s of their tick. A URDF robot in the metadata (`robot`, `robot_urdf`, `robot_joints`,
+`robot_fixed`) is also drawn in 3D, measured and reference pose (telemetry.arm3d), with its
+view in the blueprint; when it cannot be, a WARN line on /events says why and the plots stay.
+Public rerun-sdk 0.46 API only. The sink uses its own
 RecordingStream, never the global one, and never turns analytics on. Every server it starts
 listens on `bind` (loopback by default).
 """
@@ -28,8 +31,18 @@ import numpy as np
 import pyarrow as pa
 import rerun as rr
 
-from telemetry import events, schema
-from telemetry.blueprint import CONFIG_PATH, EVENTS_PATH, LOOP_PATHS, SIM_TIME, TICK, blueprint, config_t_f, joint_path
+from telemetry import arm3d, events, schema
+from telemetry.blueprint import (
+    CONFIG_PATH,
+    EVENTS_PATH,
+    LOOP_PATHS,
+    SIM_TIME,
+    TICK,
+    blueprint,
+    config_t_f,
+    joint_path,
+    time_columns,
+)
 from telemetry.events import Event
 from telemetry.viewer import (
     DEFAULT_URL,
@@ -146,16 +159,6 @@ def _row_schema(n: int) -> tuple[list[str], pa.Schema]:
     return paths, pa.schema(fields)
 
 
-def _time_columns(t: np.ndarray, tick: np.ndarray) -> list[rr.TimeColumn]:
-    """sim_time (ns, rounded like the MCAP log times) and tick columns.
-
-    rr.TimeColumn(duration=float seconds) truncates t * 1e9 (tick 1025 at 1 kHz lands on
-    1024999999 ns); rounding here keeps sim_time equal to the MCAP log_time.
-    """
-    ns = np.rint(np.asarray(t, dtype=np.float64) * 1e9).astype(np.int64).astype("timedelta64[ns]")
-    return [rr.TimeColumn(SIM_TIME, duration=ns), rr.TimeColumn(TICK, sequence=np.asarray(tick, dtype=np.int64))]
-
-
 # ---------------------------------------------------------------------------------
 # The sink
 
@@ -170,7 +173,9 @@ class RerunSink:
     loopback by default, and `url` is the page to open. Raises ViewerError (one line)
     when the viewer or a server cannot start, PortInUseError when a port asked for is
     taken. keep_serving (web mode): the owner (the recorder) keeps the servers up after
-    the end, until SIGTERM/SIGINT. Not thread-safe.
+    the end, until SIGTERM/SIGINT. arm_hz: joint transforms of a URDF robot per second of
+    sim time (0: every row); `arm` is its telemetry.arm3d.Arm3D (None without one) and
+    `arm_note` what was substituted, missing or why there is no 3D view. Not thread-safe.
     """
 
     def __init__(
@@ -203,6 +208,7 @@ class RerunSink:
         quiet: bool = True,
         keep_serving: bool = False,
         announce: bool = False,
+        arm_hz: float = arm3d.DEFAULT_RATE_HZ,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown Rerun mode {mode!r} (one of {', '.join(MODES)})")
@@ -243,6 +249,8 @@ class RerunSink:
         self._require_server = require_server
         self._stop_serving = False  # a plain flag: set from signal handlers and other threads
         self._row_schema = _row_schema(self.n_joints)
+        self.arm: arm3d.Arm3D | None = None
+        self.arm_note = ""
 
         rid = str(recording_id) if recording_id is not None else uuid.uuid4().hex
         self.recording_id = rid
@@ -251,11 +259,17 @@ class RerunSink:
         self.rec.set_log_time_enabled(False)
         try:
             self._open_sinks(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser, headless)
-            if send_blueprint:
-                bp = blueprint(self.n_joints, config_t_f(config_toml), window_s)
-                self.rec.send_blueprint(bp, make_active=True, make_default=True)
             meta = metadata or {}
+            self.arm, self.arm_note = arm3d.open_arm(self.rec, meta, self.n_joints, rate_hz=arm_hz)
+            if send_blueprint:
+                bp = blueprint(self.n_joints, config_t_f(config_toml), window_s,
+                               arm_reach_m=self.arm.reach_m if self.arm is not None else None)
+                self.rec.send_blueprint(bp, make_active=True, make_default=True)
             self._log_static(config_toml, meta)
+            if self.arm_note and self.arm is not None:  # what was substituted or missing
+                self._arm_note(self.arm_note, "INFO")
+            elif self.arm_note:
+                self._arm_note(f"no 3D view: {self.arm_note}", "WARN")
             with contextlib.suppress(KeyError, TypeError, ValueError):
                 self.set_wall_start_ns(int(meta["wall_start_ns"]))
         except BaseException:
@@ -348,6 +362,10 @@ class RerunSink:
         rec.log(CONFIG_PATH, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
         info = {str(k): str(v) for k, v in metadata.items()}
         info["n_joints"] = str(self.n_joints)
+        if self.arm is not None:
+            info["arm3d"] = str(self.arm.urdf)
+        elif self.arm_note:
+            info["arm3d"] = f"none: {self.arm_note}"
         self.add_metadata("rtctrl", info)
         name = " ".join(v for v in (info.get("controller", ""), info.get("source", ""), info.get("mode", "")) if v)
         if name:
@@ -411,9 +429,26 @@ class RerunSink:
             cols.extend(scalars(part[field] * 1e-3) for field in _LOOP_FIELDS)
             self.rec.send_record_batch(pa.RecordBatch.from_arrays(cols, schema=schema_), index=[SIM_TIME, TICK])
             self.rows_written += int(count)
+            if self.arm is not None:
+                self._arm_do(self.arm.write, part)
             self._remember(part["tick"], part["s"])
         if self._pending:
             self._resolve_marks(final=False)
+
+    def _arm_do(self, fn: Callable[..., None], *args: Any) -> None:
+        """Run an Arm3D step; an error ends the 3D view (with a WARN line), never the run."""
+        try:
+            fn(*args)
+        except Exception as exc:
+            self.arm, self.arm_note = None, f"3D view stopped: {type(exc).__name__}: {exc}"
+            self._arm_note(self.arm_note, "WARN")
+
+    def _arm_note(self, text: str, level: str) -> None:
+        """A line about the 3D view on /events at the run's start (tick 0), and on stderr unless quiet."""
+        self.rec.send_columns(EVENTS_PATH, time_columns(np.zeros(1), np.zeros(1, dtype=np.int64)),
+                              rr.TextLog.columns(text=[f"arm3d: {text}"], level=[level]))
+        if not self._quiet:
+            print(f"rt-ctrl: Rerun: {text}", file=sys.stderr, flush=True)
 
     def _offsets(self, count: int, width: int) -> pa.Array:
         key = (count, width)
@@ -440,7 +475,7 @@ class RerunSink:
         t = np.array([float(e.t) for e in evs])
         tick = np.array([int(e.tick) for e in evs], dtype=np.int64)
         levels = [event_level(e) for e in evs]
-        self.rec.send_columns(EVENTS_PATH, _time_columns(t, tick),
+        self.rec.send_columns(EVENTS_PATH, time_columns(t, tick),
                               rr.TextLog.columns(text=[event_text(e) for e in evs], level=levels), strict=True)
         self.events_written += len(evs)
         for e, level in zip(evs, levels, strict=True):
@@ -502,7 +537,7 @@ class RerunSink:
             tk = np.array([m[0] for m in marks], dtype=np.int64)
             tt = np.array([m[1] for m in marks])
             vals = np.array([m[2] for m in marks])
-            self.rec.send_columns(path, _time_columns(tt, tk), rr.Scalars.columns(scalars=vals), strict=True)
+            self.rec.send_columns(path, time_columns(tt, tk), rr.Scalars.columns(scalars=vals), strict=True)
 
     # -- ending --------------------------------------------------------------------
 
@@ -516,6 +551,8 @@ class RerunSink:
         """Send everything, the pending markers too, and flush; the sink stays open (a web sink keeps serving)."""
         self._check_open()
         self._flush_rows()
+        if self.arm is not None:
+            self._arm_do(self.arm.finish)
         if self._pending:
             self._resolve_marks(final=True)
         self.rec.flush(timeout_sec=self.flush_timeout_s)
