@@ -307,7 +307,7 @@ class BusLoad:
         """One line: joints, rate, bus, load, frames and the highest rate."""
         return (f"{self.n} joints at {self.rate_hz:g} Hz over {self.bus_text()} need {100 * self.load:.0f} % "
                 f"of the bus ({self.frames} frames, {self.busy_s * 1e6:.0f} us a period at worst; at most "
-                f"{self.max_rate_hz:.0f} Hz)")
+                f"{int(self.max_rate_hz)} Hz)")
 
 
 def _mbit(bps: int) -> str:
