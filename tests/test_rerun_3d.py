@@ -336,7 +336,10 @@ def test_rendered_arm_is_visible_beside_the_plots(replayed: tuple[Path, dict], t
     box = (slice(int(0.08 * h), int(0.7 * h)), slice(int(0.02 * w), int(0.36 * w)))  # inside the 3D view
     changed = (np.abs(a[box] - b[box]).max(axis=2) > 40).mean()
     assert changed > 0.05, changed  # the arm covers part of the view
-    blue = lambda img: ((img[..., 2] - img[..., 0] > 60) & (img[..., 2] > 150)).mean()  # noqa: E731
+
+    def blue(img: np.ndarray) -> float:  # the share of the ghost's tint
+        return float(((img[..., 2] - img[..., 0] > 60) & (img[..., 2] > 150)).mean())
+
     assert blue(a[box]) > 0.005 and blue(b[box]) < 0.001, (blue(a[box]), blue(b[box]))  # the ghost's tint
     plots = (slice(int(0.1 * h), int(0.7 * h)), slice(int(0.45 * w), w))  # the joints' plots: the same in both
     assert (np.abs(a[plots] - b[plots]).max(axis=2) > 40).mean() < 0.01
