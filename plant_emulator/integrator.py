@@ -18,10 +18,11 @@ N_WORK = 13
 @njit(cache=True, nogil=True, error_model="numpy")
 def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int, q: np.ndarray,
                dq: np.ndarray, tau_cmd: np.ndarray, limit: np.ndarray, base: int, bursts: np.ndarray,
-               amp: np.ndarray, W: np.ndarray, M: np.ndarray) -> bool:
+               amp: np.ndarray, W: np.ndarray, M: np.ndarray, Z: np.ndarray) -> bool:
     """Advance (q, q̇) in place from t to t + dt by `substeps` classic RK4 steps.
 
     The command is clipped to the actuator limit and held; the applied torque is left in W[11].
+    M and Z are the model's scratch (models.accel).
     Returns True when the limit clipped the command.
     """
     n = q.shape[0]
@@ -40,7 +41,7 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
         disturbance(ts, base, bursts, amp, d)
         for i in range(n):
             tn[i] = tau[i] - d[i]
-        accel(model_id, p, q, dq, tn, M, hh, k1v)
+        accel(model_id, p, q, dq, tn, M, hh, k1v, Z)
         for i in range(n):
             qs[i] = q[i] + 0.5 * h * dq[i]
             vs[i] = dq[i] + 0.5 * h * k1v[i]
@@ -48,13 +49,13 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
         disturbance(ts + 0.5 * h, base, bursts, amp, d)
         for i in range(n):
             tn[i] = tau[i] - d[i]
-        accel(model_id, p, qs, vs, tn, M, hh, k2v)
+        accel(model_id, p, qs, vs, tn, M, hh, k2v, Z)
         for i in range(n):
             k2q[i] = vs[i]
             qs[i] = q[i] + 0.5 * h * k2q[i]
             vs[i] = dq[i] + 0.5 * h * k2v[i]
         # stage 3 at ts + h/2 (same d)
-        accel(model_id, p, qs, vs, tn, M, hh, k3v)
+        accel(model_id, p, qs, vs, tn, M, hh, k3v, Z)
         for i in range(n):
             k3q[i] = vs[i]
             qs[i] = q[i] + h * k3q[i]
@@ -63,7 +64,7 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
         disturbance(ts + h, base, bursts, amp, d)
         for i in range(n):
             tn[i] = tau[i] - d[i]
-        accel(model_id, p, qs, vs, tn, M, hh, k4v)
+        accel(model_id, p, qs, vs, tn, M, hh, k4v, Z)
         for i in range(n):
             q[i] += h / 6.0 * (dq[i] + 2.0 * k2q[i] + 2.0 * k3q[i] + vs[i])
             dq[i] += h / 6.0 * (k1v[i] + 2.0 * k2v[i] + 2.0 * k3v[i] + k4v[i])

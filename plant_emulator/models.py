@@ -1,7 +1,9 @@
 """Robot models behind one small interface: M(q), C(q, q̇)q̇, G(q), friction F(q̇).
 
 A model is a `Model` (name, joint count, parameter vector, id). Its dynamics are a
-numba function selected by id inside `accel`, so the integrator stays generic.
+numba function selected by id inside `accel` (and `terms`, for a model-based controller), so
+the integrator stays generic: the paper's 2-DOF arm (eq. 44), or a tree of revolute joints read
+from a URDF (plant_emulator.robots, stepped by plant_emulator.rigid).
 """
 
 from __future__ import annotations
@@ -12,7 +14,10 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from plant_emulator import rigid
+
 MODEL_PAPER_2DOF = 0
+MODEL_TREE = 1  # a URDF robot: parameters of plant_emulator.rigid.pack
 
 # Parameter vector of the paper's arm (Section 4, eq. 44).
 PAPER_2DOF_DEFAULTS = {"m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5]}
@@ -27,6 +32,15 @@ class Model:
     model_id: int
     n: int
     params: np.ndarray
+
+    def scratch(self) -> np.ndarray:
+        """The scratch array `accel` and `terms` need for this model (shape (n, rigid.Z_ROWS))."""
+        return np.zeros((self.n, rigid.Z_ROWS))
+
+
+def tree(name: str, params: np.ndarray) -> Model:
+    """A URDF robot's model from its rigid.pack parameter vector (plant_emulator.robots.params)."""
+    return Model(name, MODEL_TREE, int(params[0]), np.asarray(params, dtype=np.float64))
 
 
 def paper_2dof(m: list[float], l: list[float], J: list[float], g: float, friction: list[float]) -> Model:
@@ -63,10 +77,23 @@ def paper_2dof_terms(p: np.ndarray, q: np.ndarray, dq: np.ndarray, M: np.ndarray
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def accel(model_id: int, p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_net: np.ndarray,
-          M: np.ndarray, h: np.ndarray, ddq: np.ndarray) -> None:
-    """q̈ = M⁻¹(τ_net - C q̇ - G - F): eq. (1) with friction, τ_net = τ - d."""
+def terms(model_id: int, p: np.ndarray, q: np.ndarray, dq: np.ndarray, M: np.ndarray, h: np.ndarray,
+          Z: np.ndarray) -> None:
+    """Fill M(q) and h = C(q, q̇)q̇ + G(q) + F(q̇) of the model (Z: its scratch array)."""
     if model_id == MODEL_PAPER_2DOF:
+        paper_2dof_terms(p, q, dq, M, h)
+    else:
+        rigid.crba(p, q, Z, M)
+        rigid.bias(p, q, dq, Z, h)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def accel(model_id: int, p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_net: np.ndarray,
+          M: np.ndarray, h: np.ndarray, ddq: np.ndarray, Z: np.ndarray) -> None:
+    """q̈ = M⁻¹(τ_net - C q̇ - G - F): eq. (1) with friction, τ_net = τ - d (Z: the model's scratch)."""
+    if model_id == MODEL_TREE:
+        rigid.forward(p, q, dq, tau_net, Z, h, ddq)
+    elif model_id == MODEL_PAPER_2DOF:
         paper_2dof_terms(p, q, dq, M, h)
         r0 = tau_net[0] - h[0]
         r1 = tau_net[1] - h[1]
@@ -79,7 +106,7 @@ def mass_matrix(model: Model, q: np.ndarray) -> np.ndarray:
     """M(q) (for tests and analysis; allocates)."""
     M = np.zeros((model.n, model.n))
     h = np.zeros(model.n)
-    paper_2dof_terms(model.params, np.asarray(q, float), np.zeros(model.n), M, h)
+    terms(model.model_id, model.params, np.asarray(q, float), np.zeros(model.n), M, h, model.scratch())
     return M
 
 

@@ -41,6 +41,7 @@ class Plant:
         self._W = np.zeros((N_WORK, n))
         self.tau_applied = self._W[11]
         self._M = np.zeros((n, n))
+        self._Z = model.scratch()
         if not 0.0 <= apply_phase < 1.0:
             raise ValueError(f"apply_phase must be in [0, 1), got {apply_phase!r}")
         if int(delay_periods) != delay_periods or delay_periods < 0:
@@ -100,7 +101,7 @@ class Plant:
         """Integrate [t, t + dt) with τ (clipped to the actuator limit) held; True if it was clipped."""
         d = self.dist
         return rk4_period(self.model.model_id, self.model.params, t, dt, self.substeps, self.q, self.dq, tau,
-                   self.limit, d.base, d.bursts, d.amplitude, self._W, self._M)
+                   self.limit, d.base, d.bursts, d.amplitude, self._W, self._M, self._Z)
 
     def step_latched(self, t: float, dt: float, tau_before: np.ndarray, tau_after: np.ndarray,
                      phase: float) -> bool:
@@ -118,7 +119,7 @@ class Plant:
         t1 = phase * dt
         mid = self.model.model_id, self.model.params
         c1 = rk4_period(mid[0], mid[1], t, t1, k1, self.q, self.dq, tau_before, self.limit, d.base, d.bursts,
-                        d.amplitude, self._W, self._M)
+                        d.amplitude, self._W, self._M, self._Z)
         c2 = rk4_period(mid[0], mid[1], t + t1, dt - t1, k2, self.q, self.dq, tau_after, self.limit, d.base,
-                        d.bursts, d.amplitude, self._W, self._M)
+                        d.bursts, d.amplitude, self._W, self._M, self._Z)
         return c1 or c2

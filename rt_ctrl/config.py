@@ -22,13 +22,15 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-from rt_ctrl import joints
+from rt_ctrl import arm, joints
 from rt_ctrl.kinds import KIND_HELP, canonical_kind
 
 PRESET_HELP = {
     "paper-case1": "Section 4 case 1: circle, paper d(t), q(0) = (0.4, 0.4), omega0 = auto",
     "paper-case2": "case 1 plus a sudden half-sine burst at t = 12 s (the paper gives none; ours)",
     "paper-case1-literal": "case 1 exactly as printed (omega0 = 1): refused, s(0) is outside the envelope",
+    "panda": "Franka Panda (URDF, 7 joints): sinusoids about home, gravity on (needs the robots extra)",
+    "ur5": "Universal Robots UR5 (URDF, 6 joints): sinusoids about home, gravity on (needs the robots extra)",
 }
 DEFAULT_PRESET = "paper-case1"
 
@@ -45,9 +47,11 @@ SCHEMA: dict[str, dict[str, str]] = {
     "rt": {"enabled": "bool", "priority": "int+", "cpu": "int>=0", "plant_priority": "int+", "plant_cpu": "int>=0",
            "lock_memory": "bool", "freeze_gc": "bool", "spin_us": "float>=0", "stall_periods": "int+",
            "dma_latency": "bool", "phase_us": "float>=0", "align": "str:stamp|arrival", "apply_phase": "float>=0"},
-    "plant": {"model": "str:paper-2dof", "q0": "joints", "dq0": "joints", "substeps": "int+",
+    "plant": {"model": "str:paper-2dof|panda|ur5", "q0": "joints", "dq0": "joints", "substeps": "int+",
               "torque_limit": "joints+?", "m": "joints+", "l": "joints+", "J": "joints+", "g": "float>=0",
-              "friction": "joints>=0", "mass_scale": "joints+", "apply_phase": "float>=0", "delay_periods": "int>=0",
+              "friction": "joints>=0", "viscous": "joints>=0", "gravity_comp": "bool", "mass_scale": "joints+",
+              "apply_phase": "float>=0",
+              "delay_periods": "int>=0",
               "noise_q": "joints>=0", "noise_dq": "joints>=0", "encoder_bits": "int>=0",
               "velocity_filter_hz": "float>=0", "noise_seed": "int>=0"},
     "disturbance": {"base": "str:paper|none", "burst": "bursts"},
@@ -66,7 +70,7 @@ SCHEMA: dict[str, dict[str, str]] = {
                "max_abs_q": "float+", "max_abs_dq": "float+", "max_abs_tau": "float+", "orphan_hold_s": "float+"},
     "controller": {"kind": "kind", "k": "joints+", "lambda": "joints+", "omega0": "auto|joints+",
                    "omega_tf": "joints+", "t_f": "joints+", "tau": "joints+", "t_s": "joints+",
-                   "gain_max": "auto|joints+", "alpha": "float+", "gain_margin": "float+",
+                   "gain_max": "auto|joints+", "alpha": "auto|joints+", "gain_margin": "float+",
                    "margin": "float>=0", "design_delay": "auto|float>=0",
                    "pd_gain": "auto|joints+", "ctc_bandwidth": "auto|joints+"},
 }
@@ -78,7 +82,8 @@ DEFAULTS: dict[str, Any] = {
            "freeze_gc": True, "spin_us": 80.0, "stall_periods": 5, "dma_latency": True, "phase_us": 250.0,
            "align": "stamp", "apply_phase": 0.7},
     "plant": {"model": "paper-2dof", "q0": [0.4, 0.4], "dq0": [0.0, 0.0], "substeps": 10, "torque_limit": [],
-              "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5], "mass_scale": 1.0,
+              "m": [0.5, 1.5], "l": [1.0, 0.8], "J": [5.0, 5.0], "g": 9.8, "friction": [0.5, 0.5], "viscous": 0.0,
+              "gravity_comp": False, "mass_scale": 1.0,
               "apply_phase": 0.7, "delay_periods": 0, "noise_q": 0.0, "noise_dq": 0.0, "encoder_bits": 0,
               "velocity_filter_hz": 200.0, "noise_seed": 0},
     "disturbance": {"base": "paper", "burst": []},
@@ -100,7 +105,11 @@ DEFAULTS: dict[str, Any] = {
                    "pd_gain": "auto", "ctc_bandwidth": "auto"},
 }
 
-MODEL_JOINTS = {"paper-2dof": 2}
+MODEL_JOINTS = {"paper-2dof": 2, "panda": arm.joints_of("panda"), "ur5": arm.joints_of("ur5")}
+PAPER_ARM_KEYS = ("m", "l", "J")  # plant keys of the paper's arm only (a URDF robot's links come from its URDF)
+# plant and safety keys a URDF robot fills from its description unless the config sets them
+ROBOT_FILLED = ("plant.q0", "plant.dq0", "plant.friction", "plant.viscous", "plant.torque_limit", "plant.g",
+                "safety.torque_limit")
 # Paths of certificates and keys: never written into a log or served to observers (Config.to_toml)
 CREDENTIAL_KEYS = ("bus.zenoh.tls_root_ca", "bus.zenoh.tls_cert", "bus.zenoh.tls_key", "bus.can.secoc_key")
 
@@ -231,14 +240,35 @@ def design_delay_rule(c: dict[str, Any], rt_apply_phase: float) -> float:
     return float(rt_apply_phase) + 1.0 if c["design_delay"] == "auto" else float(c["design_delay"])
 
 
-def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float, design_delay: float) -> list[float]:
+def alpha_rule(c: dict[str, Any], model: str, n: int) -> list[float]:
+    """`alpha = "auto"`: α per joint from the model's mass matrix over the workspace (rt_ctrl.arm.alpha_auto;
+    a URDF robot only); else the configured bound, one per joint."""
+    if c["alpha"] != "auto":
+        return broadcast(c["alpha"], n, "controller.alpha")
+    if not arm.is_robot(model):
+        raise ConfigError("config: controller.alpha = \"auto\" needs a URDF robot (plant.model = panda or ur5); "
+                          "the paper arm's bound is 0.197 (docs/controllers.md)")
+    return list(_robot_call(arm.alpha_auto, model))
+
+
+def _robot_call(fn: Any, *args: Any) -> Any:
+    """fn(*args) of rt_ctrl.arm, its RobotError (a missing extra) as a ConfigError."""
+    try:
+        return fn(*args)
+    except arm.RobotError as exc:
+        raise ConfigError(f"config: plant.model = {args[0]}: {exc}") from None
+
+
+def gain_max_rule(c: dict[str, Any], n: int, rate_hz: float, design_delay: float,
+                  alpha: list[float] | None = None) -> list[float]:
     """`gain_max = "auto"`: gain_margin · a_max(D) / (α · dt), a fraction of the largest gain for which
     the sampled s-loop with a command delay of D = design_delay periods is stable (α bounds ‖M⁻¹‖,
     the paper's Property 1; rt_ctrl.gains, docs/controllers.md)."""
     if c["gain_max"] == "auto":
         from rt_ctrl.gains import stable_gain_limit
 
-        return [float(c["gain_margin"]) * stable_gain_limit(design_delay) * rate_hz / float(c["alpha"])] * n
+        alpha = broadcast(c["alpha"], n, "controller.alpha") if alpha is None else alpha
+        return [float(c["gain_margin"]) * stable_gain_limit(design_delay) * rate_hz / a for a in alpha]
     return broadcast(c["gain_max"], n, "controller.gain_max")
 
 
@@ -353,7 +383,9 @@ def _validate(raw: dict[str, Any]) -> int:
         for part in section.split("."):
             node = node[part]
         for key, kind in keys.items():
-            _check(f"{section}.{key}", kind, node[key], n)
+            paper_only = section == "plant" and key in PAPER_ARM_KEYS and model != "paper-2dof"
+            _check(f"{section}.{key}", kind, node[key], len(node[key]) if paper_only and isinstance(node[key], list)
+                   else n)
     return n
 
 
@@ -645,9 +677,10 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
     raw = copy.deepcopy(DEFAULTS)
     origin = source or DEFAULT_PRESET
     if source is None or source in PRESET_HELP:
-        _merge(raw, parse_toml(preset_text(origin), f"preset {origin}"))
+        layer = parse_toml(preset_text(origin), f"preset {origin}")
     else:
-        _merge(raw, parse_toml(read_config_file(source), source))
+        layer = parse_toml(read_config_file(source), source)
+    _merge(raw, layer)
     tree: dict[str, Any] = {}
     for item in overrides or []:
         keys, value = parse_override(item)
@@ -662,8 +695,16 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
         raw["controller"]["kind"] = controller
     if duration is not None:
         raw["run"]["duration"] = duration
+    model = raw["plant"]["model"]
+    if isinstance(model, str) and arm.is_robot(model):
+        _fill_robot(raw, model, _dotted(layer) | _dotted(tree))
+    elif raw["plant"]["viscous"] != 0.0 or raw["plant"]["gravity_comp"] is not False:
+        raise ConfigError("config: plant.viscous and plant.gravity_comp are for the URDF robots (panda, ur5); the "
+                          "paper arm's friction is plant.friction (Coulomb)")
     n = _validate(raw)
     _check_bounds(raw, n)
+    if arm.is_robot(model):
+        _check_robot_limits(raw, model, n)
     c = raw["controller"]
     ctrl = ControllerCfg(kind=canonical_kind(c["kind"]), k=broadcast(c["k"], n, "controller.k"),
                          lam=broadcast(c["lambda"], n, "controller.lambda"),
@@ -672,11 +713,17 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
                          t_f=broadcast(c["t_f"], n, "controller.t_f"), tau=broadcast(c["tau"], n, "tau"),
                          t_s=broadcast(c["t_s"], n, "controller.t_s"),
                          gain_max=gain_max_rule(c, n, float(raw["run"]["rate_hz"]),
-                                                design_delay_rule(c, raw["rt"]["apply_phase"])),
+                                                design_delay_rule(c, raw["rt"]["apply_phase"]),
+                                                alpha_rule(c, model, n)),
                          margin=float(c["margin"]))
     ctrl.pd_gain, ctrl.ctc_bandwidth = baseline_gains_rule(c, n, float(raw["run"]["rate_hz"]), ctrl.gain_max)
-    ctrl.model = {key: broadcast(raw["plant"][key], n, f"plant.{key}") for key in ("m", "l", "J", "friction")}
+    model_keys = ("friction", "viscous") if arm.is_robot(model) else ("m", "l", "J", "friction")
+    ctrl.model = {key: broadcast(raw["plant"][key], n, f"plant.{key}") for key in model_keys}
     ctrl.model["g"] = float(raw["plant"]["g"])
+    if arm.is_robot(model):
+        ctrl.model["robot"] = model
+        if raw["plant"]["gravity_comp"]:  # the robot adds its own Ĝ(q): a model-based law leaves gravity out
+            ctrl.model["g"] = 0.0
     ctrl.reference = copy.deepcopy(raw["reference"])
     for i in range(n):
         if not 0.0 < ctrl.tau[i] < 0.5:
@@ -705,6 +752,58 @@ def load_config(source: str | None = None, overrides: list[str] | None = None,
     if raw["run"]["duration"] * rate < 1:
         raise ConfigError("config: run.duration is shorter than one control period")
     return Config(raw=raw, n=n, controller=ctrl, safety=saf, source=origin, omega0_auto=c["omega0"] == "auto")
+
+
+def _dotted(tree: dict[str, Any], prefix: str = "") -> set[str]:
+    """The dotted keys a config layer sets ({"plant": {"q0": ...}} -> {"plant.q0"})."""
+    out: set[str] = set()
+    for key, val in tree.items():
+        if isinstance(val, dict):
+            out |= _dotted(val, f"{prefix}{key}.")
+        else:
+            out.add(f"{prefix}{key}")
+    return out
+
+
+def _fill_robot(raw: dict[str, Any], model: str, given: set[str]) -> None:
+    """A URDF robot's values for the keys of ROBOT_FILLED the config does not set (rt_ctrl.arm)."""
+    coulomb, viscous = arm.ROBOT_FRICTION[model]
+    fill: dict[str, Any] = {"plant.q0": arm.home(model), "plant.dq0": 0.0, "plant.friction": coulomb,
+                            "plant.viscous": viscous, "plant.g": 9.81}
+    if "plant.torque_limit" not in given or "safety.torque_limit" not in given:
+        effort = [float(x) for x in _robot_call(arm.limits, model).effort]
+        fill["plant.torque_limit"] = fill["safety.torque_limit"] = effort
+    for key in ROBOT_FILLED:
+        if key not in given:
+            section, name = key.split(".")
+            raw[section][name] = fill[key]
+
+
+def _check_robot_limits(raw: dict[str, Any], model: str, n: int) -> None:
+    """The start and the reference of a URDF robot inside its joint limits (the URDF's), or one clear line."""
+    lim = _robot_call(arm.limits, model)
+    lo, hi = lim.lower, lim.upper
+
+    def inside(name: str, lows: list[float], highs: list[float]) -> None:
+        for i in range(n):
+            if not (lo[i] <= lows[i] and highs[i] <= hi[i]):
+                raise ConfigError(f"config: {name} leaves joint {i}'s limits [{lo[i]:.4g}, {hi[i]:.4g}] rad of the "
+                                  f"{model} URDF: it spans [{lows[i]:.4g}, {highs[i]:.4g}]")
+
+    q0 = broadcast(raw["plant"]["q0"], n, "plant.q0")
+    inside("plant.q0", q0, q0)
+    r = raw["reference"]
+    if r["kind"] == "sine":
+        off = broadcast(r["offset"], n, "reference.offset")
+        amp = [abs(a) for a in broadcast(r["amplitude"], n, "reference.amplitude")]
+        inside("the reference (offset ± amplitude)", [o - a for o, a in zip(off, amp)],
+               [o + a for o, a in zip(off, amp)])
+    elif r["kind"] == "setpoint":
+        target = broadcast(r["target"], n, "reference.target")
+        inside("reference.target", target, target)
+    else:
+        rad = float(r["radius"])
+        inside("the reference (the circle, ± radius)", [-rad] * n, [rad] * n)
 
 
 def _fmt(v: Any) -> str:

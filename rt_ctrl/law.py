@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 from numba import njit
 
-from plant_emulator.models import PAPER_2DOF_DEFAULTS, paper_2dof, paper_2dof_terms
+from plant_emulator.models import MODEL_PAPER_2DOF, PAPER_2DOF_DEFAULTS, Model, paper_2dof, terms
+from plant_emulator.rigid import Z_ROWS
 from rt_ctrl.envelope import omega
 from rt_ctrl.joints import broadcast
 from rt_ctrl.kinds import KINDS, Law, canonical_kind
@@ -100,10 +101,16 @@ class Work(IntEnum):
     DDQ_D = 18  # q̈_d, rad/s²
     H = 19  # the nominal bias Ĉq̇ + Ĝ + F̂, N·m
     V = 20  # v = q̈_d − Λė − K_c s, rad/s²
-    M = 21  # M̂(q): rows M and M + 1 (2 joints), S[M + i, j] = M̂_ij, kg·m²
+    M = 21  # M̂(q): n rows from here, S[M + i, j] = M̂_ij, kg·m²; then, for a URDF model, its scratch
+    # (plant_emulator.rigid.Z_ROWS rows, transposed)
 
 
-N_STATE = Work.M + 2
+N_STATE = Work.M + 2  # the rows of S for the paper's 2-DOF arm (state_rows in general)
+
+
+def state_rows(n: int, model_id: int) -> int:
+    """Rows of S for n joints and ctc's nominal model: Sig, Mem, Work and M̂ (n rows), and a URDF model's scratch."""
+    return Work.M + n + (0 if model_id == MODEL_PAPER_2DOF else Z_ROWS)
 
 
 class Run(IntEnum):
@@ -125,11 +132,12 @@ class Cfg(IntEnum):
     DIV_RATIO = LAW + 3  # the watchdog's ratio limit on |s|/ω (0: off)
     DIV_TICKS = LAW + 4  # ... for this many ticks
     SAT_TICKS = LAW + 5  # ticks of a saturated torque before the watchdog fires (0: off)
-    MODEL = LAW + 6  # N_MODEL slots from here: ctc's nominal arm (plant_emulator.models.paper_2dof parameters)
+    MODEL_ID = LAW + 6  # ctc's nominal model: a plant_emulator.models id ...
+    MODEL = LAW + 7  # ... and its parameter vector from here to the end of F
 
 
-N_MODEL = 9
-N_SCALARS = Cfg.MODEL + N_MODEL
+N_MODEL = 9  # the paper arm's parameters (plant_emulator.models.paper_2dof)
+N_SCALARS = Cfg.MODEL + N_MODEL  # F's length with the paper arm as ctc's model
 # |ξ| is clipped to this for ε = atanh(ξ) in the baselines (which have no barrier): ε stays finite.
 XI_CLIP = 1.0 - 1e-12
 
@@ -298,8 +306,9 @@ def ctc_terms(t: float, q: np.ndarray, dq: np.ndarray, q_d: np.ndarray, dq_d: np
               S: np.ndarray, F: np.ndarray) -> None:
     """ctc's terms of this tick into the Work rows: q̈_d, M̂(q), the bias and v = q̈_d − Λė − K_c s."""
     reference_accel(t, P[Param.REF:Param.REF + 4], S[Work.DDQ_D])
-    paper_2dof_terms(F[Cfg.MODEL:Cfg.MODEL + N_MODEL], q, dq, S[Work.M:Work.M + 2], S[Work.H])
-    for j in range(q.shape[0]):
+    n = q.shape[0]
+    terms(int(F[Cfg.MODEL_ID]), F[Cfg.MODEL:], q, dq, S[Work.M:Work.M + n], S[Work.H], S[Work.M + n:].T)
+    for j in range(n):
         e, de, s = sliding_error(q[j], dq[j], q_d[j], dq_d[j], P[Param.LAMBDA, j])
         S[Work.V, j] = S[Work.DDQ_D, j] - P[Param.LAMBDA, j] * de - P[Param.CTC_BANDWIDTH, j] * s
 
@@ -435,8 +444,9 @@ class Controller:
         pd's K, N·m per rad/s (default `gain_max`).
     ctc_bandwidth : float or sequence of float
         ctc's K_c, rad/s.
-    model : array_like, optional
-        ctc's nominal arm: the plant_emulator.models.paper_2dof parameter vector (default the paper's).
+    model : plant_emulator.models.Model or array_like, optional
+        ctc's nominal model: a Model (the paper arm or a URDF robot with n joints), or the paper arm's
+        parameter vector (plant_emulator.models.paper_2dof); default the paper's arm.
     reference : array_like, optional
         ctc's 4×n reference block (rt_ctrl.reference.Ref rows) for q̈_d (default none: q̈_d = 0).
     divergence_ratio : float
@@ -500,27 +510,31 @@ class Controller:
         P[Param.TORQUE_LIMIT] = np.inf if not torque_limit else _per_joint(torque_limit, n, "torque_limit")
         if on_singular not in ON_SINGULAR:
             raise ValueError(f"on_singular must be one of {sorted(ON_SINGULAR)}")
-        if self.kind == "ctc" and n != 2:
-            raise ValueError("ctc: the nominal model is the paper's 2-DOF arm (2 joints)")
+        d = PAPER_2DOF_DEFAULTS
+        if model is None:
+            model = paper_2dof(d["m"], d["l"], d["J"], d["g"], d["friction"])
+        elif not isinstance(model, Model):
+            model = Model("paper-2dof", MODEL_PAPER_2DOF, 2, np.asarray(model, dtype=np.float64))
+        if self.kind == "ctc" and model.n != n:
+            raise ValueError(f"ctc: the nominal model {model.name} has {model.n} joints, the controller {n}")
         if int(divergence_ticks) < 1:
             raise ValueError("divergence_ticks must be >= 1")
         if reference is not None:
             P[Param.REF:Param.REF + 4] = np.array(reference, dtype=np.float64).reshape(4, n)
-        d = PAPER_2DOF_DEFAULTS
         self.divergence_ratio = float(divergence_ratio)
         self.divergence_ticks = int(divergence_ticks)
         self.saturation_ticks = int(saturation_ticks)
         self.period_ms = float(period_ms)
-        F = np.zeros(N_SCALARS)
+        F = np.zeros(Cfg.MODEL + model.params.shape[0])
         F[Cfg.LAW] = KINDS[self.kind]
         F[Cfg.ON_SINGULAR] = ON_SINGULAR[on_singular]
         F[Cfg.LATCH] = 1.0 if latch else 0.0
         F[Cfg.DIV_RATIO] = self.divergence_ratio
         F[Cfg.DIV_TICKS] = self.divergence_ticks
         F[Cfg.SAT_TICKS] = self.saturation_ticks
-        F[Cfg.MODEL:] = (paper_2dof(d["m"], d["l"], d["J"], d["g"], d["friction"]).params if model is None
-                         else np.asarray(model, dtype=np.float64))
-        self.P, self.S, self.F = P, np.zeros((N_STATE, n)), F
+        F[Cfg.MODEL_ID] = model.model_id
+        F[Cfg.MODEL:] = model.params
+        self.P, self.S, self.F = P, np.zeros((state_rows(n, model.model_id), n)), F
         self.model = F[Cfg.MODEL:]  # views: ctc's nominal model and reference block
         self.R = P[Param.REF:Param.REF + 4]
         self.flags = 0
@@ -658,7 +672,12 @@ def make_controller(cfg: Any, n_joints: int, safety: Any = None) -> Controller:
                   period_ms=safety.period_ms)
     # ctc: the nominal model is the plant section's arm, q̈_d comes from the reference section
     m = getattr(cfg, "model", None)
-    if m is not None:
+    if m is not None and "robot" in m:
+        from plant_emulator.models import tree
+        from plant_emulator.robots import params
+
+        kw["model"] = tree(m["robot"], params(m["robot"], m["friction"], m["viscous"], gravity=m["g"]))
+    elif m is not None:
         kw["model"] = paper_2dof(m["m"], m["l"], m["J"], m["g"], m["friction"]).params
     ref = getattr(cfg, "reference", None)
     if ref is not None:

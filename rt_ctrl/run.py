@@ -9,9 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from plant_emulator.disturbance import Disturbance
-from plant_emulator.models import paper_2dof
+from plant_emulator.models import Model, paper_2dof
 from plant_emulator.plant import Plant
 from plant_emulator.sensor import Sensor
+from rt_ctrl import arm
 from rt_ctrl import reference as refmod
 from rt_ctrl.config import Config, ConfigError, broadcast, load_config
 from rt_ctrl.envelope import omega0_auto
@@ -25,14 +26,35 @@ def build_sensor(cfg: Config) -> Sensor:
                   int(p["encoder_bits"]), float(p["velocity_filter_hz"]), int(p["noise_seed"]))
 
 
+def build_model(cfg: Config) -> Model:
+    """The true arm of cfg: the nominal (what a model-based controller knows) with plant.mass_scale applied.
+
+    The paper's arm scales its masses m; a URDF robot each link's mass and rotational inertia.
+    """
+    p = cfg.section("plant")
+    scale = cfg.joints("plant", "mass_scale")
+    if arm.is_robot(p["model"]):
+        try:
+            return arm.robot_model(p["model"], cfg.joints("plant", "friction"), cfg.joints("plant", "viscous"),
+                                   float(p["g"]), scale, bool(p["gravity_comp"]))
+        except arm.RobotError as exc:
+            raise ConfigError(f"config: plant.model = {p['model']}: {exc}") from None
+    true_m = [m * f for m, f in zip(cfg.joints("plant", "m"), scale)]
+    return paper_2dof(m=true_m, l=cfg.joints("plant", "l"), J=cfg.joints("plant", "J"),
+                      g=float(p["g"]), friction=cfg.joints("plant", "friction"))
+
+
+def robot_metadata(cfg: Config) -> dict[str, str]:
+    """What a log records of a URDF robot (plant_emulator.robots.Robot.metadata); {} for the paper's arm."""
+    model = cfg.section("plant")["model"]
+    return arm.robot(model).metadata() if arm.is_robot(model) else {}
+
+
 def build_plant(cfg: Config) -> Plant:
     """The plant of cfg, with its lock-step timing (`apply_phase`, `delay_periods`) and its sensor."""
     p = cfg.section("plant")
     n = cfg.n
-    # the arm's true masses: plant.m (the nominal, what a model-based controller knows) × plant.mass_scale
-    true_m = [m * f for m, f in zip(cfg.joints("plant", "m"), cfg.joints("plant", "mass_scale"))]
-    model = paper_2dof(m=true_m, l=cfg.joints("plant", "l"), J=cfg.joints("plant", "J"),
-                       g=float(p["g"]), friction=cfg.joints("plant", "friction"))
+    model = build_model(cfg)
     d = cfg.section("disturbance")
     bursts = [dict(b, amplitude=broadcast(b["amplitude"], n, f"disturbance.burst[{j}].amplitude"))
               for j, b in enumerate(d["burst"])]

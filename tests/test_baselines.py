@@ -265,8 +265,10 @@ def test_watchdog_keys_become_ticks_of_the_rate() -> None:
 @pytest.mark.parametrize("preset", sorted(PRESET_HELP))
 def test_every_preset_sets_the_torque_limits(preset: str) -> None:
     cfg = load_config(preset)
-    assert cfg.joints("plant", "torque_limit") == [1000.0, 1000.0]
-    assert cfg.safety.torque_limit == [1000.0, 1000.0]
+    # the paper cases: 1000 N·m; the URDF robots: their URDF's effort limits (the Panda's 87 and 12 N·m)
+    want = {"panda": [87.0] * 4 + [12.0] * 3, "ur5": [150.0] * 3 + [28.0] * 3}.get(preset, [1000.0, 1000.0])
+    assert cfg.joints("plant", "torque_limit") == want
+    assert cfg.safety.torque_limit == want
 
 
 @pytest.mark.parametrize("preset", ["paper-case1", "paper-case2"])

@@ -184,7 +184,7 @@ def test_accel_solves_eq1() -> None:
     M, h, ddq = np.zeros((2, 2)), np.zeros(2), np.zeros(2)
     for _ in range(30):
         q, dq, tn = rng.uniform(-3, 3, 2), rng.normal(size=2), rng.normal(scale=20, size=2)
-        accel(m.model_id, m.params, q, dq, tn, M, h, ddq)
+        accel(m.model_id, m.params, q, dq, tn, M, h, ddq, m.scratch())
         np.testing.assert_allclose(
             M_ref(q) @ ddq + C_ref(q, dq) @ dq + G_ref(q) + 0.5 * np.sign(dq), tn, rtol=1e-12, atol=1e-11
         )
