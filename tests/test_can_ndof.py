@@ -540,3 +540,76 @@ def test_the_table_in_the_docs_is_the_functions():
         timeout=60, check=True).stdout)["buses"]}
     assert rows["classic CAN, 1 Mbit/s"]["most_joints"] == 2 and rows["CAN FD, 1/5 Mbit/s"]["most_joints"] == 8
     assert rows["CAN FD, 1/5 Mbit/s"]["load"]["7"] == pytest.approx(0.5088)
+
+
+# ---------------------------------------------------------------------------------------------
+# end to end: the 7-joint Franka Panda over CAN against the same run in one process
+# ---------------------------------------------------------------------------------------------
+
+PANDA_SETS = {"classic": [], "fd": ["bus.can.fd=true"], "secoc": ["bus.can.fd=true", "bus.can.secoc=true"]}
+# max |q - q_in_process| over the run: classic q, dq and tau are quantised to 2^-18 rad, 2^-17 rad/s and 2^-16 N.m,
+# FD and SecOC (7 joints) round them to float32; the closed loop carries that measurement noise along
+PANDA_BOUND = {"classic": 1e-4, "fd": 1e-5, "secoc": 1e-5}
+
+
+@pytest.fixture(scope="module")
+def panda_in_process() -> np.ndarray:
+    pytest.importorskip("pinocchio")
+    from rt_ctrl.config import load_config
+    from rt_ctrl.sim import build, simulate
+
+    rows = simulate(build(load_config("panda", duration=1.0))).rows
+    assert rows is not None and len(rows) == 1000
+    return rows
+
+
+@pytest.mark.parametrize("mode", MODES)
+def test_panda_over_can_tracks_the_in_process_run(mode, panda_in_process):
+    """rt-ctrl sim --preset panda --bus can (the virtual bus: the plant in a thread), every format."""
+    from rt_ctrl.config import load_config
+    from rt_ctrl.launch import lockstep_over_bus
+
+    br = lockstep_over_bus(load_config("panda", PANDA_SETS[mode], duration=1.0), "can", None)
+    ref = panda_in_process
+    assert br.faults == [] and br.rows is not None and len(br.rows) == len(ref)
+    # the rows hold what the controller received: q as the frames carried it, t to the microsecond (classic)
+    assert np.array_equal(br.rows["tick"], ref["tick"]) and np.abs(br.rows["t"] - ref["t"]).max() <= 0.5e-6
+    err = float(np.abs(br.rows["q"] - ref["q"]).max())
+    assert 0.0 < err < PANDA_BOUND[mode]  # quantised (not float64), and close
+    assert br.counters["accepted"] == 1000 and br.plant_counters["accepted"] >= 1000  # + the stop frame
+    for c in (br.counters, br.plant_counters):
+        assert sum(c.get(k, 0) for k in REJECT_KINDS) == 0 and c.get("incomplete", 0) == 0
+    print(f"\npanda over CAN ({mode}): max |q - q_in_process| = {err:.2e} rad")
+
+
+def test_panda_over_can_fd_across_processes(netns, tmp_path, panda_in_process):
+    """The command line, the plant in its own process, CAN FD over udp_multicast; its log against the in-process
+    run."""
+    why = _can_peer.need_msgpack()
+    if why:
+        pytest.skip(why)
+    from telemetry.mcap_read import read_log
+
+    out = tmp_path / "panda-fd.mcap"
+    r = subprocess.run(["ip", "netns", "exec", netns, sys.executable, "-m", "rt_ctrl.cli", "sim", "--preset", "panda",
+                        "--bus", "can", "--set", "bus.can.interface=udp_multicast", "--set",
+                        f"bus.can.channel={cb.UDP_DEFAULT_GROUP}", "--set", "bus.can.fd=true", "--duration", "1",
+                        "--out", str(out), "--quiet"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "bus: 1000 frames accepted, seq gaps 0, rejected 0" in r.stdout
+    rows = read_log(out).rows
+    assert len(rows) == len(panda_in_process)
+    err = float(np.abs(rows["q"] - panda_in_process["q"]).max())
+    assert 0.0 < err < PANDA_BOUND["fd"]
+
+
+def test_the_panda_on_a_classic_bus_is_refused_where_the_port_opens():
+    pytest.importorskip("pinocchio")
+    from rt_ctrl.config import load_config
+    from rt_ctrl.launch import controller_port, plant_port
+
+    cfg = load_config("panda", ["bus.can.interface=socketcan", "bus.can.channel=rtctrl-nope0"])
+    for opener in (controller_port, plant_port):
+        with pytest.raises(cb.CanBusError) as ei:
+            opener(cfg, "can")
+        assert str(ei.value).startswith("CAN: 7 joints at 1000 Hz over classic CAN at 1 Mbit/s need 216 % of the bus")
