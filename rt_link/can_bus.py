@@ -388,7 +388,7 @@ def load_notes(cfg: Any, n: int, rate_hz: float | None = None) -> list[str]:
         check_bus_load(n, rate, bitrate, fmt, FD_MAX_DATA_BITRATE)
     except ValueError as exc:
         raise CanBusError(str(exc)) from None
-    return [f"CAN: warning: the CAN FD data bit rate of {cfg.interface} {cfg.channel!r} is not known, so the bus "
+    return [f"CAN: the CAN FD data bit rate of {cfg.interface} {cfg.channel!r} is not known, so the bus "
             f"load of {n} joints at {rate:g} Hz is not checked; set bus.can.data_bitrate (docs/can.md)"]
 
 

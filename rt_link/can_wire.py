@@ -353,7 +353,7 @@ def check_bus_load(n: int, rate_hz: float, bitrate: int, fmt: str = "classic", d
         raise ValueError(f"CAN: {ld.text()}: more than the bus carries; use {hint}, fewer joints or a lower "
                          "run.rate_hz")
     if ld.load > LOAD_WARN:
-        return (f"CAN: warning: {ld.text()}, above {100 * LOAD_WARN:.0f} %: little room for retransmissions and "
+        return (f"CAN: {ld.text()}, above {100 * LOAD_WARN:.0f} %: little room for retransmissions and "
                 "other traffic")
     return ""
 

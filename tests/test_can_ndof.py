@@ -455,7 +455,7 @@ def test_check_bus_load_refuses_over_100_and_warns_over_80_percent():
     with pytest.raises(ValueError, match="CAN FD SecOC at 1/5 Mbit/s need 102 %"):
         cw.check_bus_load(7, 2000.0, 1_000_000, "secoc", 5_000_000)
     warn = cw.check_bus_load(2, 1000.0, 1_000_000, "classic")
-    assert warn.startswith("CAN: warning: 2 joints at 1000 Hz over classic CAN at 1 Mbit/s need 81 %")
+    assert warn.startswith("CAN: 2 joints at 1000 Hz over classic CAN at 1 Mbit/s need 81 %")
     assert cw.check_bus_load(7, 1000.0, 1_000_000, "fd", 5_000_000) == ""
     assert cw.check_bus_load(1, 1000.0, 1_000_000, "classic") == ""  # 54 %
 
@@ -470,12 +470,12 @@ def test_which_buses_are_checked_and_how(monkeypatch):
     with pytest.raises(cb.CanBusError, match="7 joints at 1000 Hz over classic CAN at 1 Mbit/s need 216 %"):
         cb.load_notes(classic, 7)
     (note,) = cb.load_notes(classic, 7, rate_hz=400.0)
-    assert note.startswith("CAN: warning: 7 joints at 400 Hz over classic CAN at 1 Mbit/s need 86 %")
+    assert note.startswith("CAN: 7 joints at 400 Hz over classic CAN at 1 Mbit/s need 86 %")
     fd = cb.CanConfig(interface="pcan", channel="PCAN_USBBUS1", fd=True, data_bitrate=5_000_000, rate_hz=1000.0)
     assert cb.load_notes(fd, 7) == []
     unknown = cb.CanConfig(interface="pcan", channel="PCAN_USBBUS1", fd=True, rate_hz=1000.0)
     (note,) = cb.load_notes(unknown, 7)
-    assert note.startswith("CAN: warning: the CAN FD data bit rate of pcan") and "not checked" in note
+    assert note.startswith("CAN: the CAN FD data bit rate of pcan") and "not checked" in note
     with pytest.raises(cb.CanBusError, match="at 1/8 Mbit/s need 107 %"):
         cb.load_notes(unknown, 7, rate_hz=3000.0)  # no data phase up to 8 Mbit/s carries it
     # SocketCAN: what the kernel says of the link wins over the config
@@ -489,7 +489,7 @@ def test_which_buses_are_checked_and_how(monkeypatch):
     assert cb.load_notes(sock, 8, rate_hz=20_000.0) == []
     monkeypatch.setattr(cb, "link_bitrates", lambda ch: None)  # unknown: the config's bit rates
     assert cb.load_notes(cb.CanConfig(interface="socketcan", channel="can0", rate_hz=1000.0), 2)[0].startswith(
-        "CAN: warning: 2 joints at 1000 Hz over classic CAN at 1 Mbit/s need 81 %")
+        "CAN: 2 joints at 1000 Hz over classic CAN at 1 Mbit/s need 81 %")
 
 
 def test_kernel_link_bitrates_from_ip_json():
