@@ -425,9 +425,10 @@ def _audit_of(log: Any) -> dict[str, Any] | None:
 
 def _memory_log(cfg: Config, rows: np.ndarray, events: list[Any], mode: str, bus: str = "") -> Any:
     """The run's rows and event records as a RunLog, for the audit's rules when no log was written (--no-log)."""
+    from rt_ctrl.launch import run_metadata
     from telemetry.mcap_read import RunLog
 
-    info = {"mode": mode, "controller": cfg.controller.kind, "source": cfg.source, "bus": bus}
+    info = run_metadata(cfg, mode, bus=bus)
     return RunLog(path="(no log)", rows=rows, events=list(events), config_toml=cfg.to_toml(),
                   metadata={"rtctrl": info}, truncated=False, n_joints=cfg.n, message_count=len(rows))
 
@@ -570,10 +571,9 @@ def _rerun_specs(a: argparse.Namespace, out: Path | None) -> list[Any]:
 
 def _open_sinks(a: argparse.Namespace, cfg: Config, out: Path | None, mode: str) -> Any:
     """The in-process run's sinks (the MCAP log, Rerun) as one FanSink, or None."""
-    from rt_ctrl.launch import mcap_spec, open_sinks
+    from rt_ctrl.launch import mcap_spec, open_sinks, run_metadata
 
-    sink = open_sinks(mcap_spec(out) + _rerun_specs(a, out), cfg.n, cfg.to_toml(),
-                      {"controller": cfg.controller.kind, "source": cfg.source, "mode": mode})
+    sink = open_sinks(mcap_spec(out) + _rerun_specs(a, out), cfg.n, cfg.to_toml(), run_metadata(cfg, mode))
     for s_ in sink.sinks if sink is not None else []:
         if hasattr(s_, "describe"):
             print(f"rt-ctrl: {s_.describe()}", file=sys.stderr)

@@ -42,7 +42,7 @@ from typing import Any
 import numpy as np
 
 from rt_ctrl.config import Config, ConfigError
-from rt_ctrl.run import Run, build, build_plant
+from rt_ctrl.run import Run, build, build_plant, robot_metadata
 from rt_link.base import ControllerPort, FramePolicy, PlantPort
 from rt_link.rt import RateClock, RtSetup, StopFlag, die_with_parent, leave_realtime, setup_realtime
 from telemetry import events
@@ -88,15 +88,31 @@ def _port(cfg: Config, bus: str, role: str) -> Any:
         raise ConfigError(f"bus.{bus}: {exc}") from None
 
 
+def bus_load_warnings(cfg: Config, bus: str) -> list[str]:
+    """A CAN bus's load warnings for this config (rt_link.can_bus.load_notes), as `rt-ctrl: warning:` lines;
+    ConfigError (one line) when the bus cannot carry the joints at the rate. Nothing for other buses."""
+    if bus != "can":
+        return []
+    from rt_link import can_bus
+
+    try:
+        return [f"rt-ctrl: warning: {note}" for note in can_bus.load_notes(cfg, cfg.n)]
+    except can_bus.CanBusError as exc:
+        raise ConfigError(str(exc)) from None
+
+
 def controller_port(cfg: Config, bus: str) -> ControllerPort:
     """The controller's port on the configured bus (zenoh or can)."""
+    if PARENT_ENV not in os.environ:
+        for note in bus_load_warnings(cfg, bus):
+            _stderr(note)
     return _port(cfg, bus, "controller")
 
 
 def plant_port(cfg: Config, bus: str) -> PlantPort:
     """The plant's port on the configured bus (zenoh or can); started by hand, it says when the bus is open."""
     if PARENT_ENV not in os.environ:
-        for note in security_notes(cfg, bus):
+        for note in [*security_notes(cfg, bus), *bus_load_warnings(cfg, bus)]:
             _stderr(note)
     return _port(cfg, bus, "plant")
 
@@ -780,6 +796,12 @@ def _merge_plant_faults(rep: Any, faults: list[str], into: list[str]) -> None:
         into.extend(faults)
 
 
+def run_metadata(cfg: Config, mode: str, **extra: str) -> dict[str, str]:
+    """The `rtctrl` metadata of a run's log and sinks: controller, source, mode, the robot (a URDF arm's name,
+    URDF path and joint names, for the 3D view) and `extra`."""
+    return {"controller": cfg.controller.kind, "source": cfg.source, "mode": mode, **extra, **robot_metadata(cfg)}
+
+
 def open_sinks(specs: Sequence[SinkSpec], n: int, config_toml: str, metadata: dict[str, str],
                log: Log | None = None, guard: bool = False) -> FanSink | None:
     """The sinks the specs name, as one FanSink (None for no spec); those opened are closed when one fails."""
@@ -818,12 +840,13 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
     from rt_ctrl.node import NodeError, run_lockstep
 
     log = log or _stderr
+    for note in bus_load_warnings(cfg, bus):
+        log(note)
     t0 = time.perf_counter()
     with _scope(scope, log) as scope:
         cfgs = run_configs(cfg, bus, scope.dir, spawn or plant_in_process(cfg, bus), log)
         run = build(cfgs.log)
-        meta = {"controller": cfg.controller.kind, "source": cfg.source, "mode": f"sim --bus {bus}",
-                "run_id": str(cfgs.log.section("bus")["run_id"])}
+        meta = run_metadata(cfg, f"sim --bus {bus}", run_id=str(cfgs.log.section("bus")["run_id"]))
         specs = [*mcap_spec(out), *sinks]
         viewer = None
         sink: FanSink | None = None
@@ -908,6 +931,8 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
     from telemetry.ring import ShmRing
 
     log = log or _stderr
+    for note in bus_load_warnings(cfg, bus):
+        log(note)
     t0 = time.perf_counter()
     faults: list[str] = []
     warnings: list[str] = []
@@ -925,8 +950,7 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
             extra = _serving_specs(recorder_sinks(cfg, sinks))
             serves = any(x.options.get("keep_serving") for x in extra)
             if out is not None or extra:  # the recorder always writes MCAP; keep it only when asked
-                meta = {"controller": cfg.controller.kind, "source": cfg.source, "mode": "run", "bus": bus,
-                        "run_id": str(cfgs.log.section("bus")["run_id"])}
+                meta = run_metadata(cfg, "run", bus=bus, run_id=str(cfgs.log.section("bus")["run_id"]))
                 try:
                     rec = start_recorder(ring.name, str(out or scope.dir / "scratch.mcap"), cfg.n,
                                          cfgs.log.to_toml(), meta, sinks=extra)

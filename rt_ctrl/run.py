@@ -8,6 +8,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numpy as np
+
 from plant_emulator.disturbance import Disturbance
 from plant_emulator.models import Model, paper_2dof
 from plant_emulator.plant import Plant
@@ -114,6 +116,8 @@ class Run:
         The control period, s (1 / `run.rate_hz`).
     ticks : int
         Ticks of the run: round(`run.duration` · `run.rate_hz`).
+    limits : tuple of ndarray, optional
+        A URDF robot's joint position limits (lower, upper), rad; None for the paper's arm.
     """
 
     cfg: Config
@@ -122,6 +126,7 @@ class Run:
     ctrl: Controller
     dt: float
     ticks: int
+    limits: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def build(cfg: Config) -> Run:
@@ -148,7 +153,9 @@ def build(cfg: Config) -> Run:
     ctrl = make_controller(cfg.controller, cfg.n, cfg.safety)
     dt = 1.0 / cfg.rate_hz
     ticks = int(round(cfg.duration * cfg.rate_hz))
-    return Run(cfg, plant, ref, ctrl, dt, ticks)
+    model = cfg.section("plant")["model"]
+    lim = arm.limits(model) if arm.is_robot(model) else None
+    return Run(cfg, plant, ref, ctrl, dt, ticks, None if lim is None else (lim.lower.copy(), lim.upper.copy()))
 
 
 def build_controller(cfg: Config | str) -> Controller:

@@ -174,3 +174,16 @@ def apply_safety(
             out[i] = -lim
             ev |= EventBit.LIMITED
     return ev
+
+
+@njit(cache=True, nogil=True)
+def joint_limit_changes(q: np.ndarray, lower: np.ndarray, upper: np.ndarray, outside: np.ndarray) -> int:
+    """Update `outside[i]` (1.0: q_i is beyond its position limits [lower_i, upper_i]) and return how many
+    joints crossed a limit this tick (in or out). Allocates nothing."""
+    changes = 0
+    for i in range(q.shape[0]):
+        out = 1.0 if (q[i] < lower[i] or q[i] > upper[i]) else 0.0
+        if out != outside[i]:
+            outside[i] = out
+            changes += 1
+    return changes

@@ -19,7 +19,15 @@ import numpy as np
 from rt_ctrl.law import Controller
 from rt_ctrl.reference import reference_kernel
 from rt_ctrl.run import Run
-from rt_ctrl.safety import EV_DIVERGENCE, EV_FAULT, EV_SHIFT_END, EV_SHIFT_START, EV_SINGULAR, EV_SINGULAR_END
+from rt_ctrl.safety import (
+    EV_DIVERGENCE,
+    EV_FAULT,
+    EV_SHIFT_END,
+    EV_SHIFT_START,
+    EV_SINGULAR,
+    EV_SINGULAR_END,
+    joint_limit_changes,
+)
 from rt_ctrl.tap import RowBlock, columns, tap_ring, tap_row
 from telemetry import events
 from telemetry.events import Event
@@ -113,6 +121,10 @@ class Tick:
         self.block, self.ring = block, ring
         self.count = 0  # rows in the block since the last take()
         self._step = run.ctrl.step
+        # a URDF robot's joint position limits: a JointLimit record when a measured q crosses one
+        self.limits = run.limits
+        self.outside = np.zeros(n)
+        self._was_outside = np.zeros(n)
 
     def law(self, t: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Reference and law at time t (s) for the state q (rad), q̇ (rad/s): the command τ (N·m) into `tau`.
@@ -138,7 +150,22 @@ class Tick:
             tap_ring(r.H, r.F, r.I, self.cols, t, tick, q, dq, self.q_d, self.dq_d, self.S, self.tau,
                      lateness_ns, compute_ns, state_age_ns)
         flags = self.ctrl.flags
-        return self.tracker.events(t, tick, flags) if flags & RECORD_BITS else NO_EVENTS
+        out = self.tracker.events(t, tick, flags) if flags & RECORD_BITS else NO_EVENTS
+        lim = self.limits
+        if lim is not None and joint_limit_changes(q, lim[0], lim[1], self.outside):
+            out = [*out, *self._limit_records(t, tick, q)]
+        return out
+
+    def _limit_records(self, t: float, tick: int, q: np.ndarray) -> list[Event]:
+        """The JointLimit records of a tick on which some joint crossed its limits (`outside` is updated)."""
+        lo, hi = self.limits  # type: ignore[misc]
+        recs: list[Event] = []
+        for i in range(q.shape[0]):
+            if self.outside[i] != self._was_outside[i]:
+                recs.append(events.JointLimit(t, tick, i, float(q[i]), float(lo[i]), float(hi[i]),
+                                              start=bool(self.outside[i])))
+        self._was_outside[:] = self.outside
+        return recs
 
     def take(self) -> np.ndarray:
         """The rows tapped into the block since the last take (a view of the block); the next tap writes row 0."""
@@ -163,5 +190,7 @@ class Tick:
             events.prepare()  # every record's protobuf class, so that the run's first event costs no more than any
             H = self.ring.H.copy()
             tap_ring(H, self.ring.F, self.ring.I, rb.cols, 0.0, 0, q, q, q, q, self.S, self.tau, 0, 0, 0)
+        if self.limits is not None:
+            joint_limit_changes(q, self.limits[0], self.limits[1], q.copy())
         self.tau[:] = 0.0
         self.ctrl.reset()

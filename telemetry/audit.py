@@ -62,7 +62,7 @@ PLOT_ROWS = 200_000
 _ORDER = ("file", "verdict", "exit_code", "ticks", "duration_s", "truncated", "damaged", "recovery", "run",
           "expected_duration_s", "short_by_s", "tick_first", "tick_last", "tick_gaps", "envelope", "singularities",
           "singularity_count", "torque", "shift_windows", "shift_windows_source", "tracking", "loop", "bus",
-          "telemetry", "faults", "event_counts", "problems", "warnings", "notes", "recovered_verdict",
+          "telemetry", "joint_limits", "faults", "event_counts", "problems", "warnings", "notes", "recovered_verdict",
           "recovered_verdict_detail", "verdict_detail")
 
 

@@ -156,6 +156,14 @@ def check_run(rows: np.ndarray, evs: Sequence[Event], config_toml: str = "", *, 
     res["bus"] = _bus(evs, info, warnings, notes)
     res["telemetry"] = _telemetry(telemetry_meta or {}, evs, res, warnings)
 
+    res["joint_limits"] = lims = [{"t": e.t, "joint": e.joint, "q": finite(e.q), "lower": finite(e.lower),
+                                   "upper": finite(e.upper)}
+                                  for e in evs if isinstance(e, events.JointLimit) and e.start]
+    if lims:  # a URDF robot's joint beyond its position limits: a real arm's reflexes would have stopped it
+        first = lims[0]
+        problems.append(f"joint limits: {plural(len(lims), 'excursion')} beyond the URDF's position limits, first at "
+                        f"t = {first['t']:.4f} s on joint {first['joint']} (q = {fmt(first['q'])} rad, limits "
+                        f"[{fmt(first['lower'])}, {fmt(first['upper'])}])")
     res["faults"] = faults = [event_dict(e) for e in evs if isinstance(e, FAULT_RECORDS)]
     for f in faults:
         problems.append(f"{f['kind']} at t = {f['t']:.4f} s: {f['detail']}" if f["detail"]

@@ -158,6 +158,26 @@ class Fault(Event):
 
 
 @dataclass(frozen=True, slots=True)
+class JointLimit(Event):
+    """A joint's measured position left its URDF limits [lower, upper] (`start`), or came back inside."""
+
+    joint: int = -1
+    q: float = 0.0  # rad
+    lower: float = 0.0  # rad
+    upper: float = 0.0  # rad
+    start: bool = True
+    TOPIC: ClassVar[str] = "joint_limit"
+
+    @property
+    def kind(self) -> str:
+        return "joint_limit" if self.start else "joint_limit_end"
+
+    @property
+    def detail(self) -> str:
+        return f"q={_g(self.q)} lower={_g(self.lower)} upper={_g(self.upper)}"
+
+
+@dataclass(frozen=True, slots=True)
 class PlantNonfinite(Event):
     """The plant's state became non-finite (the in-process simulation's end check)."""
 
@@ -388,12 +408,13 @@ class Note(Event):
 
 RECORDS: tuple[type[Event], ...] = (Singularity, Shift, Divergence, Fault, PlantNonfinite, Overrun, BusCounters,
                                     LoopSummary, PlantSummary, Clock, TelemetryDrop, LogStart, ProducerEnd,
-                                    StreamEnd, Note)
+                                    StreamEnd, JointLimit, Note)
 BY_TOPIC: dict[str, type[Event]] = {r.TOPIC: r for r in RECORDS}
 # kind name on /events -> record type
 KIND_RECORD: dict[str, type[Event]] = {
     "singularity": Singularity, "singularity_end": Singularity, "shift_start": Shift, "shift_end": Shift,
-    "plant_bus_counters": BusCounters, "bus_counters": BusCounters, "producer_lost": ProducerEnd,
+    "joint_limit": JointLimit, "joint_limit_end": JointLimit, "plant_bus_counters": BusCounters,
+    "bus_counters": BusCounters, "producer_lost": ProducerEnd,
     "producer_stale": ProducerEnd,
     **{r.TOPIC: r for r in RECORDS if r.kind is Event.kind},  # the records whose kind is their topic
 }
@@ -641,6 +662,8 @@ def from_text(t: float, tick: int, kind: str, joint: int, detail: str) -> Event:
         return Fault(t, tick, fault_cause(detail), detail)
     if kind == "plant_nonfinite":
         return PlantNonfinite(t, tick)
+    if kind in ("joint_limit", "joint_limit_end"):
+        return JointLimit(t, tick, joint, _num(w, "q"), _num(w, "lower"), _num(w, "upper"), kind == "joint_limit")
     if kind == "overrun":
         total = next((_bounded_int(tokens[i - 1], 0) for i in range(1, len(tokens))
                       if tokens[i] == "skipped" and tokens[i - 1].isdecimal()), 0)

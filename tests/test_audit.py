@@ -182,7 +182,8 @@ def test_main_is_usable_in_process(logs: dict[str, Path], capsys: pytest.Capture
 OLD_LOGS = ("old_sim_case1", "old_sim_nfppc_250hz", "old_run")
 # What this change adds to the report of an old log: keys under these paths (zero-valued counters
 # that the old text left out; what the reader says of the file's events).
-ADDED = {"recovery.integrity": {"event_source", "undecodable_events"},
+ADDED = {"": {"joint_limits"},  # a URDF robot's limit excursions (none in these logs: an empty list)
+         "recovery.integrity": {"event_source", "undecodable_events"},
          "bus.counters": set(checks.BUS_REJECT_KINDS) | {"resyncs", "seq_gaps", "accepted"},
          "bus.plant.counters": set(checks.BUS_REJECT_KINDS) | {"resyncs", "seq_gaps", "accepted"}}
 
