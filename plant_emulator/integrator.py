@@ -10,7 +10,7 @@ import numpy as np
 from numba import njit
 
 from plant_emulator.disturbance import disturbance
-from plant_emulator.models import accel
+from plant_emulator.models import accel, actuate
 
 N_WORK = 13
 
@@ -21,7 +21,8 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
                amp: np.ndarray, W: np.ndarray, M: np.ndarray, Z: np.ndarray) -> bool:
     """Advance (q, q̇) in place from t to t + dt by `substeps` classic RK4 steps.
 
-    The command is clipped to the actuator limit and held; the applied torque is left in W[11].
+    The command is clipped to the actuator limit and held (with a robot's gravity compensation, models.actuate,
+    computed at the start); the applied torque is left in W[11].
     M and Z are the model's scratch (models.accel).
     Returns True when the limit clipped the command.
     """
@@ -35,6 +36,7 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
         tau[i] = min(max(tau_cmd[i], -limit[i]), limit[i])
         if tau[i] != tau_cmd[i]:
             clipped = True
+    actuate(model_id, p, q, tau, hh, Z)  # a robot's own gravity compensation, held over the period
     for k in range(substeps):
         ts = t + k * h
         # stage 1 at ts: k1 = (q̇, q̈(q, q̇))

@@ -88,6 +88,14 @@ def terms(model_id: int, p: np.ndarray, q: np.ndarray, dq: np.ndarray, M: np.nda
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def actuate(model_id: int, p: np.ndarray, q: np.ndarray, tau: np.ndarray, h: np.ndarray, Z: np.ndarray) -> None:
+    """The torque the actuators apply for the (clipped) command τ, in place: a URDF robot with gravity
+    compensation adds its model's Ĝ(q) (rigid.add_gravity_comp); the paper arm applies τ as it is."""
+    if model_id == MODEL_TREE:
+        rigid.add_gravity_comp(p, q, Z, h, tau)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def accel(model_id: int, p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau_net: np.ndarray,
           M: np.ndarray, h: np.ndarray, ddq: np.ndarray, Z: np.ndarray) -> None:
     """q̈ = M⁻¹(τ_net - C q̇ - G - F): eq. (1) with friction, τ_net = τ - d (Z: the model's scratch)."""

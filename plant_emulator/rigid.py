@@ -415,7 +415,8 @@ def bias(p: np.ndarray, q: np.ndarray, dq: np.ndarray, Z: np.ndarray, h: np.ndar
 
 
 def with_gravity_comp(p: np.ndarray, nominal: np.ndarray) -> np.ndarray:
-    """p with the robot's gravity compensation: its actuators add Ĝ(q) of `nominal` to every command.
+    """p with the robot's gravity compensation: its actuators add Ĝ(q) of `nominal` to every command
+    (`add_gravity_comp`, held over the period like the command).
 
     This is the Franka Panda's torque interface (the commanded torque excludes gravity; the robot
     adds its own model's): with a payload the model does not know, Ĝ differs from the true G.
@@ -430,20 +431,26 @@ def with_gravity_comp(p: np.ndarray, nominal: np.ndarray) -> np.ndarray:
 @njit(cache=True, nogil=True, error_model="numpy")
 def forward(p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, Z: np.ndarray, tmp: np.ndarray,
             ddq: np.ndarray) -> None:
-    """q̈ = M⁻¹(τ + Ĝ(q) − C q̇ − G − F(q̇)): ABA with friction and, if p has one, the robot's gravity
-    compensation Ĝ (tmp: a length-n scratch array)."""
-    n = int(p[0])
+    """q̈ = M⁻¹(τ − C q̇ − G − F(q̇)): ABA with friction (tmp: a length-n scratch array)."""
+    for j in range(int(p[0])):
+        b = HEAD + BLOCK * j
+        tmp[j] = tau[j] - p[b + B_COULOMB] * np.sign(dq[j]) - p[b + B_VISCOUS] * dq[j]
+    aba(p, q, dq, tmp, Z, ddq)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def add_gravity_comp(p: np.ndarray, q: np.ndarray, Z: np.ndarray, tmp: np.ndarray, tau: np.ndarray) -> None:
+    """τ += Ĝ(q) of p's compensation model, if it has one (tmp: a length-n scratch array).
+
+    The robot computes it once a control period, from the q at the period's start, and holds it
+    with the command (its own 1 kHz loop), so it costs one RNEA a period.
+    """
     off = int(p[P_COMP])
     if off > 0:
         zero = Z[:, Z_ZERO]
-        rnea(p[off:], q, zero, zero, Z, ddq)  # Ĝ(q) into ddq (overwritten below)
-    else:
-        for j in range(n):
-            ddq[j] = 0.0
-    for j in range(n):
-        b = HEAD + BLOCK * j
-        tmp[j] = tau[j] + ddq[j] - p[b + B_COULOMB] * np.sign(dq[j]) - p[b + B_VISCOUS] * dq[j]
-    aba(p, q, dq, tmp, Z, ddq)
+        rnea(p[off:], q, zero, zero, Z, tmp)
+        for j in range(int(p[0])):
+            tau[j] += tmp[j]
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
