@@ -137,6 +137,9 @@ def test_the_plant_and_ctc_terms_with_friction_are_pinocchios(name: str) -> None
 @needs_robots
 @pytest.mark.parametrize("name", ROBOTS)
 def test_gravity_compensation_holds_the_arm_at_rest_and_without_it_the_arm_falls(name: str) -> None:
+    """models.actuate adds the robot's Ĝ(q) (pinocchio's generalized gravity of the unscaled URDF) to the command;
+    with it rigid.forward at rest gives q̈ = 0, with a payload q̈ = pinocchio's ABA of the heavier arm under Ĝ,
+    and without it the arm falls as pinocchio's does."""
     n = joints(name)
     c, v = [0.3] * n, [0.1] * n
     comp = arm.robot_model(name, c, v, 9.81, gravity_comp=True)
@@ -147,14 +150,35 @@ def test_gravity_compensation_holds_the_arm_at_rest_and_without_it_the_arm_falls
     Z, tmp, ddq, zero = np.zeros((n, rigid.Z_ROWS)), np.zeros(n), np.zeros(n), np.zeros(n)
     fall = 0.0
     for q, _, _, _ in states(name, 50, seed=4):
-        rigid.forward(comp.params, q, zero, zero, Z, tmp, ddq)
-        assert np.abs(ddq).max() < 1e-10
+        G = pin.computeGeneralizedGravity(m, d, q).copy()
+        for model, want in ((comp, np.zeros(n)), (payload, pin.aba(heavy, dh, q, zero, G))):
+            tau = np.zeros(n)
+            models.actuate(model.model_id, model.params, q, tau, tmp, Z)
+            close(tau, G, 1e-10)
+            rigid.forward(model.params, q, zero, tau, Z, tmp, ddq)
+            assert np.abs(ddq - want).max() < 1e-10 * max(1.0, np.abs(want).max())
+        tau = np.zeros(n)
+        models.actuate(bare.model_id, bare.params, q, tau, tmp, Z)
+        assert not tau.any()
         rigid.forward(bare.params, q, zero, zero, Z, tmp, ddq)
         close(ddq, pin.aba(m, d, q, zero, zero), 1e-10)
         fall = max(fall, float(np.abs(ddq).max()))
-        rigid.forward(payload.params, q, zero, zero, Z, tmp, ddq)
-        close(ddq, pin.aba(heavy, dh, q, zero, pin.computeGeneralizedGravity(m, d, q).copy()), 1e-10)
     assert fall > 10.0  # rad/s²: it really falls
+
+
+@needs_robots
+def test_the_compensated_plant_stays_at_rest_and_the_bare_one_falls() -> None:
+    """The Panda's plant at home, zero command, 1 s: still with gravity_comp, gone without (viscous friction only:
+    Coulomb's sign(q̇) would kick the joints about q̇ = 0 by F_c/M_ii per substep, 1e-5 rad in 1 s at 0.3 N·m)."""
+    n = 7
+    moved = {}
+    for comp in (True, False):
+        plant = Plant(arm.robot_model("panda", [0.0] * n, [0.1] * n, 9.81, gravity_comp=comp),
+                      Disturbance.make("none", n), arm.home("panda"), [0.0] * n, 10)
+        for i in range(1000):
+            plant.step(i * DT, DT, np.zeros(n))
+        moved[comp] = float(np.abs(plant.q - plant.q0).max())
+    assert moved[True] < 1e-12 and moved[False] > 0.1
 
 
 # -- 2. energy -------------------------------------------------------------------------------------------
