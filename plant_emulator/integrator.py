@@ -21,8 +21,8 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
                amp: np.ndarray, W: np.ndarray, M: np.ndarray, Z: np.ndarray) -> bool:
     """Advance (q, q̇) in place from t to t + dt by `substeps` classic RK4 steps.
 
-    The command is clipped to the actuator limit and held (with a robot's gravity compensation, models.actuate,
-    computed at the start); the applied torque is left in W[11].
+    The command (plus a robot's own gravity compensation, models.actuate, computed at the start) is clipped
+    to the actuator limit and held; the applied torque is left in W[11].
     M and Z are the model's scratch (models.accel).
     Returns True when the limit clipped the command.
     """
@@ -33,10 +33,13 @@ def rk4_period(model_id: int, p: np.ndarray, t: float, dt: float, substeps: int,
     tau = W[11]
     clipped = False
     for i in range(n):
-        tau[i] = min(max(tau_cmd[i], -limit[i]), limit[i])
-        if tau[i] != tau_cmd[i]:
-            clipped = True
+        tau[i] = tau_cmd[i]
     actuate(model_id, p, q, tau, hh, Z)  # a robot's own gravity compensation, held over the period
+    for i in range(n):  # the actuator's limit bounds what the motor applies (with the compensation)
+        want = tau[i]
+        tau[i] = min(max(want, -limit[i]), limit[i])
+        if tau[i] != want:
+            clipped = True
     for k in range(substeps):
         ts = t + k * h
         # stage 1 at ts: k1 = (q̇, q̈(q, q̇))

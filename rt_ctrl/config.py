@@ -786,11 +786,13 @@ def _check_robot_limits(raw: dict[str, Any], model: str, n: int) -> None:
     lim = _robot_call(arm.limits, model)
     lo, hi = lim.lower, lim.upper
 
+    names = _robot_call(arm.robot, model).joints
+
     def inside(name: str, lows: list[float], highs: list[float]) -> None:
         for i in range(n):
             if not (lo[i] <= lows[i] and highs[i] <= hi[i]):
-                raise ConfigError(f"config: {name} leaves joint {i}'s limits [{lo[i]:.4g}, {hi[i]:.4g}] rad of the "
-                                  f"{model} URDF: it spans [{lows[i]:.4g}, {highs[i]:.4g}]")
+                raise ConfigError(f"config: {name} leaves joint {i}'s limits [{lo[i]:.4g}, {hi[i]:.4g}] rad "
+                                  f"({names[i]} of the {model} URDF): it spans [{lows[i]:.4g}, {highs[i]:.4g}]")
 
     q0 = broadcast(raw["plant"]["q0"], n, "plant.q0")
     inside("plant.q0", q0, q0)
