@@ -292,6 +292,17 @@ def _base_accel(p: np.ndarray, Z: np.ndarray, j: int, dst: int) -> None:
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
+def _parent_accel(p: np.ndarray, Z: np.ndarray, j: int) -> None:
+    """Z[j, Z_A: +6] = the parent's acceleration in joint j's frame (the fixed base's: −g)."""
+    par = int(p[HEAD + BLOCK * j + B_PARENT])
+    if par < 0:
+        _base_accel(p, Z, j, Z_TMP)
+        _act_inv(Z, j, Z, j, Z_TMP, Z_A)
+    else:
+        _act_inv(Z, j, Z, par, Z_A, Z_A)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
 def aba(p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, Z: np.ndarray, ddq: np.ndarray) -> None:
     """q̈ = M(q)⁻¹(τ − C(q, q̇)q̇ − G(q)) by the articulated-body algorithm (eq. (1) without friction)."""
     n = int(p[0])
@@ -323,12 +334,7 @@ def aba(p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, Z: np.nda
             _force_to_parent(Z, j, Z_PA, par, Z_PA)
     for j in range(n):
         b = HEAD + BLOCK * j
-        par = int(p[b + B_PARENT])
-        if par < 0:
-            _base_accel(p, Z, j, Z_TMP)
-            _act_inv(Z, j, Z, j, Z_TMP, Z_A)
-        else:
-            _act_inv(Z, j, Z, par, Z_A, Z_A)
+        _parent_accel(p, Z, j)
         for r in range(6):
             Z[j, Z_A + r] += Z[j, Z_C + r]
         ua = 0.0
@@ -348,12 +354,7 @@ def rnea(p: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, Z: np.nd
     for j in range(n):
         b = HEAD + BLOCK * j
         _forward(p, q, dq, Z, j)
-        par = int(p[b + B_PARENT])
-        if par < 0:
-            _base_accel(p, Z, j, Z_TMP)
-            _act_inv(Z, j, Z, j, Z_TMP, Z_A)
-        else:
-            _act_inv(Z, j, Z, par, Z_A, Z_A)
+        _parent_accel(p, Z, j)
         Z[j, Z_A + 3] += p[b + B_AXIS] * ddq[j]
         Z[j, Z_A + 4] += p[b + B_AXIS + 1] * ddq[j]
         Z[j, Z_A + 5] += p[b + B_AXIS + 2] * ddq[j]
