@@ -778,7 +778,9 @@ def write_md(results: list[dict[str, Any]], params: dict[str, dict[str, Any]], o
         "rt-ctrl run --preset panda --duration 10",
         "```",
         "",
-        "Its timing figures (misses, lateness, the envelope in run conditions) are in `docs/benchmarks.md`.",
+        "Measured here (docs/benchmarks.md, \"URDF robots\"): the envelope held on every joint with zero "
+        "dropped telemetry rows; 13.5 % of the commands missed their latch (the `late` timing above); the run "
+        "exits 1 for the VM's loop overruns, not for the control.",
         "",
         "## The arm in 3D",
         "",
