@@ -102,19 +102,22 @@ def bus_load_warnings(cfg: Config, bus: str) -> list[str]:
 
 
 def controller_port(cfg: Config, bus: str) -> ControllerPort:
-    """The controller's port on the configured bus (zenoh or can)."""
-    if PARENT_ENV not in os.environ:
-        for note in bus_load_warnings(cfg, bus):
-            _stderr(note)
+    """The controller's port on the configured bus (zenoh or can); the runs that open it have said its
+    bus-load warnings (lockstep_over_bus, realtime_run), and a CAN port refuses a bus it overloads."""
     return _port(cfg, bus, "controller")
 
 
 def plant_port(cfg: Config, bus: str) -> PlantPort:
     """The plant's port on the configured bus (zenoh or can); started by hand, it says when the bus is open."""
-    if PARENT_ENV not in os.environ:
-        for note in [*security_notes(cfg, bus), *bus_load_warnings(cfg, bus)]:
+    by_hand = PARENT_ENV not in os.environ
+    if by_hand:
+        for note in security_notes(cfg, bus):
             _stderr(note)
-    return _port(cfg, bus, "plant")
+    port = _port(cfg, bus, "plant")
+    if by_hand:  # a CAN port's bus-load warnings (it refuses a bus it overloads itself)
+        for note in getattr(port, "load_notes", ()):
+            _stderr(f"rt-ctrl: warning: {note}")
+    return port
 
 
 def same_process_ports(cfg: Config, bus: str) -> tuple[ControllerPort, PlantPort]:

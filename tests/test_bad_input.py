@@ -39,8 +39,9 @@ from rt_link.base import BusError
 from telemetry.mcap_read import LogError, read_log
 
 # Lines a command may print before it fails that are no part of the error: the controller's set-up report,
-# and the launcher's note when it cleaned up after a killed run (another test's, on a shared machine).
-INFO = ("controller rt setup", "  refused", "rt-ctrl: removed what killed runs left behind")
+# the launcher's note when it cleaned up after a killed run (another test's, on a shared machine),
+# and a CAN bus-load warning (a real bus's worst case above 80 %).
+INFO = ("controller rt setup", "  refused", "rt-ctrl: removed what killed runs left behind", "rt-ctrl: warning: CAN:")
 
 
 def one_error_line(r: subprocess.CompletedProcess, code: int = 2, prefix: str = "rt-ctrl: error:") -> str:
