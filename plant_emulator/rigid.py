@@ -377,6 +377,9 @@ def rnea(p: np.ndarray, q: np.ndarray, dq: np.ndarray, ddq: np.ndarray, Z: np.nd
 def crba(p: np.ndarray, q: np.ndarray, Z: np.ndarray, M: np.ndarray) -> None:
     """M(q), symmetric, by the composite-rigid-body algorithm (armature on the diagonal)."""
     n = int(p[0])
+    for i in range(n):  # a branched tree's entries of joints on different branches are 0
+        for j in range(n):
+            M[i, j] = 0.0
     for j in range(n):
         _placement(p, j, q[j], Z)
         _body_inertia(p, j, Z, Z_IA)

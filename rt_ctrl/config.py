@@ -768,7 +768,12 @@ def _dotted(tree: dict[str, Any], prefix: str = "") -> set[str]:
 
 
 def _fill_robot(raw: dict[str, Any], model: str, given: set[str]) -> None:
-    """A URDF robot's values for the keys of ROBOT_FILLED the config does not set (rt_ctrl.arm)."""
+    """A URDF robot's values for the keys of ROBOT_FILLED the config does not set (rt_ctrl.arm); the paper
+    arm's link keys, which a URDF robot does not read, refused."""
+    paper = [f"plant.{k}" for k in PAPER_ARM_KEYS if f"plant.{k}" in given]
+    if paper:
+        raise ConfigError(f"config: {', '.join(paper)} {'is' if len(paper) == 1 else 'are'} the paper arm's; a URDF "
+                          f"robot ({model}) has its links from its URDF (plant.mass_scale makes a link heavier)")
     coulomb, viscous = arm.ROBOT_FRICTION[model]
     fill: dict[str, Any] = {"plant.q0": arm.home(model), "plant.dq0": 0.0, "plant.friction": coulomb,
                             "plant.viscous": viscous, "plant.g": 9.81}

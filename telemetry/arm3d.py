@@ -28,11 +28,13 @@ pinocchio.
 from __future__ import annotations
 
 import contextlib
+import glob
 import importlib.metadata
 import importlib.util
 import json
 import math
 import os
+import re
 import sys
 import tempfile
 import xml.etree.ElementTree as ET
@@ -44,6 +46,8 @@ import numpy as np
 import rerun as rr
 
 from telemetry.blueprint import ARM_COPIES, ARM_FRAME, arm_path, time_columns
+
+_PLAIN = re.compile(r"[A-Za-z0-9_.-]{1,128}")
 
 __all__ = ["DEFAULT_RATE_HZ", "GHOST_RGBA", "METADATA_KEYS", "Arm3D", "RobotSpec", "example_robot_data_dirs",
            "find_urdf", "open_arm", "reach_m", "resolve_package", "robot_metadata"]
@@ -160,9 +164,13 @@ def find_urdf(spec: RobotSpec) -> tuple[Path | None, str]:
     if given is not None:
         parts = given.parts
         if "robots" in parts:
-            names.append("/".join(parts[len(parts) - parts[::-1].index("robots"):]))
-        names.append(f"*/urdf/{given.name}")
-    names += [f"*/urdf/{spec.name}.urdf", f"*/urdf/{spec.name}_robot.urdf"]
+            below = parts[len(parts) - parts[::-1].index("robots"):]
+            if below and all(_plain(x) for x in below):
+                names.append("/".join(glob.escape(x) for x in below))
+        if _plain(given.name):
+            names.append(f"*/urdf/{glob.escape(given.name)}")
+    if _plain(spec.name):  # a log's names are data: never a glob pattern or a path out of robots/
+        names += [f"*/urdf/{glob.escape(spec.name)}.urdf", f"*/urdf/{glob.escape(spec.name)}_robot.urdf"]
     for base in example_robot_data_dirs():
         for pattern in names:
             hit = sorted(p for p in (base / "robots").glob(pattern) if p.is_file())
@@ -173,6 +181,11 @@ def find_urdf(spec: RobotSpec) -> tuple[Path | None, str]:
     return None, f"{what}, and no {spec.name!r} robot in this machine's example-robot-data"
 
 
+def _plain(name: str) -> bool:
+    """A plain file or package name: letters, digits, _ . - only, not . or .., at most 128 characters."""
+    return bool(_PLAIN.fullmatch(name)) and name not in (".", "..")
+
+
 def resolve_package(pkg: str, near: Path | None = None) -> Path | None:
     """The directory of ROS package pkg (what `package://pkg/` stands for), offline; None if not found.
 
@@ -180,6 +193,8 @@ def resolve_package(pkg: str, near: Path | None = None) -> Path | None:
     then <prefix>/share/pkg for the prefixes of AMENT_PREFIX_PATH, cmeel, sys.prefix and
     /opt/openrobots, then (for example-robot-data) example_robot_data_dirs().
     """
+    if not _plain(pkg):  # package://../x or package://a/b is no package name
+        return None
     cands: list[Path] = [a for a in (near.resolve().parents if near is not None else ()) if a.name == pkg]
     cands += list(_env_dirs("ROS_PACKAGE_PATH", pkg))
     cands += [d / pkg for d in _share_dirs()]
@@ -270,7 +285,9 @@ class Arm3D:
             self._joints = {c: self._actuated(tree) for c, tree in self.trees.items()}
             unknown = sorted(set(spec.fixed) - {j.name for j in self.trees["measured"].joints()})
             if unknown:
-                raise ValueError(f"robot {spec.name!r}: robot_fixed names joints not in {self.urdf.name}: {unknown}")
+                more = f" ... ({len(unknown) - 5} more)" if len(unknown) > 5 else ""
+                raise ValueError(f"robot {spec.name[:64]!r}: robot_fixed names joints not in {self.urdf.name}: "
+                                 f"{unknown[:5]}{more}")
             for copy in ARM_COPIES:
                 self._log_model(copy)
         self.reach_m = reach_m(self.trees["measured"])

@@ -1,0 +1,42 @@
+"""plant_emulator.kernel_cache: numba's cached kernels go when the sources they inline change."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from plant_emulator.kernel_cache import STAMP, guard, sources_digest
+
+
+def _pkg(root: Path, name: str, text: str) -> Path:
+    d = root / name
+    (d / "__pycache__").mkdir(parents=True)
+    (d / "mod.py").write_text(text)
+    return d
+
+
+def _cached(d: Path) -> list[str]:
+    return sorted(p.name for p in (d / "__pycache__").iterdir() if p.suffix in (".nbi", ".nbc"))
+
+
+def test_cached_kernels_go_when_the_package_or_what_it_inlines_changes(tmp_path: Path) -> None:
+    own = _pkg(tmp_path, "own", "X = 1\n")
+    other = _pkg(tmp_path, "other", "HEAD = 4\n")
+    for f in ("mod.k-1.py311.nbi", "mod.k-1.py311.1.nbc", "mod.cpython-311.pyc"):
+        (own / "__pycache__" / f).write_bytes(b"x")
+    assert guard(own, [other])  # no stamp yet: whatever is cached is of unknown sources
+    assert _cached(own) == [] and (own / "__pycache__" / "mod.cpython-311.pyc").exists()
+    assert (own / "__pycache__" / STAMP).read_text().strip() == sources_digest([own, other])
+    (own / "__pycache__" / "mod.k-1.py311.nbi").write_bytes(b"x")  # numba caches again
+    assert not guard(own, [other]) and _cached(own) == ["mod.k-1.py311.nbi"]  # same sources: kept
+    (other / "mod.py").write_text("HEAD = 8\n")  # only the inlined module changes
+    assert guard(own, [other]) and _cached(own) == []
+    assert not guard(own, [other])
+
+
+def test_a_missing_or_unwritable_cache_is_left_alone(tmp_path: Path) -> None:
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    (bare / "mod.py").write_text("X = 1\n")
+    assert not guard(bare)  # no __pycache__: nothing cached, nothing written
+    assert not (bare / "__pycache__").exists()
+    assert not guard(tmp_path / "nowhere")
