@@ -770,7 +770,8 @@ def _dotted(tree: dict[str, Any], prefix: str = "") -> set[str]:
 def _fill_robot(raw: dict[str, Any], model: str, given: set[str]) -> None:
     """A URDF robot's values for the keys of ROBOT_FILLED the config does not set (rt_ctrl.arm); the paper
     arm's link keys, which a URDF robot does not read, refused."""
-    paper = [f"plant.{k}" for k in PAPER_ARM_KEYS if f"plant.{k}" in given]
+    # (a resolved config, as the plant node reads it, carries them at their defaults)
+    paper = [f"plant.{k}" for k in PAPER_ARM_KEYS if f"plant.{k}" in given and raw["plant"][k] != DEFAULTS["plant"][k]]
     if paper:
         raise ConfigError(f"config: {', '.join(paper)} {'is' if len(paper) == 1 else 'are'} the paper arm's; a URDF "
                           f"robot ({model}) has its links from its URDF (plant.mass_scale makes a link heavier)")

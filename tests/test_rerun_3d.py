@@ -343,3 +343,15 @@ def test_rendered_arm_is_visible_beside_the_plots(replayed: tuple[Path, dict], t
     assert blue(a[box]) > 0.005 and blue(b[box]) < 0.001, (blue(a[box]), blue(b[box]))  # the ghost's tint
     plots = (slice(int(0.1 * h), int(0.7 * h)), slice(int(0.45 * w), w))  # the joints' plots: the same in both
     assert (np.abs(a[plots] - b[plots]).max(axis=2) > 40).mean() < 0.01
+
+
+def test_a_logs_robot_names_are_never_glob_patterns_or_paths_out_of_the_package() -> None:
+    from telemetry.arm3d import RobotSpec, resolve_package
+
+    hostile = RobotSpec("../../../../../../../../**/nothing", "/nonexistent/robots/../../**/x.urdf", ("a",))
+    path, note = find_urdf(hostile)
+    assert path is None and "not found" in note
+    assert resolve_package("..", Path("/tmp/x.urdf")) is None and resolve_package("a/b") is None
+    # a plain name still finds this machine's copy of a log from elsewhere
+    path, note = find_urdf(RobotSpec("panda", "/elsewhere/robots/panda_description/urdf/panda.urdf", ("a",)))
+    assert path is not None and path.name == "panda.urdf" and "using" in note

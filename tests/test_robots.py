@@ -462,3 +462,11 @@ def test_without_the_robots_extra_a_robot_is_one_line_with_the_pip_hint(tmp_path
                        cwd=tmp_path)
     assert r.returncode == 0 and not r.stderr.strip(), r.stderr
     assert len(read_log(tmp_path / "paper.mcap").rows) == 50
+
+
+def test_the_paper_arms_link_keys_are_refused_on_a_robot_but_not_at_their_defaults() -> None:
+    with pytest.raises(ConfigError, match=r"plant\.m is the paper arm's; a URDF robot \(panda\)"):
+        load_config("panda", ["plant.m=[1.0, 2.0]"])
+    # a resolved config (what the plant node reads) carries them at their defaults: accepted
+    cfg = load_config("panda")
+    assert load_config("panda", [f"plant.m={cfg.raw['plant']['m']}", f"plant.J={cfg.raw['plant']['J']}"]).n == 7
