@@ -371,6 +371,9 @@ def plant_node(cfg: Config, port: PlantPort, mode: str, log=None, stop: StopFlag
         rep = node.run_lockstep(plant, port, cfg.rate_hz, float(cfg.section("bus")["resend_ms"]),
                                 idle_timeout_s=startup_s, log=log, stop=stop)
     else:
+        # numba's cache loads before SCHED_FIFO: at a real-time priority they would starve another arm's
+        # plant on the same CPU and priority (its controller's state watchdog fires)
+        node.warm_up(plant, np.zeros(plant.n), float(cfg.section("rt")["apply_phase"]))
         setup = rt_setup_for(cfg, "plant") if rt else RtSetup()
         if rt:
             log("plant " + setup.report())
@@ -964,6 +967,9 @@ def realtime_run(cfg: Config, bus: str, out: Path | None, spawn: bool = True, lo
             nodes.start(cfgs, bus, "paced", spawn, scope)
             stop = scope.arm()
             started = _StartWatch(nodes, stop)
+            from rt_ctrl.tick import Tick
+
+            Tick(run, ring=ring).warm_up()  # numba's cache loads before SCHED_FIFO (as the plant's)
             setup = rt_setup_for(cfg, "ctrl")
             log("controller " + setup.report())
             r = cfg.section("rt")

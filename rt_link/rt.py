@@ -105,22 +105,28 @@ def setup_realtime(priority: int | None = None, cpu: int | None = None, lock_mem
             r.applied.append(f"pinned to CPU {cpu}")
         except (OSError, ValueError) as exc:
             r.refused.append(f"CPU affinity {cpu}: {exc}")
+    # The slow steps (mlockall faults in every mapped page, ~90 ms for a controller's 350 MB; a full
+    # collection, ~60 ms) run before SCHED_FIFO: at a real-time priority they would hold the CPU that
+    # other loops of the same priority share, and their watchdogs would fire (a second arm starting).
+    after: list[tuple[bool, str]] = []
+    if lock_memory:
+        if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+            after.append((True, "mlockall"))
+        else:
+            after.append((False, f"mlockall: {os.strerror(ctypes.get_errno())}"))
+    if freeze_gc:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        after.append((True, "gc frozen and disabled"))
     if priority is not None:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             r.applied.append(f"SCHED_FIFO priority {priority}")
         except (OSError, ValueError) as exc:
             r.refused.append(f"SCHED_FIFO {priority}: {exc}")
-    if lock_memory:
-        if _libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-            r.applied.append("mlockall")
-        else:
-            r.refused.append(f"mlockall: {os.strerror(ctypes.get_errno())}")
-    if freeze_gc:
-        gc.collect()
-        gc.freeze()
-        gc.disable()
-        r.applied.append("gc frozen and disabled")
+    for ok, what in after:
+        (r.applied if ok else r.refused).append(what)
     return r
 
 

@@ -107,3 +107,39 @@ def test_setup_realtime_refusal_is_reported_not_raised():
     assert r.applied == [] and len(r.refused) == 1 and r.refused[0].startswith("CPU affinity 10000: ")
     assert os.sched_getaffinity(0) == before
     assert r.report().splitlines() == ["rt setup: nothing applied", f"  refused: {r.refused[0]}"]
+
+
+def test_the_slow_setup_steps_come_before_sched_fifo(monkeypatch) -> None:
+    """mlockall's page faults and the full collection run at the normal policy: at SCHED_FIFO they would starve
+    another arm's loop of the same priority on the same CPU. The scheduler and gc calls are the real ones, their
+    order recorded; mlockall is only recorded (locking the test runner's whole memory would outlive the test)."""
+    import rt_link.rt as rt
+
+    order: list[str] = []
+    real_sched, real_collect = os.sched_setscheduler, gc.collect
+
+    def sched(*a):  # noqa: ANN002, ANN202
+        order.append("fifo")
+        return real_sched(*a)
+
+    def collect(*a):  # noqa: ANN002, ANN202
+        order.append("gc")
+        return real_collect(*a)
+
+    class Libc:
+        def mlockall(self, flags: int) -> int:
+            order.append("mlockall")
+            return 0
+
+    monkeypatch.setattr(os, "sched_setscheduler", sched)
+    monkeypatch.setattr(gc, "collect", collect)
+    monkeypatch.setattr(rt, "_libc", Libc())
+    try:
+        setup = setup_realtime(priority=1, lock_memory=True, freeze_gc=True)
+    finally:
+        restore_gc()
+        monkeypatch.undo()
+        rt.leave_realtime()
+    assert order == ["mlockall", "gc", "fifo"], order
+    assert "mlockall" in setup.applied and "gc frozen and disabled" in setup.applied
+    assert "SCHED_FIFO priority 1" in setup.applied or any(x.startswith("SCHED_FIFO 1") for x in setup.refused)
