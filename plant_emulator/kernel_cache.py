@@ -30,20 +30,24 @@ def sources_digest(dirs: Sequence[Path]) -> str:
 
 def guard(package_dir: Path, inlined: Sequence[Path] = ()) -> bool:
     """Remove package_dir's cached numba kernels if its sources or `inlined` packages' changed since they
-    were cached; True if it removed them. A cache it cannot read or write is left alone (never raises)."""
+    were cached, and stamp the cache with the sources; True if it removed any. A cache it cannot read or
+    write is left alone (never raises)."""
     cache = Path(package_dir) / "__pycache__"
     stamp = cache / STAMP
     try:
         digest = sources_digest([Path(package_dir), *inlined])
         if stamp.is_file() and stamp.read_text().strip() == digest:
             return False
-        if not cache.is_dir():
-            return False
-        for f in [*cache.glob("*.nbi"), *cache.glob("*.nbc")]:
-            f.unlink(missing_ok=True)
+        removed = False
+        if cache.is_dir():
+            for f in [*cache.glob("*.nbi"), *cache.glob("*.nbc")]:
+                f.unlink()
+                removed = True
+        else:  # a fresh tree: stamp it now, so that the kernels numba is about to cache are never taken for stale
+            cache.mkdir()
         tmp = cache / f".{STAMP}.{os.getpid()}"
         tmp.write_text(digest + "\n")
         os.replace(tmp, stamp)
-        return True
+        return removed
     except OSError:
         return False

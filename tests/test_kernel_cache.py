@@ -33,10 +33,17 @@ def test_cached_kernels_go_when_the_package_or_what_it_inlines_changes(tmp_path:
     assert not guard(own, [other])
 
 
-def test_a_missing_or_unwritable_cache_is_left_alone(tmp_path: Path) -> None:
+def test_a_fresh_tree_is_stamped_before_anything_is_cached(tmp_path: Path) -> None:
     bare = tmp_path / "bare"
     bare.mkdir()
     (bare / "mod.py").write_text("X = 1\n")
-    assert not guard(bare)  # no __pycache__: nothing cached, nothing written
-    assert not (bare / "__pycache__").exists()
-    assert not guard(tmp_path / "nowhere")
+    assert not guard(bare)  # nothing cached yet, nothing removed ...
+    assert (bare / "__pycache__" / STAMP).read_text().strip() == sources_digest([bare])  # ... but stamped
+    (bare / "__pycache__" / "mod.k-1.py311.nbi").write_bytes(b"x")
+    assert not guard(bare) and _cached(bare) == ["mod.k-1.py311.nbi"]  # what numba caches next is kept
+
+
+def test_a_place_it_cannot_write_is_left_alone(tmp_path: Path) -> None:
+    gone = tmp_path / "nowhere"
+    assert not guard(gone)  # its __pycache__ cannot be made: no exception, nothing created
+    assert not gone.exists()
