@@ -199,20 +199,15 @@ def _inertia_to_parent(Z: np.ndarray, j: int, src: int, dst_col: int, dst: int) 
 
 @njit(cache=True, nogil=True, error_model="numpy")
 def _force_to_parent(Z: np.ndarray, j: int, src: int, dst_col: int, dst: int) -> None:
-    """Z[dst_col, dst: +6] += the force Z[j, src: +6] (joint j's frame) in the parent's: f' = Rf, n' = Rn + t × Rf."""
-    fx = Z[j, Z_R] * Z[j, src] + Z[j, Z_R + 1] * Z[j, src + 1] + Z[j, Z_R + 2] * Z[j, src + 2]
-    fy = Z[j, Z_R + 3] * Z[j, src] + Z[j, Z_R + 4] * Z[j, src + 1] + Z[j, Z_R + 5] * Z[j, src + 2]
-    fz = Z[j, Z_R + 6] * Z[j, src] + Z[j, Z_R + 7] * Z[j, src + 1] + Z[j, Z_R + 8] * Z[j, src + 2]
-    nx = Z[j, Z_R] * Z[j, src + 3] + Z[j, Z_R + 1] * Z[j, src + 4] + Z[j, Z_R + 2] * Z[j, src + 5]
-    ny = Z[j, Z_R + 3] * Z[j, src + 3] + Z[j, Z_R + 4] * Z[j, src + 4] + Z[j, Z_R + 5] * Z[j, src + 5]
-    nz = Z[j, Z_R + 6] * Z[j, src + 3] + Z[j, Z_R + 7] * Z[j, src + 4] + Z[j, Z_R + 8] * Z[j, src + 5]
-    tx, ty, tz = Z[j, Z_T], Z[j, Z_T + 1], Z[j, Z_T + 2]
+    """Z[dst_col, dst: +6] += the force Z[j, src: +6] (joint j's frame) in the parent's (`_force_act`)."""
+    fx, fy, fz, nx, ny, nz = _force_act(Z, j, Z[j, src], Z[j, src + 1], Z[j, src + 2], Z[j, src + 3],
+                                        Z[j, src + 4], Z[j, src + 5])
     Z[dst_col, dst] += fx
     Z[dst_col, dst + 1] += fy
     Z[dst_col, dst + 2] += fz
-    Z[dst_col, dst + 3] += nx + ty * fz - tz * fy
-    Z[dst_col, dst + 4] += ny + tz * fx - tx * fz
-    Z[dst_col, dst + 5] += nz + tx * fy - ty * fx
+    Z[dst_col, dst + 3] += nx
+    Z[dst_col, dst + 4] += ny
+    Z[dst_col, dst + 5] += nz
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
@@ -414,8 +409,7 @@ def bias(p: np.ndarray, q: np.ndarray, dq: np.ndarray, Z: np.ndarray, h: np.ndar
     """h = C(q, q̇)q̇ + G(q) + F(q̇): RNEA at q̈ = 0 plus friction."""
     rnea(p, q, dq, Z[:, Z_ZERO], Z, h)
     for j in range(int(p[0])):
-        b = HEAD + BLOCK * j
-        h[j] += p[b + B_COULOMB] * np.sign(dq[j]) + p[b + B_VISCOUS] * dq[j]
+        h[j] += joint_friction(p, j, dq[j])
 
 
 def with_gravity_comp(p: np.ndarray, nominal: np.ndarray) -> np.ndarray:
@@ -437,8 +431,7 @@ def forward(p: np.ndarray, q: np.ndarray, dq: np.ndarray, tau: np.ndarray, Z: np
             ddq: np.ndarray) -> None:
     """q̈ = M⁻¹(τ − C q̇ − G − F(q̇)): ABA with friction (tmp: a length-n scratch array)."""
     for j in range(int(p[0])):
-        b = HEAD + BLOCK * j
-        tmp[j] = tau[j] - p[b + B_COULOMB] * np.sign(dq[j]) - p[b + B_VISCOUS] * dq[j]
+        tmp[j] = tau[j] - joint_friction(p, j, dq[j])
     aba(p, q, dq, tmp, Z, ddq)
 
 
@@ -458,8 +451,7 @@ def add_gravity_comp(p: np.ndarray, q: np.ndarray, Z: np.ndarray, tmp: np.ndarra
 
 
 @njit(cache=True, nogil=True, error_model="numpy")
-def friction(p: np.ndarray, dq: np.ndarray, out: np.ndarray) -> None:
-    """out = F(q̇), the joints' Coulomb and viscous friction torques: F_c sign(q̇) + F_v q̇."""
-    for j in range(int(p[0])):
-        b = HEAD + BLOCK * j
-        out[j] = p[b + B_COULOMB] * np.sign(dq[j]) + p[b + B_VISCOUS] * dq[j]
+def joint_friction(p: np.ndarray, j: int, v: float) -> float:
+    """F_j(q̇_j), joint j's Coulomb and viscous friction torque: F_c sign(q̇_j) + F_v q̇_j (N·m)."""
+    b = HEAD + BLOCK * j
+    return p[b + B_COULOMB] * np.sign(v) + p[b + B_VISCOUS] * v

@@ -8,7 +8,6 @@ posture, torque limits its URDF effort limits, friction the `ROBOT_FRICTION` bel
 from __future__ import annotations
 
 import functools
-from dataclasses import dataclass
 
 import numpy as np
 
@@ -21,15 +20,6 @@ ROBOT_FRICTION = {"panda": (0.3, 0.1), "ur5": (0.3, 0.1)}
 ALPHA_SAMPLES = 2048  # workspace samples of the α rule (seeded: the same α every run)
 
 
-@dataclass(frozen=True)
-class Limits:
-    """Joint position limits (rad) and actuator torque limits (N·m) of a URDF robot."""
-
-    lower: np.ndarray
-    upper: np.ndarray
-    effort: np.ndarray
-
-
 def is_robot(model: str) -> bool:
     """True for a URDF robot's model name (not the paper's arm)."""
     return model in ROBOT_JOINTS
@@ -40,10 +30,10 @@ def joints_of(model: str) -> int:
     return 2 if model == "paper-2dof" else ROBOT_JOINTS[model]
 
 
-def limits(model: str) -> Limits:
-    """The URDF's limits of robot `model`; RobotError (one line) without the robots extra."""
-    r = robot(model)
-    return Limits(r.lower, r.upper, r.effort)
+def limits(model: str) -> Robot:
+    """Robot `model` with its URDF's limits (`lower`, `upper` rad, `effort` N·m); RobotError (one line)
+    without the robots extra."""
+    return robot(model)
 
 
 def home(model: str) -> list[float]:
@@ -98,5 +88,5 @@ def _mass_samples(model: str) -> np.ndarray:
     return np.stack([models.mass_matrix(m, q) for q in qs])
 
 
-__all__ = ["ROBOT_FRICTION", "Limits", "Robot", "RobotError", "alpha_auto", "home", "is_robot", "joints_of", "limits",
+__all__ = ["ROBOT_FRICTION", "Robot", "RobotError", "alpha_auto", "home", "is_robot", "joints_of", "limits",
            "property1_alpha", "robot", "robot_model"]

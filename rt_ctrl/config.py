@@ -790,9 +790,7 @@ def _fill_robot(raw: dict[str, Any], model: str, given: set[str]) -> None:
 def _check_robot_limits(raw: dict[str, Any], model: str, n: int) -> None:
     """The start and the reference of a URDF robot inside its joint limits (the URDF's), or one clear line."""
     lim = _robot_call(arm.limits, model)
-    lo, hi = lim.lower, lim.upper
-
-    names = _robot_call(arm.robot, model).joints
+    lo, hi, names = lim.lower, lim.upper, lim.joints
 
     def inside(name: str, lows: list[float], highs: list[float]) -> None:
         for i in range(n):
