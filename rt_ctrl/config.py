@@ -64,11 +64,13 @@ SCHEMA: dict[str, dict[str, str]] = {
     "bus.can": {"interface": "str", "channel": "str", "fd": "bool", "bitrate": "int+", "data_bitrate": "int>=0",
                 "secoc": "bool",
                 "secoc_key": "str", "secoc_window_ms": "float+"},
-    "telemetry": {"publish": "bool", "publish_listen": "strlist", "ring_capacity": "int+"},
+    "telemetry": {"publish": "bool", "publish_listen": "strlist", "publish_connect": "strlist",
+                  "history_s": "float>=0", "ring_capacity": "int+"},
     "safety": {"state_timeout_ms": "float+", "command_timeout_ms": "float+", "torque_limit": "joints+?",
                "safe_torque": "joints", "on_singular": "str:zero|hold", "latch": "bool",
                "divergence_ratio": "float>=0", "divergence_ms": "float+", "saturation_ms": "float>=0",
-               "max_abs_q": "float+", "max_abs_dq": "float+", "max_abs_tau": "float+", "orphan_hold_s": "float+"},
+               "max_abs_q": "float+", "max_abs_dq": "float+", "max_abs_tau": "float+", "orphan_hold_s": "float+",
+               "on_state_loss": "str:stop|resume", "resume_within_s": "float+"},
     "controller": {"kind": "kind", "k": "joints+", "lambda": "joints+", "omega0": "auto|joints+",
                    "omega_tf": "joints+", "t_f": "joints+", "tau": "joints+", "t_s": "joints+",
                    "gain_max": "auto|joints+", "alpha": "auto|joints+", "gain_margin": "float+",
@@ -96,11 +98,12 @@ DEFAULTS: dict[str, Any] = {
             "can": {"interface": "virtual", "channel": "rtctrl", "fd": False, "bitrate": 1000000, "data_bitrate": 0,
                     "secoc": False,
                     "secoc_key": "", "secoc_window_ms": 1000.0}},
-    "telemetry": {"publish": False, "publish_listen": ["tcp/127.0.0.1:7448"], "ring_capacity": 16384},
+    "telemetry": {"publish": False, "publish_listen": ["tcp/127.0.0.1:7448"], "publish_connect": [],
+                  "history_s": 10.0, "ring_capacity": 16384},
     "safety": {"state_timeout_ms": 100.0, "command_timeout_ms": 100.0, "torque_limit": [], "safe_torque": [0.0],
                "on_singular": "zero", "latch": True, "divergence_ratio": 10.0, "divergence_ms": 50.0,
                "saturation_ms": 500.0, "max_abs_q": 1000.0, "max_abs_dq": 10000.0, "max_abs_tau": 1.0e6,
-               "orphan_hold_s": 2.0},
+               "orphan_hold_s": 2.0, "on_state_loss": "stop", "resume_within_s": 2.0},
     "controller": {"kind": "recommended", "k": 2.0, "lambda": 20.0, "omega0": 1.0, "omega_tf": 0.03,
                    "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": "auto", "alpha": 0.197, "gain_margin": 0.7,
                    "margin": 0.1, "design_delay": "auto",
@@ -126,6 +129,7 @@ MAX_PERIOD_US = 1e6  # rt.phase_us and rt.spin_us: under 1 s everywhere, under o
 MAX_WAIT_S = 3600.0  # run.startup_timeout_s
 MAX_TIMEOUT_MS = 60_000.0  # safety.state_timeout_ms, safety.command_timeout_ms, bus.resend_ms
 MAX_SECOC_WINDOW_MS = 60_000.0  # bus.can.secoc_window_ms
+MAX_HISTORY_S = 600.0  # telemetry.history_s: the publisher's cache holds rate × this many rows per key
 MAX_ORPHAN_HOLD_S = 60.0  # safety.orphan_hold_s: the plant exits within this of losing its controller
 PRIORITY_RANGE = (1, 99)  # SCHED_FIFO
 MAX_RUN_ID = 2**63 - 1
@@ -550,8 +554,13 @@ def _check_bounds(raw: dict[str, Any], n: int) -> None:
     for key in ("listen", "connect"):
         for ep in b["zenoh"][key]:
             parse_endpoint(ep, f"bus.zenoh.{key}")
-    for ep in raw["telemetry"]["publish_listen"]:
-        parse_endpoint(ep, "telemetry.publish_listen")
+    for key in ("publish_listen", "publish_connect"):
+        for ep in raw["telemetry"][key]:
+            parse_endpoint(ep, f"telemetry.{key}")
+    if not float(raw["telemetry"]["history_s"]) <= MAX_HISTORY_S:
+        raise _bad("telemetry.history_s", raw["telemetry"]["history_s"], f"at most {MAX_HISTORY_S:g} s")
+    if not float(s["resume_within_s"]) <= MAX_ORPHAN_HOLD_S:
+        raise _bad("safety.resume_within_s", s["resume_within_s"], f"at most {MAX_ORPHAN_HOLD_S:g} s")
     c = raw["controller"]
     if c["design_delay"] != "auto" and not float(c["design_delay"]) <= 20.0:
         raise ConfigError(f"config: controller.design_delay must be in [0, 20] periods, got {c['design_delay']}")
