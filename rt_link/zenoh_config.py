@@ -5,7 +5,9 @@ rt/{robot}/telemetry and rt/{robot}/event. `ZenohConfig` is the `[bus.zenoh]` se
 itself, gives each role's endpoints (the controller listens on `listen` and dials `connect`; the
 plant and observers dial `connect`, or the controller's `listen` when `connect` is empty) and the
 JSON5 values of its zenoh.Config (`zenoh_values`), TLS and the access control included
-(docs/security.md). rt_link.zenoh_bus opens sessions and ports from it.
+(docs/security.md). rt_link.zenoh_bus opens sessions and ports from it. The only file read here is the
+node's own certificate, for its common name: "rtctrl-{robot}-{role}" makes the access control a fleet's
+(per-robot names), any other name the single robot's.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any
 
-from rt_link.zenoh_security import acl_config
+from rt_link.zenoh_security import acl_config, cert_common_name, check_robots, fleet_acl, robot_of
 
 ROLES = ("controller", "plant", "observer", "router")
 DEFAULT_LISTEN = "tcp/127.0.0.1:7447"
@@ -56,6 +58,10 @@ class ZenohConfig:
     multicast_scouting: bool = False
     gossip: bool = False
     overrides: dict[str, str] = field(default_factory=dict)  # raw JSON5 values by config path, applied last
+    # A fleet's robots (not a [bus.zenoh] key: `rt-ctrl router --robot A --robot B`, `rt-ctrl record`). A router
+    # with a fleet carries the whole fleet's ACL (fleet_acl); so does a client with a shared certificate (an
+    # observer). Empty: the single robot `robot`.
+    fleet: list[str] = field(default_factory=list)
 
     @classmethod
     def from_section(cls, section: dict[str, Any], robot: str = "arm") -> ZenohConfig:
@@ -109,6 +115,9 @@ class ZenohConfig:
                 raise ValueError(f"bus.zenoh.{name} must be a list of endpoints like {DEFAULT_LISTEN!r}")
         if self.ring < 1:
             raise ValueError("ring capacity must be >= 1")
+        if not isinstance(self.fleet, list):
+            raise ValueError("the fleet must be a list of robot names")
+        check_robots(self.fleet)
         if bool(self.tls_cert) != bool(self.tls_key):
             raise ValueError("bus.zenoh: tls_cert and tls_key go together")
         if self.auth not in AUTHS:
@@ -174,11 +183,31 @@ class ZenohConfig:
         if self.authenticated:
             values[tls + "verify_name_on_connect"] = "true"  # the dialled name must be in the peer's certificate
             values["transport/link/protocols"] = json.dumps(["tls"])  # no plain link, in or out
-            # clients trust their router to carry the data; the router checks who put what (same ACL)
-            trust_router = self.mode == "client" and role != "router"
-            values["access_control"] = json.dumps(acl_config(self.robot, trust_router=trust_router))
+            values["access_control"] = json.dumps(self.access_control(role))
         values.update(self.overrides)
         return values
+
+    def access_control(self, role: str) -> dict[str, Any]:
+        """The Zenoh `access_control` of a node with this role (docs/security.md).
+
+        A router with a fleet: fleet_acl(fleet). A node whose certificate is a robot's own
+        ("rtctrl-{robot}-controller|plant"): that robot's acl_config with per-robot names (ValueError when
+        the robot is not bus.robot). A node with a shared certificate and a fleet (an observer):
+        fleet_acl(fleet). Otherwise the single robot's acl_config, as before fleets. Clients trust their
+        router to carry the data; the router, with the same rules, checks who put what.
+        """
+        trust_router = self.mode == "client" and role != "router"
+        if role == "router":
+            return fleet_acl(self.fleet) if self.fleet else acl_config(self.robot)
+        cn = cert_common_name(self.tls_cert)
+        own = robot_of(cn)
+        if own is not None:
+            if own[0] != self.robot:
+                raise ValueError(f"bus.zenoh.tls_cert is robot {own[0]!r}'s ({cn}) but bus.robot = {self.robot!r}")
+            return acl_config(self.robot, trust_router=trust_router, per_robot=True)
+        if self.fleet:
+            return fleet_acl(self.fleet, trust_router=trust_router)
+        return acl_config(self.robot, trust_router=trust_router)
 
 
 def _as_tls(endpoint: str) -> str:

@@ -5,8 +5,11 @@ Nothing here is home-made cryptography: certificates are X.509 (EC P-256, ECDSA-
 is Zenoh's own access control, with each subject named by its certificate's common name.
 
 Roles and their certificates' common names: "rtctrl-controller", "rtctrl-plant", "rtctrl-observer" and, for a
-router between clients, "rtctrl-router". Every certificate is signed by one CA whose private key is thrown
-away once the leaves are signed: nobody, not even the one who made them, can issue another certificate.
+router between clients, "rtctrl-router". In a fleet (make_credentials with robots) each robot R has its own
+controller and plant, "rtctrl-R-controller" and "rtctrl-R-plant", the observers and routers share
+"rtctrl-observer" and "rtctrl-router", and every router carries the whole fleet's ACL (fleet_acl). Every
+certificate is signed by one CA whose private key is thrown away once the leaves are signed: nobody, not even
+the one who made them, can issue another certificate.
 """
 
 from __future__ import annotations
@@ -19,20 +22,81 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from rt_link.base import read_regular_file
+
 ROLES = ("controller", "plant", "observer", "router")
 DEFAULT_ROLES = ("controller", "plant", "observer")
+ROBOT_ROLES = ("controller", "plant")  # one certificate per robot in a fleet
+SHARED_ROLES = ("observer", "router")  # one certificate for the whole fleet
 CN_PREFIX = "rtctrl-"
 LOOPBACK_HOSTS = ("127.0.0.1", "localhost")
 CA_FILE = "ca.pem"
 MAX_DAYS = 3650
 _DNS_NAME = re.compile(r"[A-Za-z0-9._-]+")
+_ROBOT_NAME = re.compile(r"[A-Za-z0-9_-]+")
+MAX_ROBOT_NAME = 64
 
 
-def common_name(role: str) -> str:
-    """The certificate common name of a role: "rtctrl-<role>"."""
+def common_name(role: str, robot: str | None = None) -> str:
+    """The certificate common name of a role: "rtctrl-<role>", or "rtctrl-<robot>-<role>" for a robot's
+    controller or plant in a fleet (observers and routers are shared: their names take no robot)."""
     if role not in ROLES:
         raise ValueError(f"unknown role {role!r} (one of {', '.join(ROLES)})")
-    return CN_PREFIX + role
+    if robot is None or role in SHARED_ROLES:
+        return CN_PREFIX + role
+    return f"{CN_PREFIX}{check_robot(robot)}-{role}"
+
+
+def check_robot(robot: str) -> str:
+    """A robot name as a key chunk and a file name part: 1..64 of ASCII letters, digits, '_' and '-'."""
+    if not isinstance(robot, str) or not 0 < len(robot) <= MAX_ROBOT_NAME or not _ROBOT_NAME.fullmatch(robot):
+        raise ValueError(f"robot name {robot!r} must be 1..{MAX_ROBOT_NAME} ASCII letters, digits, '_' or '-' "
+                         "(a key chunk: no '/', '*', '$', '?', '#')")
+    return robot
+
+
+def check_robots(robots: tuple[str, ...] | list[str]) -> tuple[str, ...]:
+    """Robot names, each checked; duplicates refused, and names that differ only in case (their files would
+    collide on a case-insensitive file system)."""
+    out = tuple(check_robot(r) for r in robots)
+    seen: dict[str, str] = {}
+    for r in out:
+        if r.lower() in seen:
+            why = "twice" if seen[r.lower()] == r else f"and {seen[r.lower()]!r} (file names differ only in case)"
+            raise ValueError(f"robot {r!r} given {why}")
+        seen[r.lower()] = r
+    return out
+
+
+def robot_of(cn: str) -> tuple[str, str] | None:
+    """(robot, role) of a per-robot common name "rtctrl-<robot>-<role>", or None for any other name."""
+    if not cn.startswith(CN_PREFIX):
+        return None
+    rest = cn[len(CN_PREFIX):]
+    for role in ROBOT_ROLES:
+        robot = rest[: -len(role) - 1]
+        if rest.endswith("-" + role) and robot and _ROBOT_NAME.fullmatch(robot) and len(robot) <= MAX_ROBOT_NAME:
+            return robot, role
+    return None
+
+
+def cert_common_name(path: str | Path) -> str:
+    """The subject common name of a PEM certificate file; "" when it has none or cannot be read (a missing,
+    unreadable or malformed file, never waited on: the session's own checks then say what is wrong)."""
+    from cryptography import x509
+    from cryptography.x509.oid import NameOID
+
+    try:
+        _, data = read_regular_file(str(path), 1 << 20)
+        names = x509.load_pem_x509_certificate(data).subject.get_attributes_for_oid(NameOID.COMMON_NAME)
+    except (OSError, ValueError):
+        return ""
+    return str(names[0].value) if names else ""
+
+
+def _stem(role: str, robot: str | None = None) -> str:
+    """The file name stem of a role's certificate and key: "<role>", or "<robot>-<role>" in a fleet."""
+    return role if robot is None or role in SHARED_ROLES else f"{robot}-{role}"
 
 
 @dataclass(frozen=True)
@@ -41,14 +105,19 @@ class Credentials:
 
     directory: Path
     root_ca: Path
-    certs: dict[str, tuple[Path, Path]] = field(default_factory=dict)  # role -> (certificate, private key)
+    # file stem ("<role>", or "<robot>-<role>" for a robot's controller or plant) -> (certificate, private key)
+    certs: dict[str, tuple[Path, Path]] = field(default_factory=dict)
     hosts: tuple[str, ...] = ()  # the names and addresses in the certificates (empty when loaded)
+    robots: tuple[str, ...] = ()  # the robots with certificates of their own (a fleet's set)
 
-    def for_role(self, role: str) -> dict[str, str]:
-        """The `[bus.zenoh]` keys tls_root_ca, tls_cert and tls_key of this role."""
-        if role not in self.certs:
-            raise ValueError(f"no credentials for role {role!r} in {self.directory} (have {', '.join(self.certs)})")
-        cert, key = self.certs[role]
+    def for_role(self, role: str, robot: str | None = None) -> dict[str, str]:
+        """The `[bus.zenoh]` keys tls_root_ca, tls_cert and tls_key of this role (of this robot, in a fleet's
+        set: its controller or plant; observers and routers are shared, whatever the robot)."""
+        stem = _stem(role, robot)
+        if stem not in self.certs:
+            what = f"role {role!r}" + (f" of robot {robot!r}" if stem != role else "")
+            raise ValueError(f"no credentials for {what} in {self.directory} (have {', '.join(self.certs)})")
+        cert, key = self.certs[stem]
         return {"tls_root_ca": str(self.root_ca), "tls_cert": str(cert), "tls_key": str(key)}
 
     def files(self) -> list[Path]:
@@ -61,14 +130,19 @@ class Credentials:
 
 def load_credentials(directory: Path) -> Credentials:
     """The credentials in a directory written by make_credentials or `rt-ctrl certs` (the roles whose
-    certificate and key are both there)."""
+    certificate and key are both there, a fleet's per-robot "<robot>-<role>" files included)."""
     directory = Path(directory)
     ca = directory / CA_FILE
     if not ca.is_file():
         raise ValueError(f"no {CA_FILE} in {directory} (make one with `rt-ctrl certs {directory}`)")
-    certs = {r: (directory / f"{r}.pem", directory / f"{r}.key") for r in ROLES
-             if (directory / f"{r}.pem").is_file() and (directory / f"{r}.key").is_file()}
-    return Credentials(directory=directory, root_ca=ca, certs=certs)
+    stems = sorted(p.name[:-4] for p in directory.iterdir() if p.name.endswith(".pem") and p.name != CA_FILE)
+    robots = [r for r, _ in filter(None, (robot_of(CN_PREFIX + st) for st in stems))]
+    robots = list(dict.fromkeys(robots))
+    wanted = list(ROLES) + [_stem(role, r) for r in robots for role in ROBOT_ROLES]
+    certs = {st: (directory / f"{st}.pem", directory / f"{st}.key") for st in wanted
+             if (directory / f"{st}.pem").is_file() and (directory / f"{st}.key").is_file()}
+    return Credentials(directory=directory, root_ca=ca, certs=certs,
+                       robots=tuple(r for r in robots if any(_stem(x, r) in certs for x in ROBOT_ROLES)))
 
 
 def _check_hosts(hosts: tuple[str, ...] | list[str]) -> tuple[str, ...]:
@@ -109,8 +183,8 @@ def _write(path: Path, data: bytes) -> None:
         os.close(fd)
 
 
-def make_credentials(directory: Path, roles: tuple[str, ...] | list[str] = DEFAULT_ROLES, days: int = 1,
-                     hosts: tuple[str, ...] | list[str] = ()) -> Credentials:
+def make_credentials(directory: Path, roles: tuple[str, ...] | list[str] | None = None, days: int = 1,
+                     hosts: tuple[str, ...] | list[str] = (), robots: tuple[str, ...] | list[str] = ()) -> Credentials:
     """Write a CA certificate and one certificate + private key per role into `directory`.
 
     The directory is created (or set) to mode 0700, every file is mode 0600. Each role's certificate has the
@@ -118,13 +192,19 @@ def make_credentials(directory: Path, roles: tuple[str, ...] | list[str] = DEFAU
     and client use, and names 127.0.0.1, localhost and `hosts` (the addresses or DNS names the other host
     dials, for two hosts). The CA's private key is not kept. Raises ValueError on bad arguments and
     FileExistsError if one of the files is already there.
+
+    `roles` defaults to controller, plant and observer. With `robots` (a fleet: robot names as key chunks,
+    distinct), `roles` defaults to all four: the controller and the plant are made once per robot R, as
+    "R-controller.pem/.key" and "R-plant.pem/.key" with the common names "rtctrl-R-controller" and
+    "rtctrl-R-plant"; observer and router once for the fleet, as without robots.
     """
     from cryptography import x509
     from cryptography.hazmat.primitives import hashes, serialization
     from cryptography.hazmat.primitives.asymmetric import ec
     from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-    roles = tuple(roles)
+    robots = check_robots(tuple(robots))
+    roles = tuple(roles) if roles is not None else ROLES if robots else DEFAULT_ROLES
     if not roles or len(set(roles)) != len(roles):
         raise ValueError(f"roles must be distinct and not empty, got {roles}")
     for r in roles:
@@ -159,10 +239,12 @@ def make_credentials(directory: Path, roles: tuple[str, ...] | list[str] = DEFAU
     ca_path = directory / CA_FILE
     _write(ca_path, ca.public_bytes(serialization.Encoding.PEM))
     certs: dict[str, tuple[Path, Path]] = {}
-    for role in roles:
+    leaves = [(role, None) for role in roles if not robots or role in SHARED_ROLES]
+    leaves += [(role, r) for r in robots for role in roles if role in ROBOT_ROLES]
+    for role, robot in leaves:
         key = ec.generate_private_key(ec.SECP256R1())
         name = x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "rt-ctrl"),
-                          x509.NameAttribute(NameOID.COMMON_NAME, common_name(role))])
+                          x509.NameAttribute(NameOID.COMMON_NAME, common_name(role, robot))])
         cert = (x509.CertificateBuilder().subject_name(name).issuer_name(ca_name).public_key(key.public_key())
                 .serial_number(x509.random_serial_number()).not_valid_before(start).not_valid_after(end)
                 .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
@@ -173,22 +255,31 @@ def make_credentials(directory: Path, roles: tuple[str, ...] | list[str] = DEFAU
                 .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
                 .add_extension(aki, critical=False)
                 .sign(ca_key, hashes.SHA256()))
-        cert_path, key_path = directory / f"{role}.pem", directory / f"{role}.key"
+        stem = _stem(role, robot)
+        cert_path, key_path = directory / f"{stem}.pem", directory / f"{stem}.key"
         _write(cert_path, cert.public_bytes(serialization.Encoding.PEM))
         _write(key_path, key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                                            serialization.NoEncryption()))
-        certs[role] = (cert_path, key_path)
-    return Credentials(directory=directory, root_ca=ca_path, certs=certs, hosts=all_hosts)
+        certs[stem] = (cert_path, key_path)
+    return Credentials(directory=directory, root_ca=ca_path, certs=certs, hosts=all_hosts,
+                       robots=robots if any(r in ROBOT_ROLES for r in roles) else ())
 
 
 def write_certs_command(out_dir: Path, force: bool = False, days: int = 365,
-                        hosts: tuple[str, ...] | list[str] = ()) -> list[Path]:
-    """`rt-ctrl certs DIR`: credentials for every role (router included) in a new or empty directory.
+                        hosts: tuple[str, ...] | list[str] = (),
+                        robots: tuple[str, ...] | list[str] = ()) -> list[Path]:
+    """`rt-ctrl certs DIR [--robot R ...]`: credentials for every role (router included) in a new or empty
+    directory; with robots, a fleet's set (a controller and a plant per robot, make_credentials).
 
     Refuses (ValueError, one line) a directory that is not empty unless `force`, which first removes the
-    files this command writes (and nothing else). Returns the files written.
+    files this command writes (of any robot: every "<robot>-controller|plant" pair) and nothing else.
+    Returns the files written.
     """
     out_dir = Path(out_dir)
+    try:
+        robots = check_robots(tuple(robots))
+    except ValueError as exc:
+        raise ValueError(f"certs: {exc}") from None
     names = [CA_FILE] + [f"{r}.{ext}" for r in ROLES for ext in ("pem", "key")]
     if out_dir.is_symlink():
         raise ValueError(f"certs: {out_dir} is a symbolic link: give the directory itself")
@@ -199,18 +290,38 @@ def write_certs_command(out_dir: Path, force: bool = False, days: int = 365,
         if present and not force:
             raise ValueError(f"certs: {out_dir} is not empty ({', '.join(present[:4])}"
                              f"{', …' if len(present) > 4 else ''}); use --force to replace the certificates")
-        others = [n for n in present if n not in names]
+        others = [n for n in present if n not in names and not _fleet_file(n)]
         if others:
             raise ValueError(f"certs: {out_dir} holds other files ({', '.join(others[:4])}); "
                              "choose an empty directory")
         for n in present:
             (out_dir / n).unlink()
-    return make_credentials(out_dir, roles=ROLES, days=days, hosts=hosts).files()
+    return make_credentials(out_dir, roles=ROLES, days=days, hosts=hosts, robots=robots).files()
+
+
+def _fleet_file(name: str) -> bool:
+    """Is this a per-robot file of a fleet's set ("<robot>-controller.pem", "<robot>-plant.key", ...)?"""
+    stem, dot, ext = name.rpartition(".")
+    return bool(dot) and ext in ("pem", "key") and robot_of(CN_PREFIX + stem) is not None
 
 
 # --- access control ---------------------------------------------------------------------------
 
-def acl_config(robot: str, trust_router: bool = False) -> dict[str, Any]:
+# What zenoh.ext's advanced publisher (cache, publisher detection, heartbeat) and advanced subscriber (history,
+# late publishers, heartbeat recovery, subscriber detection) exchange on KEY/@adv/** for a telemetry or event
+# KEY, by direction. `**` does not match the verbatim chunk @adv: these need rules of their own. Measured with
+# real sessions through an authenticated router (docs/security.md, "A fleet").
+ADV_FROM_PUBLISHER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
+                      "declare_liveliness_subscriber", "query", "liveliness_query"]
+ADV_TO_PUBLISHER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
+                    "declare_liveliness_subscriber", "query", "liveliness_query"]
+ADV_FROM_SUBSCRIBER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
+                       "declare_liveliness_subscriber", "query", "liveliness_query"]
+ADV_TO_SUBSCRIBER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
+                     "declare_liveliness_subscriber", "query", "liveliness_query"]
+
+
+def acl_config(robot: str, trust_router: bool = False, per_robot: bool = False) -> dict[str, Any]:
     """Zenoh `access_control` for the keys of one robot, the same on every node.
 
     Default deny, both directions. By remote subject (its certificate's common name):
@@ -221,7 +332,61 @@ def acl_config(robot: str, trust_router: bool = False) -> dict[str, Any]:
     expressions are exact keys (a subscription to rt/{robot}/** is not one of them: it is denied).
     With `trust_router` (a client's view of its router) the router subject may carry all of it both ways:
     the router, with this same ACL, is then the one that checks who put what.
+
+    `per_robot` (a fleet's node): the controller and the plant are this robot's, "rtctrl-{robot}-controller"
+    and "rtctrl-{robot}-plant", and the controller's advanced publisher may serve observers' advanced
+    subscribers on the telemetry and event keys' @adv/** (history for late joiners, ADV_*).
     """
+    rules, grants = _robot_rules(robot, advanced=per_robot)
+    names = {role: common_name(role, robot if per_robot else None) for role in ROLES}
+    subjects = [{"id": role, "cert_common_names": [names[role]]} for role in ROLES]
+    if trust_router:
+        grants["router"] = [r["id"] for r in rules]
+    policies = [{"id": f"{role}-policy", "subjects": [role], "rules": ids} for role, ids in grants.items()]
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def fleet_acl(robots: tuple[str, ...] | list[str], trust_router: bool = True) -> dict[str, Any]:
+    """Zenoh `access_control` of a fleet's router: every robot's acl_config(robot, per_robot=True) in one.
+
+    Each robot's rules keep their meaning with ids "{robot}:{rule}" and are granted to that robot's
+    controller and plant ("rtctrl-{robot}-controller", "rtctrl-{robot}-plant") only: A's controller may put
+    on rt/A/cmd, never on rt/B/cmd. Observers ("rtctrl-observer") may receive every robot's telemetry and
+    events (advanced subscribers included) and query every robot's config. With `trust_router` the router
+    subject ("rtctrl-router") may carry all of it both ways: across a router-to-router link the far router
+    sees the near router's name, not the sender's, so each edge router checks its own clients and trusts
+    the others (Zenoh enforces the ACL only where a message enters from its sender).
+    """
+    robots = check_robots(tuple(robots))
+    if not robots:
+        raise ValueError("a fleet's ACL needs at least one robot")
+    rules: list[dict[str, Any]] = []
+    subjects: list[dict[str, Any]] = []
+    policies: list[dict[str, Any]] = []
+    shared: dict[str, list[str]] = {"observer": [], "router": []}
+    for robot in robots:
+        own, grants = _robot_rules(robot, advanced=True)
+        for r in own:
+            r["id"] = f"{robot}:{r['id']}"
+        rules += own
+        for role in ROBOT_ROLES:
+            subjects.append({"id": f"{robot}-{role}", "cert_common_names": [common_name(role, robot)]})
+            policies.append({"id": f"{robot}-{role}-policy", "subjects": [f"{robot}-{role}"],
+                             "rules": [f"{robot}:{i}" for i in grants[role]]})
+        shared["observer"] += [f"{robot}:{i}" for i in grants["observer"]]
+        shared["router"] += [r["id"] for r in own]
+    if not trust_router:
+        del shared["router"]
+    for role, ids in shared.items():
+        subjects.append({"id": role, "cert_common_names": [common_name(role)]})
+        policies.append({"id": f"{role}-policy", "subjects": [role], "rules": ids})
+    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
+            "policies": policies}
+
+
+def _robot_rules(robot: str, advanced: bool = False) -> tuple[list[dict[str, Any]], dict[str, list[str]]]:
+    """One robot's rules and the ids granted to each of its roles' subjects (acl_config)."""
     ks = f"rt/{robot}/state"
     kc = f"rt/{robot}/cmd"
     kt = [f"rt/{robot}/telemetry", f"rt/{robot}/event"]
@@ -253,7 +418,6 @@ def acl_config(robot: str, trust_router: bool = False) -> dict[str, Any]:
         _rule("config-reply-in", ["ingress"], ["reply"], kq),
         _rule("config-reply-out", ["egress"], ["reply"], kq),
     ]
-    subjects = [{"id": role, "cert_common_names": [common_name(role)]} for role in ROLES]
     grants = {
         "plant": ["state-in", "cmd-out", "telemetry-out", "cmd-sub-in", "state-sub-out", "telemetry-sub-in",
                   "telemetry-sub-out"],
@@ -263,11 +427,16 @@ def acl_config(robot: str, trust_router: bool = False) -> dict[str, Any]:
         "observer": ["telemetry-out", "telemetry-sub-in", "config-queryable-out", "config-query-in",
                      "config-reply-out"],
     }
-    if trust_router:
-        grants["router"] = [r["id"] for r in rules]
-    policies = [{"id": f"{role}-policy", "subjects": [role], "rules": ids} for role, ids in grants.items()]
-    return {"enabled": True, "default_permission": "deny", "rules": rules, "subjects": subjects,
-            "policies": policies}
+    if advanced:  # zenoh.ext's advanced publisher (the controller's side) and subscribers (observers')
+        ka = [f"{k}/@adv/**" for k in kt]
+        rules += [_rule(rid, [flow], list(messages), ka) for rid, flow, messages in (
+            ("adv-from-publisher", "ingress", ADV_FROM_PUBLISHER), ("adv-to-publisher", "egress", ADV_TO_PUBLISHER),
+            ("adv-from-subscriber", "ingress", ADV_FROM_SUBSCRIBER),
+            ("adv-to-subscriber", "egress", ADV_TO_SUBSCRIBER)) if messages]
+        ids = {r["id"] for r in rules}
+        grants["controller"] += [i for i in ("adv-from-publisher", "adv-to-publisher") if i in ids]
+        grants["observer"] += [i for i in ("adv-from-subscriber", "adv-to-subscriber") if i in ids]
+    return rules, grants
 
 
 def _rule(rid: str, flows: list[str], messages: list[str], keys: list[str]) -> dict[str, Any]:
