@@ -16,6 +16,7 @@ import signal
 import socket
 import stat
 import sys
+import tempfile
 import time
 import traceback
 from collections.abc import Callable
@@ -118,10 +119,28 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--preset", metavar="NAME", help="a preset (see 'rt-ctrl presets')")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config key, e.g. --set 'bus.zenoh.auth=\"none\"' for a plain router")
+    p.add_argument("--robot", dest="robots", action="append", default=[], metavar="NAME",
+                   help="a robot of the fleet this router serves (repeatable): its access control covers every "
+                        "robot's keys (docs/fleet.md); default bus.robot alone")
+    p = command("fleet", "run a fleet of robots from one file: routers, every controller-plant pair, one recorder",
+                "With hosts in the file, --host NAME runs that host's part and --print prints every host's "
+                "commands (docs/fleet.md).")
+    p.add_argument("file", metavar="FLEET.toml", help="the fleet file ([fleet], [[host]], [[robot]])")
+    p.add_argument("--duration", type=float, metavar="S", help="every robot's run.duration (default: the file's)")
+    p.add_argument("--out-dir", metavar="DIR", help="the logs: DIR/{robot}.mcap (default: the file's fleet.out_dir)")
+    p.add_argument("--host", metavar="NAME", help="run only this host's processes")
+    p.add_argument("--print", dest="print_only", action="store_true", help="print the commands, run nothing")
+    p.add_argument("--force", action="store_true", help="replace logs already in the output directory")
+    p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
     p = command("record", "record (or view) a run's telemetry over Zenoh from another process or host")
     p.add_argument("--from", dest="endpoints", action="append", default=[], metavar="ENDPOINT",
                    help="the run's telemetry endpoint (telemetry.publish_listen), default tcp/127.0.0.1:7448")
-    p.add_argument("--robot", default="arm", help="robot name in the keys rt/{robot}/... (default arm)")
+    p.add_argument("--robot", dest="robots", action="append", default=[], metavar="NAME",
+                   help="robot name in the keys rt/{robot}/... (repeatable: a fleet, one file per robot in "
+                        "--out-dir; default arm)")
+    p.add_argument("--out-dir", metavar="DIR", help="with several robots: DIR/{robot}.mcap")
+    p.add_argument("--tls-dir", metavar="DIR", help="dial --from in client mode with TLS, as the observer of a "
+                                                   "certificate set (DIR/ca.pem, observer.pem, observer.key)")
     p.add_argument("--out", metavar="FILE.mcap", help="MCAP path (default runs/<time>-record.mcap); an existing "
                                                      "file is refused unless --force")
     p.add_argument("--force", action="store_true", help="replace an existing --out file")
@@ -140,7 +159,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--web-port", type=int, metavar="N", help="with --web: the web viewer's HTTP port")
     p = command("audit", "check a log: exit 0 held, 1 violations or faults, 2 unreadable or damaged")
     # the same arguments as telemetry.audit.add_arguments (not imported here: keeps start-up fast)
-    p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log")
+    p.add_argument("file", metavar="FILE.mcap", nargs="+",
+                   help="an rt-ctrl MCAP log; several logs or a directory: a fleet, one line per robot")
     p.add_argument("--json", dest="json_out", action="store_true", help="print the report as JSON")
     p.add_argument("--report", dest="report_dir", metavar="DIR", help="write DIR/audit.md and PNG figures")
     command("presets", "list presets and controller kinds")
@@ -153,6 +173,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--days", type=int, default=365, metavar="N", help="validity in days (default 365)")
     p.add_argument("--host", dest="hosts", action="append", default=[], metavar="H",
                    help="a host name or address the certificates are valid for (repeatable)")
+    p.add_argument("--robot", dest="robots", action="append", default=[], metavar="NAME",
+                   help="per-robot certificates NAME-controller and NAME-plant (repeatable: a fleet)")
+    p.add_argument("--fleet", metavar="FLEET.toml", help="the robots and host addresses of a fleet file")
     return ap
 
 
@@ -786,7 +809,11 @@ def cmd_record(a: argparse.Namespace) -> int:
     _check_rerun(a)
     _positive_s(a.duration, "--duration")
     _positive_s(a.wait, "--wait")
-    check_key_chunk(a.robot, "--robot")
+    robots = a.robots or ["arm"]
+    for r in robots:
+        check_key_chunk(r, "--robot")
+    if len(robots) > 1 or a.out_dir:
+        return _record_fleet(a, robots)
     _not_empty(a, "out", "--out needs a file name")
     endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
     for ep in endpoints:
@@ -798,7 +825,7 @@ def cmd_record(a: argparse.Namespace) -> int:
     specs = _rerun_specs(a, out)
     with target:
         try:
-            res = record(endpoints, a.robot, str(out) if out else None, a.duration, sinks=specs, wait_s=a.wait,
+            res = record(endpoints, robots[0], str(out) if out else None, a.duration, sinks=specs, wait_s=a.wait,
                          log=lambda m: print(m, file=sys.stderr, flush=True), stop=StopFlag.install())
         except (TimeoutError, ConnectionError) as exc:
             raise ConfigError(str(exc)) from None
@@ -808,6 +835,71 @@ def cmd_record(a: argparse.Namespace) -> int:
           + (f", log {out}" if out else "") + ("" if res["ended"] else " (the run had not ended)")
           + (f"; {bad} frame(s) did not decode (dropped and counted)" if bad else ""))
     return EXIT_FAULT if res["sink_faults"] else 0
+
+
+def _record_zenoh(a: argparse.Namespace, endpoints: list[str]) -> dict[str, Any]:
+    """The recorder's [bus.zenoh] section: plain, dialling the publishers; with --tls-dir, the observer's
+    certificate in client mode through routers."""
+    if not a.tls_dir:
+        return {"mode": "peer", "listen": [], "connect": endpoints, "auth": "none"}
+    d = Path(a.tls_dir)
+    files = {"tls_root_ca": d / "ca.pem", "tls_cert": d / "observer.pem", "tls_key": d / "observer.key"}
+    for key, f in files.items():
+        if not f.is_file():
+            raise ConfigError(f"record: --tls-dir {d}: no {f.name} (make the set with `rt-ctrl certs DIR`; {key})")
+    return {"mode": "client", "listen": [], "connect": endpoints, "auth": "auto",
+            **{k: str(v) for k, v in files.items()}}
+
+
+def _record_fleet(a: argparse.Namespace, robots: list[str]) -> int:
+    """`rt-ctrl record --robot A --robot B --out-dir DIR`: one log per robot, DIR/{robot}.mcap."""
+    from telemetry.zenoh_record import record_fleet
+
+    _check_rerun(a)
+    _positive_s(a.duration, "--duration")
+    _positive_s(a.wait, "--wait")
+    if a.out:
+        raise ConfigError("record: several robots write one file each: give --out-dir DIR, not --out")
+    if len(set(robots)) != len(robots):
+        raise ConfigError("record: a robot is named twice")
+    endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
+    for ep in endpoints:
+        parse_endpoint(ep, "--from")
+    out_dir = None if a.no_log else Path(a.out_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet")
+    if out_dir is not None:
+        there = [str(out_dir / f"{r}.mcap") for r in robots if (out_dir / f"{r}.mcap").exists()]
+        if there and not a.force:
+            raise ConfigError(f"record: {', '.join(there[:3])} already there: use --force to replace")
+        out_dir.mkdir(parents=True, exist_ok=True)
+    view = _fleet_view(a, out_dir)
+    try:
+        res = record_fleet(_record_zenoh(a, endpoints), robots, str(out_dir) if out_dir else None, a.duration,
+                           sinks_for=view.sink if view is not None else None, wait_s=a.wait,
+                           log=lambda m: print(m, file=sys.stderr, flush=True), stop=StopFlag.install())
+    except (TimeoutError, ConnectionError) as exc:
+        raise ConfigError(str(exc)) from None
+    finally:
+        if view is not None:
+            view.close()
+    bad = 0
+    for r in robots:
+        x = res["robots"][r]
+        print(f"rt-ctrl record: {r}: {x['rows']} rows" + (f" ({x['from_history']} from the publisher's history)"
+                                                          if x.get("from_history") else "")
+              + (f", missed {x['missed']}" if x.get("missed") else "")
+              + ("" if x["ended"] else " (its run had not ended)"))
+        bad += bool(x.get("sink_faults"))
+    return EXIT_FAULT if bad else 0
+
+
+def _fleet_view(a: argparse.Namespace, out_dir: Path | None) -> Any:
+    """The fleet's one Rerun recording (--rerun), or None."""
+    if a.rerun == "off":
+        return None
+    from telemetry.fleet_view import FleetView
+
+    rrd = a.rrd or (str(out_dir / "fleet.rrd") if out_dir else None)
+    return FleetView(a.rerun, rrd=rrd, url=getattr(a, "rerun_url", None))
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
@@ -853,6 +945,11 @@ def cmd_replay(a: argparse.Namespace) -> int:
 def cmd_audit(a: argparse.Namespace) -> int:
     from telemetry import audit
 
+    if len(a.file) > 1 or Path(a.file[0]).is_dir():  # a fleet: one line per robot
+        if a.report_dir:
+            raise ConfigError("audit: --report takes one log (audit a fleet's logs one by one for their reports)")
+        return audit.run_fleet(a.file, json_out=a.json_out)
+    a.file = a.file[0]
     what = _special_file(a.file)
     if what:  # refused before the audit opens it (a FIFO would block)
         msg = f"{a.file}: is {what}, not a regular file: refused (an MCAP log is a regular file)"
@@ -871,8 +968,12 @@ def cmd_router(a: argparse.Namespace) -> int:
     listen = a.listen or list(cfg.section("bus.zenoh")["listen"])
     for ep in listen:
         _check_listen_free(ep, "--listen")
+    for r in a.robots:
+        check_key_chunk(r, "--robot")
     try:  # auth "auto" needs the router's certificate (rtctrl-router): it enforces the access control
         base = zenoh_bus.ZenohConfig.from_config(cfg)
+        base.fleet = list(dict.fromkeys(a.robots))
+        base.validate()
     except ValueError as exc:
         raise ConfigError(f"router: {exc}") from None
     for note in security_notes(cfg, "zenoh"):
@@ -890,14 +991,66 @@ def cmd_router(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_fleet(a: argparse.Namespace) -> int:
+    from rt_ctrl import fleet as fl
+
+    _positive_s(a.duration, "--duration")
+    f = fl.load_fleet(a.file)
+    if a.host is not None and a.host not in {h.name for h in f.hosts}:
+        raise ConfigError(f"fleet: --host {a.host!r} is not one of the file's hosts "
+                          f"({', '.join(h.name for h in f.hosts)})")
+    fl.check_robots(f, a.duration)
+    out_dir = Path(a.out_dir) if a.out_dir else f.out_dir
+    with contextlib.ExitStack() as stack:
+        if f.local:
+            f = fl.with_local_port(f)
+            if f.certs is not None:
+                certs = f.certs
+            elif a.print_only:  # what a user would make by hand: rt-ctrl certs fleet-certs --fleet FILE
+                certs = Path("fleet-certs")
+            else:
+                certs = Path(stack.enter_context(tempfile.TemporaryDirectory(prefix="rtctrl-fleet-"))) / "certs"
+            ids = fl.run_ids(f)
+        else:
+            assert f.certs is not None
+            certs, ids = f.certs, fl.shared_run_ids(f)
+        procs = fl.plan(f, certs, ids, out_dir, a.duration)
+        if a.print_only or (not f.local and a.host is None):
+            if not f.local and a.host is None and not a.print_only:
+                print("rt-ctrl fleet: the fleet spans several hosts: run `rt-ctrl fleet FILE --host NAME` on each "
+                      "(or these commands)", file=sys.stderr)
+            fl.print_plan(f, procs, certs)
+            return 0
+        host = a.host or f.hosts[0].name
+        fl.check_outputs(f, procs, host, out_dir, a.force)
+        if f.local and f.certs is None:
+            fl.make_certs(f, certs)
+        stop = StopFlag.install()
+        echo = None if a.quiet else (lambda m: print(m, file=sys.stderr, flush=True))
+        kids = fl.run_host(f, procs, host, out_dir, echo, stop, fl.deadline_s(f, a.duration))
+        res = fl.summarize(f, kids, out_dir)
+    print(fl.format_summary(res))
+    return 0 if res["ok"] else EXIT_FAULT
+
+
 def cmd_certs(a: argparse.Namespace) -> int:
     _not_empty(a, "dir", "certs needs a directory name")
     from rt_link.zenoh_security import MAX_DAYS, write_certs_command
 
     if not 1 <= a.days <= MAX_DAYS:
         raise ConfigError(f"--days must be 1-{MAX_DAYS}, got {a.days}")
+    robots, hosts = list(a.robots), list(a.hosts)
+    if a.fleet:
+        from rt_ctrl.fleet import load_fleet
+
+        f = load_fleet(a.fleet)
+        robots += [r.name for r in f.robots]
+        hosts += [h.address for h in f.hosts]
+    for r in robots:
+        check_key_chunk(r, "--robot")
     try:
-        files = write_certs_command(Path(a.dir), a.force, a.days, a.hosts)
+        files = write_certs_command(Path(a.dir), a.force, a.days, list(dict.fromkeys(hosts)),
+                                    robots=list(dict.fromkeys(robots)))
     except ValueError as exc:
         raise ConfigError(str(exc)) from None
     except OSError as exc:
@@ -920,7 +1073,7 @@ def _dispatch(ap: argparse.ArgumentParser, a: argparse.Namespace, argv: list[str
             return cmd_sim_bus(a, cfg, a.bus or cfg.section("bus")["kind"], spawn=False)
         return cmd_realtime(a, spawn=False)
     handlers = {"plant": cmd_plant, "router": cmd_router, "record": cmd_record, "replay": cmd_replay,
-                "audit": cmd_audit, "certs": cmd_certs}
+                "audit": cmd_audit, "certs": cmd_certs, "fleet": cmd_fleet}
     if a.cmd in handlers:
         return handlers[a.cmd](a)
     if a.cmd == "presets":

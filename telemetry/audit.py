@@ -4,6 +4,7 @@
     audit_log(log) -> dict         the report of an already-read log (telemetry.mcap_read.RunLog)
     main(argv) -> int              the command line: FILE [--json] [--report DIR]
     run(path, json_out, report_dir) -> int   the same without argv parsing (for rt_ctrl.cli)
+    run_fleet(paths, json_out) -> int        several logs (a fleet: a directory or files), one line per robot
 
 The checks themselves are telemetry.checks (rows and event records in, a result out); the text is
 telemetry.report. This module reads the file, adds what the file says about itself (truncation,
@@ -52,8 +53,8 @@ from telemetry.mcap_sink import EVENTS_TOPIC
 from telemetry.report import format_report, markdown
 
 __all__ = ["AuditError", "BUS_REJECT_KINDS", "EXIT_HELD", "EXIT_UNREADABLE", "EXIT_VIOLATED", "FAULT_KINDS",
-           "LOOP_WINDOW_PERIODS", "VIOLATION_RULES", "add_arguments", "audit", "audit_log", "format_report", "main",
-           "run", "write_report"]
+           "LOOP_WINDOW_PERIODS", "VIOLATION_RULES", "add_arguments", "audit", "audit_log", "fleet_files",
+           "format_fleet", "format_report", "main", "robot_of", "run", "run_fleet", "write_report"]
 
 EXIT_HELD, EXIT_VIOLATED, EXIT_UNREADABLE = 0, 1, 2
 # Rows beyond this are thinned for the plots (violation and singular ticks are always kept).
@@ -352,6 +353,78 @@ def run(path: str | os.PathLike, json_out: bool = False, report_dir: str | os.Pa
         print(f"rt-ctrl audit: error: {figures_error}", file=err)
         return EXIT_UNREADABLE
     return int(rep["exit_code"])
+
+
+def robot_of(config_toml: str, path: str | os.PathLike) -> str:
+    """The robot a log is of: its config's bus.robot, else the file's stem."""
+    try:
+        import tomllib
+    except ImportError:  # pragma: no cover - Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+
+    try:
+        name = tomllib.loads(config_toml or "").get("bus", {}).get("robot")
+    except tomllib.TOMLDecodeError:
+        name = None
+    return str(name) if isinstance(name, str) and name else Path(path).stem
+
+
+def fleet_files(paths: list[str]) -> list[str]:
+    """The logs of a fleet audit: files as given, a directory's *.mcap (sorted; not its subdirectories)."""
+    out: list[str] = []
+    for p in paths:
+        out += sorted(str(x) for x in Path(p).glob("*.mcap")) if Path(p).is_dir() else [p]
+    return out
+
+
+def run_fleet(paths: list[str], json_out: bool = False, stdout: TextIO | None = None,
+              stderr: TextIO | None = None) -> int:
+    """Audit several logs (a fleet: one per robot) and print one line per robot, or with json_out
+    {"robots": {name: report}, "verdict", "exit_code"}; the exit code is the worst of the logs'."""
+    out = sys.stdout if stdout is None else stdout
+    err = sys.stderr if stderr is None else stderr
+    files = fleet_files(paths)
+    if not files:
+        return _unreadable(f"{', '.join(paths)}: no MCAP logs to audit", json_out, out, err)
+    reps: dict[str, dict[str, Any]] = {}
+    for f in files:
+        try:
+            rep, log = _audit(f)
+            name = robot_of(log.config_toml, f)
+        except (LogError, AuditError) as exc:
+            name = Path(f).stem
+            rep = {"file": f, "verdict": "unreadable", "exit_code": EXIT_UNREADABLE,
+                   "error": " ".join(str(exc).split())}
+            print(f"rt-ctrl audit: {rep['error']}", file=err)
+        key, k = name, 2
+        while key in reps:  # two logs of one robot (e.g. a run and its recorder's copy): both are kept
+            key, k = f"{name}#{k}", k + 1
+        reps[key] = rep
+    code = max(int(r["exit_code"]) for r in reps.values())
+    verdict = {EXIT_HELD: "held", EXIT_VIOLATED: "violated"}.get(code, "unreadable")
+    if json_out:
+        out.write(json.dumps({"robots": reps, "verdict": verdict, "exit_code": code}, indent=2, allow_nan=False)
+                  + "\n")
+    else:
+        out.write(format_fleet(reps))
+    out.flush()
+    return code
+
+
+def format_fleet(reps: dict[str, dict[str, Any]]) -> str:
+    """One line per robot: verdict, ticks, max |s|/ω, state age p99, faults and the file."""
+    w = max(5, *(len(k) for k in reps))
+    lines = [f"rt-ctrl audit: {len(reps)} logs",
+             f"  {'robot':<{w}}  verdict     ticks   max|s|/ω  age p99 µs  faults  file"]
+    for name, r in reps.items():
+        if r["verdict"] == "unreadable":
+            lines.append(f"  {name:<{w}}  unreadable  {r.get('error', '')}")
+            continue
+        ratio = max((x for x in r["envelope"]["max_ratio"] if x is not None), default=None)
+        age = r["loop"]["state_age_us"]["p99"]
+        lines.append(f"  {name:<{w}}  {r['verdict']:<10}  {r['ticks']:>6}  {_g(ratio) if ratio is not None else '-':>9}"
+                     f"  {_g(age) if age is not None else '-':>10}  {len(r['faults']):>6}  {r['file']}")
+    return "\n".join(lines) + "\n"
 
 
 def _unreadable(msg: str, json_out: bool, out: TextIO, err: TextIO) -> int:
