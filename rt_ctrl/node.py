@@ -12,8 +12,13 @@ used: t, or t − n·dt when the state lags n plant periods behind the tick (non
 or a plant that fell behind); the state's stamp gives its age (`state_age_ns`). The wall-clock
 time of tick 0's deadline goes to the recorder once, as a `Clock` record (telemetry.events),
 before the first tick. A state older than `safety.state_timeout_ms` is a fault: the safe torque
-is commanded, a `Fault` logged, and the node stops with a non-zero exit. The timeouts read the
-loop clock's time (`RateClock.now`), so they run on a simulated clock as they do on the host's.
+is commanded, a `Fault` logged, and the node stops with a non-zero exit. With
+`safety.on_state_loss = "resume"` it is a state loss instead: the safe torque is commanded, a
+`StateLoss` logged, and the clock runs on without the law or rows (those ticks are absent from the
+log); a new state within `safety.resume_within_s` resumes the control there, the envelope
+restarted from that state (`Tick.restart`), else the node stops with the state-timeout fault. The
+timeouts read the loop clock's time (`RateClock.now`), so they run on a simulated clock as they do
+on the host's.
 
 Lock-step: waits for state k, answers it, and repeats; deterministic (bit-identical to the
 in-process simulation over a lossless float64 transport).
@@ -76,6 +81,8 @@ class CtrlReport:
     stalls: int = 0
     resends: int = 0
     bus_errors: int = 0  # exceptions raised by the port (each a fault: the node stops)
+    state_losses: int = 0  # states lost and waited for (safety.on_state_loss = "resume"), resumed or not
+    lost_ticks: int = 0  # ticks without the law while the states were lost (absent from the log)
     fault: str = ""
     exit_reason: str = ""
     wall_start_ns: int | None = None  # wall-clock time (ns since the Unix epoch) of t = 0
@@ -109,10 +116,11 @@ def summary_events(rep: CtrlReport, port: ControllerPort, t: float, tick: int) -
 
 
 def send_safe_stop(port: ControllerPort, cmd: CmdMsg, safe: np.ndarray, seq: int, rep: CtrlReport,
-                   now: Now = time.monotonic_ns) -> bool:
-    """Command the safe torque with CTRL_FAULT | CTRL_STOPPING; False (counted) if the port raised."""
+                   now: Now = time.monotonic_ns, flags: int = CTRL_FAULT | CTRL_STOPPING) -> bool:
+    """Command the safe torque with `flags` (default CTRL_FAULT | CTRL_STOPPING: the plant stops); False (counted)
+    if the port raised."""
     cmd.tau[:] = safe
-    cmd.flags = CTRL_FAULT | CTRL_STOPPING
+    cmd.flags = flags
     cmd.seq = seq
     cmd.stamp_ns = now()
     try:
@@ -171,6 +179,39 @@ def wall_offset_ns(wall: Callable[[], int] = time.time_ns, mono: Now = time.mono
         if width < 0 or m2 - m1 < width:
             best, width = w - (m1 + m2) // 2, m2 - m1
     return best, (width + 1) // 2
+
+
+class StateLossWatch:
+    """safety.on_state_loss = "resume": the real-time loop's state while the plant's states are lost.
+
+    `begin` at the state timeout; then each tick `back` (a new state: log the end, resume) or `expired`
+    (none within resume_within_s, s, and as many ticks: a pause of the whole host is no lost state).
+    """
+
+    def __init__(self, resume_within_s: float, period_ns: int) -> None:
+        self.limit_s = float(resume_within_s)
+        self.limit_ns = int(self.limit_s * 1e9)
+        self.limit_ticks = max(1, self.limit_ns // period_ns)
+        self.tick = -1  # the tick the loss began (-1: states not lost)
+        self.wake_ns = 0  # ... its wake time, and the arrival of the last new state before it
+        self.rx_ns = 0
+        self.seq = -1  # the last state seq before the loss
+
+    @property
+    def lost(self) -> bool:
+        return self.tick >= 0
+
+    def begin(self, t: float, tick: int, wake_ns: int, rx_ns: int, seq: int) -> events.StateLoss:
+        self.tick, self.wake_ns, self.rx_ns, self.seq = tick, wake_ns, rx_ns, seq
+        return events.StateLoss(t, tick, (wake_ns - rx_ns) / 1e6, seq)
+
+    def expired(self, wake_ns: int, tick: int) -> bool:
+        return wake_ns - self.wake_ns > self.limit_ns and tick - self.tick >= self.limit_ticks
+
+    def back(self, t: float, tick: int, wake_ns: int, seq: int) -> events.StateLoss:
+        rec = events.StateLoss(t, tick, (wake_ns - self.rx_ns) / 1e6, self.seq, seq, tick - self.tick, start=False)
+        self.tick = -1
+        return rec
 
 
 def state_time(tick: int, seq: int, seq0: int, dt: float) -> float:
@@ -253,6 +294,9 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     put = out.put_event if out is not None else None
     timeout_ns = int(cfg.safety.state_timeout_ms * 1e6)
     safe = np.array(cfg.safety.safe_torque)
+    sec = cfg.section("safety")
+    resume = sec.get("on_state_loss", "stop") == "resume"
+    loss = StateLossWatch(float(sec.get("resume_within_s", 2.0)), clock.period_ns)
     tick.warm_up()
     wait_first_state(port, st, startup_timeout_s, stop, mono)
     # Align on a fresh state (the first may have waited in the receive buffer): tick k runs phase_ns
@@ -299,7 +343,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
             _fault(rep, put, t, clock.tick, events.CAUSE_BUS)
             break
         if st.seq == last_seq:
-            rep.no_new_state += 1
+            rep.no_new_state += not loss.lost
             quiet += 1
         else:
             quiet = 0
@@ -314,10 +358,30 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
                          f"the run's end")
             _fault(rep, put, t, clock.tick, events.CAUSE_PLANT_STOPPED)
             break
-        if wake - last_rx > timeout_ns and quiet >= quiet_ticks:
+        if loss.lost and quiet == 0:  # a new state (not a stopping one): the control resumes at this tick
+            rep.lost_ticks += clock.tick - loss.tick
+            _emit(rep, put, [loss.back(t, clock.tick, wake, st.seq)])
+            seq0 = st.seq - clock.tick  # this state is this tick's (the plant may have fallen behind meanwhile)
+            tick.restart(t, st.q, st.dq)
+        elif loss.lost or (wake - last_rx > timeout_ns and quiet >= quiet_ticks):
+            if resume and not loss.lost:  # the safe torque (the plant goes on), then wait for the states
+                rep.state_losses += 1
+                cmd.state_seq, cmd.t = st.seq, t
+                if send_safe_stop(port, cmd, safe, sent, rep, mono, CTRL_FAULT):
+                    sent += 1
+                _emit(rep, put, [loss.begin(t, clock.tick, wake, last_rx, st.seq)])
+            if resume and not loss.expired(wake, clock.tick) and clock.tick < run.ticks:
+                missed = clock.advance()
+                if missed:  # (a host stall while waiting)
+                    _emit(rep, put, [events.Overrun(t, clock.tick - 1 - missed, clock.tick, clock.skipped)])
+                continue
+            waited = (f", then {loss.limit_s:g} s on the safe torque (safety.resume_within_s)" if loss.lost and
+                      clock.tick < run.ticks else ", and none until the run's end" if loss.lost else "")
             rep.fault = (f"plant state timeout: no new state for {(wake - last_rx) / 1e6:.1f} ms (limit "
-                         f"{cfg.safety.state_timeout_ms:g} ms) at t = {t:.3f} s, last state seq {st.seq} "
+                         f"{cfg.safety.state_timeout_ms:g} ms{waited}) at t = {t:.3f} s, last state seq {st.seq} "
                          f"(state t = {st.t:.3f} s){rejected_note(port)}")
+            if loss.lost:
+                rep.lost_ticks += clock.tick - loss.tick
             if not send_safe_stop(port, cmd, safe, sent, rep, mono):
                 rep.fault += "; the safe-torque command could not be sent"
             _fault(rep, put, t, clock.tick, events.CAUSE_STATE_TIMEOUT)

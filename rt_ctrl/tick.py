@@ -7,6 +7,9 @@ returns the tick's event records (an empty tuple on a tick without event bits: a
 allocates nothing). The drivers put what is theirs around it: the in-process simulation
 (rt_ctrl.sim) integrates the plant between ticks, the nodes (rt_ctrl.node) send the command
 between `law` and `tap` (the row then carries the tick's compute time).
+
+The law runs on its own time t − t_origin (0 unless `restart` moved it: the real-time node after a
+state loss), the reference on the run's time t.
 """
 
 from __future__ import annotations
@@ -16,8 +19,9 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from rt_ctrl.law import Controller
-from rt_ctrl.reference import reference_kernel
+from rt_ctrl.envelope import omega0_auto
+from rt_ctrl.law import Controller, Mem, Param, sliding_error
+from rt_ctrl.reference import Ref, reference_kernel
 from rt_ctrl.run import Run
 from rt_ctrl.safety import (
     EV_DIVERGENCE,
@@ -125,14 +129,39 @@ class Tick:
         self.limits = run.limits
         self.outside = np.zeros(n)
         self._was_outside = np.zeros(n)
+        self.t_origin = 0.0  # the run time at which the law's own time is 0, s (moved by `restart`)
 
     def law(self, t: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Reference and law at time t (s) for the state q (rad), q̇ (rad/s): the command τ (N·m) into `tau`.
 
+        The reference is evaluated at t, the law (its envelope ω, shift ψ, windows) at t − t_origin.
         The controller's event bits of this tick are left in `ctrl.flags`.
         """
         reference_kernel(t, self.R, self.q_d, self.dq_d)
-        return self._step(t, q, dq, self.q_d, self.dq_d, self.tau)
+        return self._step(t - self.t_origin, q, dq, self.q_d, self.dq_d, self.tau)
+
+    def restart(self, t: float, q: np.ndarray, dq: np.ndarray) -> None:
+        """Restart the prescribed envelope at run time t (s) from the state q (rad), q̇ (rad/s): the law's time is
+        0 at t and ω0 = 2|s| + ω_Tf (the `omega0 = "auto"` rule) from this state's s (16) against the reference at t.
+
+        For a resume after a state loss: the arm drifted under the safe torque, so |s| is no longer inside
+        the old ω. The reference stays on the run's time: ctc's copy of it (the controller's R block, for
+        q̈_d at the law's time) is shifted in phase, and an open shift window of nfppc with it; the
+        divergence watchdog's counts of consecutive ticks start again. The latched fault and the event
+        counters stay. Once per resume, not an ordinary tick: it may allocate (a few temporaries).
+        """
+        c = self.ctrl
+        P, S = c.P, c.S
+        shift = t - self.t_origin
+        reference_kernel(t, self.R, self.q_d, self.dq_d)
+        for i in range(c.n):
+            s = sliding_error(q[i], dq[i], self.q_d[i], self.dq_d[i], P[Param.LAMBDA, i])[2]  # (16)
+            P[Param.OMEGA0, i] = omega0_auto(s, P[Param.OMEGA_TF, i])
+        c.R[Ref.PHASE] += c.R[Ref.W] * shift  # w (t' + t_origin) + φ = w t' + (φ + w t_origin)
+        S[Mem.T1] -= shift  # -inf (no window) stays -inf
+        S[Mem.N_RATIO] = 0.0
+        S[Mem.N_SAT] = 0.0
+        self.t_origin = t
 
     def tap(self, t: float, tick: int, q: np.ndarray, dq: np.ndarray, lateness_ns: int = 0, compute_ns: int = 0,
             state_age_ns: int = 0) -> Sequence[Event]:
@@ -192,5 +221,6 @@ class Tick:
             tap_ring(H, self.ring.F, self.ring.I, rb.cols, 0.0, 0, q, q, q, q, self.S, self.tau, 0, 0, 0)
         if self.limits is not None:
             joint_limit_changes(q, self.limits[0], self.limits[1], q.copy())
+        sliding_error(0.0, 0.0, 0.0, 0.0, 1.0)  # `restart`'s, from Python
         self.tau[:] = 0.0
         self.ctrl.reset()

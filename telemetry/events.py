@@ -178,6 +178,31 @@ class JointLimit(Event):
 
 
 @dataclass(frozen=True, slots=True)
+class StateLoss(Event):
+    """No new plant state for safety.state_timeout_ms with safety.on_state_loss = "resume" (`start`: the safe
+    torque commanded, the law paused: its ticks are absent from the log), or new states back (the end: the law
+    runs again from this tick, its envelope restarted).
+
+    A loss not resumed within safety.resume_within_s ends the run with a state-timeout `Fault` instead of an end.
+    """
+
+    gap_ms: float = 0.0  # time since the last new state, ms (the end: the whole outage)
+    last_seq: int = -1  # the last state seq before the loss
+    seq: int = -1  # the end: the first new state's seq (-1 at the start)
+    lost_ticks: int = 0  # the end: ticks the law did not run (absent from the log)
+    start: bool = True
+    TOPIC: ClassVar[str] = "state_loss"
+
+    @property
+    def kind(self) -> str:
+        return "state_loss" if self.start else "state_loss_end"
+
+    @property
+    def detail(self) -> str:
+        return f"gap_ms={_g(self.gap_ms)} last_seq={self.last_seq} seq={self.seq} lost_ticks={self.lost_ticks}"
+
+
+@dataclass(frozen=True, slots=True)
 class PlantNonfinite(Event):
     """The plant's state became non-finite (the in-process simulation's end check)."""
 
@@ -408,12 +433,13 @@ class Note(Event):
 
 RECORDS: tuple[type[Event], ...] = (Singularity, Shift, Divergence, Fault, PlantNonfinite, Overrun, BusCounters,
                                     LoopSummary, PlantSummary, Clock, TelemetryDrop, LogStart, ProducerEnd,
-                                    StreamEnd, JointLimit, Note)
+                                    StreamEnd, JointLimit, StateLoss, Note)
 BY_TOPIC: dict[str, type[Event]] = {r.TOPIC: r for r in RECORDS}
 # kind name on /events -> record type
 KIND_RECORD: dict[str, type[Event]] = {
     "singularity": Singularity, "singularity_end": Singularity, "shift_start": Shift, "shift_end": Shift,
-    "joint_limit": JointLimit, "joint_limit_end": JointLimit, "plant_bus_counters": BusCounters,
+    "joint_limit": JointLimit, "joint_limit_end": JointLimit, "state_loss": StateLoss, "state_loss_end": StateLoss,
+    "plant_bus_counters": BusCounters,
     "bus_counters": BusCounters, "producer_lost": ProducerEnd,
     "producer_stale": ProducerEnd,
     **{r.TOPIC: r for r in RECORDS if r.kind is Event.kind},  # the records whose kind is their topic
@@ -664,6 +690,9 @@ def from_text(t: float, tick: int, kind: str, joint: int, detail: str) -> Event:
         return PlantNonfinite(t, tick)
     if kind in ("joint_limit", "joint_limit_end"):
         return JointLimit(t, tick, joint, _num(w, "q"), _num(w, "lower"), _num(w, "upper"), kind == "joint_limit")
+    if kind in ("state_loss", "state_loss_end"):
+        return StateLoss(t, tick, _num(w, "gap_ms"), _int(w, "last_seq", -1), _int(w, "seq", -1), _int(w, "lost_ticks"),
+                         kind == "state_loss")
     if kind == "overrun":
         total = next((_bounded_int(tokens[i - 1], 0) for i in range(1, len(tokens))
                       if tokens[i] == "skipped" and tokens[i - 1].isdecimal()), 0)
