@@ -268,8 +268,9 @@ class Arm3D:
     """
 
     def __init__(self, rec: rr.RecordingStream, spec: RobotSpec, urdf: str | os.PathLike,
-                 rate_hz: float | None = DEFAULT_RATE_HZ) -> None:
+                 rate_hz: float | None = DEFAULT_RATE_HZ, prefix: str = "") -> None:
         self.rec = rec
+        self.prefix = prefix  # a fleet robot's entity path prefix (telemetry.blueprint.robot_prefix), else ""
         self.spec = spec
         self.urdf = Path(urdf)
         self.rate_hz = float(rate_hz) if rate_hz else 0.0
@@ -279,8 +280,10 @@ class Arm3D:
         with tempfile.TemporaryDirectory(prefix="rt-ctrl-urdf-") as tmp:
             local = Path(tmp) / self.urdf.name
             self.missing = _localize(self.urdf, local)
-            self.trees = {c: rr.urdf.UrdfTree.from_file_path(local, arm_path(c), frame_prefix=f"{c}/",
-                                                             static_transform_entity_path=arm_path(c, "tf_static"))
+            # a fleet robot's frames carry its prefix too: frame names are one namespace per recording
+            frames = prefix.strip("/") + "/" if prefix else ""
+            self.trees = {c: rr.urdf.UrdfTree.from_file_path(local, self._path(c), frame_prefix=f"{frames}{c}/",
+                                                             static_transform_entity_path=self._path(c, "tf_static"))
                           for c in ARM_COPIES}
             self._joints = {c: self._actuated(tree) for c, tree in self.trees.items()}
             unknown = sorted(set(spec.fixed) - {j.name for j in self.trees["measured"].joints()})
@@ -332,7 +335,7 @@ class Arm3D:
             else:
                 rec.log(path, getattr(rr, arch).from_fields(colors=[GHOST_RGBA]), static=True)
         prefix = tree.frame_prefix or ""
-        rec.log(arm_path(copy), rr.Transform3D(parent_frame=ARM_FRAME, child_frame=prefix + tree.root_link().name),
+        rec.log(self._path(copy), rr.Transform3D(parent_frame=ARM_FRAME, child_frame=prefix + tree.root_link().name),
                 static=True)
         actuated = set(self.spec.joints)
         for j in tree.joints():
@@ -340,9 +343,11 @@ class Arm3D:
                 rec.log(self._joint_path(copy, j.name),
                         j.compute_transform(_rest_values(j, self.spec.fixed.get(j.name)), clamp=False), static=True)
 
-    @staticmethod
-    def _joint_path(copy: str, joint: str) -> str:
-        return arm_path(copy, "joints", rr.escape_entity_path_part(joint))
+    def _path(self, copy: str, *parts: str) -> str:
+        return self.prefix + arm_path(copy, *parts)
+
+    def _joint_path(self, copy: str, joint: str) -> str:
+        return self._path(copy, "joints", rr.escape_entity_path_part(joint))
 
     def _pick(self, t: np.ndarray) -> np.ndarray:
         """Rows to send: the first of each 1/rate_hz bin of sim time (all rows when rate_hz is 0)."""
@@ -397,8 +402,8 @@ def reach_m(tree: rr.urdf.UrdfTree | str | os.PathLike) -> float:
 
 
 def open_arm(rec: rr.RecordingStream, metadata: Mapping[str, str], n_joints: int,
-             rate_hz: float | None = DEFAULT_RATE_HZ) -> tuple[Arm3D | None, str]:
-    """The robot of metadata in rec, and a one-line note; never raises.
+             rate_hz: float | None = DEFAULT_RATE_HZ, prefix: str = "") -> tuple[Arm3D | None, str]:
+    """The robot of metadata in rec, and a one-line note; never raises. prefix: a fleet robot's entity paths.
 
     (None, "") without a robot; (None, why) when the 3D view cannot be built (the caller
     warns and shows the plots alone); (arm, note) otherwise, the note saying what was
@@ -416,7 +421,7 @@ def open_arm(rec: rr.RecordingStream, metadata: Mapping[str, str], n_joints: int
     if urdf is None:
         return None, f"robot {spec.name!r}: {note}"
     try:
-        arm = Arm3D(rec, spec, urdf, rate_hz)
+        arm = Arm3D(rec, spec, urdf, rate_hz, prefix)
     except Exception as exc:  # the 3D view is an extra: a run or a replay goes on without it
         return None, f"robot {spec.name!r}: {urdf}: {type(exc).__name__}: {exc}"
     notes = [note] if note else []

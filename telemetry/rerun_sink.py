@@ -34,13 +34,16 @@ import rerun as rr
 from telemetry import arm3d, events, schema
 from telemetry.blueprint import (
     CONFIG_PATH,
+    ENVELOPE_RATIO,
     EVENTS_PATH,
+    FLEET_LIMIT_PATH,
     LOOP_PATHS,
     SIM_TIME,
     TICK,
     blueprint,
     config_t_f,
     joint_path,
+    robot_prefix,
     time_columns,
 )
 from telemetry.events import Event
@@ -139,18 +142,21 @@ _PLAIN = ("psi", "eps", "tau", "q", "q_ref")
 _LOOP_FIELDS = ("lateness_ns", "compute_ns", "state_age_ns")
 
 
-def _row_schema(n: int) -> tuple[list[str], pa.Schema]:
+def _row_schema(n: int, prefix: str = "", ratio: bool = False) -> tuple[list[str], pa.Schema]:
     """Entity paths of the row columns, in send order, and the record batch schema that carries them.
 
     Each column is a Scalars:scalars component, tagged with its entity path in the
-    `rerun:*` field metadata that Chunk.from_record_batch reads.
+    `rerun:*` field metadata that Chunk.from_record_batch reads. prefix: a fleet robot's; ratio:
+    its max_i |s_i|/omega_i column last.
     """
     desc = next(iter(rr.Scalars.columns(scalars=np.zeros(1)))).component_descriptor()
     paths: list[str] = []
     for i in range(n):
-        paths += [joint_path(i, "s"), joint_path(i, "theta"), joint_path(i, "omega")]
-        paths += [joint_path(i, name) for name in _PLAIN]
-    paths += list(LOOP_PATHS)
+        paths += [joint_path(i, "s", prefix), joint_path(i, "theta", prefix), joint_path(i, "omega", prefix)]
+        paths += [joint_path(i, name, prefix) for name in _PLAIN]
+    paths += [prefix + p for p in LOOP_PATHS]
+    if ratio:
+        paths.append(f"{prefix}/{ENVELOPE_RATIO}")
     tag = {b"rerun:archetype": str(desc.archetype).encode(), b"rerun:component": str(desc.component).encode(),
            b"rerun:component_type": str(desc.component_type).encode()}
     fields = [pa.field(SIM_TIME, pa.duration("ns"), nullable=False), pa.field(TICK, pa.int64(), nullable=False)]
@@ -160,11 +166,11 @@ def _row_schema(n: int) -> tuple[list[str], pa.Schema]:
 
 
 # ---------------------------------------------------------------------------------
-# The sink
+# The output: one recording and where it goes
 
 
-class RerunSink:
-    """Writes telemetry rows and events to Rerun: a .rrd file, a spawned viewer, a gRPC URL or a web viewer.
+class RerunOutput:
+    """One Rerun recording (its own RecordingStream) and where it goes: a .rrd file, a viewer, a URL, a web viewer.
 
     mode "save" writes path (.rrd); "spawn" starts a native viewer listening on bind:port
     (default 9876; a viewer already listening there is used as it is) and streams to it;
@@ -172,17 +178,13 @@ class RerunSink:
     bind:grpc_port and a web viewer on bind:web_port (free ports when not given), both
     loopback by default, and `url` is the page to open. Raises ViewerError (one line)
     when the viewer or a server cannot start, PortInUseError when a port asked for is
-    taken. keep_serving (web mode): the owner (the recorder) keeps the servers up after
-    the end, until SIGTERM/SIGINT. arm_hz: joint transforms of a URDF robot per second of
-    sim time (0: every row); `arm` is its telemetry.arm3d.Arm3D (None without one) and
-    `arm_note` what was substituted, missing or why there is no 3D view. Not thread-safe.
+    taken. A RerunSink opens its own; a telemetry.fleet_view.FleetView opens one for all
+    its robots' sinks. earliest_start: set_start_ns keeps the earliest start (a fleet)
+    instead of the last one.
     """
 
     def __init__(
         self,
-        n_joints: int,
-        config_toml: str = "",
-        metadata: dict[str, str] | None = None,
         mode: str = "save",
         path: str | os.PathLike | None = None,
         url: str | None = None,
@@ -193,95 +195,45 @@ class RerunSink:
         port: int | None = None,
         grpc_port: int | None = None,
         web_port: int | None = None,
-        window_s: float | None = None,
         memory_limit: str = "75%",
         server_memory_limit: str = "1GiB",
         open_browser: bool = False,
         headless: bool = False,
         require_server: bool = True,
-        send_blueprint: bool = True,
         flush_timeout_s: float = 10.0,
-        min_batch: int | None = None,
-        max_delay_s: float | None = None,
-        max_chunk: int = 8192,
-        history_rows: int = 1 << 16,
-        quiet: bool = True,
-        keep_serving: bool = False,
-        announce: bool = False,
-        arm_hz: float = arm3d.DEFAULT_RATE_HZ,
+        earliest_start: bool = False,
     ) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown Rerun mode {mode!r} (one of {', '.join(MODES)})")
         if mode == "save" and path is None:
             raise ValueError("Rerun mode 'save' needs a path (.rrd)")
-        self.n_joints = schema._check_n(n_joints)
         self.mode = mode
         self.bind = bind
         self.path = os.fspath(path) if path is not None else None
         self.url = ""  # where to look: the .rrd path, the gRPC URL, or the web viewer page
         self.grpc_url = ""
-        self.rows_written = 0
-        self.events_written = 0
         self.flush_timeout_s = float(flush_timeout_s)
-        self.keep_serving = bool(keep_serving) and mode == "web"
-        # Each send has a fixed cost whatever its length, so rows are sent in batches:
-        # big ones to a file, about 10 per second to a live viewer.
-        live = mode != "save"
-        self.min_batch = max(int(min_batch if min_batch is not None else (500 if live else 4096)), 1)
-        self.max_delay_s = float(max_delay_s if max_delay_s is not None else (0.1 if live else 1.0))
-        self.max_chunk = max(int(max_chunk), 1)
-        self._dtype = schema.row_dtype(self.n_joints)
-        self._buf = np.zeros(self.min_batch, dtype=self._dtype)
-        self._buffered = 0
-        self._buf_since = 0.0
-        self._offset_cache: dict[tuple[int, int], pa.Array] = {}
-        self._closed = False
+        self.closed = False
+        self.start_ns: int | None = None
+        self._earliest = bool(earliest_start)
         self._web_proc: subprocess.Popen | None = None
         self._viewer_proc: subprocess.Popen | None = None
         self._viewer_pid: int | None = None
-        self._styled: set[str] = set()
-        self._pending: list[tuple[int, float, str, int, float | None]] = []  # tick, t, kind, joint, the record's s
-        self._history: deque[tuple[np.ndarray, np.ndarray]] = deque()  # (ticks, s) of recent batches
-        self._history_rows = 0
-        self._history_cap = max(int(history_rows), 1)
-        self._last_s = np.zeros(self.n_joints)
-        self._quiet = quiet
         self._require_server = require_server
         self._stop_serving = False  # a plain flag: set from signal handlers and other threads
-        self._row_schema = _row_schema(self.n_joints)
-        self.arm: arm3d.Arm3D | None = None
-        self.arm_note = ""
-
         rid = str(recording_id) if recording_id is not None else uuid.uuid4().hex
         self.recording_id = rid
         self.rec = rr.RecordingStream(application_id, recording_id=rid)
         self.rec.set_log_tick_enabled(False)
         self.rec.set_log_time_enabled(False)
         try:
-            self._open_sinks(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser, headless)
-            meta = metadata or {}
-            self.arm, self.arm_note = arm3d.open_arm(self.rec, meta, self.n_joints, rate_hz=arm_hz)
-            if send_blueprint:
-                bp = blueprint(self.n_joints, config_t_f(config_toml), window_s,
-                               arm_reach_m=self.arm.reach_m if self.arm is not None else None)
-                self.rec.send_blueprint(bp, make_active=True, make_default=True)
-            self._log_static(config_toml, meta)
-            if self.arm_note and self.arm is not None:  # what was substituted or missing
-                self._arm_note(self.arm_note, "INFO")
-            elif self.arm_note:
-                self._arm_note(f"no 3D view: {self.arm_note}", "WARN")
-            with contextlib.suppress(KeyError, TypeError, ValueError):
-                self.set_wall_start_ns(int(meta["wall_start_ns"]))
+            self._open(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser, headless)
         except BaseException:
-            self._teardown()
+            self.close()
             raise
-        if announce and mode == "web":
-            print(f"rt-ctrl: {self.describe()}", file=sys.stderr, flush=True)
 
-    # -- setup ---------------------------------------------------------------------
-
-    def _open_sinks(self, url: str | None, port: int | None, grpc_port: int | None, web_port: int | None,
-                    memory_limit: str, server_memory_limit: str, open_browser: bool, headless: bool) -> None:
+    def _open(self, url: str | None, port: int | None, grpc_port: int | None, web_port: int | None,
+              memory_limit: str, server_memory_limit: str, open_browser: bool, headless: bool) -> None:
         rec = self.rec
         host = _host(self.bind)
         if self.mode == "save":
@@ -332,13 +284,223 @@ class RerunSink:
 
                 webbrowser.open(self.url)
 
+    def set_start_ns(self, ns: int) -> None:
+        """The recording's wall-clock start (ns since the Unix epoch): the last call, or the earliest (a fleet)."""
+        ns = int(ns)
+        if self._earliest and self.start_ns is not None and ns >= self.start_ns:
+            return
+        self.start_ns = ns
+        self.rec.send_recording_start_time_nanos(ns)
+
+    def flush(self) -> None:
+        """Block until everything sent has reached the sink (up to flush_timeout_s)."""
+        self.rec.flush(timeout_sec=self.flush_timeout_s)
+
+    def serve(self, timeout: float | None = None, alive: Callable[[], bool] | None = None) -> None:
+        """Web mode: keep the servers up until stop(), timeout seconds (None: forever), the web viewer
+        server exiting, alive() turning False (checked a few times a second), or KeyboardInterrupt."""
+        if self.mode != "web":
+            return
+        self._stop_serving = False
+        deadline = None if timeout is None else time.monotonic() + float(timeout)
+        try:
+            while not self._stop_serving:
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                if self._web_proc is not None and self._web_proc.poll() is not None:
+                    break
+                if alive is not None and not alive():
+                    break
+                time.sleep(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic())))
+        except KeyboardInterrupt:
+            pass
+
+    def stop(self) -> None:
+        """End serve() (from another thread or a signal handler: it only sets a flag)."""
+        self._stop_serving = True
+
+    def close(self) -> None:
+        """Disconnect (finishes the .rrd footer / drops the gRPC client or server) and stop the servers; idempotent."""
+        self.closed = True
+        with contextlib.suppress(Exception):
+            self.rec.disconnect()
+        proc, self._web_proc = self._web_proc, None
+        if proc is not None:
+            terminate(proc)
+
+    def describe(self) -> str:
+        """One line saying where the recording goes."""
+        return {
+            "save": f"Rerun recording: {self.url}",
+            "connect": f"Rerun: streaming to {self.url}",
+            "spawn": f"Rerun viewer: {self.url}",
+            "web": f"Rerun web viewer: {self.url}",
+        }[self.mode]
+
+
+# ---------------------------------------------------------------------------------
+# The sink
+
+
+class RerunSink:
+    """Writes telemetry rows and events to Rerun: a .rrd file, a spawned viewer, a gRPC URL or a web viewer.
+
+    mode "save" writes path (.rrd); "spawn" starts a native viewer listening on bind:port
+    (default 9876; a viewer already listening there is used as it is) and streams to it;
+    "connect" streams to url (default DEFAULT_URL); "web" hosts a gRPC server on
+    bind:grpc_port and a web viewer on bind:web_port (free ports when not given), both
+    loopback by default, and `url` is the page to open (RerunOutput). Raises ViewerError (one line)
+    when the viewer or a server cannot start, PortInUseError when a port asked for is
+    taken. keep_serving (web mode): the owner (the recorder) keeps the servers up after
+    the end, until SIGTERM/SIGINT. arm_hz: joint transforms of a URDF robot per second of
+    sim time (0: every row); `arm` is its telemetry.arm3d.Arm3D (None without one) and
+    `arm_note` what was substituted, missing or why there is no 3D view. Not thread-safe.
+
+    A robot of a fleet (telemetry.fleet_view): `output` is the fleet's RerunOutput (the mode,
+    path, url, ports and viewer options are then its own, not these) and `robot` its name; the
+    entities go under robot_prefix(robot), plus its max_i |s_i|/omega_i and the fleet's 1.0 line;
+    its metadata is the recording property `rtctrl_{robot}`; no blueprint (the fleet sends one);
+    close() sends and flushes what is left but leaves the recording open.
+    """
+
+    def __init__(
+        self,
+        n_joints: int,
+        config_toml: str = "",
+        metadata: dict[str, str] | None = None,
+        mode: str = "save",
+        path: str | os.PathLike | None = None,
+        url: str | None = None,
+        bind: str = "127.0.0.1",
+        recording_id: str | None = None,
+        application_id: str = APPLICATION_ID,
+        *,
+        port: int | None = None,
+        grpc_port: int | None = None,
+        web_port: int | None = None,
+        window_s: float | None = None,
+        memory_limit: str = "75%",
+        server_memory_limit: str = "1GiB",
+        open_browser: bool = False,
+        headless: bool = False,
+        require_server: bool = True,
+        send_blueprint: bool = True,
+        flush_timeout_s: float = 10.0,
+        min_batch: int | None = None,
+        max_delay_s: float | None = None,
+        max_chunk: int = 8192,
+        history_rows: int = 1 << 16,
+        quiet: bool = True,
+        keep_serving: bool = False,
+        announce: bool = False,
+        arm_hz: float = arm3d.DEFAULT_RATE_HZ,
+        output: RerunOutput | None = None,
+        robot: str | None = None,
+    ) -> None:
+        self.n_joints = schema._check_n(n_joints)
+        self.robot = robot
+        self.prefix = robot_prefix(robot) if robot is not None else ""
+        self._owns = output is None
+        if output is None:
+            output = RerunOutput(mode, path, url, bind, recording_id, application_id, port=port, grpc_port=grpc_port,
+                                 web_port=web_port, memory_limit=memory_limit,
+                                 server_memory_limit=server_memory_limit, open_browser=open_browser,
+                                 headless=headless, require_server=require_server, flush_timeout_s=flush_timeout_s)
+        elif output.closed:
+            raise ValueError("the Rerun recording is closed")
+        self.output = output
+        self.rec = output.rec
+        self.rows_written = 0
+        self.events_written = 0
+        self.flush_timeout_s = float(flush_timeout_s)
+        self.keep_serving = bool(keep_serving) and self.mode == "web"
+        # Each send has a fixed cost whatever its length, so rows are sent in batches:
+        # big ones to a file, about 10 per second to a live viewer.
+        live = self.mode != "save"
+        self.min_batch = max(int(min_batch if min_batch is not None else (500 if live else 4096)), 1)
+        self.max_delay_s = float(max_delay_s if max_delay_s is not None else (0.1 if live else 1.0))
+        self.max_chunk = max(int(max_chunk), 1)
+        self._dtype = schema.row_dtype(self.n_joints)
+        self._buf = np.zeros(self.min_batch, dtype=self._dtype)
+        self._buffered = 0
+        self._buf_since = 0.0
+        self._offset_cache: dict[tuple[int, int], pa.Array] = {}
+        self._closed = False
+        self._styled: set[str] = set()
+        self._pending: list[tuple[int, float, str, int, float | None]] = []  # tick, t, kind, joint, the record's s
+        self._history: deque[tuple[np.ndarray, np.ndarray]] = deque()  # (ticks, s) of recent batches
+        self._history_rows = 0
+        self._history_cap = max(int(history_rows), 1)
+        self._last_s = np.zeros(self.n_joints)
+        self._quiet = quiet
+        self._row_schema = _row_schema(self.n_joints, self.prefix, ratio=robot is not None)
+        self.arm: arm3d.Arm3D | None = None
+        self.arm_note = ""
+        try:
+            meta = metadata or {}
+            self.arm, self.arm_note = arm3d.open_arm(self.rec, meta, self.n_joints, rate_hz=arm_hz,
+                                                     prefix=self.prefix)
+            if send_blueprint and robot is None:
+                bp = blueprint(self.n_joints, config_t_f(config_toml), window_s,
+                               arm_reach_m=self.arm.reach_m if self.arm is not None else None)
+                self.rec.send_blueprint(bp, make_active=True, make_default=True)
+            self._log_static(config_toml, meta)
+            if self.arm_note and self.arm is not None:  # what was substituted or missing
+                self._arm_note(self.arm_note, "INFO")
+            elif self.arm_note:
+                self._arm_note(f"no 3D view: {self.arm_note}", "WARN")
+            with contextlib.suppress(KeyError, TypeError, ValueError):
+                self.set_wall_start_ns(int(meta["wall_start_ns"]))
+        except BaseException:
+            self._teardown()
+            raise
+        if announce and self.mode == "web":
+            print(f"rt-ctrl: {self.describe()}", file=sys.stderr, flush=True)
+
+    # -- where it goes (the output's) ----------------------------------------------
+
+    @property
+    def mode(self) -> str:
+        return self.output.mode
+
+    @property
+    def bind(self) -> str:
+        return self.output.bind
+
+    @property
+    def path(self) -> str | None:
+        return self.output.path
+
+    @property
+    def url(self) -> str:
+        return self.output.url
+
+    @property
+    def grpc_url(self) -> str:
+        return self.output.grpc_url
+
+    @property
+    def recording_id(self) -> str:
+        return self.output.recording_id
+
+    @property
+    def _web_proc(self) -> subprocess.Popen | None:
+        return self.output._web_proc
+
+    @property
+    def _viewer_pid(self) -> int | None:
+        return self.output._viewer_pid
+
+    # -- setup ---------------------------------------------------------------------
+
     def set_wall_start_ns(self, ns: int) -> None:
-        """Record the run's wall-clock start (ns since the Unix epoch) as the recording's start time."""
+        """Record the run's wall-clock start (ns since the Unix epoch) as the recording's start time
+        (a fleet's: the earliest of its robots')."""
         self._check_open()
-        self.rec.send_recording_start_time_nanos(int(ns))
+        self.output.set_start_ns(ns)
 
     def _log_static(self, config_toml: str, metadata: dict[str, str]) -> None:
-        rec = self.rec
+        rec, pre = self.rec, self.prefix
         for i in range(self.n_joints):
             c = _JOINT_COLORS[i % len(_JOINT_COLORS)]
             spiky = "MinMax"  # keep spikes when many ticks share a pixel (the default averages them away)
@@ -346,26 +508,31 @@ class RerunSink:
                 "s": rr.SeriesLines(names="s", colors=[_BLUE], widths=2.2, aggregation_policy=spiky),
                 "theta": rr.SeriesLines(names="θ = ψs", colors=[_CYAN], widths=1.0, aggregation_policy=spiky),
                 "omega": rr.SeriesLines(names=["+ω", "−ω"], colors=[_ENVELOPE, _ENVELOPE], widths=[1.0, 1.0]),
-                "psi": rr.SeriesLines(names="ψ", colors=[_PURPLE], widths=1.5, aggregation_policy=spiky),
+                # a fleet robot shows all its joints' ψ in one plot: a colour and name per joint
+                "psi": rr.SeriesLines(names=f"ψ{i}" if pre else "ψ", colors=[c if pre else _PURPLE], widths=1.5,
+                                      aggregation_policy=spiky),
                 "eps": rr.SeriesLines(names="ε", colors=[_GREEN], widths=1.5, aggregation_policy=spiky),
                 "tau": rr.SeriesLines(names=f"τ{i}", colors=[c], widths=1.2, aggregation_policy=spiky),
                 "q": rr.SeriesLines(names="q", colors=[c], widths=1.5),
                 "q_ref": rr.SeriesLines(names="q_ref", colors=[_GREY], widths=1.0),
             }
             for name, style in styles.items():
-                rec.log(joint_path(i, name), style, static=True)
+                rec.log(joint_path(i, name, pre), style, static=True)
         for path, label, color in zip(LOOP_PATHS, ("wake-up lateness", "compute", "state age"),
                                       (_RED, _BLUE, _BROWN), strict=True):
-            rec.log(path, rr.SeriesLines(names=label, colors=[color], widths=1.0, aggregation_policy="MinMax"),
+            rec.log(pre + path, rr.SeriesLines(names=label, colors=[color], widths=1.0, aggregation_policy="MinMax"),
                     static=True)
         text = "```toml\n" + config_toml.rstrip() + "\n```\n" if config_toml.strip() else "(no config recorded)"
-        rec.log(CONFIG_PATH, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.log(pre + CONFIG_PATH, rr.TextDocument(text, media_type=rr.MediaType.MARKDOWN), static=True)
         info = {str(k): str(v) for k, v in metadata.items()}
         info["n_joints"] = str(self.n_joints)
         if self.arm is not None:
             info["arm3d"] = str(self.arm.urdf)
         elif self.arm_note:
             info["arm3d"] = f"none: {self.arm_note}"
+        if self.robot is not None:  # a fleet: one property per robot; the fleet names the recording
+            self.add_metadata(f"rtctrl_{self.robot}", info)
+            return
         self.add_metadata("rtctrl", info)
         name = " ".join(v for v in (info.get("controller", ""), info.get("source", ""), info.get("mode", "")) if v)
         if name:
@@ -427,7 +594,14 @@ class RerunSink:
                 cols.append(scalars(pm, self._offsets(count, 2)))
                 cols.extend(scalars(np.ascontiguousarray(part[name][:, i])) for name in _PLAIN)
             cols.extend(scalars(part[field] * 1e-3) for field in _LOOP_FIELDS)
+            if self.robot is not None:  # a fleet robot: max_i |s_i|/omega_i (the audit's envelope check, eq. 17)
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    cols.append(scalars(np.max(np.abs(part["s"]) / part["omega"], axis=1)))
             self.rec.send_record_batch(pa.RecordBatch.from_arrays(cols, schema=schema_), index=[SIM_TIME, TICK])
+            if self.robot is not None:  # the fleet overview's 1.0 line spans every robot's time
+                ends = np.array([0, count - 1])
+                self.rec.send_columns(FLEET_LIMIT_PATH, time_columns(part["t"][ends], part["tick"][ends]),
+                                      rr.Scalars.columns(scalars=np.ones(2)), strict=True)
             self.rows_written += int(count)
             if self.arm is not None:
                 self._arm_do(self.arm.write, part)
@@ -445,7 +619,7 @@ class RerunSink:
 
     def _arm_note(self, text: str, level: str) -> None:
         """A line about the 3D view on /events at the run's start (tick 0), and on stderr unless quiet."""
-        self.rec.send_columns(EVENTS_PATH, time_columns(np.zeros(1), np.zeros(1, dtype=np.int64)),
+        self.rec.send_columns(self.prefix + EVENTS_PATH, time_columns(np.zeros(1), np.zeros(1, dtype=np.int64)),
                               rr.TextLog.columns(text=[f"arm3d: {text}"], level=[level]))
         if not self._quiet:
             print(f"rt-ctrl: Rerun: {text}", file=sys.stderr, flush=True)
@@ -475,7 +649,7 @@ class RerunSink:
         t = np.array([float(e.t) for e in evs])
         tick = np.array([int(e.tick) for e in evs], dtype=np.int64)
         levels = [event_level(e) for e in evs]
-        self.rec.send_columns(EVENTS_PATH, time_columns(t, tick),
+        self.rec.send_columns(self.prefix + EVENTS_PATH, time_columns(t, tick),
                               rr.TextLog.columns(text=[event_text(e) for e in evs], level=levels), strict=True)
         self.events_written += len(evs)
         for e, level in zip(evs, levels, strict=True):
@@ -526,7 +700,7 @@ class RerunSink:
             if v is None:
                 keep.append((tk, tt, kind, j, s_ev))
                 continue
-            ready.setdefault(joint_path(j, "events/" + mark_slug(kind)), []).append((tk, tt, v))
+            ready.setdefault(joint_path(j, "events/" + mark_slug(kind), self.prefix), []).append((tk, tt, v))
         self._pending = keep
         for path, marks in ready.items():
             if path not in self._styled:
@@ -566,44 +740,34 @@ class RerunSink:
         """
         if self.mode != "web":
             return
-        self._stop_serving = False
-        deadline = None if timeout is None else time.monotonic() + float(timeout)
         try:
             self.finish()
-            while not self._stop_serving:
-                if deadline is not None and time.monotonic() >= deadline:
-                    break
-                if self._web_proc is not None and self._web_proc.poll() is not None:
-                    break
-                if alive is not None and not alive():
-                    break
-                time.sleep(0.1 if deadline is None else max(0.0, min(0.1, deadline - time.monotonic())))
         except KeyboardInterrupt:
-            pass
+            return
+        self.output.serve(timeout, alive)
 
     def stop(self) -> None:
         """End serve() (from another thread or a signal handler: it only sets a flag)."""
-        self._stop_serving = True
+        self.output.stop()
 
     def close(self) -> None:
-        """Send the pending markers, flush and disconnect (web mode: also stop the servers)."""
+        """Send the pending markers, flush and disconnect (web mode: also stop the servers); a fleet robot's
+        sink leaves the recording open."""
         if self._closed:
             return
         try:
-            self.finish()
+            if not self.output.closed:
+                self.finish()
         finally:
             self._teardown()
 
     def _teardown(self) -> None:
         self._closed = True
-        with contextlib.suppress(Exception):
-            self.rec.disconnect()  # finishes the .rrd footer / drops the gRPC client or server
-        proc, self._web_proc = self._web_proc, None
-        if proc is not None:
-            terminate(proc)
+        if self._owns:
+            self.output.close()
 
     def _check_open(self) -> None:
-        if self._closed:
+        if self._closed or self.output.closed:
             raise ValueError("RerunSink is closed")
 
     def __enter__(self) -> RerunSink:
@@ -614,12 +778,7 @@ class RerunSink:
 
     def describe(self) -> str:
         """One line saying where the recording goes."""
-        return {
-            "save": f"Rerun recording: {self.url}",
-            "connect": f"Rerun: streaming to {self.url}",
-            "spawn": f"Rerun viewer: {self.url}",
-            "web": f"Rerun web viewer: {self.url}",
-        }[self.mode]
+        return self.output.describe()
 
 
 def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | None = None,
@@ -635,7 +794,7 @@ def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | Non
 
 __all__: Sequence[str] = (
     "APPLICATION_ID", "CONFIG_PATH", "DEFAULT_URL", "DEFAULT_VIEWER_PORT", "EVENTS_PATH", "LOOP_PATHS", "MODES",
-    "PortInUseError", "RerunSink", "SIM_TIME", "TICK", "ViewerError", "blueprint", "check_display", "check_port_free",
-    "check_server", "config_t_f", "die_with_parent", "event_level", "event_text", "free_port", "joint_path",
-    "mark_slug", "rerun_executable", "sink_options", "start_viewer", "stderr_tail", "terminate",
+    "PortInUseError", "RerunOutput", "RerunSink", "SIM_TIME", "TICK", "ViewerError", "blueprint", "check_display",
+    "check_port_free", "check_server", "config_t_f", "die_with_parent", "event_level", "event_text", "free_port",
+    "joint_path", "mark_slug", "rerun_executable", "sink_options", "start_viewer", "stderr_tail", "terminate",
 )
