@@ -36,6 +36,7 @@ from collections.abc import Callable
 from typing import Any
 
 import zenoh
+from zenoh import ext
 
 from rt_link.base import BusError, CmdMsg, ControllerPort, FramePolicy, PlantPort, Port, StateMsg, read_regular_file
 from rt_link.codec import FOREIGN, KIND_STATE, MAX_JOINTS, frame_size, link_codecs
@@ -43,6 +44,7 @@ from rt_link.zenoh_config import Keys, ZenohConfig, _short  # Keys, ZenohConfig:
 
 # no rt-ctrl frame of any joint count is longer: a longer payload is foreign, and never copied
 MAX_FRAME = frame_size(KIND_STATE, MAX_JOINTS)
+HEARTBEAT_S = 0.5  # an advanced publisher's heartbeat period (s): how soon a subscriber notices a lost sample
 
 
 def open_session(cfg: ZenohConfig, role: str = "observer") -> zenoh.Session:
@@ -107,6 +109,73 @@ class BytesPublisher:
 
     def close(self) -> None:
         _undeclare(self._pub)
+
+
+class AdvancedBytesPublisher:
+    """A BytesPublisher through zenoh.ext's advanced publisher: subscribers that join late or restart get the
+    last `cache` samples (0: no cache), and they detect what they missed (publisher detection, a heartbeat).
+
+    Every put carries this session's timestamp, so that a subscriber can tell the samples put before it
+    subscribed (a late joiner's history) from the live ones. matching() asks a plain publisher declared on
+    the same key, which puts nothing (the advanced publisher has no matching status).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, cache: int = 0, priority: zenoh.Priority = zenoh.Priority.DATA,
+                 heartbeat_s: float = HEARTBEAT_S) -> None:
+        if cache < 0:
+            raise ValueError(f"cache must be >= 0 samples, got {cache}")
+        self.key = key
+        self._pub = ext.declare_advanced_publisher(
+            session, key, congestion_control=zenoh.CongestionControl.DROP, priority=priority,
+            cache=ext.CacheConfig(cache) if cache else None, publisher_detection=True,
+            sample_miss_detection=ext.MissDetectionConfig(heartbeat=heartbeat_s))
+        self._probe = session.declare_publisher(key)
+        self._stamp = session.new_timestamp
+
+    def put(self, payload: bytes | bytearray | memoryview) -> None:
+        """Publish one payload (kept in the cache)."""
+        self._pub.put(payload if isinstance(payload, (bytes, bytearray)) else bytes(payload), timestamp=self._stamp())
+
+    def matching(self) -> bool:
+        """True if a subscriber matches the key now."""
+        return _matching(self._probe)
+
+    def close(self) -> None:
+        _undeclare(self._probe)
+        _undeclare(self._pub)
+
+
+class AdvancedSubscription:
+    """zenoh.ext's advanced subscriber on one key, calling `callback(sample, before)` for each sample.
+
+    It asks every publisher it detects (late ones too) for its cache, recovers samples a heartbeat shows
+    missing while the cache still holds them, and counts the ones it could not get (`missed`, Zenoh's sample
+    miss listener). `before` is True for a sample put before this subscriber was declared (by the sample's
+    timestamp against this session's clock: a history sample; across hosts as exact as their clocks agree).
+    """
+
+    def __init__(self, session: zenoh.Session, key: str, callback: Callable[[zenoh.Sample, bool], None]) -> None:
+        self.key = key
+        self.missed = 0  # samples Zenoh reported lost for good
+        self._lock = threading.Lock()
+        joined = session.new_timestamp()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            ts = sample.timestamp
+            callback(sample, ts is not None and ts.get_time_as_ntp64() < joined.get_time_as_ntp64())
+
+        self._sub = ext.declare_advanced_subscriber(
+            session, key, on_sample, history=ext.HistoryConfig(detect_late_publishers=True),
+            recovery=ext.RecoveryConfig(heartbeat=True), subscriber_detection=True)
+        self._miss = self._sub.sample_miss_listener(self._on_miss)
+
+    def _on_miss(self, miss: Any) -> None:
+        with self._lock:
+            self.missed += int(miss.nb)
+
+    def close(self) -> None:
+        _undeclare(self._miss)
+        _undeclare(self._sub)
 
 
 def _matching(pub: zenoh.Publisher) -> bool:

@@ -5,28 +5,55 @@ as one rtctrl.Telemetry protobuf message on `rt/{robot}/telemetry`, each event r
 rtctrl.Event on `rt/{robot}/event` with the record itself in it (fields `topic` and `record`: the
 record's topic and its protobuf message, telemetry.events; `t`, `kind`, `joint`, `detail` and
 `tick` as on MCAP's /events, for readers that do not know records); the run's resolved config
-answers queries on `rt/{robot}/config`. The stream ends with an events.StreamEnd record. The
-publisher listens on its own endpoints (`telemetry.publish_listen`), since Zenoh peers do not
-forward for each other: `rt-ctrl record` dials them.
+answers queries on `rt/{robot}/config`. The stream ends with an events.StreamEnd record that says how
+many rows went out. Without a `zenoh` section the publisher listens on its own endpoints
+(`telemetry.publish_listen`), since Zenoh peers do not forward for each other: `rt-ctrl record` dials
+them; with one (a fleet: `[bus.zenoh]` in client mode with the controller's certificate) it goes through
+the routers.
+
+Both keys use zenoh.ext's advanced publisher (rt_link.zenoh_bus.AdvancedBytesPublisher): with
+`history` > 0 the last `history` rows and up to EVENT_HISTORY events stay in Zenoh's publisher cache,
+which a recorder that joins late or restarts queries; every subscriber detects what it missed (the
+publisher's heartbeat).
 """
 
 from __future__ import annotations
 
 import time
+from typing import Any
 
 import numpy as np
 
 from rt_link import zenoh_bus
+from rt_link.zenoh_config import NO_CREDENTIALS
 from telemetry import events, schema
 from telemetry.events import Event
 
+EVENT_HISTORY = 10_000  # events kept in the cache when rows are (a run has few: a late joiner gets them all)
+
 
 class ZenohTelemetrySink:
-    """Publishes telemetry rows and event records (a recorder sink: SinkSpec("zenoh", {"robot", "listen",
-    "wait_s"}))."""
+    """Publishes telemetry rows and event records (a recorder sink: SinkSpec("zenoh", {"robot", "listen", "zenoh",
+    "history", "wait_s"})).
+
+    Parameters
+    ----------
+    robot : str
+        The keys' robot name: rt/{robot}/telemetry, rt/{robot}/event, rt/{robot}/config.
+    listen : list of str, optional
+        Without `zenoh`: the endpoints this publisher listens on (default tcp/127.0.0.1:7448), plain.
+    zenoh : dict, optional
+        A `[bus.zenoh]` section (mode, listen, connect, tls_root_ca, tls_cert, tls_key, auth), opened with
+        the controller's role; `listen` is then unused.
+    history : int
+        Rows kept in the publisher's cache for late joiners (0: no cache, no events cached either).
+    wait_s : float
+        How long rows and events are held for a first subscriber (s).
+    """
 
     def __init__(self, n_joints: int, config_toml: str = "", metadata: dict[str, str] | None = None,
-                 robot: str = "arm", listen: list[str] | None = None, wait_s: float = 5.0) -> None:
+                 robot: str = "arm", listen: list[str] | None = None, wait_s: float = 5.0,
+                 zenoh: dict[str, Any] | None = None, history: int = 0) -> None:
         self.n = n_joints
         # Until a subscriber matches (or wait_s passes) rows and events are held back, so that a
         # recorder that dials in after the start still gets the run from its first row.
@@ -36,10 +63,18 @@ class ZenohTelemetrySink:
         self._held: list[np.ndarray] = []
         self._held_events: list[Event] = []
         self.keys = zenoh_bus.Keys(robot)
-        cfg = zenoh_bus.ZenohConfig(listen=list(listen or ["tcp/127.0.0.1:7448"]), robot=robot)
+        if int(history) < 0:
+            raise ValueError(f"history must be >= 0 rows, got {history}")
+        if zenoh is None:
+            cfg = zenoh_bus.ZenohConfig(listen=list(listen or ["tcp/127.0.0.1:7448"]), robot=robot)
+        else:
+            cfg = zenoh_bus.ZenohConfig.from_section(dict(zenoh), robot)
+            if cfg.auth == "auto" and not cfg.tls_cert:
+                raise ValueError(NO_CREDENTIALS)
         self.session = zenoh_bus.open_session(cfg, "controller")
-        self.tel = zenoh_bus.BytesPublisher(self.session, self.keys.telemetry)
-        self.ev = zenoh_bus.BytesPublisher(self.session, self.keys.event)
+        self.tel = zenoh_bus.AdvancedBytesPublisher(self.session, self.keys.telemetry, cache=int(history))
+        self.ev = zenoh_bus.AdvancedBytesPublisher(self.session, self.keys.event,
+                                                   cache=EVENT_HISTORY if history else 0)
         toml = config_toml
         self._queryable = self.session.declare_queryable(
             f"rt/{robot}/config", lambda q: q.reply(q.key_expr, toml.encode()))
