@@ -1,5 +1,7 @@
 """Replay an rt-ctrl MCAP log into Rerun (same entity paths, timelines and blueprint as the live sink).
 
+Several logs, one per robot, replay into one fleet recording (replay_fleet: telemetry.fleet_view).
+
 A log of a URDF robot (its `robot*` metadata) replays with the arm in 3D, the URDF looked for in
 this machine's example-robot-data when the log's path is not here (telemetry.arm3d); the summary
 says which file was used, or why there is no 3D view.
@@ -8,17 +10,24 @@ says which file was used, or why there is no 3D view.
 from __future__ import annotations
 
 import os
+import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from telemetry.fleet_view import FleetView
 from telemetry.mcap_read import LogError, RunLog, read_log
 from telemetry.rerun_sink import MODES, RerunSink
 from telemetry.viewer import ViewerError, _host, free_port, start_viewer, terminate
 
-__all__ = ["LogError", "ViewerError", "ViewerUnavailableError", "default_rrd_path", "render_png", "replay",
-           "replay_log"]
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["LogError", "ViewerError", "ViewerUnavailableError", "default_rrd_path", "fleet_names", "log_robot",
+           "render_png", "replay", "replay_fleet", "replay_log"]
 
 
 class ViewerUnavailableError(ViewerError):
@@ -76,37 +85,150 @@ def replay_log(
     **sink_options: Any,
 ) -> dict[str, Any]:
     """Send an already read RunLog to Rerun; see replay()."""
-    n = log.n_joints or (log.rows.dtype["q"].shape[0] if log.rows.dtype["q"].shape else 1)
     if mode == "save":
         rrd = default_rrd_path(log.path) if rrd is None else rrd
         sink_options["path"] = rrd
     if url is not None:
         sink_options["url"] = url
+    sink = RerunSink(_n_joints(log), log.config_toml, _metadata(log), mode=mode, bind=bind, min_batch=batch,
+                     max_chunk=batch, **sink_options)
+    try:
+        _send(log, sink, batch)
+        if mode == "web" and wait is not False:
+            if on_ready is not None:
+                on_ready(summary(log, sink))
+            _serve(sink, wait)
+    finally:
+        sink.close()
+    return summary(log, sink)
+
+
+def _n_joints(log: RunLog) -> int:
+    return log.n_joints or (log.rows.dtype["q"].shape[0] if log.rows.dtype["q"].shape else 1)
+
+
+def _metadata(log: RunLog) -> dict[str, str]:
+    """The sink's metadata of a replay: the log's, what it replays, and whether it was cut or damaged."""
     metadata = dict(log.info)
     metadata["replay_of"] = os.path.basename(log.path)
     if log.truncated:
         metadata["truncated"] = log.truncation_detail or "yes"
     if log.damaged:
         metadata["damaged"] = log.damage_detail
-    sink = RerunSink(n, log.config_toml, metadata, mode=mode, bind=bind, min_batch=batch, max_chunk=batch,
-                     **sink_options)
+    return metadata
+
+
+def _send(log: RunLog, sink: RerunSink, batch: int) -> None:
+    """Event records first (their markers wait for the rows of their tick, which come next), then the rows."""
+    sink.write_events(log.events)
+    rows = log.rows
+    for k in range(0, len(rows), batch):
+        sink.write_rows(rows[k : k + batch])
+    sink.flush()
+
+
+def _serve(server: RerunSink | FleetView, wait: bool | float | Callable[[], bool] | None) -> None:
+    if callable(wait):
+        server.serve(alive=wait)
+    else:
+        server.serve(None if wait is None or wait is True else float(wait))
+
+
+def log_robot(log: RunLog) -> str | None:
+    """The robot a log is of, from its metadata and config; None when it does not say.
+
+    In order: the `bus_robot` metadata key; `robot` in a log of `rt-ctrl record` (mode "record",
+    where it is the bus robot, not a URDF preset); the config's bus.robot when the run went over a
+    bus (metadata `bus`, or mode "run" / "sim --bus ..."). A lock-step sim has no bus robot.
+    """
+    info = log.info
+    if info.get("bus_robot"):
+        return str(info["bus_robot"])
+    mode = str(info.get("mode", ""))
+    if mode == "record" and info.get("robot"):
+        return str(info["robot"])
+    if info.get("bus") or mode == "run" or mode.startswith("sim --bus"):
+        try:
+            robot = tomllib.loads(log.config_toml).get("bus", {}).get("robot")
+        except (tomllib.TOMLDecodeError, AttributeError):
+            robot = None
+        if isinstance(robot, str) and robot:
+            return robot
+    return None
+
+
+def fleet_names(logs: Sequence[RunLog]) -> list[str]:
+    """One robot name per log: log_robot(log), else the file's stem; a name two logs share gives way to
+    their stems, and a stem already taken gets -2, -3, ..."""
+    names = [log_robot(log) or Path(log.path).stem for log in logs]
+    shared = {n for n in names if names.count(n) > 1}
+    names = [Path(log.path).stem if n in shared else n for n, log in zip(names, logs, strict=True)]
+    out: list[str] = []
+    for n in names:
+        name, k = n or "robot", 1
+        while name in out:
+            k += 1
+            name = f"{n}-{k}"
+        out.append(name)
+    return out
+
+
+def replay_fleet(
+    files: Sequence[str | os.PathLike],
+    mode: str = "save",
+    rrd: str | os.PathLike | None = None,
+    url: str | None = None,
+    *,
+    names: Sequence[str] | None = None,
+    bind: str = "127.0.0.1",
+    batch: int = 8192,
+    wait: bool | float | Callable[[], bool] | None = None,
+    on_ready: Callable[[dict[str, Any]], None] | None = None,
+    **view_options: Any,
+) -> dict[str, Any]:
+    """Replay several MCAP logs, one robot each, into ONE Rerun recording with the fleet blueprint.
+
+    Each log's robot is named by fleet_names (its metadata or config, else the file's stem)
+    unless names gives them; its entities go under /robot/{name}/... (telemetry.fleet_view).
+    mode, url, bind, wait and on_ready as replay(); "save" writes rrd (default: fleet.rrd beside
+    the first log). view_options go to FleetView (grpc_port, web_port, port, headless, ...).
+    Every log is read before anything starts: LogError (one line, naming the file) for an
+    unreadable one. Returns {"mode", "output", "recording_id", "robots": [per log: replay()'s
+    summary and "robot"], "message"}.
+    """
+    if mode not in MODES:
+        raise ValueError(f"unknown Rerun mode {mode!r} (one of {', '.join(MODES)})")
+    if not files:
+        raise ValueError("replay_fleet needs at least one log")
+    logs = [read_log(f) for f in files]
+    robots = list(names) if names is not None else fleet_names(logs)
+    if len(robots) != len(logs) or len(set(robots)) != len(robots):
+        raise ValueError(f"replay_fleet: {len(logs)} logs need {len(logs)} distinct robot names, not {robots}")
+    if mode == "save" and rrd is None:
+        rrd = Path(files[0]).with_name("fleet.rrd")
+    view = FleetView(mode, rrd, url, bind=bind, **view_options)
+    done: list[dict[str, Any]] = []
+
+    def report() -> dict[str, Any]:
+        lines = [f"{r['robot']}: {r['message']}" for r in done]
+        return {"mode": view.mode, "output": view.url, "recording_id": view.recording_id, "robots": list(done),
+                "message": "\n".join([*lines, f"{len(done)} robots -> {view.describe()}"])}
+
     try:
-        # Event records first: their markers wait for the rows of their tick, which come next.
-        sink.write_events(log.events)
-        rows = log.rows
-        for k in range(0, len(rows), batch):
-            sink.write_rows(rows[k : k + batch])
-        sink.flush()
+        for robot, log in zip(robots, logs, strict=True):
+            sink = view.sink(robot, _n_joints(log), log.config_toml, _metadata(log), min_batch=batch,
+                             max_chunk=batch)
+            _send(log, sink, batch)
+            sink.close()
+            done.append({"robot": robot, **summary(log, sink)})
+        view.flush()
         if mode == "web" and wait is not False:
             if on_ready is not None:
-                on_ready(summary(log, sink))
-            if callable(wait):
-                sink.serve(alive=wait)
-            else:
-                sink.serve(None if wait is None or wait is True else float(wait))
+                on_ready(report())
+            _serve(view, wait)
     finally:
-        sink.close()
-    return summary(log, sink)
+        view.close()
+    return report()
 
 
 def summary(log: RunLog, sink: RerunSink) -> dict[str, Any]:
