@@ -7,6 +7,9 @@ overruns from Overrun and LoopSummary, state-timeout faults from Fault.cause, bu
 BusCounters, drops from TelemetryDrop. Kinds that only older logs have ("stall", "host_stall",
 "stale_state", "watchdog", "watchdog_trip") arrive as Note records and count as before.
 The rules that decide between held and violated are VIOLATION_RULES; the rest is informational.
+A state loss (StateLoss, safety.on_state_loss = "resume") is a fault of the loop or the bus: its
+ticks are absent (not counted as missing rows), the rows after the resume are checked against the
+logged (restarted) ω, and the tracking bound waits for the restarted envelope's t_f.
 The result is JSON-safe (no NaN or inf; joints are 0-based). `telemetry.audit` adds what comes
 from the file (recovery, damage, truncation) and `telemetry.report` renders it as text.
 """
@@ -62,7 +65,7 @@ VIOLATION_RULES = {
     "envelope": "a tick with |s_i| >= omega_i (or s, omega not finite) on any joint: the paper's goal (17)",
     "xi": "a tick with |xi_i| = |theta_i|/omega_i >= 1, or a singularity (row flag or event): the transform's domain",
     "torque": "a tick with a non-finite torque command",
-    "fault": f"an event of kind {', '.join(FAULT_KINDS)}",
+    "fault": f"an event of kind {', '.join(FAULT_KINDS)}, or a state loss (state_loss, resumed or not)",
     "tracking": "max |e_i| over t >= t_f,i above omega_tf,i / lambda_i (only for joints whose t_f is inside the log)",
     "overruns": "a loop overrun (deadline missed, ticks skipped), from loop_summary or overrun events",
 }
@@ -151,7 +154,7 @@ def check_run(rows: np.ndarray, evs: Sequence[Event], config_toml: str = "", *, 
                         + ", ".join(str(i) for i, r in enumerate(env["max_ratio"]) if r is None or r >= 1.0))
     res["torque"] = _torque(rows, n, problems)
     res["shift_windows"], res["shift_windows_source"] = _shift_windows(rows, evs)
-    res["tracking"] = _tracking(rows, params, n, problems, notes)
+    res["tracking"] = _tracking(rows, params, n, problems, notes, resumes(evs))
     res["loop"] = _loop(rows, evs, info, problems, warnings)
     res["bus"] = _bus(evs, info, warnings, notes)
     res["telemetry"] = _telemetry(telemetry_meta or {}, evs, res, warnings)
@@ -164,7 +167,7 @@ def check_run(rows: np.ndarray, evs: Sequence[Event], config_toml: str = "", *, 
         problems.append(f"joint limits: {plural(len(lims), 'excursion')} beyond the URDF's position limits, first at "
                         f"t = {first['t']:.4f} s on joint {first['joint']} (q = {fmt(first['q'])} rad, limits "
                         f"[{fmt(first['lower'])}, {fmt(first['upper'])}])")
-    res["faults"] = faults = [event_dict(e) for e in evs if isinstance(e, FAULT_RECORDS)]
+    res["faults"] = faults = fault_dicts(evs)
     for f in faults:
         problems.append(f"{f['kind']} at t = {f['t']:.4f} s: {f['detail']}" if f["detail"]
                         else f"{f['kind']} at t = {f['t']:.4f} s")
@@ -208,6 +211,29 @@ def plural(k: int, what: str) -> str:
 def fmt(v: Any, spec: str = "{:.5g}") -> str:
     """A number for a message; "n/a" for None, NaN or inf."""
     return "n/a" if v is None or (isinstance(v, float) and not math.isfinite(v)) else spec.format(v)
+
+
+def fault_dicts(evs: Sequence[Event]) -> list[dict[str, Any]]:
+    """The run's faults in order: every FAULT_RECORDS record, and each state loss with what became of it."""
+    out: list[dict[str, Any]] = []
+    for k, e in enumerate(evs):
+        if isinstance(e, FAULT_RECORDS):
+            out.append(event_dict(e))
+        elif isinstance(e, events.StateLoss) and e.start:
+            end = next((x for x in evs[k + 1:] if isinstance(x, events.StateLoss)), None)
+            d = event_dict(e)
+            d["detail"] = (f"no new state for {fmt(e.gap_ms)} ms after state seq {e.last_seq}; the safe torque "
+                           "commanded, the law paused; "
+                           + (f"resumed at t = {end.t:.4f} s after {fmt(end.gap_ms)} ms (state seq {end.seq}; "
+                              f"{plural(end.lost_ticks, 'tick')} without the law, absent from the log; the envelope "
+                              "restarted)" if end is not None and not end.start else "not resumed"))
+            out.append(d)
+    return out
+
+
+def resumes(evs: Sequence[Event]) -> list[float]:
+    """The run times (s) at which the control resumed after a state loss (its envelope restarted there)."""
+    return [float(e.t) for e in evs if isinstance(e, events.StateLoss) and not e.start]
 
 
 def event_dict(e: Event) -> dict[str, Any]:
@@ -327,13 +353,16 @@ def _onset_rows(rows: np.ndarray) -> list[int]:
 
 _REASONS = {"stall": "host stalls", "late": "missed deadlines", "skipped": "skipped ticks",
             "stale": "stale states", "overrun": "overruns", "producer_stale": "a stalled controller",
-            "state_timeout": "a state timeout"}
+            "state_timeout": "a state timeout", "state_loss": "a state loss"}
 
 
 def loop_problem(e: Event) -> str | None:
-    """The loop problem an event record says (overrun, producer_stale, state_timeout, stall, stale), or None."""
+    """The loop problem an event record says (overrun, producer_stale, state_timeout, state_loss, stall, stale), or
+    None."""
     if isinstance(e, events.Overrun):
         return "overrun"
+    if isinstance(e, events.StateLoss):
+        return "state_loss"
     if isinstance(e, events.ProducerEnd):
         return "producer_stale" if e.stale else None
     if isinstance(e, events.Fault):
@@ -390,7 +419,7 @@ def _attribute(rows: np.ndarray, evs: Iterable[Event], violations: list[dict[str
             ev.update(max_state_age_us=None, stale_ticks=0, max_lateness_us=None, stall=False)
         reasons += ["skipped"] * bool(skipped)
         ev["events"] = sorted({kind for kind, _ in near})
-        reasons += [k for k in ("overrun", "producer_stale", "state_timeout") if k in said]
+        reasons += [k for k in ("overrun", "producer_stale", "state_timeout", "state_loss") if k in said]
         if "stall" in said and "stall" not in reasons:
             ev["stall"] = True
             reasons.insert(0, "stall")
@@ -504,19 +533,33 @@ def _shift_windows(rows: np.ndarray, evs: Sequence[Event]) -> tuple[list[dict[st
 
 
 def _tracking(rows: np.ndarray, params: Mapping[str, Any] | None, n: int, problems: list[str],
-              notes: list[str]) -> dict[str, Any]:
+              notes: list[str], restarts: Sequence[float] = ()) -> dict[str, Any]:
     if params is None or len(rows) == 0:
         return {"checked": False, "max_abs_e_after_tf": [None] * n, "rms_e_after_tf": [None] * n,
                 "bound": [None] * n, "t_f": [None] * n, "within_bound": [None] * n}
     tfs = params["t_f"]
     trk = metrics.tracking(rows, tfs)
+    t = rows["t"]
+    covered = [bool((t >= tfs[i]).any()) for i in range(n)]  # rows the bound applies to
+    if restarts:  # the envelope restarted at each resume: joint i's bound holds again t_f,i after it
+        for i in range(n):
+            keep = np.ones(len(rows), bool)
+            for r in restarts:
+                keep &= ~((t >= r) & (t < r + tfs[i]))
+            covered[i] = bool((keep & (t >= tfs[i])).any())
+            one = metrics.tracking(rows[keep], tfs)
+            trk["max_abs_e_after_tf"][i], trk["rms_e_after_tf"][i] = (one["max_abs_e_after_tf"][i],
+                                                                        one["rms_e_after_tf"][i])
+        notes.append(f"tracking after t_f: not checked within t_f of the {plural(len(restarts), 'resume')} after a "
+                     "state loss (the envelope restarted there)")
     bound = [w / lam for w, lam in zip(params["omega_tf"], params["lambda"])]
     within: list[bool | None] = []
     for i in range(n):
         mx = trk["max_abs_e_after_tf"][i]
-        if not math.isfinite(mx) and not (rows["t"] >= tfs[i]).any():
+        if not math.isfinite(mx) and not covered[i]:
             within.append(None)
-            notes.append(f"joint {i}: the log ends before t_f = {tfs[i]:g} s: tracking not checked")
+            notes.append(f"joint {i}: the log ends before t_f = {tfs[i]:g} s"
+                         + (" (after the last resume)" if restarts else "") + ": tracking not checked")
         elif math.isfinite(mx) and mx <= bound[i] * (1 + 1e-9):
             within.append(True)
         else:
@@ -632,7 +675,8 @@ def _telemetry(meta: Mapping[str, str], evs: Sequence[Event], res: Mapping[str, 
     if out["dropped_rows"] or out["dropped_events"]:
         warnings.append(f"telemetry: {out['dropped_rows'] or 0} row(s) and {out['dropped_events'] or 0} event(s) "
                         "dropped by a full ring; the checks cover the recorded ticks only")
-    unexplained = res["tick_gaps"] - (out["dropped_rows"] or 0) - (res["loop"]["skipped"] or 0)
+    lost = sum(e.lost_ticks for e in evs if isinstance(e, events.StateLoss) and not e.start)  # a resumed loss's
+    unexplained = res["tick_gaps"] - (out["dropped_rows"] or 0) - (res["loop"]["skipped"] or 0) - lost
     if res["tick_gaps"] and unexplained > 0:
         warnings.append(f"telemetry: {res['tick_gaps']} tick number(s) missing between the first and last row")
     if out["end"] and out["end"] not in ("closed", ""):
