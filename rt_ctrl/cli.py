@@ -978,7 +978,10 @@ def cmd_router(a: argparse.Namespace) -> int:
         raise ConfigError(f"router: {exc}") from None
     for note in security_notes(cfg, "zenoh"):
         print(note, file=sys.stderr)
-    router = zenoh_bus.open_router(listen, list(base.connect), base=base)
+    import dataclasses
+
+    # the router's session: its listen endpoints, the routers it dials, its credentials and the fleet's ACL
+    router = zenoh_bus.open_session(dataclasses.replace(base, mode="router", listen=list(listen)), "router")
     kind = "authenticated (TLS, access control)" if base.authenticated else "plain"
     print(f"rt-ctrl router: {kind} Zenoh router listening on {', '.join(listen)} (Ctrl-C to stop)", file=sys.stderr)
 

@@ -307,7 +307,8 @@ def plan(fleet: Fleet, certs: Path, run_ids: dict[str, int], out_dir: Path | Non
             if role == "plant":
                 args = ["plant", "--mode", "paced", *_source_args(r, role), *_sets(keys)]
             else:
-                keys += [f"telemetry.publish={_tv(True)}", f"telemetry.publish_connect={_tv([router])}"]
+                if fleet.record:  # the recorder process of the controller publishes through the router
+                    keys += [f"telemetry.publish={_tv(True)}", f"telemetry.publish_connect={_tv([router])}"]
                 args = ["ctrl", *_source_args(r, role), *_sets(keys), "--out", str(out / f"{r.name}.mcap"), "--force"]
             procs.append(Proc(role, r.name, host, args))
     order = {h.name: i for i, h in enumerate(fleet.hosts)}
@@ -344,7 +345,7 @@ def make_certs(fleet: Fleet, directory: Path) -> Path:
     and the observer's (a multi-host fleet makes its own with `rt-ctrl certs DIR --fleet FILE`)."""
     from rt_link.zenoh_security import make_credentials
 
-    make_credentials(directory, roles=("observer", "router"), days=CERT_DAYS,
+    make_credentials(directory, days=CERT_DAYS,
                      hosts=sorted({h.address for h in fleet.hosts}), robots=[r.name for r in fleet.robots])
     return directory
 
@@ -569,6 +570,7 @@ def summarize(fleet: Fleet, kids: list[Child], out_dir: Path) -> dict[str, Any]:
                 "state_age_p99_us": r["loop"]["state_age_us"]["p99"], "overruns": r["loop"]["overruns"],
                 "faults": [f.get("kind", "") + (": " + f.get("detail", "") if f.get("detail") else "")
                            for f in r["faults"]][:5],
+                "problems": [str(x) for x in r.get("problems", [])][:5],
                 "verdict_detail": r.get("verdict_detail", "")}
 
     codes = {(c.proc.role, c.proc.robot): c.exit_code for c in kids}
@@ -599,12 +601,12 @@ def format_summary(res: dict[str, Any]) -> str:
     robots = res["robots"]
     w = max([5, *(len(k) for k in robots)])
     lines = [f"rt-ctrl fleet: {len(robots)} robot(s), logs in {res['out_dir']}",
-             f"  {'robot':<{w}}  ctrl plant  verdict     ticks  recorder  max|s|/ω  age p99 µs  faults"]
+             f"  {'robot':<{w}}  ctrl plant  verdict     ticks  recorder  max|s|/ω  age p99 µs  faults, problems"]
     for name, r in robots.items():
         log, rec = r["log"] or {}, r["recorder"] or {}
         ratio, age = log.get("max_ratio"), log.get("state_age_p99_us")
         recs = "-" if not rec else ("complete" if r["recorder_complete"] else f"{rec.get('ticks', '?')} ticks")
-        faults = "; ".join(log.get("faults") or []) or "-"
+        faults = "; ".join((log.get("faults") or []) + (log.get("problems") or [])) or "-"
         lines.append(f"  {name:<{w}}  {_code(r['controller_exit']):>4} {_code(r['plant_exit']):>5}  "
                      f"{log.get('verdict', '-'):<10}  {log.get('ticks', '-'):>5}  {recs:<8}  "
                      f"{f'{ratio:.3f}' if ratio is not None else '-':>8}  "
