@@ -176,8 +176,9 @@ def fleet_blueprint(robots: Sequence[FleetRobot], window_s: float | None = None,
         raise ValueError("a fleet layout needs at least one robot")
     series = _Series(window_s)
     ratios = [robot_prefix(r.name) + "/" + ENVELOPE_RATIO for r in robots]
+    # y to 2 at first: a burst far outside would otherwise squash the 1.0 line to the floor (zoom out for it)
     overview = series("fleet: max |s_i|/ω_i per robot (≥ 1: outside the envelope, eq. 17)",
-                      [*ratios, FLEET_LIMIT_PATH])
+                      [*ratios, FLEET_LIMIT_PATH], y=(0.0, 2.0))
 
     def column(r: FleetRobot) -> rrb.Vertical:
         n, pre, title = schema._check_n(r.n_joints), robot_prefix(r.name), f"{r.name}: "
