@@ -19,20 +19,19 @@ from __future__ import annotations
 import os
 import sys
 import threading
-from collections.abc import Callable
 from typing import Any
 
 import rerun as rr
 
 from telemetry.blueprint import ENVELOPE_RATIO, FLEET_LIMIT_PATH, FleetRobot, fleet_blueprint, robot_prefix
-from telemetry.rerun_sink import _JOINT_COLORS, APPLICATION_ID, RerunOutput, RerunSink
+from telemetry.rerun_sink import _JOINT_COLORS, APPLICATION_ID, RerunOutput, RerunSink, _OnOutput
 
 __all__ = ["FleetView"]
 
 _LIMIT_COLOR = (90, 90, 90)
 
 
-class FleetView:
+class FleetView(_OnOutput):
     """One Rerun recording for many robots; `sink(robot, ...)` gives each robot its Sink.
 
     Parameters
@@ -82,18 +81,6 @@ class FleetView:
         return self.output.rec
 
     @property
-    def mode(self) -> str:
-        return self.output.mode
-
-    @property
-    def url(self) -> str:
-        return self.output.url
-
-    @property
-    def recording_id(self) -> str:
-        return self.output.recording_id
-
-    @property
     def robots(self) -> list[str]:
         """The robots that joined, in joining order."""
         return list(self._robots)
@@ -134,31 +121,14 @@ class FleetView:
             self.rec.send_blueprint(fleet_blueprint(list(self._robots.values()), self.window_s), make_active=True,
                                     make_default=True)
 
-    def describe(self) -> str:
-        """One line saying where the recording goes."""
-        return self.output.describe()
-
-    def flush(self) -> None:
-        """Send every open robot's buffered rows and pending markers, and flush the recording."""
+    def finish(self) -> None:
+        """Send every open robot's buffered rows and pending markers, and flush the recording (it stays open)."""
         for s in list(self._sinks.values()):
             if not s._closed:
                 s.finish()
         self.output.flush()
 
-    def serve(self, timeout: float | None = None, alive: Callable[[], bool] | None = None) -> None:
-        """Web mode: flush, then keep the servers up (RerunOutput.serve: until stop(), timeout, alive() False,
-        the page server exiting or Ctrl-C)."""
-        if self.mode != "web":
-            return
-        try:
-            self.flush()
-        except KeyboardInterrupt:
-            return
-        self.output.serve(timeout, alive)
-
-    def stop(self) -> None:
-        """End serve() (safe from another thread or a signal handler)."""
-        self.output.stop()
+    flush = finish
 
     def close(self) -> None:
         """Close every robot's sink and end the recording (the .rrd footer; web mode: stop the servers)."""

@@ -180,29 +180,14 @@ class RerunOutput:
     when the viewer or a server cannot start, PortInUseError when a port asked for is
     taken. A RerunSink opens its own; a telemetry.fleet_view.FleetView opens one for all
     its robots' sinks. earliest_start: set_start_ns keeps the earliest start (a fleet)
-    instead of the last one.
+    instead of the last one. viewer: port, grpc_port, web_port, memory_limit,
+    server_memory_limit, open_browser, headless (as RerunSink's).
     """
 
-    def __init__(
-        self,
-        mode: str = "save",
-        path: str | os.PathLike | None = None,
-        url: str | None = None,
-        bind: str = "127.0.0.1",
-        recording_id: str | None = None,
-        application_id: str = APPLICATION_ID,
-        *,
-        port: int | None = None,
-        grpc_port: int | None = None,
-        web_port: int | None = None,
-        memory_limit: str = "75%",
-        server_memory_limit: str = "1GiB",
-        open_browser: bool = False,
-        headless: bool = False,
-        require_server: bool = True,
-        flush_timeout_s: float = 10.0,
-        earliest_start: bool = False,
-    ) -> None:
+    def __init__(self, mode: str = "save", path: str | os.PathLike | None = None, url: str | None = None,
+                 bind: str = "127.0.0.1", recording_id: str | None = None, application_id: str = APPLICATION_ID, *,
+                 require_server: bool = True, flush_timeout_s: float = 10.0, earliest_start: bool = False,
+                 **viewer: Any) -> None:
         if mode not in MODES:
             raise ValueError(f"unknown Rerun mode {mode!r} (one of {', '.join(MODES)})")
         if mode == "save" and path is None:
@@ -227,13 +212,15 @@ class RerunOutput:
         self.rec.set_log_tick_enabled(False)
         self.rec.set_log_time_enabled(False)
         try:
-            self._open(url, port, grpc_port, web_port, memory_limit, server_memory_limit, open_browser, headless)
+            self._open(url, **viewer)
         except BaseException:
             self.close()
             raise
 
-    def _open(self, url: str | None, port: int | None, grpc_port: int | None, web_port: int | None,
-              memory_limit: str, server_memory_limit: str, open_browser: bool, headless: bool) -> None:
+    def _open(self, url: str | None, port: int | None = None, grpc_port: int | None = None,
+              web_port: int | None = None, memory_limit: str = "75%", server_memory_limit: str = "1GiB",
+              open_browser: bool = False, headless: bool = False) -> None:
+        """Set the recording's sinks for the mode: the file, the viewer started or found, the servers."""
         rec = self.rec
         host = _host(self.bind)
         if self.mode == "save":
@@ -338,11 +325,50 @@ class RerunOutput:
         }[self.mode]
 
 
+class _OnOutput:
+    """What writes into a RerunOutput (a sink, a fleet view): where its recording goes is the output's."""
+
+    output: RerunOutput
+    mode = property(lambda self: self.output.mode, doc="save, spawn, connect or web")
+    bind = property(lambda self: self.output.bind, doc="where servers and viewers listen")
+    path = property(lambda self: self.output.path, doc="the .rrd file (save mode)")
+    url = property(lambda self: self.output.url, doc="where to look: the .rrd path, the gRPC URL or the page")
+    grpc_url = property(lambda self: self.output.grpc_url, doc="the gRPC URL (live modes)")
+    recording_id = property(lambda self: self.output.recording_id, doc="the recording's id")
+
+    def describe(self) -> str:
+        """One line saying where the recording goes."""
+        return self.output.describe()
+
+    def finish(self) -> None:
+        """Send everything and flush, leaving the recording open."""
+        raise NotImplementedError
+
+    def serve(self, timeout: float | None = None, alive: Callable[[], bool] | None = None) -> None:
+        """Web mode: finish(), then keep the servers up until stop(), timeout seconds (None: forever), the web
+        viewer server exiting, alive() turning False (checked a few times a second), or KeyboardInterrupt.
+
+        Installs no signal handlers: a command that should end on SIGTERM passes
+        alive=lambda: not stop.flag with its own rt_link.rt.StopFlag.
+        """
+        if self.mode != "web":
+            return
+        try:
+            self.finish()
+        except KeyboardInterrupt:
+            return
+        self.output.serve(timeout, alive)
+
+    def stop(self) -> None:
+        """End serve() (from another thread or a signal handler: it only sets a flag)."""
+        self.output.stop()
+
+
 # ---------------------------------------------------------------------------------
 # The sink
 
 
-class RerunSink:
+class RerunSink(_OnOutput):
     """Writes telemetry rows and events to Rerun: a .rrd file, a spawned viewer, a gRPC URL or a web viewer.
 
     mode "save" writes path (.rrd); "spawn" starts a native viewer listening on bind:port
@@ -458,30 +484,6 @@ class RerunSink:
             print(f"rt-ctrl: {self.describe()}", file=sys.stderr, flush=True)
 
     # -- where it goes (the output's) ----------------------------------------------
-
-    @property
-    def mode(self) -> str:
-        return self.output.mode
-
-    @property
-    def bind(self) -> str:
-        return self.output.bind
-
-    @property
-    def path(self) -> str | None:
-        return self.output.path
-
-    @property
-    def url(self) -> str:
-        return self.output.url
-
-    @property
-    def grpc_url(self) -> str:
-        return self.output.grpc_url
-
-    @property
-    def recording_id(self) -> str:
-        return self.output.recording_id
 
     @property
     def _web_proc(self) -> subprocess.Popen | None:
@@ -731,25 +733,6 @@ class RerunSink:
             self._resolve_marks(final=True)
         self.rec.flush(timeout_sec=self.flush_timeout_s)
 
-    def serve(self, timeout: float | None = None, alive: Callable[[], bool] | None = None) -> None:
-        """Web mode: keep the servers up until stop(), timeout seconds (None: forever), the web viewer
-        server exiting, alive() turning False (checked a few times a second), or KeyboardInterrupt.
-
-        Installs no signal handlers: a command that should end on SIGTERM passes
-        alive=lambda: not stop.flag with its own rt_link.rt.StopFlag.
-        """
-        if self.mode != "web":
-            return
-        try:
-            self.finish()
-        except KeyboardInterrupt:
-            return
-        self.output.serve(timeout, alive)
-
-    def stop(self) -> None:
-        """End serve() (from another thread or a signal handler: it only sets a flag)."""
-        self.output.stop()
-
     def close(self) -> None:
         """Send the pending markers, flush and disconnect (web mode: also stop the servers); a fleet robot's
         sink leaves the recording open."""
@@ -775,11 +758,6 @@ class RerunSink:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-    def describe(self) -> str:
-        """One line saying where the recording goes."""
-        return self.output.describe()
-
 
 def sink_options(mode: str, rrd: str | os.PathLike | None = None, url: str | None = None,
                  **extra: Any) -> dict[str, Any]:

@@ -16,7 +16,7 @@ import pytest
 
 rr = pytest.importorskip("rerun")
 from rerun.chunk import RrdReader  # noqa: E402
-from test_rerun import png_stats, read_rrd, rerun_home, viewer_or_skip  # noqa: E402, F401
+from test_rerun import png_stats, read_rrd, rerun_home  # noqa: E402, F401
 
 from telemetry import events, schema  # noqa: E402
 from telemetry.arm3d import example_robot_data_dirs  # noqa: E402
@@ -227,16 +227,13 @@ def test_two_urdf_robots_keep_their_own_arm_and_frames(tmp_path: Path) -> None:
 
 
 def test_fleet_recording_renders_headless(fleet_rrd: tuple[Path, dict], tmp_path: Path) -> None:
-    rrd, _ = fleet_rrd
+    """`rerun FILE --headless --screenshot-to` (on loopback, a window size given) makes a picture that is not blank."""
     png = tmp_path / "fleet.png"
-    try:
-        exe = rerun_executable()
-    except Exception as exc:
-        viewer_or_skip(exc)
-    res = subprocess.run([exe, str(rrd), "--headless", "--bind", "127.0.0.1", "--port", "0",
-                          "--window-size", "1600x1000", "--screenshot-to", str(png)],
-                         capture_output=True, text=True, timeout=120)
-    if res.returncode != 0 and ("No graphics adapter" in res.stderr or "Vulkan" in res.stderr and not png.exists()):
+    args = ["--headless", "--bind", "127.0.0.1", "--port", "0", "--window-size", "1600x1000", "--screenshot-to"]
+    res = subprocess.run([rerun_executable(), str(fleet_rrd[0]), *args, str(png)], capture_output=True, text=True,
+                         timeout=120)
+    no_adapter = "No graphics adapter" in res.stderr or ("Vulkan" in res.stderr and not png.exists())
+    if res.returncode and no_adapter:
         pytest.skip(f"the headless Rerun viewer cannot start here: {res.stderr.strip().splitlines()[-1]}")
     assert res.returncode == 0, res.stderr[-2000:]
     std, colours = png_stats(png)
