@@ -20,13 +20,17 @@ from test_faults import pause, runs, start  # noqa: F401 (runs: the fixture that
 from plant_emulator.node import ORPHANED, STOPPED, PlantReport, run_paced
 from rt_ctrl.config import load_config
 from rt_ctrl.envelope import omega, omega0_auto
+from rt_ctrl.law import Mem, Param
 from rt_ctrl.node import CtrlReport, run_realtime
+from rt_ctrl.reference import reference_accel
 from rt_ctrl.run import build
+from rt_ctrl.tick import Tick
 from rt_link.base import CTRL_FAULT, CTRL_STOPPING, PLANT_WATCHDOG, CmdMsg, FramePolicy, StateMsg
 from rt_link.inproc import InprocControllerPort, InprocPlantPort, inproc_pair
 from rt_link.rt import RateClock, StopFlag
 from telemetry import checks, events
 from telemetry.audit import audit
+from telemetry.mcap_read import read_log
 from telemetry.ring import ShmRing
 
 N = 2
@@ -258,11 +262,11 @@ def test_a_plant_stopped_for_half_a_second_over_zenoh_the_run_resumes(tmp_path: 
     r.assert_nothing_left()
     assert "exit: duration reached" in r.output and "rt-ctrl: fault" not in r.output, r.output
     assert code == 1, r.output  # the audit's verdict: the run lost its states
-    rep = audit(r.out)
+    lost = [e for e in read_log(r.out).events if isinstance(e, events.StateLoss)]
+    assert [e.start for e in lost] == [True, False] and lost[1].lost_ticks > 0, lost
+    rep = audit(r.out)  # (what the loaded host's stalls did to the envelope is the in-process tests' to check)
     assert [f["kind"] for f in rep["faults"]] == ["state_loss"], rep["faults"]
-    assert rep["envelope"]["control_violations"] == 0, rep["envelope"]
-    kinds = [e["kind"] for e in rep["faults"]]
-    assert "resumed" in rep["faults"][0]["detail"], kinds
+    assert "resumed at t = " in rep["faults"][0]["detail"], rep["faults"]
 
 
 @pytest.mark.parametrize("start_", [True, False])
@@ -271,3 +275,26 @@ def test_the_record_and_its_text(start_: bool) -> None:
     assert ev.kind == ("state_loss" if start_ else "state_loss_end")
     assert events.from_text(ev.t, ev.tick, ev.kind, -1, ev.detail) == ev
     assert events.decode(events.topic(ev), events.encode(ev)) == ev
+
+
+def test_restart_moves_the_laws_time_not_the_references() -> None:
+    """Tick.restart: the law runs at t − t_origin with ω0 from the state's s; ctc's q̈_d and nfppc's open window stay
+    on the run's time."""
+    run = build(load_config("paper-case1", ["controller.kind=\"ctc\""], duration=1.0))
+    tick = Tick(run, ring=None)
+    c = tick.ctrl
+    before = np.zeros(N)
+    reference_accel(0.7, c.R, before)
+    c.S[Mem.T1] = [0.3, -np.inf]  # a window open on joint 0 since t = 0.3 s, none on joint 1
+    q, dq = np.array([0.1, -0.2]), np.array([0.5, 0.0])
+    tick.restart(0.5, q, dq)
+    assert tick.t_origin == 0.5 and c.S[Mem.T1][0] == pytest.approx(-0.2) and c.S[Mem.T1][1] == -np.inf
+    after = np.zeros(N)
+    reference_accel(0.7 - tick.t_origin, c.R, after)
+    np.testing.assert_allclose(after, before, rtol=0, atol=1e-12)
+    q_d, dq_d = run.ref.at(0.5)
+    s = dq - dq_d + 20.0 * (q - q_d)  # (16), Λ = 20
+    np.testing.assert_allclose(c.P[Param.OMEGA0], 2 * np.abs(s) + 0.03, rtol=1e-12)
+    tick.law(0.5, q, dq)  # the law's time is 0 here: ω = ω0 and |ξ| = |s|/ω0 < ½
+    np.testing.assert_allclose(c.omega, c.P[Param.OMEGA0], rtol=1e-15)
+    assert (np.abs(c.xi) < 0.5).all()
