@@ -308,17 +308,20 @@ def _fleet_file(name: str) -> bool:
 # --- access control ---------------------------------------------------------------------------
 
 # What zenoh.ext's advanced publisher (cache, publisher detection, heartbeat) and advanced subscriber (history,
-# late publishers, heartbeat recovery, subscriber detection) exchange on KEY/@adv/** for a telemetry or event
-# KEY, by direction. `**` does not match the verbatim chunk @adv: these need rules of their own. Measured with
-# real sessions through an authenticated router (docs/security.md, "A fleet").
-ADV_FROM_PUBLISHER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
-                      "declare_liveliness_subscriber", "query", "liveliness_query"]
-ADV_TO_PUBLISHER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
-                    "declare_liveliness_subscriber", "query", "liveliness_query"]
-ADV_FROM_SUBSCRIBER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
-                       "declare_liveliness_subscriber", "query", "liveliness_query"]
-ADV_TO_SUBSCRIBER = ["put", "declare_queryable", "reply", "liveliness_token", "declare_subscriber",
-                     "declare_liveliness_subscriber", "query", "liveliness_query"]
+# late publishers, heartbeat recovery, subscriber detection) exchange beyond put and subscribe on a telemetry or
+# event KEY: rule id -> (flow, subject, messages on KEY/@adv/**, messages on KEY itself). `**` does not match
+# the verbatim chunk @adv: these need rules of their own. Measured (eclipse-zenoh 1.10.2) through a fleet router
+# with default deny, each message kind taken away in turn (docs/security.md, "A fleet"): the publisher's cache
+# queryable, the subscriber's history query and the cache's replies (which carry KEY itself, not an @adv key)
+# are needed for a late joiner's history; the heartbeat puts and both sides' liveliness tokens are sent (a
+# router without them denies them, by its TRACE log) for miss detection and publisher/subscriber detection.
+# Nothing else was seen on these keys (liveliness subscribers and queries go unchecked as interests).
+ADV_RULES: dict[str, tuple[str, str, list[str], list[str]]] = {
+    "adv-from-publisher": ("ingress", "controller", ["put", "declare_queryable", "liveliness_token"], ["reply"]),
+    "adv-to-publisher": ("egress", "controller", ["query"], []),
+    "adv-from-subscriber": ("ingress", "observer", ["query", "liveliness_token"], []),
+    "adv-to-subscriber": ("egress", "observer", ["put"], ["reply"]),
+}
 
 
 def acl_config(robot: str, trust_router: bool = False, per_robot: bool = False) -> dict[str, Any]:
@@ -429,13 +432,16 @@ def _robot_rules(robot: str, advanced: bool = False) -> tuple[list[dict[str, Any
     }
     if advanced:  # zenoh.ext's advanced publisher (the controller's side) and subscribers (observers')
         ka = [f"{k}/@adv/**" for k in kt]
-        rules += [_rule(rid, [flow], list(messages), ka) for rid, flow, messages in (
-            ("adv-from-publisher", "ingress", ADV_FROM_PUBLISHER), ("adv-to-publisher", "egress", ADV_TO_PUBLISHER),
-            ("adv-from-subscriber", "ingress", ADV_FROM_SUBSCRIBER),
-            ("adv-to-subscriber", "egress", ADV_TO_SUBSCRIBER)) if messages]
-        ids = {r["id"] for r in rules}
-        grants["controller"] += [i for i in ("adv-from-publisher", "adv-to-publisher") if i in ids]
-        grants["observer"] += [i for i in ("adv-from-subscriber", "adv-to-subscriber") if i in ids]
+        for rid, (flow, role, on_adv, on_key) in ADV_RULES.items():
+            for ident, messages, keys in ((rid, on_adv, ka), (rid + "-key", on_key, kt)):
+                if messages:
+                    rules.append(_rule(ident, [flow], list(messages), keys))
+                    grants[role].append(ident)
+        # a router carries all of it both ways (a client's own ACL sees only its router: what it sends is egress)
+        for ident, part, keys in (("adv-router", 2, ka), ("adv-router-key", 3, kt)):
+            messages = sorted({m for entry in ADV_RULES.values() for m in entry[part]})  # type: ignore[misc]
+            if messages:
+                rules.append(_rule(ident, ["ingress", "egress"], messages, keys))
     return rules, grants
 
 
