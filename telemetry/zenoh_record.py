@@ -55,6 +55,11 @@ class TelemetrySubscriber:
         self.from_history = 0  # rows put before this subscriber was declared (the publisher's cache)
         self.ended = threading.Event()
         self.end: events.StreamEnd | None = None
+        self._config: str | None = None
+        self._got_config = threading.Event()
+        self._closed = threading.Event()
+        self._query = threading.Thread(target=self._fetch_config, name=f"config rt/{robot}", daemon=True)
+        self._query.start()
         self._subs = [zenoh_bus.AdvancedSubscription(session, self.keys.telemetry, self._on_row),
                       zenoh_bus.AdvancedSubscription(session, self.keys.event, self._on_event)]
 
@@ -82,15 +87,24 @@ class TelemetrySubscriber:
         with self._lock:
             self._events.append(ev)
 
+    def _fetch_config(self) -> None:
+        """Query the config until a publisher answers (or the subscriber closes); started with the subscriber."""
+        while not self._closed.is_set():
+            try:
+                replies = list(self.session.get(f"rt/{self.keys.robot}/config", timeout=1.0))
+            except Exception:  # noqa: BLE001 - the session closed under us
+                return
+            for reply in replies:
+                if reply.ok is not None:
+                    self._config = reply.ok.payload.to_bytes().decode()
+                    self._got_config.set()
+                    return
+            self._closed.wait(0.2)
+
     def config(self, timeout_s: float = 5.0) -> str | None:
         """The run's resolved config TOML (queried from the publisher), or None."""
-        end = time.monotonic() + timeout_s
-        while time.monotonic() < end:
-            for reply in self.session.get(f"rt/{self.keys.robot}/config", timeout=1.0):
-                if reply.ok is not None:
-                    return reply.ok.payload.to_bytes().decode()
-            time.sleep(0.2)
-        return None
+        self._got_config.wait(timeout_s)
+        return self._config
 
     def take(self) -> tuple[list[bytes], list[Event]]:
         """Everything received since the last call: row messages and event records."""
@@ -100,6 +114,8 @@ class TelemetrySubscriber:
         return msgs, evs
 
     def close(self) -> None:
+        self._closed.set()
+        self._query.join(timeout=2.0)
         for s in self._subs:
             s.close()
         if self._own:
