@@ -439,7 +439,7 @@ def _robot_rules(robot: str, advanced: bool = False) -> tuple[list[dict[str, Any
                     grants[role].append(ident)
         # a router carries all of it both ways (a client's own ACL sees only its router: what it sends is egress)
         for ident, part, keys in (("adv-router", 2, ka), ("adv-router-key", 3, kt)):
-            messages = sorted({m for entry in ADV_RULES.values() for m in entry[part]})  # type: ignore[misc]
+            messages = sorted({m for entry in ADV_RULES.values() for m in entry[part]})
             if messages:
                 rules.append(_rule(ident, ["ingress", "egress"], messages, keys))
     return rules, grants
