@@ -149,8 +149,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--wait", type=float, default=30.0, metavar="S", help="give up after S s without telemetry")
     _rerun_args(p)
     p = command("replay", "an MCAP log to Rerun, with the live run's paths and blueprint")
-    p.add_argument("file", metavar="FILE.mcap", help="an rt-ctrl MCAP log (a cut file is recovered)")
-    p.add_argument("--rrd", metavar="OUT.rrd", help="save a .rrd (the default: FILE.rrd beside the log)")
+    p.add_argument("file", metavar="FILE.mcap", nargs="+",
+                   help="an rt-ctrl MCAP log (a cut file is recovered); several: one recording, one robot each")
+    p.add_argument("--rrd", metavar="OUT.rrd", help="save a .rrd (the default: FILE.rrd beside the log, fleet.rrd "
+                                                   "for several)")
     p.add_argument("--spawn", action="store_true", help="open the Rerun viewer")
     p.add_argument("--web", action="store_true", help="serve the web viewer on loopback (until Ctrl-C)")
     p.add_argument("--connect", dest="rerun_url", metavar="URL", help="stream to a viewer's gRPC URL")
@@ -874,7 +876,8 @@ def _record_fleet(a: argparse.Namespace, robots: list[str]) -> int:
     view = _fleet_view(a, out_dir)
     try:
         res = record_fleet(_record_zenoh(a, endpoints), robots, str(out_dir) if out_dir else None, a.duration,
-                           sinks_for=view.sink if view is not None else None, wait_s=a.wait,
+                           sinks_for=(lambda r, n, t, m: [view.sink(r, n, t, m)]) if view is not None else None,
+                           wait_s=a.wait,
                            log=lambda m: print(m, file=sys.stderr, flush=True), stop=StopFlag.install())
     except (TimeoutError, ConnectionError) as exc:
         raise ConfigError(str(exc)) from None
@@ -899,16 +902,20 @@ def _fleet_view(a: argparse.Namespace, out_dir: Path | None) -> Any:
     from telemetry.fleet_view import FleetView
 
     rrd = a.rrd or (str(out_dir / "fleet.rrd") if out_dir else None)
-    return FleetView(a.rerun, rrd=rrd, url=getattr(a, "rerun_url", None))
+    opts = {k: v for k, v in (("grpc_port", a.grpc_port), ("web_port", a.web_port)) if v is not None}
+    return FleetView(a.rerun, rrd=rrd, url=a.rerun_url, **opts)
 
 
 def cmd_replay(a: argparse.Namespace) -> int:
     from telemetry.mcap_read import LogError
-    from telemetry.replay import replay
+    from telemetry.replay import replay, replay_fleet
 
-    what = _special_file(a.file)
-    if what:
-        raise ConfigError(f"replay: {a.file} is {what}, not an MCAP log")
+    for f in a.file:
+        what = _special_file(f)
+        if what:
+            raise ConfigError(f"replay: {f} is {what}, not an MCAP log")
+    files: Any = a.file[0] if len(a.file) == 1 else list(a.file)
+    send = replay if len(a.file) == 1 else replay_fleet  # several logs: one recording, one robot each
     modes = [m for m, on in (("spawn", a.spawn), ("web", a.web), ("connect", a.rerun_url is not None)) if on]
     if len(modes) > 1:
         raise ConfigError("choose one of --spawn, --web, --connect")
@@ -930,7 +937,7 @@ def cmd_replay(a: argparse.Namespace) -> int:
         stop = StopFlag.install()
         opts["wait"] = lambda: not stop.flag
     try:
-        res = replay(a.file, mode, rrd=a.rrd, url=a.rerun_url, on_ready=ready, **opts)
+        res = send(files, mode, rrd=a.rrd, url=a.rerun_url, on_ready=ready, **opts)
     except LogError as exc:
         raise ConfigError(str(exc)) from None
     except ConnectionError as exc:

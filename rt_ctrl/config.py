@@ -29,6 +29,7 @@ PRESET_HELP = {
     "paper-case1": "Section 4 case 1: circle, paper d(t), q(0) = (0.4, 0.4), omega0 = auto",
     "paper-case2": "case 1 plus a sudden half-sine burst at t = 12 s (the paper gives none; ours)",
     "paper-case1-literal": "case 1 exactly as printed (omega0 = 1): refused, s(0) is outside the envelope",
+    "fleet-250": "case 1 at 250 Hz for a fleet: the recommended law's omega_tf and k scaled x4 for dt = 4 ms",
     "panda": "Franka Panda (URDF, 7 joints): sinusoids about home, gravity on (needs the robots extra)",
     "ur5": "Universal Robots UR5 (URDF, 6 joints): sinusoids about home, gravity on (needs the robots extra)",
 }
@@ -103,7 +104,7 @@ DEFAULTS: dict[str, Any] = {
     "safety": {"state_timeout_ms": 100.0, "command_timeout_ms": 100.0, "torque_limit": [], "safe_torque": [0.0],
                "on_singular": "zero", "latch": True, "divergence_ratio": 10.0, "divergence_ms": 50.0,
                "saturation_ms": 500.0, "max_abs_q": 1000.0, "max_abs_dq": 10000.0, "max_abs_tau": 1.0e6,
-               "orphan_hold_s": 2.0, "on_state_loss": "stop", "resume_within_s": 2.0},
+               "orphan_hold_s": 3.0, "on_state_loss": "stop", "resume_within_s": 2.0},
     "controller": {"kind": "recommended", "k": 2.0, "lambda": 20.0, "omega0": 1.0, "omega_tf": 0.03,
                    "t_f": 2.0, "tau": 0.2, "t_s": 2.0, "gain_max": "auto", "alpha": 0.197, "gain_margin": 0.7,
                    "margin": 0.1, "design_delay": "auto",
@@ -561,6 +562,14 @@ def _check_bounds(raw: dict[str, Any], n: int) -> None:
         raise _bad("telemetry.history_s", raw["telemetry"]["history_s"], f"at most {MAX_HISTORY_S:g} s")
     if not float(s["resume_within_s"]) <= MAX_ORPHAN_HOLD_S:
         raise _bad("safety.resume_within_s", s["resume_within_s"], f"at most {MAX_ORPHAN_HOLD_S:g} s")
+    if s["on_state_loss"] == "resume":  # the plant must outwait the controller, or it is gone when states return
+        lag_s = max(0.0, float(s["state_timeout_ms"]) - float(s["command_timeout_ms"])) / 1e3
+        wait = float(s["resume_within_s"]) + lag_s
+        if not float(s["orphan_hold_s"]) > wait:
+            raise ConfigError(f"config: safety.on_state_loss = \"resume\" needs safety.orphan_hold_s "
+                              f"({s['orphan_hold_s']:g} s) above the controller's wait, resume_within_s + "
+                              f"(state_timeout_ms - command_timeout_ms) = {wait:g} s, or the plant has left when "
+                              "the states come back")
     c = raw["controller"]
     if c["design_delay"] != "auto" and not float(c["design_delay"]) <= 20.0:
         raise ConfigError(f"config: controller.design_delay must be in [0, 20] periods, got {c['design_delay']}")

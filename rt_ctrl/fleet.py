@@ -561,7 +561,7 @@ def summarize(fleet: Fleet, kids: list[Child], out_dir: Path) -> dict[str, Any]:
             r = audit(path)
         except (LogError, AuditError) as exc:
             return {"verdict": "unreadable", "exit_code": 2, "error": str(exc)}
-        ratio = max((x for x in r["envelope"]["max_ratio"] if x is not None), default=None)
+        ratio = max((x for x in r["envelope"]["max_ratio_s"] if x is not None), default=None)
         return {"verdict": r["verdict"], "exit_code": r["exit_code"], "ticks": r["ticks"],
                 "tick_gaps": r.get("tick_gaps"), "max_ratio": ratio,
                 "control_violations": r["envelope"]["control_violations"],

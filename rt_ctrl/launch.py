@@ -803,9 +803,10 @@ def _merge_plant_faults(rep: Any, faults: list[str], into: list[str]) -> None:
 
 
 def run_metadata(cfg: Config, mode: str, **extra: str) -> dict[str, str]:
-    """The `rtctrl` metadata of a run's log and sinks: controller, source, mode, the robot (a URDF arm's name,
-    URDF path and joint names, for the 3D view) and `extra`."""
-    return {"controller": cfg.controller.kind, "source": cfg.source, "mode": mode, **extra, **robot_metadata(cfg)}
+    """The `rtctrl` metadata of a run's log and sinks: controller, source, mode, bus_robot (the keys' robot
+    name), the robot (a URDF arm's name, URDF path and joint names, for the 3D view) and `extra`."""
+    return {"controller": cfg.controller.kind, "source": cfg.source, "mode": mode,
+            "bus_robot": str(cfg.section("bus")["robot"]), **extra, **robot_metadata(cfg)}
 
 
 def open_sinks(specs: Sequence[SinkSpec], n: int, config_toml: str, metadata: dict[str, str],
@@ -909,11 +910,18 @@ def lockstep_over_bus(cfg: Config, bus: str, out: Path | None, progress=None, sp
 
 
 def recorder_sinks(cfg: Config, extra: Sequence[SinkSpec] = ()) -> list[SinkSpec]:
-    """The recorder's extra sinks from the config: Zenoh publishing (telemetry.publish), then `extra`."""
+    """The recorder's extra sinks from the config: Zenoh publishing (telemetry.publish: listening on
+    publish_listen, or dialling the routers of publish_connect), then `extra`."""
     specs: list[SinkSpec] = []
     t = cfg.section("telemetry")
     if t["publish"]:
-        specs.append(SinkSpec("zenoh", {"robot": cfg.section("bus")["robot"], "listen": list(t["publish_listen"])}))
+        robot = cfg.section("bus")["robot"]
+        history = int(round(float(t["history_s"]) * cfg.rate_hz))  # rows in Zenoh's publisher cache (late joiners)
+        if t["publish_connect"]:  # through routers, in client mode, with this node's own credentials
+            z = {**cfg.section("bus.zenoh"), "mode": "client", "listen": [], "connect": list(t["publish_connect"])}
+            specs.append(SinkSpec("zenoh", {"robot": robot, "history": history, "zenoh": z}))
+        else:
+            specs.append(SinkSpec("zenoh", {"robot": robot, "listen": list(t["publish_listen"]), "history": history}))
     return specs + list(extra)
 
 

@@ -181,8 +181,8 @@ def _short(log: RunLog, span: float, dt: float, faults: list[dict[str, Any]],
         why = "the file is cut"
     elif log.damaged:
         why = "damaged chunks were lost"
-    elif faults:
-        why = f"the run stopped at a {faults[0]['kind']} event"
+    elif faults:  # the last fault ended it (an earlier one, e.g. a resumed state loss, did not)
+        why = f"the run stopped at a {faults[-1]['kind']} event"
     else:
         why = "the run ended early or its recorder stopped"
     warnings.append(f"log shorter than the run: its rows span {span:.3f} s of run.duration = {want:g} s, "
@@ -420,7 +420,7 @@ def format_fleet(reps: dict[str, dict[str, Any]]) -> str:
         if r["verdict"] == "unreadable":
             lines.append(f"  {name:<{w}}  unreadable  {r.get('error', '')}")
             continue
-        ratio = max((x for x in r["envelope"]["max_ratio"] if x is not None), default=None)
+        ratio = max((x for x in r["envelope"]["max_ratio_s"] if x is not None), default=None)
         age = r["loop"]["state_age_us"]["p99"]
         lines.append(f"  {name:<{w}}  {r['verdict']:<10}  {r['ticks']:>6}  {_g(ratio) if ratio is not None else '-':>9}"
                      f"  {_g(age) if age is not None else '-':>10}  {len(r['faults']):>6}  {r['file']}")
