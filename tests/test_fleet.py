@@ -4,6 +4,7 @@ run id and certificates, every node client mode behind a router; `rt-ctrl audit`
 from __future__ import annotations
 
 import json
+import os
 import shlex
 from pathlib import Path
 
@@ -143,3 +144,101 @@ def test_audit_of_several_logs_reports_per_robot(tmp_path: Path) -> None:
     assert [v["verdict"] for v in rep["robots"].values()] == ["held", "violated"]
     text = run_cli(["audit", str(data / "paper_case1_2s.mcap"), str(tmp_path / "none.mcap")], tmp_path)
     assert text.returncode == 2 and "unreadable" in text.stdout and "held" in text.stdout
+
+
+def _fleet_processes(marker: str) -> list[str]:
+    """Processes whose command line names this test's directory (none may outlive the fleet)."""
+    out = []
+    for d in Path("/proc").iterdir():
+        if d.name.isdigit():
+            try:
+                cmd = (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            except OSError:
+                continue
+            if marker in cmd:
+                out.append(cmd)
+    return out
+
+
+def _log_meta(path: Path) -> dict[str, str]:
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == "rtctrl":
+                return dict(m.metadata)
+    return {}
+
+
+def test_local_fleet_end_to_end(tmp_path: Path) -> None:
+    """Two arms on this host through one authenticated router, one recorder: each robot its own keys, run id and
+    log; the recorder's copy of each is complete; nothing is left running."""
+    out = tmp_path / "out"
+    r = run_cli(["fleet", str(LOCAL), "--duration", "2", "--out-dir", out, "--quiet"], tmp_path, timeout=180)
+    assert r.returncode in (0, 1), r.stderr  # 1: this VM's loop overruns count against a run (docs/realtime.md)
+    res = json.loads((out / "fleet.json").read_text())
+    assert set(res["robots"]) == {"left", "right"}
+    assert res["services"] == {"router": 0, "recorder": 0}
+    ids = set()
+    for name, x in res["robots"].items():
+        assert x["plant_exit"] == 0 and x["controller_exit"] in (0, 1)  # the plant was stopped by its controller
+        assert x["log"]["ticks"] > 1500 and x["recorder_complete"] is True, x
+        assert x["log"]["control_violations"] == 0 or x["log"]["loop_violations"] > 0
+        meta = _log_meta(out / f"{name}.mcap")
+        assert meta["bus_robot"] == name and meta["mode"] == "run"
+        ids.add(meta["run_id"])
+        rec = _log_meta(out / "recorder" / f"{name}.mcap")
+        assert rec.get("bus_robot", rec.get("robot")) == name
+    assert len(ids) == 2  # a frame of one robot is refused by the other's checks
+    assert "left" in r.stdout and "right" in r.stdout
+    audit = run_cli(["audit", out / "recorder", "--json"], tmp_path)
+    assert set(json.loads(audit.stdout)["robots"]) == {"left", "right"}
+    assert not _fleet_processes(str(out)), "a process outlived the fleet"
+
+
+def test_killing_one_controller_stops_only_its_robot(tmp_path: Path) -> None:
+    """SIGKILL of robot left's controller: its plant holds the safe torque, then leaves (orphaned); right goes on
+    to its duration and its log has every tick."""
+    import signal
+    import subprocess
+    import time
+
+    from _procs import rt_ctrl
+
+    out = tmp_path / "out"
+    fleet = write(tmp_path, LOCAL.read_text().replace("record = true", "record = false"))
+    p = subprocess.Popen([rt_ctrl(), "fleet", str(fleet), "--duration", "6", "--out-dir", str(out), "--quiet"],
+                         cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    victim = None
+    logs = [out / "logs" / f"{r}-controller.log" for r in ("left", "right")]
+    for _ in range(600):  # each controller says its real-time setup just before its loop starts
+        victim = next((c for c in _fleet_processes(str(out / "left.mcap")) if " ctrl " in c), None)
+        if victim and all(f.exists() and "controller rt setup" in f.read_text() for f in logs):
+            break
+        time.sleep(0.1)
+    time.sleep(1.5)
+    pids = [int(d.name) for d in Path("/proc").iterdir() if d.name.isdigit() and _cmd(d) == victim]
+    assert pids, "left's controller was not found"
+    for pid in pids:
+        os.kill(pid, signal.SIGKILL)
+    stdout, stderr = p.communicate(timeout=120)
+    res = json.loads((out / "fleet.json").read_text())
+    left, right = res["robots"]["left"], res["robots"]["right"]
+    assert left["controller_exit"] == -signal.SIGKILL and left["plant_exit"] == 1  # the plant was orphaned
+    assert right["plant_exit"] == 0 and right["log"]["ticks"] + _skipped(out / "right.mcap") >= 5999
+    plant_log = (out / "logs" / "left-plant.log").read_text()
+    assert "controller gone" in plant_log and "watchdog" in plant_log
+    assert p.returncode == 1 and not _fleet_processes(str(out))
+
+
+def _cmd(d: Path) -> str:
+    try:
+        return (d / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+    except OSError:
+        return ""
+
+
+def _skipped(path: Path) -> int:
+    from telemetry.audit import audit
+
+    return int(audit(path)["loop"]["skipped"] or 0)
