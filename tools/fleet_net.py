@@ -12,7 +12,7 @@ every robot's `set`; then `rt-ctrl certs DIR --fleet COPY` makes the certificate
 `rt-ctrl fleet COPY --host NAME --quiet --out-dir OUT/NAME` inside its namespace, all at once. Every host
 derives the same run ids from the copy's bytes, as hosts of a real fleet do from one file.
 
-Faults (`--at` is seconds after the victim's controllers started their loops, "rt setup" in their logs):
+Faults (`--at` is seconds of the victim host's controllers' own time: after the latest t = 0 of their logs):
 `--kill-router HOST` SIGKILLs the host's router and, `--for` s later, starts it again with the exact command of
 the fleet's plan (rt_ctrl.fleet.plan); `--kill-controller ROBOT` SIGKILLs that robot's controller.
 
@@ -45,7 +45,7 @@ import _hostnet
 from _hostnet import DEFAULT_SUBNET, NetnsUnavailableError
 
 from rt_ctrl import fleet as fl
-from rt_ctrl.config import PRESET_HELP, ConfigError, tomllib
+from rt_ctrl.config import ConfigError, tomllib
 
 REPO = Path(__file__).resolve().parents[1]
 ROUTER_PORT = 7450
@@ -83,12 +83,6 @@ def dump_fleet(data: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def shipped_preset(name: str) -> Path | None:
-    """A preset file shipped in rt_ctrl/presets that the config loader does not list (fleet-250 today), else None."""
-    p = REPO / "rt_ctrl" / "presets" / f"{name}.toml"
-    return p if name not in PRESET_HELP and p.is_file() else None
-
-
 def fleet_copy(data: dict[str, Any], base: Path, work: Path, sets: list[str], record: bool | None) -> Path:
     """Write the fleet file's copy into work: certs at work/certs, configs absolute, sets appended."""
     data = json.loads(json.dumps(data))
@@ -99,9 +93,6 @@ def fleet_copy(data: dict[str, Any], base: Path, work: Path, sets: list[str], re
     for r in data.get("robot", []):
         if "config" in r:
             r["config"] = str((base / r["config"]).resolve())
-        elif (p := shipped_preset(r.get("preset", ""))) is not None:
-            del r["preset"]
-            r["config"] = str(p)
         r["set"] = [*r.get("set", []), *sets]
     path = work / "fleet.toml"
     path.write_text(dump_fleet(data), encoding="utf-8")
@@ -138,7 +129,9 @@ class Watch:
     """Per controller: when its loop started and ended (wall s, from its log); the veth byte counters."""
 
     logs: dict[str, Path]
+    mcaps: dict[str, Path]
     started: dict[str, float] = field(default_factory=dict)
+    wall0: dict[str, float] = field(default_factory=dict)  # time.time() at the log's t = 0
     ended: dict[str, float] = field(default_factory=dict)
     samples: list[tuple[float, dict[str, tuple[int, int]]]] = field(default_factory=list)
 
@@ -151,6 +144,21 @@ class Watch:
                 self.started[robot] = now
             if ENDED in text or "error:" in text:
                 self.ended[robot] = now
+        for robot, p in self.mcaps.items():
+            if robot not in self.wall0 and (ns := wall_start_ns(p)) is not None:
+                self.wall0[robot] = ns / 1e9
+
+
+def wall_start_ns(path: Path) -> int | None:
+    """The `clock` metadata of a log being written (wall time of its t = 0), once it is in the file."""
+    with contextlib.suppress(OSError):
+        data = path.read_bytes()
+        k = data.find(b"wall_start_ns")
+        if k >= 0:
+            m = re.match(rb"\d+", data[k + len(b"wall_start_ns") + 4:])
+            if m:
+                return int(m.group())
+    return None
 
 
 def veth_bytes(net: _hostnet.Hosts, host: str) -> tuple[int, int]:
@@ -199,8 +207,11 @@ def plant_log(path: Path) -> dict[str, Any]:
     return out
 
 
-def log_report(path: Path, cut_ns: int | None) -> dict[str, Any] | None:
-    """The audit of one log, its StateLoss and fault records, the cut in its own time."""
+def log_report(path: Path, cut_ns: int | None, window_s: float = 2.0) -> dict[str, Any] | None:
+    """The audit of one log, its StateLoss and fault records, the cut in its own time, its tick gaps (t, ticks
+    missing) and the ticks missing within window_s after the cut (a state loss's own ticks are absent too)."""
+    import numpy as np
+
     from telemetry import events
     from telemetry.audit import AuditError, audit
     from telemetry.mcap_read import LogError, read_log
@@ -222,7 +233,13 @@ def log_report(path: Path, cut_ns: int | None) -> dict[str, Any] | None:
     wall0 = log.wall_start_ns
     cut_t = (cut_ns - wall0) / 1e9 if cut_ns is not None and wall0 is not None else None
     ratio = max((x for x in env["max_ratio"] if x is not None), default=None)
-    return {"verdict": a["verdict"], "ticks": a["ticks"], "tick_gaps": a.get("tick_gaps"),
+    tick, t = log.rows["tick"], log.rows["t"]
+    jumps = np.nonzero(np.diff(tick) > 1)[0]
+    gaps = [(round(float(t[k]), 3), int(tick[k + 1] - tick[k] - 1)) for k in jumps]
+    near = sum(n for g, n in gaps if cut_t is not None and cut_t - 0.01 <= g <= cut_t + window_s)
+    return {"gaps": gaps[:50], "missing_after_cut": near if cut_t is not None else None,
+            "t_last": float(t[-1]) if len(t) else None,
+            "verdict": a["verdict"], "ticks": a["ticks"], "tick_gaps": a.get("tick_gaps"),
             "held": env["held"], "max_ratio": ratio, "control_violations": env["control_violations"],
             "loop_violations": env["loop_violations"], "dropped_rows": a["telemetry"]["dropped_rows"],
             "state_age_p50_us": age["p50"], "state_age_p99_us": age["p99"],
@@ -233,7 +250,7 @@ def log_report(path: Path, cut_ns: int | None) -> dict[str, Any] | None:
 
 
 def report(fleet: fl.Fleet, out: Path, cut_ns: int | None, victims: set[str], bw: dict[str, Any],
-           host_exit: dict[str, int]) -> dict[str, Any]:
+           host_exit: dict[str, int], window_s: float = 2.0) -> dict[str, Any]:
     """Per robot: exits, its log's audit, the recorder's copy, its plant's watchdog; per host: bytes; ok."""
     summaries: dict[str, Any] = {}
     for h in fleet.hosts:
@@ -241,7 +258,7 @@ def report(fleet: fl.Fleet, out: Path, cut_ns: int | None, victims: set[str], bw
             summaries[h.name] = json.loads((out / h.name / "fleet.json").read_text())["robots"]
     robots: dict[str, Any] = {}
     for r in fleet.robots:
-        log = log_report(out / r.host / f"{r.name}.mcap", cut_ns)
+        log = log_report(out / r.host / f"{r.name}.mcap", cut_ns, window_s)
         rec_path = out / fleet.record_host / "recorder" / f"{r.name}.mcap"
         rec = log_report(rec_path, None) if fleet.record else None
         complete = None
@@ -253,7 +270,16 @@ def report(fleet: fl.Fleet, out: Path, cut_ns: int | None, victims: set[str], bw
             "plant_exit": summaries.get(r.plant_host, {}).get(r.name, {}).get("plant_exit"),
             "log": log, "recorder": rec, "recorder_complete": complete,
             "plant": plant_log(out / r.plant_host / "logs" / f"{r.name}-plant.log")}
-    return {"fleet": str(fleet.path), "out_dir": str(out), "hosts": host_exit, "robots": robots, "bandwidth": bw}
+    said = {h: _last_line(out / h / "fleet.out") for h, c in host_exit.items() if c == 2}
+    return {"fleet": str(fleet.path), "out_dir": str(out), "hosts": host_exit, "host_errors": said,
+            "robots": robots, "bandwidth": bw}
+
+
+def _last_line(path: Path) -> str:
+    with contextlib.suppress(OSError):
+        lines = [x for x in path.read_text(errors="replace").splitlines() if x.strip()]
+        return lines[-1] if lines else ""
+    return ""
 
 
 def _f(x: Any, fmt: str = ".0f") -> str:
@@ -275,6 +301,9 @@ def format_report(res: dict[str, Any]) -> str:
         trips = pl["trips"]
         nocmd = ",".join(f"{t['no_command_ms']:.0f}" for t in trips) or "-"
         late = f"{pl['late'] / pl['commands']:.0%}" if pl.get("commands") else "-"
+        miss = lg.get("missing_after_cut")
+        if miss is not None and not r["victim"]:
+            lost = f"{miss} ticks missing after the cut" + (f"; {lost}" if lost else "")
         rows.append(
             f"  {name:<6} {_f(r['controller_exit'], 'd') + '/' + _f(r['plant_exit'], 'd'):>8} "
             f"{_f(lg.get('ticks'), 'd'):>6} {_f(lg.get('tick_gaps'), 'd'):>5} "
@@ -285,6 +314,8 @@ def format_report(res: dict[str, Any]) -> str:
             f"{'-' if r['recorder_complete'] is None else 'yes' if r['recorder_complete'] else 'NO':>4} "
             f"{len(trips):>5} {nocmd:>9} {late:>5}  "
             f"{'; '.join(x for x in (lost, faults) if x) or '-'}")
+    for h, line in res.get("host_errors", {}).items():
+        rows.append(f"  host {h}: {line}")
     for h, b in res["bandwidth"].get("hosts", {}).items():
         rows.append(f"  wire {h}: {b['what']} rx {b['rx_kBps']:.1f} kB/s, tx {b['tx_kBps']:.1f} kB/s over "
                     f"{b['window_s']:.1f} s; {b['arms']} arm(s): {_f(b['per_arm_kBps'], '.1f')} kB/s per arm")
@@ -356,7 +387,8 @@ def _run_hosts(net: _hostnet.Hosts, fleet: fl.Fleet, copy: Path, out: Path, a: a
         with open(out / h.name / "fleet.out", "wb") as f:
             kids[h.name] = net.popen(h.name, argv, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
     say(f"started `rt-ctrl fleet {copy.name} --host NAME` on {len(kids)} host(s); logs under {out}")
-    w = Watch({r.name: out / r.host / "logs" / f"{r.name}-controller.log" for r in fleet.robots})
+    w = Watch({r.name: out / r.host / "logs" / f"{r.name}-controller.log" for r in fleet.robots},
+              {r.name: out / r.host / f"{r.name}.mcap" for r in fleet.robots})
     victims: set[str] = set()
     cut_ns: int | None = None
     restarted: subprocess.Popen | None = None
@@ -373,8 +405,8 @@ def _run_hosts(net: _hostnet.Hosts, fleet: fl.Fleet, copy: Path, out: Path, a: a
             said_running = True
             say(f"every controller's loop started ({len(w.started)})")
         mine = [r.name for r in fleet.robots if r.host == fault_host]
-        if not fault_done and mine and all(x in w.started for x in mine) \
-                and now - max(w.started[x] for x in mine) >= a.at:
+        if not fault_done and mine and all(x in w.wall0 for x in mine) \
+                and time.time() - max(w.wall0[x] for x in mine) >= a.at:
             fault_done = True
             if a.kill_router:
                 pid = find_pid(net, a.kill_router, "router")
@@ -417,7 +449,8 @@ def _run_hosts(net: _hostnet.Hosts, fleet: fl.Fleet, copy: Path, out: Path, a: a
             restarted.wait(5)
     codes = {h: int(p.returncode) for h, p in kids.items()}
     say(f"every host ended ({', '.join(f'{h} exit {c}' for h, c in codes.items())}); auditing the logs")
-    return report(fleet, out, cut_ns, victims, bandwidth(fleet, w, dur or fleet.duration), codes)
+    return report(fleet, out, cut_ns, victims, bandwidth(fleet, w, dur or fleet.duration), codes,
+                  a.for_s + 1.0 if a.kill_router else 1.0)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -434,7 +467,8 @@ def main(argv: list[str] | None = None) -> int:
     rec.add_argument("--no-record", dest="record", action="store_false", help="fleet.record = false")
     ap.add_argument("--kill-router", metavar="HOST", help="SIGKILL this host's router at --at for --for s")
     ap.add_argument("--kill-controller", metavar="ROBOT", help="SIGKILL this robot's controller at --at")
-    ap.add_argument("--at", type=float, default=5.0, help="s after the victim's controllers started (default 5)")
+    ap.add_argument("--at", type=float, default=5.0,
+                    help="s of the victim host's controllers' time (after t = 0 of their logs; default 5)")
     ap.add_argument("--for", dest="for_s", type=float, default=1.0, help="s the router stays down (default 1)")
     a = ap.parse_args(argv)
     if (a.file is None) == (a.arms is None):
