@@ -392,7 +392,8 @@ def _robot_rules(robot: str, advanced: bool = False) -> tuple[list[dict[str, Any
     """One robot's rules and the ids granted to each of its roles' subjects (acl_config)."""
     ks = f"rt/{robot}/state"
     kc = f"rt/{robot}/cmd"
-    kt = [f"rt/{robot}/telemetry", f"rt/{robot}/event"]
+    # the run's config is also put once on its key (a cached advanced publisher: recorders that join late get it)
+    kt = [f"rt/{robot}/telemetry", f"rt/{robot}/event", f"rt/{robot}/config"]
     kq = [f"rt/{robot}/config"]
     data = ["put", "delete"]
     sub = ["declare_subscriber"]

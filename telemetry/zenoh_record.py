@@ -61,7 +61,8 @@ class TelemetrySubscriber:
         self._query = threading.Thread(target=self._fetch_config, name=f"config rt/{robot}", daemon=True)
         self._query.start()
         self._subs = [zenoh_bus.AdvancedSubscription(session, self.keys.telemetry, self._on_row),
-                      zenoh_bus.AdvancedSubscription(session, self.keys.event, self._on_event)]
+                      zenoh_bus.AdvancedSubscription(session, self.keys.event, self._on_event),
+                      zenoh_bus.AdvancedSubscription(session, self.keys.key("config"), self._on_config)]
 
     @property
     def zenoh_missed(self) -> int:
@@ -87,15 +88,24 @@ class TelemetrySubscriber:
         with self._lock:
             self._events.append(ev)
 
+    def _on_config(self, sample: Any, _before: bool) -> None:
+        """The config the publisher put (from its cache when we joined late)."""
+        if not self._got_config.is_set():
+            self._config = sample.payload.to_bytes().decode(errors="replace")
+            self._got_config.set()
+
     def _fetch_config(self) -> None:
-        """Query the config until a publisher answers (or the subscriber closes); started with the subscriber."""
-        while not self._closed.is_set():
+        """Query the config until a publisher answers (or the subscriber closes, or the config came on its key);
+        started with the subscriber, for publishers of earlier versions that only answer queries. (Through a
+        router on a loaded host a query sometimes got no reply for seconds, eclipse-zenoh 1.10.2: the put on the
+        key is what a recorder relies on.)"""
+        while not self._closed.is_set() and not self._got_config.is_set():
             try:
                 replies = list(self.session.get(f"rt/{self.keys.robot}/config", timeout=1.0))
             except Exception:  # noqa: BLE001 - the session closed under us
                 return
             for reply in replies:
-                if reply.ok is not None:
+                if reply.ok is not None and not self._got_config.is_set():
                     self._config = reply.ok.payload.to_bytes().decode()
                     self._got_config.set()
                     return
@@ -167,7 +177,7 @@ class _Stream:
     def _open(self, n: int) -> None:
         self.n = n
         toml = self.sub.config(timeout_s=self.config_wait_s) or ""
-        meta = {"mode": "record", "robot": self.robot}
+        meta = {"mode": "record", "bus_robot": self.robot}
         if self.path:
             self.fan.sinks.append(make_sink(SinkSpec("mcap", {"path": self.path}), n, toml, meta))
         if self.sinks_for is not None:

@@ -76,6 +76,11 @@ class ZenohTelemetrySink:
         self.ev = zenoh_bus.AdvancedBytesPublisher(self.session, self.keys.event,
                                                    cache=EVENT_HISTORY if history else 0)
         toml = config_toml
+        # the config: put once on its key with a cache of one (an advanced subscriber gets it whenever it joins),
+        # and answered to queries (recorders of earlier versions)
+        self.cfg = zenoh_bus.AdvancedBytesPublisher(self.session, self.keys.key("config"), cache=1)
+        if toml:
+            self.cfg.put(toml.encode())
         self._queryable = self.session.declare_queryable(
             f"rt/{robot}/config", lambda q: q.reply(q.key_expr, toml.encode()))
         self.rows = 0
@@ -138,7 +143,7 @@ class ZenohTelemetrySink:
         t, tick = self._last
         self.ev.put(schema.encode_event(events.StreamEnd(t, tick, rows=self.rows), typed=True))
         time.sleep(0.05)
-        for p in (self.tel, self.ev):
+        for p in (self.tel, self.ev, self.cfg):
             p.close()
         self._queryable.undeclare()
         zenoh_bus.close_session(self.session)

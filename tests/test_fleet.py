@@ -188,7 +188,11 @@ def test_local_fleet_end_to_end(tmp_path: Path) -> None:
         assert meta["bus_robot"] == name and meta["mode"] == "run"
         ids.add(meta["run_id"])
         rec = _log_meta(out / "recorder" / f"{name}.mcap")
-        assert rec.get("bus_robot", rec.get("robot")) == name
+        assert rec["bus_robot"] == name
+        from telemetry.mcap_read import read_log
+
+        own, copy = read_log(out / f"{name}.mcap"), read_log(out / "recorder" / f"{name}.mcap")
+        assert copy.config_toml == own.config_toml and f'robot = "{name}"' in copy.config_toml
     assert len(ids) == 2  # a frame of one robot is refused by the other's checks
     assert "left" in r.stdout and "right" in r.stdout
     audit = run_cli(["audit", out / "recorder", "--json"], tmp_path)

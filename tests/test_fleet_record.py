@@ -161,10 +161,10 @@ def check_file(path: Path, robot: str, ticks: np.ndarray) -> None:
     assert np.array_equal(got, ticks)
     scale = {"A": 1.0, "B": -2.0}[robot[0]]
     assert np.array_equal(q, ticks[:, None] * [scale, 0.5 * scale])
-    assert meta["rtctrl"]["robot"] == robot
-    # The config comes from a query to the publisher; through the router it sometimes gets no reply for
-    # seconds (about one run in four here, not reproduced in isolation; open): then the file has none.
-    assert meta["config"]["toml"] in (f"robot = {robot!r}\n", "")
+    assert meta["rtctrl"]["bus_robot"] == robot
+    # the config comes on its key from the publisher's cache (a query through the router sometimes got no
+    # reply for seconds on a loaded host: about one run in four, when the query was all there was)
+    assert meta["config"]["toml"] == f"robot = {robot!r}\n"
 
 
 def test_one_recorder_writes_each_robots_rows_to_its_own_file(router: str, tmp_path: Path):
