@@ -340,9 +340,12 @@ def bandwidth(fleet: fl.Fleet, w: Watch, duration: float | None) -> dict[str, An
         arms = len({r.name for r in fleet.robots if h.name in (r.host, r.plant_host)})
         rx, tx = (b[h.name][i] - a[h.name][i] for i in (0, 1))
         dt = tb - ta
+        # one host: every message crosses loopback twice (node -> router -> node) and lo's rx is its tx, so one
+        # arm's bytes on a wire between two hosts are rx / 2; on a veth they are rx + tx (both directions)
+        wire = rx / 2 if len(fleet.hosts) == 1 else rx + tx
         out[h.name] = {"what": "loopback" if len(fleet.hosts) == 1 else "veth", "rx_kBps": rx / dt / 1e3,
                        "tx_kBps": tx / dt / 1e3, "window_s": dt, "arms": arms,
-                       "per_arm_kBps": (rx + tx) / dt / 1e3 / arms if arms else None}
+                       "per_arm_kBps": wire / dt / 1e3 / arms if arms else None}
     return {"hosts": out}
 
 
@@ -453,6 +456,42 @@ def _run_hosts(net: _hostnet.Hosts, fleet: fl.Fleet, copy: Path, out: Path, a: a
                   a.for_s + 1.0 if a.kill_router else 1.0)
 
 
+def plot_scale(runs: list[dict[str, Any]], png: Path) -> Path:
+    """State age p99 (periods) and the plants' late-command fraction against the number of arms, one line per
+    rate (from `--json` reports of one-host runs); the worst arm and the mean of the arms."""
+    from telemetry.plots import require
+
+    plt = require("the scale figure")
+    by_rate: dict[float, list[tuple[int, float, float, float, float]]] = {}
+    for res in runs:
+        arms = list(res["robots"].values())
+        logs = [a["log"] for a in arms if a["log"] and a["log"].get("state_age_p99_periods") is not None]
+        late = [a["plant"]["late"] / a["plant"]["commands"] for a in arms if a["plant"].get("commands")]
+        if not logs or not late:
+            continue
+        ages = [x["state_age_p99_periods"] for x in logs]
+        by_rate.setdefault(logs[0]["rate_hz"], []).append(
+            (len(arms), max(ages), sum(ages) / len(ages), max(late), sum(late) / len(late)))
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    for rate, pts in sorted(by_rate.items()):
+        pts.sort()
+        n = [p[0] for p in pts]
+        line = ax1.plot(n, [p[1] for p in pts], "o-", label=f"{rate:g} Hz, worst arm")[0]
+        ax1.plot(n, [p[2] for p in pts], "o--", color=line.get_color(), alpha=0.6, label=f"{rate:g} Hz, mean")
+        ax2.plot(n, [100 * p[3] for p in pts], "o-", color=line.get_color(), label=f"{rate:g} Hz, worst arm")
+        ax2.plot(n, [100 * p[4] for p in pts], "o--", color=line.get_color(), alpha=0.6, label=f"{rate:g} Hz, mean")
+    ax1.axhline(2.0, color="k", lw=0.8, ls=":", label="target 2 periods")
+    ax1.set(xlabel="arms on one host", ylabel="state age p99 (periods)", title="state age p99", yscale="log")
+    ax2.set(xlabel="arms on one host", ylabel="late commands at the plant (%)", title="late commands")
+    for ax in (ax1, ax2):
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("file", nargs="?", metavar="FLEET.toml", help="the fleet file (its hosts become namespaces)")
@@ -470,7 +509,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--at", type=float, default=5.0,
                     help="s of the victim host's controllers' time (after t = 0 of their logs; default 5)")
     ap.add_argument("--for", dest="for_s", type=float, default=1.0, help="s the router stays down (default 1)")
+    ap.add_argument("--plot", nargs="+", metavar=("PNG", "RUN.json"),
+                    help="draw the scale figure from --json reports instead of running (PNG, then the reports)")
     a = ap.parse_args(argv)
+    if a.plot:
+        runs = [json.loads(Path(x).read_text()) for x in a.plot[1:]]
+        print(plot_scale(runs, Path(a.plot[0])))
+        return 0
     if (a.file is None) == (a.arms is None):
         ap.error("give a fleet file or --arms N")
     if a.kill_router and a.kill_controller:
