@@ -3,6 +3,7 @@
     python tools/fleet_net.py FLEET.toml [--duration S] [--out-dir DIR] [--json] [--set KEY=VALUE ...]
         [--record | --no-record] [--kill-router HOST --at S --for S] [--kill-controller ROBOT --at S]
     python tools/fleet_net.py --arms N --preset NAME ...   # N robots generated on one host (the scale runs)
+    python tools/fleet_net.py --plot PNG RUN.json ...       # the scale figure from --json reports
 
 The file's hosts become namespaces (tools/_hostnet.hosts: host i of the file is 10.231.0.(i+1); a file whose
 addresses differ is refused in one line). The tool writes a copy of the fleet file into its private temp dir
