@@ -62,6 +62,10 @@ class NodeError(Exception):
 AGE_LIMIT_NS = 2**63 - 1  # a state age is kept in int64 columns: a hostile stamp cannot overflow them
 # "stamp" alignment trusts the plant's stamp only when it reads as this host's recent CLOCK_MONOTONIC
 STAMP_ALIGN_WINDOW_NS = 1_000_000_000
+# The real-time run's last command (CTRL_STOPPING) goes out this many times, new seqs, STOP_GAP_S apart: through
+# routers one plant in eight missed a single one (its cmd publisher drops under congestion) and was orphaned
+STOP_REPEATS = 3
+STOP_GAP_S = 0.002
 
 
 def one_line(exc: BaseException, limit: int = 200) -> str:
@@ -259,7 +263,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     stall_periods : int
         A wake-up later than this many periods counts as a host stall.
     phase_ns : int
-        Tick k's deadline is phase_ns after the plant publishes state k, ns.
+        Tick k's deadline is phase_ns after the plant publishes state k, ns; at least a quarter period.
     align : str
         "stamp": align on the plant's send stamp (one host); "arrival": on the first state's arrival.
     startup_timeout_s : float
@@ -297,6 +301,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     sec = cfg.section("safety")
     resume = sec.get("on_state_loss", "stop") == "resume"
     loss = StateLossWatch(float(sec.get("resume_within_s", 2.0)), clock.period_ns)
+    beat = getattr(out, "beat", None)  # the ring's heartbeat
     tick.warm_up()
     wait_first_state(port, st, startup_timeout_s, stop, mono)
     # Align on a fresh state (the first may have waited in the receive buffer): tick k runs phase_ns
@@ -306,7 +311,11 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     # The stamp is used only when it reads as this host's clock a moment ago (not another host's
     # clock, nor a value that would put tick 0 years away); otherwise the arrival.
     stamp_ok = align == "stamp" and 0 <= first - st.stamp_ns <= STAMP_ALIGN_WINDOW_NS
-    t0 = (st.stamp_ns if stamp_ok else first) + phase_ns
+    # At least a quarter period after the publish: a tick the state has not reached yet answers the one
+    # before (a period old, its command late at the plant), and the plant latches at rt.apply_phase (0.7)
+    # whatever the phase, so a later tick costs nothing. A quarter period is 250 µs at 1 kHz; at 250 Hz a
+    # 250 µs phase lost the race with the state's delivery on 25-57 % of the ticks (measured, one host).
+    t0 = (st.stamp_ns if stamp_ok else first) + max(phase_ns, clock.period_ns // 4)
     seq0 = st.seq  # the plant's state seq that tick 0 answers (one state per plant period)
     behind = mono() + clock.period_ns // 4 - t0
     if behind > 0:  # whole periods up to the first deadline not yet passed
@@ -371,6 +380,8 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
                     sent += 1
                 _emit(rep, put, [loss.begin(t, clock.tick, wake, last_rx, st.seq)])
             if resume and not loss.expired(wake, clock.tick) and clock.tick < run.ticks:
+                if beat is not None:  # no rows meanwhile: the recorder must not take the loop for gone
+                    beat()
                 missed = clock.advance()
                 if missed:  # (a host stall while waiting)
                     _emit(rep, put, [events.Overrun(t, clock.tick - 1 - missed, clock.tick, clock.skipped)])
@@ -420,10 +431,14 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
         rep.exit_reason = "stopped by signal"
     if not rep.fault:
         tau[:] = safe
-        err = _send_stop(port, cmd, sent, rep, mono)
-        if err:
-            rep.fault = f"bus error in send_cmd (the stop command) at t = {clock.tick * dt:.3f} s: {err}"
-            _fault(rep, put, clock.tick * dt, clock.tick, events.CAUSE_BUS)
+        for i in range(STOP_REPEATS):  # the last command, a few times: one frame may be dropped on the way
+            err = _send_stop(port, cmd, sent + i, rep, mono)
+            if err:
+                rep.fault = f"bus error in send_cmd (the stop command) at t = {clock.tick * dt:.3f} s: {err}"
+                _fault(rep, put, clock.tick * dt, clock.tick, events.CAUSE_BUS)
+                break
+            if i + 1 < STOP_REPEATS:
+                time.sleep(STOP_GAP_S)
     rep.ticks = k
     rep.overruns, rep.skipped, rep.stalls = clock.overruns, clock.skipped, clock.stalls
     _emit(rep, put, summary_events(rep, port, clock.tick * dt, clock.tick))

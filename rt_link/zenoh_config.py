@@ -169,7 +169,7 @@ class ZenohConfig:
             "scouting/multicast/enabled": json.dumps(self.multicast_scouting),
             "scouting/gossip/enabled": json.dumps(self.gossip),
             # dial again soon when the other side is not up yet (the default starts at 1 s)
-            "connect/retry": json.dumps({"period_init_ms": 100, "period_max_ms": 1000, "period_increase_factor": 2}),
+            "connect/retry": json.dumps({"period_init_ms": 100, "period_max_ms": 250, "period_increase_factor": 2}),
         }
         tls = "transport/link/tls/"
         if self.tls_root_ca:

@@ -108,7 +108,8 @@ def test_plants_ran_on_the_other_host(cut: dict[str, Any]) -> None:
 def test_logs_held_and_whole_up_to_the_cut(cut: dict[str, Any]) -> None:
     for r in ("a1", "a2"):
         log = cut["robots"][r]["log"]
-        assert log["held"] and log["control_violations"] == 0
+        # held up to the cut; after the resume the restarted envelope may be left (docs/fleet.md, "Faults")
+        assert not [v for v in log["violations"] if v["t"] < log["cut_t"]], log["violations"]
         assert log["dropped_rows"] == 0
         assert log["cut_t"] is not None and log["t_last"] >= log["cut_t"]
         # before the cut, at most the odd overrun or host stall: under 10 % of the ticks missing
@@ -135,8 +136,6 @@ def test_both_controllers_lost_the_states_and_resumed(cut: dict[str, Any]) -> No
         text = (out / "ctrl" / "logs" / f"{r}-controller.log").read_text()
         assert "exit: duration reached" in text
     ends = {r: [x for x in cut["robots"][r]["log"]["state_losses"] if not x["start"]] for r in ("a1", "a2")}
-    stale = [r for r in ("a1", "a2") if "producer_stale" in " ".join(cut["robots"][r]["log"]["problems"])]
-    if stale and not all(ends.values()):
-        pytest.xfail(f"the log of {', '.join(stale)} ends at the state loss: the controller's recorder gives up "
-                     "after 1 s without rows (telemetry.recorder stale_s), shorter than the outage")
-    assert all(ends.values())
+    assert all(ends.values()), ends  # the log goes on after the resume (the loop beats the ring meanwhile)
+    for r in ("a1", "a2"):
+        assert not [p for p in cut["robots"][r]["log"]["problems"] if "producer_stale" in p]

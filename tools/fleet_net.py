@@ -247,7 +247,9 @@ def log_report(path: Path, cut_ns: int | None, window_s: float = 2.0) -> dict[st
             "state_age_p99_periods": age["p99"] * rate / 1e6 if age["p99"] is not None and rate else None,
             "state_age_p50_periods": age["p50"] * rate / 1e6 if age["p50"] is not None and rate else None,
             "rate_hz": rate, "overruns": a["loop"]["overruns"], "state_losses": losses, "faults": faults,
-            "cut_t": cut_t, "problems": [str(x) for x in a.get("problems", [])][:4]}
+            "cut_t": cut_t, "problems": [str(x) for x in a.get("problems", [])][:4],
+            "violations": [{"t": v["t_start"], "joint": v["joint"], "cause": v["cause"], "max_ratio": v["max_ratio"]}
+                           for v in env["violations"]][:50]}
 
 
 def report(fleet: fl.Fleet, out: Path, cut_ns: int | None, victims: set[str], bw: dict[str, Any],
