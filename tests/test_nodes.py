@@ -526,3 +526,53 @@ def test_lock_step_says_when_the_plant_only_repeats_its_state():
     assert rep.resends == 20 and rep.ticks == 1  # a re-send per 10 ms of silence up to 0.2 s, then the fault
     faults = [e for e in rep.events if isinstance(e, events.Fault)]  # ... logged as a record with its cause
     assert [(f.cause, f.message) for f in faults] == [(events.CAUSE_STATE_TIMEOUT, rep.fault)]
+
+
+# --- the tick's phase after the publish --------------------------------------------------------
+
+
+class LatePort(ControllerPort):
+    """A plant on `sim`'s clock: state k is stamped at k·period (its publish) and reaches the port `latency_ns`
+    later; polls return the newest state delivered by then."""
+
+    def __init__(self, ref, sim: SimTime, period_ns: int, latency_ns: int) -> None:
+        self.ref, self.sim, self.period, self.latency = ref, sim, period_ns, latency_ns
+        self.base = sim.now
+        self.counters = Counters()
+        self.last = -1
+        self.sent: list = []
+
+    def _newest(self) -> int:
+        return (self.sim.now - self.base - self.latency) // self.period
+
+    def _load(self, k: int, out: StateMsg) -> bool:
+        if k <= self.last:
+            return False
+        self.last = k
+        out.q[:], out.dq[:] = self.ref.at(k * self.period * 1e-9)
+        out.seq, out.t, out.stamp_ns = k, 0.0, self.base + k * self.period
+        self.counters.accepted += 1
+        return True
+
+    def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
+        k = max(self._newest(), self.last + 1, 0)
+        self.sim.now = max(self.sim.now, self.base + k * self.period + self.latency)
+        return self._load(k, out)
+
+    def poll_state(self, out: StateMsg) -> bool:
+        return self._load(self._newest(), out)
+
+    def send_cmd(self, cmd) -> None:
+        self.sent.append(cmd.state_seq)
+
+
+@pytest.mark.parametrize(("rate", "latency_us", "phase_us"), [(250.0, 400, 1000), (1000.0, 100, 250)])
+def test_the_tick_runs_a_quarter_period_after_the_publish(rate: float, latency_us: int, phase_us: int) -> None:
+    run = build(load_config("paper-case1", ["safety.state_timeout_ms=1000", f"run.rate_hz={rate}"], duration=0.4))
+    sim = SimTime()
+    period = int(round(1e9 / rate))
+    port = LatePort(run.ref, sim, period, latency_us * 1000)
+    rep = run_realtime(run, port, None, stop=StopFlag(), clock=rate_clock(rate, sim))
+    assert rep.exit_reason == "duration reached"
+    assert np.all(rep.state_age_ns == phase_us * 1000)  # every tick has the state published phase_us before it
+    assert rep.no_new_state == 0
