@@ -250,6 +250,9 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
                  clock: RateClock | None = None) -> CtrlReport:
     """The real-time loop, for run.ticks ticks (run.cfg.duration of tick time), until a stop, or a fault.
 
+    With safety.on_state_loss = "resume", a state loss holds the safe torque until two consecutive ticks have a
+    new state each: the control resumes on the second (a lone state may be a backlog one, flushed on a reconnect).
+
     Parameters
     ----------
     run : Run
@@ -338,6 +341,7 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
     # ticks without a new one (so a pause of the whole host is a stall, not a dead plant).
     quiet_ticks = max(1, timeout_ns // clock.period_ns)
     quiet = 0
+    fresh = False  # (while the states are lost) the last tick had a new state: a new one now resumes the control
     last_rx = first
     k = 0
     sent = 0  # commands sent: their seq (one per frame, whatever ticks were skipped: the plant's window)
@@ -367,12 +371,15 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
                          f"the run's end")
             _fault(rep, put, t, clock.tick, events.CAUSE_PLANT_STOPPED)
             break
-        if loss.lost and quiet == 0:  # a new state (not a stopping one): the control resumes at this tick
+        if loss.lost and quiet == 0 and fresh:  # a second new state in a row (not a stopping one): resume here
             rep.lost_ticks += clock.tick - loss.tick
             _emit(rep, put, [loss.back(t, clock.tick, wake, st.seq)])
             seq0 = st.seq - clock.tick  # this state is this tick's (the plant may have fallen behind meanwhile)
             tick.restart(t, st.q, st.dq)
         elif loss.lost or (wake - last_rx > timeout_ns and quiet >= quiet_ticks):
+            # A lone new state may be a backlog one (queued on the way during the outage, flushed on the reconnect):
+            # the control resumes only on the next tick's new state, if it brings one (no stamps compared: any hosts)
+            fresh = loss.lost and quiet == 0
             if resume and not loss.lost:  # the safe torque (the plant goes on), then wait for the states
                 rep.state_losses += 1
                 cmd.state_seq, cmd.t = st.seq, t
