@@ -129,6 +129,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, metavar="S", help="every robot's run.duration (default: the file's)")
     p.add_argument("--out-dir", metavar="DIR", help="the logs: DIR/{robot}.mcap (default: the file's fleet.out_dir)")
     p.add_argument("--host", metavar="NAME", help="run only this host's processes")
+    p.add_argument("--run", dest="run_tag", metavar="TAG",
+                   help="several hosts: the run's tag, the same on every host (the run ids come from it; --print "
+                        "draws one)")
     p.add_argument("--print", dest="print_only", action="store_true", help="print the commands, run nothing")
     p.add_argument("--force", action="store_true", help="replace logs already in the output directory")
     p.add_argument("--quiet", action="store_true", help="do not echo the processes' output")
@@ -814,7 +817,7 @@ def cmd_record(a: argparse.Namespace) -> int:
     robots = a.robots or ["arm"]
     for r in robots:
         check_key_chunk(r, "--robot")
-    if len(robots) > 1 or a.out_dir:
+    if len(robots) > 1 or a.out_dir or a.tls_dir:
         return _record_fleet(a, robots)
     _not_empty(a, "out", "--out needs a file name")
     endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
@@ -860,22 +863,25 @@ def _record_fleet(a: argparse.Namespace, robots: list[str]) -> int:
     _check_rerun(a)
     _positive_s(a.duration, "--duration")
     _positive_s(a.wait, "--wait")
-    if a.out:
+    if a.out and (len(robots) > 1 or a.out_dir):
         raise ConfigError("record: several robots write one file each: give --out-dir DIR, not --out")
     if len(set(robots)) != len(robots):
         raise ConfigError("record: a robot is named twice")
     endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
     for ep in endpoints:
         parse_endpoint(ep, "--from")
-    out_dir = None if a.no_log else Path(a.out_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet")
+    name = Path(a.out).name if a.out else "{robot}.mcap"
+    out_dir = None if a.no_log else Path(a.out).parent if a.out else Path(
+        a.out_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet")
     if out_dir is not None:
-        there = [str(out_dir / f"{r}.mcap") for r in robots if (out_dir / f"{r}.mcap").exists()]
+        there = [str(out_dir / name.format(robot=r)) for r in robots if (out_dir / name.format(robot=r)).exists()]
         if there and not a.force:
             raise ConfigError(f"record: {', '.join(there[:3])} already there: use --force to replace")
         out_dir.mkdir(parents=True, exist_ok=True)
     view = _fleet_view(a, out_dir)
     try:
         res = record_fleet(_record_zenoh(a, endpoints), robots, str(out_dir) if out_dir else None, a.duration,
+                           file_name=name,
                            sinks_for=(lambda r, n, t, m: [view.sink(r, n, t, m)]) if view is not None else None,
                            wait_s=a.wait,
                            log=lambda m: print(m, file=sys.stderr, flush=True), stop=StopFlag.install())
@@ -887,11 +893,14 @@ def _record_fleet(a: argparse.Namespace, robots: list[str]) -> int:
     bad = 0
     for r in robots:
         x = res["robots"][r]
+        undecodable = x["undecodable_rows"] + x["undecodable_events"]
         print(f"rt-ctrl record: {r}: {x['rows']} rows" + (f" ({x['from_history']} from the publisher's history)"
                                                           if x.get("from_history") else "")
               + (f", missed {x['missed']}" if x.get("missed") else "")
+              + (f", {undecodable} frame(s) did not decode" if undecodable else "")
               + ("" if x["ended"] else " (its run had not ended)"))
-        bad += bool(x.get("sink_faults"))
+        # a copy that is not the whole run is a fault of the recording: said, and the exit status
+        bad += bool(x.get("sink_faults") or x.get("missed") or not x["ended"] or undecodable)
     return EXIT_FAULT if bad else 0
 
 
@@ -1023,13 +1032,19 @@ def cmd_fleet(a: argparse.Namespace) -> int:
             ids = fl.run_ids(f)
         else:
             assert f.certs is not None
-            certs, ids = f.certs, fl.shared_run_ids(f)
+            printing = a.print_only or a.host is None
+            if a.run_tag is None and not printing:
+                raise ConfigError("fleet: a fleet on several hosts needs the same --run TAG on every host (the run "
+                                  "ids come from it; `rt-ctrl fleet FILE --print` draws one and prints each "
+                                  "host's command)")
+            tag = a.run_tag if a.run_tag is not None else fl.run_tag()
+            certs, ids = f.certs, fl.shared_run_ids(f, tag)
         procs = fl.plan(f, certs, ids, out_dir, a.duration)
         if a.print_only or (not f.local and a.host is None):
             if not f.local and a.host is None and not a.print_only:
-                print("rt-ctrl fleet: the fleet spans several hosts: run `rt-ctrl fleet FILE --host NAME` on each "
-                      "(or these commands)", file=sys.stderr)
-            fl.print_plan(f, procs, certs)
+                print("rt-ctrl fleet: the fleet spans several hosts: run `rt-ctrl fleet FILE --host NAME --run TAG` "
+                      "on each (or these commands)", file=sys.stderr)
+            fl.print_plan(f, procs, certs, None if f.local else tag)
             return 0
         host = a.host or f.hosts[0].name
         fl.check_outputs(f, procs, host, out_dir, a.force)

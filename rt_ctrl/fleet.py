@@ -37,6 +37,10 @@ FLEET_KEYS = {"duration", "out_dir", "record", "record_host", "certs", "rerun"}
 HOST_KEYS = {"name", "address", "router_port"}
 ROBOT_KEYS = {"name", "preset", "config", "controller", "host", "plant_host", "set"}
 MAX_ROBOTS = 256
+# keys the plan sets for every node; a robot's `set` may not change them (peer mode would bypass the routers)
+PLAN_KEYS = ("bus.kind", "bus.robot", "bus.run_id", "bus.zenoh", "telemetry.publish", "telemetry.publish_connect",
+             "telemetry.publish_listen")
+RECORD_WAIT_MARGIN_S = 15.0  # the recorder waits for a robot's first row: its start-up timeout and this
 CERT_DAYS = 1  # certificates made for a run on one host (a multi-host fleet brings its own: `rt-ctrl certs`)
 END_GRACE_S = 30.0  # after the last controller: the plants, the recorder and the routers end within this
 PR_SET_PDEATHSIG = 1
@@ -239,6 +243,11 @@ def _robots(p: Path, raw: Any, hosts: list[Host]) -> list[Robot]:
         sets = t.get("set", [])
         if not isinstance(sets, list) or not all(isinstance(s, str) and "=" in s for s in sets):
             raise _bad(p, f"robot {name}: set must be a list of \"key=value\" strings")
+        for x in sets:
+            key = x.split("=", 1)[0].strip()
+            if key in PLAN_KEYS or key.startswith("bus.zenoh."):
+                raise _bad(p, f"robot {name}: set {key}: the fleet sets it (each robot's keys, run id, router, "
+                              "certificates and client mode: docs/fleet.md)")
         src = preset if preset is not None else str((p.parent / config) if config else "")
         out.append(Robot(name, src, preset is None, _str(p, t, "controller", f"robot {name}"), host, plant_host,
                          tuple(sets)))
@@ -290,8 +299,9 @@ def plan(fleet: Fleet, certs: Path, run_ids: dict[str, int], out_dir: Path | Non
                                                  *_sets([f"bus.zenoh.connect={_tv(peers)}", *_tls(certs, "router")])]))
     if fleet.record:
         rh = fleet.router_for(fleet.record_host)
+        wait = max(_startup_s(r) for r in fleet.robots) + RECORD_WAIT_MARGIN_S
         rec = ["record", *robots, "--from", rh.router, "--out-dir", str(out / "recorder"), "--tls-dir", str(certs),
-               "--force"]
+               "--wait", f"{wait:g}", "--force"]
         if fleet.rerun == "save":
             rec += ["--rerun", "save", "--rrd", str(out / "fleet.rrd")]
         procs.append(Proc("recorder", "", fleet.record_host, rec))
@@ -313,6 +323,11 @@ def plan(fleet: Fleet, certs: Path, run_ids: dict[str, int], out_dir: Path | Non
             procs.append(Proc(role, r.name, host, args))
     order = {h.name: i for i, h in enumerate(fleet.hosts)}
     return sorted(procs, key=lambda x: (order[x.host], ROLES.index(x.role)))
+
+
+def _startup_s(r: Robot) -> float:
+    """A robot's run.startup_timeout_s (its config as its nodes load it)."""
+    return float(load_config(r.source, list(r.sets), preset=not r.source_is_file).section("run")["startup_timeout_s"])
 
 
 def check_robots(fleet: Fleet, duration: float | None = None) -> None:
@@ -350,28 +365,48 @@ def make_certs(fleet: Fleet, directory: Path) -> Path:
     return directory
 
 
-def print_plan(fleet: Fleet, procs: list[Proc], certs: Path, out: Callable[[str], None] = print) -> None:
-    """The exact commands, host by host (what `rt-ctrl fleet FILE --host NAME` runs there)."""
-    where = "then copy it to every host" if not fleet.local else "on this host"
-    out(f"# the fleet's certificates, once ({where}; private keys, mode 0600)")
+def host_files(procs: list[Proc], host: str) -> list[str]:
+    """The certificate files a host needs: the CA, and the certificate and key of each of its processes only
+    (a host holds no other robot's key)."""
+    stems: list[str] = []
+    for x in procs:
+        if x.host == host:
+            stem = {"router": "router", "recorder": "observer"}.get(x.role, f"{x.robot}-{x.role}")
+            if stem not in stems:
+                stems.append(stem)
+    return ["ca.pem"] + [f"{s}.{e}" for s in stems for e in ("pem", "key")]
+
+
+def print_plan(fleet: Fleet, procs: list[Proc], certs: Path, tag: str | None,
+               out: Callable[[str], None] = print) -> None:
+    """The exact commands, host by host (what `rt-ctrl fleet FILE --host NAME` runs there), each host's files."""
+    out(f"# the fleet's certificates, once, on one host (private keys, mode 0600){'' if fleet.local else ':'}")
     out(shlex.join(["rt-ctrl", "certs", str(certs), "--fleet", str(fleet.path)]))
     for h in fleet.hosts:
         mine = [x for x in procs if x.host == h.name]
         if not mine:
             continue
-        same = f"rt-ctrl fleet {shlex.quote(str(fleet.path))} --host {h.name}"
-        out(f"# host {h.name} ({h.address}), the same as `{same}`")
+        like = f"rt-ctrl fleet {shlex.quote(str(fleet.path))} --host {h.name}" + (f" --run {tag}" if tag else "")
+        out(f"# host {h.name} ({h.address}): what `{like}` runs (it also supervises them and stops the router)")
+        if not fleet.local:
+            out(f"#   copy from {certs} to {certs} on {h.name} only: {' '.join(host_files(procs, h.name))}")
         for x in mine:
             out(x.command() + " &")
-        out("wait")
 
 
 # --- running one host's part ------------------------------------------------------------------------
 
-def _die_with_parent() -> None:  # in the child, before exec: SIGTERM when the fleet process dies
-    with contextlib.suppress(Exception):
-        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
-    os.setpgrp()  # its own process group: a Ctrl-C reaches the fleet process, which stops the children in order
+def _die_with(parent: int) -> Callable[[], None]:
+    """In the child, before exec: SIGTERM when the fleet process dies (and at once if it is already gone)."""
+
+    def setup() -> None:
+        with contextlib.suppress(Exception):
+            ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGTERM)
+        if os.getppid() != parent:  # it died between the fork and the prctl
+            os._exit(1)
+        os.setpgrp()  # its own process group: a Ctrl-C reaches the fleet process, which stops the children in order
+
+    return setup
 
 
 @dataclass
@@ -393,7 +428,7 @@ def start(proc: Proc, log_dir: Path, echo: Callable[[str], None] | None, prefix:
     name = f"{proc.robot}-{proc.role}" if proc.robot else proc.role
     log_path = log_dir / f"{name}.log"
     p = subprocess.Popen([*(prefix or []), *proc.argv()], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                         stdin=subprocess.DEVNULL, preexec_fn=_die_with_parent, env=env)
+                         stdin=subprocess.DEVNULL, preexec_fn=_die_with(os.getpid()), env=env)
     child = Child(proc, p, log_path)
 
     def pump() -> None:
@@ -472,11 +507,14 @@ def run_host(fleet: Fleet, procs: list[Proc], host: str, out_dir: Path, echo: Ca
             if x.role == "router":
                 wait_listening(x.args[2], c)
         ctrls = [c for c in kids if c.proc.role == "controller"]
+        workers = [c for c in kids if c.proc.role in ("plant", "recorder")]
         end = time.monotonic() + deadline_s
+        # until this host's controllers ended, else its plants and recorder; a host with only a router serves
+        # the others until the deadline (the longest run, its start-up and a margin) or Ctrl-C
         while not stop.flag and time.monotonic() < end:
             if ctrls and all(c.popen.poll() is not None for c in ctrls):
                 break
-            if not ctrls and all(c.popen.poll() is not None for c in kids if c.proc.role in ("plant", "recorder")):
+            if not ctrls and workers and all(c.popen.poll() is not None for c in workers):
                 break
             time.sleep(0.1)
         # the controllers stop their plants; give the plants and the recorder time to end on their own
@@ -511,15 +549,20 @@ def with_local_port(fleet: Fleet) -> Fleet:
     return fleet
 
 
-def shared_run_ids(fleet: Fleet) -> dict[str, int]:
-    """Run ids every host of a multi-host fleet derives alike: from the fleet file's bytes and the robot's name
-    (odd, below 2**63; a changed file gives new ones)."""
+def run_tag() -> str:
+    """A fresh tag for one run of a multi-host fleet (`--run TAG`, the same on every host)."""
+    return os.urandom(8).hex()
+
+
+def shared_run_ids(fleet: Fleet, tag: str) -> dict[str, int]:
+    """Run ids every host of a multi-host fleet derives alike: from the fleet file's bytes, the run's tag and the
+    robot's name (odd, below 2**63). A new tag per run: a plant left from the last run is refused by its id."""
     import hashlib
 
     data = fleet.path.read_bytes()
     out: dict[str, int] = {}
     for r in fleet.robots:
-        h = hashlib.sha256(data + b"\0" + r.name.encode()).digest()
+        h = hashlib.sha256(data + b"\0" + tag.encode() + b"\0" + r.name.encode()).digest()
         out[r.name] = (int.from_bytes(h[:8], "little") & (2**63 - 1)) | 1
     return out
 
@@ -583,15 +626,16 @@ def summarize(fleet: Fleet, kids: list[Child], out_dir: Path) -> dict[str, Any]:
         log = aud(out_dir / f"{r.name}.mcap") if ctrl is not None else None
         rec = aud(out_dir / "recorder" / f"{r.name}.mcap") if ("recorder", "") in codes else None
         complete = None
-        if log is not None and rec is not None and "ticks" in log and "ticks" in rec:
-            complete = rec["ticks"] == log["ticks"]
+        if ("recorder", "") in codes:  # recorded here: a copy missing or unreadable is not complete
+            complete = rec is not None and "ticks" in rec and (log is None or rec["ticks"] == log.get("ticks"))
         robots[r.name] = {"controller_exit": ctrl, "plant_exit": plant, "log": log, "recorder": rec,
                           "recorder_complete": complete}
         ok = ok and ctrl in (0, None) and plant in (0, None) and (log is None or log["exit_code"] == 0) \
             and complete is not False
     others = {c.proc.label: c.exit_code for c in kids if c.proc.role in ("router", "recorder")}
     ok = ok and all(v == 0 for v in others.values())
-    res = {"fleet": str(fleet.path), "out_dir": str(out_dir), "ok": ok, "robots": robots, "services": others}
+    res = {"fleet": str(fleet.path), "out_dir": str(out_dir), "ok": ok, "robots": robots, "services": others,
+           "pids": {c.proc.label: c.popen.pid for c in kids}}
     (out_dir / "fleet.json").write_text(json.dumps(res, indent=2, default=str) + "\n")
     return res
 

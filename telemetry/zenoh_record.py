@@ -106,7 +106,7 @@ class TelemetrySubscriber:
                 return
             for reply in replies:
                 if reply.ok is not None and not self._got_config.is_set():
-                    self._config = reply.ok.payload.to_bytes().decode()
+                    self._config = reply.ok.payload.to_bytes().decode(errors="replace")
                     self._got_config.set()
                     return
             self._closed.wait(0.2)
@@ -159,7 +159,7 @@ class _Stream:
     """One robot being recorded: its subscriber, its sinks (built at the first row, which shows n), its counters."""
 
     def __init__(self, robot: str, session: Any, path: str | None, sinks_for: SinksFor | None,
-                 log: Callable[[str], None], config_wait_s: float) -> None:
+                 log: Callable[[str], None], config_wait_s: float, silence_s: float = 30.0) -> None:
         self.robot, self.path, self.sinks_for, self.log = robot, path, sinks_for, log
         self.config_wait_s = config_wait_s
         self.sub = TelemetrySubscriber(robot, session=session)
@@ -173,6 +173,9 @@ class _Stream:
         self.tick_gaps = 0  # ticks between consecutive rows received
         self.skips: list[tuple[int, int]] = []  # the Overrun records' (tick, skipped_to)
         self.ended_at: float | None = None
+        self.last_row_at: float | None = None
+        self.silence_s = silence_s
+        self.silent = False  # its rows stopped for silence_s with no StreamEnd: taken as ended (its run died)
 
     def _open(self, n: int) -> None:
         self.n = n
@@ -230,11 +233,17 @@ class _Stream:
         self.last_tick = int(t[-1])
 
     def done(self, now: float, got_rows: bool) -> bool:
-        """Ended: the StreamEnd came and every row it counts (or, for END_GRACE_S, nothing more); or given up."""
+        """Ended: the StreamEnd came and every row it counts (or, for END_GRACE_S, nothing more); or given up;
+        or silent for silence_s after its rows began (a run that died without its StreamEnd)."""
         if self.gave_up:
             return True
+        if got_rows or self.last_row_at is None and self.first_row is not None:
+            self.last_row_at = now
         end = self.sub.end
         if end is None:
+            if self.last_row_at is not None and now - self.last_row_at > self.silence_s:
+                self.silent = True
+                return True
             return False
         if self.ended_at is None or got_rows:
             self.ended_at = now
@@ -257,7 +266,9 @@ class _Stream:
         """The end's line: what it got and what it missed."""
         r = self.result()
         if r["published"] is None:
-            got = f"{r['rows']} rows (its stream had not ended: published unknown)"
+            why = (f"no row for {self.silence_s:g} s and no end of its stream: its run died?" if self.silent else
+                   "its stream had not ended")
+            got = f"{r['rows']} rows ({why}: published unknown)"
         else:
             got = f"{r['rows']} of {r['published']} rows published, missed {r['missed']}"
         return (f"rt-ctrl record: {self.robot}: {got}; {r['from_history']} from the publisher's cache; Zenoh "
@@ -278,7 +289,7 @@ def _observer_session(source: dict[str, Any] | Sequence[str], robots: list[str])
         cfg = zenoh_bus.ZenohConfig.from_section(dict(source), robots[0])
         if cfg.auth == "auto" and not cfg.tls_cert:
             raise ValueError(NO_CREDENTIALS)
-        cfg.fleet = list(robots) if len(robots) > 1 else []
+        cfg.fleet = list(robots)  # the observer's ACL: every robot's keys, with the @adv rules of the history
     else:
         cfg = zenoh_bus.ZenohConfig(listen=[], connect=list(source), robot=robots[0])
     return zenoh_bus.open_session(cfg, "observer")
@@ -293,7 +304,7 @@ def _record(source: dict[str, Any] | Sequence[str], plans: list[tuple[str, str |
     started = time.monotonic()
     try:
         for robot, path, sinks_for in plans:
-            streams.append(_Stream(robot, session, path, sinks_for, log, min(wait_s, 5.0)))
+            streams.append(_Stream(robot, session, path, sinks_for, log, min(wait_s, 5.0), silence_s=wait_s))
         while not stop.flag:
             time.sleep(POLL_S)
             now = time.monotonic()

@@ -58,8 +58,11 @@ def test_bad_robot_config_is_refused_naming_the_robot(tmp_path: Path) -> None:
     f = fl.load_fleet(write(tmp_path, ROBOT + 'set = ["controller.k=-1"]\n'))
     with pytest.raises(ConfigError, match="robot a: .*controller.k"):
         fl.check_robots(f)
-    f = fl.load_fleet(write(tmp_path, ROBOT + 'set = ["bus.kind=\\"can\\""]\n'))
-    with pytest.raises(ConfigError, match="robot a: a fleet runs over Zenoh"):
+    for key in ('bus.kind="can"', 'bus.zenoh.mode="peer"', "bus.run_id=7", 'telemetry.publish_connect=[]'):
+        with pytest.raises(ConfigError, match=f"robot a: set {key.split('=')[0]}: the fleet sets it"):
+            fl.load_fleet(write(tmp_path, ROBOT + f"set = [{json.dumps(key)}]\n"))
+    f = fl.load_fleet(write(tmp_path, ROBOT + 'preset = "ur5"\n'.replace("preset", "controller")))
+    with pytest.raises(ConfigError, match="robot a: .*controller"):
         fl.check_robots(f)
 
 
@@ -84,9 +87,10 @@ def _args(p: fl.Proc) -> dict[str, str]:
 
 def test_plan_isolates_every_robot() -> None:
     f = fl.load_fleet(THREE)
-    ids = fl.shared_run_ids(f)
+    ids = fl.shared_run_ids(f, "t1")
     assert len(set(ids.values())) == 4 and all(i % 2 == 1 and 0 < i < 2**63 for i in ids.values())
-    assert ids == fl.shared_run_ids(fl.load_fleet(THREE))  # every host derives the same ids
+    assert ids == fl.shared_run_ids(fl.load_fleet(THREE), "t1")  # every host derives the same ids
+    assert not set(ids.values()) & set(fl.shared_run_ids(f, "t2").values())  # a new run: new ids
     procs = fl.plan(f, Path("/c"), ids)
     routers = [p for p in procs if p.role == "router"]
     assert [p.host for p in routers] == ["ctrl1", "ctrl2", "plants"]
@@ -174,7 +178,7 @@ def test_local_fleet_end_to_end(tmp_path: Path) -> None:
     """Two arms on this host through one authenticated router, one recorder: each robot its own keys, run id and
     log; the recorder's copy of each is complete; nothing is left running."""
     out = tmp_path / "out"
-    r = run_cli(["fleet", str(LOCAL), "--duration", "2", "--out-dir", out, "--quiet"], tmp_path, timeout=180)
+    r = run_cli(["fleet", str(LOCAL), "--duration", "3", "--out-dir", out, "--quiet"], tmp_path, timeout=180)
     assert r.returncode in (0, 1), r.stderr  # 1: this VM's loop overruns count against a run (docs/realtime.md)
     res = json.loads((out / "fleet.json").read_text())
     assert set(res["robots"]) == {"left", "right"}
@@ -182,8 +186,8 @@ def test_local_fleet_end_to_end(tmp_path: Path) -> None:
     ids = set()
     for name, x in res["robots"].items():
         assert x["plant_exit"] == 0 and x["controller_exit"] in (0, 1)  # the plant was stopped by its controller
-        assert x["log"]["ticks"] > 1500 and x["recorder_complete"] is True, x
-        assert x["log"]["control_violations"] == 0 or x["log"]["loop_violations"] > 0
+        assert x["log"]["ticks"] > 700 and x["recorder_complete"] is True, x  # 3 s at 250 Hz, less overruns
+        assert x["log"]["control_violations"] == 0, x["log"]  # 2 arms at 250 Hz hold here (docs/fleet.md)
         meta = _log_meta(out / f"{name}.mcap")
         assert meta["bus_robot"] == name and meta["mode"] == "run"
         ids.add(meta["run_id"])
@@ -197,7 +201,26 @@ def test_local_fleet_end_to_end(tmp_path: Path) -> None:
     assert "left" in r.stdout and "right" in r.stdout
     audit = run_cli(["audit", out / "recorder", "--json"], tmp_path)
     assert set(json.loads(audit.stdout)["robots"]) == {"left", "right"}
-    assert not _fleet_processes(str(out)), "a process outlived the fleet"
+    _nothing_left(res, out)
+
+
+def _nothing_left(res: dict, out: Path) -> None:
+    """None of the fleet's processes, nor the controllers' recorder processes (their ring names the controller's
+    pid), nor anything naming the output directory is still running."""
+    pids = res["pids"]
+    assert len(pids) == 6 or len(pids) == 5  # router, (recorder), 2 plants, 2 controllers
+    alive = [k for k, pid in pids.items() if Path(f"/proc/{pid}").exists() and "zombie" not in _status(pid)]
+    assert not alive, alive
+    rings = [f"rtctrl-{pid}-" for k, pid in pids.items() if k.endswith("controller")]
+    left = [c for c in _fleet_processes(str(out))] + [c for r in rings for c in _fleet_processes(r)]
+    assert not left, left
+
+
+def _status(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return "zombie"
 
 
 def test_killing_one_controller_stops_only_its_robot(tmp_path: Path) -> None:
@@ -229,10 +252,11 @@ def test_killing_one_controller_stops_only_its_robot(tmp_path: Path) -> None:
     res = json.loads((out / "fleet.json").read_text())
     left, right = res["robots"]["left"], res["robots"]["right"]
     assert left["controller_exit"] == -signal.SIGKILL and left["plant_exit"] == 1  # the plant was orphaned
-    assert right["plant_exit"] == 0 and right["log"]["ticks"] + _skipped(out / "right.mcap") >= 5999
+    assert right["plant_exit"] == 0 and right["log"]["ticks"] + _skipped(out / "right.mcap") >= 6 * 250 - 1
     plant_log = (out / "logs" / "left-plant.log").read_text()
     assert "controller gone" in plant_log and "watchdog" in plant_log
-    assert p.returncode == 1 and not _fleet_processes(str(out))
+    assert p.returncode == 1
+    _nothing_left(res, out)
 
 
 def _cmd(d: Path) -> str:

@@ -386,9 +386,10 @@ def _run_hosts(net: _hostnet.Hosts, fleet: fl.Fleet, copy: Path, out: Path, a: a
     counters = lo_bytes if one else veth_bytes
     dur = a.duration
     kids: dict[str, subprocess.Popen] = {}
+    tag = fl.run_tag()  # one run: the same tag on every host (the run ids come from it)
     for h in fleet.hosts:
         (out / h.name).mkdir(parents=True, exist_ok=True)
-        argv = [sys.executable, "-m", "rt_ctrl.cli", "fleet", str(copy), "--host", h.name, "--quiet",
+        argv = [sys.executable, "-m", "rt_ctrl.cli", "fleet", str(copy), "--host", h.name, "--run", tag, "--quiet",
                 "--out-dir", str(out / h.name), "--force", *(["--duration", str(dur)] if dur else [])]
         with open(out / h.name / "fleet.out", "wb") as f:
             kids[h.name] = net.popen(h.name, argv, stdout=f, stderr=subprocess.STDOUT, cwd=REPO)
@@ -437,7 +438,8 @@ def _run_hosts(net: _hostnet.Hosts, fleet: fl.Fleet, copy: Path, out: Path, a: a
                     say(f"killed the controller of {robot} (pid {pid}) on {fault_host}")
         if restart_at is not None and now >= restart_at:
             restart_at = None
-            procs = fl.plan(fleet, fleet.certs or Path("certs"), fl.shared_run_ids(fleet), out / a.kill_router, dur)
+            procs = fl.plan(fleet, fleet.certs or Path("certs"), fl.shared_run_ids(fleet, tag), out / a.kill_router,
+                            dur)
             router = next(x for x in procs if x.role == "router" and x.host == a.kill_router)
             log = out / a.kill_router / "logs" / "router-restarted.log"
             with open(log, "wb") as f:
