@@ -9,11 +9,13 @@ allocates nothing). The drivers put what is theirs around it: the in-process sim
 between `law` and `tap` (the row then carries the tick's compute time).
 
 The law runs on its own time t − t_origin (0 unless `restart` moved it: the real-time node after a
-state loss), the reference on the run's time t.
+state loss), the reference on the run's time t. A restart also changes the controller's parameter block
+(ω0, ctc's reference phase); a new Tick, and `warm_up`, give the run back the configured block.
 """
 
 from __future__ import annotations
 
+import weakref
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -39,6 +41,9 @@ from telemetry.events import Event
 NO_EVENTS: tuple[Event, ...] = ()
 # the event bits that make records (EV_LIMITED, a torque at its limit, is counted by the law, not logged)
 RECORD_BITS = EV_SINGULAR | EV_SINGULAR_END | EV_SHIFT_START | EV_SHIFT_END | EV_DIVERGENCE | EV_FAULT
+# A restarted controller's configured parameter block P, kept by its first `restart` (on the controller, not the
+# Tick: the next run's Tick may be a new one) and put back when a run starts (`Tick.__init__`, `Tick.warm_up`)
+_CONFIGURED: weakref.WeakKeyDictionary[Controller, np.ndarray] = weakref.WeakKeyDictionary()
 
 
 class RowOut(Protocol):
@@ -130,6 +135,7 @@ class Tick:
         self.outside = np.zeros(n)
         self._was_outside = np.zeros(n)
         self.t_origin = 0.0  # the run time at which the law's own time is 0, s (moved by `restart`)
+        self._configured()
 
     def law(self, t: float, q: np.ndarray, dq: np.ndarray) -> np.ndarray:
         """Reference and law at time t (s) for the state q (rad), q̇ (rad/s): the command τ (N·m) into `tau`.
@@ -148,10 +154,13 @@ class Tick:
         the old ω. The reference stays on the run's time: ctc's copy of it (the controller's R block, for
         q̈_d at the law's time) is shifted in phase, and an open shift window of nfppc with it; the
         divergence watchdog's counts of consecutive ticks start again. The latched fault and the event
-        counters stay. Once per resume, not an ordinary tick: it may allocate (a few temporaries).
+        counters stay. Once per resume, not an ordinary tick: it may allocate (a few temporaries; the first
+        restart of a controller keeps a copy of its configured P, which `warm_up` and a new Tick put back).
         """
         c = self.ctrl
         P, S = c.P, c.S
+        if c not in _CONFIGURED:
+            _CONFIGURED[c] = P.copy()
         shift = t - self.t_origin
         reference_kernel(t, self.R, self.q_d, self.dq_d)
         for i in range(c.n):
@@ -203,11 +212,18 @@ class Tick:
         self.count = 0
         return rows
 
+    def _configured(self) -> None:
+        """Undo a `restart`: the controller's configured parameter block (bit for bit), the law's time origin 0."""
+        P = _CONFIGURED.pop(self.ctrl, None)
+        if P is not None:
+            self.ctrl.P[:] = P
+        self.t_origin = 0.0
+
     def warm_up(self) -> None:
         """Call every numba function of the tick once (cache load or compile), then reset the controller.
 
         The reference buffers and `tau` are scratch meanwhile; no row is published (the ring's tap
-        runs on a copy of its header).
+        runs on a copy of its header). A previous run's `restart` is undone (the configured P, t_origin = 0).
         """
         n = self.run.cfg.n
         q = np.zeros(n)
@@ -223,4 +239,5 @@ class Tick:
             joint_limit_changes(q, self.limits[0], self.limits[1], q.copy())
         sliding_error(0.0, 0.0, 0.0, 0.0, 1.0)  # `restart`'s, from Python
         self.tau[:] = 0.0
+        self._configured()
         self.ctrl.reset()

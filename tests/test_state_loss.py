@@ -98,6 +98,13 @@ class CtrlEnd(InprocControllerPort):
         super().__init__(N, real._tx, real._end.slot, None, pol, lambda: link.sim.now)
         self.link = link
         self.sent: list[tuple[int, int, np.ndarray]] = []  # every command sent: (flags, seq, tau)
+        self.polled: list[tuple[int, int]] = []  # every new state the loop polled: (simulated ns, seq)
+
+    def poll_state(self, out: StateMsg) -> bool:  # type: ignore[override]
+        got = super().poll_state(out)
+        if got:
+            self.polled.append((self.link.sim.now, out.seq))
+        return got
 
     def wait_state(self, out: StateMsg, timeout_s: float) -> bool:
         sim = self.link.sim
@@ -115,18 +122,32 @@ class CtrlEnd(InprocControllerPort):
 
 
 class PlantEnd(InprocPlantPort):
-    """The real in-process plant port, its frames lost while the link is down; it notes the states' flags."""
+    """The real in-process plant port, its frames lost while the link is down; it notes the states' flags.
 
-    def __init__(self, link: Link, pport: InprocPlantPort, pol: FramePolicy) -> None:
+    With `backlog_ns`: the outage's first state is held on the way and delivered alone at the first send from
+    backlog_ns on (a backlog frame flushed by a reconnecting router), the rest of the outage still lost.
+    """
+
+    def __init__(self, link: Link, pport: InprocPlantPort, pol: FramePolicy, backlog_ns: int | None = None) -> None:
         super().__init__(N, pport._tx, pport._end.slot, None, pol, lambda: link.sim.now)
         self.link = link
         self.watchdog_seqs: list[int] = []
+        self.backlog_ns = backlog_ns
+        self.held: tuple[int, bytes] | None = None  # the held state: (seq, frame)
+        self.sent_at: list[tuple[int, int]] = []  # every state that reached the link: (simulated ns, seq)
 
     def _send_frame(self, msg: StateMsg) -> None:  # type: ignore[override]
         if msg.flags & PLANT_WATCHDOG:
             self.watchdog_seqs.append(msg.seq)
+        now = self.link.sim.now
         if not self.link.down():
+            self.sent_at.append((now, msg.seq))
             super()._send_frame(msg)
+        elif self.backlog_ns is not None and self.held is None:
+            self.held = (msg.seq, bytes(self.codec.encode(msg)))
+        elif self.backlog_ns is not None and now >= self.backlog_ns:
+            self.backlog_ns = None  # once
+            self._tx.put(self.held[1])  # type: ignore[index]
 
 
 @dataclass
@@ -139,10 +160,14 @@ class Outcome:
     sent: list[tuple[int, int, np.ndarray]]
     plant_log: list[str] = field(default_factory=list)
     watchdog_seqs: list[int] = field(default_factory=list)
+    ctrl_port: CtrlEnd | None = None
+    plant_port: PlantEnd | None = None
 
 
-def cut_link(*sets: str, duration: float = 1.0, cut: float = CUT_AT_S, back: float = BACK_AT_S) -> Outcome:
-    """The real controller loop and the real paced plant over the in-process link, cut over [cut, back) s."""
+def cut_link(*sets: str, duration: float = 1.0, cut: float = CUT_AT_S, back: float = BACK_AT_S,
+             backlog: float | None = None) -> Outcome:
+    """The real controller loop and the real paced plant over the in-process link, cut over [cut, back) s (with
+    `backlog`, s: the outage's first state delivered alone at that time, see PlantEnd)."""
     cfg = load_config("paper-case1", ["safety.state_timeout_ms=20", "safety.command_timeout_ms=20", *sets],
                       duration=duration)
     run = build(cfg)
@@ -150,7 +175,8 @@ def cut_link(*sets: str, duration: float = 1.0, cut: float = CUT_AT_S, back: flo
     link = Link(sim, START_NS + int(cut * 1e9), START_NS + int(back * 1e9))
     pol = FramePolicy.from_config(cfg)
     real, pport = inproc_pair(N, pol)
-    ctrl_port, plant_port = CtrlEnd(link, pport, real, pol), PlantEnd(link, pport, pol)
+    backlog_ns = None if backlog is None else START_NS + int(backlog * 1e9)
+    ctrl_port, plant_port = CtrlEnd(link, pport, real, pol), PlantEnd(link, pport, pol, backlog_ns)
     safety = cfg.section("safety")
     log: list[str] = []
     got: dict[str, PlantReport | BaseException] = {}
@@ -178,7 +204,8 @@ def cut_link(*sets: str, duration: float = 1.0, cut: float = CUT_AT_S, back: flo
         th.join(HANG_S)
         rows, evs = ring.read_available(), ring.read_events()
     assert not th.is_alive() and isinstance(got["plant"], PlantReport), got
-    return Outcome(rep, got["plant"], rows, evs, cfg.to_toml(), ctrl_port.sent, log, plant_port.watchdog_seqs)
+    return Outcome(rep, got["plant"], rows, evs, cfg.to_toml(), ctrl_port.sent, log, plant_port.watchdog_seqs,
+                   ctrl_port, plant_port)
 
 
 def losses(o: Outcome) -> list[events.StateLoss]:
@@ -204,7 +231,8 @@ def test_resume_takes_the_control_back_with_the_envelope_restarted() -> None:
     assert rep.exit_reason == "duration reached" and not rep.fault, rep.fault
     start, end = losses(o)
     assert start.start and not end.start and rep.state_losses == 1
-    # lost after the timeout's 21 quiet ticks, back on the first state after the cut (at 0.4 s, as the plant sends)
+    # lost after the timeout's 21 quiet ticks, back on the second state after the cut (from 0.4 s, as the plant
+    # sends: two consecutive ticks with a new state each)
     assert end.gap_ms > start.gap_ms == 21.0 and end.last_seq == start.last_seq and end.seq > start.last_seq
     assert end.lost_ticks == end.tick - start.tick == rep.lost_ticks > 0
     # (the controller's t = 0 is its tick 0, a few periods after the plant's start, where the cut is counted from)
@@ -234,10 +262,35 @@ def test_resume_takes_the_control_back_with_the_envelope_restarted() -> None:
     res = checks.check_run(rows, o.evs, o.config)
     assert res["envelope"]["held"] and res["envelope"]["control_violations"] == 0
     assert [f["kind"] for f in res["faults"]] == ["state_loss"] and res["exit_code"] == 1
-    assert f"resumed at t = {end.t:.4f} s after 101 ms" in res["faults"][0]["detail"], res["faults"][0]
+    assert f"resumed at t = {end.t:.4f} s after 102 ms" in res["faults"][0]["detail"], res["faults"][0]
     assert res["verdict_detail"] == "envelope held; 1 other problem", res["verdict_detail"]
     assert res["tracking"]["checked"] and all(res["tracking"]["within_bound"]), res["tracking"]
     assert not any("missing" in w for w in res["warnings"]), res["warnings"]
+
+
+def test_resume_is_not_on_a_lone_backlog_state_but_on_the_fresh_ones() -> None:
+    """A state held on the way during the outage and delivered alone 5 ms before the link is back (a reconnect's
+    backlog, 95 ms old), then nothing until the fresh states: the control resumes on the fresh ones."""
+    o = cut_link("safety.on_state_loss=\"resume\"", "controller.t_f=1.0", duration=1.0, backlog=BACK_AT_S - 0.005)
+    assert o.rep.exit_reason == "duration reached" and not o.rep.fault, o.rep.fault
+    assert o.ctrl_port is not None and o.plant_port is not None and o.plant_port.held is not None
+    back_ns = START_NS + int(BACK_AT_S * 1e9)
+    held_seq = o.plant_port.held[0]
+    fresh = [seq for ns, seq in o.plant_port.sent_at if ns >= back_ns]  # the states sent once the link is back
+    start, end = losses(o)
+    # the loop did poll the backlog state (a new seq) while the states were lost, and did not resume on it
+    polled = dict((seq, ns) for ns, seq in o.ctrl_port.polled)
+    assert held_seq > start.last_seq and polled[held_seq] < back_ns
+    assert start.start and not end.start and o.rep.state_losses == 1
+    # resumed on the second fresh state (the first fresh one's tick came after quiet ticks: it was alone too)
+    assert end.seq == fresh[1] and end.last_seq == start.last_seq, (end, fresh[:3])
+    assert abs(end.t - (BACK_AT_S + 0.001)) < 0.005
+    # the log starts again at the resume tick, the envelope restarted from the fresh state, and it held
+    rows = o.rows
+    first = rows[rows["tick"] >= end.tick][0]
+    assert first["tick"] == end.tick
+    np.testing.assert_allclose(first["omega"], [omega0_auto(first["s"][i], 0.03) for i in range(N)], rtol=1e-12)
+    assert (np.abs(rows["s"]) < rows["omega"]).all()
 
 
 def test_resume_not_within_resume_within_s_stops_on_the_state_timeout() -> None:
@@ -298,3 +351,28 @@ def test_restart_moves_the_laws_time_not_the_references() -> None:
     tick.law(0.5, q, dq)  # the law's time is 0 here: ω = ω0 and |ξ| = |s|/ω0 < ½
     np.testing.assert_allclose(c.omega, c.P[Param.OMEGA0], rtol=1e-15)
     assert (np.abs(c.xi) < 0.5).all()
+
+
+@pytest.mark.parametrize("kind", ["ctc", "nfppc"])
+def test_the_next_run_starts_from_the_configured_parameters_not_the_restarted_ones(kind: str) -> None:
+    """A restart changes P (ω0, ctc's reference phase) and t_origin; the run's next start (warm_up, or a new Tick
+    on the same Run) gives back the configured block bit for bit and t_origin = 0."""
+    run = build(load_config("paper-case1", [f"controller.kind=\"{kind}\""], duration=1.0))
+    c = run.ctrl
+    configured = c.P.copy()
+    tick = Tick(run, ring=None)
+    q, dq = np.array([0.1, -0.2]), np.array([0.5, 0.0])
+    tick.restart(0.5, q, dq)
+    tick.restart(0.8, q, dq)  # a second loss in the same run: the configured block is still the one kept
+    assert not np.array_equal(c.P[Param.OMEGA0], configured[Param.OMEGA0])
+    if kind == "ctc":
+        assert not np.array_equal(c.R, configured[Param.REF:])
+    tick.warm_up()
+    assert tick.t_origin == 0.0 and c.P.tobytes() == configured.tobytes()
+    tick.restart(0.5, q, dq)
+    again = Tick(run, ring=None)  # a driver's next run builds its own Tick on the same Run
+    assert again.t_origin == 0.0 and c.P.tobytes() == configured.tobytes()
+    # and the law of the next run is the configured one: the same τ as a fresh build's at the same state
+    fresh = build(load_config("paper-case1", [f"controller.kind=\"{kind}\""], duration=1.0))
+    want = Tick(fresh, ring=None).law(0.3, q, dq).copy()
+    np.testing.assert_array_equal(again.law(0.3, q, dq), want)
