@@ -188,7 +188,7 @@ class StateLoss(Event):
 
     gap_ms: float = 0.0  # time since the last new state, ms (the end: the whole outage)
     last_seq: int = -1  # the last state seq before the loss
-    seq: int = -1  # the end: the first new state's seq (-1 at the start)
+    seq: int = -1  # the end: the seq of the state the control resumed on (-1 at the start)
     lost_ticks: int = 0  # the end: ticks the law did not run (absent from the log)
     start: bool = True
     TOPIC: ClassVar[str] = "state_loss"
