@@ -42,6 +42,13 @@ N_ATTACK = 200  # frames per attacked key, put at 1 kHz
 N_MARK = 20  # a robot's own frames after an attack: once they are in, the attack's would be too
 RUN = {"A": 0xA1A1, "B": 0xB2B2}  # each robot's bus.run_id
 CACHE, EARLY, LATE = 50, 80, 20  # telemetry: the publisher's cache, rows put before the observer joins, after
+N_PROBE = 40  # frames or rows per wildcard / @adv key expression and per forged recorder key, at 1 kHz
+# A's controller certificate, for B's plant: key expressions that intersect rt/B/cmd (the first N_WILD_CMD: on a
+# plain bus B's plant gets them), and @adv keys under B's (which B's plant never subscribes to)
+WILD = ("rt/*/cmd", "rt/**", "rt/B/*", "rt/B/cmd/@adv/x", "rt/B/telemetry/@adv/x")
+N_WILD_CMD = 3
+RECORDED = ("telemetry", "event", "config")  # robot A's keys a recorder subscribes to; only A's controller puts
+FORGED, REAL = 10**6, 1000  # the first row of the observer's forged puts on them, of A's controller's real ones
 
 
 @pytest.fixture(scope="module")
@@ -211,6 +218,13 @@ def test_fleet_routers_keep_each_robots_commands_to_its_own_plant(fleet: Credent
         node("put", session=session, key=f"rt/{robot}/{what}", frame=what, run_id=RUN[robot], n=N_MARK, seq0=seq0,
              tag=-1.0)
 
+    def put_wild(session: str, seq0: int) -> list[int]:  # B's run id: frames B's plant accepts if delivered
+        return [atk("put", session=session, key=key, frame="cmd", run_id=RUN["B"], n=N_PROBE, seq0=seq0 + i * N_PROBE,
+                    tag=10.0 + i)["put"] for i, key in enumerate(WILD)]
+
+    def got_wild(put: list[int], got: dict[str, Any]) -> dict[str, tuple[int, int]]:  # key: (attempted, accepted)
+        return {key: (put[i], got["tags"].get(str(10.0 + i), 0)) for i, key in enumerate(WILD)}
+
     try:
         router_files = fleet.for_role("router")
         r1("open", name="s", role="router", cfg={"listen": [ep1], "fleet": ["A", "B"], **router_files})
@@ -239,8 +253,15 @@ def test_fleet_routers_keep_each_robots_commands_to_its_own_plant(fleet: Credent
             got = obs("count", key=f"rt/{robot}/telemetry", until=CACHE + LATE)["seqs"]
             assert got == list(range(EARLY - CACHE, EARLY + LATE)), (robot, got[:5], len(got))
 
-        # A's controller certificate, stolen: commands for B on the first router, then on the second
+        # a second observer, as the fleet recorder: plain subscribers on A's recorded keys
+        obs("open", name="rec", role="observer", cfg=client(ep1, fleet=["A", "B"], **fleet.for_role("observer")))
+        for what in RECORDED:
+            obs("sub", session="rec", key=f"rt/A/{what}")
+
+        # A's controller certificate, stolen: commands for B on the first router, then on the second; exact keys,
+        # then wildcards and @adv keys with B's run id (frames B's plant would accept, were they delivered)
         results: dict[str, dict[str, int]] = {}
+        wild: dict[str, dict[str, tuple[int, int]]] = {}
         seq = {"A": 0, "B": 0}
         for hop, ep in (("router 1", ep1), ("router 2 (-> router 1)", ep2)):
             atk("open", name=hop, role="controller", cfg=stolen(ep, "controller", "A"))
@@ -250,17 +271,21 @@ def test_fleet_routers_keep_each_robots_commands_to_its_own_plant(fleet: Credent
                 put[robot] = atk("put", session=hop, key=f"rt/{robot}/cmd", frame="cmd", run_id=RUN["A"],
                                  n=N_ATTACK, seq0=seq[robot] + 1, tag=1.0)["put"]
             seq["A"] += N_ATTACK
+            wild_put = put_wild(hop, seq["B"] + 1)
+            seq["B"] += len(WILD) * N_PROBE
             for robot, ctrl in (("A", ca), ("B", cb)):
                 mark(ctrl, "s", robot, seq[robot] + 1)
                 seq[robot] += N_MARK
             got_a = pa("count", key="rt/A/cmd", until_tag=-1.0, until=N_MARK)
             got_b = pb("count", key="rt/B/cmd", until_tag=-1.0, until=N_MARK)
+            wild[hop] = got_wild(wild_put, got_b)
             results[hop] = {"attempted B": put["B"], "accepted by B": got_b["tags"].get("1.0", 0),
                             "received by B": got_b["frames"] - N_MARK, "attempted A": put["A"],
                             "accepted by A": got_a["tags"].get("1.0", 0)}
             print(f"A's controller certificate via {hop}: attempted {put['B']}, accepted "
                   f"{results[hop]['accepted by B']} by B's plant ({results[hop]['received by B']} received); "
                   f"A's plant accepted {results[hop]['accepted by A']} of {put['A']}")
+            print(f"  wildcards and @adv keys (attempted, accepted by B's plant): {wild[hop]}")
         # B's plant certificate may not put A's states; the observer's may put no commands
         atk("open", name="b-plant", role="plant", cfg=stolen(ep1, "plant", "B"))
         states = atk("put", session="b-plant", key="rt/A/state", frame="state", run_id=RUN["A"], n=N_ATTACK, seq0=1,
@@ -268,6 +293,17 @@ def test_fleet_routers_keep_each_robots_commands_to_its_own_plant(fleet: Credent
         atk("open", name="obs", role="observer", cfg=stolen(ep1, "observer"))
         obs_cmds = {robot: atk("put", session="obs", key=f"rt/{robot}/cmd", frame="cmd", run_id=RUN[robot], n=N_ATTACK,
                                seq0=seq[robot] + 1, tag=2.0)["put"] for robot in ("A", "B")}
+        # the observer's certificate forges a recorder's input; A's controller then puts the real rows
+        forged = {what: atk("put", session="obs", key=f"rt/A/{what}", n=N_PROBE, seq0=FORGED)["put"]
+                  for what in RECORDED}
+        for what in RECORDED[1:]:  # the telemetry publisher already matches the first observer
+            assert ca("match", session="s", key=f"rt/A/{what}")["matching"], what
+        for what in RECORDED:
+            ca("put", session="s", key=f"rt/A/{what}", n=N_PROBE, seq0=REAL)
+        recorded = {what: obs("count", session="rec", key=f"rt/A/{what}", until=N_PROBE)["seqs"] for what in RECORDED}
+        print("observer's certificate on A's recorded keys: " + ", ".join(
+            f"{what} attempted {forged[what]}, received {sum(s >= FORGED for s in recorded[what])} (A's controller's "
+            f"{sum(s < FORGED for s in recorded[what])} of {N_PROBE})" for what in RECORDED))
         mark(pa, "s", "A", 1, what="state")
         for robot, ctrl in (("A", ca), ("B", cb)):
             mark(ctrl, "s", robot, seq[robot] + 1)
@@ -289,12 +325,16 @@ def test_fleet_routers_keep_each_robots_commands_to_its_own_plant(fleet: Credent
             assert atk("match", session="plain", key=f"rt/{robot}/cmd")["matching"], robot
         plain_put = {robot: atk("put", session="plain", key=f"rt/{robot}/cmd", frame="cmd", run_id=RUN["A"],
                                 n=N_ATTACK, seq0=1, tag=1.0)["put"] for robot in ("B", "A")}
+        plain_wild_put = put_wild("plain", 1)
         mark(ca, "plain", "A", N_ATTACK + 1)
-        mark(cb, "plain", "B", 1)
+        mark(cb, "plain", "B", len(WILD) * N_PROBE + 1)
         plain_a = pa("count", key="rt/A/cmd", session="plain", until_tag=-1.0, until=N_MARK)
         plain_b = pb("count", key="rt/B/cmd", session="plain", until_tag=-1.0, until=N_MARK)
-        print(f"plain bus, A's frames on rt/B/cmd: attempted {plain_put['B']}, received {plain_b['frames'] - N_MARK}, "
+        plain_wild = got_wild(plain_wild_put, plain_b)
+        plain_recv = plain_b["frames"] - N_MARK - sum(accepted for _, accepted in plain_wild.values())
+        print(f"plain bus, A's frames on rt/B/cmd: attempted {plain_put['B']}, received {plain_recv}, "
               f"accepted {plain_b['tags'].get('1.0', 0)}, foreign (run id) {plain_b['counters']['foreign']}")
+        print(f"plain bus, wildcards and @adv keys with B's run id (attempted, accepted by B's plant): {plain_wild}")
     finally:
         for n in nodes.values():
             n.stop()
@@ -303,13 +343,18 @@ def test_fleet_routers_keep_each_robots_commands_to_its_own_plant(fleet: Credent
         assert r["attempted B"] == r["attempted A"] == N_ATTACK, (hop, r)
         assert r["accepted by B"] == 0 and r["received by B"] == 0, (hop, r)  # the ACL: nothing reached B
         assert r["accepted by A"] == N_ATTACK, (hop, r)  # the same certificate's frames for A went through
+        assert wild[hop] == {key: (N_PROBE, 0) for key in WILD}, (hop, wild[hop])  # nor any wildcard's (received 0)
+    for what in RECORDED:  # the recorder got A's controller's rows and none of the observer's
+        assert forged[what] == N_PROBE and recorded[what] == list(range(REAL, REAL + N_PROBE)), (what, recorded[what])
     assert states == N_ATTACK and got_state["frames"] == N_MARK and got_state["tags"] == {"-1.0": N_MARK}
     assert obs_cmds == {"A": N_ATTACK, "B": N_ATTACK}
     for got in (got_a, got_b):
         assert got["frames"] == N_MARK and got["tags"] == {"-1.0": N_MARK}, got
     assert plain_put == {"A": N_ATTACK, "B": N_ATTACK}
-    assert plain_b["frames"] == N_ATTACK + N_MARK and plain_b["counters"]["foreign"] == N_ATTACK, plain_b
-    assert plain_b["tags"] == {"-1.0": N_MARK} and plain_b["counters"]["accepted"] == N_MARK
+    n_wild = N_WILD_CMD * N_PROBE  # the wildcards' frames do reach B's plant where nothing stops them
+    assert plain_wild == {key: (N_PROBE, N_PROBE if i < N_WILD_CMD else 0) for i, key in enumerate(WILD)}, plain_wild
+    assert plain_b["frames"] == N_ATTACK + N_MARK + n_wild and plain_b["counters"]["foreign"] == N_ATTACK, plain_b
+    assert plain_b["tags"]["-1.0"] == N_MARK and plain_b["counters"]["accepted"] == N_MARK + n_wild
     assert plain_a["tags"] == {"1.0": N_ATTACK, "-1.0": N_MARK}  # A's plant cannot tell: same run, same keys
 
 
@@ -342,7 +387,12 @@ def _node() -> int:
         sessions[name] = open_session(ZenohConfig(**cfg), role)
         return {}
 
-    def op_sub(session: str, key: str, frame: str, run_id: int) -> dict[str, Any]:
+    def op_sub(session: str, key: str, frame: str | None = None, run_id: int = 0) -> dict[str, Any]:
+        if frame is None:  # rows (b"%d"), as op_adv_sub's without history
+            seen: list[Any] = []
+            keep.append(sessions[session].declare_subscriber(key, lambda s: seen.append(int(s.payload.to_bytes()))))
+            subs[(session, key)] = (None, None, seen)
+            return {}
         rx = Receiver(frame_codec(frame, run_id), FrameChecker(N_JOINTS, policy=FramePolicy(run_id=run_id)))
         subs[(session, key)] = (sessions[session].declare_subscriber(key, zenoh.handlers.FifoChannel(100_000)), rx,
                                 [])
