@@ -238,6 +238,7 @@ def test_zenoh_routes_across_hosts(net: _hostnet.Hosts) -> None:
 
 def test_everything_is_gone_afterwards_also_after_an_error() -> None:
     before = root_view()
+    others = set(children())  # children of other tests still ending (not this test's)
     pid_tag = f"rtctrl-h-{os.getpid()}-"
     with pytest.raises(RuntimeError, match="the body failed"), made(HOSTS) as n:
         names = [n.netns(h) for h in HOSTS]
@@ -259,7 +260,7 @@ def test_everything_is_gone_afterwards_also_after_an_error() -> None:
     assert all(p.returncode is not None for p in procs)
     assert procs[-1].returncode == -signal.SIGKILL  # it ignored SIGTERM
     assert not alive(stray)
-    assert children() == []
+    assert set(children()) <= others
     assert root_view() == before
 
 
