@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from rt_ctrl.config import ConfigError, check_key_chunk, load_config, tomllib
-from rt_ctrl.launch import draw_run_id
+from rt_ctrl.launch import draw_run_id, stop_process
 
 LOCAL = "local"
 LOCAL_ADDRESS = "127.0.0.1"
@@ -189,6 +189,15 @@ def load_fleet(path: str | os.PathLike) -> Fleet:
     return fleet
 
 
+def _name(p: Path, t: dict[str, Any], where: str, what: str) -> str:
+    """A host's or robot's name: given, and a key chunk (it goes into keys, file names and paths)."""
+    name = _str(p, t, "name", where)
+    if name is None:
+        raise _bad(p, f"{where} needs a name" + (" (its bus.robot)" if what == "robot" else ""))
+    check_key_chunk(name, f"fleet {p}: {what} name")
+    return name
+
+
 def _hosts(p: Path, raw: Any) -> list[Host]:
     if not isinstance(raw, list):
         raise _bad(p, "host must be an array of tables ([[host]])")
@@ -197,10 +206,7 @@ def _hosts(p: Path, raw: Any) -> list[Host]:
     out: list[Host] = []
     for i, h in enumerate(raw):
         t = _table(p, h, f"host {i + 1}", HOST_KEYS)
-        name = _str(p, t, "name", f"host {i + 1}")
-        if name is None:
-            raise _bad(p, f"host {i + 1} needs a name")
-        check_key_chunk(name, f"fleet {p}: host name")
+        name = _name(p, t, f"host {i + 1}", "host")
         addr = _str(p, t, "address", f"host {name}", LOCAL_ADDRESS if name == LOCAL else None)
         if addr is None:
             raise _bad(p, f"host {name} needs an address (the one the other hosts dial)")
@@ -226,10 +232,7 @@ def _robots(p: Path, raw: Any, hosts: list[Host]) -> list[Robot]:
     out: list[Robot] = []
     for i, r in enumerate(raw):
         t = _table(p, r, f"robot {i + 1}", ROBOT_KEYS)
-        name = _str(p, t, "name", f"robot {i + 1}")
-        if name is None:
-            raise _bad(p, f"robot {i + 1} needs a name (its bus.robot)")
-        check_key_chunk(name, f"fleet {p}: robot name")
+        name = _name(p, t, f"robot {i + 1}", "robot")
         if "-" in name and name.rsplit("-", 1)[-1] in ("controller", "plant"):
             raise _bad(p, f"robot {name!r}: a name ending in -controller or -plant would read as a certificate role")
         preset, config = _str(p, t, "preset", f"robot {name}"), _str(p, t, "config", f"robot {name}")
@@ -454,12 +457,7 @@ def stop_child(c: Child, timeout_s: float = 5.0) -> int:
     if c.popen.poll() is None:
         with contextlib.suppress(ProcessLookupError):
             c.popen.send_signal(signal.SIGTERM)
-        try:
-            c.popen.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            with contextlib.suppress(ProcessLookupError):
-                c.popen.kill()
-            c.popen.wait()
+        stop_process(c.popen, timeout_s)  # then SIGTERM again and SIGKILL, if it did not end
     c.exit_code = c.popen.returncode
     if c.pump is not None:
         c.pump.join(2.0)
