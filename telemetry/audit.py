@@ -413,10 +413,11 @@ def run_fleet(paths: list[str], json_out: bool = False, stdout: TextIO | None = 
 
 def format_fleet(reps: dict[str, dict[str, Any]]) -> str:
     """One line per robot: verdict, ticks, max |s|/ω, state age p99, faults and the file."""
-    w = max(5, *(len(k) for k in reps))
+    w = max(5, *(len(k if k.isprintable() else repr(k)) for k in reps))
     lines = [f"rt-ctrl audit: {len(reps)} logs",
              f"  {'robot':<{w}}  verdict     ticks   max|s|/ω  age p99 µs  faults  file"]
-    for name, r in reps.items():
+    for key, r in reps.items():
+        name = key if key.isprintable() else repr(key)  # a name from a log is data: no terminal escapes
         if r["verdict"] == "unreadable":
             lines.append(f"  {name:<{w}}  unreadable  {r.get('error', '')}")
             continue
