@@ -270,3 +270,25 @@ def _skipped(path: Path) -> int:
     from telemetry.audit import audit
 
     return int(audit(path)["loop"]["skipped"] or 0)
+
+
+def test_one_shared_router_serves_hosts_without_one(tmp_path: Path) -> None:
+    """A host without a router: its nodes dial the first host that has one; that host runs only the router
+    (and the recorder), and --print gives each host only its own processes' certificate files."""
+    text = ('[fleet]\ncerts = "c"\nrecord_host = "hub"\n'
+            '[[host]]\nname = "hub"\naddress = "10.0.0.1"\nrouter_port = 7450\n'
+            '[[host]]\nname = "h2"\naddress = "10.0.0.2"\n'
+            '[[robot]]\nname = "a"\npreset = "fleet-250"\nhost = "h2"\n')
+    f = fl.load_fleet(write(tmp_path, text))
+    procs = fl.plan(f, Path("/c"), fl.shared_run_ids(f, "t"))
+    assert [(p.role, p.host) for p in procs] == [("router", "hub"), ("recorder", "hub"), ("plant", "h2"),
+                                                ("controller", "h2")]
+    for p in procs[2:]:
+        assert _args(p)["bus.zenoh.connect"] == json.dumps(["tcp/10.0.0.1:7450"])
+    assert fl.host_files(procs, "hub") == ["ca.pem", "router.pem", "router.key", "observer.pem", "observer.key"]
+    assert fl.host_files(procs, "h2") == ["ca.pem", "a-plant.pem", "a-plant.key", "a-controller.pem",
+                                          "a-controller.key"]
+    r = run_cli(["fleet", str(tmp_path / "fleet.toml"), "--print"], tmp_path)
+    assert r.returncode == 0 and "--run " in r.stdout and "a-controller.key" in r.stdout
+    r = run_cli(["fleet", str(tmp_path / "fleet.toml"), "--host", "h2"], tmp_path)
+    assert r.returncode == 2 and "--run TAG" in r.stderr
