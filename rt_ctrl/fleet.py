@@ -44,6 +44,7 @@ RECORD_WAIT_MARGIN_S = 15.0  # the recorder waits for a robot's first row: its s
 CERT_DAYS = 1  # certificates made for a run on one host (a multi-host fleet brings its own: `rt-ctrl certs`)
 END_GRACE_S = 30.0  # after the last controller: the plants, the recorder and the routers end within this
 PR_SET_PDEATHSIG = 1
+ROUTER_READY = "Zenoh router listening on"  # rt-ctrl router's line once its session is open
 
 
 @dataclass(frozen=True)
@@ -465,18 +466,14 @@ def stop_child(c: Child, timeout_s: float = 5.0) -> int:
 
 
 def wait_listening(endpoint: str, child: Child, timeout_s: float = 15.0) -> None:
-    """Block until a router's TCP port accepts (its process alive), else ConfigError with its last output."""
-    import socket
-
-    from rt_ctrl.config import parse_endpoint
-
-    host, port = parse_endpoint(endpoint, "router")[1:3]
+    """Block until a router says it listens (its one line on stderr, once its session is open), else
+    ConfigError with its last output. (A probe connection would cost the router a failed TLS handshake.)"""
     end = time.monotonic() + timeout_s
     while time.monotonic() < end:
+        if any(ROUTER_READY in line for line in list(child.lines)):
+            return
         if child.popen.poll() is not None:
             break
-        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), int(port)), 0.2):
-            return
         time.sleep(0.05)
     tail = " | ".join(child.lines[-3:])
     raise ConfigError(f"fleet: the router on {endpoint} did not come up{': ' + tail if tail else ''}")
