@@ -817,12 +817,12 @@ def cmd_record(a: argparse.Namespace) -> int:
     robots = a.robots or ["arm"]
     for r in robots:
         check_key_chunk(r, "--robot")
-    if len(robots) > 1 or a.out_dir or a.tls_dir:
-        return _record_fleet(a, robots)
-    _not_empty(a, "out", "--out needs a file name")
     endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
     for ep in endpoints:
         parse_endpoint(ep, "--from")
+    if len(robots) > 1 or a.out_dir or a.tls_dir:
+        return _record_fleet(a, robots, endpoints)
+    _not_empty(a, "out", "--out needs a file name")
     target = LogTarget(None if a.no_log else Path(a.out) if a.out else
                        _fresh(Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-record.mcap"), a.force)
     target.check()
@@ -856,20 +856,15 @@ def _record_zenoh(a: argparse.Namespace, endpoints: list[str]) -> dict[str, Any]
             **{k: str(v) for k, v in files.items()}}
 
 
-def _record_fleet(a: argparse.Namespace, robots: list[str]) -> int:
-    """`rt-ctrl record --robot A --robot B --out-dir DIR`: one log per robot, DIR/{robot}.mcap."""
+def _record_fleet(a: argparse.Namespace, robots: list[str], endpoints: list[str]) -> int:
+    """`rt-ctrl record --robot A --robot B --out-dir DIR`: one log per robot, DIR/{robot}.mcap (cmd_record
+    checked the common options)."""
     from telemetry.zenoh_record import record_fleet
 
-    _check_rerun(a)
-    _positive_s(a.duration, "--duration")
-    _positive_s(a.wait, "--wait")
     if a.out and (len(robots) > 1 or a.out_dir):
         raise ConfigError("record: several robots write one file each: give --out-dir DIR, not --out")
     if len(set(robots)) != len(robots):
         raise ConfigError("record: a robot is named twice")
-    endpoints = a.endpoints or ["tcp/127.0.0.1:7448"]
-    for ep in endpoints:
-        parse_endpoint(ep, "--from")
     name = Path(a.out).name if a.out else "{robot}.mcap"
     out_dir = None if a.no_log else Path(a.out).parent if a.out else Path(
         a.out_dir or Path("runs") / f"{time.strftime('%Y%m%d-%H%M%S')}-fleet")

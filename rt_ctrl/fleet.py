@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
+import functools
 import json
 import math
 import os
@@ -329,9 +330,15 @@ def plan(fleet: Fleet, certs: Path, run_ids: dict[str, int], out_dir: Path | Non
     return sorted(procs, key=lambda x: (order[x.host], ROLES.index(x.role)))
 
 
+@functools.lru_cache(maxsize=MAX_ROBOTS)
+def _run_section(r: Robot) -> dict[str, Any]:
+    """A robot's [run] section, its config as its nodes load it (read once per robot)."""
+    return dict(load_config(r.source, list(r.sets), preset=not r.source_is_file).section("run"))
+
+
 def _startup_s(r: Robot) -> float:
-    """A robot's run.startup_timeout_s (its config as its nodes load it)."""
-    return float(load_config(r.source, list(r.sets), preset=not r.source_is_file).section("run")["startup_timeout_s"])
+    """A robot's run.startup_timeout_s."""
+    return float(_run_section(r)["startup_timeout_s"])
 
 
 def check_robots(fleet: Fleet, duration: float | None = None) -> None:
@@ -566,10 +573,9 @@ def deadline_s(fleet: Fleet, duration: float | None) -> float:
     """How long a host waits for its controllers: the longest run, its start-up and a margin."""
     longest = 0.0
     for r in fleet.robots:
-        cfg = load_config(r.source, list(r.sets), preset=not r.source_is_file)
-        run = cfg.section("run")
+        run = _run_section(r)
         d = duration if duration is not None else fleet.duration if fleet.duration is not None else run["duration"]
-        longest = max(longest, float(d) + float(run["startup_timeout_s"]))
+        longest = max(longest, float(d) + _startup_s(r))
     return longest + END_GRACE_S
 
 

@@ -371,12 +371,13 @@ def run_realtime(run: Run, port: ControllerPort, out: RowOut | None, spin_ns: in
                          f"the run's end")
             _fault(rep, put, t, clock.tick, events.CAUSE_PLANT_STOPPED)
             break
-        if loss.lost and quiet == 0 and fresh:  # a second new state in a row (not a stopping one): resume here
+        if fresh and quiet == 0:  # (lost) a second new state in a row, not a stopping one: resume here
+            fresh = False
             rep.lost_ticks += clock.tick - loss.tick
             _emit(rep, put, [loss.back(t, clock.tick, wake, st.seq)])
             seq0 = st.seq - clock.tick  # this state is this tick's (the plant may have fallen behind meanwhile)
             tick.restart(t, st.q, st.dq)
-        elif loss.lost or (wake - last_rx > timeout_ns and quiet >= quiet_ticks):
+        elif (wake - last_rx > timeout_ns and quiet >= quiet_ticks) or loss.lost:
             # A lone new state may be a backlog one (queued on the way during the outage, flushed on the reconnect):
             # the control resumes only on the next tick's new state, if it brings one (no stamps compared: any hosts)
             fresh = loss.lost and quiet == 0

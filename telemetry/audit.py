@@ -48,13 +48,13 @@ from telemetry.checks import (
 )
 from telemetry.checks import fmt as _g
 from telemetry.events import CAUSE_SINGULARITY, Event, Fault
-from telemetry.mcap_read import LogError, RunLog, read_log
+from telemetry.mcap_read import LogError, RunLog, log_robot, read_log
 from telemetry.mcap_sink import EVENTS_TOPIC
 from telemetry.report import format_report, markdown
 
 __all__ = ["AuditError", "BUS_REJECT_KINDS", "EXIT_HELD", "EXIT_UNREADABLE", "EXIT_VIOLATED", "FAULT_KINDS",
            "LOOP_WINDOW_PERIODS", "VIOLATION_RULES", "add_arguments", "audit", "audit_log", "fleet_files",
-           "format_fleet", "format_report", "main", "robot_of", "run", "run_fleet", "write_report"]
+           "format_fleet", "format_report", "main", "run", "run_fleet", "write_report"]
 
 EXIT_HELD, EXIT_VIOLATED, EXIT_UNREADABLE = 0, 1, 2
 # Rows beyond this are thinned for the plots (violation and singular ticks are always kept).
@@ -355,20 +355,6 @@ def run(path: str | os.PathLike, json_out: bool = False, report_dir: str | os.Pa
     return int(rep["exit_code"])
 
 
-def robot_of(config_toml: str, path: str | os.PathLike) -> str:
-    """The robot a log is of: its config's bus.robot, else the file's stem."""
-    try:
-        import tomllib
-    except ImportError:  # pragma: no cover - Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
-
-    try:
-        name = tomllib.loads(config_toml or "").get("bus", {}).get("robot")
-    except tomllib.TOMLDecodeError:
-        name = None
-    return str(name) if isinstance(name, str) and name else Path(path).stem
-
-
 def fleet_files(paths: list[str]) -> list[str]:
     """The logs of a fleet audit: files as given, a directory's *.mcap (sorted; not its subdirectories)."""
     out: list[str] = []
@@ -390,7 +376,7 @@ def run_fleet(paths: list[str], json_out: bool = False, stdout: TextIO | None = 
     for f in files:
         try:
             rep, log = _audit(f)
-            name = robot_of(log.config_toml, f)
+            name = log_robot(log) or Path(f).stem
         except (LogError, AuditError) as exc:
             name = Path(f).stem
             rep = {"file": f, "verdict": "unreadable", "exit_code": EXIT_UNREADABLE,

@@ -31,11 +31,17 @@ import os
 import re
 import stat
 import struct
+import sys
 import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
 
 from telemetry import events, schema
 from telemetry.events import Event
@@ -1148,3 +1154,26 @@ def _n_joints(metadata: dict[str, dict[str, str]], tel_msgs: list[bytes]) -> int
 
 def _sep(detail: str) -> str:
     return f" ({detail})" if detail else ""
+
+
+def log_robot(log: RunLog) -> str | None:
+    """The robot a log is of, from its metadata and config; None when it does not say.
+
+    In order: the `bus_robot` metadata key; `robot` in a log of `rt-ctrl record` (mode "record",
+    where it is the bus robot, not a URDF preset); the config's bus.robot when the run went over a
+    bus (metadata `bus`, or mode "run" / "sim --bus ..."). A lock-step sim has no bus robot.
+    """
+    info = log.info
+    if info.get("bus_robot"):
+        return str(info["bus_robot"])
+    mode = str(info.get("mode", ""))
+    if mode == "record" and info.get("robot"):
+        return str(info["robot"])
+    if info.get("bus") or mode == "run" or mode.startswith("sim --bus"):
+        try:
+            robot = tomllib.loads(log.config_toml).get("bus", {}).get("robot")
+        except (tomllib.TOMLDecodeError, AttributeError):
+            robot = None
+        if isinstance(robot, str) and robot:
+            return robot
+    return None

@@ -10,21 +10,15 @@ says which file was used, or why there is no 3D view.
 from __future__ import annotations
 
 import os
-import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
 from telemetry.fleet_view import FleetView
-from telemetry.mcap_read import LogError, RunLog, read_log
+from telemetry.mcap_read import LogError, RunLog, log_robot, read_log
 from telemetry.rerun_sink import MODES, RerunSink
 from telemetry.viewer import ViewerError, _host, free_port, start_viewer, terminate
-
-if sys.version_info >= (3, 11):
-    import tomllib
-else:  # pragma: no cover
-    import tomli as tomllib
 
 __all__ = ["LogError", "ViewerError", "ViewerUnavailableError", "default_rrd_path", "fleet_names", "log_robot",
            "render_png", "replay", "replay_fleet", "replay_log"]
@@ -132,29 +126,6 @@ def _serve(server: RerunSink | FleetView, wait: bool | float | Callable[[], bool
         server.serve(alive=wait)
     else:
         server.serve(None if wait is None or wait is True else float(wait))
-
-
-def log_robot(log: RunLog) -> str | None:
-    """The robot a log is of, from its metadata and config; None when it does not say.
-
-    In order: the `bus_robot` metadata key; `robot` in a log of `rt-ctrl record` (mode "record",
-    where it is the bus robot, not a URDF preset); the config's bus.robot when the run went over a
-    bus (metadata `bus`, or mode "run" / "sim --bus ..."). A lock-step sim has no bus robot.
-    """
-    info = log.info
-    if info.get("bus_robot"):
-        return str(info["bus_robot"])
-    mode = str(info.get("mode", ""))
-    if mode == "record" and info.get("robot"):
-        return str(info["robot"])
-    if info.get("bus") or mode == "run" or mode.startswith("sim --bus"):
-        try:
-            robot = tomllib.loads(log.config_toml).get("bus", {}).get("robot")
-        except (tomllib.TOMLDecodeError, AttributeError):
-            robot = None
-        if isinstance(robot, str) and robot:
-            return robot
-    return None
 
 
 def fleet_names(logs: Sequence[RunLog]) -> list[str]:

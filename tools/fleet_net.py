@@ -46,7 +46,7 @@ import _hostnet
 from _hostnet import DEFAULT_SUBNET, NetnsUnavailableError
 
 from rt_ctrl import fleet as fl
-from rt_ctrl.config import ConfigError, tomllib
+from rt_ctrl.config import ConfigError, dumps_toml, tomllib
 
 REPO = Path(__file__).resolve().parents[1]
 ROUTER_PORT = 7450
@@ -63,27 +63,6 @@ def say(msg: str) -> None:
 
 # --- the fleet file's copy ---------------------------------------------------------------------------
 
-def _tv(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, (int, float)):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_tv(x) for x in v) + "]"
-    raise TypeError(f"no TOML for {v!r}")
-
-
-def dump_fleet(data: dict[str, Any]) -> str:
-    """A fleet file's TOML from its tables ([fleet], [[host]], [[robot]]; scalar and list values only)."""
-    lines = ["[fleet]", *(f"{k} = {_tv(v)}" for k, v in data.get("fleet", {}).items())]
-    for table in ("host", "robot"):
-        for t in data.get(table, []):
-            lines += ["", f"[[{table}]]", *(f"{k} = {_tv(v)}" for k, v in t.items())]
-    return "\n".join(lines) + "\n"
-
-
 def fleet_copy(data: dict[str, Any], base: Path, work: Path, sets: list[str], record: bool | None) -> Path:
     """Write the fleet file's copy into work: certs at work/certs, configs absolute, sets appended."""
     data = json.loads(json.dumps(data))
@@ -96,7 +75,7 @@ def fleet_copy(data: dict[str, Any], base: Path, work: Path, sets: list[str], re
             r["config"] = str((base / r["config"]).resolve())
         r["set"] = [*r.get("set", []), *sets]
     path = work / "fleet.toml"
-    path.write_text(dump_fleet(data), encoding="utf-8")
+    path.write_text(dumps_toml(data), encoding="utf-8")
     return path
 
 
