@@ -131,7 +131,9 @@ def test_both_controllers_lost_the_states_and_resumed(cut: dict[str, Any]) -> No
     for r in ("a1", "a2"):
         log = cut["robots"][r]["log"]
         starts = [x for x in log["state_losses"] if x["start"]]
-        assert starts and starts[0]["t"] >= log["cut_t"]
+        # the cut's loss (a host stall of 100 ms or more before it is a loss of its own, resumed too)
+        assert [x for x in starts if x["t"] >= log["cut_t"]], (starts, log["cut_t"])
+        assert len([x for x in log["state_losses"] if not x["start"]]) == len(starts)  # each one resumed
         assert not [f for f in log["faults"] if f["kind"] == "fault"]  # no state-timeout fault: it resumed
         text = (out / "ctrl" / "logs" / f"{r}-controller.log").read_text()
         assert "exit: duration reached" in text
